@@ -1,0 +1,36 @@
+# One command per job; each sets up the local virtual environment on first use.
+#   make test       run the test suite (fast tests and the slow ones)
+#   make test-fast  skip tests marked slow
+#   make bench      print the benchmark ratios
+#   make lock       re-resolve requirements.lock from pyproject.toml (needs the network)
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup test test-fast bench lock clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements.lock
+	$(BIN)/python -m pip install --quiet --no-deps -e .
+	@touch $@
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/solver.py
+
+lock:
+	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)
+	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --output-file requirements.lock pyproject.toml
+
+clean:
+	rm -rf $(VENV) $(VENV)-tools .pytest_cache .hypothesis

@@ -1,0 +1,184 @@
+"""The `exact` LMEE solver as one plain-Python loop, compiled with numba when present.
+
+This is the reduced form of DESIGN.md §5, re-derived here:
+
+For fixed joint angles and object angle θ, write V = O_r − O_l and e_x = (cos θ, sin θ),
+e_y = (−sin θ, cos θ) for the object's axes. Adding the normal constraints (6) and (7)
+eliminates x, y and w:
+
+    D(θ) = d_r + d_l = 2a + W_obj − V·e_x                               (total squeeze)
+
+Subtracting the rolling constraints (10) and (11) eliminates x, y and h; writing
+d_l = D − d_r, the terms in d_r cancel too, leaving one scalar equation for θ:
+
+    f(θ) = s_l − s_r + (2a − D(θ)) (θ − θ^{n−1}) + V·e_y = 0
+    f'(θ) = (V·e_y) (θ − θ^{n−1}) − W_obj       (≈ −W_obj: Newton converges in 2–3 steps)
+
+On the remaining one-dimensional constraint set (d_r free, d_l = D − d_r) energy (12)
+is minimal where ∂P/∂d_r = πE (d_r²/c_r² − d_l²/c_l²) = 0, i.e.
+
+    d_r = D c_r / (c_r + c_l),  d_l = D c_l / (c_r + c_l),
+    c_r = cos(θ_r − θ),  c_l = cos(θ_l + θ),
+
+and ∂²P/∂d_r² = 2πE (d_r/c_r² + d_l/c_l²) > 0 makes it a minimum. Then (6) and (10)
+give G along the object axes. The history update after the step is
+s_l += (a − d_l)(θ − θ^{n−1}), s_r −= (a − d_r)(θ − θ^{n−1}), θ^{n−1} = θ.
+
+When contact is lost (D ≤ 0, or a fingertip sees the object at 90° or more) the object
+stays where it was; when the fingers touch it again the rolling history is re-anchored
+at the current fingertip positions (no slip from there on).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Status codes of one basic motion (also in lmee.solvers.STATUS_NAMES).
+OK = 0
+NO_CONTACT = 1        # total squeeze D ≤ 0: the fingers no longer touch the object
+FLIPPED = 2           # cos(θ_p) ≤ 0 on a fingertip: contact angle at or past 90°
+OVERCOMPRESSED = 3    # d ≥ a on a fingertip: outside the hemisphere model, still solved
+NO_CONVERGENCE = 4    # the root find for θ_obj did not converge
+
+# Columns of the float output array.
+X, Y, TH, DR, DL, SR_PREV, SL_PREV, TH_PREV, SR, SL = range(10)
+N_COLS = 10
+
+
+def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
+    """Run the exact solver over a joint path.
+
+    Parameters
+    ----------
+    theta_r, theta_l : float64 arrays, shape (n,), joint angles of each basic motion [rad].
+    a, L, W_fi, d_fi, W, w, h : hand and object geometry [mm].
+    out : float64 array, shape (n, N_COLS), filled with x, y, θ_obj, d_r, d_l, the
+        history carried into the step (s_r, s_l, θ^{n−1}) and the history after it.
+        x, y are G in Σ_R [mm]; θ_obj [rad].
+    status : int8 array, shape (n,), filled with the status codes above.
+    """
+    n = theta_r.shape[0]
+    two_a = 2.0 * a
+    # Start: θ_obj = 0, C midway between the fingertip origins at θ_r = θ_l = 0.
+    x_g = w
+    y_g = L + h
+    th = 0.0
+    th_prev = 0.0
+    s_l = 0.0
+    s_r = 0.0
+    anchored = True   # the start pose is anchored at the start joints: s = 0
+    for i in range(n):
+        qr = theta_r[i]
+        ql = theta_l[i]
+        sqr = math.sin(qr)
+        cqr = math.cos(qr)
+        sql = math.sin(ql)
+        cql = math.cos(ql)
+        orx = W_fi - L * sqr - d_fi * cqr
+        ory = L * cqr - d_fi * sqr
+        olx = -W_fi + L * sql + d_fi * cql
+        oly = L * cql - d_fi * sql
+        vx = orx - olx
+        vy = ory - oly
+        if not anchored:
+            # Touching again after a loss of contact: rolling starts afresh from here.
+            c0 = math.cos(th)
+            s0 = math.sin(th)
+            s_l = h - (-(x_g - olx) * s0 + (y_g - oly) * c0)
+            s_r = h - (-(x_g - orx) * s0 + (y_g - ory) * c0)
+            th_prev = th
+        out[i, SR_PREV] = s_r
+        out[i, SL_PREV] = s_l
+        out[i, TH_PREV] = th_prev
+
+        # Newton on f(θ), started at the previous orientation.
+        t = th_prev
+        converged = False
+        for _ in range(50):
+            ct = math.cos(t)
+            st = math.sin(t)
+            v_ex = vx * ct + vy * st
+            v_ey = -vx * st + vy * ct
+            D = two_a + W - v_ex
+            dth = t - th_prev
+            f = s_l - s_r + (two_a - D) * dth + v_ey
+            fp = v_ey * dth - W
+            step = f / fp
+            t -= step
+            if abs(step) <= 1e-12:
+                # Quadratic convergence: the error left after this step is ~step².
+                converged = True
+                break
+        ct = math.cos(t)
+        st = math.sin(t)
+        D = two_a + W - (vx * ct + vy * st)
+        c_r = math.cos(qr - t)
+        c_l = math.cos(ql + t)
+
+        code = OK
+        if not converged:
+            code = NO_CONVERGENCE
+        elif D <= 0.0:
+            code = NO_CONTACT
+        elif c_r <= 0.0 or c_l <= 0.0:
+            code = FLIPPED
+        if code != OK:
+            # The object is not held: it stays where it was, nothing is squeezed.
+            anchored = False
+            out[i, X] = x_g
+            out[i, Y] = y_g
+            out[i, TH] = th
+            out[i, DR] = 0.0
+            out[i, DL] = 0.0
+            out[i, SR] = s_r
+            out[i, SL] = s_l
+            status[i] = code
+            continue
+
+        d_r = D * c_r / (c_r + c_l)
+        d_l = D * c_l / (c_r + c_l)
+        dth = t - th_prev
+        # G along the object axes from (6) and (10).
+        g_ex = olx * ct + oly * st + (a - d_l) + 0.5 * W + w
+        g_ey = -olx * st + oly * ct + h - s_l - (a - d_l) * dth
+        x_g = g_ex * ct - g_ey * st
+        y_g = g_ex * st + g_ey * ct
+        th = t
+        anchored = True
+        s_l = s_l + (a - d_l) * dth
+        s_r = s_r - (a - d_r) * dth
+        th_prev = t
+        out[i, X] = x_g
+        out[i, Y] = y_g
+        out[i, TH] = t
+        out[i, DR] = d_r
+        out[i, DL] = d_l
+        out[i, SR] = s_r
+        out[i, SL] = s_l
+        status[i] = OVERCOMPRESSED if (d_r >= a or d_l >= a) else OK
+
+
+_compiled = None
+
+
+def compiled_exact_path():
+    """:func:`exact_path` compiled by numba (cached on disk), or the Python one without numba."""
+    global _compiled
+    if _compiled is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a declared dependency
+            import logging
+
+            logging.getLogger(__name__).warning("numba not importable; the exact solver runs in pure Python")
+            _compiled = exact_path
+        else:
+            _compiled = numba.njit(cache=True, nogil=True)(exact_path)
+    return _compiled
+
+
+def empty_outputs(n: int):
+    """Preallocated ``out`` and ``status`` arrays for :func:`exact_path`."""
+    return np.empty((n, N_COLS), dtype=np.float64), np.empty(n, dtype=np.int8)

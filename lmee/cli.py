@@ -1,0 +1,108 @@
+"""The ``lmee`` command line.
+
+Bad input gives one line on stderr naming the file, key or value, and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from lmee.errors import InputError
+
+log = logging.getLogger("lmee")
+
+
+def _progress_printer(label: str):
+    """A ``progress(done, total)`` callback drawing a bar on a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+    state = {"last": -1}
+
+    def progress(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if pct != state["last"] or done == total:
+            state["last"] = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{label} [{bar:<25}] {pct:3d}% ({done}/{total})")
+            if done == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return progress
+
+
+def write_atomically(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` and rename the result onto ``path`` only if it succeeded."""
+    path = Path(path)
+    if path.parent and not path.parent.exists():
+        raise InputError(f"{path}: output directory {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from lmee.params import load_params, parse_overrides
+    from lmee.simulate import simulate
+
+    params = load_params(args.config, parse_overrides(args.set))
+    progress = _progress_printer(f"simulate {args.grasp_angle:g} deg") if args.solver == "nelder-mead" else None
+    table = simulate(args.grasp_angle, params=params, step_deg=args.step, solver=args.solver, progress=progress)
+    write_atomically(Path(args.output), lambda p: table.to_csv(p, index=False, float_format="%.12g"))
+    lost = int((~table["contact"]).sum())
+    log.info("wrote %s: %d basic motions, %d without contact", args.output, len(table), lost)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lmee import __version__
+
+    parser = argparse.ArgumentParser(prog="lmee", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"lmee {__version__}")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser("simulate", help="simulate the paper's protocol with the LMEE model",
+                         description="Simulate the 7-operation protocol of the paper (§V) for one "
+                                     "grasp angle; one CSV row per basic motion.")
+    sim.add_argument("--grasp-angle", type=float, required=True, metavar="DEG",
+                     help="joint angle of Operation 1 in degrees (the paper: 2.4 3.6 4.8 6.0 7.2)")
+    sim.add_argument("--step", type=float, default=0.1, metavar="DEG",
+                     help="joint increment of one basic motion in degrees (default 0.1)")
+    sim.add_argument("--solver", choices=("exact", "nelder-mead"), default="exact",
+                     help="exact: reduced form, fast (default); nelder-mead: the paper's search")
+    sim.add_argument("--config", metavar="FILE", help="parameter file (default config/hand.yaml)")
+    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a parameter, e.g. --set hand.L_mm=85 (repeatable)")
+    sim.add_argument("-o", "--output", required=True, metavar="FILE.csv", help="output table")
+    sim.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="lmee: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"lmee {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lmee {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The manipulation protocol of the paper's §V as data.
+
+A protocol is a tuple of :class:`Segment` (one operation of one cycle: joint increments
+of both fingers); :func:`joint_path` cuts it into basic motions of at most ``step_deg``.
+
+"Both fingers CCW by α" means θ_r += α, θ_l −= α (DESIGN.md §4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "PAPER_GRASP_ANGLES_DEG",
+    "Segment",
+    "JointPath",
+    "paper_protocol",
+    "mirrored",
+    "joint_path",
+]
+
+#: The five grasp angles of Operation 1 used in the paper (2.4 to 7.2 deg, step 1.2).
+PAPER_GRASP_ANGLES_DEG = (2.4, 3.6, 4.8, 6.0, 7.2)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One operation: both joints move by the given increments, simultaneously.
+
+    Attributes
+    ----------
+    op : operation number of §V (1, 2, 3, 4, 6, 7; Operation 5 is the repetition of 3–4).
+    cycle : repetition index of Operations 3–4 (1, 2, 3); 1 for the others.
+    dtheta_r_deg, dtheta_l_deg : joint increments [deg].
+    """
+
+    op: int
+    cycle: int
+    dtheta_r_deg: float
+    dtheta_l_deg: float
+
+
+@dataclass(frozen=True)
+class JointPath:
+    """Joint angles of each basic motion with its operation labels.
+
+    All arrays have shape (n,). Angles in degrees; the start (θ_r = θ_l = 0) is not a row.
+    """
+
+    op: np.ndarray
+    cycle: np.ndarray
+    theta_r_deg: np.ndarray
+    theta_l_deg: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.op.shape[0])
+
+
+def paper_protocol(grasp_angle_deg: float, rotation_deg: float = 20.0, cycles: int = 3) -> tuple[Segment, ...]:
+    """The 7-operation protocol of §V for one grasp angle.
+
+    1. both fingers inward to the grasp angle g;  2. both CCW by 20 deg;
+    3. both CW by 40 deg;  4. both CCW by 40 deg;  5. Operations 3–4 three times in all;
+    6. both CW by 20 deg (back to the grasp of Operation 1);  7. back to the initial state.
+    """
+    g = float(grasp_angle_deg)
+    r = float(rotation_deg)
+    segs = [Segment(1, 1, g, g), Segment(2, 1, r, -r)]
+    for c in range(1, cycles + 1):
+        segs.append(Segment(3, c, -2 * r, 2 * r))
+        segs.append(Segment(4, c, 2 * r, -2 * r))
+    segs.append(Segment(6, 1, -r, r))
+    segs.append(Segment(7, 1, -g, -g))
+    return tuple(segs)
+
+
+def mirrored(segments: tuple[Segment, ...]) -> tuple[Segment, ...]:
+    """The protocol seen in a mirror through the y axis: the fingers swap roles."""
+    return tuple(Segment(s.op, s.cycle, s.dtheta_l_deg, s.dtheta_r_deg) for s in segments)
+
+
+def joint_path(segments: tuple[Segment, ...], step_deg: float = 0.1) -> JointPath:
+    """Cut a protocol into basic motions of at most ``step_deg`` per joint.
+
+    Each segment is split into equal increments so that it ends exactly on its target;
+    joint angles are accumulated from segment end points, never by summing steps.
+    """
+    if not (step_deg > 0 and math.isfinite(step_deg)):
+        raise ValueError(f"step_deg must be a positive number, got {step_deg!r}")
+    ops, cycles, qr, ql = [], [], [], []
+    done_r: list[float] = []
+    done_l: list[float] = []
+    for s in segments:
+        # Correctly rounded start of this segment, so a protocol that returns to the
+        # start ends on exactly 0.0.
+        r0, l0 = math.fsum(done_r), math.fsum(done_l)
+        span = max(abs(s.dtheta_r_deg), abs(s.dtheta_l_deg))
+        n = max(1, math.ceil(span / step_deg - 1e-9))
+        k = np.arange(1, n + 1) / n
+        qr.append(r0 + s.dtheta_r_deg * k)
+        ql.append(l0 + s.dtheta_l_deg * k)
+        ops.append(np.full(n, s.op, dtype=np.int16))
+        cycles.append(np.full(n, s.cycle, dtype=np.int16))
+        done_r.append(s.dtheta_r_deg)
+        done_l.append(s.dtheta_l_deg)
+    return JointPath(np.concatenate(ops), np.concatenate(cycles), np.concatenate(qr), np.concatenate(ql))

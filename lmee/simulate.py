@@ -1,0 +1,139 @@
+"""Simulate the paper's protocol with the LMEE model: one table row per basic motion."""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+from scipy import optimize
+
+from lmee.errors import InputError
+from lmee.params import Params, load_params
+from lmee.protocol import JointPath, joint_path, paper_protocol
+from lmee.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
+
+__all__ = [
+    "COLUMNS",
+    "MAX_STEP_DEG",
+    "max_grasp_angle_deg",
+    "simulate",
+    "simulate_path",
+    "table_from_result",
+]
+
+#: Columns of a simulation table, in order.
+COLUMNS = (
+    "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg",
+    "d_r_mm", "d_l_mm", "s_r_mm", "s_l_mm", "energy_mJ", "force_r_N", "force_l_N",
+    "contact", "status",
+)
+
+#: Largest joint increment of one basic motion; the model is quasi-static.
+MAX_STEP_DEG = 2.0
+
+
+def max_grasp_angle_deg(params: Params) -> float:
+    """Largest grasp angle whose symmetric grasp keeps the squeeze below the radius a.
+
+    At a symmetric grasp g (θ_obj = 0) each fingertip is squeezed by
+    d = L sin g − d_fi (1 − cos g) + (2a + W_obj − 2(W_fi − d_fi))/2; the bound is d = a.
+    """
+    h, o = params.hand, params.object
+    gap = (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
+
+    def excess(g):
+        return h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + gap - h.a_mm
+
+    hi = math.radians(89.0)
+    if excess(0.0) >= 0:
+        return 0.0
+    if excess(hi) < 0:
+        return 89.0
+    return math.degrees(optimize.brentq(excess, 0.0, hi, xtol=1e-12))
+
+
+def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: Params) -> None:
+    if solver not in SOLVERS:
+        raise InputError(f"solver {solver!r} is unknown; choose one of {', '.join(SOLVERS)}")
+    if not (isinstance(step_deg, (int, float)) and math.isfinite(step_deg) and 0 < step_deg <= MAX_STEP_DEG):
+        raise InputError(f"step {step_deg!r} deg is out of range (0, {MAX_STEP_DEG:g}] deg")
+    g_max = max_grasp_angle_deg(params)
+    if not (isinstance(grasp_angle_deg, (int, float)) and math.isfinite(grasp_angle_deg)
+            and 0 < grasp_angle_deg < g_max):
+        raise InputError(
+            f"grasp angle {grasp_angle_deg!r} deg is out of range (0, {g_max:.2f}) deg for these "
+            f"parameters: beyond it the fingertips are squeezed past their radius a = {params.hand.a_mm:g} mm")
+
+
+def table_from_result(path: JointPath, result: PathResult, params: Params) -> pd.DataFrame:
+    """The simulation table of a solved joint path (positions relative to the start)."""
+    E = params.hand.E_MPa
+    x0, y0, _ = result.start
+    c_r = np.cos(result.theta_r - result.theta_obj)
+    c_l = np.cos(result.theta_l + result.theta_obj)
+    d_r, d_l = result.d_r, result.d_l
+    contact = result.contact
+    # Eqs. (1), (2) and (12); zero where the object is not held.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        energy = np.where(contact, np.pi * E / 3 * (d_r**3 / c_r**2 + d_l**3 / c_l**2), 0.0)
+        force_r = np.where(contact, np.pi * E * d_r**2 / c_r, 0.0)
+        force_l = np.where(contact, np.pi * E * d_l**2 / c_l, 0.0)
+    names = np.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype=object)
+    return pd.DataFrame({
+        "op": path.op.astype(np.int64),
+        "cycle": path.cycle.astype(np.int64),
+        "theta_r_deg": path.theta_r_deg,
+        "theta_l_deg": path.theta_l_deg,
+        "x_mm": result.x - x0,
+        "y_mm": result.y - y0,
+        "theta_obj_deg": np.degrees(result.theta_obj),
+        "d_r_mm": d_r,
+        "d_l_mm": d_l,
+        "s_r_mm": result.s_r,
+        "s_l_mm": result.s_l,
+        "energy_mJ": energy,
+        "force_r_N": force_r,
+        "force_l_N": force_l,
+        "contact": contact,
+        "status": names[result.status.astype(np.int64)],
+    }, columns=list(COLUMNS))
+
+
+def simulate_path(path: JointPath, params: Params, solver: str = "exact",
+                  progress: Callable[[int, int], None] | None = None) -> tuple[pd.DataFrame, PathResult]:
+    """Solve an arbitrary joint path; returns the table and the raw :class:`PathResult`."""
+    result = solve_path(params, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg),
+                        solver=solver, progress=progress)
+    return table_from_result(path, result, params), result
+
+
+def simulate(grasp_angle_deg: float, params: Params | None = None, step_deg: float = 0.1,
+             solver: str = "exact", progress: Callable[[int, int], None] | None = None) -> pd.DataFrame:
+    """Simulate the paper's 7-operation protocol (§V) for one grasp angle.
+
+    Parameters
+    ----------
+    grasp_angle_deg : joint angle of Operation 1 [deg]; the paper uses 2.4 to 7.2.
+    params : hand and object parameters; ``None`` means the configured defaults
+        (``config/hand.yaml``).
+    step_deg : joint increment of one basic motion [deg].
+    solver : ``"exact"`` (fast, reduced form) or ``"nelder-mead"`` (the paper's method).
+    progress : optional callback ``progress(done, total)``.
+
+    Returns
+    -------
+    pandas.DataFrame with the columns of :data:`COLUMNS`, one row per basic motion;
+    ``x_mm``, ``y_mm`` relative to the object's centre of gravity at the start.
+
+    Raises
+    ------
+    InputError : grasp angle, step or solver out of range (the message says which).
+    """
+    if params is None:
+        params = load_params()
+    _check_inputs(grasp_angle_deg, step_deg, solver, params)
+    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    table, _ = simulate_path(path, params, solver=solver, progress=progress)
+    return table
