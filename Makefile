@@ -1,4 +1,5 @@
 # One command per job; each sets up the local virtual environment on first use.
+#   make reproduce  the paper reproduction (today: the LMEE half, see README)
 #   make test       run the test suite (fast tests and the slow ones)
 #   make test-fast  skip tests marked slow
 #   make bench      print the benchmark ratios
@@ -9,7 +10,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup test test-fast bench lock clean
+GRASP_ANGLES := 2.4 3.6 4.8 6.0 7.2
+OUT          := results/paper
+
+.PHONY: setup reproduce test test-fast bench lock clean
 
 setup: $(STAMP)
 
@@ -18,6 +22,11 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements.lock
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	@touch $@
+
+reproduce: $(STAMP)
+	@mkdir -p $(OUT)
+	@for g in $(GRASP_ANGLES); do $(BIN)/lmee simulate --grasp-angle $$g -o $(OUT)/sim_$${g}deg.csv || exit 1; done
+	$(BIN)/lmee appendix -o $(OUT)/appendix.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

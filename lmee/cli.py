@@ -41,8 +41,12 @@ def write_atomically(path: Path, write) -> None:
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise InputError(f"{path}: output directory {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
+    # Same suffix as the target, so writers that infer the format from it still can.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".part{path.suffix}", dir=path.parent or ".")
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         write(Path(tmp))
         os.replace(tmp, path)
@@ -53,7 +57,7 @@ def write_atomically(path: Path, write) -> None:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from lmee.params import load_params, parse_overrides
-    from lmee.simulate import simulate
+    from lmee.simulation import simulate
 
     params = load_params(args.config, parse_overrides(args.set))
     progress = _progress_printer(f"simulate {args.grasp_angle:g} deg") if args.solver == "nelder-mead" else None
@@ -61,6 +65,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     write_atomically(Path(args.output), lambda p: table.to_csv(p, index=False, float_format="%.12g"))
     lost = int((~table["contact"]).sum())
     log.info("wrote %s: %d basic motions, %d without contact", args.output, len(table), lost)
+    return 0
+
+
+def _cmd_appendix(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from lmee.appendix import appendix_table
+    from lmee.params import load_params, parse_overrides
+    from lmee.plots import plot_appendix
+
+    params = load_params(args.config, parse_overrides(args.set))
+    a = params.hand.a_mm
+    d_values = np.round(np.linspace(0.05, 0.6, 12) * a, 3)
+    table = appendix_table(params.hand.E_MPa, a, d_values, [0, 10, 20, 30, 40])
+    out = Path(args.output)
+    if out.suffix.lower() == ".csv":
+        raise InputError(f"{out}: give the figure's name (e.g. appendix.png); the table goes beside it as .csv")
+    write_atomically(out.with_suffix(".csv"), lambda p: table.to_csv(p, index=False, float_format="%.10g"))
+    write_atomically(out, lambda p: plot_appendix(table, p))
+    small = table[(table["theta_p_deg"] == 0)].iloc[0]
+    log.info("wrote %s and %s: eq. (2) vs springs %.4f at d = %.2f mm, %.4f at d = %.2f mm",
+             out, out.with_suffix(".csv"), small["ratio_springs_to_eq2"], small["d_mm"],
+             table.loc[table["theta_p_deg"] == 0, "ratio_springs_to_eq2"].iloc[-1], d_values[-1])
     return 0
 
 
@@ -86,6 +113,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a parameter, e.g. --set hand.L_mm=85 (repeatable)")
     sim.add_argument("-o", "--output", required=True, metavar="FILE.csv", help="output table")
     sim.set_defaults(func=_cmd_simulate)
+
+    app = sub.add_parser("appendix", help="the Appendix check: eq. (2) against the virtual-spring integral",
+                         description="Integrate the virtual-spring energy (13)-(14) over the hemisphere for a "
+                                     "range of d and theta_p, compare it with eq. (2) and Fig. 11's claim; "
+                                     "writes the figure and a CSV table beside it.")
+    app.add_argument("--config", metavar="FILE", help="parameter file (default config/hand.yaml)")
+    app.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    app.add_argument("-o", "--output", required=True, metavar="FIG.png", help="figure (PNG or PDF)")
+    app.set_defaults(func=_cmd_appendix)
     return parser
 
 

@@ -35,8 +35,15 @@ def plot_appendix(table, path: str | Path) -> Path:
     ax1.set_ylabel("spring integral (13) / eq. (2)")
     ax1.set_title("Energy: virtual springs vs eq. (2)")
     ax1.legend(fontsize=8)
-    for d, grp in table.groupby("d_mm"):
-        ax2.plot(grp["theta_p_deg"], grp["qt2_ratio_to_theta0"], "o-", label=f"d = {d:g} mm")
+    import numpy as np
+
+    ds = sorted(table["d_mm"].unique())
+    for d in dict.fromkeys([ds[0], ds[len(ds) // 2], ds[-1]]):
+        grp = table[table["d_mm"] == d]
+        ax2.plot(grp["theta_p_deg"], grp["qt2_ratio_to_theta0"], "o", ms=7 - 2 * (d != ds[0]),
+                 label=f"d = {d:g} mm")
+    t = np.linspace(0, table["theta_p_deg"].max(), 100)
+    ax2.plot(t, np.cos(np.radians(t)), "k--", lw=0.8, label="cos θ_p")
     ax2.axhline(1.0, color="0.5", lw=0.8, label="Fig. 11: constant")
     ax2.set_xlabel("object orientation θ_p [deg]")
     ax2.set_ylabel("∬ k QT² / its value at θ_p = 0")
