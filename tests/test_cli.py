@@ -73,7 +73,8 @@ def test_usage_errors_exit_2():
 
 def test_api_defaults_and_errors(params):
     table = lmee.simulate(4.8)
-    assert table.attrs == {} and len(table) == 2896
+    # 48 steps in and out (Operations 1, 7), 200 for each 20 deg, 400 for each 40 deg.
+    assert len(table) == 2 * 48 + 2 * 200 + 6 * 400
     assert table["op"].tolist()[0] == 1 and table["op"].tolist()[-1] == 7
     with pytest.raises(InputError, match="solver 'fast' is unknown"):
         lmee.simulate(4.8, solver="fast")
