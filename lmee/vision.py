@@ -1,0 +1,159 @@
+"""Pose of the black marker in a camera frame (paper §VI-B, Fig. 7).
+
+The frame is binarised (a fixed threshold or Otsu's), the largest dark connected
+component is kept (the black drawing paper on the object), and its centroid and the
+orientation of its major axis come from the zeroth, first and second-order moments of
+the binary image: θ = ½·atan2(2μ11, μ20 − μ02).
+
+Speed: the moments are taken over the component's bounding box only (found from its
+outer contour), not over the whole frame.
+
+Image conventions: columns to the right (x), rows down (y); ``theta_deg`` is measured
+counter-clockwise *as seen on screen* from the image's x axis, in (−90, 90].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "unwrap_orientation_deg"]
+
+
+@dataclass(frozen=True)
+class VisionSettings:
+    """Settings of :func:`measure_blob` (config section ``vision``).
+
+    Attributes
+    ----------
+    threshold : ``"otsu"`` or a grey level 0–255; pixels darker than it are marker.
+    min_area_px : a largest blob smaller than this is not the marker.
+    min_axis_ratio : major/minor axis ratio below which the orientation is undefined
+        (a square marker carries no orientation in its second moments).
+    reject_border : a blob touching the frame's edge is partly outside: not usable.
+    """
+
+    threshold: str | int = "otsu"
+    min_area_px: int = 200
+    min_axis_ratio: float = 1.15
+    reject_border: bool = True
+
+    def __post_init__(self):
+        t = self.threshold
+        if not (t == "otsu" or (isinstance(t, (int, np.integer)) and not isinstance(t, bool) and 0 <= t <= 255)):
+            raise ValueError(f"vision.threshold must be 'otsu' or an integer 0..255, got {t!r}")
+        if self.min_area_px < 1:
+            raise ValueError(f"vision.min_area_px must be >= 1, got {self.min_area_px!r}")
+        if not self.min_axis_ratio >= 1.0:
+            raise ValueError(f"vision.min_axis_ratio must be >= 1, got {self.min_axis_ratio!r}")
+
+
+@dataclass(frozen=True)
+class BlobMeasurement:
+    """What one frame says about the marker.
+
+    ``cx_px, cy_px``: centroid (column, row); ``theta_deg``: major axis, CCW on screen,
+    in (−90, 90]; ``area_px``: pixel count of the blob; ``ok``: usable; ``reason``: why
+    not (empty when ok). Unusable frames carry NaN where nothing was measured.
+    """
+
+    cx_px: float
+    cy_px: float
+    theta_deg: float
+    area_px: int
+    ok: bool
+    reason: str = ""
+
+
+_DEFAULT = VisionSettings()
+
+
+def _bad(reason: str, area: int = 0, cx=math.nan, cy=math.nan, th=math.nan) -> BlobMeasurement:
+    return BlobMeasurement(cx, cy, th, area, False, reason)
+
+
+def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasurement:
+    """Centroid and orientation of the largest dark blob in a mono8 frame.
+
+    Parameters
+    ----------
+    gray : numpy.ndarray, shape (rows, cols), dtype uint8.
+    settings : :class:`VisionSettings`; defaults to Otsu's threshold.
+
+    Returns
+    -------
+    BlobMeasurement; never raises for a bad frame (``ok=False`` and a reason instead).
+    """
+    import cv2
+
+    s = settings or _DEFAULT
+    if not isinstance(gray, np.ndarray):
+        return _bad(f"not an image array: {type(gray).__name__}")
+    if gray.dtype != np.uint8:
+        return _bad(f"dtype {gray.dtype} is not uint8 (mono8)")
+    if gray.ndim != 2:
+        return _bad(f"shape {gray.shape} is not a 2-D mono frame")
+    rows, cols = gray.shape
+    if rows < 3 or cols < 3:
+        return _bad(f"frame {rows}x{cols} is too small")
+    if not gray.flags.c_contiguous:
+        gray = np.ascontiguousarray(gray)
+
+    if s.threshold == "otsu":
+        _, binary = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    else:
+        # dark = gray < threshold  ⇔  not (gray > threshold − 1)
+        _, binary = cv2.threshold(gray, int(s.threshold) - 1, 255, cv2.THRESH_BINARY_INV)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return _bad("no dark pixels")
+    # The largest component by its outer contour's enclosed area (ties: the first).
+    areas = [cv2.contourArea(c) for c in contours]
+    k = int(np.argmax(areas))
+    x0, y0, w, h = cv2.boundingRect(contours[k])
+    roi = binary[y0:y0 + h, x0:x0 + w]
+    if len(contours) > 1:
+        # Keep only this component's pixels: its filled outline, and-ed with the binary
+        # (holes stay out, as do other blobs that reach into the box).
+        mask = np.zeros((h, w), np.uint8)
+        cv2.drawContours(mask, contours, k, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
+        roi = cv2.bitwise_and(roi, mask)
+    m = cv2.moments(roi, binaryImage=True)
+    area = int(round(m["m00"]))
+    if area == 0:
+        return _bad("no dark pixels")
+    cx = x0 + m["m10"] / m["m00"]
+    cy = y0 + m["m01"] / m["m00"]
+    if area < s.min_area_px:
+        return _bad(f"largest dark blob has {area} px < min_area_px {s.min_area_px}", area, cx, cy)
+    if s.reject_border and (x0 == 0 or y0 == 0 or x0 + w == cols or y0 + h == rows):
+        return _bad("blob touches the frame edge (partly outside or occluded)", area, cx, cy)
+    mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+    # Principal axes of the second moments: λ1 ≥ λ2.
+    half_diff = math.hypot(0.5 * (mu20 - mu02), mu11)
+    mean = 0.5 * (mu20 + mu02)
+    lam1, lam2 = mean + half_diff, mean - half_diff
+    # Image y points down, so the screen-CCW angle is minus the image-frame one.
+    theta = -0.5 * math.degrees(math.atan2(2.0 * mu11, mu20 - mu02))
+    if theta <= -90.0:
+        theta += 180.0
+    ratio = math.sqrt(lam1 / lam2) if lam2 > 0 else math.inf
+    if ratio < s.min_axis_ratio:
+        return _bad(f"blob is nearly isotropic (axis ratio {ratio:.3f} < {s.min_axis_ratio:g}): "
+                    "orientation undefined", area, cx, cy)
+    return BlobMeasurement(cx, cy, theta, area, True, "")
+
+
+def unwrap_orientation_deg(theta_deg) -> np.ndarray:
+    """Make a sequence of axis orientations (period 180 deg) continuous.
+
+    NaN entries (unusable frames) stay NaN and do not break the unwrapping.
+    """
+    t = np.asarray(theta_deg, dtype=float)
+    out = np.full_like(t, np.nan)
+    good = np.isfinite(t)
+    if good.any():
+        out[good] = np.degrees(np.unwrap(np.radians(t[good]) * 2.0) / 2.0)
+    return out

@@ -1,0 +1,121 @@
+"""measure_blob against scikit-image regionprops, and bad frames."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from skimage.filters import threshold_otsu
+from skimage.measure import label, regionprops
+
+from lmee.vision import VisionSettings, measure_blob, unwrap_orientation_deg
+
+
+def render(kind, cx, cy, a, b, angle_deg, noise=8.0, seed=0, shape=(480, 640)):
+    """A dark rectangle or ellipse (anti-aliased) on a light background, with noise.
+
+    ``angle_deg`` is the major axis' angle counter-clockwise on screen.
+    """
+    img = np.full(shape, 210, np.uint8)
+    if kind == "rect":
+        box = cv2.boxPoints(((cx, cy), (a, b), -angle_deg))     # OpenCV's angle turns clockwise
+        cv2.fillPoly(img, [np.round(box * 16).astype(np.int32)], 30, lineType=cv2.LINE_AA, shift=4)
+    else:
+        cv2.ellipse(img, (round(cx * 16), round(cy * 16)), (round(a * 8), round(b * 8)), -angle_deg,
+                    0, 360, 30, thickness=-1, lineType=cv2.LINE_AA, shift=4)
+    rng = np.random.default_rng(seed)
+    return np.clip(img + rng.normal(0, noise, shape), 0, 255).astype(np.uint8)
+
+
+def skimage_reference(img, threshold):
+    """Largest dark region by scikit-image, in measure_blob's conventions."""
+    region = max(regionprops(label(img < threshold)), key=lambda r: r.area)
+    row, col = region.centroid
+    # regionprops: angle from the row axis to the major axis; ours: from the column axis,
+    # counter-clockwise on screen, in (−90, 90].
+    theta = math.degrees(region.orientation) + 90.0
+    if theta > 90.0:
+        theta -= 180.0
+    return col, row, theta, region.area
+
+
+def angle_diff(a, b):
+    return abs((a - b + 90.0) % 180.0 - 90.0)
+
+
+@pytest.mark.parametrize("kind", ["rect", "ellipse"])
+def test_agrees_with_scikit_image(kind):
+    rng = np.random.default_rng(42)
+    for i in range(25):
+        cx, cy = rng.uniform(200, 440), rng.uniform(150, 330)
+        a, b = rng.uniform(60, 180), rng.uniform(25, 55)
+        ang = rng.uniform(-89.9, 90.0)
+        img = render(kind, cx, cy, a, b, ang, noise=rng.uniform(2, 12), seed=i)
+        # The same binarisation on both sides, so that what is compared is the component
+        # selection, the centroid and the orientation.
+        m = measure_blob(img, VisionSettings(threshold=120))
+        col, row, theta, area = skimage_reference(img, 120)
+        assert m.ok, m.reason
+        assert abs(m.cx_px - col) < 0.05 and abs(m.cy_px - row) < 0.05
+        assert angle_diff(m.theta_deg, theta) < 0.05
+        assert -90.0 < m.theta_deg <= 90.0
+        assert m.area_px == area
+        # Otsu's threshold (OpenCV's) lands on the same blob as scikit-image's Otsu.
+        o = measure_blob(img)
+        col, row, theta, _ = skimage_reference(img, threshold_otsu(img))
+        assert abs(o.cx_px - col) < 0.05 and abs(o.cy_px - row) < 0.05 and angle_diff(o.theta_deg, theta) < 0.1
+        # and both are close to the drawn pose (anti-aliasing and noise only).
+        assert abs(m.cx_px - cx) < 0.5 and abs(m.cy_px - cy) < 0.5 and angle_diff(m.theta_deg, ang) < 0.5
+
+
+def test_largest_blob_wins_and_specks_do_not_count():
+    img = render("rect", 320, 240, 160, 80, 30.0)
+    cv2.circle(img, (60, 60), 12, 20, -1)           # a smaller dark blob elsewhere
+    img[300:303, 480:483] = 0                       # a speck
+    m = measure_blob(img)
+    assert m.ok and abs(m.cx_px - 320) < 0.3 and abs(m.cy_px - 240) < 0.3 and angle_diff(m.theta_deg, 30) < 0.5
+
+
+def test_fixed_threshold():
+    img = render("rect", 300, 200, 120, 60, -15.0, noise=3)
+    m = measure_blob(img, VisionSettings(threshold=120))
+    assert m.ok and angle_diff(m.theta_deg, -15.0) < 0.5
+
+
+@pytest.mark.parametrize("frame, words", [
+    (np.zeros((0, 0), np.uint8), "too small"),
+    (np.zeros((480, 640), np.uint8), "touches the frame edge"),        # all black
+    (np.full((480, 640), 255, np.uint8), "no dark pixels"),             # all white
+    (np.zeros((480, 640), np.float32), "dtype float32"),
+    (np.zeros((480, 640, 3), np.uint8), "not a 2-D mono frame"),
+    ([[0, 1], [2, 3]], "not an image array"),
+])
+def test_bad_frames_are_not_ok_and_never_raise(frame, words):
+    m = measure_blob(frame)
+    assert not m.ok and words in m.reason
+
+
+def test_square_marker_has_no_orientation_and_cut_marker_is_rejected():
+    sq = measure_blob(render("rect", 320, 240, 100, 100, 10.0))
+    assert not sq.ok and "isotropic" in sq.reason and abs(sq.cx_px - 320) < 0.3
+    cut = measure_blob(render("rect", 20, 240, 160, 80, 0.0))
+    assert not cut.ok and "edge" in cut.reason
+    tiny = measure_blob(render("ellipse", 320, 240, 20, 8, 0.0, noise=1))
+    assert not tiny.ok and "min_area_px" in tiny.reason
+
+
+def test_settings_are_validated():
+    for bad in ({"threshold": "mean"}, {"threshold": 300}, {"threshold": True}, {"min_area_px": 0},
+                {"min_axis_ratio": 0.5}):
+        with pytest.raises(ValueError, match="vision."):
+            VisionSettings(**bad)
+
+
+def test_orientation_is_unwrapped_through_a_run():
+    true = np.linspace(-60, 250, 200)                       # a marker turning past ±90
+    wrapped = (true + 90) % 180 - 90
+    wrapped[[5, 50]] = np.nan                               # bad frames
+    out = unwrap_orientation_deg(wrapped)
+    good = np.isfinite(wrapped)
+    assert np.allclose(out[good] - out[good][0], true[good] - true[good][0], atol=1e-9)
+    assert np.isnan(out[[5, 50]]).all()
