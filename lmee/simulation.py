@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Callable
 
 import numpy as np
@@ -57,10 +58,10 @@ def max_grasp_angle_deg(params: Params) -> float:
 def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: Params) -> None:
     if solver not in SOLVERS:
         raise InputError(f"solver {solver!r} is unknown; choose one of {', '.join(SOLVERS)}")
-    if not (isinstance(step_deg, (int, float)) and math.isfinite(step_deg) and 0 < step_deg <= MAX_STEP_DEG):
+    if not (isinstance(step_deg, numbers.Real) and math.isfinite(step_deg) and 0 < step_deg <= MAX_STEP_DEG):
         raise InputError(f"step {step_deg!r} deg is out of range (0, {MAX_STEP_DEG:g}] deg")
     g_max = max_grasp_angle_deg(params)
-    if not (isinstance(grasp_angle_deg, (int, float)) and math.isfinite(grasp_angle_deg)
+    if not (isinstance(grasp_angle_deg, numbers.Real) and math.isfinite(grasp_angle_deg)
             and 0 < grasp_angle_deg < g_max):
         raise InputError(
             f"grasp angle {grasp_angle_deg!r} deg is out of range (0, {g_max:.2f}) deg for these "

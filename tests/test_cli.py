@@ -80,3 +80,7 @@ def test_api_defaults_and_errors(params):
         lmee.simulate(4.8, solver="fast")
     with pytest.raises(InputError, match="out of range"):
         lmee.simulate(0.0, params=params)
+    with pytest.raises(InputError, match="grasp angle '4.8' deg"):
+        lmee.simulate("4.8")
+    # NumPy scalars are numbers too.
+    assert len(lmee.simulate(np.float32(4.8), step_deg=np.int64(1))) == len(lmee.simulate(4.8, step_deg=1.0))
