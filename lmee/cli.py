@@ -84,10 +84,11 @@ def _cmd_appendix(args: argparse.Namespace) -> int:
         raise InputError(f"{out}: give the figure's name (e.g. appendix.png); the table goes beside it as .csv")
     write_atomically(out.with_suffix(".csv"), lambda p: table.to_csv(p, index=False, float_format="%.10g"))
     write_atomically(out, lambda p: plot_appendix(table, p))
-    small = table[(table["theta_p_deg"] == 0)].iloc[0]
-    log.info("wrote %s and %s: eq. (2) vs springs %.4f at d = %.2f mm, %.4f at d = %.2f mm",
-             out, out.with_suffix(".csv"), small["ratio_springs_to_eq2"], small["d_mm"],
-             table.loc[table["theta_p_deg"] == 0, "ratio_springs_to_eq2"].iloc[-1], d_values[-1])
+    upright = table[table["theta_p_deg"] == 0]
+    first, last = upright.iloc[0], upright.iloc[-1]
+    log.info("wrote %s and %s: springs / eq. (2) = %.4f at d = %.2f mm, %.4f at d = %.2f mm",
+             out, out.with_suffix(".csv"), first["ratio_springs_to_eq2"], first["d_mm"],
+             last["ratio_springs_to_eq2"], last["d_mm"])
     return 0
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["plot_appendix"]
 
 
@@ -35,8 +37,6 @@ def plot_appendix(table, path: str | Path) -> Path:
     ax1.set_ylabel("spring integral (13) / eq. (2)")
     ax1.set_title("Energy: virtual springs vs eq. (2)")
     ax1.legend(fontsize=8)
-    import numpy as np
-
     ds = sorted(table["d_mm"].unique())
     for d in dict.fromkeys([ds[0], ds[len(ds) // 2], ds[-1]]):
         grp = table[table["d_mm"] == d]

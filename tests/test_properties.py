@@ -3,7 +3,7 @@
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from lmee.params import with_overrides
@@ -22,19 +22,22 @@ geometry = st.fixed_dictionaries({
 })
 
 
-def make_params(base, g):
+def make_params(base, g, min_grasp_deg):
+    """Parameters from drawn geometry, and their largest grasp angle; draws whose
+    largest grasp angle is below ``min_grasp_deg`` are rejected, not passed."""
+    g = dict(g)
     gap = g.pop("gap_mm")
     g["hand.W_fi_mm"] = g["hand.a_mm"] + g["object.W_mm"] / 2 + g["hand.d_fi_mm"] + gap
-    return with_overrides(base, g)
+    p = with_overrides(base, g)
+    g_max = max_grasp_angle_deg(p)
+    assume(g_max > min_grasp_deg)
+    return p, g_max
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(geom=geometry, frac=st.floats(0.05, 0.9), step=st.floats(0.05, 2.0))
 def test_protocol_never_gives_nan_or_raises(params, geom, frac, step):
-    p = make_params(params, geom)
-    g_max = max_grasp_angle_deg(p)
-    if g_max <= 0.1:
-        return
+    p, g_max = make_params(params, geom, 0.1)
     table = simulate(frac * g_max, params=p, step_deg=step)
     numeric = table.drop(columns=["contact", "status"]).to_numpy(dtype=float)
     assert np.isfinite(numeric).all()
@@ -48,10 +51,7 @@ def test_protocol_never_gives_nan_or_raises(params, geom, frac, step):
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(geom=geometry, open_deg=st.floats(0.5, 15), close_deg=st.floats(0.0, 30))
 def test_opening_wide_always_reports_loss_of_contact(params, geom, open_deg, close_deg):
-    p = make_params(params, geom)
-    g_max = max_grasp_angle_deg(p)
-    if g_max <= 0.5:
-        return
+    p, g_max = make_params(params, geom, 0.5)
     g = 0.5 * g_max
     segs = paper_protocol(g) + (Segment(8, 1, -open_deg - 2.5, -open_deg - 2.5),
                                 Segment(9, 1, min(close_deg, open_deg + 2.5), min(close_deg, open_deg + 2.5)))
