@@ -1,17 +1,25 @@
-"""Benchmark: measure_blob on 640x480 mono frames against full-image cv2.moments.
+"""Benchmark: measure_blob, whole-run extraction, and the run file's image encodings.
 
-Prints frames per second of both, side by side, on the same frames, and their ratio.
-(Whole-run extraction joins this benchmark when `lmee extract` exists.)
+1. measure_blob on 640x480 mono frames against full-image cv2.moments (one core), side by side.
+2. `lmee extract` of a rendered run file, decode included (frames per second).
+3. Per frame: size and encode/decode time of foxglove.RawImage mono8 (base64 in JSON, zstd
+   chunk) against foxglove.CompressedImage PNG, on the same rendered frames.
 """
 
 from __future__ import annotations
 
+import json
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from lmee.vision import measure_blob
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
 def frames(n=64, seed=0):
@@ -41,6 +49,58 @@ def full_image_moments(img):
     return m["m10"] / m["m00"], 0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"])
 
 
+def bench_extract(n=600):
+    from lmee.extract import extract_poses
+    from runs import synthetic_poses, write_synthetic_run
+
+    with tempfile.TemporaryDirectory() as d:
+        path = write_synthetic_run(Path(d) / "bench.mcap", synthetic_poses(n), seed=1)
+        size = path.stat().st_size
+        best = 0.0
+        for _ in range(3):
+            t0 = time.perf_counter()
+            res = extract_poses(path)
+            best = max(best, res.frames / (time.perf_counter() - t0))
+        return best, size / n, res.ok_frames
+
+
+def bench_encodings(n=40):
+    import zstandard
+
+    from hardware.sim.camera import PinholeCamera, render_marker
+    from lmee.runfile import image_from_json, image_message
+
+    cam, rng = PinholeCamera(), np.random.default_rng(2)
+    imgs = [render_marker(cam, rng.uniform(-25, 25), 82 + rng.uniform(-4, 4), rng.uniform(-30, 30), rng=rng)
+            for _ in range(n)]
+    zc, zd = zstandard.ZstdCompressor(), zstandard.ZstdDecompressor()
+    out = {}
+    t0 = time.perf_counter()
+    raws = [json.dumps(image_message(im, 0)).encode() for im in imgs]
+    blob = zc.compress(b"".join(raws))
+    t_enc = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    data = zd.decompress(blob)
+    for r in raws:
+        image_from_json(r)
+    t_dec = (time.perf_counter() - t0) / n
+    out["RawImage mono8"] = (len(blob) / n, t_enc, t_dec)
+    import base64
+    t0 = time.perf_counter()
+    pngs = [json.dumps({"format": "png", "data": base64.b64encode(cv2.imencode(".png", im)[1]).decode()}).encode()
+            for im in imgs]
+    blob = zc.compress(b"".join(pngs))
+    t_enc = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    data = zd.decompress(blob)
+    for p in pngs:
+        cv2.imdecode(np.frombuffer(base64.b64decode(json.loads(p)["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    t_dec = (time.perf_counter() - t0) / n
+    out["CompressedImage png"] = (len(blob) / n, t_enc, t_dec)
+    del data
+    return out
+
+
 def main():
     cv2.setNumThreads(1)           # one core, as the goal is stated
     imgs = frames()
@@ -49,6 +109,12 @@ def main():
     print(f"measure_blob            {a:8.0f} frames/s  (goal >= 3000)")
     print(f"full-image cv2.moments  {b:8.0f} frames/s")
     print(f"ratio                   {a / b:8.2f} x")
+    c, per_frame, ok = bench_extract()
+    print(f"lmee extract (whole run, decode included) {c:8.0f} frames/s  (goal >= 500); "
+          f"{per_frame / 1024:.0f} KiB per frame on disk, {ok} usable frames")
+    for name, (size, enc, dec) in bench_encodings().items():
+        print(f"{name:20s} {size / 1024:6.0f} KiB/frame after zstd, encode {enc * 1e3:5.2f} ms, "
+              f"decode {dec * 1e3:5.2f} ms")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,12 @@ def _progress_printer(label: str):
         return None
     state = {"last": -1}
 
-    def progress(done: int, total: int) -> None:
+    def progress(done: int, total: int | None) -> None:
+        if total is None:               # unknown length (an unfinished run file)
+            if done % 50 == 0:
+                sys.stderr.write(f"\r{label} {done}")
+                sys.stderr.flush()
+            return
         pct = int(100 * done / max(total, 1))
         if pct != state["last"] or done == total:
             state["last"] = pct
@@ -92,6 +97,41 @@ def _cmd_appendix(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_extract(args: argparse.Namespace) -> int:
+    from lmee.extract import extract_poses, load_extract_settings
+    from lmee.params import parse_overrides
+
+    settings = load_extract_settings(args.config, parse_overrides(args.set))
+    out = Path(args.output)
+    if out.parent and not out.parent.exists():
+        raise InputError(f"{out}: output directory {out.parent} does not exist")
+    progress = _progress_printer(f"extract {Path(args.run).name}")
+    res = extract_poses(args.run, settings, progress=progress)
+    if progress is not None and sys.stderr.isatty():
+        sys.stderr.write("\n")
+    write_atomically(out, lambda p: res.table.to_csv(p, index=False, float_format="%.9g"))
+    bad = ", ".join(f"{n} {r}" for r, n in sorted(res.bad_reasons.items())) or "none"
+    cal = res.calibration
+    how = "none" if cal is None else f"{cal.method} ({cal.mm_per_px:.4f} mm/px, rotation {cal.rotation_deg:.2f} deg)"
+    log.info("wrote %s: %d frames, %d usable; bad: %s; calibration: %s", out, res.frames, res.ok_frames, bad, how)
+    return 0
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from lmee.runfile import RunFileError, recover_run
+
+    try:
+        rep = recover_run(args.broken, args.output)
+    except RunFileError as exc:
+        print(f"lmee recover: error: {exc}", file=sys.stderr)
+        return 1
+    expected = f" of {rep.expected_messages}" if rep.expected_messages is not None else ""
+    state = "finished" if rep.complete else f"unfinished ({rep.problem or 'no footer'})"
+    print(f"{args.output}: kept {rep.kept_messages}{expected} messages and {rep.kept_metadata} metadata "
+          f"records; input was {state}; {rep.lost_bytes} bytes after the last complete record discarded")
+    return 3 if rep.lost_something else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from lmee import __version__
 
@@ -123,6 +163,25 @@ def build_parser() -> argparse.ArgumentParser:
     app.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     app.add_argument("-o", "--output", required=True, metavar="FIG.png", help="figure (PNG or PDF)")
     app.set_defaults(func=_cmd_appendix)
+
+    ext = sub.add_parser("extract", help="object poses from a run file's camera frames",
+                         description="One CSV row per camera frame of RUN.mcap: time, protocol operation, "
+                                     "joint angles, the marker's centre (mm, relative to the first frame) and "
+                                     "orientation (deg) in the hand's frame, and whether the frame was usable.")
+    ext.add_argument("run", metavar="RUN.mcap", help="run file (finished or unfinished)")
+    ext.add_argument("--config", metavar="FILE", help="YAML with vision/marker/calibration sections")
+    ext.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a setting, e.g. --set vision.threshold=120 (repeatable)")
+    ext.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="output table")
+    ext.set_defaults(func=_cmd_extract)
+
+    rec = sub.add_parser("recover", help="rewrite the complete part of a broken run file",
+                         description="Copy every complete message and metadata record of a truncated or "
+                                     "unfinished run into a new valid file. Exit 0: nothing lost; 3: some "
+                                     "data lost; 1: nothing could be read.")
+    rec.add_argument("broken", metavar="BROKEN.mcap")
+    rec.add_argument("-o", "--output", required=True, metavar="FIXED.mcap", help="new file (never overwritten)")
+    rec.set_defaults(func=_cmd_recover)
     return parser
 
 

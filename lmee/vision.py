@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "unwrap_orientation_deg"]
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "darkness_weights", "unwrap_orientation_deg"]
 
 
 @dataclass(frozen=True)
@@ -86,18 +86,27 @@ def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasuremen
     -------
     BlobMeasurement; never raises for a bad frame (``ok=False`` and a reason instead).
     """
+    return blob_region(gray, settings)[0]
+
+
+def blob_region(gray, settings: VisionSettings | None = None):
+    """:func:`measure_blob` plus the blob's pixels: ``(measurement, mask, x0, y0)``.
+
+    ``mask`` is a uint8 array (non-zero = blob) over the blob's bounding box, whose
+    top-left pixel is (column x0, row y0); None when the frame has no usable blob.
+    """
     import cv2
 
     s = settings or _DEFAULT
     if not isinstance(gray, np.ndarray):
-        return _bad(f"not an image array: {type(gray).__name__}")
+        return _bad(f"not an image array: {type(gray).__name__}"), None, 0, 0
     if gray.dtype != np.uint8:
-        return _bad(f"dtype {gray.dtype} is not uint8 (mono8)")
+        return _bad(f"dtype {gray.dtype} is not uint8 (mono8)"), None, 0, 0
     if gray.ndim != 2:
-        return _bad(f"shape {gray.shape} is not a 2-D mono frame")
+        return _bad(f"shape {gray.shape} is not a 2-D mono frame"), None, 0, 0
     rows, cols = gray.shape
     if rows < 3 or cols < 3:
-        return _bad(f"frame {rows}x{cols} is too small")
+        return _bad(f"frame {rows}x{cols} is too small"), None, 0, 0
     if not gray.flags.c_contiguous:
         gray = np.ascontiguousarray(gray)
 
@@ -108,7 +117,7 @@ def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasuremen
         _, binary = cv2.threshold(gray, int(s.threshold) - 1, 255, cv2.THRESH_BINARY_INV)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
-        return _bad("no dark pixels")
+        return _bad("no dark pixels"), None, 0, 0
     # The largest component by its outer contour's enclosed area (ties: the first).
     areas = [cv2.contourArea(c) for c in contours]
     k = int(np.argmax(areas))
@@ -123,13 +132,13 @@ def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasuremen
     m = cv2.moments(roi, binaryImage=True)
     area = int(round(m["m00"]))
     if area == 0:
-        return _bad("no dark pixels")
+        return _bad("no dark pixels"), None, 0, 0
     cx = x0 + m["m10"] / m["m00"]
     cy = y0 + m["m01"] / m["m00"]
     if area < s.min_area_px:
-        return _bad(f"largest dark blob has {area} px < min_area_px {s.min_area_px}", area, cx, cy)
+        return _bad(f"largest dark blob has {area} px < min_area_px {s.min_area_px}", area, cx, cy), None, 0, 0
     if s.reject_border and (x0 == 0 or y0 == 0 or x0 + w == cols or y0 + h == rows):
-        return _bad("blob touches the frame edge (partly outside or occluded)", area, cx, cy)
+        return _bad("blob touches the frame edge (partly outside or occluded)", area, cx, cy), None, 0, 0
     mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
     # Principal axes of the second moments: λ1 ≥ λ2.
     half_diff = math.hypot(0.5 * (mu20 - mu02), mu11)
@@ -142,8 +151,53 @@ def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasuremen
     ratio = math.sqrt(lam1 / lam2) if lam2 > 0 else math.inf
     if ratio < s.min_axis_ratio:
         return _bad(f"blob is nearly isotropic (axis ratio {ratio:.3f} < {s.min_axis_ratio:g}): "
-                    "orientation undefined", area, cx, cy)
-    return BlobMeasurement(cx, cy, theta, area, True, "")
+                    "orientation undefined", area, cx, cy), None, 0, 0
+    return BlobMeasurement(cx, cy, theta, area, True, ""), roi, x0, y0
+
+
+def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_px: int = 2):
+    """Sub-pixel marker coverage around a binary blob: ``(weights, x0, y0)``.
+
+    The luminance-weighted counterpart of the binary mask from :func:`blob_region`:
+    over the blob grown by ``band_px``, each pixel's weight is how dark it is between
+    the surrounding paper (median of a ring outside the band) and the marker (median of
+    the blob's interior), 0 … 1, *not* clipped, so sensor noise averages out without
+    bias. An edge that the threshold cuts at a whole pixel is thus placed to a fraction
+    of a pixel, which binary moments cannot do (an edge aligned with the pixel grid
+    shifts the binary centroid by up to half a pixel).
+    """
+    import cv2
+
+    rows, cols = gray.shape
+    h, w = mask.shape
+    pad = band_px + 4
+    r0, c0 = max(y0 - pad, 0), max(x0 - pad, 0)
+    r1, c1 = min(y0 + h + pad, rows), min(x0 + w + pad, cols)
+    sub = gray[r0:r1, c0:c1].astype(np.float64)
+    m = np.zeros(sub.shape, np.uint8)
+    m[y0 - r0:y0 - r0 + h, x0 - c0:x0 - c0 + w] = mask != 0
+    near = cv2.dilate(m, _disk(band_px))
+    ring = cv2.dilate(m, _disk(pad - 1)) - cv2.dilate(m, _disk(band_px + 1))   # a ring beyond the band
+    inner = cv2.erode(m, _disk(band_px))
+    if not ring.any() or not inner.any():
+        return m.astype(np.float64), c0, r0
+    # medians of (at most ~2000) samples: robust to a stray speck, cheap
+    ring_v, inner_v = sub[ring != 0], sub[inner != 0]
+    hi = float(np.median(ring_v[:: max(1, ring_v.size // 2000)]))
+    lo = float(np.median(inner_v[:: max(1, inner_v.size // 2000)]))
+    if hi - lo < 1.0:
+        return m.astype(np.float64), c0, r0
+    return (hi - sub) * (near * (1.0 / (hi - lo))), c0, r0
+
+
+_DISKS: dict[int, np.ndarray] = {}
+
+
+def _disk(radius: int) -> np.ndarray:
+    if radius not in _DISKS:
+        import cv2
+        _DISKS[radius] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return _DISKS[radius]
 
 
 def unwrap_orientation_deg(theta_deg) -> np.ndarray:

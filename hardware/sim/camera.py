@@ -1,0 +1,183 @@
+"""The simulated rig's camera: a pinhole camera above the hand, rendering the scene.
+
+Scene, on the object plane (Σ_R coordinates, mm): a light background, the white 49 mm
+object, and on it the black rectangular marker; or the calibration checkerboard. The
+camera has intrinsics, radial lens distortion, a small tilt and yaw; frames get optical
+blur and sensor noise, all from a seeded generator.
+
+Rendering is exact geometry, not a sprite: every pixel's line of sight is intersected
+with the object plane once (through the lens model), and each frame's shapes are drawn
+by their signed distance at that point with a one-pixel anti-aliasing ramp.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+__all__ = ["PinholeCamera", "Scene", "render_marker", "render_checkerboard"]
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A camera looking down at the object plane.
+
+    Attributes (mm, px, deg)
+    ------------------------
+    width_px, height_px, f_px : image size and focal length.
+    cx_px, cy_px : principal point (None: the image centre).
+    k1, k2 : radial distortion (OpenCV model).
+    distance_mm : height of the optical centre above the object plane.
+    look_at_mm : the Σ_R point on the optical axis before tilting.
+    tilt_x_deg, tilt_y_deg, yaw_deg : small rotations of the camera about its x, y and z axes.
+    """
+
+    width_px: int = 640
+    height_px: int = 480
+    f_px: float = 1800.0
+    cx_px: float | None = None
+    cy_px: float | None = None
+    k1: float = -0.08
+    k2: float = 0.02
+    distance_mm: float = 400.0
+    look_at_mm: tuple = (0.0, 82.0)
+    tilt_x_deg: float = 1.2
+    tilt_y_deg: float = -0.8
+    yaw_deg: float = 1.5
+
+    @property
+    def camera_matrix(self) -> np.ndarray:
+        cx = (self.width_px - 1) / 2 if self.cx_px is None else self.cx_px
+        cy = (self.height_px - 1) / 2 if self.cy_px is None else self.cy_px
+        return np.array([[self.f_px, 0, cx], [0, self.f_px, cy], [0, 0, 1.0]])
+
+    @property
+    def dist_coeffs(self) -> np.ndarray:
+        return np.array([self.k1, self.k2, 0.0, 0.0, 0.0])
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """World (Σ_R x, y, z up) → camera (x right, y down, z forward) rotation."""
+        base = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+        ax, ay, az = (math.radians(v) for v in (self.tilt_x_deg, self.tilt_y_deg, self.yaw_deg))
+        Rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
+        Ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+        Rz = np.array([[math.cos(az), -math.sin(az), 0], [math.sin(az), math.cos(az), 0], [0, 0, 1]])
+        return Rz @ Ry @ Rx @ base
+
+    @property
+    def centre_world(self) -> np.ndarray:
+        return np.array([self.look_at_mm[0], self.look_at_mm[1], self.distance_mm])
+
+    def project(self, pts_mm) -> np.ndarray:
+        """(N, 2) points on the object plane → (N, 2) pixels, lens distortion included."""
+        import cv2
+        p = np.asarray(pts_mm, float).reshape(-1, 2)
+        world = np.c_[p, np.zeros(len(p))]
+        R = self.rotation
+        rvec, _ = cv2.Rodrigues(R)
+        tvec = -R @ self.centre_world
+        img, _ = cv2.projectPoints(world, rvec, tvec, self.camera_matrix, self.dist_coeffs)
+        return img.reshape(-1, 2)
+
+    @cached_property
+    def plane_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Σ_R (X, Y) in mm seen by every pixel centre, and the pixel footprint in mm."""
+        import cv2
+        v, u = np.mgrid[0:self.height_px, 0:self.width_px].astype(np.float64)
+        pix = np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2)
+        norm = cv2.undistortPoints(pix, self.camera_matrix, self.dist_coeffs,
+                                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)).reshape(-1, 2)
+        rays_cam = np.c_[norm, np.ones(len(norm))]
+        rays = rays_cam @ self.rotation          # camera → world: R^T · d, row-wise
+        c = self.centre_world
+        s = -c[2] / rays[:, 2]
+        X = (c[0] + s * rays[:, 0]).reshape(self.height_px, self.width_px)
+        Y = (c[1] + s * rays[:, 1]).reshape(self.height_px, self.width_px)
+        footprint = float(np.median(np.hypot(np.diff(X, axis=1), np.diff(Y, axis=1))))
+        return X, Y, np.float64(footprint)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Grey levels and sizes of what the camera sees."""
+
+    marker_w_mm: float = 40.0
+    marker_h_mm: float = 20.0
+    object_mm: float = 49.0
+    background: float = 185.0
+    object_level: float = 235.0
+    marker_level: float = 25.0
+    blur_sigma_px: float = 0.7
+    noise_sigma: float = 2.0
+
+
+def _coverage(signed_mm: np.ndarray, footprint_mm: float) -> np.ndarray:
+    """Fraction of a pixel inside a shape from the signed distance of its centre."""
+    return np.clip(0.5 + signed_mm / footprint_mm, 0.0, 1.0)
+
+
+def _box_distance(X, Y, x, y, theta, w, h):
+    c, s = math.cos(theta), math.sin(theta)
+    dx, dy = X - x, Y - y
+    u = c * dx + s * dy
+    v = -s * dx + c * dy
+    return np.minimum(0.5 * w - np.abs(u), 0.5 * h - np.abs(v))
+
+
+def _finish(img: np.ndarray, scene: Scene, rng: np.random.Generator | None) -> np.ndarray:
+    import cv2
+    if scene.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), scene.blur_sigma_px)
+    if rng is not None and scene.noise_sigma > 0:
+        img = img + rng.normal(0.0, scene.noise_sigma, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def render_marker(camera: PinholeCamera, x_mm: float, y_mm: float, theta_deg: float,
+                  scene: Scene | None = None, rng: np.random.Generator | None = None,
+                  object_offset_mm: tuple = (0.0, 0.0)) -> np.ndarray:
+    """A mono8 frame of the object whose marker centre is at (x, y) in Σ_R, turned by θ."""
+    sc = scene or Scene()
+    X, Y, fp = camera.plane_points
+    th = math.radians(theta_deg)
+    c, s = math.cos(th), math.sin(th)
+    ox = x_mm + c * object_offset_mm[0] - s * object_offset_mm[1]
+    oy = y_mm + s * object_offset_mm[0] + c * object_offset_mm[1]
+    obj = _coverage(_box_distance(X, Y, ox, oy, th, sc.object_mm, sc.object_mm), fp)
+    mark = _coverage(_box_distance(X, Y, x_mm, y_mm, th, sc.marker_w_mm, sc.marker_h_mm), fp)
+    img = sc.background + (sc.object_level - sc.background) * obj
+    img = img + (sc.marker_level - img) * mark
+    return _finish(img, sc, rng)
+
+
+def render_checkerboard(camera: PinholeCamera, cols: int, rows: int, square_mm: float,
+                        centre_mm: tuple | None = None, rotation_deg: float = 0.0,
+                        scene: Scene | None = None, rng: np.random.Generator | None = None) -> np.ndarray:
+    """A frame of a checkerboard with ``cols × rows`` inner corners lying on the object plane."""
+    sc = scene or Scene()
+    X, Y, fp = camera.plane_points
+    cx, cy = camera.look_at_mm if centre_mm is None else centre_mm
+    th = math.radians(rotation_deg)
+    c, s = math.cos(th), math.sin(th)
+    u = c * (X - cx) + s * (Y - cy)
+    v = -s * (X - cx) + c * (Y - cy)
+    # distance to the nearest grid line, signed by square parity (a triangle wave);
+    # grid lines fall on the board's edges whatever the parity of its square counts
+    gu = u + (0.5 * square_mm if cols % 2 == 0 else 0.0)
+    gv = v + (0.5 * square_mm if rows % 2 == 0 else 0.0)
+    tri_u = (square_mm / math.pi) * np.arcsin(np.sin(math.pi * gu / square_mm))
+    tri_v = (square_mm / math.pi) * np.arcsin(np.sin(math.pi * gv / square_mm))
+    shade = 0.5 + 0.5 * np.clip(tri_u / fp, -1, 1) * np.clip(tri_v / fp, -1, 1)
+    half_w, half_h = (cols + 1) * square_mm / 2, (rows + 1) * square_mm / 2
+    margin = square_mm * 0.75
+    inside_board = _coverage(np.minimum(half_w - np.abs(u), half_h - np.abs(v)), fp)
+    inside_paper = _coverage(np.minimum(half_w + margin - np.abs(u), half_h + margin - np.abs(v)), fp)
+    white, black = sc.object_level, sc.marker_level
+    board = black + (white - black) * shade
+    img = sc.background + (white - sc.background) * inside_paper
+    img = img + (board - img) * inside_board
+    return _finish(img, sc, rng)

@@ -1,0 +1,350 @@
+"""Camera calibration: image pixels → millimetres in the hand's frame Σ_R (y up, CCW +).
+
+The camera looks down on the object plane. A plane-to-plane mapping is a homography, so
+a calibration is: optionally a lens model (camera matrix and radial distortion, removed
+first), then a 3×3 homography from undistorted pixels to Σ_R millimetres. The origin is
+left arbitrary here; extraction puts it at the marker's centre in the run's first frame.
+
+Two ways to get one:
+
+* :func:`calibrate_checkerboard` — OpenCV chessboard corners of a board of known square
+  size laid flat on the object plane with its rows along Σ_R's x axis: scale, rotation,
+  perspective (tilt), and the lens distortion when asked (``distortion=True``; a
+  single-view ``cv2.calibrateCamera`` with principal point and aspect ratio fixed,
+  k1 and k2 free).
+* :func:`calibrate_from_marker` — the fallback without a board: the scale from the
+  marker's known area (w·h mm² over its pixel area); no rotation, tilt or distortion.
+
+The camera is assumed to be mounted with image right ≈ Σ_R x and image up ≈ Σ_R y (within
+±45°); the remaining rotation is measured.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lmee.errors import InputError
+
+__all__ = ["CalibrationSettings", "MarkerSettings", "Calibration", "CalibrationError",
+           "calibrate_checkerboard", "calibrate_from_marker"]
+
+
+class CalibrationError(InputError):
+    """No calibration could be made from what was given."""
+
+
+@dataclass(frozen=True)
+class MarkerSettings:
+    """The black paper on the object (config section ``marker``)."""
+
+    width_mm: float = 40.0
+    height_mm: float = 20.0
+
+    def __post_init__(self):
+        for k in ("width_mm", "height_mm"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"marker.{k} must be a positive number of mm, got {v!r}")
+        if abs(self.width_mm - self.height_mm) < 0.1 * max(self.width_mm, self.height_mm):
+            raise ValueError(f"marker {self.width_mm:g} x {self.height_mm:g} mm is (nearly) square: its second "
+                             "moments carry no orientation; use a rectangle such as 40 x 20 mm")
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """Config section ``calibration``.
+
+    source : ``auto`` (the run's calibration record, else its checkerboard frame, else
+        the marker size), ``record``, ``checkerboard`` or ``marker``.
+    board_cols, board_rows : inner corners of the checkerboard (per row, per column).
+    square_mm : side of one square.
+    distortion : also estimate radial lens distortion from the board.
+    """
+
+    source: str = "auto"
+    board_cols: int = 9
+    board_rows: int = 7
+    square_mm: float = 8.0
+    distortion: bool = True
+
+    def __post_init__(self):
+        if self.source not in ("auto", "record", "checkerboard", "marker"):
+            raise ValueError(f"calibration.source must be auto, record, checkerboard or marker, got {self.source!r}")
+        for k in ("board_cols", "board_rows"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 3):
+                raise ValueError(f"calibration.{k} must be an integer >= 3, got {v!r}")
+        if self.board_cols == self.board_rows:
+            raise ValueError("calibration.board_cols and board_rows must differ (a square board's "
+                             "corner order is ambiguous)")
+        if not (isinstance(self.square_mm, (int, float)) and self.square_mm > 0):
+            raise ValueError(f"calibration.square_mm must be a positive number, got {self.square_mm!r}")
+        if not isinstance(self.distortion, bool):
+            raise ValueError(f"calibration.distortion must be true or false, got {self.distortion!r}")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Pixel → Σ_R millimetre mapping (origin arbitrary).
+
+    Attributes
+    ----------
+    method : ``checkerboard`` or ``marker``.
+    homography : 3×3, undistorted pixel (u, v, 1) → Σ_R (x, y, 1) in mm, up to scale.
+    camera_matrix, dist_coeffs : lens model removed before the homography, or None.
+    mm_per_px : mean scale at the image centre; rotation_deg : Σ_R x axis against image x.
+    rms_px : reprojection RMS of the board corners (0 for the marker method).
+    """
+
+    method: str
+    homography: tuple
+    camera_matrix: tuple | None = None
+    dist_coeffs: tuple | None = None
+    mm_per_px: float = math.nan
+    rotation_deg: float = 0.0
+    rms_px: float = 0.0
+    image_size: tuple = (0, 0)
+    details: dict = field(default_factory=dict, compare=False)
+    _maps: dict = field(default_factory=dict, compare=False, repr=False)
+
+    # -- mapping
+    def undistort(self, pts_px) -> np.ndarray:
+        pts = np.asarray(pts_px, float).reshape(-1, 2)
+        if self.camera_matrix is None or self.dist_coeffs is None:
+            return pts
+        import cv2
+        K = np.asarray(self.camera_matrix, float)
+        und = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, np.asarray(self.dist_coeffs, float), P=K,
+                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10))
+        return und.reshape(-1, 2)
+
+    def to_mm(self, pts_px) -> np.ndarray:
+        """(N, 2) pixels (column, row) → (N, 2) Σ_R mm."""
+        p = self.undistort(pts_px)
+        H = np.asarray(self.homography, float)
+        q = np.c_[p, np.ones(len(p))] @ H.T
+        return q[:, :2] / q[:, 2:3]
+
+    def pose_to_mm(self, cx_px, cy_px, theta_px_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centroids and screen-CCW axis angles in pixels → (x_mm, y_mm, theta_deg in Σ_R).
+
+        The axis is mapped through the local mapping (a short segment along it), so tilt
+        and distortion act on the angle too. NaN in gives NaN out.
+        """
+        cx = np.atleast_1d(np.asarray(cx_px, float))
+        cy = np.atleast_1d(np.asarray(cy_px, float))
+        th = np.radians(np.atleast_1d(np.asarray(theta_px_deg, float)))
+        ok = np.isfinite(cx) & np.isfinite(cy)
+        x = np.full(cx.shape, np.nan)
+        y = np.full(cx.shape, np.nan)
+        t = np.full(cx.shape, np.nan)
+        if ok.any():
+            c = np.c_[cx[ok], cy[ok]]
+            p0 = self.to_mm(c)
+            x[ok], y[ok] = p0[:, 0], p0[:, 1]
+            okt = np.isfinite(th[ok])
+            if okt.any():
+                h = 5.0  # px either side: long enough to be exact in floating point, short for curvature
+                d = np.c_[np.cos(th[ok][okt]), -np.sin(th[ok][okt])] * h   # screen CCW → image (rows down)
+                a = self.to_mm(c[okt] + d)
+                b = self.to_mm(c[okt] - d)
+                tt = np.full(okt.shape, np.nan)
+                tt[okt] = np.degrees(np.arctan2(a[:, 1] - b[:, 1], a[:, 0] - b[:, 0]))
+                t[ok] = tt
+        return x, y, t
+
+    def plane_maps(self, rows: int, cols: int) -> tuple[np.ndarray, ...]:
+        """Per pixel of a rows×cols frame: its area on the object plane (mm²) times
+        1, X, Y, X², Y², X·Y (Σ_R mm, relative to the frame centre's point), and that point.
+
+        Computed once per frame size, so the plane moments of a blob are six dot products.
+        """
+        key = (int(rows), int(cols))
+        if key not in self._maps:
+            v, u = np.mgrid[0:rows, 0:cols].astype(np.float64)
+            p = self.to_mm(np.c_[u.ravel(), v.ravel()])
+            X = p[:, 0].reshape(rows, cols)
+            Y = p[:, 1].reshape(rows, cols)
+            Xv, Xu = np.gradient(X)
+            Yv, Yu = np.gradient(Y)
+            A = np.abs(Xu * Yv - Xv * Yu)
+            ref = (float(X[rows // 2, cols // 2]), float(Y[rows // 2, cols // 2]))
+            X, Y = X - ref[0], Y - ref[1]
+            self._maps[key] = (A, A * X, A * Y, A * X * X, A * Y * Y, A * X * Y, ref)
+        return self._maps[key]
+
+    def plane_moments(self, weights: np.ndarray, x0: int, y0: int, shape: tuple) -> tuple[float, float, float, float]:
+        """Centroid (mm), major-axis angle (deg, CCW in Σ_R, in (−90, 90]) and area (mm²) of
+        a blob, from its moments taken on the object plane rather than in the image.
+
+        Each blob pixel counts with its own position and area on the plane, so perspective
+        (a tilted camera) and lens distortion do not bias the centroid or the angle the way
+        they bias image moments mapped afterwards. ``weights`` is a binary mask or the
+        sub-pixel coverage of :func:`lmee.vision.darkness_weights` over a box whose top-left
+        pixel is (x0, y0) in a frame of ``shape``.
+        """
+        *maps, ref = self.plane_maps(*shape)
+        h, w = weights.shape
+        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        wgt = weights if weights.dtype.kind == "f" else (weights != 0).astype(np.float64)
+        m00, m10, m01, m20, m02, m11 = (float(np.einsum("ij,ij->", wgt, m[sl])) for m in maps)
+        if m00 <= 0:
+            return math.nan, math.nan, math.nan, 0.0
+        xc, yc = m10 / m00, m01 / m00
+        mu20 = m20 / m00 - xc * xc
+        mu02 = m02 / m00 - yc * yc
+        mu11 = m11 / m00 - xc * yc
+        theta = 0.5 * math.degrees(math.atan2(2.0 * mu11, mu20 - mu02))
+        if theta <= -90.0:
+            theta += 180.0
+        return xc + ref[0], yc + ref[1], theta, m00
+
+    # -- the run file's calibration record
+    def to_record(self) -> dict:
+        rec = {"method": self.method, "homography": [list(map(float, r)) for r in self.homography],
+               "mm_per_px": float(self.mm_per_px), "rotation_deg": float(self.rotation_deg),
+               "rms_px": float(self.rms_px), "image_size": list(self.image_size)}
+        if self.camera_matrix is not None:
+            rec["camera_matrix"] = [list(map(float, r)) for r in self.camera_matrix]
+            rec["dist_coeffs"] = list(map(float, self.dist_coeffs))
+        rec.update({k: v for k, v in self.details.items() if k not in rec})
+        return rec
+
+    @classmethod
+    def from_record(cls, rec: dict) -> "Calibration":
+        try:
+            H = np.asarray(rec["homography"], float)
+            if H.shape != (3, 3) or not np.isfinite(H).all():
+                raise ValueError(f"homography has shape {H.shape}")
+            K = rec.get("camera_matrix")
+            dist = rec.get("dist_coeffs")
+            if K is not None:
+                K = np.asarray(K, float)
+                if K.shape != (3, 3):
+                    raise ValueError(f"camera_matrix has shape {K.shape}")
+                K = _tup(K)
+                dist = tuple(float(v) for v in dist)
+            return cls(method=str(rec.get("method", "record")), homography=_tup(H), camera_matrix=K,
+                       dist_coeffs=dist, mm_per_px=float(rec.get("mm_per_px", math.nan)),
+                       rotation_deg=float(rec.get("rotation_deg", 0.0)), rms_px=float(rec.get("rms_px", 0.0)),
+                       image_size=tuple(rec.get("image_size", (0, 0))))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"calibration record is unusable: {exc}") from None
+
+
+def _tup(a) -> tuple:
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(a, float))
+
+
+_BASE = np.diag([1.0, -1.0])   # image (right, down) → Σ_R (right, up) for an aligned camera
+
+
+def _align_to_frame(A: np.ndarray) -> np.ndarray:
+    """The signed permutation Q (a symmetry of the square grid) with Q·A ≈ s·R(small)·diag(1, −1).
+
+    ``A`` maps image directions to board directions; the board's corner order is known
+    only up to the grid's symmetries, and the camera is mounted within ±45 deg.
+    """
+    best, best_score = None, -math.inf
+    for perm in ((0, 1), (1, 0)):
+        for sx in (1.0, -1.0):
+            for sy in (1.0, -1.0):
+                Q = np.zeros((2, 2))
+                Q[0, perm[0]] = sx
+                Q[1, perm[1]] = sy
+                M = Q @ A @ _BASE        # ≈ s·R(φ) when right; score = s·cos φ
+                if np.linalg.det(M) <= 0:
+                    continue            # a mirror image: not this board seen from above
+                score = (M[0, 0] + M[1, 1])
+                if score > best_score:
+                    best, best_score = Q, score
+    return best
+
+
+def calibrate_checkerboard(gray, settings: CalibrationSettings | None = None) -> Calibration:
+    """Calibrate from one frame of the checkerboard lying on the object plane."""
+    import cv2
+
+    s = settings or CalibrationSettings()
+    gray = np.asarray(gray)
+    if gray.dtype != np.uint8 or gray.ndim != 2:
+        raise CalibrationError(f"checkerboard frame must be mono8 2-D, got {gray.dtype} {gray.shape}")
+    pattern = (int(s.board_cols), int(s.board_rows))
+    found, corners = cv2.findChessboardCorners(
+        gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not found:
+        raise CalibrationError(f"no {pattern[0]}x{pattern[1]} chessboard found in the calibration frame "
+                               "(check calibration.board_cols/board_rows)")
+    corners = cv2.cornerSubPix(gray, corners, (7, 7), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)).reshape(-1, 2)
+    cols, rows = pattern
+    jj, ii = np.mgrid[0:rows, 0:cols]
+    board = np.c_[ii.ravel(), jj.ravel()].astype(float) * float(s.square_mm)   # detection order
+    h_img, w_img = gray.shape
+    K = dist = None
+    pts = corners.astype(float)
+    if s.distortion:
+        f0 = float(max(w_img, h_img))
+        K0 = np.array([[f0, 0, (w_img - 1) / 2], [0, f0, (h_img - 1) / 2], [0, 0, 1]])
+        flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_FIX_ASPECT_RATIO
+                 | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_FIX_K3)
+        obj = np.c_[board, np.zeros(len(board))].astype(np.float32)
+        rms, Kf, df, _, _ = cv2.calibrateCamera([obj], [pts.astype(np.float32).reshape(-1, 1, 2)],
+                                                 (w_img, h_img), K0, np.zeros(5), flags=flags)
+        K, dist = Kf, df.ravel()
+        pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist, P=K,
+                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)).reshape(-1, 2)
+    H, _ = cv2.findHomography(pts, board, 0)
+    if H is None:
+        raise CalibrationError("chessboard corners are degenerate: no homography")
+    centre = np.array([(w_img - 1) / 2, (h_img - 1) / 2])
+    A = _jacobian(H, centre)                                  # image → board directions
+    Q = _align_to_frame(A)
+    if Q is None:
+        raise CalibrationError("chessboard orientation could not be matched to the hand's frame")
+    Hs = np.eye(3)
+    Hs[:2, :2] = Q
+    H = Hs @ H
+    H = H / H[2, 2]
+    # residual of the fit, in pixels: the board's corners mapped back into the image
+    board_rs = (Hs[:2, :2] @ board.T).T
+    back = _apply(np.linalg.inv(H), board_rs)
+    rms_px = float(np.sqrt(np.mean(np.sum((back - pts) ** 2, axis=1))))
+    J = _jacobian(H, centre)
+    scale = math.sqrt(abs(np.linalg.det(J)))
+    M = J @ _BASE
+    rotation = math.degrees(math.atan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
+    return Calibration("checkerboard", _tup(H), None if K is None else _tup(K),
+                       None if dist is None else tuple(float(v) for v in dist), scale, rotation, rms_px,
+                       (int(w_img), int(h_img)),
+                       details={"board": [cols, rows], "square_mm": float(s.square_mm), "corners": int(len(pts))})
+
+
+def calibrate_from_marker(area_px: float, marker: MarkerSettings | None = None,
+                          image_size=(0, 0)) -> Calibration:
+    """Scale from the marker's known area; no rotation, tilt or distortion (fallback)."""
+    m = marker or MarkerSettings()
+    if not (area_px and area_px > 0):
+        raise CalibrationError("no usable marker blob to calibrate from")
+    scale = math.sqrt(m.width_mm * m.height_mm / float(area_px))
+    H = np.diag([scale, -scale, 1.0])
+    return Calibration("marker", _tup(H), None, None, scale, 0.0, 0.0, tuple(image_size),
+                       details={"marker_mm": [m.width_mm, m.height_mm], "area_px": float(area_px)})
+
+
+def _apply(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    q = np.c_[pts, np.ones(len(pts))] @ np.asarray(H).T
+    return q[:, :2] / q[:, 2:3]
+
+
+def _jacobian(H: np.ndarray, p: np.ndarray, h: float = 1.0) -> np.ndarray:
+    """2×2 derivative of the homography at pixel p (central differences)."""
+    J = np.empty((2, 2))
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = h
+        J[:, k] = (_apply(H, (p + d)[None])[0] - _apply(H, (p - d)[None])[0]) / (2 * h)
+    return J

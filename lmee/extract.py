@@ -1,0 +1,278 @@
+"""Pose extraction: a run file's camera frames → the object's path in Σ_R (mm, deg).
+
+For every ``/camera/image`` frame: :func:`lmee.vision.measure_blob` in pixels, the
+calibration to Σ_R millimetres, the origin at the marker's centre in the first usable
+frame (the paper's graph origin), the orientation unwrapped through the run and taken
+relative to that frame too. Joint angles are the ``/hand/joint_state`` sample nearest
+in time; ``op`` and ``cycle`` come from the ``op_start`` events on ``/rig/event``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from lmee.calibration import (Calibration, CalibrationError, CalibrationSettings, MarkerSettings,
+                              calibrate_checkerboard, calibrate_from_marker)
+from lmee.errors import ConfigError
+from lmee.runfile import RunFileError, RunReader, image_from_json
+from lmee.vision import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
+           "load_extract_settings"]
+
+POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
+                "theta_obj_deg", "area_px", "ok", "reason")
+
+
+@dataclass(frozen=True)
+class ExtractSettings:
+    vision: VisionSettings = VisionSettings()
+    marker: MarkerSettings = MarkerSettings()
+    calibration: CalibrationSettings = CalibrationSettings()
+
+
+_SECTIONS = {"vision": VisionSettings, "marker": MarkerSettings, "calibration": CalibrationSettings}
+
+
+def _coerce(value: Any, default: Any, key: str) -> Any:
+    """A --set string → the type of the field's default (via YAML scalars)."""
+    if not isinstance(value, str):
+        return value
+    import yaml
+    try:
+        parsed = yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {key}={value!r}: not a valid value") from None
+    if isinstance(default, float) and isinstance(parsed, int) and not isinstance(parsed, bool):
+        parsed = float(parsed)
+    return parsed
+
+
+def settings_from_mapping(data: Mapping | None, overrides: Mapping[str, Any] | None = None,
+                          where: str = "config") -> ExtractSettings:
+    """Build :class:`ExtractSettings` from the ``vision``, ``marker`` and ``calibration``
+    sections of a config mapping (other sections are ignored) and dotted ``overrides``."""
+    data = data or {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
+    values: dict[str, dict] = {}
+    for name, cls in _SECTIONS.items():
+        section = data.get(name) or {}
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"{where}: section {name!r} must be a mapping")
+        known = {f.name for f in dataclasses.fields(cls)}
+        for k in section:
+            if k not in known:
+                raise ConfigError(f"{where}: unknown key {name}.{k}; known: {', '.join(sorted(known))}")
+        values[name] = dict(section)
+    for key, raw in (overrides or {}).items():
+        name, _, field = key.partition(".")
+        if name not in _SECTIONS or not field:
+            raise ConfigError(f"--set {key}: unknown key; expected vision.*, marker.* or calibration.*")
+        fields = {f.name: f for f in dataclasses.fields(_SECTIONS[name])}
+        if field not in fields:
+            raise ConfigError(f"--set {key}: unknown key; known: "
+                              + ", ".join(f"{name}.{f}" for f in sorted(fields)))
+        values[name][field] = _coerce(raw, fields[field].default, key)
+    built = {}
+    for name, cls in _SECTIONS.items():
+        try:
+            built[name] = cls(**values[name])
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+    return ExtractSettings(**built)
+
+
+def load_extract_settings(path=None, overrides=None) -> ExtractSettings:
+    """Read the extraction sections from a YAML config file (None: defaults only)."""
+    data = None
+    if path is not None:
+        import yaml
+        try:
+            with open(path) as f:
+                data = yaml.safe_load(f)
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config ({exc.strerror or exc})") from None
+        except yaml.YAMLError:
+            raise ConfigError(f"{path}: not valid YAML") from None
+    return settings_from_mapping(data, overrides, where=str(path) if path else "--set")
+
+
+@dataclass
+class ExtractResult:
+    table: Any                      # pandas.DataFrame with POSE_COLUMNS
+    calibration: Calibration | None   # None when no frame had a usable marker
+    complete: bool                  # the run file was finished
+    problem: str                    # why reading stopped early, if it did
+    frames: int
+    ok_frames: int
+    bad_reasons: dict
+
+
+def _bad_frame(reason: str) -> BlobMeasurement:
+    return BlobMeasurement(math.nan, math.nan, math.nan, 0, False, reason)
+
+
+def extract_poses(path, settings: ExtractSettings | None = None,
+                  progress: Callable[[int, int | None], None] | None = None) -> ExtractResult:
+    """Extract the object's path from a run file (see the module docstring).
+
+    Raises :class:`RunFileError` for foreign or corrupt files and
+    :class:`CalibrationError` when no calibration can be made.
+    """
+    import pandas as pd
+
+    s = settings or ExtractSettings()
+    reader = RunReader(path)
+    expected = reader.expected_counts() or {}
+    total = expected.get("/camera/image")
+    want_board = s.calibration.source in ("auto", "checkerboard")
+    times, blobs, poses = [], [], []
+    joint_t, joint_r, joint_l = [], [], []
+    ev_t, ev_op, ev_cycle = [], [], []
+    board = None
+    cal: Calibration | None = None
+    t_first = None
+    for topic, t, raw, _ in reader.records():
+        if t_first is None or t < t_first:
+            t_first = t
+        if topic == "/camera/image":
+            pose = (math.nan, math.nan, math.nan)
+            try:
+                _, img = image_from_json(raw)
+                m, mask, x0, y0 = blob_region(img, s.vision)
+                if m.ok:
+                    if cal is None:    # decided at the first usable frame: record, board, or this blob
+                        cal = _choose_calibration(path, s, reader.metadata, board, m)
+                    pose = cal.plane_moments(*darkness_weights(img, mask, x0, y0), img.shape)[:3]
+            except (ValueError, KeyError, TypeError) as exc:
+                m = _bad_frame(f"undecodable frame ({exc})")
+            times.append(t)
+            blobs.append(m)
+            poses.append(pose)
+            if progress is not None:
+                progress(len(blobs), total)
+        elif topic == "/hand/joint_state":
+            d = _json(raw, reader, topic)
+            joint_t.append(t)
+            joint_r.append(float(d.get("theta_r_deg", math.nan)))
+            joint_l.append(float(d.get("theta_l_deg", math.nan)))
+        elif topic == "/rig/event":
+            d = _json(raw, reader, topic)
+            if d.get("kind") == "op_start":
+                ev_t.append(t)
+                ev_op.append(int(d.get("op", 0)))
+                ev_cycle.append(int(d.get("cycle", 0)))
+        elif topic == "/camera/calibration_image" and want_board and board is None:
+            try:
+                board = image_from_json(raw)[1].copy()
+            except (ValueError, KeyError, TypeError):
+                log.warning("%s: calibration frame is undecodable", path)
+    if not reader.complete:
+        log.warning("%s: run file is unfinished (%s); extracted the %d frames of its complete part",
+                    path, reader.problem or "no footer", len(blobs))
+    if not blobs:
+        raise RunFileError(f"{path}: no camera frames on /camera/image")
+    if cal is None:
+        if s.calibration.source in ("record", "checkerboard"):
+            _choose_calibration(path, s, reader.metadata, board, None)   # raises the reason
+        log.warning("%s: no usable marker in any of its %d frames", path, len(blobs))
+
+    ok = np.array([b.ok for b in blobs])
+    x, y, theta = (np.array(v, float) for v in zip(*poses))
+    theta = unwrap_orientation_deg(theta)
+    if ok.any():
+        i0 = int(np.argmax(ok))
+        x, y, theta = x - x[i0], y - y[i0], theta - theta[i0]
+    t = np.asarray(times, dtype=np.int64)
+    t0 = int(reader.metadata.get("run", {}).get("start_ns", t_first if t_first is not None else t[0]))
+    table = pd.DataFrame({
+        "t_s": (t - t0) / 1e9,
+        "frame": np.arange(len(blobs)),
+        "op": _step_lookup(ev_t, ev_op, t),
+        "cycle": _step_lookup(ev_t, ev_cycle, t),
+        "theta_r_deg": _nearest(joint_t, joint_r, t),
+        "theta_l_deg": _nearest(joint_t, joint_l, t),
+        "x_mm": x, "y_mm": y, "theta_obj_deg": theta,
+        "area_px": [b.area_px for b in blobs],
+        "ok": ok,
+        "reason": [b.reason for b in blobs],
+    }, columns=list(POSE_COLUMNS))
+    reasons: dict[str, int] = {}
+    for b in blobs:
+        if not b.ok:
+            key = b.reason.split(" (")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    return ExtractResult(table, cal, reader.complete, reader.problem, len(blobs), int(ok.sum()), reasons)
+
+
+def _json(raw: bytes, reader: RunReader, topic: str) -> dict:
+    try:
+        d = json.loads(raw)
+    except ValueError:
+        raise RunFileError(f"{reader.path}: a message on {topic} is not JSON") from None
+    if not isinstance(d, dict):
+        raise RunFileError(f"{reader.path}: a message on {topic} is not a JSON object")
+    return d
+
+
+def _choose_calibration(path, s: ExtractSettings, metadata: dict, board, first_ok: BlobMeasurement | None) -> Calibration:
+    src = s.calibration.source
+    record = metadata.get("calibration")
+    if src in ("auto", "record") and record and "homography" in record:
+        try:
+            return Calibration.from_record(record)
+        except CalibrationError as exc:
+            if src == "record":
+                raise CalibrationError(f"{path}: {exc}") from None
+            log.warning("%s: %s; calibrating again", path, exc)
+    if src == "record":
+        raise CalibrationError(f"{path}: the run has no calibration record (calibration.source=record)")
+    if src in ("auto", "checkerboard") and board is not None:
+        try:
+            return calibrate_checkerboard(board, s.calibration)
+        except CalibrationError as exc:
+            if src == "checkerboard":
+                raise CalibrationError(f"{path}: {exc}") from None
+            log.warning("%s: %s; falling back to the marker size", path, exc)
+    if src == "checkerboard":
+        raise CalibrationError(f"{path}: the run has no /camera/calibration_image frame")
+    first = first_ok
+    if first is None:
+        raise CalibrationError(f"{path}: no usable marker in any frame: cannot calibrate from the marker size")
+    log.warning("%s: calibrating from the marker size (%g x %g mm): scale only, no tilt or distortion",
+                path, s.marker.width_mm, s.marker.height_mm)
+    return calibrate_from_marker(first.area_px, s.marker)
+
+
+def _nearest(ts: list, values: list, t: np.ndarray) -> np.ndarray:
+    if not ts:
+        return np.full(len(t), np.nan)
+    order = np.argsort(np.asarray(ts), kind="stable")
+    ts_a = np.asarray(ts, dtype=np.int64)[order]
+    v = np.asarray(values, float)[order]
+    j = np.clip(np.searchsorted(ts_a, t), 1, len(ts_a) - 1) if len(ts_a) > 1 else np.zeros(len(t), int)
+    if len(ts_a) > 1:
+        left_closer = (t - ts_a[j - 1]) <= (ts_a[j] - t)
+        j = np.where(left_closer, j - 1, j)
+    return v[j]
+
+
+def _step_lookup(ts: list, values: list, t: np.ndarray) -> np.ndarray:
+    """The value of the last event at or before each time (0 before the first)."""
+    if not ts:
+        return np.zeros(len(t), dtype=int)
+    order = np.argsort(np.asarray(ts), kind="stable")
+    ts_a = np.asarray(ts, dtype=np.int64)[order]
+    v = np.asarray(values, dtype=int)[order]
+    j = np.searchsorted(ts_a, t, side="right") - 1
+    return np.where(j >= 0, v[np.maximum(j, 0)], 0)

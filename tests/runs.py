@@ -1,0 +1,65 @@
+"""Helpers for tests: synthetic run files rendered through the simulated camera."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hardware.sim.camera import PinholeCamera, render_checkerboard, render_marker
+from lmee.runfile import RunWriter
+
+T0 = 1_700_000_000_000_000_000
+FRAME_NS = 33_333_333
+
+
+def synthetic_poses(n: int = 30):
+    """A smooth path in Σ_R: (x, y, θ) with the start at the camera's look-at point."""
+    s = np.linspace(0.0, 1.0, n)
+    x = 28.0 * np.sin(2 * math.pi * s)
+    y = 82.0 - 3.0 * np.sin(math.pi * s) ** 2
+    th = 25.0 * np.sin(2 * math.pi * s) + 8.0 * s
+    return np.c_[x, y, th]
+
+
+def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: int = 0,
+                        board=(9, 7, 8.0), bad: dict | None = None, chunk_size: int = 1 << 20,
+                        metadata: dict | None = None):
+    """Write a run file: a checkerboard frame, then per pose a joint command/state and a frame.
+
+    ``bad`` maps frame index → 'black' | 'white' | 'empty' to spoil a frame.
+    Returns the final path.
+    """
+    cam = camera or PinholeCamera()
+    rng = np.random.default_rng(seed)
+    bad = bad or {}
+    meta = {"run": {"run_id": "test", "seed": seed, "start_ns": T0}, "rig": {"kind": "test"}}
+    meta.update(metadata or {})
+    with RunWriter(path, metadata=meta, chunk_size=chunk_size) as w:
+        if board is not None:
+            w.log_image(render_checkerboard(cam, *board, rng=rng), T0, topic="/camera/calibration_image")
+        n = len(poses)
+        for i, (x, y, th) in enumerate(poses):
+            t = T0 + (i + 1) * FRAME_NS
+            op = 1 + (4 * i) // n
+            if i == 0 or op != 1 + (4 * (i - 1)) // n:
+                w.log_event("op_start", f"operation {op}", t - 1000, op=op, cycle=0)
+            w.log("/hand/joint_command", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i, "op": op,
+                                          "cycle": 0, "step": i}, t - 2000)
+            w.log("/hand/joint_state", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i}, t - 500)
+            img = render_marker(cam, x, y, th, rng=rng)
+            kind = bad.get(i)
+            if kind == "black":
+                img[:] = 0
+            elif kind == "white":
+                img[:] = 255
+            elif kind == "empty":
+                img = np.zeros((0, 0), np.uint8)
+            if img.size == 0:
+                w.log("/camera/image", {"width": 0, "height": 0, "encoding": "mono8", "step": 0,
+                                        "data": "", "frame_id": "camera"}, t)
+            else:
+                w.log_image(img, t)
+            w.log("/sim/truth", {"x_mm": x - poses[0][0], "y_mm": y - poses[0][1],
+                                 "theta_obj_deg": th - poses[0][2]}, t)
+    return w.path

@@ -1,0 +1,142 @@
+"""Calibration and extraction: rendered frames at known poses come back in Σ_R."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from hardware.sim.camera import PinholeCamera, render_checkerboard, render_marker
+from lmee.calibration import CalibrationSettings, calibrate_checkerboard, calibrate_from_marker, Calibration
+from lmee.cli import main
+from lmee.extract import POSE_COLUMNS, ExtractSettings, extract_poses, settings_from_mapping
+from lmee.errors import ConfigError
+from lmee.runfile import RunFileError, RunReader
+from lmee.vision import measure_blob
+from runs import synthetic_poses, write_synthetic_run
+
+
+@pytest.fixture(scope="module")
+def run_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("runs")
+    poses = synthetic_poses(30)
+    path = write_synthetic_run(d / "r.mcap", poses, bad={5: "black", 11: "white", 17: "empty"})
+    return path, poses
+
+
+def _truth(poses):
+    return poses - poses[0]
+
+
+def test_round_trip_through_a_distorted_tilted_camera(run_file):
+    path, poses = run_file
+    res = extract_poses(path)
+    t = res.table
+    assert list(t.columns) == list(POSE_COLUMNS)
+    assert res.calibration.method == "checkerboard" and res.calibration.camera_matrix is not None
+    good = t["ok"].to_numpy()
+    assert good.sum() == len(poses) - 3
+    truth = _truth(poses)
+    err_x = np.abs(t["x_mm"].to_numpy()[good] - truth[good, 0])
+    err_y = np.abs(t["y_mm"].to_numpy()[good] - truth[good, 1])
+    err_t = np.abs(t["theta_obj_deg"].to_numpy()[good] - truth[good, 2])
+    # the issue asks for 0.1 mm and 0.1 deg; plane moments of the sub-pixel coverage do ~10x better
+    assert err_x.max() < 0.05 and err_y.max() < 0.05 and err_t.max() < 0.05, (err_x.max(), err_y.max(), err_t.max())
+
+
+def test_bad_frames_are_rows_with_reasons(run_file):
+    path, _ = run_file
+    t = extract_poses(path).table
+    for i in (5, 11, 17):
+        row = t.iloc[i]
+        assert not row["ok"] and row["reason"] and np.isnan(row["x_mm"])
+    assert "no dark pixels" in t.iloc[11]["reason"]         # all white
+    assert "touches the frame edge" in t.iloc[5]["reason"]  # all black: one blob, the whole frame
+    assert "undecodable" in t.iloc[17]["reason"] or "too small" in t.iloc[17]["reason"]
+
+
+def test_joint_state_op_and_time_columns(run_file):
+    path, poses = run_file
+    t = extract_poses(path).table
+    np.testing.assert_allclose(t["theta_r_deg"], 0.1 * np.arange(len(poses)))
+    np.testing.assert_allclose(t["theta_l_deg"], -0.1 * np.arange(len(poses)))
+    assert list(t["op"]) == [1 + (4 * i) // len(poses) for i in range(len(poses))]
+    assert (t["cycle"] == 0).all()
+    np.testing.assert_allclose(t["t_s"], (np.arange(len(poses)) + 1) / 30.0, atol=1e-6)
+
+
+def test_marker_fallback_gets_the_scale(tmp_path):
+    cam = PinholeCamera(k1=0.0, k2=0.0, tilt_x_deg=0.0, tilt_y_deg=0.0, yaw_deg=0.0)
+    poses = synthetic_poses(12)
+    path = write_synthetic_run(tmp_path / "r.mcap", poses, camera=cam, board=None)
+    res = extract_poses(path)
+    assert res.calibration.method == "marker"
+    truth = _truth(poses)
+    # scale from the marker's area: edges blurred and thresholded, so ~1 % off at most
+    x = res.table["x_mm"].to_numpy()
+    assert np.abs(x - truth[:, 0]).max() < 0.01 * np.abs(truth[:, 0]).max() + 0.1
+    assert np.abs(res.table["theta_obj_deg"].to_numpy() - truth[:, 2]).max() < 0.1
+
+
+def test_checkerboard_gives_scale_and_camera_yaw():
+    for yaw in (-6.0, 0.0, 4.0):
+        cam = PinholeCamera(yaw_deg=yaw, tilt_x_deg=0.0, tilt_y_deg=0.0, k1=0.0, k2=0.0)
+        cal = calibrate_checkerboard(render_checkerboard(cam, 9, 7, 8.0), CalibrationSettings(distortion=False))
+        assert cal.mm_per_px == pytest.approx(400.0 / 1800.0, rel=2e-3)
+        # a camera turned by +yaw about its (downward) optical axis sees the hand turned by -yaw
+        # on screen; the Σ_R x axis's angle on screen is what rotation_deg reports
+        assert abs(abs(cal.rotation_deg) - abs(yaw)) < 0.05
+        assert cal.rms_px < 0.1
+        rec = Calibration.from_record(cal.to_record())
+        np.testing.assert_allclose(rec.to_mm([[100, 200]]), cal.to_mm([[100, 200]]))
+
+
+def test_calibration_record_in_the_run_is_used(tmp_path):
+    cam = PinholeCamera()
+    poses = synthetic_poses(8)
+    cal = calibrate_checkerboard(render_checkerboard(cam, 9, 7, 8.0))
+    path = write_synthetic_run(tmp_path / "r.mcap", poses, board=None,
+                               metadata={"calibration": cal.to_record()})
+    res = extract_poses(path, settings_from_mapping({"calibration": {"source": "record"}}))
+    assert res.calibration.method == "checkerboard"
+    assert np.abs(res.table["x_mm"].to_numpy() - _truth(poses)[:, 0]).max() < 0.1
+    with pytest.raises(Exception, match="no /camera/calibration_image"):
+        extract_poses(path, settings_from_mapping({"calibration": {"source": "checkerboard"}}))
+
+
+def test_unfinished_run_is_extracted_up_to_its_last_chunk(run_file, tmp_path):
+    path, poses = run_file
+    data = path.read_bytes()
+    cut = tmp_path / "cut.part.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    res = extract_poses(cut)
+    assert not res.complete and 0 < res.frames < len(poses)
+    full = extract_poses(path).table
+    np.testing.assert_allclose(res.table["x_mm"], full["x_mm"][: res.frames])
+
+
+def test_settings_validation_names_the_key():
+    with pytest.raises(ConfigError, match="vision.nope"):
+        settings_from_mapping({"vision": {"nope": 1}})
+    with pytest.raises(ConfigError, match="vision.threshold"):
+        settings_from_mapping(None, {"vision.threshold": "300"})
+    with pytest.raises(ConfigError, match="square"):
+        settings_from_mapping({"marker": {"width_mm": 30, "height_mm": 30}})
+    s = settings_from_mapping({"other_section": {"x": 1}}, {"vision.threshold": "120", "marker.width_mm": "50"})
+    assert s.vision.threshold == 120 and s.marker.width_mm == 50.0
+
+
+def test_extract_cli(run_file, tmp_path, capsys):
+    path, poses = run_file
+    out = tmp_path / "poses.csv"
+    assert main(["extract", str(path), "--set", "vision.threshold=110", "-o", str(out)]) == 0
+    t = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    assert list(t.columns) == list(POSE_COLUMNS) and len(t) == len(poses)
+    assert main(["extract", str(path), "--set", "vision.threshold=abc", "-o", str(tmp_path / "x.csv")]) == 2
+    assert "vision.threshold" in capsys.readouterr().err
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"PK\x03\x04 zip file")
+    assert main(["extract", str(foreign), "-o", str(tmp_path / "y.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(foreign) in err[0] and "not an MCAP file" in err[0]
+    assert not (tmp_path / "y.csv").exists()

@@ -1,0 +1,236 @@
+"""Run files: round trip, naming and atomicity, schemas, truncation and corruption."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from lmee.cli import main
+from lmee.runfile import (PROFILE, TOPICS, RunFileError, RunReader, RunWriter, image_from_json,
+                          image_from_message, recover_run)
+
+T = 1_000_000_000
+
+
+def _sample_messages(rng):
+    msgs = []
+    for i in range(40):
+        t = T + i * 10_000_000
+        msgs.append(("/hand/joint_command", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i, "op": 2,
+                                             "cycle": 0, "step": i}, t))
+        msgs.append(("/hand/joint_state", {"theta_r_deg": 0.1 * i + 1e-3, "theta_l_deg": -0.1 * i}, t + 1))
+        msgs.append(("/can/frames", {"arbitration_id": 0x181 + i % 2, "is_extended_id": False,
+                                     "is_remote_frame": False, "dlc": 8, "data": bytes(range(i % 8, i % 8 + 8)).hex(),
+                                     "direction": "rx", "channel": "vcan0"}, t + 2))
+        if i % 5 == 0:
+            msgs.append(("/camera/image", None, t + 3))   # filled with an image below
+        if i % 10 == 0:
+            msgs.append(("/rig/event", {"level": 2, "message": f"op {i // 10}", "name": "lmee.rig",
+                                        "kind": "op_start", "op": i // 10, "cycle": 0}, t + 4))
+    imgs = [rng.integers(0, 256, (48, 64), dtype=np.uint8) for _ in msgs if _[1] is None]
+    return msgs, imgs
+
+
+def _write(path, msgs, imgs, chunk_size=1 << 20):
+    meta = {"rig": {"kind": "sim", "nodes": [1, 2]}, "hand": {"hand.L_mm": 81.99},
+            "calibration": {"method": "marker", "mm_per_px": 0.2}}
+    it = iter(imgs)
+    with RunWriter(path, metadata=meta, chunk_size=chunk_size) as w:
+        for topic, msg, t in msgs:
+            if msg is None:
+                w.log_image(next(it), t)
+            else:
+                w.log(topic, msg, t)
+    return w.path
+
+
+@pytest.fixture
+def sample(tmp_path):
+    rng = np.random.default_rng(3)
+    msgs, imgs = _sample_messages(rng)
+    path = _write(tmp_path / "run.mcap", msgs, imgs, chunk_size=4096)
+    return path, msgs, imgs
+
+
+def test_round_trip_returns_every_message_unchanged(sample):
+    path, msgs, imgs = sample
+    r = RunReader(path)
+    got = list(r.messages())
+    assert r.complete and r.problem == ""
+    assert len(got) == len(msgs)
+    it = iter(imgs)
+    for (topic, msg, t), m in zip(msgs, got):
+        assert (m.topic, m.log_time_ns) == (topic, t)
+        if msg is None:
+            np.testing.assert_array_equal(image_from_message(m.data), next(it))
+        else:
+            assert {k: v for k, v in m.data.items() if k != "timestamp"} == msg
+            assert m.data["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9}
+    assert r.metadata["rig"] == {"kind": "sim", "nodes": [1, 2]}
+    assert r.metadata["hand"] == {"hand.L_mm": 81.99}
+    assert r.metadata["run"]["format"] == PROFILE and r.metadata["run"]["format_version"] == 1
+    counts = r.expected_counts()
+    assert sum(counts.values()) == len(msgs)
+
+
+def test_fast_image_decoder_matches_json(sample):
+    path, _, imgs = sample
+    r = RunReader(path)
+    raws = [raw for topic, _, raw, _ in r.records() if topic == "/camera/image"]
+    for raw, img in zip(raws, imgs):
+        fields, fast = image_from_json(raw)
+        np.testing.assert_array_equal(fast, img)
+        np.testing.assert_array_equal(image_from_message(json.loads(raw)), img)
+        assert fields["width"] == 64 and "data" not in fields
+
+
+def test_messages_validate_against_their_registered_schemas(sample):
+    import jsonschema
+    from mcap.reader import make_reader
+
+    path, _, _ = sample
+    with open(path, "rb") as f:
+        seen = set()
+        for schema, channel, message in make_reader(f).iter_messages():
+            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            seen.add((channel.topic, schema.name))
+    assert ("/camera/image", "foxglove.RawImage") in seen
+    assert ("/rig/event", "foxglove.Log") in seen
+
+
+def test_writer_names_part_final_and_failed_files(tmp_path):
+    target = tmp_path / "r1.mcap"
+    w = RunWriter(target)
+    assert (tmp_path / "r1.part.mcap").exists() and not target.exists()
+    w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, T)
+    assert w.close() == target and target.exists() and not (tmp_path / "r1.part.mcap").exists()
+    with pytest.raises(Exception, match="exists; it is never overwritten"):
+        RunWriter(target)
+    before = target.read_bytes()
+
+    with pytest.raises(RuntimeError, match="drive fault"):
+        with RunWriter(tmp_path / "r2.mcap") as w2:
+            w2.log("/hand/joint_state", {"theta_r_deg": 1.0, "theta_l_deg": 0.0}, T)
+            raise RuntimeError("drive fault")
+    failed = tmp_path / "r2.failed.mcap"
+    assert failed.exists() and not (tmp_path / "r2.mcap").exists()
+    events = [m.data for m in RunReader(failed).messages(["/rig/event"])]
+    assert events[-1]["kind"] == "run_failed" and "drive fault" in events[-1]["message"]
+    assert target.read_bytes() == before
+
+
+def test_writer_refuses_a_stale_part_file(tmp_path):
+    (tmp_path / "r.part.mcap").write_bytes(b"left by a crash")
+    with pytest.raises(Exception, match="unfinished run"):
+        RunWriter(tmp_path / "r.mcap")
+    assert (tmp_path / "r.part.mcap").read_bytes() == b"left by a crash"
+
+
+def test_unknown_topic_is_refused(tmp_path):
+    with RunWriter(tmp_path / "r.mcap") as w:
+        with pytest.raises(ValueError, match="unknown run-file topic"):
+            w.log("/nope", {})
+
+
+def _prefix_ok(got, msgs):
+    assert len(got) <= len(msgs)
+    for (topic, _, t), m in zip(msgs, got):
+        assert (m.topic, m.log_time_ns) == (topic, t)
+
+
+def test_cut_files_are_read_up_to_the_last_complete_chunk_or_rejected(sample, tmp_path):
+    path, msgs, _ = sample
+    data = path.read_bytes()
+    rng = np.random.default_rng(0)
+    cuts = sorted(set(rng.integers(1, len(data), 120).tolist()) | {1, 7, 8, 9, 20, 100, len(data) - 1})
+    read_counts = []
+    for i, cut in enumerate(cuts):
+        cut_path = tmp_path / f"cut{i}.mcap"
+        cut_path.write_bytes(data[:cut])
+        try:
+            r = RunReader(cut_path)
+            got = list(r.messages())
+        except RunFileError as exc:
+            assert str(cut_path) in str(exc)
+            read_counts.append(None)
+            continue
+        _prefix_ok(got, msgs)
+        assert not r.complete and r.problem.startswith("truncated")
+        read_counts.append(len(got))
+        fixed = tmp_path / f"fixed{i}.mcap"
+        try:
+            rep = recover_run(cut_path, fixed)
+        except RunFileError:
+            assert len(got) == 0
+            continue
+        assert rep.kept_messages == len(got)
+        r2 = RunReader(fixed)
+        again = list(r2.messages())
+        assert r2.complete and len(again) == len(got)
+        _prefix_ok(again, msgs)
+    # the cut points spread over the file, so the recovered amounts grow with the cut
+    counts = [c for c in read_counts if c is not None]
+    assert counts == sorted(counts) and counts[-1] > len(msgs) // 2 and counts[0] == 0
+
+
+def test_corrupted_bytes_never_crash(sample, tmp_path):
+    path, msgs, _ = sample
+    data = bytearray(path.read_bytes())
+    rng = np.random.default_rng(1)
+    for i in range(40):
+        bad = bytearray(data)
+        at = int(rng.integers(8, len(bad) - 8))
+        bad[at:at + 4] = rng.integers(0, 256, 4, dtype=np.uint8).tobytes()
+        p = tmp_path / f"bad{i}.mcap"
+        p.write_bytes(bytes(bad))
+        try:
+            list(RunReader(p).messages())
+        except RunFileError as exc:
+            assert str(p) in str(exc)
+        try:
+            recover_run(p, tmp_path / f"rec{i}.mcap")
+        except RunFileError:
+            pass
+
+
+def test_foreign_and_newer_files_are_rejected_clearly(tmp_path):
+    txt = tmp_path / "notes.mcap"
+    txt.write_text("hello")
+    with pytest.raises(RunFileError, match="not an MCAP file"):
+        RunReader(txt)
+    from mcap.writer import Writer
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="x")
+        w.finish()
+    with pytest.raises(RunFileError, match="not an LMEE run file"):
+        RunReader(other)
+    newer = tmp_path / "newer.mcap"
+    with RunWriter(newer, metadata={"run": {"format_version": 99}}):
+        pass
+    with pytest.raises(RunFileError, match="newer"):
+        RunReader(newer).scan()
+
+
+def test_recover_cli_exit_codes(sample, tmp_path, capsys):
+    path, msgs, _ = sample
+    assert main(["recover", str(path), "-o", str(tmp_path / "same.mcap")]) == 0
+    assert f"kept {len(msgs)} of {len(msgs)} messages" in capsys.readouterr().out
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(os.path.getsize(path) * 0.6)])
+    assert main(["recover", str(cut), "-o", str(tmp_path / "fixed.mcap")]) == 3
+    out = capsys.readouterr().out
+    assert "unfinished" in out and "bytes after the last complete record discarded" in out
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 5)
+    assert main(["recover", str(garbage), "-o", str(tmp_path / "g2.mcap")]) == 1
+    assert "nothing could be read" in capsys.readouterr().err
+    assert not (tmp_path / "g2.mcap").exists()
+    # never overwrites
+    assert main(["recover", str(cut), "-o", str(tmp_path / "fixed.mcap")]) == 2
+    assert all(t in TOPICS for t in {m[0] for m in msgs})
