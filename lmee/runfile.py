@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -254,6 +255,7 @@ class RunWriter:
         self._writer.start(profile=PROFILE, library=f"lmee {__version__}")
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._lock = threading.RLock()     # the hand logs CAN frames from its bus thread
         self.closed = False
         self.path = self.part_path
         self.counts: dict[str, int] = {}
@@ -281,18 +283,22 @@ class RunWriter:
         return cid
 
     def log(self, topic: str, message: dict, t_ns: int | None = None) -> None:
-        """Record one message; ``t_ns`` (log time, ns) defaults to now. Adds ``timestamp``."""
-        if self.closed:
-            raise ValueError(f"{self.final_path}: run writer is closed")
+        """Record one message; ``t_ns`` (log time, ns) defaults to now. Adds ``timestamp``.
+
+        Thread-safe (the hand logs received CAN frames from its bus thread).
+        """
         t = self._clock() if t_ns is None else int(t_ns)
         if "timestamp" not in message:
             message = {"timestamp": _stamp(t), **message}
-        cid = self._channel(topic)
-        seq = self._sequence[topic]
-        self._sequence[topic] = seq + 1
-        self._writer.add_message(cid, log_time=t, data=json.dumps(message, separators=(",", ":")).encode(),
-                                 publish_time=t, sequence=seq)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        data = json.dumps(message, separators=(",", ":")).encode()
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{self.final_path}: run writer is closed")
+            cid = self._channel(topic)
+            seq = self._sequence[topic]
+            self._sequence[topic] = seq + 1
+            self._writer.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def log_image(self, gray: np.ndarray, t_ns: int | None = None, topic: str = "/camera/image",
                   frame_id: str = "camera") -> None:
@@ -308,18 +314,24 @@ class RunWriter:
         msg = {"level": int(level), "message": message, "name": "lmee.rig", "kind": kind}
         msg.update({k: v for k, v in fields.items() if v is not None})
         self.log("/rig/event", msg, t_ns)
-        self._writer.flush()
+        with self._lock:
+            if not self.closed:
+                self._writer.flush()
 
     def add_metadata(self, name: str, values: dict) -> None:
         """A metadata record; values are stored JSON-encoded."""
-        self._writer.add_metadata(name, {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()})
+        with self._lock:
+            self._writer.add_metadata(name, {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()})
 
     def flush(self) -> None:
-        self._writer.flush()
+        with self._lock:
+            self._writer.flush()
 
     # -- ending
     def _finish(self) -> None:
-        self._writer.finish()
+        with self._lock:
+            self.closed = True
+            self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()

@@ -1,0 +1,360 @@
+"""The ``canopen`` backend: each finger a CiA 402 stepper drive in Profile Position mode.
+
+Bring-up per drive (SDO unless said): NMT pre-operational; identify (0x1000 must say CiA
+402); heartbeat producer 0x1017 and a consumer watchdog here; EMCY callback; PDO mapping
+RPDO1 = controlword + target position, TPDO1 = statusword + position actual (event-driven,
+event timer), the drive's other PDOs disabled; profile velocity/acceleration/deceleration
+0x6081/0x6083/0x6084, quick-stop deceleration 0x6085; mode 0x6060 = 1, read back from
+0x6061; NMT start; then the 402 state machine to OPERATION ENABLED by controlword over
+RPDO1 (fault reset first when the drive is in FAULT).
+
+A move: RPDO1 with the target and controlword bits 4 (new set-point) and 5 (change set
+immediately) → wait for statusword bit 12 (set-point acknowledge) on both drives → clear
+bit 4 → wait for bit 10 (target reached) with the position within tolerance on both.
+
+Every CAN frame, sent and received, goes to the recorder's ``/can/frames`` — the received
+ones through a listener on the network's own notifier (python-can ≥ 4.6 allows only one
+notifier per bus), the sent ones from :meth:`_LoggingNetwork.send_message`.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+import time
+from pathlib import Path
+
+import can
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from hardware.hand import FINGERS, Hand, HandConfig, HandFault
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CanopenHand"]
+
+_RPDO1 = struct.Struct("<Hi")
+_TPDO1 = struct.Struct("<Hi")
+CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE = 0x00, 0x02, 0x06, 0x07, 0x0F
+CW_NEW_SETPOINT, CW_CHANGE_IMMEDIATELY, CW_FAULT_RESET = 0x10, 0x20, 0x80
+SW_FAULT, SW_TARGET_REACHED, SW_SETPOINT_ACK = 0x0008, 0x0400, 0x1000
+STATES = {"SWITCH ON DISABLED": (0x4F, 0x40), "READY TO SWITCH ON": (0x6F, 0x21),
+          "SWITCHED ON": (0x6F, 0x23), "OPERATION ENABLED": (0x6F, 0x27),
+          "QUICK STOP ACTIVE": (0x6F, 0x07), "FAULT": (0x4F, 0x08), "FAULT REACTION ACTIVE": (0x4F, 0x0F),
+          "NOT READY TO SWITCH ON": (0x4F, 0x00)}
+DEFAULT_EDS = Path(__file__).resolve().parent / "sim" / "cia402_stepper.eds"
+
+
+def state_of(sw: int) -> str:
+    for name, (mask, value) in STATES.items():
+        if sw & mask == value:
+            return name
+    return f"unknown (0x{sw:04X})"
+
+
+class _LoggingNetwork(canopen.Network):
+    """A canopen network that reports every frame it sends."""
+
+    def __init__(self, on_tx):
+        super().__init__()
+        self._on_tx = on_tx
+
+    def send_message(self, can_id: int, data, remote: bool = False) -> None:
+        super().send_message(can_id, data, remote)
+        self._on_tx(can_id, bytes(data), remote)
+
+
+class _RxLogger(can.Listener):
+    def __init__(self, on_rx):
+        self._on_rx = on_rx
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._on_rx(msg)
+
+
+class _Drive:
+    """What the master knows about one drive, updated from its TPDO1."""
+
+    def __init__(self, finger: str, node_id: int):
+        self.finger, self.id = finger, node_id
+        self.node: canopen.RemoteNode | None = None
+        self.statusword: int | None = None
+        self.position: int | None = None
+        self.updates = 0
+        self.last_heartbeat = 0.0
+        self.target = 0
+        self.rpdo_cob = 0x200 + node_id
+        self.tpdo_cob = 0x180 + node_id
+
+
+class CanopenHand(Hand):
+    """Two CiA 402 drives on one CAN bus (see the module docstring)."""
+
+    def __init__(self, config: HandConfig, recorder=None, clock_ns=time.time_ns, eds: str | Path | None = None):
+        super().__init__(config, recorder)
+        self._clock_ns = clock_ns
+        self._eds = str(eds or DEFAULT_EDS)
+        self._cond = threading.Condition()
+        self._drives = {f: _Drive(f, int(config.nodes[f])) for f in FINGERS}
+        self._by_id = {d.id: d for d in self._drives.values()}
+        self._watchdog: threading.Thread | None = None
+        self._stop_watchdog = threading.Event()
+        self.network = _LoggingNetwork(self._log_tx)
+        try:
+            self.network.connect(interface=config.interface, channel=config.channel, bitrate=config.bitrate)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise HandFault(None, f"cannot open CAN bus {config.interface}:{config.channel} ({exc})") from None
+        self.network.notifier.add_listener(_RxLogger(self._log_rx))
+        for d in self._drives.values():
+            d.node = self.network.add_node(d.id, self._eds)
+            d.node.sdo.RESPONSE_TIMEOUT = config.sdo_timeout_s
+            d.node.sdo.MAX_RETRIES = 1          # one attempt (canopen counts attempts; 0 would loop forever)
+            d.node.emcy.add_callback(lambda err, d=d: self._on_emcy(d, err))
+            d.node.nmt.add_heartbeat_callback(lambda state, d=d: self._on_heartbeat(d, state))
+            self.network.subscribe(d.tpdo_cob, lambda can_id, data, ts, d=d: self._on_tpdo(d, data))
+
+    # -- the bus log
+    def _frame(self, can_id, data, direction, extended=False, remote=False, t_ns=None):
+        if self.recorder is None:
+            return
+        try:
+            self.recorder.log("/can/frames", {
+                "arbitration_id": int(can_id), "is_extended_id": bool(extended), "is_remote_frame": bool(remote),
+                "dlc": len(data), "data": bytes(data).hex(), "direction": direction,
+                "channel": str(self.config.channel)}, self._clock_ns() if t_ns is None else t_ns)
+        except Exception:       # a closed recorder must not break the bus
+            log.debug("frame not recorded", exc_info=True)
+
+    def _log_tx(self, can_id, data, remote):
+        self._frame(can_id, data, "tx", remote=remote)
+
+    def _log_rx(self, msg: can.Message):
+        self._frame(msg.arbitration_id, msg.data, "rx", msg.is_extended_id, msg.is_remote_frame)
+
+    # -- callbacks (notifier thread)
+    def _on_tpdo(self, d: _Drive, data) -> None:
+        if len(data) < _TPDO1.size:
+            return
+        sw, pos = _TPDO1.unpack_from(bytes(data))
+        with self._cond:
+            d.statusword, d.position = sw, pos
+            d.updates += 1
+            self._cond.notify_all()
+
+    def _on_emcy(self, d: _Drive, err) -> None:
+        if err.code == 0:
+            return
+        self._async_fault(HandFault(d.id, f"EMCY 0x{err.code:04X} ({err.get_desc() or 'no description'})",
+                                    d.finger))
+
+    def _on_heartbeat(self, d: _Drive, state: int) -> None:
+        d.last_heartbeat = time.monotonic()
+
+    def _async_fault(self, fault: HandFault) -> None:
+        # stop now, from this thread; the caller's next wait raises it
+        threading.Thread(target=self._on_fault, args=(fault,), name="lmee-hand-fault", daemon=True).start()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _watch(self) -> None:
+        period = self.config.heartbeat_period_ms / 1000.0
+        limit = period * self.config.heartbeat_timeout_factor
+        while not self._stop_watchdog.wait(period / 2):
+            now = time.monotonic()
+            for d in self._drives.values():
+                silent = now - d.last_heartbeat
+                if silent > limit:
+                    self._async_fault(HandFault(d.id, f"heartbeat lost (none for {silent * 1000:.0f} ms, "
+                                                      f"limit {limit * 1000:.0f} ms)", d.finger))
+                    return
+
+    # -- SDO helpers
+    def _sdo_write(self, d: _Drive, index: int, sub: int, value: int, what: str) -> None:
+        try:
+            var = d.node.sdo[index] if not sub else d.node.sdo[index][sub]
+            var.raw = value
+        except SdoCommunicationError as exc:
+            raise HandFault(d.id, f"no answer writing {what} 0x{index:04X}:{sub} (SDO {exc})", d.finger) from None
+        except SdoAbortedError as exc:
+            raise HandFault(d.id, f"drive refused {what} 0x{index:04X}:{sub} = {value} ({exc})", d.finger) from None
+
+    def _sdo_read(self, d: _Drive, index: int, what: str) -> int:
+        try:
+            return d.node.sdo[index].raw
+        except SdoCommunicationError as exc:
+            raise HandFault(d.id, f"no answer reading {what} 0x{index:04X} (SDO {exc})", d.finger) from None
+        except SdoAbortedError as exc:
+            raise HandFault(d.id, f"cannot read {what} 0x{index:04X} ({exc})", d.finger) from None
+
+    def _rpdo(self, d: _Drive, cw: int, target: int | None = None) -> None:
+        if target is not None:
+            d.target = int(target)
+        self.network.send_message(d.rpdo_cob, _RPDO1.pack(cw, d.target))
+
+    # -- waiting
+    def _wait(self, done, timeout: float, on_timeout) -> None:
+        """Wait until ``done()`` (checked under the condition), a fault, or the timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                if self._fault is not None:
+                    raise self._fault
+                if done():
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise on_timeout()
+                self._cond.wait(min(left, 0.05))
+
+    # -- hooks
+    def _enable(self) -> None:
+        c = self.config
+        cpd = c.counts_per_deg
+        for d in self._drives.values():
+            d.node.nmt.state = "PRE-OPERATIONAL"
+            device = self._sdo_read(d, 0x1000, "device type")
+            if device & 0xFFFF != 402:
+                raise HandFault(d.id, f"device type 0x{device:08X} is not a CiA 402 drive", d.finger)
+            d.last_heartbeat = time.monotonic()     # the first heartbeat comes one period later
+            self._sdo_write(d, 0x1017, 0, int(c.heartbeat_period_ms), "heartbeat time")
+            self._configure_pdos(d)
+            self._sdo_write(d, 0x6081, 0, int(round(c.profile_velocity_deg_s * cpd)), "profile velocity")
+            acc = int(round(c.profile_acceleration_deg_s2 * cpd))
+            self._sdo_write(d, 0x6083, 0, acc, "profile acceleration")
+            self._sdo_write(d, 0x6084, 0, acc, "profile deceleration")
+            self._sdo_write(d, 0x6085, 0, int(round(c.quick_stop_deceleration_deg_s2 * cpd)), "quick stop deceleration")
+            self._sdo_write(d, 0x6060, 0, 1, "mode of operation")
+            mode = self._sdo_read(d, 0x6061, "mode of operation display")
+            if mode != 1:
+                raise HandFault(d.id, f"mode of operation reads back {mode}, not 1 (Profile Position)", d.finger)
+        if self._watchdog is None:
+            self._stop_watchdog.clear()
+            self._watchdog = threading.Thread(target=self._watch, name="lmee-heartbeat-watchdog", daemon=True)
+            self._watchdog.start()
+        for d in self._drives.values():
+            d.node.nmt.state = "OPERATIONAL"
+        for d in self._drives.values():
+            self._wait(lambda d=d: d.statusword is not None, c.state_timeout_s,
+                       lambda d=d: HandFault(d.id, "no TPDO after NMT start", d.finger))
+            d.target = d.position
+            if state_of(d.statusword) in ("FAULT", "FAULT REACTION ACTIVE"):
+                self._rpdo(d, CW_DISABLE_VOLTAGE)
+                self._rpdo(d, CW_FAULT_RESET)
+                self._wait_state(d, ("SWITCH ON DISABLED",), "fault reset")
+        for cw, state in ((CW_SHUTDOWN, "READY TO SWITCH ON"), (CW_SWITCH_ON, "SWITCHED ON"),
+                          (CW_ENABLE, "OPERATION ENABLED")):
+            for d in self._drives.values():
+                self._rpdo(d, cw)
+            for d in self._drives.values():
+                self._wait_state(d, (state,), f"transition to {state}")
+
+    def _wait_state(self, d: _Drive, states, what: str) -> None:
+        self._wait(lambda: d.statusword is not None and state_of(d.statusword) in states,
+                   self.config.state_timeout_s,
+                   lambda: HandFault(d.id, f"refused {what} (state {state_of(d.statusword or 0)}, "
+                                           f"statusword 0x{(d.statusword or 0):04X})", d.finger))
+
+    def _configure_pdos(self, d: _Drive) -> None:
+        node = d.node
+        try:
+            node.tpdo.read()
+            node.rpdo.read()
+            for maps in (node.tpdo, node.rpdo):
+                for num, pdo in maps.items():
+                    if num != 1 and pdo.enabled:
+                        pdo.enabled = False
+                        pdo.save()
+            r = node.rpdo[1]
+            r.clear()
+            r.add_variable(0x6040)
+            r.add_variable(0x607A)
+            r.cob_id = d.rpdo_cob
+            r.trans_type = 255
+            r.enabled = True
+            r.save()
+            t = node.tpdo[1]
+            t.clear()
+            t.add_variable(0x6041)
+            t.add_variable(0x6064)
+            t.cob_id = d.tpdo_cob
+            t.trans_type = 255
+            t.event_timer = 20
+            t.enabled = True
+            t.save()
+        except SdoCommunicationError as exc:
+            raise HandFault(d.id, f"no answer while mapping PDOs (SDO {exc})", d.finger) from None
+        except SdoAbortedError as exc:
+            raise HandFault(d.id, f"drive refused the PDO mapping ({exc})", d.finger) from None
+
+    def _move(self, theta_r: float, theta_l: float, timeout: float) -> tuple[float, float]:
+        c = self.config
+        targets = {"right": c.counts_from_deg("right", theta_r), "left": c.counts_from_deg("left", theta_l)}
+        drives = list(self._drives.values())
+        for d in drives:
+            with self._cond:
+                d.updates_at_cmd = d.updates
+            self._rpdo(d, CW_ENABLE | CW_NEW_SETPOINT | CW_CHANGE_IMMEDIATELY, targets[d.finger])
+        for d in drives:
+            self._wait(lambda d=d: d.statusword is not None and d.statusword & SW_SETPOINT_ACK,
+                       c.state_timeout_s,
+                       lambda d=d: HandFault(d.id, "set-point not acknowledged (statusword bit 12)", d.finger))
+        for d in drives:
+            self._rpdo(d, CW_ENABLE)
+        tol = c.position_tolerance_counts
+
+        def reached(d):
+            sw = d.statusword
+            return (sw is not None and sw & SW_TARGET_REACHED and not sw & SW_SETPOINT_ACK
+                    and d.position is not None and abs(d.position - d.target) <= tol)
+
+        for d in drives:
+            self._wait(lambda d=d: reached(d), timeout,
+                       lambda d=d: HandFault(d.id, f"target not reached within {timeout:g} s (position "
+                                                   f"{d.position}, target {d.target} microsteps)", d.finger))
+        with self._cond:
+            return (c.deg_from_counts("right", self._drives["right"].position),
+                    c.deg_from_counts("left", self._drives["left"].position))
+
+    def _read(self) -> tuple[float, float]:
+        with self._cond:
+            pos = {f: d.position for f, d in self._drives.items()}
+        if any(v is None for v in pos.values()):
+            pos = {f: self._sdo_read(d, 0x6064, "position actual") for f, d in self._drives.items()}
+        c = self.config
+        return c.deg_from_counts("right", pos["right"]), c.deg_from_counts("left", pos["left"])
+
+    def _quick_stop(self) -> None:
+        for d in self._drives.values():
+            if d.statusword is not None:
+                self._rpdo(d, CW_QUICK_STOP)
+        deadline = time.monotonic() + 0.5
+        with self._cond:
+            while time.monotonic() < deadline:
+                busy = [d for d in self._drives.values() if d.statusword is not None
+                        and state_of(d.statusword) in ("OPERATION ENABLED", "QUICK STOP ACTIVE")
+                        and time.monotonic() - d.last_heartbeat < 1.0]
+                if not busy:
+                    break
+                self._cond.wait(0.02)
+
+    def _disable(self) -> None:
+        for d in self._drives.values():
+            if d.statusword is not None:
+                self._rpdo(d, CW_DISABLE_VOLTAGE)
+
+    def _shutdown(self) -> None:
+        self._stop_watchdog.set()
+        if self._watchdog is not None and self._watchdog is not threading.current_thread():
+            self._watchdog.join(timeout=2)
+        self._watchdog = None
+        for t in threading.enumerate():
+            if t.name == "lmee-hand-fault" and t is not threading.current_thread():
+                t.join(timeout=2)
+        try:
+            for d in self._drives.values():
+                d.node.nmt.state = "PRE-OPERATIONAL"
+        except Exception:
+            pass
+        self.network.disconnect()

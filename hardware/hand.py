@@ -1,0 +1,298 @@
+"""The hand: one small interface, backends chosen by name (the way python-can picks interfaces).
+
+    from hardware.hand import open_hand, hand_config_from_mapping
+    cfg = hand_config_from_mapping(rig_config)           # the rig config's can + hand sections
+    with open_hand(cfg, recorder=run_writer) as hand:    # always leaves the drives disabled
+        hand.enable()
+        hand.move_to(4.8, 4.8)                           # degrees; waits until reached
+        print(hand.read_joints())
+
+Every fault (a drive that does not answer, heartbeat loss, EMCY, a target not reached in
+time, a refused state transition, Ctrl-C) stops both drives (quick stop, then disable),
+is reported to the recorder as a ``fault`` event, and surfaces as :class:`HandFault`
+naming the node and the cause. Commands outside the configured joint limits are refused
+with :class:`JointLimitError` before anything is sent.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol
+
+from lmee.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["HandFault", "JointLimitError", "HandConfig", "Hand", "Recorder", "BACKENDS", "open_hand",
+           "hand_config_from_mapping"]
+
+
+class HandFault(RuntimeError):
+    """A fault of the hand. ``node`` is the CANopen node id (None: not one drive's), ``cause`` text."""
+
+    def __init__(self, node: int | None, cause: str, finger: str | None = None):
+        self.node, self.cause, self.finger = node, cause, finger
+        who = f"node {node}" + (f" ({finger} finger)" if finger else "") if node is not None else "hand"
+        super().__init__(f"{who}: {cause}")
+
+
+class JointLimitError(ValueError):
+    """A joint command outside the configured limits (nothing was sent)."""
+
+
+class Recorder(Protocol):
+    """What the hand reports to (a :class:`lmee.runfile.RunWriter` is one)."""
+
+    def log(self, topic: str, message: dict, t_ns: int | None = None) -> None: ...
+
+    def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = 2,
+                  **fields) -> None: ...
+
+
+FINGERS = ("right", "left")
+
+
+@dataclass(frozen=True)
+class HandConfig:
+    """The ``can`` and ``hand`` sections of a rig config, validated.
+
+    Angles in degrees; drive positions in microsteps: counts per joint degree =
+    steps_per_rev · microsteps · gear_ratio / 360, times ``direction`` (±1) per finger.
+    """
+
+    backend: str = "canopen"
+    interface: str = "virtual"
+    channel: str = "lmee-sim"
+    bitrate: int = 1_000_000
+    nodes: Mapping[str, int] = field(default_factory=lambda: {"right": 1, "left": 2})
+    steps_per_rev: int = 200
+    microsteps: int = 16
+    gear_ratio: float = 50.0
+    direction: Mapping[str, int] = field(default_factory=lambda: {"right": 1, "left": 1})
+    limits_deg: Mapping[str, tuple] = field(default_factory=lambda: {"right": (-25.0, 35.0), "left": (-25.0, 35.0)})
+    profile_velocity_deg_s: float = 20.0
+    profile_acceleration_deg_s2: float = 400.0
+    quick_stop_deceleration_deg_s2: float = 2000.0
+    position_tolerance_counts: int = 2
+    move_timeout_s: float = 5.0
+    state_timeout_s: float = 1.0
+    sdo_timeout_s: float = 0.3
+    heartbeat_period_ms: int = 100
+    heartbeat_timeout_factor: float = 3.0
+
+    @property
+    def counts_per_deg(self) -> float:
+        return self.steps_per_rev * self.microsteps * self.gear_ratio / 360.0
+
+    def counts_from_deg(self, finger: str, deg: float) -> int:
+        return int(round(deg * self.counts_per_deg)) * int(self.direction[finger])
+
+    def deg_from_counts(self, finger: str, counts: int) -> float:
+        return counts * int(self.direction[finger]) / self.counts_per_deg
+
+    def check_limits(self, theta_r_deg: float, theta_l_deg: float) -> None:
+        for finger, v in zip(FINGERS, (theta_r_deg, theta_l_deg)):
+            lo, hi = self.limits_deg[finger]
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise JointLimitError(f"{finger} joint command {v!r} is not a finite angle")
+            if not lo <= v <= hi:
+                raise JointLimitError(f"{finger} joint command {v:g} deg is outside the limits "
+                                      f"[{lo:g}, {hi:g}] deg (hand.limits_deg.{finger}); nothing was sent")
+
+
+_FIELDS = {f: t for f, t in HandConfig.__annotations__.items()}
+
+
+def hand_config_from_mapping(rig: Mapping | None, where: str = "rig config") -> HandConfig:
+    """Build a :class:`HandConfig` from a rig config's ``can`` and ``hand`` sections."""
+    rig = rig or {}
+    can = dict(rig.get("can") or {})
+    hand = dict(rig.get("hand") or {})
+    kw: dict[str, Any] = {}
+    for k, v in can.items():
+        if k not in ("interface", "channel", "bitrate"):
+            raise ConfigError(f"{where}: unknown key can.{k}; known: interface, channel, bitrate")
+        kw[k] = v
+    known = set(_FIELDS) - {"interface", "channel", "bitrate"}
+    for k, v in hand.items():
+        if k not in known:
+            raise ConfigError(f"{where}: unknown key hand.{k}; known: {', '.join(sorted(known))}")
+        kw[k] = v
+    cfg = HandConfig(**kw)
+    _validate(cfg, where)
+    if "limits_deg" in kw:
+        cfg = _replace(cfg, limits_deg={f: tuple(map(float, cfg.limits_deg[f])) for f in FINGERS})
+    return cfg
+
+
+def _replace(cfg: HandConfig, **kw) -> HandConfig:
+    import dataclasses
+    return dataclasses.replace(cfg, **kw)
+
+
+def _validate(c: HandConfig, where: str) -> None:
+    def bad(key, msg):
+        raise ConfigError(f"{where}: {key}: {msg}")
+
+    if c.backend not in BACKENDS:
+        bad("hand.backend", f"unknown backend {c.backend!r}; known: {', '.join(BACKENDS)}")
+    for name in ("nodes", "direction", "limits_deg"):
+        m = getattr(c, name)
+        if not isinstance(m, Mapping) or set(m) != set(FINGERS):
+            bad(f"hand.{name}", f"must give both fingers (right, left), got {m!r}")
+    ids = [c.nodes[f] for f in FINGERS]
+    if not all(isinstance(n, int) and 1 <= n <= 127 for n in ids) or ids[0] == ids[1]:
+        bad("hand.nodes", f"two distinct CANopen node ids 1..127, got {dict(c.nodes)}")
+    for f in FINGERS:
+        if c.direction[f] not in (1, -1):
+            bad(f"hand.direction.{f}", f"must be 1 or -1, got {c.direction[f]!r}")
+        lim = c.limits_deg[f]
+        if (not isinstance(lim, (list, tuple)) or len(lim) != 2
+                or not all(isinstance(x, (int, float)) for x in lim) or not lim[0] < lim[1]):
+            bad(f"hand.limits_deg.{f}", f"must be [low, high] in degrees with low < high, got {lim!r}")
+    for key in ("steps_per_rev", "microsteps", "gear_ratio", "profile_velocity_deg_s",
+                "profile_acceleration_deg_s2", "quick_stop_deceleration_deg_s2", "move_timeout_s",
+                "state_timeout_s", "sdo_timeout_s", "heartbeat_period_ms", "heartbeat_timeout_factor"):
+        v = getattr(c, key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
+            bad(f"hand.{key}", f"must be a positive number, got {v!r}")
+    if not isinstance(c.bitrate, int) or c.bitrate <= 0:
+        bad("can.bitrate", f"must be a positive integer, got {c.bitrate!r}")
+    if not isinstance(c.interface, str) or not c.interface:
+        bad("can.interface", "must name a python-can interface (socketcan, pcan, kvaser, virtual, ...)")
+
+
+class Hand:
+    """The two-finger hand. Backends implement the ``_hooks``; this class keeps the
+    shared behaviour: limits, fault reporting, the context manager, idempotent shutdown."""
+
+    def __init__(self, config: HandConfig, recorder: Recorder | None = None):
+        self.config = config
+        self.recorder = recorder
+        self._fault: HandFault | None = None
+        self._fault_lock = threading.Lock()
+        self._closed = False
+        self.enabled = False
+
+    # -- public API
+    def enable(self) -> None:
+        """Bring both drives to OPERATION ENABLED in Profile Position mode."""
+        self._guard()
+        try:
+            self._enable()
+        except HandFault as exc:
+            self._on_fault(exc)
+            raise self._fault from None
+        self.enabled = True
+
+    def disable(self) -> None:
+        """Disable both drives (idempotent; never raises for a dead drive)."""
+        try:
+            self._disable()
+        finally:
+            self.enabled = False
+
+    def quick_stop(self) -> None:
+        self._quick_stop()
+
+    def move_to(self, theta_r_deg: float, theta_l_deg: float, timeout: float | None = None) -> tuple[float, float]:
+        """Move both joints to (θ_r, θ_l) in degrees and wait until both are reached.
+
+        Returns the actual angles. Raises :class:`JointLimitError` (nothing sent) or
+        :class:`HandFault`.
+        """
+        self.config.check_limits(theta_r_deg, theta_l_deg)
+        self._guard()
+        if not self.enabled:
+            raise HandFault(None, "move_to before enable()")
+        try:
+            return self._move(float(theta_r_deg), float(theta_l_deg),
+                              self.config.move_timeout_s if timeout is None else float(timeout))
+        except HandFault as exc:
+            self._on_fault(exc)
+            raise self._fault from None
+        except KeyboardInterrupt:
+            self._on_fault(HandFault(None, "interrupted (Ctrl-C)"))
+            raise
+
+    def read_joints(self) -> tuple[float, float]:
+        """Actual joint angles (θ_r, θ_l) in degrees."""
+        self._guard()
+        return self._read()
+
+    def close(self) -> None:
+        """Stop and disable the drives and release the bus (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.enabled:
+                self._quick_stop()
+            self.disable()
+        except Exception:  # the drives may already be gone; still release the bus
+            log.exception("while disabling the hand")
+        finally:
+            self._shutdown()
+
+    def __enter__(self) -> "Hand":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is KeyboardInterrupt and self._fault is None:
+            self._on_fault(HandFault(None, "interrupted (Ctrl-C)"))
+        self.close()
+
+    # -- faults
+    @property
+    def fault(self) -> HandFault | None:
+        return self._fault
+
+    def _guard(self) -> None:
+        if self._fault is not None:
+            raise self._fault
+        if self._closed:
+            raise HandFault(None, "the hand is closed")
+
+    def _on_fault(self, fault: HandFault) -> None:
+        """Stop both drives, record the fault once; later calls raise it."""
+        with self._fault_lock:
+            if self._fault is not None:
+                return
+            self._fault = fault
+        log.error("hand fault: %s", fault)
+        try:
+            self._quick_stop()
+            self._disable()
+        except Exception:
+            log.exception("while stopping the hand after a fault")
+        self.enabled = False
+        if self.recorder is not None:
+            try:
+                self.recorder.log_event("fault", str(fault), level=4, node=fault.node)
+            except Exception:
+                log.exception("could not record the fault")
+
+    # -- backend hooks
+    def _enable(self) -> None: raise NotImplementedError
+    def _disable(self) -> None: raise NotImplementedError
+    def _quick_stop(self) -> None: raise NotImplementedError
+    def _move(self, theta_r: float, theta_l: float, timeout: float) -> tuple[float, float]: raise NotImplementedError
+    def _read(self) -> tuple[float, float]: raise NotImplementedError
+    def _shutdown(self) -> None: raise NotImplementedError
+
+
+#: backend name → "module:class", imported on first use.
+BACKENDS = {"canopen": "hardware.can_hand:CanopenHand"}
+
+
+def open_hand(config: HandConfig, recorder: Recorder | None = None, **kwargs) -> Hand:
+    """Create the configured backend (connects to the bus; does not enable)."""
+    target = BACKENDS.get(config.backend)
+    if target is None:
+        raise ConfigError(f"hand.backend: unknown backend {config.backend!r}; known: {', '.join(BACKENDS)}")
+    module, _, cls = target.partition(":")
+    return getattr(importlib.import_module(module), cls)(config, recorder=recorder, **kwargs)

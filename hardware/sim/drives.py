@@ -1,0 +1,559 @@
+"""Emulated CiA 402 stepper drives on a python-can virtual bus.
+
+Each drive is a :class:`canopen.LocalNode` with the object dictionary of
+``cia402_stepper.eds`` (the SDO server, NMT slave and heartbeat are canopen's), plus what
+canopen's LocalNode leaves to the application, implemented here:
+
+* the CiA 402 state machine (controlword 0x6040 → statusword 0x6041), fault reset,
+  quick stop (option code 2: decelerate with 0x6085, then SWITCH ON DISABLED);
+* Profile Position mode (0x6060 = 1): the new-set-point handshake (controlword bit 4,
+  statusword bit 12), change-set-immediately (bit 5), relative targets (bit 6), halt (bit 8),
+  target reached (statusword bit 10); a trapezoidal profile in microsteps from profile
+  velocity 0x6081, acceleration 0x6083 and deceleration 0x6084, integrated on a clock that
+  may run faster than real time (``speed``);
+* RPDOs decoded by the mapping in the drive's own dictionary (0x1400/0x1600…; a master
+  may remap them by SDO in PRE-OPERATIONAL) and TPDOs (0x1800/0x1A00…) sent while
+  OPERATIONAL: at once when a non-position value changes (the statusword, say), and every
+  event timer (0x180x:5, ms) otherwise;
+* EMCY on faults.
+
+Injectable faults (keyword settings of :func:`emulated_drives`):
+
+* ``silent_nodes=[id]`` — the drive never answers (no boot-up, SDO, PDO or heartbeat);
+* ``heartbeat_loss_at_s={id: t}`` — at emulator time t the drive dies: heartbeat, PDOs and
+  SDO answers stop, the motor stops;
+* ``following_error_at_s={id: t}`` — at time t the drive faults with EMCY 0x8611
+  (following error), statusword bits 3 and 13;
+* ``refuse_transition={id: "OPERATION ENABLED"}`` — the drive ignores the command that
+  would enter that state.
+
+Times are on the emulator's clock: seconds since the drives started, times ``speed``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+log = logging.getLogger(__name__)
+
+EDS_PATH = Path(__file__).with_name("cia402_stepper.eds")
+
+__all__ = ["EDS_PATH", "EmulatedDrive", "DriveEmulator", "emulated_drives", "SW_MASKS"]
+
+# statusword bits
+SW_READY, SW_SWITCHED_ON, SW_OP_ENABLED, SW_FAULT = 0x0001, 0x0002, 0x0004, 0x0008
+SW_VOLTAGE, SW_QUICK_STOP, SW_SWITCH_ON_DISABLED = 0x0010, 0x0020, 0x0040
+SW_REMOTE, SW_TARGET_REACHED, SW_SETPOINT_ACK, SW_FOLLOWING_ERROR = 0x0200, 0x0400, 0x1000, 0x2000
+
+# state → statusword bits 0..6 (CiA 402 table; mask 0x6F or 0x4F)
+_STATE_BITS = {
+    "NOT READY TO SWITCH ON": 0x00,
+    "SWITCH ON DISABLED": 0x40,
+    "READY TO SWITCH ON": 0x21,
+    "SWITCHED ON": 0x23,
+    "OPERATION ENABLED": 0x27,
+    "QUICK STOP ACTIVE": 0x07,
+    "FAULT REACTION ACTIVE": 0x0F,
+    "FAULT": 0x08,
+}
+SW_MASKS = {"NOT READY TO SWITCH ON": (0x4F, 0x00), "SWITCH ON DISABLED": (0x4F, 0x40),
+            "READY TO SWITCH ON": (0x6F, 0x21), "SWITCHED ON": (0x6F, 0x23),
+            "OPERATION ENABLED": (0x6F, 0x27), "QUICK STOP ACTIVE": (0x6F, 0x07),
+            "FAULT REACTION ACTIVE": (0x4F, 0x0F), "FAULT": (0x4F, 0x08)}
+
+EMCY_FOLLOWING_ERROR = 0x8611
+_DT = 2e-4          # emulator integration step, s of emulator time
+
+
+class SimClock:
+    """Seconds since start, running ``speed`` times faster than the wall clock."""
+
+    def __init__(self, speed: float = 1.0):
+        if not (speed > 0 and math.isfinite(speed)):
+            raise ValueError(f"speed must be a positive number, got {speed!r}")
+        self.speed = float(speed)
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return (time.monotonic() - self._t0) * self.speed
+
+
+@dataclass
+class _Motion:
+    p: float = 0.0          # position, microsteps
+    v: float = 0.0          # velocity, microsteps/s
+    target: float = 0.0
+    moving: bool = False
+    decel_override: float | None = None   # quick stop / halt
+
+
+@dataclass
+class _Faults:
+    heartbeat_loss_at: float | None = None
+    following_error_at: float | None = None
+    refuse: str | None = None
+
+
+class EmulatedDrive:
+    """One CiA 402 stepper drive (see the module docstring)."""
+
+    def __init__(self, node_id: int, clock: SimClock, faults: _Faults, eds: Path = EDS_PATH):
+        import canopen
+
+        self.id = node_id
+        self.clock = clock
+        self.faults = faults
+        self.node = canopen.LocalNode(node_id, str(eds))
+        self.state = "NOT READY TO SWITCH ON"
+        self.mode = 0
+        self.motion = _Motion()
+        self.last_t = clock.now()
+        self.cw = 0
+        self.setpoint_ack = False
+        self.target_reached = True
+        self.following_error = False
+        self.dead = False
+        self.lock = threading.RLock()
+        self._rpdos: dict[int, list] = {}
+        self._tpdo_last: dict[int, tuple[bytes, float]] = {}
+        self._tpdo_sent = 0
+        self.on_change = lambda: None          # set by the emulator: wake its thread
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+
+    # -- dictionary access
+    def _raw(self, index: int, sub: int = 0) -> int:
+        od = self.node.object_dictionary[index]
+        if sub or not hasattr(od, "decode_raw"):
+            od = od[sub]
+        return od.decode_raw(self.node.get_data(index, sub))
+
+    def _store(self, index: int, sub: int, value: int) -> None:
+        od = self.node.object_dictionary[index]
+        if sub or not hasattr(od, "encode_raw"):
+            od = od[sub]
+        self.node.data_store.setdefault(index, {})[sub] = od.encode_raw(value)
+
+    @property
+    def statusword(self) -> int:
+        sw = _STATE_BITS[self.state] | SW_VOLTAGE * (self.state not in ("NOT READY TO SWITCH ON",
+                                                                         "SWITCH ON DISABLED")) | SW_REMOTE
+        if self.target_reached:
+            sw |= SW_TARGET_REACHED
+        if self.setpoint_ack:
+            sw |= SW_SETPOINT_ACK
+        if self.following_error:
+            sw |= SW_FOLLOWING_ERROR
+        return sw
+
+    @property
+    def position(self) -> int:
+        """Position actual value: whole microsteps."""
+        return int(round(self.motion.p))
+
+    def _on_read(self, index, subindex, od):
+        with self.lock:
+            if index == 0x6041:
+                return self.statusword
+            if index == 0x6064:
+                return self.position
+            if index == 0x6062:
+                return int(round(self.motion.target))
+            if index == 0x606C:
+                return int(round(self.motion.v))
+            if index == 0x6061:
+                return self.mode
+        return None
+
+    def _on_write(self, index, subindex, od, data):
+        if self.dead:
+            return
+        with self.lock:
+            if index == 0x6040:
+                (cw,) = struct.unpack("<H", data)
+                self.node.data_store.setdefault(index, {})[0] = bytes(data)
+                self.on_controlword(cw)
+            elif index == 0x6060:
+                (self.mode,) = struct.unpack("<b", data)
+            elif 0x1400 <= index <= 0x1BFF:
+                self._pdo_config_changed = True
+        self.on_change()
+
+    # -- boot and PDO configuration
+    def boot(self, network) -> None:
+        network.add_node(self.node)
+        self.node.nmt.state = "INITIALISING"        # boot-up message
+        self.node.nmt.state = "PRE-OPERATIONAL"     # starts the heartbeat producer (0x1017)
+        self.state = "SWITCH ON DISABLED"           # automatic after initialisation
+        self._pdo_config_changed = True
+
+    def _configure_pdos(self, network) -> None:
+        """(Re)read the RPDO/TPDO configuration from the dictionary and subscribe."""
+        for cob in list(self._rpdos):
+            network.unsubscribe(cob, self._on_rpdo)
+        self._rpdos = {}
+        self._tpdos = []
+        for k in range(4):
+            if 0x1400 + k in self.node.object_dictionary:
+                cob = self._raw(0x1400 + k, 1)
+                if not cob & 0x80000000:
+                    self._rpdos[cob & 0x7FF] = self._mapping(0x1600 + k)
+                    network.subscribe(cob & 0x7FF, self._on_rpdo)
+            if 0x1800 + k in self.node.object_dictionary:
+                cob = self._raw(0x1800 + k, 1)
+                if not cob & 0x80000000:
+                    self._tpdos.append((cob & 0x7FF, self._mapping(0x1A00 + k), self._raw(0x1800 + k, 5)))
+        self._pdo_config_changed = False
+
+    def _mapping(self, index: int) -> list[tuple[int, int, int]]:
+        n = self._raw(index, 0)
+        out = []
+        for s in range(1, n + 1):
+            v = self._raw(index, s)
+            if v:
+                out.append((v >> 16, (v >> 8) & 0xFF, v & 0xFF))
+        return out
+
+    def _on_rpdo(self, can_id, data, timestamp) -> None:
+        if self.dead or self.node.nmt.state != "OPERATIONAL":
+            return
+        mapping = self._rpdos.get(can_id)
+        if mapping is None:
+            return
+        with self.lock:
+            offset = 0
+            cw = None
+            for index, sub, bits in mapping:
+                n = bits // 8
+                chunk = bytes(data[offset:offset + n])
+                offset += n
+                if len(chunk) < n:
+                    return                          # short PDO: ignored, as drives do
+                if index == 0x6040:
+                    cw = struct.unpack("<H", chunk)[0]
+                    self.node.data_store.setdefault(index, {})[sub] = chunk
+                elif index == 0x6060:
+                    self.mode = struct.unpack("<b", chunk)[0]
+                else:
+                    self.node.data_store.setdefault(index, {})[sub] = chunk
+            if cw is not None:
+                self.on_controlword(cw)             # after the target: a set-point uses it
+        self.on_change()
+
+    # -- the state machine
+    def _enter(self, state: str) -> bool:
+        if self.faults.refuse == state:
+            log.info("drive %d refuses to enter %s (injected)", self.id, state)
+            return False
+        self.state = state
+        return True
+
+    def on_controlword(self, cw: int) -> None:
+        prev = self.cw
+        self.cw = cw
+        st = self.state
+        if st == "FAULT":
+            if cw & 0x80 and not prev & 0x80:       # fault reset, rising edge
+                self.following_error = False
+                self._store(0x603F, 0, 0)
+                self._store(0x1001, 0, 0)
+                self._enter("SWITCH ON DISABLED")
+                self.node.emcy.reset()
+            return
+        if st in ("FAULT REACTION ACTIVE", "NOT READY TO SWITCH ON"):
+            return
+        disable_voltage = (cw & 0x02) == 0
+        quick_stop = (cw & 0x06) == 0x02
+        shutdown = (cw & 0x87) == 0x06
+        switch_on = (cw & 0x8F) == 0x07
+        enable = (cw & 0x8F) == 0x0F
+        if disable_voltage:
+            if st != "SWITCH ON DISABLED":
+                self._stop_now()
+                self._enter("SWITCH ON DISABLED")
+            return
+        if quick_stop:
+            if st == "OPERATION ENABLED":
+                if self._enter("QUICK STOP ACTIVE"):
+                    self._begin_stop(self._raw(0x6085))
+            elif st in ("READY TO SWITCH ON", "SWITCHED ON"):
+                self._enter("SWITCH ON DISABLED")
+            return
+        if shutdown:
+            if st in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED"):
+                if st == "OPERATION ENABLED":
+                    self._stop_now()
+                self._enter("READY TO SWITCH ON")
+            return
+        if switch_on:
+            if st == "READY TO SWITCH ON":
+                self._enter("SWITCHED ON")
+            elif st == "OPERATION ENABLED":
+                self._stop_now()
+                self._enter("SWITCHED ON")
+            return
+        if enable:
+            if st in ("SWITCHED ON", "QUICK STOP ACTIVE"):
+                if self._enter("OPERATION ENABLED"):
+                    self.motion.target = self.motion.p
+                    self.target_reached = True
+            elif st == "READY TO SWITCH ON" and self.faults.refuse != "SWITCHED ON":
+                self.state = "SWITCHED ON"
+                if self._enter("OPERATION ENABLED"):
+                    self.motion.target = self.motion.p
+            if self.state == "OPERATION ENABLED":
+                self._profile_position(cw, prev)
+
+    def _profile_position(self, cw: int, prev: int) -> None:
+        if self.mode != 1:
+            return
+        if cw & 0x100:                               # halt
+            self._begin_stop(self._raw(0x6084))
+            return
+        if cw & 0x10 and not prev & 0x10:            # new set-point, rising edge
+            target = self._raw(0x607A)
+            if cw & 0x40:                            # relative
+                target += self.motion.target
+            self._advance(self.clock.now())
+            self.motion.target = float(target)
+            self.motion.decel_override = None
+            self.motion.moving = True
+            self.target_reached = False
+            self.setpoint_ack = True
+        elif not cw & 0x10 and prev & 0x10:
+            self.setpoint_ack = False
+
+    def _stop_now(self) -> None:
+        self.motion.v = 0.0
+        self.motion.target = self.motion.p
+        self.motion.moving = False
+
+    def _begin_stop(self, decel: float) -> None:
+        m = self.motion
+        if m.v == 0:
+            m.target, m.moving = m.p, False
+            return
+        d = max(float(decel), 1.0)
+        m.target = m.p + math.copysign(m.v * m.v / (2 * d), m.v)
+        m.decel_override = d
+        m.moving = True
+
+    def fault(self, code: int, message: str) -> None:
+        with self.lock:
+            self._stop_now()
+            self.state = "FAULT"
+            self.target_reached = False
+            if code == EMCY_FOLLOWING_ERROR:
+                self.following_error = True
+            self._store(0x603F, 0, code)
+            self._store(0x1001, 0, 0x01 | 0x20)      # generic + device profile specific
+        log.info("drive %d fault 0x%04X: %s", self.id, code, message)
+        self.node.emcy.send(code, 0x21, message.encode()[:5])
+
+    # -- time
+    def _advance(self, now: float) -> None:
+        """Integrate the profile up to emulator time ``now``."""
+        m = self.motion
+        t = self.last_t
+        self.last_t = now
+        if not m.moving:
+            return
+        vmax = max(float(self._raw(0x6081)), 1.0)
+        acc = max(float(self._raw(0x6083)), 1.0)
+        dec = m.decel_override or max(float(self._raw(0x6084)), 1.0)
+        while t < now and m.moving:
+            dt = min(_DT, now - t)
+            t += dt
+            dist = m.target - m.p
+            direction = math.copysign(1.0, dist) if dist else 0.0
+            stop = m.v * m.v / (2 * dec)
+            if direction * m.v < 0 or abs(dist) <= stop + abs(m.v) * dt * 0.5:
+                # moving away, or time to brake
+                dv = dec * dt
+                m.v = 0.0 if abs(m.v) <= dv else m.v - math.copysign(dv, m.v)
+            elif abs(m.v) < vmax:
+                m.v = max(-vmax, min(vmax, m.v + direction * acc * dt))
+            step = m.v * dt
+            if (m.target - m.p - step) * dist <= 0 or (abs(dist) < 0.5 and abs(m.v) <= dec * dt * 2):
+                m.p, m.v, m.moving = m.target, 0.0, False
+            else:
+                m.p += step
+        if not m.moving:
+            if self.state == "QUICK STOP ACTIVE":
+                self.state = "SWITCH ON DISABLED"    # quick stop option code 2
+            m.decel_override = None
+            self.target_reached = True
+
+    def time_to_target(self) -> float:
+        """Emulator seconds until the current move ends (an estimate for scheduling)."""
+        m = self.motion
+        if not m.moving:
+            return math.inf
+        d = abs(m.target - m.p)
+        vmax = max(float(self._raw(0x6081)), 1.0)
+        acc = max(float(self._raw(0x6083)), 1.0)
+        return max(d / vmax + vmax / acc, _DT)
+
+    def tick(self, now: float, network, wall: float) -> None:
+        """Advance, inject faults, and send due TPDOs."""
+        with self.lock:
+            if self.dead:
+                return
+            f = self.faults
+            if f.heartbeat_loss_at is not None and now >= f.heartbeat_loss_at:
+                log.info("drive %d: heartbeat loss (injected) at %.3f s", self.id, now)
+                self.dead = True
+                self._stop_now()
+                self.node.nmt.stop_heartbeat()
+                network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+                return
+            self._advance(now)
+            if (f.following_error_at is not None and now >= f.following_error_at
+                    and self.state != "FAULT"):
+                f.following_error_at = None
+                self.fault(EMCY_FOLLOWING_ERROR, "following error")
+            if self._pdo_config_changed:
+                self._configure_pdos(network)
+            if self.node.nmt.state != "OPERATIONAL":
+                return
+            for cob, mapping, event_ms in self._tpdos:
+                data = self._pack(mapping)
+                last = self._tpdo_last.get(cob)
+                changed = last is None or self._non_position(mapping, data) != self._non_position(mapping, last[0])
+                due = last is None or (event_ms and wall - last[1] >= event_ms / 1000.0)
+                if changed or due:
+                    network.send_message(cob, data)
+                    self._tpdo_last[cob] = (data, wall)
+                    self._tpdo_sent += 1
+
+    def _pack(self, mapping) -> bytes:
+        out = bytearray()
+        for index, sub, bits in mapping:
+            out += self.node.get_data(index, sub)[: bits // 8]
+        return bytes(out)
+
+    @staticmethod
+    def _non_position(mapping, data: bytes) -> bytes:
+        out, off = bytearray(), 0
+        for index, _, bits in mapping:
+            n = bits // 8
+            if index not in (0x6064, 0x606C, 0x6062):
+                out += data[off:off + n]
+            off += n
+        return bytes(out)
+
+
+class DriveEmulator:
+    """The drives of one virtual bus channel and the thread that runs them."""
+
+    def __init__(self, channel: str, node_ids: list[int], speed: float = 1.0,
+                 silent_nodes=(), heartbeat_loss_at_s=None, following_error_at_s=None,
+                 refuse_transition=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
+        ids = [int(n) for n in node_ids]
+        if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
+            raise ValueError(f"node_ids must be distinct CANopen node ids 1..127, got {node_ids!r}")
+        for name, mapping in (("heartbeat_loss_at_s", heartbeat_loss_at_s),
+                              ("following_error_at_s", following_error_at_s),
+                              ("refuse_transition", refuse_transition)):
+            for n in (mapping or {}):
+                if int(n) not in ids:
+                    raise ValueError(f"{name}: node {n} is not one of the emulated nodes {ids}")
+        for state in (refuse_transition or {}).values():
+            if state not in _STATE_BITS:
+                raise ValueError(f"refuse_transition: unknown CiA 402 state {state!r}")
+        self.channel = channel
+        self.clock = SimClock(speed)
+        self.tick_s = float(tick_s)
+        self.silent = {int(n) for n in silent_nodes}
+        self.drives: dict[int, EmulatedDrive] = {}
+        for n in ids:
+            f = _Faults((heartbeat_loss_at_s or {}).get(n), (following_error_at_s or {}).get(n),
+                        (refuse_transition or {}).get(n))
+            self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
+            self.drives[n].on_change = self.kick
+        self.network = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def positions(self) -> dict[int, int]:
+        """Actual positions (microsteps) of all drives — what the twin physics reads."""
+        out = {}
+        now = self.clock.now()
+        for n, d in self.drives.items():
+            with d.lock:
+                d._advance(now)
+                out[n] = d.position
+        return out
+
+    def start(self) -> "DriveEmulator":
+        import canopen
+
+        self.network = canopen.Network()
+        self.network.connect(interface="virtual", channel=self.channel, receive_own_messages=False)
+        for n, d in self.drives.items():
+            if n in self.silent:
+                continue
+            d.boot(self.network)
+        self._thread = threading.Thread(target=self._run, name=f"cia402-emulator-{self.channel}", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            now, wall = self.clock.now(), time.monotonic()
+            wait = 0.01
+            for n, d in self.drives.items():
+                if n in self.silent:
+                    continue
+                try:
+                    d.tick(now, self.network, wall)
+                except Exception:  # keep the other drives running; a test sees the silence
+                    log.exception("emulated drive %d failed", n)
+                if d.motion.moving:
+                    wait = min(wait, max(d.time_to_target() / self.clock.speed, self.tick_s))
+                    wait = min(wait, self.tick_s * 4)
+                for t_f in (d.faults.heartbeat_loss_at, d.faults.following_error_at):
+                    if t_f is not None and not d.dead:
+                        wait = min(wait, max((t_f - now) / self.clock.speed, 0.0) + 1e-4)
+            self._wake.wait(wait)
+            self._wake.clear()
+
+    def kick(self) -> None:
+        self._wake.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        for d in self.drives.values():
+            with contextlib.suppress(Exception):
+                d.node.nmt.stop_heartbeat()
+        if self.network is not None:
+            self.network.disconnect()
+            self.network = None
+
+
+@contextlib.contextmanager
+def emulated_drives(channel: str, node_ids: list[int], **settings) -> Iterator[DriveEmulator]:
+    """Run emulated CiA 402 drives on the python-can virtual bus ``channel`` until exit.
+
+    Settings: ``speed`` (emulator clock factor, default 1), ``silent_nodes``,
+    ``heartbeat_loss_at_s``, ``following_error_at_s``, ``refuse_transition`` (see the
+    module docstring), ``tick_s`` (scheduling granularity while moving, wall seconds).
+    """
+    emu = DriveEmulator(channel, node_ids, **settings)
+    emu.start()
+    try:
+        yield emu
+    finally:
+        emu.stop()
