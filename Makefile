@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py
 	$(BIN)/python benchmarks/vision.py
 	$(BIN)/python benchmarks/can.py
+	$(BIN)/python benchmarks/rig.py
 
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)

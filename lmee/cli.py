@@ -182,6 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("broken", metavar="BROKEN.mcap")
     rec.add_argument("-o", "--output", required=True, metavar="FIXED.mcap", help="new file (never overwritten)")
     rec.set_defaults(func=_cmd_recover)
+
+    # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
+    # which lmee must not import): entry points in the group "lmee.commands".
+    from importlib.metadata import entry_points
+    for ep in entry_points(group="lmee.commands"):
+        try:
+            ep.load()(sub)
+        except ImportError as exc:  # pragma: no cover - a broken plug-in must not break lmee
+            log.debug("lmee command %s unavailable: %s", ep.name, exc)
     return parser
 
 
@@ -193,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except InputError as exc:
+        print(f"lmee {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:   # a setting a dataclass refused (e.g. --set sim.speed=-1)
         print(f"lmee {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

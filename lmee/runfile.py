@@ -75,7 +75,8 @@ _JOINTS = {
 }
 _OP = {
     "op": {"type": "integer", "minimum": 0, "description": "protocol operation (paper §V), 0 = none"},
-    "cycle": {"type": "integer", "minimum": 0, "description": "repetition of Op 3/4, else 0"},
+    "cycle": {"type": "integer", "minimum": 0,
+              "description": "repetition of Op 3/4 (1, 2, 3), 1 for the others, 0 before Op 1"},
 }
 _IMAGE = _schema("foxglove.RawImage", "A raw image (LMEE: mono8 camera frames)", {
     "frame_id": {"type": "string", "description": "camera frame of reference"},
@@ -232,9 +233,11 @@ class RunWriter:
     """
 
     def __init__(self, path, metadata: dict[str, dict] | None = None, chunk_size: int = CHUNK_SIZE,
-                 clock_ns=time.time_ns):
+                 clock_ns=time.time_ns, on_stale: str = "refuse", background: bool = True):
         from mcap.writer import CompressionType, Writer
 
+        if on_stale not in ("refuse", "keep_aside"):
+            raise ValueError(f"on_stale must be 'refuse' or 'keep_aside', got {on_stale!r}")
         self.final_path = final_path_for(path)
         if not self.final_path.name.endswith(".mcap"):
             raise InputError(f"{path}: a run file's name must end in .mcap")
@@ -243,11 +246,8 @@ class RunWriter:
         if self.final_path.exists():
             raise InputError(f"{self.final_path}: a run with this name exists; it is never overwritten")
         self.part_path = part_path_for(self.final_path)
-        try:
-            fd = os.open(self.part_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:
-            raise InputError(f"{self.part_path}: an unfinished run with this name exists "
-                             f"(crashed or still running); recover it with `lmee recover` or move it") from None
+        self.set_aside: Path | None = None
+        fd = self._create_part(on_stale)
         self._file = os.fdopen(fd, "wb")
         self._clock = clock_ns
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -259,6 +259,16 @@ class RunWriter:
         self.closed = False
         self.path = self.part_path
         self.counts: dict[str, int] = {}
+        # Encoding and compressing frames (zstd releases the GIL) happen in a writer thread,
+        # in submission order, so recording overlaps with the rig's own work.
+        self._error: BaseException | None = None
+        self._queue = None
+        self._thread = None
+        if background:
+            import queue
+            self._queue = queue.Queue(maxsize=64)
+            self._thread = threading.Thread(target=self._work, name="lmee-run-writer", daemon=True)
+            self._thread.start()
         meta = {k: dict(v) for k, v in (metadata or {}).items()}
         run = meta.setdefault("run", {})
         run.setdefault("format", PROFILE)
@@ -268,19 +278,89 @@ class RunWriter:
         for name, values in meta.items():
             self.add_metadata(name, values)
 
+    def _create_part(self, on_stale: str) -> int:
+        """Create NAME.part.mcap exclusively and lock it; deal with a stale one."""
+        import fcntl
+
+        for _ in range(2):
+            try:
+                fd = os.open(self.part_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            except FileExistsError:
+                pass
+            else:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fd
+            # it exists: a run in progress holds its lock; a crashed one does not
+            probe = os.open(self.part_path, os.O_RDONLY)
+            try:
+                fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                stale = True
+            except OSError:
+                stale = False
+            finally:
+                os.close(probe)
+            if not stale:
+                raise InputError(f"{self.part_path}: another run is recording to this name right now")
+            if on_stale == "refuse":
+                raise InputError(f"{self.part_path}: an unfinished run with this name exists (a crash); "
+                                 "recover it with `lmee recover` or move it")
+            stem = self.final_path.name[: -len(".mcap")]
+            aside = self.final_path.with_name(f"{stem}.crashed.mcap")
+            n = 1
+            while aside.exists():
+                aside = self.final_path.with_name(f"{stem}.crashed-{n}.mcap")
+                n += 1
+            os.rename(self.part_path, aside)
+            self.set_aside = aside
+            log.warning("%s: an earlier run crashed while recording; its data is kept as %s "
+                        "(`lmee recover %s -o FIXED.mcap`)", self.part_path, aside, aside)
+        raise InputError(f"{self.part_path}: could not create the run file")
+
+    # -- the writer thread
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if self._error is None:
+                try:
+                    item()
+                except BaseException as exc:   # reported on the next call
+                    self._error = exc
+
+    def _submit(self, fn) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+        if self._queue is None:
+            fn()
+        else:
+            self._queue.put(fn)
+
     # -- recording
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema = SCHEMAS.get(topic)
-            if schema is None:
-                raise ValueError(f"unknown run-file topic {topic!r}; known: {', '.join(TOPICS)}")
+            schema = SCHEMAS[topic]
             sid = self._writer.register_schema(schema["title"], "jsonschema",
                                                json.dumps(schema, sort_keys=True).encode())
             cid = self._writer.register_channel(topic, "json", sid, {"lmee_format_version": str(FORMAT_VERSION)})
             self._channels[topic] = cid
-            self._sequence[topic] = 0
         return cid
+
+    def _add(self, topic: str, t: int, data: bytes, seq: int) -> None:
+        self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t, sequence=seq)
+
+    def _log_bytes(self, topic: str, data: bytes, t: int) -> None:
+        if topic not in SCHEMAS:
+            raise ValueError(f"unknown run-file topic {topic!r}; known: {', '.join(TOPICS)}")
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{self.final_path}: run writer is closed")
+            seq = self._sequence.get(topic, 0)
+            self._sequence[topic] = seq + 1
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+            self._submit(lambda: self._add(topic, t, data, seq))
 
     def log(self, topic: str, message: dict, t_ns: int | None = None) -> None:
         """Record one message; ``t_ns`` (log time, ns) defaults to now. Adds ``timestamp``.
@@ -290,20 +370,21 @@ class RunWriter:
         t = self._clock() if t_ns is None else int(t_ns)
         if "timestamp" not in message:
             message = {"timestamp": _stamp(t), **message}
-        data = json.dumps(message, separators=(",", ":")).encode()
-        with self._lock:
-            if self.closed:
-                raise ValueError(f"{self.final_path}: run writer is closed")
-            cid = self._channel(topic)
-            seq = self._sequence[topic]
-            self._sequence[topic] = seq + 1
-            self._writer.add_message(cid, log_time=t, data=data, publish_time=t, sequence=seq)
-            self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._log_bytes(topic, json.dumps(message, separators=(",", ":")).encode(), t)
 
     def log_image(self, gray: np.ndarray, t_ns: int | None = None, topic: str = "/camera/image",
                   frame_id: str = "camera") -> None:
+        """Record a mono8 frame as ``foxglove.RawImage`` (JSON assembled directly: the
+        base64 text needs no escaping, and ``json.dumps`` of 400 kB costs a millisecond)."""
         t = self._clock() if t_ns is None else int(t_ns)
-        self.log(topic, image_message(gray, t, frame_id), t)
+        gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        if gray.ndim != 2:
+            raise ValueError(f"image must be 2-D mono8, got shape {gray.shape}")
+        rows, cols = gray.shape
+        head = json.dumps({"timestamp": _stamp(t), "frame_id": frame_id, "width": cols, "height": rows,
+                           "encoding": "mono8", "step": cols}, separators=(",", ":"))
+        data = head[:-1].encode() + b',"data":"' + _b64encode(gray.data) + b'"}'
+        self._log_bytes(topic, data, t)
 
     def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
                   **fields) -> None:
@@ -314,28 +395,41 @@ class RunWriter:
         msg = {"level": int(level), "message": message, "name": "lmee.rig", "kind": kind}
         msg.update({k: v for k, v in fields.items() if v is not None})
         self.log("/rig/event", msg, t_ns)
-        with self._lock:
-            if not self.closed:
-                self._writer.flush()
+        self.flush()
 
     def add_metadata(self, name: str, values: dict) -> None:
         """A metadata record; values are stored JSON-encoded."""
+        record = {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()}
         with self._lock:
-            self._writer.add_metadata(name, {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()})
+            self._submit(lambda: self._writer.add_metadata(name, record))
 
     def flush(self) -> None:
-        with self._lock:
+        """Close the current chunk and write it out (so a crash cannot lose it)."""
+        def _flush():
             self._writer.flush()
+        with self._lock:
+            if not self.closed:
+                self._submit(_flush)
 
     # -- ending
     def _finish(self) -> None:
         with self._lock:
+            if self.closed:
+                return
             self.closed = True
-            self._writer.finish()
+            try:
+                self._submit(self._writer.finish)
+            finally:
+                if self._thread is not None:
+                    self._queue.put(None)
+                    self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            self._file.close()
+            raise err
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        self.closed = True
 
     def _move(self, target: Path) -> Path:
         try:
@@ -368,6 +462,8 @@ class RunWriter:
         except Exception:  # the writer itself failed: leave the .part file for recover
             log.exception("could not finish %s", self.part_path)
             self.closed = True
+            if self._thread is not None and self._thread.is_alive():
+                self._queue.put(None)
             return self.part_path
         return self._move(failed_path_for(self.final_path))
 

@@ -23,3 +23,17 @@ hand:
   sdo_timeout_s: 0.5
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 3.0
+camera:
+  backend: opencv
+  device: 0                   # cv2.VideoCapture index or a stream URL
+  width_px: 640
+  height_px: 480
+  exposure: null              # null: the camera's automatic exposure
+  frame_every_steps: 1
+  grab_retries: 3
+  calibration_frame: ask      # prompts to lay the checkerboard before the run
+calibration:
+  board_cols: 9
+  board_rows: 7
+  square_mm: 8.0
+  distortion: true

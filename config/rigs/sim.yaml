@@ -21,5 +21,37 @@ hand:
   sdo_timeout_s: 0.3
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 3.0
+camera:
+  backend: sim
+  width_px: 640
+  height_px: 480
+  frame_every_steps: 1        # a frame after every basic motion
+  calibration_frame: auto     # the simulated camera renders a checkerboard before the run
+calibration:                  # the checkerboard (inner corners) and lens model fitted from it
+  board_cols: 9
+  board_rows: 7
+  square_mm: 8.0
+  distortion: true
 sim:
   speed: 20.0                 # emulator clock, times real time
+  seed: 0                     # seeds the camera noise and the bad frames
+  bad_frame_rate: 0.02        # dropped, overexposed or occluded frames (never the first)
+  twin:                       # what the twin has and LMEE has not (hardware/sim/twin.py)
+    tangential_stiffness_N_per_mm: 0.5
+    friction: 0.3
+    backlash_deg: 0.1
+  twin_hand: {}               # the twin's own geometry, e.g. {L_mm: 83.0}; default: config/hand.yaml
+  camera:                     # pinhole model of the simulated camera
+    f_px: 1800.0
+    k1: -0.08
+    k2: 0.02
+    distance_mm: 400.0
+    tilt_x_deg: 1.2
+    tilt_y_deg: -0.8
+    yaw_deg: 1.5
+  scene:
+    marker_w_mm: 40.0
+    marker_h_mm: 20.0
+    noise_sigma: 2.0
+    blur_sigma_px: 0.7
+  board: {cols: 9, rows: 7, square_mm: 8.0}

@@ -137,21 +137,54 @@ def _finish(img: np.ndarray, scene: Scene, rng: np.random.Generator | None) -> n
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+def _add_noise_to_uint8(img: np.ndarray, sigma: float, rng: np.random.Generator | None) -> np.ndarray:
+    """Add Gaussian sensor noise (OpenCV's generator, seeded from ``rng``) and saturate to uint8."""
+    import cv2
+    if rng is not None and sigma > 0:
+        cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
+        noise = np.empty(img.shape, np.float32)
+        cv2.randn(noise, 0.0, float(sigma))
+        cv2.add(img, noise, dst=img)
+    return cv2.convertScaleAbs(img)          # rounds and saturates to 0..255 (values are >= 0)
+
+
 def render_marker(camera: PinholeCamera, x_mm: float, y_mm: float, theta_deg: float,
                   scene: Scene | None = None, rng: np.random.Generator | None = None,
                   object_offset_mm: tuple = (0.0, 0.0)) -> np.ndarray:
-    """A mono8 frame of the object whose marker centre is at (x, y) in Σ_R, turned by θ."""
+    """A mono8 frame of the object whose marker centre is at (x, y) in Σ_R, turned by θ.
+
+    Only the object's neighbourhood is rendered and blurred (its projected bounding box
+    plus a margin); the rest of the frame is the plain background plus sensor noise.
+    """
+    import cv2
+
     sc = scene or Scene()
     X, Y, fp = camera.plane_points
     th = math.radians(theta_deg)
     c, s = math.cos(th), math.sin(th)
     ox = x_mm + c * object_offset_mm[0] - s * object_offset_mm[1]
     oy = y_mm + s * object_offset_mm[0] + c * object_offset_mm[1]
-    obj = _coverage(_box_distance(X, Y, ox, oy, th, sc.object_mm, sc.object_mm), fp)
-    mark = _coverage(_box_distance(X, Y, x_mm, y_mm, th, sc.marker_w_mm, sc.marker_h_mm), fp)
-    img = sc.background + (sc.object_level - sc.background) * obj
-    img = img + (sc.marker_level - img) * mark
-    return _finish(img, sc, rng)
+    half = 0.5 * sc.object_mm * math.sqrt(2.0) + 2.0
+    corners = camera.project([[ox - half, oy - half], [ox + half, oy - half], [ox - half, oy + half],
+                              [ox + half, oy + half]])
+    pad = int(math.ceil(4 * sc.blur_sigma_px)) + 3
+    rows, cols = camera.height_px, camera.width_px
+    c0 = max(int(math.floor(corners[:, 0].min())) - pad, 0)
+    c1 = min(int(math.ceil(corners[:, 0].max())) + pad + 1, cols)
+    r0 = max(int(math.floor(corners[:, 1].min())) - pad, 0)
+    r1 = min(int(math.ceil(corners[:, 1].max())) + pad + 1, rows)
+    img = np.full((rows, cols), sc.background, np.float32)
+    if c1 > c0 and r1 > r0:
+        Xs, Ys = X[r0:r1, c0:c1], Y[r0:r1, c0:c1]
+        obj = _coverage(_box_distance(Xs, Ys, ox, oy, th, sc.object_mm, sc.object_mm), fp)
+        mark = _coverage(_box_distance(Xs, Ys, x_mm, y_mm, th, sc.marker_w_mm, sc.marker_h_mm), fp)
+        sub = sc.background + (sc.object_level - sc.background) * obj
+        sub = sub + (sc.marker_level - sub) * mark
+        if sc.blur_sigma_px > 0:
+            sub = cv2.GaussianBlur(sub.astype(np.float32), (0, 0), sc.blur_sigma_px,
+                                   borderType=cv2.BORDER_REPLICATE)
+        img[r0:r1, c0:c1] = sub
+    return _add_noise_to_uint8(img, sc.noise_sigma, rng)
 
 
 def render_checkerboard(camera: PinholeCamera, cols: int, rows: int, square_mm: float,

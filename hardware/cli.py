@@ -1,0 +1,88 @@
+"""``lmee rig run``: the rig's command, plugged into the ``lmee`` CLI (entry point group
+``lmee.commands``), so :mod:`lmee` itself never imports :mod:`hardware`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("lmee")
+
+
+def _progress(label: str):
+    if not sys.stderr.isatty():
+        return None
+    state = {"last": -1}
+
+    def progress(done: int, total: int, op: int, cycle: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if pct != state["last"] or done == total:
+            state["last"] = pct
+            where = f"Op {op}" + (f" cycle {cycle}" if op in (3, 4) else "")
+            sys.stderr.write(f"\r{label} {where:<14} [{'#' * (pct // 4):<25}] {pct:3d}% ({done}/{total})")
+            if done == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return progress
+
+
+def _cmd_rig_run(args: argparse.Namespace) -> int:
+    from hardware.camera import CameraFault
+    from hardware.hand import HandFault, JointLimitError
+    from hardware.rig import load_rig_config, run_protocol
+    from lmee.errors import InputError
+    from lmee.params import load_params, parse_overrides
+    from lmee.runfile import final_path_for
+
+    from lmee.params import PARAMETER_KEYS
+
+    overrides = parse_overrides(args.set)
+    # hand.L_mm etc. are model parameters (config/hand.yaml); the rest is rig config
+    hand_keys = {k: v for k, v in overrides.items() if k in PARAMETER_KEYS}
+    rig_keys = {k: v for k, v in overrides.items() if k not in hand_keys}
+    cfg = load_rig_config(args.rig, args.config, rig_keys)
+    params = load_params(args.params, hand_keys)
+    out = Path(args.output)
+    if not out.name.endswith(".mcap"):
+        raise InputError(f"{out}: a run file's name must end in .mcap")
+    if final_path_for(out).exists():
+        raise InputError(f"{final_path_for(out)}: a complete run with this name exists; it is never overwritten")
+    if cfg.kind == "sim":
+        log.info("SIMULATED RIG: emulated CiA 402 drives on a python-can virtual bus, twin physics, rendered "
+                 "camera - not a physical hand")
+    try:
+        summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
+                               progress=_progress(f"rig run {args.grasp_angle:g} deg"))
+    except (HandFault, CameraFault) as exc:
+        print(f"lmee rig run: fault: {exc}; the partial run is kept (NAME.failed.mcap)", file=sys.stderr)
+        return 1
+    except JointLimitError as exc:
+        print(f"lmee rig run: error: {exc}", file=sys.stderr)
+        return 2
+    t = summary.timers
+    log.info("wrote %s: %d basic motions, %d frames (%d dropped) in %.1f s (CAN %.1f s, physics %.1f s, "
+             "camera %.1f s, recording %.1f s)", summary.path, summary.steps, summary.frames, summary.dropped,
+             summary.seconds, t["can"], t["physics"], t["render"], t["write"])
+    return 0
+
+
+def add_parser(sub) -> None:
+    rig = sub.add_parser("rig", help="run the protocol on a rig (simulated or lab)",
+                         description="Drive the hand through the paper's protocol and record a run file.")
+    rsub = rig.add_subparsers(dest="rig_command", required=True, metavar="ACTION")
+    run = rsub.add_parser("run", help="one run: one grasp angle, the whole protocol",
+                          description="Run the 7-operation protocol for one grasp angle and record RUN.mcap "
+                                      "(CAN frames, joint commands and states, camera frames, events, metadata).")
+    run.add_argument("--rig", choices=("sim", "lab"), default="sim",
+                     help="sim: emulated drives + twin physics + rendered camera (default); lab: the real hand")
+    run.add_argument("--grasp-angle", type=float, required=True, metavar="DEG", help="Operation 1 joint angle")
+    run.add_argument("--step", type=float, default=0.1, metavar="DEG", help="basic motion, deg (default 0.1)")
+    run.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    run.add_argument("--params", metavar="FILE", help="hand parameters (default config/hand.yaml)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a rig setting, e.g. --set sim.speed=50 --set can.channel=can1")
+    run.add_argument("-o", "--output", required=True, metavar="RUN.mcap", help="run file (never overwritten)")
+    run.set_defaults(func=_cmd_rig_run, command="rig run")

@@ -1,0 +1,296 @@
+"""The rig runner: execute the paper's protocol on a rig and record one run file.
+
+    cfg = load_rig_config("sim")                   # config/rigs/sim.yaml (+ overrides)
+    with open_rig(cfg) as rig:                     # sim: starts the emulated drives
+        summary = run_protocol(rig, "results/c/runs/r1.mcap", grasp_angle_deg=4.8)
+
+One run: the checkerboard frame and calibration record; the hand enabled; for every basic
+motion of the protocol (lmee.protocol) the joint command, the move (waits until reached),
+the joint state read back, and every ``camera.frame_every_steps`` a frame; operation
+boundaries as events; metadata ``run``, ``rig``, ``hand``, ``calibration``. On the
+simulated rig also ``/sim/truth``. Any fault stops the hand, is recorded, and leaves the
+partial run as ``NAME.failed.mcap``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from hardware.camera import Camera, CameraConfig, camera_class, camera_config_from_mapping
+from hardware.hand import Hand, HandConfig, hand_config_from_mapping, open_hand
+from lmee.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RigConfig", "Rig", "load_rig_config", "rig_config_from_mapping", "open_rig", "run_protocol",
+           "RunSummary", "default_rig_file"]
+
+RIG_DIR = Path(__file__).resolve().parents[1] / "config" / "rigs"
+
+
+def default_rig_file(kind: str) -> Path:
+    return RIG_DIR / f"{kind}.yaml"
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    kind: str
+    hand: HandConfig
+    camera: CameraConfig
+    sim: Any = None                 # hardware.sim.rig.SimSettings on the simulated rig
+    calibration: Any = None         # lmee.calibration.CalibrationSettings
+    raw: dict = field(default_factory=dict, compare=False)
+    source: str = ""
+
+
+def _set_dotted(d: dict, key: str, value) -> None:
+    parts = key.split(".")
+    cur = d
+    for p in parts[:-1]:
+        nxt = cur.get(p)
+        if nxt is None:
+            nxt = cur[p] = {}
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {key}: {p} is not a section")
+        cur = nxt
+    cur[parts[-1]] = value
+
+
+def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: str = "rig config") -> RigConfig:
+    import yaml
+
+    from lmee.calibration import CalibrationSettings
+
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping")
+    raw = copy.deepcopy(data)
+    for key, value in (overrides or {}).items():
+        _set_dotted(raw, key, yaml.safe_load(value) if isinstance(value, str) else value)
+    known = {"kind", "can", "hand", "camera", "sim", "calibration"}
+    for k in raw:
+        if k not in known:
+            raise ConfigError(f"{where}: unknown section {k!r}; known: {', '.join(sorted(known))}")
+    kind = raw.get("kind")
+    if kind not in ("sim", "lab"):
+        raise ConfigError(f"{where}: kind must be sim or lab, got {kind!r}")
+    hand = hand_config_from_mapping(raw, where)
+    camera = camera_config_from_mapping(raw, where)
+    sim = None
+    if kind == "sim":
+        from hardware.sim.rig import sim_settings_from_mapping
+        sim = sim_settings_from_mapping(raw.get("sim"), where)
+        if hand.interface != "virtual":
+            raise ConfigError(f"{where}: the simulated rig runs on can.interface: virtual, not {hand.interface!r}")
+    elif "sim" in raw:
+        raise ConfigError(f"{where}: a lab rig has no sim section")
+    cal = raw.get("calibration") or {}
+    try:
+        calibration = CalibrationSettings(**cal)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: calibration: {exc}") from None
+    return RigConfig(kind, hand, camera, sim, calibration, raw, where)
+
+
+def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
+                    overrides: dict | None = None) -> RigConfig:
+    """Read ``config/rigs/<rig>.yaml`` (or ``path``) and apply ``--set`` overrides."""
+    import yaml
+
+    p = Path(path) if path is not None else default_rig_file(rig)
+    try:
+        data = yaml.safe_load(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read rig config ({exc.strerror or exc})") from None
+    except yaml.YAMLError:
+        raise ConfigError(f"{p}: not valid YAML") from None
+    cfg = rig_config_from_mapping(data, overrides, where=str(p))
+    if cfg.kind != rig:
+        raise ConfigError(f"{p}: is a {cfg.kind} rig config, but --rig {rig} was asked for")
+    return cfg
+
+
+class Rig:
+    """A hand, a camera and (sim only) the world they act on."""
+
+    def __init__(self, config: RigConfig, hand: Hand, camera: Camera, world=None, emulator=None,
+                 stack: contextlib.ExitStack | None = None):
+        self.config, self.hand, self.camera, self.world, self.emulator = config, hand, camera, world, emulator
+        self._stack = stack
+        self.timers = {"physics": 0.0, "render": 0.0, "can": 0.0, "write": 0.0}
+
+    @property
+    def simulated(self) -> bool:
+        return self.config.kind == "sim"
+
+    def settle(self) -> None:
+        """After a move: the simulated world follows the drives' actual positions."""
+        if self.world is not None:
+            t0 = time.perf_counter()
+            self.world.settle()
+            self.timers["physics"] += time.perf_counter() - t0
+
+    def truth(self) -> dict | None:
+        return self.world.truth() if self.world is not None else None
+
+    def metadata(self) -> dict:
+        raw = copy.deepcopy(self.config.raw)
+        raw["kind"] = self.config.kind
+        raw["simulated"] = self.simulated
+        raw["config_file"] = self.config.source
+        if self.simulated:
+            raw["note"] = ("SIMULATED RIG: emulated CiA 402 drives on a python-can virtual bus, twin physics "
+                           "(not the LMEE solver) and a rendered camera; not a physical hand")
+        return raw
+
+    def close(self) -> None:
+        if self._stack is not None:
+            self._stack.close()
+            self._stack = None
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
+    """Open the rig: on the simulated one start the emulated drives first (same code path
+    for the hand and camera as the lab otherwise)."""
+    from lmee.params import load_params
+
+    params = params or load_params()
+    stack = contextlib.ExitStack()
+    try:
+        world = emulator = None
+        if config.kind == "sim":
+            from hardware.sim import emulated_drives
+            from hardware.sim.rig import SimCamera, SimWorld
+            emulator = stack.enter_context(emulated_drives(config.hand.channel, list(config.hand.nodes.values()),
+                                                            speed=config.sim.speed, **config.sim.faults))
+            hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
+            world = SimWorld(params, config.sim, config.hand, emulator)
+            camera = stack.enter_context(SimCamera(config.camera, world, config.sim))
+        else:
+            hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
+            camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
+        return Rig(config, hand, camera, world, emulator, stack)
+    except BaseException:
+        stack.close()
+        raise
+
+
+@dataclass
+class RunSummary:
+    path: Path
+    steps: int
+    frames: int
+    dropped: int
+    seconds: float
+    timers: dict
+
+
+def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
+                 params=None, run_id: str | None = None, progress: Callable | None = None,
+                 extra_metadata: dict | None = None) -> RunSummary:
+    """Run the paper's protocol for one grasp angle on the rig and record ``output``.
+
+    Raises the fault (:class:`hardware.hand.HandFault`, :class:`hardware.camera.CameraFault`)
+    after the partial run was kept as ``NAME.failed.mcap``.
+    """
+    from lmee import __version__
+    from lmee.calibration import CalibrationError, calibrate_checkerboard
+    from lmee.params import load_params
+    from lmee.protocol import joint_path, paper_protocol
+    from lmee.runfile import RunWriter, final_path_for
+
+    params = params or load_params()
+    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    n = len(path)
+    out = Path(output)
+    t_start = time.time_ns()
+    seed = rig_config.sim.seed if rig_config.sim is not None else None
+    meta = {
+        "run": {"run_id": run_id or final_path_for(out).name.removesuffix(".mcap"),
+                "grasp_angle_deg": float(grasp_angle_deg), "protocol_step_deg": float(step_deg), "steps": n,
+                "start_ns": t_start, "seed": seed, "rig_kind": rig_config.kind, "lmee_version": __version__,
+                "command": " ".join(sys.argv) if sys.argv else "", "simulated": rig_config.kind == "sim"},
+        "hand": {"parameters": params.as_dict(), "provenance": dict(params.provenance)},
+        **(extra_metadata or {}),
+    }
+    t0 = time.perf_counter()
+    frames = dropped = 0
+    writer = RunWriter(out, metadata=meta, on_stale="keep_aside")
+    with writer:
+        with open_rig(rig_config, params=params, recorder=writer) as rig:
+            writer.add_metadata("rig", rig.metadata())
+            timers = rig.timers
+            writer.log_event("run_start", f"grasp angle {grasp_angle_deg:g} deg, {n} basic motions")
+            board = rig.camera.calibration_frame()
+            if board is not None:
+                writer.log_image(board, topic="/camera/calibration_image")
+                try:
+                    cal = calibrate_checkerboard(board, rig_config.calibration)
+                    writer.add_metadata("calibration", cal.to_record())
+                    log.info("calibrated: %.4f mm/px, rotation %.2f deg, rms %.3f px",
+                             cal.mm_per_px, cal.rotation_deg, cal.rms_px)
+                except CalibrationError as exc:
+                    writer.log_event("calibration_failed", str(exc), level=3)
+                    log.warning("calibration failed: %s; extraction will fall back", exc)
+            rig.hand.enable()
+
+            def observe(t_ns=None):
+                nonlocal frames, dropped
+                a = time.perf_counter()
+                img = rig.camera.grab()
+                b = time.perf_counter()
+                timers["render"] += b - a
+                t = time.time_ns() if t_ns is None else t_ns
+                if img is None:
+                    dropped += 1
+                    writer.log_event("frame_dropped", "camera delivered no frame", t, level=3)
+                else:
+                    writer.log_image(img, t)
+                    frames += 1
+                truth = rig.truth()
+                if truth is not None:
+                    writer.log("/sim/truth", truth, t)
+                timers["write"] += time.perf_counter() - b
+
+            observe()                                       # the start: the graphs' origin
+            every = rig_config.camera.frame_every_steps
+            current = None
+            for i in range(n):
+                op, cyc = int(path.op[i]), int(path.cycle[i])
+                if (op, cyc) != current:
+                    if current is not None:
+                        writer.log_event("op_end", f"operation {current[0]}", op=current[0], cycle=current[1])
+                    writer.log_event("op_start", f"operation {op}", op=op, cycle=cyc)
+                    current = (op, cyc)
+                r, l = float(path.theta_r_deg[i]), float(path.theta_l_deg[i])
+                writer.log("/hand/joint_command", {"theta_r_deg": r, "theta_l_deg": l, "op": op, "cycle": cyc,
+                                                   "step": i})
+                a = time.perf_counter()
+                ar, al = rig.hand.move_to(r, l)
+                timers["can"] += time.perf_counter() - a
+                writer.log("/hand/joint_state", {"theta_r_deg": ar, "theta_l_deg": al, "op": op, "cycle": cyc})
+                rig.settle()
+                if (i + 1) % every == 0 or i == n - 1:
+                    observe()
+                if progress is not None:
+                    progress(i + 1, n, op, cyc)
+            writer.log_event("op_end", f"operation {current[0]}", op=current[0], cycle=current[1])
+            rig.hand.disable()
+            writer.log_event("run_end", f"{n} basic motions, {frames} frames, {dropped} dropped")
+            if rig.simulated:
+                writer.add_metadata("sim_bad_frames", dict(rig.camera.bad))
+    return RunSummary(writer.path, n, frames, dropped, time.perf_counter() - t0, dict(timers))

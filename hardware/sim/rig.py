@@ -1,0 +1,172 @@
+"""The simulated rig: emulated CiA 402 drives + twin physics + a rendered camera.
+
+The runner talks to it through exactly the interfaces of the lab rig: the hand is the
+``canopen`` backend on a python-can virtual bus where :func:`hardware.sim.emulated_drives`
+runs the drives; the camera is a :class:`hardware.camera.Camera`. After every move the
+rig reads the drives' *actual* positions (microsteps) and steps the twin
+(:mod:`hardware.sim.twin`); the camera renders the twin's object pose through a pinhole
+camera with distortion and tilt (:mod:`hardware.sim.camera`), adds noise and, at a
+configurable rate, bad frames (dropped, overexposed, occluded). Everything is seeded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hardware.camera import Camera, CameraConfig
+from hardware.sim.camera import PinholeCamera, Scene, render_checkerboard, render_marker
+from hardware.sim.twin import TwinPhysics, TwinSettings
+from lmee.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SimSettings", "SimCamera", "SimWorld", "sim_settings_from_mapping"]
+
+BAD_KINDS = ("dropped", "overexposed", "occluded")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """The ``sim`` section of the simulated rig's config."""
+
+    speed: float = 20.0
+    seed: int = 0
+    bad_frame_rate: float = 0.02
+    twin: TwinSettings = TwinSettings()
+    twin_hand: dict = field(default_factory=dict)      # twin geometry overrides, e.g. {"L_mm": 83.0}
+    camera: PinholeCamera = PinholeCamera()
+    scene: Scene = Scene()
+    board: tuple = (9, 7, 8.0)                          # inner corners per row, per column; square mm
+    faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
+
+
+def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
+    sec = dict(sec or {})
+    known = {f.name for f in dataclasses.fields(SimSettings)}
+    for k in sec:
+        if k not in known:
+            raise ConfigError(f"{where}: unknown key sim.{k}; known: {', '.join(sorted(known))}")
+
+    def sub(name, cls):
+        d = sec.get(name) or {}
+        if not isinstance(d, dict):
+            raise ConfigError(f"{where}: sim.{name} must be a mapping")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        for k in d:
+            if k not in fields:
+                raise ConfigError(f"{where}: unknown key sim.{name}.{k}; known: {', '.join(sorted(fields))}")
+        try:
+            return cls(**d)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{where}: sim.{name}: {exc}") from None
+
+    kw = {k: v for k, v in sec.items() if k not in ("twin", "camera", "scene", "board")}
+    faults = kw.get("faults") or {}
+    allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition"}
+    if not isinstance(faults, dict) or not set(faults) <= allowed:
+        raise ConfigError(f"{where}: sim.faults may set {', '.join(sorted(allowed))}")
+    kw["twin"] = sub("twin", TwinSettings)
+    kw["camera"] = sub("camera", PinholeCamera)
+    kw["scene"] = sub("scene", Scene)
+    if "board" in sec:
+        b = sec["board"]
+        if not (isinstance(b, dict) and set(b) <= {"cols", "rows", "square_mm"}):
+            raise ConfigError(f"{where}: sim.board must have cols, rows, square_mm")
+        kw["board"] = (int(b.get("cols", 9)), int(b.get("rows", 7)), float(b.get("square_mm", 8.0)))
+    s = SimSettings(**kw)
+    if not (isinstance(s.speed, (int, float)) and s.speed > 0):
+        raise ConfigError(f"{where}: sim.speed must be a positive number, got {s.speed!r}")
+    if not (isinstance(s.bad_frame_rate, (int, float)) and 0 <= s.bad_frame_rate < 1):
+        raise ConfigError(f"{where}: sim.bad_frame_rate must be in [0, 1), got {s.bad_frame_rate!r}")
+    if isinstance(s.seed, bool) or not isinstance(s.seed, int):
+        raise ConfigError(f"{where}: sim.seed must be an integer, got {s.seed!r}")
+    return s
+
+
+class SimWorld:
+    """The twin and what the camera sees; stepped by the rig after every move."""
+
+    def __init__(self, params, settings: SimSettings, hand_config, emulator):
+        twin_params = params
+        if settings.twin_hand:
+            from lmee.params import with_overrides
+            try:
+                twin_params = with_overrides(params, {f"hand.{k}": v for k, v in settings.twin_hand.items()})
+            except Exception as exc:
+                raise ConfigError(f"sim.twin_hand: {exc}") from None
+        self.params = twin_params
+        self.twin = TwinPhysics(twin_params, settings.twin)
+        self.hand_config = hand_config
+        self.emulator = emulator
+        self.state = None
+        self.origin = None
+        self.settle()
+
+    def joint_degrees(self) -> tuple[float, float]:
+        pos = self.emulator.positions()
+        c = self.hand_config
+        return (c.deg_from_counts("right", pos[c.nodes["right"]]),
+                c.deg_from_counts("left", pos[c.nodes["left"]]))
+
+    def settle(self):
+        r, l = self.joint_degrees()
+        self.state = self.twin.step(r, l)
+        return self.state
+
+    def truth(self) -> dict:
+        """The object pose relative to the marker's centre at the first observation."""
+        s = self.state
+        if self.origin is None:
+            self.origin = (s.x_mm, s.y_mm, s.theta_obj_deg)
+        x0, y0, t0 = self.origin
+        return {"x_mm": s.x_mm - x0, "y_mm": s.y_mm - y0, "theta_obj_deg": s.theta_obj_deg - t0,
+                "d_r_mm": s.d_r_mm, "d_l_mm": s.d_l_mm, "force_r_N": s.force_r_N, "force_l_N": s.force_l_N}
+
+
+class SimCamera(Camera):
+    """Renders the twin's object; bad frames at ``bad_frame_rate`` (never the first)."""
+
+    def __init__(self, config: CameraConfig, world: SimWorld, settings: SimSettings):
+        super().__init__(config)
+        self.world = world
+        self.settings = settings
+        cam = settings.camera
+        if (cam.width_px, cam.height_px) != (config.width_px, config.height_px):
+            cam = dataclasses.replace(cam, width_px=config.width_px, height_px=config.height_px)
+        # the camera looks at where the object starts, a little lower (it sinks and swings)
+        L = world.params.hand.L_mm + world.params.object.h_mm
+        self.camera = dataclasses.replace(cam, look_at_mm=(0.0, L - 4.0))
+        self.camera.plane_points          # the per-pixel rays, once
+        self.rng = np.random.default_rng(settings.seed + 1)
+        self.frames = 0
+        self.bad: dict[str, int] = {k: 0 for k in BAD_KINDS}
+
+    def calibration_frame(self) -> np.ndarray | None:
+        if self.config.calibration_frame == "none":
+            return None
+        cols, rows, sq = self.settings.board
+        return render_checkerboard(self.camera, cols, rows, sq, scene=self.settings.scene, rng=self.rng)
+
+    def grab(self) -> np.ndarray | None:
+        s = self.world.state
+        self.frames += 1
+        kind = None
+        if self.frames > 1 and self.rng.random() < self.settings.bad_frame_rate:
+            kind = BAD_KINDS[int(self.rng.integers(len(BAD_KINDS)))]
+            self.bad[kind] += 1
+        if kind == "dropped":
+            return None
+        img = render_marker(self.camera, s.x_mm, s.y_mm, s.theta_obj_deg, scene=self.settings.scene, rng=self.rng)
+        if kind == "overexposed":
+            img[:] = 255
+        elif kind == "occluded":
+            # a dark bar from the top edge over the marker (an arm, a cable)
+            col = int(self.camera.project([[s.x_mm, s.y_mm]])[0, 0])
+            c0 = max(col - 30, 0)
+            img[: self.camera.height_px * 2 // 3, c0:c0 + 60] = 30
+        return img

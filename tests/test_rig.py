@@ -1,0 +1,167 @@
+"""The rig: a full protocol on the simulated rig, its twin, faults mid-run, kill -9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hardware.rig import load_rig_config, run_protocol
+from hardware.sim.twin import TwinPhysics
+from lmee.cli import main
+from lmee.extract import extract_poses
+from lmee.params import load_params
+from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
+from lmee.runfile import RunReader
+from lmee.simulation import simulate
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _truth_by_time(path):
+    t, v = [], []
+    for m in RunReader(path).messages(["/sim/truth"]):
+        t.append(m.log_time_ns)
+        v.append((m.data["x_mm"], m.data["y_mm"], m.data["theta_obj_deg"]))
+    return np.array(t), np.array(v)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rig") / "g4.8.mcap"
+    cfg = load_rig_config("sim", overrides={"can.channel": f"rig-test-{os.getpid()}", "sim.bad_frame_rate": 0.03,
+                                            "sim.seed": 7})
+    summary = run_protocol(cfg, out, 4.8, step_deg=0.1)
+    return summary
+
+
+def test_full_protocol_extracts_within_0_2_mm_and_deg_of_truth(full_run):
+    res = extract_poses(full_run.path)
+    t_truth, truth = _truth_by_time(full_run.path)
+    start = RunReader(full_run.path).scan().metadata["run"]["start_ns"]
+    t_frames = start + np.round(res.table["t_s"].to_numpy() * 1e9).astype(np.int64)
+    idx = np.clip(np.searchsorted(t_truth, t_frames), 0, len(t_truth) - 1)
+    assert np.abs(t_truth[idx] - t_frames).max() < 1000        # each frame has its truth sample
+    ok = res.table["ok"].to_numpy()
+    err = np.abs(res.table[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()[ok] - truth[idx][ok])
+    assert err[:, 0].max() < 0.2 and err[:, 1].max() < 0.2 and err[:, 2].max() < 0.2, err.max(axis=0)
+    bad = (~ok).sum()
+    assert bad == sum(res.bad_reasons.values()) and bad > 0           # bad frames are counted
+    assert res.frames + full_run.dropped == full_run.steps + 1        # one frame per step, plus the start
+    assert full_run.dropped > 0
+
+
+def test_run_file_contents(full_run):
+    r = RunReader(full_run.path)
+    topics = {}
+    for m in r.messages():
+        topics[m.topic] = topics.get(m.topic, 0) + 1
+    md = r.metadata
+    assert md["run"]["grasp_angle_deg"] == 4.8 and md["run"]["seed"] == 7 and md["run"]["simulated"] is True
+    assert md["rig"]["kind"] == "sim" and "SIMULATED RIG" in md["rig"]["note"]
+    assert md["calibration"]["method"] == "checkerboard" and md["calibration"]["rms_px"] < 0.2
+    assert md["hand"]["parameters"]["hand.L_mm"] == pytest.approx(81.99)
+    assert topics["/hand/joint_command"] == topics["/hand/joint_state"] == full_run.steps
+    assert topics["/can/frames"] > 4 * full_run.steps
+    assert topics["/camera/calibration_image"] == 1
+    events = [m.data for m in r.messages(["/rig/event"])]
+    starts = [(e["op"], e["cycle"]) for e in events if e["kind"] == "op_start"]
+    assert starts == [(1, 1), (2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3), (6, 1), (7, 1)]
+
+
+def _twin_path(params, g, step=0.1, counts_per_deg=200 * 16 * 50 / 360):
+    jp = joint_path(paper_protocol(g), step)
+    tw = TwinPhysics(params)
+    q = lambda a: np.round(a * counts_per_deg) / counts_per_deg     # noqa: E731  the drives' microsteps
+    states = [tw.step(r, l) for r, l in zip(q(jp.theta_r_deg), q(jp.theta_l_deg))]
+    xyz = np.array([[s.x_mm, s.y_mm, s.theta_obj_deg] for s in states])
+    xyz[:, 1] -= params.hand.L_mm
+    return jp, xyz
+
+
+def test_twin_reproduces_the_end_points_and_differs_from_lmee():
+    p = load_params()
+    ends2, ends3, diffs = [], [], []
+    for g in PAPER_GRASP_ANGLES_DEG:
+        jp, xyz = _twin_path(p, g)
+        i2 = np.where(jp.op == 2)[0][-1]
+        i3 = np.where(jp.op == 3)[0][-1]
+        ends2.append(xyz[i2, 0])
+        ends3.append(xyz[i3, 0])
+        sim = simulate(g, p, 0.1)[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()
+        diffs.append(np.abs(sim - xyz).max(axis=0))
+    ends2, ends3, diffs = np.array(ends2), np.array(ends3), np.array(diffs)
+    assert np.ptp(ends2) < 1.0 and np.ptp(ends3) < 1.0
+    assert abs(ends2.mean() + 28.0) < 1.0 and abs(ends3.mean() - 28.0) < 1.0
+    # measurably different from LMEE: the twin sinks more while grasping, turns differently
+    assert (diffs[:, 1] > 0.3).all() and (diffs[:, 2] > 0.5).all()
+    assert (diffs[:, 0] < 2.0).all() and (diffs[:, 1] < 3.0).all() and (diffs[:, 2] < 8.0).all()
+
+
+def test_twin_sinks_during_grasping_like_the_paper_says():
+    p = load_params()
+    jp, xyz = _twin_path(p, 7.2)
+    i1 = np.where(jp.op == 1)[0][-1]
+    lmee = simulate(7.2, p, 0.1)
+    assert xyz[i1, 1] < lmee["y_mm"].iloc[i1] - 1.0          # more than a millimetre lower
+    assert abs(xyz[i1, 0]) < 1e-6 and abs(xyz[i1, 2]) < 1e-6  # symmetric grasp: no sideways motion
+
+
+def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys):
+    out = tmp_path / "f.mcap"
+    rc = main(["rig", "run", "--grasp-angle", "4.8", "--step", "0.5", "--set", f"can.channel=rig-fault-{os.getpid()}",
+               "--set", "sim.faults={following_error_at_s: {2: 3.0}}", "-o", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "node 2" in err and "EMCY 0x8611" in err
+    failed = tmp_path / "f.failed.mcap"
+    assert failed.exists() and not out.exists()
+    assert main(["recover", str(failed), "-o", str(tmp_path / "fixed.mcap")]) == 0
+    events = [m.data["kind"] for m in RunReader(tmp_path / "fixed.mcap").messages(["/rig/event"])]
+    assert "fault" in events and events[-1] == "run_failed"
+
+
+def test_refuses_to_overwrite_a_complete_run(full_run, capsys):
+    before = full_run.path.stat().st_mtime_ns
+    assert main(["rig", "run", "--grasp-angle", "4.8", "-o", str(full_run.path)]) == 2
+    assert "never overwritten" in capsys.readouterr().err
+    assert full_run.path.stat().st_mtime_ns == before
+
+
+def test_kill_9_leaves_a_recoverable_part_file_and_a_new_run_starts_clean(tmp_path):
+    out = tmp_path / "k.mcap"
+    part = tmp_path / "k.part.mcap"
+    cmd = [sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step", "0.1",
+           "--set", "can.channel=kill", "-o", str(out)]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not part.exists() or part.stat().st_size < 3_000_000):
+        time.sleep(0.1)
+    assert part.exists() and part.stat().st_size >= 3_000_000, proc.stderr.read() if proc.poll() else ""
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert part.exists() and not out.exists()
+    fixed = tmp_path / "k.fixed.mcap"
+    rc = main(["recover", str(part), "-o", str(fixed)])
+    assert rc in (0, 3)
+    frames = sum(1 for _ in RunReader(fixed).messages(["/camera/image"]))
+    assert frames > 5
+    # the same output again: the crashed part is set aside (kept), the new run completes
+    rc = main(["rig", "run", "--grasp-angle", "4.8", "--step", "2", "--set", "can.channel=kill2", "-o", str(out)])
+    assert rc == 0 and out.exists() and not part.exists()
+    assert (tmp_path / "k.crashed.mcap").exists()
+
+
+def test_lab_rig_config_and_a_missing_camera(tmp_path):
+    from hardware.camera import CameraFault, OpenCVCamera, camera_config_from_mapping
+
+    cfg = load_rig_config("lab")
+    assert cfg.kind == "lab" and cfg.hand.interface == "socketcan" and cfg.camera.backend == "opencv"
+    with pytest.raises(CameraFault, match="cannot open camera"):
+        OpenCVCamera(camera_config_from_mapping({"camera": {"backend": "opencv",
+                                                            "device": str(tmp_path / "none.mp4")}}))
