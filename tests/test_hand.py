@@ -147,6 +147,9 @@ def _fault_case(settings, action, expect_node, expect_cause, timeout=5.0):
     return info.value, states
 
 
+# Injected faults come at 12 s of emulator time (0.6 s of wall time at speed 20): after the
+# hand has connected and enabled even on a loaded machine. (A fault before the master
+# connects is cleared by its fault reset at enable, as on a real bus.)
 def _enable_and_move(hand, n=2000):
     hand.enable()
     for i in range(n):
@@ -158,11 +161,11 @@ def test_fault_drive_never_answers():
 
 
 def test_fault_heartbeat_loss():
-    _, states = _fault_case({"heartbeat_loss_at_s": {1: 2.0}}, _enable_and_move, 1, "heartbeat lost")
+    _, states = _fault_case({"heartbeat_loss_at_s": {1: 12.0}}, _enable_and_move, 1, "heartbeat lost")
 
 
 def test_fault_following_error_emcy():
-    _, states = _fault_case({"following_error_at_s": {2: 2.0}}, _enable_and_move, 2, "EMCY 0x8611")
+    _, states = _fault_case({"following_error_at_s": {2: 12.0}}, _enable_and_move, 2, "EMCY 0x8611")
     assert states[2] == "FAULT"
 
 
@@ -285,7 +288,7 @@ def test_can_log_and_faults_go_into_the_run_file(tmp_path):
     from lmee.runfile import RunReader, RunWriter
 
     ch = _channel()
-    with emulated_drives(ch, [1, 2], speed=20.0, following_error_at_s={1: 1.5}):
+    with emulated_drives(ch, [1, 2], speed=20.0, following_error_at_s={1: 12.0}):
         with pytest.raises(HandFault):
             with RunWriter(tmp_path / "r.mcap") as w:
                 with open_hand(HandConfig(channel=ch), recorder=w) as hand:
