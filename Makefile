@@ -24,9 +24,9 @@ $(STAMP): requirements.lock pyproject.toml
 	@touch $@
 
 reproduce: $(STAMP)
-	@mkdir -p $(OUT)
-	@for g in $(GRASP_ANGLES); do $(BIN)/lmee simulate --grasp-angle $$g -o $(OUT)/sim_$${g}deg.csv || exit 1; done
-	$(BIN)/lmee appendix -o $(OUT)/appendix.png
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html
+	@echo "outputs in $(OUT)/ (report: $(OUT)/report.html)"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -284,7 +284,8 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                 timers["can"] += time.perf_counter() - a
                 writer.log("/hand/joint_state", {"theta_r_deg": ar, "theta_l_deg": al, "op": op, "cycle": cyc})
                 rig.settle()
-                if (i + 1) % every == 0 or i == n - 1:
+                last_of_op = i == n - 1 or (int(path.op[i + 1]), int(path.cycle[i + 1])) != (op, cyc)
+                if (i + 1) % every == 0 or last_of_op:       # every op's end point is seen
                     observe()
                 if progress is not None:
                     progress(i + 1, n, op, cyc)

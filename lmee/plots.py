@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_appendix"]
+__all__ = ["plot_appendix", "plot_fig8", "plot_fig9"]
 
 
 def _pyplot():
@@ -49,6 +49,84 @@ def plot_appendix(table, path: str | Path) -> Path:
     ax2.set_ylabel("∬ k QT² / its value at θ_p = 0")
     ax2.set_title("Fig. 11's claim")
     ax2.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _footer(fig, text: str | None) -> None:
+    if text:
+        h = fig.get_size_inches()[1]
+        fig.get_layout_engine().set(rect=(0, 0.25 / h, 1, 1 - 0.25 / h))   # room for one line
+        fig.text(0.005, 0.003, text, fontsize=7, color="0.35", ha="left", va="bottom")
+
+
+def plot_fig8(rows, path: str | Path, footer: str | None = None, extra=None) -> Path:
+    """Fig. 8: one row per grasp angle — the path (x, y) and θ_obj against x, experiment
+    (dots) and LMEE simulation (line) overlaid.
+
+    ``rows``: list of (grasp_angle_deg, [pose tables of its runs], simulation table).
+    ``extra``: optional {grasp angle: (label, table)} overlaid dashed (e.g. a fitted model).
+    """
+    plt = _pyplot()
+    path = Path(path)
+    n = len(rows)
+    fig, axes = plt.subplots(n, 2, figsize=(10, 2.6 * n + 0.6), squeeze=False, constrained_layout=True)
+    for i, (g, poses, sim) in enumerate(rows):
+        ax_p, ax_t = axes[i]
+        for k, pose in enumerate(poses):
+            ok = pose[pose["ok"].astype(bool)]
+            lab = "experiment" if k == 0 else None
+            ax_p.plot(ok["x_mm"], ok["y_mm"], ".", ms=1.5, color="C0", label=lab)
+            ax_t.plot(ok["x_mm"], ok["theta_obj_deg"], ".", ms=1.5, color="C0", label=lab)
+        ax_p.plot(sim["x_mm"], sim["y_mm"], "-", lw=1.0, color="C3", label="LMEE simulation")
+        ax_t.plot(sim["x_mm"], sim["theta_obj_deg"], "-", lw=1.0, color="C3", label="LMEE simulation")
+        if extra and g in extra:
+            lab, tab = extra[g]
+            ax_p.plot(tab["x_mm"], tab["y_mm"], "--", lw=0.9, color="C2", label=lab)
+            ax_t.plot(tab["x_mm"], tab["theta_obj_deg"], "--", lw=0.9, color="C2", label=lab)
+        ax_p.set_ylabel(f"{g:g} deg\ny [mm]")
+        ax_t.set_ylabel("θ_obj [deg]")
+        for ax in (ax_p, ax_t):
+            ax.grid(True, lw=0.3)
+        if i == 0:
+            ax_p.set_title("path of the object's centre (x, y)")
+            ax_t.set_title("orientation against x")
+            ax_p.legend(fontsize=7, markerscale=4, loc="lower center")
+        if i == n - 1:
+            ax_p.set_xlabel("x [mm]")
+            ax_t.set_xlabel("x [mm]")
+    _footer(fig, footer)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = 28.0, footer: str | None = None) -> Path:
+    """Fig. 9: all experimental paths together, the manipulation end points marked.
+
+    ``rows``: list of (grasp_angle_deg, [pose tables]); ``ends``: :func:`lmee.analysis.endpoint_table`.
+    """
+    from lmee.analysis import MANIPULATION_ENDS
+
+    plt = _pyplot()
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    for k, (g, poses) in enumerate(rows):
+        for j, pose in enumerate(poses):
+            ok = pose[pose["ok"].astype(bool)]
+            ax.plot(ok["x_mm"], ok["y_mm"], "-", lw=0.7, color=f"C{k}", label=f"{g:g} deg" if j == 0 else None)
+        manip = np.array([(int(o), int(c)) in MANIPULATION_ENDS for o, c in zip(ends["op"], ends["cycle"])], bool)
+        m = ends[(ends["grasp_angle_deg"].to_numpy() == g) & manip]
+        ax.plot(m["exp_x_mm"], m["exp_y_mm"], "o", mfc="none", ms=6, color=f"C{k}")
+    for s in (-1, 1):
+        ax.axvline(s * end_point_mm, color="0.4", lw=0.8, ls=":")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_title(f"all experimental paths; circles: manipulation end points (dotted: ±{end_point_mm:g} mm)")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8, title="grasp angle")
+    _footer(fig, footer)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

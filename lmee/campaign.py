@@ -1,0 +1,182 @@
+"""Campaign config: validation against the workflow's schema, defaults, hash, and the plan.
+
+Used by ``workflow/rules/common.smk`` once per workflow invocation, so a wrong key, type or
+range fails before any job, with a message naming the key.
+"""
+
+from __future__ import annotations
+
+import copy
+import glob
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from lmee.errors import ConfigError
+
+__all__ = ["validate_campaign", "config_hash", "PlannedRun", "plan_runs", "run_id_for", "read_run_angle"]
+
+
+def _with_defaults(validator_class):
+    """A jsonschema validator class that also fills in ``default`` values."""
+    from jsonschema import validators
+
+    validate_properties = validator_class.VALIDATORS["properties"]
+
+    def set_defaults(validator, properties, instance, schema):
+        if isinstance(instance, dict):
+            for name, sub in properties.items():
+                if "default" in sub and name not in instance:
+                    instance[name] = copy.deepcopy(sub["default"])
+        yield from validate_properties(validator, properties, instance, schema)
+
+    return validators.extend(validator_class, {"properties": set_defaults})
+
+
+def _key(path) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
+
+
+def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str = "config") -> dict:
+    """Validate ``config`` against the schema (YAML JSON-Schema), fill defaults; return a copy.
+
+    Raises :class:`ConfigError` naming the first offending key.
+    """
+    import yaml
+    from jsonschema import Draft202012Validator
+
+    schema = yaml.safe_load(Path(schema_path).read_text())
+    cfg = copy.deepcopy(dict(config or {}))
+    validator = _with_defaults(Draft202012Validator)(schema)
+    errors = sorted(validator.iter_errors(cfg), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if errors:
+        e = errors[0]
+        if e.validator == "additionalProperties":
+            extra = sorted(set(e.instance) - set(e.schema.get("properties", {})))
+            known = ", ".join(sorted(e.schema.get("properties", {})))
+            prefix = _key(e.absolute_path)
+            key = ".".join(([prefix] if e.absolute_path else []) + extra[:1])
+            raise ConfigError(f"{where}: unknown key {key!r} (known here: {known})")
+        raise ConfigError(f"{where}: key {_key(e.absolute_path)}: {e.message}")
+    # a second pass fills defaults inside objects created by the first
+    for _ in validator.iter_errors(cfg):
+        pass
+    return cfg
+
+
+def config_hash(config: dict) -> str:
+    """12 hex digits of the SHA-256 of the config's canonical JSON."""
+    canon = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(canon.encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    run_id: str
+    grasp_angle_deg: float | None     # None: an archive file whose metadata cannot be read
+    repetition: int
+    archive_path: str | None = None   # reanalysis: the recorded file, never written to
+
+
+def run_id_for(angle: float, rep: int) -> str:
+    return f"g{angle:g}deg_r{rep}"
+
+
+def read_run_angle(path) -> float | None:
+    """The grasp angle from a run file's ``run`` metadata (stops reading once found)."""
+    try:
+        from lmee.runfile import RunReader
+        r = RunReader(path)
+        for _ in r.records():
+            if "run" in r.metadata:
+                break
+        g = r.metadata.get("run", {}).get("grasp_angle_deg")
+        return float(g) if g is not None else None
+    except Exception:
+        return None
+
+
+def plan_runs(config: dict) -> list[PlannedRun]:
+    """The runs of a campaign: grasp angles × repetitions, or the archive's files."""
+    arch = config.get("archive")
+    if arch:
+        paths: list[str] = []
+        for pattern in arch["runs"]:
+            hits = sorted(glob.glob(pattern))
+            if not hits and not any(ch in pattern for ch in "*?["):
+                hits = [pattern]          # a named file that is missing fails its own job
+            paths.extend(hits)
+        if not paths:
+            raise ConfigError(f"config: archive.runs matched no files: {arch['runs']}")
+        out, seen = [], set()
+        for p in paths:
+            stem = Path(p).name
+            stem = stem[: -len(".mcap")] if stem.endswith(".mcap") else stem
+            rid, n = stem, 1
+            while rid in seen:
+                n += 1
+                rid = f"{stem}_{n}"
+            seen.add(rid)
+            out.append(PlannedRun(rid, read_run_angle(p), 1, os.path.abspath(p)))
+        return out
+    return [PlannedRun(run_id_for(float(g), r), float(g), r)
+            for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
+
+
+def acquire_settings(config: dict, run: PlannedRun) -> dict:
+    """Rig overrides of one run: the campaign's, its frame rate, and (simulated rig) a seed of
+    its own, so repetitions and grasp angles do not share noise and bad frames."""
+    out = {**config["rig_set"], "camera.frame_every_steps": config["frame_every_steps"]}
+    if config["rig"] == "sim":
+        base = int(config["rig_set"].get("sim.seed", 0))
+        out["sim.seed"] = base + 1000 * run.repetition + int(round(10 * run.grasp_angle_deg))
+    return out
+
+
+def provenance_line(prov: dict) -> str:
+    """One line saying where data came from, for every output."""
+    rig = prov.get("rig", "?")
+    if prov.get("simulated"):
+        rig = "SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a physical hand)"
+    elif rig == "lab":
+        rig = "lab rig (physical hand)"
+    elif rig == "archive":
+        rig = "archived runs (see each run's rig metadata)"
+    return f"data: {rig} | config {prov.get('config_hash', '?')} | lmee {prov.get('lmee_version', '?')}"
+
+
+def script_logging(snakemake) -> None:
+    """Send a workflow script's logging to its rule's log file."""
+    import logging
+    import sys
+    logging.basicConfig(filename=str(snakemake.log[0]), level=logging.INFO,
+                        format="%(asctime)s %(name)s: %(message)s", force=True)
+
+    from lmee.errors import InputError
+
+    def hook(kind, value, tb):   # the error into the rule's log too
+        if issubclass(kind, InputError):       # bad input: one line naming the file, no traceback
+            logging.getLogger("lmee.workflow").error("%s", value)
+            sys.stderr.write(f"lmee: error: {value}\n")
+            return
+        logging.getLogger("lmee.workflow").error("failed", exc_info=(kind, value, tb))
+        sys.__excepthook__(kind, value, tb)
+
+    sys.excepthook = hook
+
+
+def write_csv(table, path, prov: dict) -> None:
+    """A CSV whose first line is a ``#`` comment with the provenance (read with comment='#')."""
+    with open(path, "w") as f:
+        f.write(f"# {provenance_line(prov)}\n")
+        table.to_csv(f, index=False, float_format="%.9g")
+
+
+def read_csv(path):
+    import pandas as pd
+    return pd.read_csv(path, comment="#", keep_default_na=False, na_values=[""])

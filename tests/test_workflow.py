@@ -1,0 +1,166 @@
+"""The Snakemake workflow: dry run, lint, config validation, a reduced campaign end to end,
+reruns, the HTML report, reanalysis of archives through a non-local executor."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+
+
+def smk(*args, check=True, timeout=600):
+    p = subprocess.run([*SNAKEMAKE, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"snakemake {' '.join(args)} failed ({p.returncode}):\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}")
+    return p
+
+
+def write_config(path: Path, **cfg) -> Path:
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def jobs_of(dry_run_output: str) -> dict:
+    out, on = {}, False
+    for line in dry_run_output.splitlines():
+        if line.startswith("job ") and "count" in line:
+            on = True
+            continue
+        if on:
+            parts = line.split()
+            if len(parts) == 2 and parts[1].isdigit():
+                if parts[0] == "total":
+                    break
+                out[parts[0]] = int(parts[1])
+    return out
+
+
+def test_dry_run_of_the_paper_campaign_and_lint():
+    p = smk("-n", "--profile", "workflow/profiles/default", "--directory", str(REPO))
+    assert "acquire" in p.stdout or "Nothing to be done" in p.stdout
+    smk("--lint")
+
+
+def test_a_broken_config_fails_before_any_job_naming_the_key(tmp_path):
+    for bad, key in (({"grasp_angles_deg": [2.4, "x"]}, "grasp_angles_deg[1]"),
+                     ({"vision": {"treshold": 100}}, "vision.treshold"),
+                     ({"frame_every_steps": 0}, "frame_every_steps"),
+                     ({"claim": {"end_point_mm": -1}}, "claim.end_point_mm")):
+        cfg = write_config(tmp_path / "bad.yaml", campaign="broken", results=str(tmp_path / "results"), **bad)
+        p = smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), check=False)
+        assert p.returncode != 0
+        assert key in p.stderr, p.stderr[-2000:]
+        assert not (tmp_path / "results").exists()
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    d = tmp_path_factory.mktemp("wf")
+    cfg = write_config(d / "ci.yaml", campaign="ci", results=str(d / "results"), rig="sim",
+                       rig_set={"sim.speed": 50, "can.channel": "lmee-wf-test", "sim.seed": 3},
+                       grasp_angles_deg=[2.4, 7.2], repetitions=1, protocol_step_deg=1.0, frame_every_steps=1)
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    return cfg, d / "results" / "ci"
+
+
+def test_reduced_campaign_outputs(campaign):
+    _, out = campaign
+    doc = json.loads((out / "endpoints.json").read_text())
+    claim = doc["claim"]
+    assert doc["provenance"]["rig"] == "sim" and doc["provenance"]["simulated"] is True
+    for k in ("mean_abs_x_mm", "spread_mm", "tolerance_mm", "holds"):
+        assert k in claim
+    assert 25 < claim["mean_abs_x_mm"] < 31 and 0 <= claim["spread_mm"] < 2
+    # the verdict is computed from the end points in the same file
+    from lmee.analysis import claim_verdict
+    again = claim_verdict(pd.DataFrame(doc["ends"]))
+    assert again.holds == claim["holds"] and again.mean_abs_x_mm == pytest.approx(claim["mean_abs_x_mm"])
+    assert claim["holds"] == (abs(claim["mean_abs_x_mm"] - 28) <= claim["tolerance_mm"]
+                              and claim["spread_mm"] <= claim["tolerance_mm"])
+    md = (out / "endpoints.md").read_text()
+    assert "SIMULATED" in md and doc["provenance"]["config_hash"] in md
+    comp = pd.read_csv(out / "comparison.csv", comment="#")
+    assert set(comp["run"]) == {"g2.4deg_r1", "g7.2deg_r1"}
+    assert (comp["rms_x_mm"].dropna() < 5).all() and (comp["force_max_N"] > 0).all()
+    acc = pd.read_csv(out / "accuracy.csv", comment="#")
+    assert (acc["max_x_mm"] < 0.2).all() and (acc["max_theta_obj_deg"] < 0.2).all()
+    for f in ("fig8.png", "fig8.pdf", "fig9.png", "appendix.png"):
+        assert (out / f).stat().st_size > 20_000, f
+    assert "SIMULATED" in (out / "summary.md").read_text()
+    assert (out / "poses" / "g2.4deg_r1.csv").read_text().startswith("# data: SIMULATED")
+
+
+def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_path):
+    cfg, _ = campaign
+    p = smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    assert "Nothing to be done" in p.stdout
+    changed = yaml.safe_load(cfg.read_text())
+    changed["vision"] = {"threshold": 120}
+    c2 = write_config(tmp_path / "vision.yaml", **changed)
+    jobs = jobs_of(smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(c2)).stdout)
+    assert "acquire" not in jobs and "simulate" not in jobs
+    assert {"extract", "compare", "figures", "summary"} <= set(jobs)
+
+
+def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_path):
+    cfg, out = campaign
+    more = yaml.safe_load(cfg.read_text())
+    more["grasp_angles_deg"] = [2.4, 4.8, 7.2]
+    c2 = write_config(tmp_path / "more.yaml", **more)
+    jobs = jobs_of(smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(c2)).stdout)
+    assert jobs.get("acquire") == 1 and jobs.get("simulate") == 1 and jobs.get("extract") == 1
+
+
+def test_html_report(campaign):
+    cfg, out = campaign
+    report = out / "report.html"
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), "--report", str(report))
+    html = report.read_text()
+    doc = json.loads((out / "endpoints.json").read_text())
+    assert report.stat().st_size > 200_000
+    assert "SIMULATED" in html and doc["provenance"]["config_hash"] in html
+    assert "fig8.png" in html and "fig9.png" in html and "endpoints" in html
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def test_reanalysis_of_archives_through_a_cluster_executor(campaign, tmp_path):
+    _, out = campaign
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    for f in sorted((out / "runs").glob("*.mcap")):
+        shutil.copy(f, archive / f.name)
+    (archive / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
+    before = {f.name: _sha(f) for f in archive.iterdir()}
+    cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
+                       archive={"runs": [str(archive / "*.mcap")]}, vision={"threshold": 110})
+    p = smk("--executor", "cluster-generic", "--cluster-generic-submit-cmd", "bash workflow/scripts/local_submit.sh",
+            "--jobs", "4", "--keep-going", "--latency-wait", "10", "--configfile", str(cfg), check=False, timeout=900)
+    res = tmp_path / "results" / "re"
+    assert p.returncode != 0                                     # the broken file's job failed ...
+    assert (res / "poses" / "g2.4deg_r1.csv").exists() and (res / "poses" / "g7.2deg_r1.csv").exists()
+    assert not (res / "poses" / "broken.csv").exists()
+    log = (res / "logs" / "extract" / "broken.log").read_text()
+    assert "broken.mcap" in log and "unreadable MCAP header" in log and "Traceback" not in log
+    assert "rule acquire" not in p.stdout + p.stderr
+    assert {f.name: _sha(f) for f in archive.iterdir()} == before   # nothing recorded was touched
+    # ... and without it the reanalysis completes, with its own verdict
+    (archive / "broken.mcap").unlink()
+    smk("--executor", "cluster-generic", "--cluster-generic-submit-cmd", "bash workflow/scripts/local_submit.sh",
+        "--jobs", "4", "--latency-wait", "10", "--configfile", str(cfg), timeout=900)
+    doc = json.loads((res / "endpoints.json").read_text())
+    assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
+    assert not (res / "accuracy.csv").exists()

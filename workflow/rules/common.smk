@@ -1,0 +1,64 @@
+# Config validation (once, before any job), the campaign plan, input functions.
+import json
+import sys
+from pathlib import Path
+
+from lmee import __version__ as LMEE_VERSION
+from lmee.campaign import config_hash, plan_runs, validate_campaign
+from lmee.errors import ConfigError
+
+_SCHEMA = Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml"
+try:
+    _validated = validate_campaign(config, _SCHEMA, where="config")
+    RUNS = plan_runs(_validated)
+except ConfigError as _exc:
+    sys.stderr.write(f"lmee workflow: {_exc}\n")
+    raise SystemExit(1)
+config.clear()
+config.update(_validated)
+
+R = f"{config['results']}/{config['campaign']}"
+ARCHIVE = config["archive"] is not None
+SIMULATED = (config["rig"] == "sim") and not ARCHIVE
+CONFIG_HASH = config_hash(_validated)
+PROVENANCE = {
+    "rig": "archive" if ARCHIVE else config["rig"],
+    "simulated": SIMULATED,
+    "config_hash": CONFIG_HASH,
+    "lmee_version": LMEE_VERSION,
+}
+config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
+
+RUN_BY_ID = {r.run_id: r for r in RUNS}
+RUN_IDS = [r.run_id for r in RUNS]
+COMPARABLE = [r.run_id for r in RUNS if r.grasp_angle_deg is not None]
+ANGLES = sorted({r.grasp_angle_deg for r in RUNS if r.grasp_angle_deg is not None})
+SIM_STEP = config["simulation"]["step_deg"] or config["protocol_step_deg"]
+
+
+def angle_tag(angle):
+    return f"{float(angle):g}"
+
+
+def run_file(wildcards):
+    r = RUN_BY_ID[wildcards.run]
+    return r.archive_path if r.archive_path else f"{R}/runs/{r.run_id}.mcap"
+
+
+def sim_file(angle):
+    return f"{R}/sim/g{angle_tag(angle)}deg.csv"
+
+
+def final_outputs():
+    out = [f"{R}/fig8.png", f"{R}/fig8.pdf", f"{R}/fig9.png", f"{R}/endpoints.json", f"{R}/endpoints.md",
+           f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md"]
+    if SIMULATED:
+        out.append(f"{R}/accuracy.csv")
+    if ARCHIVE:      # every archive file gets its own extract job, even one compare cannot use
+        out += expand(f"{R}/poses/{{run}}.csv", run=RUN_IDS)
+    return out
+
+
+wildcard_constraints:
+    run="[A-Za-z0-9._-]+",
+    angle="[0-9.]+",

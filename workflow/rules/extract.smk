@@ -1,0 +1,38 @@
+# Pose extraction: frames -> binary -> centroid and second-moment orientation -> mm.
+
+
+rule extract:
+    input:
+        run=run_file,
+    output:
+        poses=f"{R}/poses/{{run}}.csv",
+    params:
+        vision=config["vision"],
+        marker=config["marker"],
+        calibration=config["calibration"],
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/extract/{{run}}.log",
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    script:
+        "../scripts/extract.py"
+
+
+rule truth:
+    # the simulated rig only: the twin's true pose, for the extraction-accuracy table
+    input:
+        run=run_file,
+    output:
+        truth=f"{R}/truth/{{run}}.csv",
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/truth/{{run}}.log",
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    script:
+        "../scripts/truth.py"

@@ -1,0 +1,120 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: LMEE campaign
+description: >
+  One campaign: which rig, which grasp angles and repetitions, the protocol's step and
+  frame rate, the vision and simulation settings, and the claim to test. Every key has a
+  default; config/config.yaml is the paper's campaign on the simulated rig.
+type: object
+additionalProperties: false
+properties:
+  campaign:
+    description: Name; outputs go to <results>/<campaign>/.
+    type: string
+    pattern: "^[A-Za-z0-9._-]+$"
+    default: paper
+  results:
+    description: Directory of all outputs (git-ignored).
+    type: string
+    default: results
+  rig:
+    description: sim (emulated drives, twin physics, rendered camera) or lab (the real hand).
+    enum: [sim, lab]
+    default: sim
+  rig_config:
+    description: Rig config file; null for config/rigs/<rig>.yaml.
+    type: [string, "null"]
+    default: null
+  rig_set:
+    description: Overrides of rig config keys, dotted (e.g. sim.speed, can.channel).
+    type: object
+    additionalProperties: {type: [string, number, boolean, integer]}
+    default: {}
+  params:
+    description: Hand and object parameters with provenance.
+    type: string
+    default: config/hand.yaml
+  grasp_angles_deg:
+    description: Joint angle of Operation 1 for each run (the paper, 2.4 to 7.2 deg by 1.2).
+    type: array
+    minItems: 1
+    uniqueItems: true
+    items: {type: number, exclusiveMinimum: 0, maximum: 14}
+    default: [2.4, 3.6, 4.8, 6.0, 7.2]
+  repetitions:
+    description: Runs per grasp angle (run ids g<angle>deg_r<n>).
+    type: integer
+    minimum: 1
+    maximum: 100
+    default: 1
+  protocol_step_deg:
+    description: Joint increment of one basic motion, deg.
+    type: number
+    exclusiveMinimum: 0
+    maximum: 2
+    default: 0.1
+  frame_every_steps:
+    description: A camera frame after every n-th basic motion (and at the end of every operation).
+    type: integer
+    minimum: 1
+    default: 2
+  vision:
+    description: Blob detection (lmee.vision.VisionSettings).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      threshold:
+        description: otsu or a fixed grey level 0..255.
+        oneOf: [{const: otsu}, {type: integer, minimum: 0, maximum: 255}]
+        default: otsu
+      min_area_px: {description: Smallest marker blob, px., type: integer, minimum: 1, default: 200}
+      min_axis_ratio: {description: Major/minor axis ratio below which the orientation is undefined., type: number, minimum: 1, default: 1.15}
+      reject_border: {description: A blob touching the frame edge is unusable., type: boolean, default: true}
+  marker:
+    description: The black paper on the object (must not be square).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      width_mm: {description: Long side, mm., type: number, exclusiveMinimum: 0, default: 40.0}
+      height_mm: {description: Short side, mm., type: number, exclusiveMinimum: 0, default: 20.0}
+  calibration:
+    description: Pixel to mm (lmee.calibration.CalibrationSettings).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      source: {description: "auto (the run's record, its checkerboard frame, the marker size), record, checkerboard or marker.", enum: [auto, record, checkerboard, marker], default: auto}
+      board_cols: {description: Inner corners per row., type: integer, minimum: 3, default: 9}
+      board_rows: {description: Inner corners per column., type: integer, minimum: 3, default: 7}
+      square_mm: {description: Checkerboard square, mm., type: number, exclusiveMinimum: 0, default: 8.0}
+      distortion: {description: Also fit radial lens distortion., type: boolean, default: true}
+  simulation:
+    description: The LMEE simulation compared with the runs.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      solver: {description: exact (fast) or nelder-mead (the paper's search)., enum: [exact, nelder-mead], default: exact}
+      step_deg: {description: Basic motion of the simulation, deg; null for protocol_step_deg., type: [number, "null"], exclusiveMinimum: 0, default: null}
+  claim:
+    description: The paper's end-point claim and how it is tested (lmee.analysis.claim_verdict).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      end_point_mm: {description: The end point the paper reports, mm., type: number, exclusiveMinimum: 0, default: 28.0}
+      floor_mm: {description: Smallest tolerance (the paper says "about"), mm., type: number, exclusiveMinimum: 0, default: 1.0}
+      k_sigma: {description: Tolerance in units of the measured repeatability., type: number, exclusiveMinimum: 0, default: 4.0}
+  archive:
+    description: Reanalysis of recorded runs instead of acquiring; null to acquire.
+    type: [object, "null"]
+    default: null
+    additionalProperties: false
+    properties:
+      runs:
+        description: Run files or glob patterns; the files are only read, never modified.
+        type: array
+        minItems: 1
+        items: {type: string}
+    required: [runs]

@@ -1,0 +1,26 @@
+"""figures: Fig. 8 (PNG and PDF) and Fig. 9."""
+import sys  # noqa: E402
+from pathlib import Path as _P  # noqa: E402
+
+sys.path.insert(0, str(_P(snakemake.scriptdir).resolve().parents[1]))  # noqa: F821  lmee from the source tree
+import pandas as pd
+
+from lmee.campaign import provenance_line, read_csv, script_logging
+from lmee.plots import plot_fig8, plot_fig9
+
+script_logging(snakemake)  # noqa: F821
+PROV = snakemake.config["_provenance"]  # noqa: F821
+p = snakemake.params  # noqa: F821
+poses = {r: read_csv(f) for r, f in zip(p.runs, snakemake.input.poses)}  # noqa: F821
+sims = {float(a): read_csv(f) for a, f in zip(p.sim_angles, snakemake.input.sims)}  # noqa: F821
+import json  # noqa: E402
+ends = pd.DataFrame(json.load(open(snakemake.input.endpoints))["ends"])  # noqa: F821
+by_angle = {}
+for r, a in p.angles.items():
+    by_angle.setdefault(float(a), []).append(poses[r])
+rows = [(a, by_angle.get(a, []), sims[a]) for a in sorted(sims)]
+footer = provenance_line(PROV)
+plot_fig8(rows, snakemake.output.fig8, footer=footer)  # noqa: F821
+plot_fig8(rows, snakemake.output.fig8_pdf, footer=footer)  # noqa: F821
+plot_fig9([(a, by_angle.get(a, [])) for a in sorted(sims)], ends, snakemake.output.fig9,  # noqa: F821
+          end_point_mm=p.end_point_mm, footer=footer)
