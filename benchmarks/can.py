@@ -24,7 +24,7 @@ from hardware.sim import emulated_drives  # noqa: E402
 
 def moves_per_second(speed: float, n: int = 300, step_deg: float = 0.1) -> float:
     ch = f"bench-can-{speed:g}"
-    with emulated_drives(ch, [1, 2], speed=speed) as _emu:
+    with emulated_drives(ch, [1, 2], speed=speed):
         with open_hand(HandConfig(channel=ch)) as hand:
             hand.enable()
             t0 = time.perf_counter()

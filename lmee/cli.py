@@ -132,6 +132,44 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 3 if rep.lost_something else 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    import json
+
+    import pandas as pd
+
+    from lmee.identify import identify, run_data_from_poses
+    from lmee.params import load_params
+
+    base = load_params(args.config)
+    keys = [k.strip() for k in args.params.split(",") if k.strip()]
+    for k in keys:
+        base.get(k)                      # raises for an unknown key
+    runs, excluded = [], {}
+    for f in args.poses:
+        try:
+            table = pd.read_csv(f, comment="#", keep_default_na=False, na_values=[""])
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{f}: cannot read pose table ({exc})") from None
+        missing = {"op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"} - set(table)
+        if missing:
+            raise InputError(f"{f}: not a pose table from lmee extract (missing {', '.join(sorted(missing))})")
+        try:
+            runs.append(run_data_from_poses(table, str(f), args.step))
+        except InputError as exc:
+            excluded[str(f)] = str(exc)
+            log.warning("%s", exc)
+    fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded)
+    doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
+    write_atomically(Path(args.output), lambda p: p.write_text(json.dumps(doc, indent=1)))
+    for k in keys:
+        lo, hi = fit.ci_jacobian[k]
+        log.info("%s = %.4f (start %.4f), 95%% interval %.4f .. %.4f", k, fit.estimate[k], fit.start[k], lo, hi)
+    for flag in fit.not_separable:
+        log.warning("%s", flag)
+    log.info("wrote %s: %d runs fitted, %d excluded, %.1f s", args.output, len(runs), len(excluded), fit.seconds)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from lmee import __version__
 
@@ -182,6 +220,19 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("broken", metavar="BROKEN.mcap")
     rec.add_argument("-o", "--output", required=True, metavar="FIXED.mcap", help="new file (never overwritten)")
     rec.set_defaults(func=_cmd_recover)
+
+    idf = sub.add_parser("identify", help="fit the hand's geometry to recorded runs",
+                         description="Fit geometry parameters so that the LMEE simulation of each run's protocol "
+                                     "matches its extracted path (robust least squares); intervals from the "
+                                     "Jacobian and a bootstrap over runs; flags what the data cannot separate.")
+    idf.add_argument("poses", nargs="+", metavar="POSES.csv", help="pose tables from lmee extract")
+    idf.add_argument("--params", default="hand.L_mm,hand.d_fi_mm", metavar="KEYS",
+                     help="comma-separated keys to fit (default hand.L_mm,hand.d_fi_mm); hand.E_MPa is refused")
+    idf.add_argument("--config", metavar="FILE", help="starting parameters (default config/hand.yaml)")
+    idf.add_argument("--step", type=float, default=0.1, metavar="DEG", help="the runs' basic motion (default 0.1)")
+    idf.add_argument("--bootstrap", type=int, default=30, metavar="N", help="bootstrap resamples over runs (0: none)")
+    idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
+    idf.set_defaults(func=_cmd_identify)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
     # which lmee must not import): entry points in the group "lmee.commands".

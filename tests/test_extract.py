@@ -6,13 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hardware.sim.camera import PinholeCamera, render_checkerboard, render_marker
-from lmee.calibration import CalibrationSettings, calibrate_checkerboard, calibrate_from_marker, Calibration
+from hardware.sim.camera import PinholeCamera, render_checkerboard
+from lmee.calibration import Calibration, CalibrationSettings, calibrate_checkerboard
 from lmee.cli import main
-from lmee.extract import POSE_COLUMNS, ExtractSettings, extract_poses, settings_from_mapping
+from lmee.extract import POSE_COLUMNS, extract_poses, settings_from_mapping
 from lmee.errors import ConfigError
-from lmee.runfile import RunFileError, RunReader
-from lmee.vision import measure_blob
 from runs import synthetic_poses, write_synthetic_run
 
 

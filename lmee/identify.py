@@ -1,0 +1,270 @@
+"""Which hand explains the recorded runs: parameter identification, and how sensitive the
+paper's end-point claim is to the hand's geometry.
+
+Identification fits chosen geometry parameters so that the LMEE simulation of each run's
+protocol matches its measured path — x, y, θ_obj of every usable frame against the basic
+motion with the same joint angles — by robust least squares
+(:func:`scipy.optimize.least_squares`, soft-L1 loss). It reports the estimate, a 95 %
+interval from the Jacobian and one from a bootstrap over runs, the residual per run, and
+which parameters the data cannot separate (singular values and correlations of the
+Jacobian).
+
+``hand.E_MPa`` is not identifiable from kinematics: it scales both fingertips' energy (eq. 12)
+by the same factor, so the energy minimum — the path — does not depend on it. It is refused
+rather than fitted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from lmee.errors import InputError
+from lmee.params import Params, with_overrides
+from lmee.protocol import joint_path, paper_protocol
+
+__all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "FitResult", "identify", "sensitivity",
+           "end_point_metrics"]
+
+NOT_IDENTIFIABLE = {
+    "hand.E_MPa": "E scales both fingertips' energy alike; the energy minimum, hence the path, does not depend on it",
+}
+
+
+@dataclass(frozen=True)
+class RunData:
+    name: str
+    grasp_angle_deg: float
+    step_deg: float
+    index: np.ndarray            # for each usable frame, its basic motion in the protocol
+    measured: np.ndarray         # (n, 3): x_mm, y_mm, theta_obj_deg
+    theta_r_rad: np.ndarray      # the protocol's joint path
+    theta_l_rad: np.ndarray
+
+
+def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
+                        min_usable: float = 0.5) -> RunData:
+    """Prepare one pose table for fitting. Raises InputError (with the reason) for a run
+    that must be excluded: too few usable frames, no Operation 1."""
+    n = len(table)
+    ok = table["ok"].astype(bool).to_numpy() & (table["op"].to_numpy() > 0)
+    if n == 0 or ok.mean() < min_usable:
+        raise InputError(f"{name}: only {int(ok.sum())} of {n} frames usable "
+                         f"(< {min_usable:.0%}); excluded, not fitted")
+    op1 = table[(table["op"] == 1) & table["ok"].astype(bool)]
+    if op1.empty:
+        raise InputError(f"{name}: no usable frame in Operation 1; cannot tell the grasp angle")
+    g = float(np.round(op1["theta_r_deg"].iloc[-1], 2))
+    path = joint_path(paper_protocol(g), step_deg)
+    t = table[ok]
+    idx = np.empty(len(t), dtype=np.int64)
+    op, cyc = path.op, path.cycle
+    for (o, c), grp in t.groupby(["op", "cycle"], sort=False):
+        cand = np.where((op == o) & (cyc == c))[0]
+        if cand.size == 0:
+            raise InputError(f"{name}: operation {o} cycle {c} is not in the protocol of {g:g} deg")
+        pj = np.c_[path.theta_r_deg[cand], path.theta_l_deg[cand]]
+        fj = grp[["theta_r_deg", "theta_l_deg"]].to_numpy()
+        near = np.argmin(((fj[:, None, :] - pj[None, :, :]) ** 2).sum(axis=2), axis=1)
+        idx[np.flatnonzero(t.index.isin(grp.index))] = cand[near]
+    meas = t[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy(dtype=float)
+    return RunData(name, g, step_deg, idx, meas, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg))
+
+
+def _simulate(params: Params, run: RunData) -> np.ndarray:
+    from lmee.solvers import solve_path
+    res = solve_path(params, run.theta_r_rad, run.theta_l_rad, "exact")
+    x0, y0, _ = res.start
+    sim = np.c_[res.x - x0, res.y - y0, np.degrees(res.theta_obj)]
+    return sim[run.index]
+
+
+@dataclass
+class FitResult:
+    keys: list
+    start: dict
+    estimate: dict
+    ci_jacobian: dict            # key -> (low, high), 95 %
+    ci_bootstrap: dict           # key -> (low, high), 95 %, or None when too few runs
+    correlation: list            # matrix, parameter order as keys
+    singular_values: list
+    not_separable: list          # human-readable flags
+    residual_rms: dict           # run -> {"x_mm", "y_mm", "theta_obj_deg"}
+    excluded: dict               # run -> reason
+    not_identifiable: dict
+    cost: float
+    evaluations: int
+    seconds: float
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items()}
+
+
+def _residual_fn(keys, base: Params, runs, s_xy, s_th):
+    scale = np.array([s_xy, s_xy, s_th])
+
+    def fun(v):
+        try:
+            p = with_overrides(base, dict(zip(keys, map(float, v))))
+        except Exception:
+            return np.full(sum(len(r.index) for r in runs) * 3, 1e3)
+        parts = [((_simulate(p, r) - r.measured) / scale).ravel() for r in runs]
+        out = np.concatenate(parts)
+        return np.where(np.isfinite(out), out, 1e3)
+
+    return fun
+
+
+def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
+             bootstrap: int = 30, seed: int = 0, excluded: dict | None = None) -> FitResult:
+    """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring."""
+    import time
+
+    from scipy.optimize import least_squares
+
+    for k in keys:
+        if k in NOT_IDENTIFIABLE:
+            raise InputError(f"{k} is not identifiable from kinematics: {NOT_IDENTIFIABLE[k]}")
+    if not runs:
+        raise InputError("no run left to fit")
+    t0 = time.perf_counter()
+    start = np.array([base.get(k) for k in keys], float)
+    lo, hi = start * 0.7, start * 1.3
+    fun = _residual_fn(keys, base, runs, s_xy_mm, s_theta_deg)
+    res = least_squares(fun, start, bounds=(lo, hi), loss="soft_l1", f_scale=1.0, x_scale=start * 0.01,
+                        diff_step=1e-6)
+    est = res.x
+    r = fun(est)
+    J = res.jac
+    m, n = J.shape
+    dof = max(m - n, 1)
+    s2 = float(np.sum(r * r) / dof)
+    # scale columns by the parameter values: singular values of relative sensitivities
+    Js = J * est[None, :]
+    sv = np.linalg.svd(Js, compute_uv=False)
+    JtJ = J.T @ J
+    try:
+        cov = np.linalg.inv(JtJ) * s2
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        corr = cov / np.outer(sd, sd)
+    except np.linalg.LinAlgError:
+        cov = np.full((n, n), np.nan)
+        sd = np.full(n, np.inf)
+        corr = np.full((n, n), np.nan)
+    flags = []
+    if sv[-1] < 1e-6 * sv[0]:
+        flags.append(f"the Jacobian is rank deficient (singular values {', '.join(f'{v:.3g}' for v in sv)}): "
+                     "the protocol does not separate the parameters")
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
+                flags.append(f"{keys[i]} and {keys[j]} are correlated {corr[i, j]:+.3f}: only a combination "
+                             "of them is determined; their intervals are not to be read separately")
+    for i, k in enumerate(keys):
+        if min(est[i] - lo[i], hi[i] - est[i]) < 1e-6 * abs(start[i]):
+            flags.append(f"{k} stopped at the search bound ({est[i]:.4g}, range ±30 % of the start): "
+                         "the data pull it further, or compensate another parameter; not a determination")
+    ci_j = {k: (float(est[i] - 1.96 * sd[i]), float(est[i] + 1.96 * sd[i])) for i, k in enumerate(keys)}
+    ci_b = None
+    evals = int(res.nfev)
+    if bootstrap and len(runs) >= 3:
+        rng = np.random.default_rng(seed)
+        draws = []
+        for _ in range(bootstrap):
+            pick = [runs[i] for i in rng.integers(0, len(runs), len(runs))]
+            f_b = _residual_fn(keys, base, pick, s_xy_mm, s_theta_deg)
+            rb = least_squares(f_b, est, bounds=(lo, hi), loss="soft_l1", f_scale=1.0, x_scale=start * 0.01,
+                               diff_step=1e-6)
+            draws.append(rb.x)
+            evals += int(rb.nfev)
+        d = np.array(draws)
+        ci_b = {k: (float(np.percentile(d[:, i], 2.5)), float(np.percentile(d[:, i], 97.5)))
+                for i, k in enumerate(keys)}
+    p_est = with_overrides(base, dict(zip(keys, map(float, est))))
+    rms = {}
+    for run in runs:
+        e = _simulate(p_est, run) - run.measured
+        rms[run.name] = {c: float(np.sqrt(np.mean(e[:, j] ** 2)))
+                         for j, c in enumerate(("x_mm", "y_mm", "theta_obj_deg"))}
+    return FitResult(list(keys), {k: float(v) for k, v in zip(keys, start)},
+                     {k: float(v) for k, v in zip(keys, est)}, ci_j, ci_b, corr.tolist(), sv.tolist(), flags, rms,
+                     dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
+                     time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- sensitivity
+
+
+def end_point_metrics(params: Params, angles, step_deg: float = 0.1) -> tuple[float, float]:
+    """(mean |x| of the manipulation end points, largest spread of one end across angles) in mm,
+    from the LMEE simulation — the two numbers of the paper's claim."""
+    from lmee.analysis import MANIPULATION_ENDS
+    from lmee.solvers import solve_path
+
+    ends = {}
+    for g in angles:
+        path = joint_path(paper_protocol(g), step_deg)
+        res = solve_path(params, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg), "exact")
+        x = res.x - res.start[0]
+        for o, c in MANIPULATION_ENDS:
+            i = np.where((path.op == o) & (path.cycle == c))[0][-1]
+            ends.setdefault((o, c), []).append(float(x[i]))
+    allx = np.array([v for vals in ends.values() for v in vals])
+    mean_abs = float(np.mean(np.abs(allx)))
+    spread = float(max(max(v) - min(v) for v in ends.values())) if len(list(angles)) > 1 else math.nan
+    return mean_abs, spread
+
+
+def _sweep_one(args):
+    base, key, values, angles, step = args
+    out = []
+    for v in values:
+        p = with_overrides(base, {key: float(v)})
+        out.append((key, float(v), *end_point_metrics(p, angles, step)))
+    return out
+
+
+def sensitivity(base: Params, keys: list[str], rel_range: float = 0.1, points: int = 250,
+                angles=(2.4, 3.6, 4.8, 6.0, 7.2), step_deg: float = 0.1, workers: int = 2) -> pd.DataFrame:
+    """Sweep each parameter over ±rel_range of its value: the claim's two numbers at each point.
+
+    Columns: key, value, mean_abs_x_mm, spread_mm. Parameters are swept in parallel processes.
+    """
+    jobs = []
+    for k in keys:
+        v0 = base.get(k)
+        jobs.append((base, k, np.linspace(v0 * (1 - rel_range), v0 * (1 + rel_range), points), tuple(angles),
+                     step_deg))
+    rows = []
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            for part in ex.map(_sweep_one, jobs):
+                rows.extend(part)
+    else:
+        for j in jobs:
+            rows.extend(_sweep_one(j))
+    return pd.DataFrame(rows, columns=["key", "value", "mean_abs_x_mm", "spread_mm"])
+
+
+def sensitivity_slopes(table: pd.DataFrame, base: Params) -> pd.DataFrame:
+    """Per parameter: d(mean |x|)/dp and d(spread)/dp (linear fit over the sweep), and the
+    changes at the two ends of the range (for the tornado plot)."""
+    rows = []
+    for k, g in table.groupby("key", sort=False):
+        v = g["value"].to_numpy()
+        a = np.polyfit(v, g["mean_abs_x_mm"].to_numpy(), 1)[0]
+        s = g["spread_mm"].to_numpy()
+        b = np.polyfit(v, s, 1)[0] if np.isfinite(s).all() else math.nan
+        mid = float(end_point_metrics_at(g, base.get(k)))
+        rows.append({"key": k, "value": base.get(k), "d_mean_abs_x_per_unit": float(a), "d_spread_per_unit": float(b),
+                     "low": float(g["mean_abs_x_mm"].iloc[0] - mid), "high": float(g["mean_abs_x_mm"].iloc[-1] - mid)})
+    return pd.DataFrame(rows)
+
+
+def end_point_metrics_at(g: pd.DataFrame, v0: float) -> float:
+    return float(np.interp(v0, g["value"].to_numpy(), g["mean_abs_x_mm"].to_numpy()))
