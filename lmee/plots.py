@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_appendix", "plot_fig8", "plot_fig9"]
+__all__ = ["plot_appendix", "plot_fig8", "plot_fig9", "plot_tornado"]
 
 
 def _pyplot():
@@ -126,6 +126,27 @@ def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = 28.0, footer: 
     ax.set_title(f"all experimental paths; circles: manipulation end points (dotted: ±{end_point_mm:g} mm)")
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=8, title="grasp angle")
+    _footer(fig, footer)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_tornado(slopes, path: str | Path, rel_range: float = 0.1, footer: str | None = None) -> Path:
+    """Tornado plot: the change of the LMEE end point (mean |x|) when each parameter moves
+    by ±rel_range; ``slopes`` is :func:`lmee.identify.sensitivity_slopes`."""
+    plt = _pyplot()
+    path = Path(path)
+    t = slopes.assign(width=(slopes["high"] - slopes["low"]).abs()).sort_values("width")
+    fig, ax = plt.subplots(figsize=(7, 0.6 * len(t) + 1.6), constrained_layout=True)
+    y = np.arange(len(t))
+    ax.barh(y, t["low"], color="C0", label=f"parameter −{rel_range:.0%}")
+    ax.barh(y, t["high"], color="C3", label=f"parameter +{rel_range:.0%}")
+    ax.set_yticks(y, [f"{k} ({v:g})" for k, v in zip(t["key"], t["value"])])
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel("change of the manipulation end point, mean |x| [mm]")
+    ax.set_title("The end point against the hand's geometry (LMEE)")
+    ax.legend(fontsize=8)
     _footer(fig, footer)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -48,7 +48,7 @@ def jobs_of(dry_run_output: str) -> dict:
 
 def test_dry_run_of_the_paper_campaign_and_lint():
     p = smk("-n", "--profile", "workflow/profiles/default", "--directory", str(REPO))
-    assert "acquire" in p.stdout or "Nothing to be done" in p.stdout
+    assert "This was a dry-run" in p.stdout or "Nothing to be done" in p.stdout
     smk("--lint")
 
 
@@ -97,7 +97,15 @@ def test_reduced_campaign_outputs(campaign):
     assert (acc["max_x_mm"] < 0.2).all() and (acc["max_theta_obj_deg"] < 0.2).all()
     for f in ("fig8.png", "fig8.pdf", "fig9.png", "appendix.png"):
         assert (out / f).stat().st_size > 20_000, f
-    assert "SIMULATED" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    assert "SIMULATED" in summary
+    assert "the claim **survives**" in summary or "the claim **does not survive**" in summary
+    fit = json.loads((out / "fit.json").read_text())
+    assert set(fit["fit"]["estimate"]) == {"hand.L_mm", "hand.d_fi_mm"}
+    assert 70 < fit["fit"]["estimate"]["hand.L_mm"] < 95 and fit["configured"]["hand.L_mm"] == pytest.approx(81.99)
+    assert (out / "tornado.png").stat().st_size > 20_000
+    sens = pd.read_csv(out / "sensitivity.csv", comment="#").set_index("key")
+    assert sens.loc["hand.L_mm", "d_mean_abs_x_per_unit"] > 0
     assert (out / "poses" / "g2.4deg_r1.csv").read_text().startswith("# data: SIMULATED")
 
 
@@ -110,7 +118,8 @@ def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_p
     c2 = write_config(tmp_path / "vision.yaml", **changed)
     jobs = jobs_of(smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(c2)).stdout)
     assert "acquire" not in jobs and "simulate" not in jobs
-    assert {"extract", "compare", "figures", "summary"} <= set(jobs)
+    assert {"extract", "compare", "figures", "summary", "identify"} <= set(jobs)
+    assert "sensitivity" not in jobs              # depends on the parameters only
 
 
 def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_path):

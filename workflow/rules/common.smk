@@ -51,7 +51,7 @@ def sim_file(angle):
 
 def final_outputs():
     out = [f"{R}/fig8.png", f"{R}/fig8.pdf", f"{R}/fig9.png", f"{R}/endpoints.json", f"{R}/endpoints.md",
-           f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md"]
+           f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
     if SIMULATED:
         out.append(f"{R}/accuracy.csv")
     if ARCHIVE:      # every archive file gets its own extract job, even one compare cannot use

@@ -38,11 +38,58 @@ rule accuracy:
         "../scripts/accuracy.py"
 
 
+rule identify:
+    input:
+        poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
+        params=config["params"],
+    output:
+        fit=report(f"{R}/fit.json", caption="../report/identify.rst", category="5. The hand identified"),
+    params:
+        runs=COMPARABLE,
+        fit_keys=config["identify"]["params"],
+        bootstrap=config["identify"]["bootstrap"],
+        step=config["protocol_step_deg"],
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/identify.log",
+    resources:
+        mem_mb=2000,
+        runtime=20,
+    script:
+        "../scripts/identify.py"
+
+
+rule sensitivity:
+    input:
+        params=config["params"],
+    output:
+        table=f"{R}/sensitivity.csv",
+        tornado=report(f"{R}/tornado.png", caption="../report/sensitivity.rst", category="5. The hand identified"),
+    params:
+        sweep_keys=config["sensitivity"]["params"],
+        rel_range=config["sensitivity"]["rel_range"],
+        points=config["sensitivity"]["points"],
+        angles=ANGLES,
+        step=SIM_STEP,
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/sensitivity.log",
+    threads: 2
+    resources:
+        mem_mb=2000,
+        runtime=20,
+    script:
+        "../scripts/sensitivity.py"
+
+
 rule figures:
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         sims=[sim_file(a) for a in ANGLES],
         endpoints=f"{R}/endpoints.json",
+        fit=f"{R}/fit.json",
     output:
         fig8=report(f"{R}/fig8.png", caption="../report/fig8.rst", category="1. Figures"),
         fig8_pdf=f"{R}/fig8.pdf",
@@ -52,6 +99,7 @@ rule figures:
         angles={r: RUN_BY_ID[r].grasp_angle_deg for r in COMPARABLE},
         sim_angles=ANGLES,
         end_point_mm=config["claim"]["end_point_mm"],
+        step=SIM_STEP,
     conda:
         "../envs/lmee.yaml"
     log:

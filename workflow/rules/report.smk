@@ -4,6 +4,8 @@
 rule summary:
     input:
         endpoints=f"{R}/endpoints.json",
+        fit=f"{R}/fit.json",
+        sensitivity=f"{R}/sensitivity.csv",
     output:
         summary=report(f"{R}/summary.md", caption="../report/summary.rst", category="0. Summary"),
     params:

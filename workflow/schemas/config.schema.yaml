@@ -106,6 +106,33 @@ properties:
       end_point_mm: {description: The end point the paper reports, mm., type: number, exclusiveMinimum: 0, default: 28.0}
       floor_mm: {description: Smallest tolerance (the paper says "about"), mm., type: number, exclusiveMinimum: 0, default: 1.0}
       k_sigma: {description: Tolerance in units of the measured repeatability., type: number, exclusiveMinimum: 0, default: 4.0}
+  identify:
+    description: Fitting the hand's geometry to the runs (lmee.identify.identify).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      params:
+        description: Parameters to fit (hand.E_MPa is not identifiable and refused).
+        type: array
+        minItems: 1
+        items: {enum: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm, object.W_mm]}
+        default: [hand.L_mm, hand.d_fi_mm]
+      bootstrap: {description: Bootstrap refits over runs (0 for none)., type: integer, minimum: 0, default: 30}
+  sensitivity:
+    description: How the end-point claim moves with each parameter (lmee.identify.sensitivity).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      params:
+        description: Parameters to sweep.
+        type: array
+        minItems: 1
+        items: {enum: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm, object.W_mm]}
+        default: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm]
+      rel_range: {description: Sweep each parameter over ± this fraction of its value., type: number, exclusiveMinimum: 0, maximum: 0.3, default: 0.1}
+      points: {description: Points per parameter., type: integer, minimum: 3, default: 250}
   archive:
     description: Reanalysis of recorded runs instead of acquiring; null to acquire.
     type: [object, "null"]

@@ -24,5 +24,43 @@ lines += [f"- campaign: {cfg['campaign']}; rig: {PROV['rig']}; grasp angles: {cf
           f"- config hash: {PROV['config_hash']}; lmee {PROV['lmee_version']}",
           f"- verdict on the ±{c['end_point_mm']:g} mm claim: **{'holds' if c['holds'] else 'does not hold'}** "
           f"— {c['reason']}"]
+# does the claim survive the uncertainty of the hand's geometry?
+import math  # noqa: E402
+
+from lmee.campaign import read_csv  # noqa: E402
+from lmee.identify import end_point_metrics  # noqa: E402
+from lmee.params import load_params, with_overrides  # noqa: E402
+
+fit = json.load(open(snakemake.input.fit))  # noqa: F821
+slopes = read_csv(snakemake.input.sensitivity).set_index("key")  # noqa: F821
+f = fit["fit"]
+est = f["estimate"]
+fitted = with_overrides(load_params(cfg["params"]), est)
+angles = sorted({e["grasp_angle_deg"] for e in doc["ends"]})
+m_fit, _ = end_point_metrics(fitted, angles, cfg["simulation"]["step_deg"] or cfg["protocol_step_deg"])
+var = 0.0
+for k in est:
+    ci = (f["ci_bootstrap"] or f["ci_jacobian"])[k]
+    half = 0.5 * (ci[1] - ci[0])
+    slope = float(slopes.loc[k, "d_mean_abs_x_per_unit"]) if k in slopes.index else 0.0
+    var += (slope * half) ** 2
+delta = math.sqrt(var)
+tol = c["tolerance_mm"]
+survives = abs(m_fit - c["end_point_mm"]) + delta <= tol
+lines += ["", "## The hand identified from the runs", "",
+          "| parameter | configured | fitted | 95 % interval (Jacobian) | 95 % interval (bootstrap) |",
+          "|---|---|---|---|---|"]
+for k, v in est.items():
+    cj = f["ci_jacobian"][k]
+    cb = (f["ci_bootstrap"] or {}).get(k)
+    lines.append(f"| {k} | {fit['configured'][k]:g} ({fit['provenance_of_configured'][k]}) | {v:.3f} | "
+                 f"{cj[0]:.3f} .. {cj[1]:.3f} | " + (f"{cb[0]:.3f} .. {cb[1]:.3f}" if cb else "—") + " |")
+for flag in f["not_separable"]:
+    lines.append(f"- not separable: {flag}")
+for run, why in f["excluded"].items():
+    lines.append(f"- excluded: {why}")
+lines += ["", f"With the fitted hand the LMEE end point is {m_fit:.2f} ± {delta:.2f} mm (the parameters' 95 % "
+          f"intervals through the sensitivities); the claim **{'survives' if survives else 'does not survive'}** "
+          f"the parameter uncertainty at the tolerance of {tol:.2f} mm."]
 with open(snakemake.output.summary, "w") as f:  # noqa: F821
     f.write("\n".join(lines) + "\n")
