@@ -53,12 +53,9 @@ class CameraConfig:
 
 
 def camera_config_from_mapping(rig: dict | None, where: str = "rig config") -> CameraConfig:
-    sec = dict((rig or {}).get("camera") or {})
-    known = set(CameraConfig.__annotations__)
-    for k in sec:
-        if k not in known:
-            raise ConfigError(f"{where}: unknown key camera.{k}; known: {', '.join(sorted(known))}")
-    cfg = CameraConfig(**sec)
+    from lmee.sections import dataclass_from_section
+
+    cfg = dataclass_from_section(CameraConfig, (rig or {}).get("camera"), "camera", where)
     if cfg.backend not in CAMERA_BACKENDS:
         raise ConfigError(f"{where}: camera.backend: unknown backend {cfg.backend!r}; known: "
                           f"{', '.join(CAMERA_BACKENDS)}")

@@ -54,6 +54,19 @@ def state_of(sw: int) -> str:
     return f"unknown (0x{sw:04X})"
 
 
+def _map_pdo(pdo, cob_id: int, objects, event_timer_ms: int | None = None) -> None:
+    """Map ``objects`` into one PDO, event-driven (transmission type 255), and write it (SDO)."""
+    pdo.clear()
+    for index in objects:
+        pdo.add_variable(index)
+    pdo.cob_id = cob_id
+    pdo.trans_type = 255
+    if event_timer_ms is not None:
+        pdo.event_timer = event_timer_ms
+    pdo.enabled = True
+    pdo.save()
+
+
 class _LoggingNetwork(canopen.Network):
     """A canopen network that reports every frame it sends."""
 
@@ -266,23 +279,8 @@ class CanopenHand(Hand):
                     if num != 1 and pdo.enabled:
                         pdo.enabled = False
                         pdo.save()
-            r = node.rpdo[1]
-            r.clear()
-            r.add_variable(0x6040)
-            r.add_variable(0x607A)
-            r.cob_id = d.rpdo_cob
-            r.trans_type = 255
-            r.enabled = True
-            r.save()
-            t = node.tpdo[1]
-            t.clear()
-            t.add_variable(0x6041)
-            t.add_variable(0x6064)
-            t.cob_id = d.tpdo_cob
-            t.trans_type = 255
-            t.event_timer = 20
-            t.enabled = True
-            t.save()
+            _map_pdo(node.rpdo[1], d.rpdo_cob, (0x6040, 0x607A))        # controlword, target position
+            _map_pdo(node.tpdo[1], d.tpdo_cob, (0x6041, 0x6064), event_timer_ms=20)  # statusword, position
         except SdoCommunicationError as exc:
             raise HandFault(d.id, f"no answer while mapping PDOs (SDO {exc})", d.finger) from None
         except SdoAbortedError as exc:

@@ -180,3 +180,10 @@ def write_csv(table, path, prov: dict) -> None:
 def read_csv(path):
     import pandas as pd
     return pd.read_csv(path, comment="#", keep_default_na=False, na_values=[""])
+
+
+def load_poses_and_sims(runs, pose_files, angles, sim_files):
+    """The campaign's tables: run id → pose table, grasp angle → simulation table."""
+    poses = {r: read_csv(f) for r, f in zip(runs, pose_files)}
+    sims = {float(a): read_csv(f) for a, f in zip(angles, sim_files)}
+    return poses, sims

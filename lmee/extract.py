@@ -21,6 +21,7 @@ import numpy as np
 from lmee.calibration import (Calibration, CalibrationError, CalibrationSettings, MarkerSettings,
                               calibrate_checkerboard, calibrate_from_marker)
 from lmee.errors import ConfigError
+from lmee.sections import check_section
 from lmee.runfile import RunFileError, RunReader, image_from_json
 from lmee.vision import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
 
@@ -66,14 +67,7 @@ def settings_from_mapping(data: Mapping | None, overrides: Mapping[str, Any] | N
         raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
     values: dict[str, dict] = {}
     for name, cls in _SECTIONS.items():
-        section = data.get(name) or {}
-        if not isinstance(section, Mapping):
-            raise ConfigError(f"{where}: section {name!r} must be a mapping")
-        known = {f.name for f in dataclasses.fields(cls)}
-        for k in section:
-            if k not in known:
-                raise ConfigError(f"{where}: unknown key {name}.{k}; known: {', '.join(sorted(known))}")
-        values[name] = dict(section)
+        values[name] = check_section(data.get(name), cls, name, where)
     for key, raw in (overrides or {}).items():
         name, _, field = key.partition(".")
         if name not in _SECTIONS or not field:

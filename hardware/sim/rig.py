@@ -21,6 +21,7 @@ from hardware.camera import Camera, CameraConfig
 from hardware.sim.camera import PinholeCamera, Scene, render_checkerboard, render_marker
 from hardware.sim.twin import TwinPhysics, TwinSettings
 from lmee.errors import ConfigError
+from lmee.sections import check_section, dataclass_from_section
 
 log = logging.getLogger(__name__)
 
@@ -45,24 +46,10 @@ class SimSettings:
 
 
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
-    sec = dict(sec or {})
-    known = {f.name for f in dataclasses.fields(SimSettings)}
-    for k in sec:
-        if k not in known:
-            raise ConfigError(f"{where}: unknown key sim.{k}; known: {', '.join(sorted(known))}")
+    sec = check_section(sec, SimSettings, "sim", where)
 
     def sub(name, cls):
-        d = sec.get(name) or {}
-        if not isinstance(d, dict):
-            raise ConfigError(f"{where}: sim.{name} must be a mapping")
-        fields = {f.name for f in dataclasses.fields(cls)}
-        for k in d:
-            if k not in fields:
-                raise ConfigError(f"{where}: unknown key sim.{name}.{k}; known: {', '.join(sorted(fields))}")
-        try:
-            return cls(**d)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: sim.{name}: {exc}") from None
+        return dataclass_from_section(cls, sec.get(name), f"sim.{name}", where)
 
     kw = {k: v for k, v in sec.items() if k not in ("twin", "camera", "scene", "board")}
     faults = kw.get("faults") or {}

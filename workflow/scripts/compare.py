@@ -8,13 +8,12 @@ import json
 import pandas as pd
 
 from lmee.analysis import claim_verdict, endpoint_table, path_differences
-from lmee.campaign import provenance_line, read_csv, script_logging, write_csv
+from lmee.campaign import load_poses_and_sims, provenance_line, script_logging, write_csv
 
 script_logging(snakemake)  # noqa: F821
 PROV = snakemake.config["_provenance"]  # noqa: F821
 p = snakemake.params  # noqa: F821
-poses = {r: read_csv(f) for r, f in zip(p.runs, snakemake.input.poses)}  # noqa: F821
-sims = {float(a): read_csv(f) for a, f in zip(p.sim_angles, snakemake.input.sims)}  # noqa: F821
+poses, sims = load_poses_and_sims(p.runs, snakemake.input.poses, p.sim_angles, snakemake.input.sims)  # noqa: F821
 angles = {r: float(a) for r, a in p.angles.items()}
 ends = endpoint_table(poses, sims, angles)
 verdict = claim_verdict(ends, **dict(p.claim))

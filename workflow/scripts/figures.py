@@ -7,14 +7,13 @@ import json
 
 import pandas as pd
 
-from lmee.campaign import provenance_line, read_csv, script_logging
+from lmee.campaign import load_poses_and_sims, provenance_line, script_logging
 from lmee.plots import plot_fig8, plot_fig9
 
 script_logging(snakemake)  # noqa: F821
 PROV = snakemake.config["_provenance"]  # noqa: F821
 p = snakemake.params  # noqa: F821
-poses = {r: read_csv(f) for r, f in zip(p.runs, snakemake.input.poses)}  # noqa: F821
-sims = {float(a): read_csv(f) for a, f in zip(p.sim_angles, snakemake.input.sims)}  # noqa: F821
+poses, sims = load_poses_and_sims(p.runs, snakemake.input.poses, p.sim_angles, snakemake.input.sims)  # noqa: F821
 ends = pd.DataFrame(json.load(open(snakemake.input.endpoints))["ends"])  # noqa: F821
 by_angle = {}
 for r, a in p.angles.items():
