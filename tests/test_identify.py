@@ -111,3 +111,31 @@ def test_sensitivity_of_the_end_point():
     m1, _ = end_point_metrics(with_overrides(base, {"hand.L_mm": base.hand.L_mm + 1}), ANGLES, 0.2)
     assert m1 - m0 == pytest.approx(s.loc["hand.L_mm", "d_mean_abs_x_per_unit"], rel=0.1)
     assert len(t) == 10 and t["spread_mm"].notna().all()
+
+
+@pytest.mark.slow
+def test_fit_on_the_simulated_rig_with_a_known_twin_geometry(tmp_path):
+    """Runs from the simulated rig whose twin has L = 84, d_fi = 11 mm (not the defaults).
+
+    What holds today: L within 0.5 mm and inside its Jacobian interval (whose variance
+    includes the twin-vs-LMEE residuals); d_fi only within 2 mm (weakly determined and biased
+    on twin data: 11.9–12.5 mm, its interval 11.3–13.6 misses the truth). The issue's stronger
+    target — recovery within the camera noise, bootstrap intervals covering 9 of 10 seeds —
+    is open: the twin is deliberately not LMEE, and that model error (~0.7 mm RMS in x)
+    dominates the noise (see the issue's note).
+    """
+    from hardware.rig import load_rig_config, run_protocol
+    from lmee.extract import extract_poses
+
+    base = load_params()
+    runs = []
+    for i, g in enumerate((2.4, 4.8, 7.2)):
+        cfg = load_rig_config("sim", overrides={"can.channel": f"ident-{i}", "sim.speed": "50", "sim.seed": str(i),
+                                                "sim.twin_hand": "{L_mm: 84.0, d_fi_mm: 11.0}"})
+        s = run_protocol(cfg, tmp_path / f"r{i}.mcap", g, step_deg=0.5)
+        runs.append(run_data_from_poses(extract_poses(s.path).table, f"g{g}", step_deg=0.5))
+    fit = identify(runs, ["hand.L_mm", "hand.d_fi_mm"], base, bootstrap=0)
+    assert abs(fit.estimate["hand.L_mm"] - 84.0) < 0.5
+    assert abs(fit.estimate["hand.d_fi_mm"] - 11.0) < 2.0
+    lo, hi = fit.ci_jacobian["hand.L_mm"]
+    assert lo <= 84.0 <= hi, (lo, hi)
