@@ -68,7 +68,7 @@ def bench_encodings(n=40):
     import zstandard
 
     from hardware.sim.camera import PinholeCamera, render_marker
-    from lmee.runfile import image_from_json, image_message
+    from lmee.runfile import image_from_json, image_json
 
     cam, rng = PinholeCamera(), np.random.default_rng(2)
     imgs = [render_marker(cam, rng.uniform(-25, 25), 82 + rng.uniform(-4, 4), rng.uniform(-30, 30), rng=rng)
@@ -76,7 +76,7 @@ def bench_encodings(n=40):
     zc, zd = zstandard.ZstdCompressor(), zstandard.ZstdDecompressor()
     out = {}
     t0 = time.perf_counter()
-    raws = [json.dumps(image_message(im, 0)).encode() for im in imgs]
+    raws = [image_json(im, 0) for im in imgs]
     blob = zc.compress(b"".join(raws))
     t_enc = (time.perf_counter() - t0) / n
     t0 = time.perf_counter()

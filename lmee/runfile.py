@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "FORMAT_VERSION", "PROFILE", "TOPICS", "RunFileError", "RunWriter", "RunReader",
-    "RunMessage", "Frame", "RecoveryReport", "recover_run", "image_message", "image_from_message",
+    "RunMessage", "Frame", "RecoveryReport", "recover_run", "image_json", "image_from_message",
     "image_from_json",
     "final_path_for", "part_path_for", "failed_path_for",
 ]
@@ -174,14 +174,19 @@ def _stamp(t_ns: int) -> dict:
     return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
 
 
-def image_message(gray: np.ndarray, t_ns: int, frame_id: str = "camera") -> dict:
-    """A ``foxglove.RawImage`` mono8 message for a uint8 (rows, cols) frame."""
+def image_json(gray: np.ndarray, t_ns: int, frame_id: str = "camera") -> bytes:
+    """A ``foxglove.RawImage`` mono8 message (JSON bytes) for a uint8 (rows, cols) frame.
+
+    Assembled directly: the base64 text needs no escaping, and ``json.dumps`` of 400 kB
+    costs a millisecond.
+    """
     gray = np.ascontiguousarray(gray, dtype=np.uint8)
     if gray.ndim != 2:
         raise ValueError(f"image must be 2-D mono8, got shape {gray.shape}")
     rows, cols = gray.shape
-    return {"timestamp": _stamp(t_ns), "frame_id": frame_id, "width": cols, "height": rows,
-            "encoding": "mono8", "step": cols, "data": _b64encode(gray.data).decode("ascii")}
+    head = json.dumps({"timestamp": _stamp(t_ns), "frame_id": frame_id, "width": cols, "height": rows,
+                       "encoding": "mono8", "step": cols}, separators=(",", ":"))
+    return head[:-1].encode() + b',"data":"' + _b64encode(gray.data) + b'"}'
 
 
 def image_from_message(msg: dict) -> np.ndarray:
@@ -374,17 +379,9 @@ class RunWriter:
 
     def log_image(self, gray: np.ndarray, t_ns: int | None = None, topic: str = "/camera/image",
                   frame_id: str = "camera") -> None:
-        """Record a mono8 frame as ``foxglove.RawImage`` (JSON assembled directly: the
-        base64 text needs no escaping, and ``json.dumps`` of 400 kB costs a millisecond)."""
+        """Record a mono8 frame as ``foxglove.RawImage`` (:func:`image_json`)."""
         t = self._clock() if t_ns is None else int(t_ns)
-        gray = np.ascontiguousarray(gray, dtype=np.uint8)
-        if gray.ndim != 2:
-            raise ValueError(f"image must be 2-D mono8, got shape {gray.shape}")
-        rows, cols = gray.shape
-        head = json.dumps({"timestamp": _stamp(t), "frame_id": frame_id, "width": cols, "height": rows,
-                           "encoding": "mono8", "step": cols}, separators=(",", ":"))
-        data = head[:-1].encode() + b',"data":"' + _b64encode(gray.data) + b'"}'
-        self._log_bytes(topic, data, t)
+        self._log_bytes(topic, image_json(gray, t, frame_id), t)
 
     def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
                   **fields) -> None:

@@ -128,15 +128,6 @@ def _box_distance(X, Y, x, y, theta, w, h):
     return np.minimum(0.5 * w - np.abs(u), 0.5 * h - np.abs(v))
 
 
-def _finish(img: np.ndarray, scene: Scene, rng: np.random.Generator | None) -> np.ndarray:
-    import cv2
-    if scene.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), scene.blur_sigma_px)
-    if rng is not None and scene.noise_sigma > 0:
-        img = img + rng.normal(0.0, scene.noise_sigma, img.shape)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
-
-
 def _add_noise_to_uint8(img: np.ndarray, sigma: float, rng: np.random.Generator | None) -> np.ndarray:
     """Add Gaussian sensor noise (OpenCV's generator, seeded from ``rng``) and saturate to uint8."""
     import cv2
@@ -213,4 +204,8 @@ def render_checkerboard(camera: PinholeCamera, cols: int, rows: int, square_mm: 
     board = black + (white - black) * shade
     img = sc.background + (white - sc.background) * inside_paper
     img = img + (board - img) * inside_board
-    return _finish(img, sc, rng)
+    import cv2
+    img = img.astype(np.float32)
+    if sc.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sc.blur_sigma_px)
+    return _add_noise_to_uint8(img, sc.noise_sigma, rng)
