@@ -249,11 +249,11 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
 
             def observe(t_ns=None):
                 nonlocal frames, dropped
+                t = time.time_ns() if t_ns is None else t_ns     # the exposure starts now
                 a = time.perf_counter()
                 img = rig.camera.grab()
                 b = time.perf_counter()
                 timers["render"] += b - a
-                t = time.time_ns() if t_ns is None else t_ns
                 if img is None:
                     dropped += 1
                     writer.log_event("frame_dropped", "camera delivered no frame", t, level=3)
@@ -265,6 +265,8 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                     writer.log("/sim/truth", truth, t)
                 timers["write"] += time.perf_counter() - b
 
+            r0, l0 = rig.hand.read_joints()                 # the joints the first frame sees
+            writer.log("/hand/joint_state", {"theta_r_deg": r0, "theta_l_deg": l0, "op": 0, "cycle": 0})
             observe()                                       # the start: the graphs' origin
             every = rig_config.camera.frame_every_steps
             current = None

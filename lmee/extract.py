@@ -3,8 +3,11 @@
 For every ``/camera/image`` frame: :func:`lmee.vision.measure_blob` in pixels, the
 calibration to Σ_R millimetres, the origin at the marker's centre in the first usable
 frame (the paper's graph origin), the orientation unwrapped through the run and taken
-relative to that frame too. Joint angles are the ``/hand/joint_state`` sample nearest
-in time; ``op`` and ``cycle`` come from the ``op_start`` events on ``/rig/event``.
+relative to that frame too. A frame's joint angles are the last ``/hand/joint_state``
+read back at or before its timestamp (the start of its exposure): the protocol moves, reads
+the joints back, then looks, so the nearest sample in time may be the *next* move's
+(NaN before the first sample). ``op`` and ``cycle`` come from the ``op_start`` events on
+``/rig/event`` in the same way.
 """
 
 from __future__ import annotations
@@ -192,10 +195,10 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     table = pd.DataFrame({
         "t_s": (t - t0) / 1e9,
         "frame": np.arange(len(blobs)),
-        "op": _step_lookup(ev_t, ev_op, t),
-        "cycle": _step_lookup(ev_t, ev_cycle, t),
-        "theta_r_deg": _nearest(joint_t, joint_r, t),
-        "theta_l_deg": _nearest(joint_t, joint_l, t),
+        "op": _last_before(ev_t, ev_op, t, 0).astype(int),
+        "cycle": _last_before(ev_t, ev_cycle, t, 0).astype(int),
+        "theta_r_deg": _last_before(joint_t, joint_r, t, math.nan),
+        "theta_l_deg": _last_before(joint_t, joint_l, t, math.nan),
         "x_mm": x, "y_mm": y, "theta_obj_deg": theta,
         "area_px": [b.area_px for b in blobs],
         "ok": ok,
@@ -248,25 +251,12 @@ def _choose_calibration(path, s: ExtractSettings, metadata: dict, board, first_o
     return calibrate_from_marker(first.area_px, s.marker)
 
 
-def _nearest(ts: list, values: list, t: np.ndarray) -> np.ndarray:
+def _last_before(ts: list, values: list, t: np.ndarray, before) -> np.ndarray:
+    """The value of the last sample at or before each time (``before`` ahead of the first)."""
     if not ts:
-        return np.full(len(t), np.nan)
+        return np.full(len(t), before, dtype=float)
     order = np.argsort(np.asarray(ts), kind="stable")
     ts_a = np.asarray(ts, dtype=np.int64)[order]
-    v = np.asarray(values, float)[order]
-    j = np.clip(np.searchsorted(ts_a, t), 1, len(ts_a) - 1) if len(ts_a) > 1 else np.zeros(len(t), int)
-    if len(ts_a) > 1:
-        left_closer = (t - ts_a[j - 1]) <= (ts_a[j] - t)
-        j = np.where(left_closer, j - 1, j)
-    return v[j]
-
-
-def _step_lookup(ts: list, values: list, t: np.ndarray) -> np.ndarray:
-    """The value of the last event at or before each time (0 before the first)."""
-    if not ts:
-        return np.zeros(len(t), dtype=int)
-    order = np.argsort(np.asarray(ts), kind="stable")
-    ts_a = np.asarray(ts, dtype=np.int64)[order]
-    v = np.asarray(values, dtype=int)[order]
+    v = np.asarray(values, dtype=float)[order]
     j = np.searchsorted(ts_a, t, side="right") - 1
-    return np.where(j >= 0, v[np.maximum(j, 0)], 0)
+    return np.where(j >= 0, v[np.maximum(j, 0)], before)

@@ -24,8 +24,11 @@ def synthetic_poses(n: int = 30):
 
 def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: int = 0,
                         board=(9, 7, 8.0), bad: dict | None = None, chunk_size: int = 1 << 20,
-                        metadata: dict | None = None):
+                        metadata: dict | None = None, next_state_ns: int | None = None):
     """Write a run file: a checkerboard frame, then per pose a joint command/state and a frame.
+
+    ``next_state_ns``: also log the *next* pose's joint state that many ns after each frame
+    (nearer in time than the frame's own, as when the next move is quick).
 
     ``bad`` maps frame index → 'black' | 'white' | 'empty' to spoil a frame.
     Returns the final path.
@@ -62,4 +65,7 @@ def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: 
                 w.log_image(img, t)
             w.log("/sim/truth", {"x_mm": x - poses[0][0], "y_mm": y - poses[0][1],
                                  "theta_obj_deg": th - poses[0][2]}, t)
+            if next_state_ns is not None:
+                w.log("/hand/joint_state", {"theta_r_deg": 0.1 * (i + 1), "theta_l_deg": -0.1 * (i + 1)},
+                      t + next_state_ns)
     return w.path

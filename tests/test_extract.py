@@ -63,6 +63,15 @@ def test_joint_state_op_and_time_columns(run_file):
     np.testing.assert_allclose(t["t_s"], (np.arange(len(poses)) + 1) / 30.0, atol=1e-6)
 
 
+def test_a_frame_takes_the_joints_read_back_before_it(tmp_path):
+    """The next move's read-back may be nearer in time than the frame's own; the frame
+    still shows the joints of the move before it."""
+    poses = synthetic_poses(8)
+    path = write_synthetic_run(tmp_path / "r.mcap", poses, board=None, next_state_ns=100)
+    t = extract_poses(path).table
+    np.testing.assert_allclose(t["theta_r_deg"], 0.1 * np.arange(len(poses)))
+
+
 def test_marker_fallback_gets_the_scale(tmp_path):
     cam = PinholeCamera(k1=0.0, k2=0.0, tilt_x_deg=0.0, tilt_y_deg=0.0, yaw_deg=0.0)
     poses = synthetic_poses(12)

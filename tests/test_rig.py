@@ -67,12 +67,34 @@ def test_run_file_contents(full_run):
     assert md["rig"]["kind"] == "sim" and "SIMULATED RIG" in md["rig"]["note"]
     assert md["calibration"]["method"] == "checkerboard" and md["calibration"]["rms_px"] < 0.2
     assert md["hand"]["parameters"]["hand.L_mm"] == pytest.approx(81.99)
-    assert topics["/hand/joint_command"] == topics["/hand/joint_state"] == full_run.steps
+    assert topics["/hand/joint_command"] == full_run.steps
+    assert topics["/hand/joint_state"] == full_run.steps + 1            # and the joints the first frame sees
     assert topics["/can/frames"] > 4 * full_run.steps
     assert topics["/camera/calibration_image"] == 1
     events = [m.data for m in r.messages(["/rig/event"])]
     starts = [(e["op"], e["cycle"]) for e in events if e["kind"] == "op_start"]
     assert starts == [(1, 1), (2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3), (6, 1), (7, 1)]
+
+
+def test_each_frame_carries_the_joints_it_shows(full_run):
+    """A frame is taken after its move and the read-back, and before the next move's: its
+    joint angles are those of the last move commanded before it (quantised to microsteps),
+    although the next move's read-back is often nearer in time."""
+    import json
+
+    t = extract_poses(full_run.path).table
+    cmd_t, cmd_r, frame_t = [0], [0.0], []
+    for topic, log_t, raw, _ in RunReader(full_run.path).records():
+        if topic == "/camera/image":
+            frame_t.append(log_t)
+        elif topic == "/hand/joint_command":
+            cmd_t.append(log_t)
+            cmd_r.append(json.loads(raw)["theta_r_deg"])
+    counts_per_deg = 200 * 16 * 50 / 360
+    last = np.searchsorted(np.array(cmd_t), np.array(frame_t), side="right") - 1
+    expected = np.round(np.array(cmd_r)[last] * counts_per_deg) / counts_per_deg
+    np.testing.assert_allclose(t["theta_r_deg"], expected, atol=1e-9)
+    assert t["theta_r_deg"].iloc[0] == 0.0 and t["op"].iloc[0] == 0
 
 
 def _twin_path(params, g, step=0.1, counts_per_deg=200 * 16 * 50 / 360):
