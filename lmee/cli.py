@@ -158,12 +158,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         except InputError as exc:
             excluded[str(f)] = str(exc)
             log.warning("%s", exc)
-    fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded)
+    fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded,
+                   determined_within=args.determined_within)
     doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
     write_atomically(Path(args.output), lambda p: p.write_text(json.dumps(doc, indent=1)))
     for k in keys:
-        lo, hi = fit.ci_jacobian[k]
-        log.info("%s = %.4f (start %.4f), 95%% interval %.4f .. %.4f", k, fit.estimate[k], fit.start[k], lo, hi)
+        lo, hi = fit.ci[k]
+        log.info("%s = %.4f (start %.4f), 95%% interval %.4f .. %.4f%s", k, fit.estimate[k], fit.start[k], lo, hi,
+                 " — NOT DETERMINED" if k in fit.not_determined else "")
     for flag in fit.not_separable:
         log.warning("%s", flag)
     log.info("wrote %s: %d runs fitted, %d excluded, %.1f s", args.output, len(runs), len(excluded), fit.seconds)
@@ -223,14 +225,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     idf = sub.add_parser("identify", help="fit the hand's geometry to recorded runs",
                          description="Fit geometry parameters so that the LMEE simulation of each run's protocol "
-                                     "matches its extracted path (robust least squares); intervals from the "
-                                     "Jacobian and a bootstrap over runs; flags what the data cannot separate.")
+                                     "matches its extracted path (robust least squares). The reported 95 % interval "
+                                     "includes the model error measured between runs (each run is also fitted "
+                                     "alone); Jacobian and bootstrap intervals beside it. Flags what the data "
+                                     "cannot separate or determine.")
     idf.add_argument("poses", nargs="+", metavar="POSES.csv", help="pose tables from lmee extract")
     idf.add_argument("--params", default="hand.L_mm,hand.d_fi_mm", metavar="KEYS",
                      help="comma-separated keys to fit (default hand.L_mm,hand.d_fi_mm); hand.E_MPa is refused")
     idf.add_argument("--config", metavar="FILE", help="starting parameters (default config/hand.yaml)")
     idf.add_argument("--step", type=float, default=0.1, metavar="DEG", help="the runs' basic motion (default 0.1)")
     idf.add_argument("--bootstrap", type=int, default=30, metavar="N", help="bootstrap resamples over runs (0: none)")
+    idf.add_argument("--determined-within", type=float, default=0.1, metavar="FRACTION",
+                     help="report a parameter not determined when its interval's half-width exceeds this "
+                          "fraction of its value (default 0.1)")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
 

@@ -9,6 +9,19 @@ interval from the Jacobian and one from a bootstrap over runs, the residual per 
 which parameters the data cannot separate (singular values and correlations of the
 Jacobian).
 
+The Jacobian interval assumes the model is right and only the camera is noisy. It is not:
+LMEE leaves out what the paper itself reports (§VI-C: the real object sinks further in
+Operation 1, held by friction; its orientation traces an S that the model does not), and
+that model error, not the camera, dominates the residual. It is correlated along a path
+and changes with the grasp angle, so each run is also fitted alone and the runs are
+compared: if they agree, the pooled estimate stands; if they disagree more than their own
+Jacobian errors allow, the difference is model discrepancy and the reported interval
+(``ci``) is widened to the between-run spread (random effects, DerSimonian–Laird τ² with
+the Hartung–Knapp t interval on k − 1 degrees of freedom; Cochran's Q and I² reported).
+A parameter whose runs disagree by more than ``determined_within`` of its value, or whose
+fit on one run stops at the search bound, is reported *not determined*: the model cannot
+pin it down from these runs, whatever the camera noise.
+
 ``hand.E_MPa`` is not identifiable from kinematics: it scales both fingertips' energy (eq. 12)
 by the same factor, so the energy minimum — the path — does not depend on it. It is refused
 rather than fitted.
@@ -26,8 +39,8 @@ from lmee.errors import InputError
 from lmee.params import Params, with_overrides
 from lmee.protocol import joint_path, paper_protocol
 
-__all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "FitResult", "identify", "sensitivity",
-           "end_point_metrics"]
+__all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "FitResult", "identify", "random_effects",
+           "sensitivity", "end_point_metrics"]
 
 NOT_IDENTIFIABLE = {
     "hand.E_MPa": "E scales both fingertips' energy alike; the energy minimum, hence the path, does not depend on it",
@@ -87,11 +100,16 @@ class FitResult:
     keys: list
     start: dict
     estimate: dict
-    ci_jacobian: dict            # key -> (low, high), 95 %
+    ci: dict                     # key -> (low, high), 95 %: the interval to report (see the module docstring)
+    ci_jacobian: dict            # key -> (low, high), 95 %, camera noise only
     ci_bootstrap: dict           # key -> (low, high), 95 %, or None when too few runs
     correlation: list            # matrix, parameter order as keys
     singular_values: list
-    not_separable: list          # human-readable flags
+    not_separable: list          # human-readable flags (not_determined's reasons included)
+    not_determined: dict         # key -> reason
+    per_run: dict                # run -> {key: estimate when fitted alone}
+    between_runs: dict           # key -> {"tau", "Q", "I2", "p_value", "k"}, or {} with fewer than 3 runs
+    bounds: dict                 # key -> (low, high), the search range
     residual_rms: dict           # run -> {"x_mm", "y_mm", "theta_obj_deg"}
     excluded: dict               # run -> reason
     not_identifiable: dict
@@ -119,12 +137,58 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     return fun
 
 
-def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
-             bootstrap: int = 30, seed: int = 0, excluded: dict | None = None) -> FitResult:
-    """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring."""
-    import time
-
+def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None):
     from scipy.optimize import least_squares
+
+    return least_squares(_residual_fn(keys, base, runs, s_xy, s_th), start if x0 is None else x0, bounds=(lo, hi),
+                         loss="soft_l1", f_scale=1.0, x_scale=start * 0.01, diff_step=1e-6)
+
+
+def _jacobian_sd(res, n_params: int) -> tuple[np.ndarray, np.ndarray]:
+    """Standard deviations and covariance from the (loss-weighted) Jacobian, s² from the residuals."""
+    J, r = res.jac, res.fun
+    s2 = float(np.sum(r * r) / max(len(r) - n_params, 1))
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2
+    except np.linalg.LinAlgError:
+        return np.full(n_params, np.inf), np.full((n_params, n_params), np.nan)
+    return np.sqrt(np.clip(np.diag(cov), 0, None)), cov
+
+
+def random_effects(est: np.ndarray, sd: np.ndarray) -> dict:
+    """Between-run pooling of per-run estimates ``est`` with standard errors ``sd``.
+
+    DerSimonian–Laird τ², the Hartung–Knapp variance of the mean and its t quantile on
+    k − 1 degrees of freedom (for few runs), Cochran's Q with its χ² p-value and I².
+    Returns {"mean", "se", "t", "tau", "Q", "I2", "p_value", "k"}.
+    """
+    from scipy import stats
+
+    k = len(est)
+    v = np.maximum(sd, 1e-12) ** 2
+    w = 1 / v
+    fe = float(np.sum(w * est) / np.sum(w))
+    q = float(np.sum(w * (est - fe) ** 2))
+    c = float(np.sum(w) - np.sum(w * w) / np.sum(w))
+    tau2 = max(0.0, (q - (k - 1)) / c) if c > 0 else 0.0
+    ws = 1 / (v + tau2)
+    mu = float(np.sum(ws * est) / np.sum(ws))
+    hk = float(np.sum(ws * (est - mu) ** 2) / (k - 1) / np.sum(ws))
+    se = math.sqrt(max(hk, 1 / float(np.sum(ws))))        # never narrower than the fixed-effect error
+    return {"mean": mu, "se": se, "t": float(stats.t.ppf(0.975, k - 1)), "tau": math.sqrt(tau2), "Q": q,
+            "I2": max(0.0, (q - (k - 1)) / q) if q > 0 else 0.0, "p_value": float(stats.chi2.sf(q, k - 1)),
+            "k": k}
+
+
+def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
+             bootstrap: int = 30, seed: int = 0, excluded: dict | None = None,
+             determined_within: float = 0.1) -> FitResult:
+    """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring.
+
+    ``determined_within``: a parameter whose between-run 95 % half-width exceeds this
+    fraction of its value is reported not determined.
+    """
+    import time
 
     for k in keys:
         if k in NOT_IDENTIFIABLE:
@@ -134,27 +198,14 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     t0 = time.perf_counter()
     start = np.array([base.get(k) for k in keys], float)
     lo, hi = start * 0.7, start * 1.3
-    fun = _residual_fn(keys, base, runs, s_xy_mm, s_theta_deg)
-    res = least_squares(fun, start, bounds=(lo, hi), loss="soft_l1", f_scale=1.0, x_scale=start * 0.01,
-                        diff_step=1e-6)
+    n = len(keys)
+    res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi)
     est = res.x
-    r = fun(est)
-    J = res.jac
-    m, n = J.shape
-    dof = max(m - n, 1)
-    s2 = float(np.sum(r * r) / dof)
+    evals = int(res.nfev)
+    sd, cov = _jacobian_sd(res, n)
+    corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
     # scale columns by the parameter values: singular values of relative sensitivities
-    Js = J * est[None, :]
-    sv = np.linalg.svd(Js, compute_uv=False)
-    JtJ = J.T @ J
-    try:
-        cov = np.linalg.inv(JtJ) * s2
-        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-        corr = cov / np.outer(sd, sd)
-    except np.linalg.LinAlgError:
-        cov = np.full((n, n), np.nan)
-        sd = np.full(n, np.inf)
-        corr = np.full((n, n), np.nan)
+    sv = np.linalg.svd(res.jac * est[None, :], compute_uv=False)
     flags = []
     if sv[-1] < 1e-6 * sv[0]:
         flags.append(f"the Jacobian is rank deficient (singular values {', '.join(f'{v:.3g}' for v in sv)}): "
@@ -164,21 +215,54 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
                 flags.append(f"{keys[i]} and {keys[j]} are correlated {corr[i, j]:+.3f}: only a combination "
                              "of them is determined; their intervals are not to be read separately")
+
+    def at_bound(x, i):
+        return min(x[i] - lo[i], hi[i] - x[i]) < 1e-6 * abs(start[i])
+
     for i, k in enumerate(keys):
-        if min(est[i] - lo[i], hi[i] - est[i]) < 1e-6 * abs(start[i]):
+        if at_bound(est, i):
             flags.append(f"{k} stopped at the search bound ({est[i]:.4g}, range ±30 % of the start): "
                          "the data pull it further, or compensate another parameter; not a determination")
     ci_j = {k: (float(est[i] - 1.96 * sd[i]), float(est[i] + 1.96 * sd[i])) for i, k in enumerate(keys)}
+
+    # each run alone: do the runs agree on the hand?
+    per_run, per_sd = {}, []
+    for run in runs:
+        r1 = _fit(keys, base, [run], s_xy_mm, s_theta_deg, start, lo, hi, x0=est)
+        evals += int(r1.nfev)
+        per_run[run.name] = {k: float(v) for k, v in zip(keys, r1.x)}
+        per_sd.append(_jacobian_sd(r1, n)[0])
+    P, S = np.array([[v[k] for k in keys] for v in per_run.values()]), np.array(per_sd)
+    ci, between, not_determined = dict(ci_j), {}, {}
+    if len(runs) >= 3:
+        for i, k in enumerate(keys):
+            re_ = random_effects(P[:, i], S[:, i])
+            between[k] = {x: re_[x] for x in ("tau", "Q", "I2", "p_value", "k")}
+            half = max(re_["t"] * re_["se"], 1.96 * sd[i])
+            ci[k] = (float(est[i] - half), float(est[i] + half))
+            bound_runs = [name for name, v in zip(per_run, P) if at_bound(v, i)]
+            why = None
+            if bound_runs:
+                why = (f"fitted alone, {', '.join(bound_runs)} stop{'s' if len(bound_runs) == 1 else ''} at the "
+                       f"search bound")
+            elif half > determined_within * abs(est[i]):
+                why = f"the 95 % interval (±{half:.3g}) is wider than {determined_within:.0%} of the value"
+            if why:
+                not_determined[k] = (f"{k} is not determined by these runs: {why}; the runs alone give "
+                                     f"{P[:, i].min():.4g} .. {P[:, i].max():.4g} (I² = {re_['I2']:.0%}), so the "
+                                     "model error, not the camera, decides it")
+    else:
+        flags.append(f"only {len(runs)} run(s): the interval is the Jacobian's (camera noise only) and does not "
+                     "include the model error; fit three or more runs to measure it")
+    flags.extend(not_determined.values())
+
     ci_b = None
-    evals = int(res.nfev)
     if bootstrap and len(runs) >= 3:
         rng = np.random.default_rng(seed)
         draws = []
         for _ in range(bootstrap):
             pick = [runs[i] for i in rng.integers(0, len(runs), len(runs))]
-            f_b = _residual_fn(keys, base, pick, s_xy_mm, s_theta_deg)
-            rb = least_squares(f_b, est, bounds=(lo, hi), loss="soft_l1", f_scale=1.0, x_scale=start * 0.01,
-                               diff_step=1e-6)
+            rb = _fit(keys, base, pick, s_xy_mm, s_theta_deg, start, lo, hi, x0=est)
             draws.append(rb.x)
             evals += int(rb.nfev)
         d = np.array(draws)
@@ -191,7 +275,9 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         rms[run.name] = {c: float(np.sqrt(np.mean(e[:, j] ** 2)))
                          for j, c in enumerate(("x_mm", "y_mm", "theta_obj_deg"))}
     return FitResult(list(keys), {k: float(v) for k, v in zip(keys, start)},
-                     {k: float(v) for k, v in zip(keys, est)}, ci_j, ci_b, corr.tolist(), sv.tolist(), flags, rms,
+                     {k: float(v) for k, v in zip(keys, est)}, ci, ci_j, ci_b, corr.tolist(), sv.tolist(), flags,
+                     not_determined, per_run, between,
+                     {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
                      time.perf_counter() - t0)
 

@@ -9,7 +9,8 @@ import pytest
 
 from lmee.cli import main
 from lmee.errors import InputError
-from lmee.identify import end_point_metrics, identify, run_data_from_poses, sensitivity, sensitivity_slopes
+from lmee.identify import (end_point_metrics, identify, random_effects, run_data_from_poses, sensitivity,
+                           sensitivity_slopes)
 from lmee.params import load_params, with_overrides
 from lmee.simulation import simulate
 
@@ -40,13 +41,18 @@ def test_fit_recovers_known_geometry_with_intervals_that_cover_it(truth_runs):
     fit = identify(runs, ["hand.L_mm", "hand.d_fi_mm"], base, bootstrap=8)
     assert fit.estimate["hand.L_mm"] == pytest.approx(84.0, abs=0.01)
     assert fit.estimate["hand.d_fi_mm"] == pytest.approx(11.0, abs=0.01)
-    assert fit.not_separable == [] and fit.ci_bootstrap is not None
+    assert fit.not_separable == [] and fit.not_determined == {} and fit.ci_bootstrap is not None
     assert all(r["x_mm"] < 0.01 for r in fit.residual_rms.values())
+    # the runs fitted alone agree with each other: no model error to add (I² small)
+    for k in ("hand.L_mm", "hand.d_fi_mm"):
+        assert all(abs(v[k] - fit.estimate[k]) < 0.02 for v in fit.per_run.values())
+        assert fit.ci[k][1] - fit.ci[k][0] < 0.1
 
 
 def test_interval_coverage_over_seeded_repetitions():
     """95 % Jacobian intervals on LMEE-generated runs: they contain the truth in >= 9 of 10
-    seeded repetitions (self-consistent data: the model is the one that made them)."""
+    seeded repetitions (self-consistent data: the model is the one that made them), and so
+    does the reported interval, which is never narrower."""
     base = load_params()
     true = with_overrides(base, {"hand.L_mm": 84.0, "hand.d_fi_mm": 11.0})
     covered = {"hand.L_mm": 0, "hand.d_fi_mm": 0}
@@ -58,6 +64,7 @@ def test_interval_coverage_over_seeded_repetitions():
             lo, hi = fit.ci_jacobian[k]
             covered[k] += lo <= v <= hi
             assert hi - lo < 0.05
+            assert fit.ci[k][0] <= lo and hi <= fit.ci[k][1]
     assert covered["hand.L_mm"] >= 9 and covered["hand.d_fi_mm"] >= 9, covered
 
 
@@ -112,29 +119,76 @@ def test_sensitivity_of_the_end_point():
     assert len(t) == 10 and t["spread_mm"].notna().all()
 
 
+def test_random_effects_pooling():
+    """Agreeing runs pool to the fixed-effect mean; disagreeing runs widen the interval to
+    their spread (DerSimonian–Laird with Hartung–Knapp; Q, I²)."""
+    from scipy import stats
+
+    est, sd = np.array([1.0, 1.0, 1.0, 1.0]), np.full(4, 0.1)
+    r = random_effects(est, sd)
+    assert r["tau"] == 0 and r["I2"] == 0 and r["mean"] == pytest.approx(1.0)
+    assert r["se"] == pytest.approx(0.05)                       # sqrt(1 / sum(w)): never narrower
+    est = np.array([0.0, 1.0, 2.0, 3.0])
+    r = random_effects(est, sd)
+    assert r["Q"] == pytest.approx(np.sum((est - 1.5) ** 2) / 0.01)
+    assert r["I2"] > 0.99 and r["p_value"] < 1e-6
+    # with τ² dominating, the interval is the t interval of the runs' own spread
+    assert r["se"] == pytest.approx(np.std(est, ddof=1) / 2, rel=1e-3)
+    assert r["t"] == pytest.approx(stats.t.ppf(0.975, 3))
+
+
+def _rig_run(tmp_path, rep, g, hand):
+    """One simulated-rig run and its poses, through the user's commands (lmee rig run,
+    lmee extract) in a subprocess; the run file is removed once extracted (~55 MB)."""
+    import subprocess
+    import sys
+
+    run, poses = tmp_path / f"r{rep}-{g}.mcap", tmp_path / f"r{rep}-{g}.csv"
+    lmee = [sys.executable, "-m", "lmee.cli", "-q"]
+    subprocess.run([*lmee, "rig", "run", "--grasp-angle", str(g), "--step", "0.5", "-o", str(run),
+                    "--set", "sim.speed=50", "--set", f"sim.seed={rep * 10 + int(g * 10)}",
+                    "--set", "camera.frame_every_steps=2",
+                    "--set", f"sim.twin_hand={{L_mm: {hand[0]:.3f}, d_fi_mm: {hand[1]:.3f}}}"], check=True)
+    subprocess.run([*lmee, "extract", str(run), "-o", str(poses)], check=True)
+    run.chmod(0o644)
+    run.unlink()
+    return poses
+
+
 @pytest.mark.slow
-def test_fit_on_the_simulated_rig_with_a_known_twin_geometry(tmp_path):
-    """Runs from the simulated rig whose twin has L = 84, d_fi = 11 mm (not the defaults).
+def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
+    """Ten seeded repetitions, each five simulated-rig runs (2.4..7.2 deg, 0.5 deg steps)
+    whose twin has its own geometry drawn away from the defaults (L 81.99, d_fi 10 mm).
 
-    What holds today: L within 0.5 mm and inside its Jacobian interval (whose variance
-    includes the twin-vs-LMEE residuals); d_fi only within 2 mm (weakly determined and biased
-    on twin data: 11.9–12.5 mm, its interval 11.3–13.6 misses the truth). The issue's stronger
-    target — recovery within the camera noise, bootstrap intervals covering 9 of 10 seeds —
-    is open: the twin is deliberately not LMEE, and that model error (~0.7 mm RMS in x)
-    dominates the noise (see the issue's note).
+    The twin is not LMEE: its object sinks further in Op 1 and turns differently, as the
+    paper's real one did, and that model error — not the camera — dominates the residual.
+    What must hold: L is recovered within 0.5 mm, inside its interval in >= 9 of 10
+    repetitions, and never reported not determined; d_fi is never reported with false
+    precision — it is inside its interval or flagged not determined (on the twin it is
+    flagged: its per-run fits disagree, the model error decides it).
     """
-    from hardware.rig import load_rig_config, run_protocol
-    from lmee.extract import extract_poses
+    from concurrent.futures import ThreadPoolExecutor
 
-    base = load_params()
-    runs = []
-    for i, g in enumerate((2.4, 4.8, 7.2)):
-        cfg = load_rig_config("sim", overrides={"can.channel": f"ident-{i}", "sim.speed": "50", "sim.seed": str(i),
-                                                "sim.twin_hand": "{L_mm: 84.0, d_fi_mm: 11.0}"})
-        s = run_protocol(cfg, tmp_path / f"r{i}.mcap", g, step_deg=0.5)
-        runs.append(run_data_from_poses(extract_poses(s.path).table, f"g{g}", step_deg=0.5))
-    fit = identify(runs, ["hand.L_mm", "hand.d_fi_mm"], base, bootstrap=0)
-    assert abs(fit.estimate["hand.L_mm"] - 84.0) < 0.5
-    assert abs(fit.estimate["hand.d_fi_mm"] - 11.0) < 2.0
-    lo, hi = fit.ci_jacobian["hand.L_mm"]
-    assert lo <= 84.0 <= hi, (lo, hi)
+    rng = np.random.default_rng(2026)
+    truths = [(float(rng.uniform(79, 85)), float(rng.uniform(9, 12))) for _ in range(10)]
+    with ThreadPoolExecutor(max_workers=2) as ex:          # two subprocesses at a time, one per core
+        futures = {(rep, g): ex.submit(_rig_run, tmp_path, rep, g, truths[rep])
+                   for rep in range(10) for g in (2.4, 3.6, 4.8, 6.0, 7.2)}
+        poses = {key: f.result() for key, f in futures.items()}
+    covered, lines = 0, []
+    for rep, (L, d) in enumerate(truths):
+        out = tmp_path / f"fit{rep}.json"
+        files = [str(poses[(rep, g)]) for g in (2.4, 3.6, 4.8, 6.0, 7.2)]
+        assert main(["-q", "identify", *files, "--step", "0.5", "--bootstrap", "0", "-o", str(out)]) == 0
+        fit = json.loads(out.read_text())["fit"]
+        eL, (lo, hi) = fit["estimate"]["hand.L_mm"], fit["ci"]["hand.L_mm"]
+        lines.append(f"L {L:.2f} -> {eL:.3f} [{lo:.2f}, {hi:.2f}]; d_fi {d:.2f} -> "
+                     f"{fit['estimate']['hand.d_fi_mm']:.2f} {fit['ci']['hand.d_fi_mm']} "
+                     f"{'not determined' if 'hand.d_fi_mm' in fit['not_determined'] else ''}")
+        assert abs(eL - L) < 0.5, lines[-1]
+        assert "hand.L_mm" not in fit["not_determined"], lines[-1]
+        covered += lo <= L <= hi
+        dlo, dhi = fit["ci"]["hand.d_fi_mm"]
+        assert dlo <= d <= dhi or "hand.d_fi_mm" in fit["not_determined"], lines[-1]
+    print("\n".join(lines))
+    assert covered >= 9, "\n".join(lines)

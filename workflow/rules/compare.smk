@@ -48,6 +48,7 @@ rule identify:
         runs=COMPARABLE,
         fit_keys=config["identify"]["params"],
         bootstrap=config["identify"]["bootstrap"],
+        determined_within=config["identify"]["determined_within"],
         step=config["protocol_step_deg"],
     conda:
         "../envs/lmee.yaml"

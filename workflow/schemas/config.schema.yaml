@@ -119,6 +119,7 @@ properties:
         items: {enum: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm, object.W_mm]}
         default: [hand.L_mm, hand.d_fi_mm]
       bootstrap: {description: Bootstrap refits over runs (0 for none)., type: integer, minimum: 0, default: 30}
+      determined_within: {description: "Report a parameter not determined when its 95 % interval (model error included) is wider than ± this fraction of its value.", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1}
   sensitivity:
     description: How the end-point claim moves with each parameter (lmee.identify.sensitivity).
     type: object

@@ -20,7 +20,8 @@ for name, f in zip(p.runs, snakemake.input.poses):  # noqa: F821
         runs.append(run_data_from_poses(read_csv(f), name, p.step))
     except InputError as exc:
         excluded[name] = str(exc)
-fit = identify(runs, list(p.fit_keys), base, bootstrap=p.bootstrap, excluded=excluded)
+fit = identify(runs, list(p.fit_keys), base, bootstrap=p.bootstrap, excluded=excluded,
+               determined_within=p.determined_within)
 doc = {"provenance": dict(PROV), "configured": {k: base.get(k) for k in p.fit_keys},
        "provenance_of_configured": {k: base.provenance.get(k, "assumed") for k in p.fit_keys}, "fit": fit.as_dict()}
 with open(snakemake.output.fit, "w") as fh:  # noqa: F821

@@ -39,28 +39,33 @@ fitted = with_overrides(load_params(cfg["params"]), est)
 angles = sorted({e["grasp_angle_deg"] for e in doc["ends"]})
 m_fit, _ = end_point_metrics(fitted, angles, cfg["simulation"]["step_deg"] or cfg["protocol_step_deg"])
 var = 0.0
+undetermined = f.get("not_determined", {})
 for k in est:
-    ci = (f["ci_bootstrap"] or f["ci_jacobian"])[k]
-    half = 0.5 * (ci[1] - ci[0])
+    # a parameter the runs do not determine counts with its whole search range
+    lo, hi = f["bounds"][k] if k in undetermined else f["ci"][k]
     slope = float(slopes.loc[k, "d_mean_abs_x_per_unit"]) if k in slopes.index else 0.0
-    var += (slope * half) ** 2
+    var += (slope * 0.5 * (hi - lo)) ** 2
 delta = math.sqrt(var)
 tol = c["tolerance_mm"]
 survives = abs(m_fit - c["end_point_mm"]) + delta <= tol
 lines += ["", "## The hand identified from the runs", "",
-          "| parameter | configured | fitted | 95 % interval (Jacobian) | 95 % interval (bootstrap) |",
-          "|---|---|---|---|---|"]
+          "The 95 % interval includes the model error: each run is also fitted alone, and where the runs "
+          "disagree more than the camera noise allows, the interval is their spread (random effects). "
+          "The Jacobian interval beside it is the camera noise alone.", "",
+          "| parameter | configured | fitted | 95 % interval | Jacobian only | bootstrap over runs |",
+          "|---|---|---|---|---|---|"]
 for k, v in est.items():
-    cj = f["ci_jacobian"][k]
-    cb = (f["ci_bootstrap"] or {}).get(k)
-    lines.append(f"| {k} | {fit['configured'][k]:g} ({fit['provenance_of_configured'][k]}) | {v:.3f} | "
+    ci, cj, cb = f["ci"][k], f["ci_jacobian"][k], (f["ci_bootstrap"] or {}).get(k)
+    shown = "**not determined**" if k in undetermined else f"{ci[0]:.3f} .. {ci[1]:.3f}"
+    lines.append(f"| {k} | {fit['configured'][k]:g} ({fit['provenance_of_configured'][k]}) | {v:.3f} | {shown} | "
                  f"{cj[0]:.3f} .. {cj[1]:.3f} | " + (f"{cb[0]:.3f} .. {cb[1]:.3f}" if cb else "—") + " |")
 for flag in f["not_separable"]:
-    lines.append(f"- not separable: {flag}")
+    lines.append(f"- {flag}")
 for run, why in f["excluded"].items():
     lines.append(f"- excluded: {why}")
 lines += ["", f"With the fitted hand the LMEE end point is {m_fit:.2f} ± {delta:.2f} mm (the parameters' 95 % "
-          f"intervals through the sensitivities); the claim **{'survives' if survives else 'does not survive'}** "
+          "intervals through the sensitivities; a parameter not determined with its whole search range); "
+          f"the claim **{'survives' if survives else 'does not survive'}** "
           f"the parameter uncertainty at the tolerance of {tol:.2f} mm."]
 with open(snakemake.output.summary, "w") as f:  # noqa: F821
     f.write("\n".join(lines) + "\n")
