@@ -20,7 +20,11 @@ Jacobian errors allow, the difference is model discrepancy and the reported inte
 the Hartung–Knapp t interval on k − 1 degrees of freedom; Cochran's Q and I² reported).
 A parameter whose runs disagree by more than ``determined_within`` of its value, or whose
 fit on one run stops at the search bound, is reported *not determined*: the model cannot
-pin it down from these runs, whatever the camera noise.
+pin it down from these runs, whatever the camera noise. The other parameters are then
+refitted with it fixed at either end of its interval, and their intervals widened to cover
+those fits: a free parameter that another compensates makes that one uncertain too.
+A bias common to all runs (the model wrong the same way at every grasp angle) is not
+measured by any of this; see the README for what it is on the simulated rig.
 
 ``hand.E_MPa`` is not identifiable from kinematics: it scales both fingertips' energy (eq. 12)
 by the same factor, so the energy minimum — the path — does not depend on it. It is refused
@@ -109,6 +113,7 @@ class FitResult:
     not_determined: dict         # key -> reason
     per_run: dict                # run -> {key: estimate when fitted alone}
     between_runs: dict           # key -> {"tau", "Q", "I2", "p_value", "k"}, or {} with fewer than 3 runs
+    profiled: dict               # not-determined key -> {"fixed_at": [lo, hi], "estimates": [{key: value}, ...]}
     bounds: dict                 # key -> (low, high), the search range
     residual_rms: dict           # run -> {"x_mm", "y_mm", "theta_obj_deg"}
     excluded: dict               # run -> reason
@@ -182,7 +187,7 @@ def random_effects(est: np.ndarray, sd: np.ndarray) -> dict:
 
 def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
              bootstrap: int = 30, seed: int = 0, excluded: dict | None = None,
-             determined_within: float = 0.1) -> FitResult:
+             determined_within: float = 0.1, profile: bool = True) -> FitResult:
     """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring.
 
     ``determined_within``: a parameter whose between-run 95 % half-width exceeds this
@@ -256,6 +261,24 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      "include the model error; fit three or more runs to measure it")
     flags.extend(not_determined.values())
 
+    # a parameter left free by the data makes the others uncertain too: refit them with it
+    # fixed at each end of its interval (within the search range) and widen their intervals
+    profiled = {}
+    free = [k for k in keys if k not in not_determined]
+    if profile and free and not_determined:
+        fixed_est = {k: float(est[keys.index(k)]) for k in not_determined}
+        for j in not_determined:
+            i = keys.index(j)
+            ends = (float(max(ci[j][0], lo[i])), float(min(ci[j][1], hi[i])))
+            profiled[j] = {"fixed_at": list(ends), "estimates": []}
+            for v in ends:
+                sub = identify(runs, free, with_overrides(base, {**fixed_est, j: v}), s_xy_mm, s_theta_deg,
+                               bootstrap=0, determined_within=determined_within, profile=False)
+                evals += sub.evaluations
+                profiled[j]["estimates"].append(sub.estimate)
+                for k in free:
+                    ci[k] = (min(ci[k][0], sub.ci[k][0]), max(ci[k][1], sub.ci[k][1]))
+
     ci_b = None
     if bootstrap and len(runs) >= 3:
         rng = np.random.default_rng(seed)
@@ -276,7 +299,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                          for j, c in enumerate(("x_mm", "y_mm", "theta_obj_deg"))}
     return FitResult(list(keys), {k: float(v) for k, v in zip(keys, start)},
                      {k: float(v) for k, v in zip(keys, est)}, ci, ci_j, ci_b, corr.tolist(), sv.tolist(), flags,
-                     not_determined, per_run, between,
+                     not_determined, per_run, between, profiled,
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
                      time.perf_counter() - t0)

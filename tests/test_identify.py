@@ -119,6 +119,22 @@ def test_sensitivity_of_the_end_point():
     assert len(t) == 10 and t["spread_mm"].notna().all()
 
 
+def test_an_undetermined_parameter_widens_the_others(truth_runs):
+    """When d_fi is reported not determined (here by demanding a precision of 5e-5 of the value), L is refitted
+    with d_fi at either end of d_fi's interval and L's interval covers those fits."""
+    base, runs = truth_runs
+    fit = identify(runs, ["hand.L_mm", "hand.d_fi_mm"], base, bootstrap=0, determined_within=5e-5)
+    assert list(fit.not_determined) == ["hand.d_fi_mm"]
+    prof = fit.profiled["hand.d_fi_mm"]
+    lo_d, hi_d = prof["fixed_at"]
+    assert lo_d < 11.0 < hi_d
+    Ls = [e["hand.L_mm"] for e in prof["estimates"]]
+    assert Ls[0] != pytest.approx(Ls[1], abs=1e-4)                  # L compensates d_fi
+    lo, hi = fit.ci["hand.L_mm"]
+    assert lo < min(Ls) and max(Ls) < hi
+    assert lo <= fit.ci_jacobian["hand.L_mm"][0] and fit.ci_jacobian["hand.L_mm"][1] <= hi
+
+
 def test_random_effects_pooling():
     """Agreeing runs pool to the fixed-effect mean; disagreeing runs widen the interval to
     their spread (DerSimonian–Laird with Hartung–Knapp; Q, I²)."""
@@ -165,7 +181,8 @@ def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
     What must hold: L is recovered within 0.5 mm, inside its interval in >= 9 of 10
     repetitions, and never reported not determined; d_fi is never reported with false
     precision — it is inside its interval or flagged not determined (on the twin it is
-    flagged: its per-run fits disagree, the model error decides it).
+    flagged: its per-run fits disagree, the model error decides it, and L's interval then
+    includes the refits with d_fi at either end of d_fi's interval).
     """
     from concurrent.futures import ThreadPoolExecutor
 
