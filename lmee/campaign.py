@@ -16,7 +16,7 @@ from pathlib import Path
 
 from lmee.errors import ConfigError
 
-__all__ = ["validate_campaign", "config_hash", "PlannedRun", "plan_runs", "run_id_for", "read_run_angle"]
+__all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "run_id_for", "read_run_angle"]
 
 
 def _with_defaults(validator_class):
@@ -73,6 +73,18 @@ def config_hash(config: dict) -> str:
     """12 hex digits of the SHA-256 of the config's canonical JSON."""
     canon = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(canon.encode()).hexdigest()[:12]
+
+
+def code_fingerprint(package_dir) -> str:
+    """12 hex digits of the SHA-256 over a package's ``*.py`` files (paths and contents):
+    what the analysis rules depend on besides their inputs and parameters."""
+    from pathlib import Path
+
+    root = Path(package_dir)
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
 
 
 @dataclass(frozen=True)
@@ -147,7 +159,8 @@ def provenance_line(prov: dict) -> str:
         rig = "lab rig (physical hand)"
     elif rig == "archive":
         rig = "archived runs (see each run's rig metadata)"
-    return f"data: {rig} | config {prov.get('config_hash', '?')} | lmee {prov.get('lmee_version', '?')}"
+    code = f" (code {prov['lmee_code']})" if prov.get("lmee_code") else ""
+    return f"data: {rig} | config {prov.get('config_hash', '?')} | lmee {prov.get('lmee_version', '?')}{code}"
 
 
 def script_logging(snakemake) -> None:

@@ -122,6 +122,35 @@ def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_p
     assert "sensitivity" not in jobs              # depends on the parameters only
 
 
+def test_a_change_of_lmee_code_reruns_the_analysis_never_the_acquisition(campaign, tmp_path):
+    """Outputs say which lmee made them (a code fingerprint in the provenance line); after
+    a change to lmee every analysis rule reruns, and no run is re-recorded. In a copy of the
+    workflow with its metadata (mtimes kept), so the repository is untouched."""
+    cfg, out = campaign
+    from lmee.campaign import code_fingerprint
+
+    assert f"(code {code_fingerprint(REPO / 'lmee')})" in (out / "summary.md").read_text()
+    copy = tmp_path / "repo"
+    copy.mkdir()
+    for name in ("Snakefile", "workflow", "config", "lmee", ".snakemake"):
+        src = REPO / name
+        (shutil.copytree(src, copy / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "conda*"))
+         if src.is_dir() else shutil.copy2(src, copy / name))
+
+    def dry():
+        p = subprocess.run([*SNAKEMAKE, "-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg)],
+                           cwd=copy, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        return p.stdout
+
+    assert "Nothing to be done" in dry()                       # the copy sees the same state
+    with open(copy / "lmee" / "analysis.py", "a") as f:
+        f.write("\n# a change\n")
+    jobs = jobs_of(dry())
+    assert "acquire" not in jobs
+    assert {"extract", "truth", "simulate", "compare", "figures", "identify", "summary"} <= set(jobs)
+
+
 def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_path):
     cfg, out = campaign
     more = yaml.safe_load(cfg.read_text())

@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 
 from lmee import __version__ as LMEE_VERSION
-from lmee.campaign import config_hash, plan_runs, validate_campaign
+from lmee.campaign import code_fingerprint, config_hash, plan_runs, validate_campaign
 from lmee.errors import ConfigError
 
 _SCHEMA = Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml"
@@ -21,11 +21,16 @@ R = f"{config['results']}/{config['campaign']}"
 ARCHIVE = config["archive"] is not None
 SIMULATED = (config["rig"] == "sim") and not ARCHIVE
 CONFIG_HASH = config_hash(_validated)
+# the analysis rules carry this as a parameter, so a change of lmee's code reruns them (the
+# profiles' rerun triggers leave out "code", which sees the rule scripts only); acquisition
+# never depends on it: a recorded run is not re-recorded because the analysis changed
+LMEE_CODE = code_fingerprint(Path(workflow.basedir) / "lmee")
 PROVENANCE = {
     "rig": "archive" if ARCHIVE else config["rig"],
     "simulated": SIMULATED,
     "config_hash": CONFIG_HASH,
     "lmee_version": LMEE_VERSION,
+    "lmee_code": LMEE_CODE,
 }
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
 

@@ -10,6 +10,7 @@ rule compare:
         endpoints_md=report(f"{R}/endpoints.md", caption="../report/endpoints.rst", category="2. End points"),
         comparison=report(f"{R}/comparison.csv", caption="../report/comparison.rst", category="2. End points"),
     params:
+        lmee_code=LMEE_CODE,
         runs=COMPARABLE,
         angles={r: RUN_BY_ID[r].grasp_angle_deg for r in COMPARABLE},
         sim_angles=ANGLES,
@@ -29,6 +30,7 @@ rule accuracy:
     output:
         table=report(f"{R}/accuracy.csv", caption="../report/accuracy.rst", category="4. Extraction accuracy"),
     params:
+        lmee_code=LMEE_CODE,
         runs=RUN_IDS,
     conda:
         "../envs/lmee.yaml"
@@ -45,6 +47,7 @@ rule identify:
     output:
         fit=report(f"{R}/fit.json", caption="../report/identify.rst", category="5. The hand identified"),
     params:
+        lmee_code=LMEE_CODE,
         runs=COMPARABLE,
         fit_keys=config["identify"]["params"],
         bootstrap=config["identify"]["bootstrap"],
@@ -68,6 +71,7 @@ rule sensitivity:
         table=f"{R}/sensitivity.csv",
         tornado=report(f"{R}/tornado.png", caption="../report/sensitivity.rst", category="5. The hand identified"),
     params:
+        lmee_code=LMEE_CODE,
         sweep_keys=config["sensitivity"]["params"],
         rel_range=config["sensitivity"]["rel_range"],
         points=config["sensitivity"]["points"],
@@ -96,6 +100,7 @@ rule figures:
         fig8_pdf=f"{R}/fig8.pdf",
         fig9=report(f"{R}/fig9.png", caption="../report/fig9.rst", category="1. Figures"),
     params:
+        lmee_code=LMEE_CODE,
         runs=COMPARABLE,
         angles={r: RUN_BY_ID[r].grasp_angle_deg for r in COMPARABLE},
         sim_angles=ANGLES,

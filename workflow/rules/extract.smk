@@ -7,6 +7,7 @@ rule extract:
     output:
         poses=f"{R}/poses/{{run}}.csv",
     params:
+        lmee_code=LMEE_CODE,
         vision=config["vision"],
         marker=config["marker"],
         calibration=config["calibration"],
@@ -27,6 +28,8 @@ rule truth:
         run=run_file,
     output:
         truth=f"{R}/truth/{{run}}.csv",
+    params:
+        lmee_code=LMEE_CODE,
     conda:
         "../envs/lmee.yaml"
     log:

@@ -9,6 +9,7 @@ rule summary:
     output:
         summary=report(f"{R}/summary.md", caption="../report/summary.rst", category="0. Summary"),
     params:
+        lmee_code=LMEE_CODE,
         config=_validated,
     conda:
         "../envs/lmee.yaml"

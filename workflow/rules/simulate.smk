@@ -7,6 +7,7 @@ rule simulate:
     output:
         sim=f"{R}/sim/g{{angle}}deg.csv",
     params:
+        lmee_code=LMEE_CODE,
         solver=config["simulation"]["solver"],
         step=SIM_STEP,
     conda:
@@ -27,6 +28,7 @@ rule appendix:
         fig=report(f"{R}/appendix.png", caption="../report/appendix.rst", category="3. Appendix check"),
         table=f"{R}/appendix.csv",
     params:
+        lmee_code=LMEE_CODE,
     conda:
         "../envs/lmee.yaml"
     log:
