@@ -85,7 +85,13 @@ def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
             raise InputError(f"{name}: operation {o} cycle {c} is not in the protocol of {g:g} deg")
         pj = np.c_[path.theta_r_deg[cand], path.theta_l_deg[cand]]
         fj = grp[["theta_r_deg", "theta_l_deg"]].to_numpy()
-        near = np.argmin(((fj[:, None, :] - pj[None, :, :]) ** 2).sum(axis=2), axis=1)
+        dist2 = ((fj[:, None, :] - pj[None, :, :]) ** 2).sum(axis=2)
+        near = np.argmin(dist2, axis=1)
+        off = float(np.sqrt(dist2[np.arange(len(near)), near].max()))
+        if off > max(0.25 * step_deg, 0.01):
+            raise InputError(f"{name}: operation {o} cycle {c} has frames {off:.3g} deg away from every basic motion "
+                             f"of the {g:g} deg protocol at {step_deg:g} deg steps; was it recorded at another step "
+                             "(--step)?")
         idx[np.flatnonzero(t.index.isin(grp.index))] = cand[near]
     meas = t[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy(dtype=float)
     return RunData(name, g, step_deg, idx, meas, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg))

@@ -106,6 +106,15 @@ def test_a_mostly_bad_run_is_excluded_with_a_reason(tmp_path):
     assert main(["identify", str(files[0]), "--params", "hand.E_MPa", "-o", str(tmp_path / "e.json")]) == 2
 
 
+def test_a_run_at_another_step_is_refused_naming_the_step(tmp_path):
+    base = load_params()
+    t = simulate(4.8, base, 0.5)
+    t["ok"] = True
+    run_data_from_poses(t, "r", step_deg=0.5)                      # its own step: fine
+    with pytest.raises(InputError, match=r"r: operation 1 .* at 0.1 deg steps; was it recorded at another step"):
+        run_data_from_poses(t, "r", step_deg=0.1)
+
+
 def test_sensitivity_of_the_end_point():
     base = load_params()
     t = sensitivity(base, ["hand.L_mm", "hand.d_fi_mm"], rel_range=0.05, points=5, angles=ANGLES, step_deg=0.2,
