@@ -102,6 +102,8 @@ def test_reduced_campaign_outputs(campaign):
     assert "the claim **survives**" in summary or "the claim **does not survive**" in summary
     fit = json.loads((out / "fit.json").read_text())
     assert set(fit["fit"]["estimate"]) == {"hand.L_mm", "hand.d_fi_mm"}
+    for run in fit["fit"]["residual_rms"]:                   # each run's residual and own fit are shown
+        assert f"| {run} | " in summary
     assert 70 < fit["fit"]["estimate"]["hand.L_mm"] < 95 and fit["configured"]["hand.L_mm"] == pytest.approx(81.99)
     assert (out / "tornado.png").stat().st_size > 20_000
     sens = pd.read_csv(out / "sensitivity.csv", comment="#").set_index("key")

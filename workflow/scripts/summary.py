@@ -59,6 +59,11 @@ for k, v in est.items():
     shown = "**not determined**" if k in undetermined else f"{ci[0]:.3f} .. {ci[1]:.3f}"
     lines.append(f"| {k} | {fit['configured'][k]:g} ({fit['provenance_of_configured'][k]}) | {v:.3f} | {shown} | "
                  f"{cj[0]:.3f} .. {cj[1]:.3f} | " + (f"{cb[0]:.3f} .. {cb[1]:.3f}" if cb else "—") + " |")
+lines += ["", "| run | RMS residual x, y (mm), θ (deg) | fitted alone |", "|---|---|---|"]
+for run, r in f["residual_rms"].items():
+    alone = ", ".join(f"{k.split('.')[-1]} {v:.3f}" for k, v in f["per_run"].get(run, {}).items())
+    lines.append(f"| {run} | {r['x_mm']:.3f}, {r['y_mm']:.3f}, {r['theta_obj_deg']:.2f} | {alone} |")
+lines.append("")
 for flag in f["not_separable"]:
     lines.append(f"- {flag}")
 for run, why in f["excluded"].items():
