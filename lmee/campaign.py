@@ -160,7 +160,8 @@ def provenance_line(prov: dict) -> str:
     elif rig == "archive":
         rig = "archived runs (see each run's rig metadata)"
     code = f" (code {prov['lmee_code']})" if prov.get("lmee_code") else ""
-    return f"data: {rig} | config {prov.get('config_hash', '?')} | lmee {prov.get('lmee_version', '?')}{code}"
+    config = f" | config {prov['config_hash']}" if prov.get("config_hash") else ""
+    return f"data: {rig}{config} | lmee {prov.get('lmee_version', '?')}{code}"
 
 
 def script_logging(snakemake) -> None:

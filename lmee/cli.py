@@ -109,7 +109,14 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     res = extract_poses(args.run, settings, progress=progress)
     if progress is not None and sys.stderr.isatty():
         sys.stderr.write("\n")
-    write_atomically(out, lambda p: res.table.to_csv(p, index=False, float_format="%.9g"))
+    from lmee import __version__
+    from lmee.campaign import provenance_line
+    from lmee.extract import write_poses
+
+    kind = res.run.get("rig_kind", "?")
+    prov = provenance_line({"rig": kind, "simulated": bool(res.run.get("simulated")),
+                            "lmee_version": __version__}) + f" | run file {Path(args.run).name}"
+    write_atomically(out, lambda p: write_poses(res.table, p, prov, res.run))
     bad = ", ".join(f"{n} {r}" for r, n in sorted(res.bad_reasons.items())) or "none"
     cal = res.calibration
     how = "none" if cal is None else f"{cal.method} ({cal.mm_per_px:.4f} mm/px, rotation {cal.rotation_deg:.2f} deg)"
@@ -130,6 +137,23 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     print(f"{args.output}: kept {rep.kept_messages}{expected} messages and {rep.kept_metadata} metadata "
           f"records; input was {state}; {rep.lost_bytes} bytes after the last complete record discarded")
     return 3 if rep.lost_something else 0
+
+
+def _pose_table_step(path, given: float | None) -> float:
+    """The basic motion of a pose table's run: its ``# run:`` header, or --step; both must agree."""
+    from lmee.extract import read_pose_header
+    from lmee.runfile import RunFileError
+
+    try:
+        recorded = read_pose_header(path).get("protocol_step_deg")
+    except RunFileError as exc:
+        raise InputError(str(exc)) from None
+    if recorded is None and given is None:
+        raise InputError(f"{path}: the table does not say its run's basic motion (no '# run:' header from "
+                         "lmee extract); give --step")
+    if recorded is not None and given is not None and abs(float(recorded) - given) > 1e-9:
+        raise InputError(f"{path}: --step {given:g} but the run was recorded at {float(recorded):g} deg steps")
+    return float(recorded if recorded is not None else given)
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
@@ -153,8 +177,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         missing = {"op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"} - set(table)
         if missing:
             raise InputError(f"{f}: not a pose table from lmee extract (missing {', '.join(sorted(missing))})")
+        step = _pose_table_step(f, args.step)
         try:
-            runs.append(run_data_from_poses(table, str(f), args.step))
+            runs.append(run_data_from_poses(table, str(f), step))
         except InputError as exc:
             excluded[str(f)] = str(exc)
             log.warning("%s", exc)
@@ -233,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--params", default="hand.L_mm,hand.d_fi_mm", metavar="KEYS",
                      help="comma-separated keys to fit (default hand.L_mm,hand.d_fi_mm); hand.E_MPa is refused")
     idf.add_argument("--config", metavar="FILE", help="starting parameters (default config/hand.yaml)")
-    idf.add_argument("--step", type=float, default=0.1, metavar="DEG", help="the runs' basic motion (default 0.1)")
+    idf.add_argument("--step", type=float, default=None, metavar="DEG",
+                     help="the runs' basic motion (default: from each table's header, written by lmee extract)")
     idf.add_argument("--bootstrap", type=int, default=30, metavar="N", help="bootstrap resamples over runs (0: none)")
     idf.add_argument("--determined-within", type=float, default=0.1, metavar="FRACTION",
                      help="report a parameter not determined when its interval's half-width exceeds this "

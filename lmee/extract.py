@@ -16,7 +16,7 @@ import dataclasses
 import json
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -113,6 +113,36 @@ class ExtractResult:
     frames: int
     ok_frames: int
     bad_reasons: dict
+    run: dict = field(default_factory=dict)   # what the run file says of itself (RUN_KEYS)
+
+
+# written into a pose table's header, so that its analysis needs no outside knowledge
+RUN_KEYS = ("run_id", "grasp_angle_deg", "protocol_step_deg", "rig_kind", "simulated", "lmee_version")
+
+
+def write_poses(table, path, provenance: str | None = None, run: Mapping | None = None) -> None:
+    """A pose table as CSV after ``#`` header lines: the provenance line, and ``# run: {json}``
+    with the run's :data:`RUN_KEYS` (read with comment='#'; :func:`read_pose_header`)."""
+    with open(path, "w") as f:
+        if provenance:
+            f.write(f"# {provenance}\n")
+        if run:
+            f.write(f"# run: {json.dumps({k: run[k] for k in RUN_KEYS if k in run}, sort_keys=True)}\n")
+        table.to_csv(f, index=False, float_format="%.9g")
+
+
+def read_pose_header(path) -> dict:
+    """The ``# run:`` record of a pose table ({} when it has none)."""
+    with open(path) as f:
+        for line in f:
+            if not line.startswith("#"):
+                break
+            if line.startswith("# run: "):
+                try:
+                    return dict(json.loads(line[len("# run: "):]))
+                except ValueError:
+                    raise RunFileError(f"{path}: unreadable '# run:' header line") from None
+    return {}
 
 
 def _bad_frame(reason: str) -> BlobMeasurement:
@@ -209,7 +239,9 @@ def extract_poses(path, settings: ExtractSettings | None = None,
         if not b.ok:
             key = b.reason.split(" (")[0]
             reasons[key] = reasons.get(key, 0) + 1
-    return ExtractResult(table, cal, reader.complete, reader.problem, len(blobs), int(ok.sum()), reasons)
+    run = reader.metadata.get("run", {})
+    return ExtractResult(table, cal, reader.complete, reader.problem, len(blobs), int(ok.sum()), reasons,
+                         {k: run[k] for k in RUN_KEYS if k in run})
 
 
 def _json(raw: bytes, reader: RunReader, topic: str) -> dict:

@@ -214,7 +214,8 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     est = res.x
     evals = int(res.nfev)
     sd, cov = _jacobian_sd(res, n)
-    corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
+    with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
+        corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
     # scale columns by the parameter values: singular values of relative sensitivities
     sv = np.linalg.svd(res.jac * est[None, :], compute_uv=False)
     flags = []

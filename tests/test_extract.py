@@ -9,7 +9,7 @@ import pytest
 from hardware.sim.camera import PinholeCamera, render_checkerboard
 from lmee.calibration import Calibration, CalibrationSettings, calibrate_checkerboard
 from lmee.cli import main
-from lmee.extract import POSE_COLUMNS, extract_poses, settings_from_mapping
+from lmee.extract import POSE_COLUMNS, extract_poses, read_pose_header, settings_from_mapping
 from lmee.errors import ConfigError
 from runs import synthetic_poses, write_synthetic_run
 
@@ -137,8 +137,11 @@ def test_extract_cli(run_file, tmp_path, capsys):
     path, poses = run_file
     out = tmp_path / "poses.csv"
     assert main(["extract", str(path), "--set", "vision.threshold=110", "-o", str(out)]) == 0
-    t = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    t = pd.read_csv(out, comment="#", keep_default_na=False, na_values=[""])
     assert list(t.columns) == list(POSE_COLUMNS) and len(t) == len(poses)
+    head = out.read_text().splitlines()[:2]
+    assert head[0].startswith("# data: ") and f"run file {path.name}" in head[0]
+    assert read_pose_header(out)["run_id"] == "test"             # what the synthetic run's metadata says
     assert main(["extract", str(path), "--set", "vision.threshold=abc", "-o", str(tmp_path / "x.csv")]) == 2
     assert "vision.threshold" in capsys.readouterr().err
     foreign = tmp_path / "foreign.mcap"

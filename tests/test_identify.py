@@ -9,6 +9,7 @@ import pytest
 
 from lmee.cli import main
 from lmee.errors import InputError
+from lmee.extract import write_poses
 from lmee.identify import (end_point_metrics, identify, random_effects, run_data_from_poses, sensitivity,
                            sensitivity_slopes)
 from lmee.params import load_params, with_overrides
@@ -97,7 +98,7 @@ def test_a_mostly_bad_run_is_excluded_with_a_reason(tmp_path):
     files = []
     for name, t in (("good", good), ("bad", bad)):
         files.append(tmp_path / f"{name}.csv")
-        t.to_csv(files[-1], index=False)
+        write_poses(t, files[-1], run={"protocol_step_deg": 0.1, "run_id": name})
     out = tmp_path / "fit.json"
     assert main(["identify", *map(str, files), "--params", "hand.L_mm", "--bootstrap", "0", "-o", str(out)]) == 0
     doc = json.loads(out.read_text())["fit"]
@@ -113,6 +114,23 @@ def test_a_run_at_another_step_is_refused_naming_the_step(tmp_path):
     run_data_from_poses(t, "r", step_deg=0.5)                      # its own step: fine
     with pytest.raises(InputError, match=r"r: operation 1 .* at 0.1 deg steps; was it recorded at another step"):
         run_data_from_poses(t, "r", step_deg=0.1)
+
+
+def test_the_step_comes_from_the_table_header_or_from_step(tmp_path, capsys):
+    base = load_params()
+    t = simulate(4.8, base, 0.5)
+    t["ok"] = True
+    with_header, bare = tmp_path / "h.csv", tmp_path / "b.csv"
+    write_poses(t, with_header, "data: test", {"protocol_step_deg": 0.5})
+    t.to_csv(bare, index=False)
+    fit = ["--params", "hand.L_mm", "--bootstrap", "0", "-o", str(tmp_path / "f.json")]
+    assert main(["identify", str(with_header), *fit]) == 0                       # 0.5 from the header
+    assert json.loads((tmp_path / "f.json").read_text())["fit"]["residual_rms"][str(with_header)]["x_mm"] < 1e-6
+    assert main(["identify", str(bare), "--step", "0.5", *fit]) == 0
+    assert main(["identify", str(bare), *fit]) == 2
+    assert "b.csv: the table does not say its run's basic motion" in capsys.readouterr().err
+    assert main(["identify", str(with_header), "--step", "0.1", *fit]) == 2
+    assert "--step 0.1 but the run was recorded at 0.5 deg steps" in capsys.readouterr().err
 
 
 def test_sensitivity_of_the_end_point():
@@ -205,7 +223,7 @@ def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
     for rep, (L, d) in enumerate(truths):
         out = tmp_path / f"fit{rep}.json"
         files = [str(poses[(rep, g)]) for g in (2.4, 3.6, 4.8, 6.0, 7.2)]
-        assert main(["-q", "identify", *files, "--step", "0.5", "--bootstrap", "0", "-o", str(out)]) == 0
+        assert main(["-q", "identify", *files, "--bootstrap", "0", "-o", str(out)]) == 0    # step from the tables
         fit = json.loads(out.read_text())["fit"]
         eL, (lo, hi) = fit["estimate"]["hand.L_mm"], fit["ci"]["hand.L_mm"]
         lines.append(f"L {L:.2f} -> {eL:.3f} [{lo:.2f}, {hi:.2f}]; d_fi {d:.2f} -> "

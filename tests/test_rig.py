@@ -82,7 +82,9 @@ def test_each_frame_carries_the_joints_it_shows(full_run):
     although the next move's read-back is often nearer in time."""
     import json
 
-    t = extract_poses(full_run.path).table
+    res = extract_poses(full_run.path)
+    assert res.run["protocol_step_deg"] == 0.1 and res.run["grasp_angle_deg"] == 4.8 and res.run["simulated"]
+    t = res.table
     cmd_t, cmd_r, frame_t = [0], [0.0], []
     for topic, log_t, raw, _ in RunReader(full_run.path).records():
         if topic == "/camera/image":
