@@ -184,11 +184,17 @@ def script_logging(snakemake) -> None:
     sys.excepthook = hook
 
 
+def write_commented_csv(table, path, comments) -> None:
+    """A CSV after one ``# `` line per comment (read with comment='#'; :func:`read_csv`)."""
+    with open(path, "w") as f:
+        for c in comments:
+            f.write(f"# {c}\n")
+        table.to_csv(f, index=False, float_format="%.9g")
+
+
 def write_csv(table, path, prov: dict) -> None:
     """A CSV whose first line is a ``#`` comment with the provenance (read with comment='#')."""
-    with open(path, "w") as f:
-        f.write(f"# {provenance_line(prov)}\n")
-        table.to_csv(f, index=False, float_format="%.9g")
+    write_commented_csv(table, path, [provenance_line(prov)])
 
 
 def read_csv(path):

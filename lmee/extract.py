@@ -123,12 +123,12 @@ RUN_KEYS = ("run_id", "grasp_angle_deg", "protocol_step_deg", "rig_kind", "simul
 def write_poses(table, path, provenance: str | None = None, run: Mapping | None = None) -> None:
     """A pose table as CSV after ``#`` header lines: the provenance line, and ``# run: {json}``
     with the run's :data:`RUN_KEYS` (read with comment='#'; :func:`read_pose_header`)."""
-    with open(path, "w") as f:
-        if provenance:
-            f.write(f"# {provenance}\n")
-        if run:
-            f.write(f"# run: {json.dumps({k: run[k] for k in RUN_KEYS if k in run}, sort_keys=True)}\n")
-        table.to_csv(f, index=False, float_format="%.9g")
+    from lmee.campaign import write_commented_csv
+
+    comments = [provenance] if provenance else []
+    if run:
+        comments.append(f"run: {json.dumps({k: run[k] for k in RUN_KEYS if k in run}, sort_keys=True)}")
+    write_commented_csv(table, path, comments)
 
 
 def read_pose_header(path) -> dict:
