@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lmee.protocol import nearest_motion
+
 __all__ = ["MANIPULATION_ENDS", "op_ends", "endpoint_table", "claim_verdict", "path_differences",
            "accuracy_against_truth", "ClaimVerdict"]
 
@@ -137,7 +139,7 @@ def path_differences(pose: pd.DataFrame, sim: pd.DataFrame) -> pd.DataFrame:
         if len(e):
             sj = s[["theta_r_deg", "theta_l_deg"]].to_numpy()
             ej = e[["theta_r_deg", "theta_l_deg"]].to_numpy()
-            idx = np.argmin(((ej[:, None, :] - sj[None, :, :]) ** 2).sum(axis=2), axis=1)
+            idx = nearest_motion(ej, sj)[0]
             for c in ("x_mm", "y_mm", "theta_obj_deg"):
                 d = s[c].to_numpy()[idx] - e[c].to_numpy()
                 row[f"rms_{c}"] = float(np.sqrt(np.mean(d * d)))

@@ -41,7 +41,7 @@ import pandas as pd
 
 from lmee.errors import InputError
 from lmee.params import Params, with_overrides
-from lmee.protocol import joint_path, paper_protocol
+from lmee.protocol import joint_path, nearest_motion, paper_protocol
 
 __all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "FitResult", "identify", "random_effects",
            "sensitivity", "end_point_metrics"]
@@ -85,9 +85,8 @@ def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
             raise InputError(f"{name}: operation {o} cycle {c} is not in the protocol of {g:g} deg")
         pj = np.c_[path.theta_r_deg[cand], path.theta_l_deg[cand]]
         fj = grp[["theta_r_deg", "theta_l_deg"]].to_numpy()
-        dist2 = ((fj[:, None, :] - pj[None, :, :]) ** 2).sum(axis=2)
-        near = np.argmin(dist2, axis=1)
-        off = float(np.sqrt(dist2[np.arange(len(near)), near].max()))
+        near, dist = nearest_motion(fj, pj)
+        off = float(dist.max())
         if off > max(0.25 * step_deg, 0.01):
             raise InputError(f"{name}: operation {o} cycle {c} has frames {off:.3g} deg away from every basic motion "
                              f"of the {g:g} deg protocol at {step_deg:g} deg steps; was it recorded at another step "

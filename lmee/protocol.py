@@ -20,6 +20,7 @@ __all__ = [
     "paper_protocol",
     "mirrored",
     "joint_path",
+    "nearest_motion",
 ]
 
 #: The five grasp angles of Operation 1 used in the paper (2.4 to 7.2 deg, step 1.2).
@@ -107,3 +108,11 @@ def joint_path(segments: tuple[Segment, ...], step_deg: float = 0.1) -> JointPat
         done_r.append(s.dtheta_r_deg)
         done_l.append(s.dtheta_l_deg)
     return JointPath(np.concatenate(ops), np.concatenate(cycles), np.concatenate(qr), np.concatenate(ql))
+
+
+def nearest_motion(frame_joints: np.ndarray, motion_joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each (θ_r, θ_l) row of ``frame_joints``, the index of the nearest row of
+    ``motion_joints`` and its distance in degrees."""
+    d2 = ((frame_joints[:, None, :] - motion_joints[None, :, :]) ** 2).sum(axis=2)
+    idx = np.argmin(d2, axis=1)
+    return idx, np.sqrt(d2[np.arange(len(idx)), idx])
