@@ -341,6 +341,16 @@ class CanopenHand(Hand):
         for d in self._drives.values():
             if d.statusword is not None:
                 self._rpdo(d, CW_DISABLE_VOLTAGE)
+        # wait (bounded) until every drive that is alive says so: "disabled" means confirmed
+        deadline = time.monotonic() + self.config.state_timeout_s
+        with self._cond:
+            while time.monotonic() < deadline:
+                busy = [d for d in self._drives.values() if d.statusword is not None
+                        and state_of(d.statusword) not in ("SWITCH ON DISABLED", "FAULT", "NOT READY TO SWITCH ON")
+                        and time.monotonic() - d.last_heartbeat < 1.0]
+                if not busy:
+                    break
+                self._cond.wait(0.02)
 
     def _shutdown(self) -> None:
         self._stop_watchdog.set()

@@ -11,33 +11,15 @@ from pathlib import Path
 log = logging.getLogger("lmee")
 
 
-def _progress(label: str):
-    if not sys.stderr.isatty():
-        return None
-    state = {"last": -1}
-
-    def progress(done: int, total: int, op: int, cycle: int) -> None:
-        pct = int(100 * done / max(total, 1))
-        if pct != state["last"] or done == total:
-            state["last"] = pct
-            where = f"Op {op}" + (f" cycle {cycle}" if op in (3, 4) else "")
-            sys.stderr.write(f"\r{label} {where:<14} [{'#' * (pct // 4):<25}] {pct:3d}% ({done}/{total})")
-            if done == total:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return progress
-
-
 def _cmd_rig_run(args: argparse.Namespace) -> int:
     from hardware.camera import CameraFault
     from hardware.hand import HandFault, JointLimitError
     from hardware.rig import load_rig_config, run_protocol
+    from hardware.runner import RunAborted
     from lmee.errors import InputError
-    from lmee.params import load_params, parse_overrides
+    from lmee.params import PARAMETER_KEYS, load_params, parse_overrides
+    from lmee.progress import progress_printer
     from lmee.runfile import final_path_for
-
-    from lmee.params import PARAMETER_KEYS
 
     overrides = parse_overrides(args.set)
     # hand.L_mm etc. are model parameters (config/hand.yaml); the rest is rig config
@@ -55,8 +37,8 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
                  "camera - not a physical hand")
     try:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
-                               progress=_progress(f"rig run {args.grasp_angle:g} deg"))
-    except (HandFault, CameraFault) as exc:
+                               progress=progress_printer(f"rig run {args.grasp_angle:g} deg"))
+    except (HandFault, CameraFault, RunAborted) as exc:
         print(f"lmee rig run: fault: {exc}; the partial run is kept (NAME.failed.mcap)", file=sys.stderr)
         return 1
     except JointLimitError as exc:
@@ -64,8 +46,8 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
         return 2
     t = summary.timers
     log.info("wrote %s: %d basic motions, %d frames (%d dropped) in %.1f s (CAN %.1f s, physics %.1f s, "
-             "camera %.1f s, recording %.1f s)", summary.path, summary.steps, summary.frames, summary.dropped,
-             summary.seconds, t["can"], t["physics"], t["render"], t["write"])
+             "camera %.1f s)", summary.path, summary.steps, summary.frames, summary.dropped,
+             summary.seconds, t["can"], t["physics"], t["camera"])
     return 0
 
 

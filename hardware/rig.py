@@ -1,14 +1,15 @@
-"""The rig runner: execute the paper's protocol on a rig and record one run file.
+"""The rig: its config, opening it (hand, camera, and on the simulated rig the emulators
+and the world), and :func:`run_protocol`, which records one run of the paper's protocol::
 
-    cfg = load_rig_config("sim")                   # config/rigs/sim.yaml (+ overrides)
-    with open_rig(cfg) as rig:                     # sim: starts the emulated drives
-        summary = run_protocol(rig, "results/c/runs/r1.mcap", grasp_angle_deg=4.8)
+    cfg = load_rig_config("sim", overrides={"sim.seed": "3"})    # config/rigs/sim.yaml
+    summary = run_protocol(cfg, "results/c/runs/r1.mcap", grasp_angle_deg=4.8)
 
 One run: the checkerboard frame and calibration record; the hand enabled; for every basic
-motion of the protocol (lmee.protocol) the joint command, the move (waits until reached),
+motion of the plan (:mod:`lmee.plan`) the joint command, the move (waits until reached),
 the joint state read back, and every ``camera.frame_every_steps`` a frame; operation
 boundaries as events; metadata ``run``, ``rig``, ``hand``, ``calibration``. On the
-simulated rig also ``/sim/truth``. Any fault stops the hand, is recorded, and leaves the
+simulated rig also ``/sim/truth``. The execution is :class:`hardware.runner.Runner`'s; the
+recording is a subscriber of it. Any fault stops the hand, is recorded, and leaves the
 partial run as ``NAME.failed.mcap``.
 """
 
@@ -124,7 +125,6 @@ class Rig:
                  stack: contextlib.ExitStack | None = None):
         self.config, self.hand, self.camera, self.world, self.emulator = config, hand, camera, world, emulator
         self._stack = stack
-        self.timers = {"physics": 0.0, "render": 0.0, "can": 0.0, "write": 0.0}
 
     @property
     def simulated(self) -> bool:
@@ -133,9 +133,7 @@ class Rig:
     def settle(self) -> None:
         """After a move: the simulated world follows the drives' actual positions."""
         if self.world is not None:
-            t0 = time.perf_counter()
             self.world.settle()
-            self.timers["physics"] += time.perf_counter() - t0
 
     def truth(self) -> dict | None:
         return self.world.truth() if self.world is not None else None
@@ -198,101 +196,49 @@ class RunSummary:
     timers: dict
 
 
-def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
-                 params=None, run_id: str | None = None, progress: Callable | None = None,
-                 extra_metadata: dict | None = None) -> RunSummary:
-    """Run the paper's protocol for one grasp angle on the rig and record ``output``.
-
-    Raises the fault (:class:`hardware.hand.HandFault`, :class:`hardware.camera.CameraFault`)
-    after the partial run was kept as ``NAME.failed.mcap``.
-    """
+def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None = None) -> dict:
+    """The ``run`` and ``hand`` metadata records of one run."""
     from lmee import __version__
-    from lmee.calibration import CalibrationError, calibrate_checkerboard
-    from lmee.params import load_params
-    from lmee.protocol import joint_path, paper_protocol
-    from lmee.runfile import RunWriter, final_path_for
+    from lmee.runfile import final_path_for
 
-    params = params or load_params()
-    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
-    n = len(path)
-    out = Path(output)
-    t_start = time.time_ns()
-    seed = rig_config.sim.seed if rig_config.sim is not None else None
-    meta = {
-        "run": {"run_id": run_id or final_path_for(out).name.removesuffix(".mcap"),
-                "grasp_angle_deg": float(grasp_angle_deg), "protocol_step_deg": float(step_deg), "steps": n,
-                "start_ns": t_start, "seed": seed, "rig_kind": rig_config.kind, "lmee_version": __version__,
+    return {
+        "run": {"run_id": run_id or final_path_for(output).name.removesuffix(".mcap"),
+                "grasp_angle_deg": plan.grasp_angle_deg, "protocol_step_deg": plan.step_deg, "steps": plan.moves,
+                "start_ns": time.time_ns(), "seed": rig_config.sim.seed if rig_config.sim is not None else None,
+                "rig_kind": rig_config.kind, "lmee_version": __version__,
                 "command": " ".join(sys.argv) if sys.argv else "", "simulated": rig_config.kind == "sim"},
         "hand": {"parameters": params.as_dict(), "provenance": dict(params.provenance)},
-        **(extra_metadata or {}),
     }
+
+
+def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
+                 params=None, run_id: str | None = None, progress: Callable | None = None,
+                 extra_metadata: dict | None = None, subscribers=(), checks=(), runner=None) -> RunSummary:
+    """Run the paper's protocol for one grasp angle on the rig and record ``output``.
+
+    The plan (:func:`lmee.plan.protocol_plan`) is executed by a :class:`hardware.runner.Runner`
+    whose subscribers are the run-file recorder, the timers, the progress callback
+    ``progress(done, total, note)`` if given, and ``subscribers``; ``checks`` are asked
+    before every move. Raises the fault (:class:`hardware.hand.HandFault`,
+    :class:`hardware.camera.CameraFault`, :class:`hardware.runner.RunAborted`) after the
+    partial run was kept as ``NAME.failed.mcap``.
+    """
+    from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, Timers
+    from lmee.params import load_params
+    from lmee.plan import protocol_plan
+    from lmee.runfile import RunWriter
+
+    params = params or load_params()
+    plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps)
+    meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
     t0 = time.perf_counter()
-    frames = dropped = 0
-    writer = RunWriter(out, metadata=meta, on_stale="keep_aside")
-    with writer:
-        with open_rig(rig_config, params=params, recorder=writer) as rig:
-            writer.add_metadata("rig", rig.metadata())
-            timers = rig.timers
-            writer.log_event("run_start", f"grasp angle {grasp_angle_deg:g} deg, {n} basic motions")
-            board = rig.camera.calibration_frame()
-            if board is not None:
-                writer.log_image(board, topic="/camera/calibration_image")
-                try:
-                    cal = calibrate_checkerboard(board, rig_config.calibration)
-                    writer.add_metadata("calibration", cal.to_record())
-                    log.info("calibrated: %.4f mm/px, rotation %.2f deg, rms %.3f px",
-                             cal.mm_per_px, cal.rotation_deg, cal.rms_px)
-                except CalibrationError as exc:
-                    writer.log_event("calibration_failed", str(exc), level=3)
-                    log.warning("calibration failed: %s; extraction will fall back", exc)
-            rig.hand.enable()
-
-            def observe(t_ns=None):
-                nonlocal frames, dropped
-                t = time.time_ns() if t_ns is None else t_ns     # the exposure starts now
-                a = time.perf_counter()
-                img = rig.camera.grab()
-                b = time.perf_counter()
-                timers["render"] += b - a
-                if img is None:
-                    dropped += 1
-                    writer.log_event("frame_dropped", "camera delivered no frame", t, level=3)
-                else:
-                    writer.log_image(img, t)
-                    frames += 1
-                truth = rig.truth()
-                if truth is not None:
-                    writer.log("/sim/truth", truth, t)
-                timers["write"] += time.perf_counter() - b
-
-            r0, l0 = rig.hand.read_joints()                 # the joints the first frame sees
-            writer.log("/hand/joint_state", {"theta_r_deg": r0, "theta_l_deg": l0, "op": 0, "cycle": 0})
-            observe()                                       # the start: the graphs' origin
-            every = rig_config.camera.frame_every_steps
-            current = None
-            for i in range(n):
-                op, cyc = int(path.op[i]), int(path.cycle[i])
-                if (op, cyc) != current:
-                    if current is not None:
-                        writer.log_event("op_end", f"operation {current[0]}", op=current[0], cycle=current[1])
-                    writer.log_event("op_start", f"operation {op}", op=op, cycle=cyc)
-                    current = (op, cyc)
-                r, l = float(path.theta_r_deg[i]), float(path.theta_l_deg[i])
-                writer.log("/hand/joint_command", {"theta_r_deg": r, "theta_l_deg": l, "op": op, "cycle": cyc,
-                                                   "step": i})
-                a = time.perf_counter()
-                ar, al = rig.hand.move_to(r, l)
-                timers["can"] += time.perf_counter() - a
-                writer.log("/hand/joint_state", {"theta_r_deg": ar, "theta_l_deg": al, "op": op, "cycle": cyc})
-                rig.settle()
-                last_of_op = i == n - 1 or (int(path.op[i + 1]), int(path.cycle[i + 1])) != (op, cyc)
-                if (i + 1) % every == 0 or last_of_op:       # every op's end point is seen
-                    observe()
-                if progress is not None:
-                    progress(i + 1, n, op, cyc)
-            writer.log_event("op_end", f"operation {current[0]}", op=current[0], cycle=current[1])
-            rig.hand.disable()
-            writer.log_event("run_end", f"{n} basic motions, {frames} frames, {dropped} dropped")
-            if rig.simulated:
-                writer.add_metadata("sim_bad_frames", dict(rig.camera.bad))
-    return RunSummary(writer.path, n, frames, dropped, time.perf_counter() - t0, dict(timers))
+    timers = Timers()
+    runner = runner or Runner()
+    with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:
+        runner.subscribers[:0] = [RunFileRecorder(writer), timers,
+                                  *([ProgressSubscriber(progress)] if progress is not None else []), *subscribers]
+        runner.checks.extend(checks)
+        with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
+            state = runner.run(rig, plan, meta["run"])
+    return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
+                      dict(timers.seconds))

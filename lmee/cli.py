@@ -13,32 +13,9 @@ import tempfile
 from pathlib import Path
 
 from lmee.errors import InputError
+from lmee.progress import progress_printer
 
 log = logging.getLogger("lmee")
-
-
-def _progress_printer(label: str):
-    """A ``progress(done, total)`` callback drawing a bar on a terminal, else None."""
-    if not sys.stderr.isatty():
-        return None
-    state = {"last": -1}
-
-    def progress(done: int, total: int | None) -> None:
-        if total is None:               # unknown length (an unfinished run file)
-            if done % 50 == 0:
-                sys.stderr.write(f"\r{label} {done}")
-                sys.stderr.flush()
-            return
-        pct = int(100 * done / max(total, 1))
-        if pct != state["last"] or done == total:
-            state["last"] = pct
-            bar = "#" * (pct // 4)
-            sys.stderr.write(f"\r{label} [{bar:<25}] {pct:3d}% ({done}/{total})")
-            if done == total:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return progress
 
 
 def write_atomically(path: Path, write) -> None:
@@ -65,7 +42,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from lmee.simulation import simulate
 
     params = load_params(args.config, parse_overrides(args.set))
-    progress = _progress_printer(f"simulate {args.grasp_angle:g} deg") if args.solver == "nelder-mead" else None
+    progress = progress_printer(f"simulate {args.grasp_angle:g} deg") if args.solver == "nelder-mead" else None
     table = simulate(args.grasp_angle, params=params, step_deg=args.step, solver=args.solver, progress=progress)
     write_atomically(Path(args.output), lambda p: table.to_csv(p, index=False, float_format="%.12g"))
     lost = int((~table["contact"]).sum())
@@ -105,7 +82,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.parent and not out.parent.exists():
         raise InputError(f"{out}: output directory {out.parent} does not exist")
-    progress = _progress_printer(f"extract {Path(args.run).name}")
+    progress = progress_printer(f"extract {Path(args.run).name}")
     res = extract_poses(args.run, settings, progress=progress)
     if progress is not None and sys.stderr.isatty():
         sys.stderr.write("\n")

@@ -1,0 +1,320 @@
+"""The runner: the only code that moves the hand (DESIGN.md §8, the bluesky shape).
+
+    plan (lmee.plan) ──► Runner.run(rig, plan) ──► hand, camera
+                            │ between steps: checks (stop request, suspenders)
+                            ▼ emits documents: start, metadata, calibration_frame, joint_command,
+                              joint_state, frame, event, message (CAN frames), end
+                         subscribers: run-file recorder │ progress │ timers │ (status, live view)
+
+A subscriber is a callable ``subscriber(doc)``. One marked ``critical = True`` (the run-file
+recorder) that raises is a fault: the hand is stopped and disabled and the run ends with
+that error (the recorder keeps the partial file as ``NAME.failed.mcap``). Any other
+subscriber that raises is logged and dropped; the run goes on. Documents are emitted
+between motions (CAN frames from the bus thread), so no subscriber interrupts a move.
+
+A check is a callable ``check(state) -> str | None`` asked before every move: None to go
+on, a reason to hold. While any check holds, the hand holds its position (drives enabled,
+no new target), a ``suspended`` event is emitted, and the runner asks again every
+``hold_poll_s``; when all are clear the run goes on from the same basic motion
+(``resumed``). Held longer than ``max_hold_s``: the run is aborted (:class:`RunAborted`).
+:meth:`Runner.request_stop` (thread-safe) ends the run at the next step the same way.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+from lmee.plan import Boundary, Look, Move, Plan
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Document", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber", "Timers"]
+
+LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
+
+
+class RunAborted(RuntimeError):
+    """The run was ended before its plan was done: a stop request or a hold too long."""
+
+
+@dataclass(frozen=True)
+class Document:
+    """One thing that happened in a run. ``data`` by kind:
+
+    start {run metadata}; metadata {name, values}; calibration_frame {image};
+    joint_command / joint_state {theta_r_deg, theta_l_deg, op, cycle[, step]};
+    frame {image (None: dropped), truth (sim only, or None)}; event {kind, message, level, fields};
+    message {topic, message} (e.g. /can/frames); settled {}; progress {done, total, op, cycle};
+    end {moves, frames, dropped[, error]} (after a failure: the hand already stopped and disabled).
+    ``seconds``: the time the runner spent producing it (the move, the grab, the settle).
+    """
+
+    kind: str
+    t_ns: int
+    data: dict
+    seconds: float = 0.0
+
+
+@dataclass
+class RunState:
+    """What a check (and a status subscriber) sees of the run in progress."""
+
+    step: int = 0                  # basic motions done
+    total: int = 0
+    op: int = 0
+    cycle: int = 0
+    frames: int = 0
+    dropped: int = 0
+    last_frame: Any = None         # the last camera frame (uint8 array) or None
+    suspended: str | None = None   # why the hand holds, or None
+    started_ns: int = 0
+    rig: Any = None                # the rig being run (a check may read its hand or camera)
+
+
+class _HandRecorder:
+    """What the hand reports to (its fault events, every CAN frame), as documents."""
+
+    def __init__(self, runner: "Runner"):
+        self._runner = runner
+
+    def log(self, topic: str, message: dict, t_ns: int | None = None) -> None:
+        self._runner.emit("message", {"topic": topic, "message": message}, t_ns)
+
+    def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
+                  **fields) -> None:
+        self._runner.event(kind, message, t_ns, level, **fields)
+
+
+class Runner:
+    """Executes plans on a rig; see the module docstring."""
+
+    def __init__(self, subscribers: Iterable[Callable] = (), checks: Iterable[Callable] = (),
+                 hold_poll_s: float = 0.05, max_hold_s: float | None = None, clock_ns=time.time_ns,
+                 sleep=time.sleep):
+        self.subscribers = list(subscribers)
+        self.checks = list(checks)
+        self.hold_poll_s, self.max_hold_s = float(hold_poll_s), max_hold_s
+        self._clock, self._sleep = clock_ns, sleep
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._stop_reason = ""
+        self._critical_error: BaseException | None = None
+        self.state = RunState()
+        self.recorder = _HandRecorder(self)       # give this to open_rig / open_hand
+
+    # -- documents
+    def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
+        doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
+        with self._lock:
+            subs = list(self.subscribers)
+        for sub in subs:
+            try:
+                sub(doc)
+            except Exception as exc:
+                if getattr(sub, "critical", False):
+                    with self._lock:
+                        if self._critical_error is None:
+                            self._critical_error = exc
+                    if threading.current_thread() is threading.main_thread() or kind != "message":
+                        raise
+                    log.error("recording failed on the bus thread: %s", exc)
+                else:
+                    log.warning("subscriber %r failed on %s (%s); it is dropped, the run goes on", sub, kind, exc)
+                    with self._lock:
+                        if sub in self.subscribers:
+                            self.subscribers.remove(sub)
+
+    def event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
+              **fields) -> None:
+        self.emit("event", {"kind": kind, "message": message, "level": int(level),
+                            "fields": {k: v for k, v in fields.items() if v is not None}}, t_ns)
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """End the run at the next step: the hand stopped and disabled, the run aborted."""
+        self._stop_reason = reason
+        self._stop.set()
+
+    # -- execution
+    def run(self, rig, plan: Plan, metadata: dict | None = None) -> RunState:
+        """Execute ``plan`` on ``rig`` (see :func:`hardware.rig.open_rig`). Any exception stops
+        and disables the hand before it propagates."""
+        st = self.state = RunState(total=plan.moves, started_ns=self._clock(), rig=rig)
+        self.emit("start", dict(metadata or {}))
+        try:
+            self._run(rig, plan, st)
+        except BaseException as exc:
+            _stop_hand(rig.hand)
+            try:             # the hand is stopped and disabled; tell the subscribers how it ended
+                self.emit("end", {"moves": st.step, "frames": st.frames, "dropped": st.dropped,
+                                  "error": f"{type(exc).__name__}: {exc}"})
+            except Exception:
+                log.debug("a subscriber failed on the end of a failed run", exc_info=True)
+            raise
+        return st
+
+    def _run(self, rig, plan: Plan, st: RunState) -> None:
+        self.emit("metadata", {"name": "rig", "values": rig.metadata()})
+        self.event("run_start", f"grasp angle {plan.grasp_angle_deg:g} deg, {plan.moves} basic motions")
+        board = rig.camera.calibration_frame()
+        if board is not None:
+            self.emit("calibration_frame", {"image": board})
+            self._calibrate(board, rig.config.calibration)
+        rig.hand.enable()
+        r0, l0 = rig.hand.read_joints()                 # the joints the first frame sees
+        self.emit("joint_state", {"theta_r_deg": r0, "theta_l_deg": l0, "op": 0, "cycle": 0})
+        for step in plan.steps:
+            self._raise_critical()
+            if isinstance(step, Move):
+                self._between_steps(rig, st)
+                self.emit("joint_command", {"theta_r_deg": step.theta_r_deg, "theta_l_deg": step.theta_l_deg,
+                                            "op": step.op, "cycle": step.cycle, "step": step.index})
+                a = time.perf_counter()
+                ar, al = rig.hand.move_to(step.theta_r_deg, step.theta_l_deg)
+                moved = time.perf_counter() - a
+                self.emit("joint_state", {"theta_r_deg": ar, "theta_l_deg": al, "op": step.op,
+                                          "cycle": step.cycle}, seconds=moved)
+                a = time.perf_counter()
+                rig.settle()
+                self.emit("settled", {}, seconds=time.perf_counter() - a)
+                st.step, st.op, st.cycle = step.index + 1, step.op, step.cycle
+                self.emit("progress", {"done": st.step, "total": st.total, "op": step.op, "cycle": step.cycle})
+            elif isinstance(step, Look):
+                self._look(rig, st)
+            elif isinstance(step, Boundary):
+                self.event(step.kind, f"operation {step.op}", op=step.op, cycle=step.cycle)
+        rig.hand.disable()
+        self.event("run_end", f"{plan.moves} basic motions, {st.frames} frames, {st.dropped} dropped")
+        if rig.simulated:
+            self.emit("metadata", {"name": "sim_bad_frames", "values": dict(rig.camera.bad)})
+        self.emit("end", {"moves": plan.moves, "frames": st.frames, "dropped": st.dropped})
+        self._raise_critical()
+
+    def _calibrate(self, board, settings) -> None:
+        """The checkerboard frame's calibration as the run's ``calibration`` record."""
+        from lmee.calibration import CalibrationError, calibrate_checkerboard
+
+        try:
+            cal = calibrate_checkerboard(board, settings)
+        except CalibrationError as exc:
+            self.event("calibration_failed", str(exc), level=LEVEL_WARNING)
+            log.warning("calibration failed: %s; extraction will fall back", exc)
+            return
+        self.emit("metadata", {"name": "calibration", "values": cal.to_record()})
+        log.info("calibrated: %.4f mm/px, rotation %.2f deg, rms %.3f px", cal.mm_per_px, cal.rotation_deg,
+                 cal.rms_px)
+
+    def _look(self, rig, st: RunState) -> None:
+        t = self._clock()                               # the exposure starts now
+        a = time.perf_counter()
+        img = rig.camera.grab()
+        grabbed = time.perf_counter() - a
+        if img is None:
+            st.dropped += 1
+        else:
+            st.frames += 1
+            st.last_frame = img
+        self.emit("frame", {"image": img, "truth": rig.truth()}, t, seconds=grabbed)
+
+    def _raise_critical(self) -> None:
+        err = self._critical_error
+        if err is not None:
+            raise err
+
+    def _between_steps(self, rig, st: RunState) -> None:
+        """The stop request and the checks; hold (no new target) while a check says so."""
+        held_since = None
+        while True:
+            if self._stop.is_set():
+                raise RunAborted(self._stop_reason)
+            reasons = []
+            for check in self.checks:
+                why = check(st)
+                if why:
+                    reasons.append(str(why))
+            if not reasons:
+                break
+            now = time.monotonic()
+            if held_since is None:
+                held_since = now
+                st.suspended = "; ".join(reasons)
+                self.event("suspended", st.suspended, level=LEVEL_WARNING)
+                log.warning("suspended: %s", st.suspended)
+            elif self.max_hold_s is not None and now - held_since > self.max_hold_s:
+                raise RunAborted(f"suspended for more than {self.max_hold_s:g} s ({'; '.join(reasons)})")
+            self._sleep(self.hold_poll_s)
+        if held_since is not None:
+            self.event("resumed", f"after {time.monotonic() - held_since:.2f} s ({st.suspended})")
+            st.suspended = None       # the next move is followed by the usual settle before any frame
+
+
+def _stop_hand(hand) -> None:
+    try:
+        if hand.enabled:
+            hand.quick_stop()
+    except Exception:
+        log.exception("quick stop failed")
+    try:
+        hand.disable()
+    except Exception:
+        log.exception("disable failed")
+
+
+# ----------------------------------------------------------------------------- subscribers
+
+
+class RunFileRecorder:
+    """Records every document into a :class:`lmee.runfile.RunWriter` (DESIGN.md §6)."""
+
+    critical = True
+
+    def __init__(self, writer):
+        self.writer = writer
+
+    def __call__(self, doc: Document) -> None:
+        w, d = self.writer, doc.data
+        if doc.kind == "message":
+            w.log(d["topic"], d["message"], doc.t_ns)
+        elif doc.kind in ("joint_command", "joint_state"):
+            w.log(f"/hand/{doc.kind}", d, doc.t_ns)
+        elif doc.kind == "frame":
+            if d["image"] is None:
+                w.log_event("frame_dropped", "camera delivered no frame", doc.t_ns, level=LEVEL_WARNING)
+            else:
+                w.log_image(d["image"], doc.t_ns)
+            if d.get("truth") is not None:
+                w.log("/sim/truth", d["truth"], doc.t_ns)
+        elif doc.kind == "event":
+            w.log_event(d["kind"], d["message"], doc.t_ns, level=d["level"], **d["fields"])
+        elif doc.kind == "metadata":
+            w.add_metadata(d["name"], d["values"])
+        elif doc.kind == "calibration_frame":
+            w.log_image(d["image"], doc.t_ns, topic="/camera/calibration_image")
+
+
+class ProgressSubscriber:
+    """Feeds ``progress(done, total, note)`` (e.g. :func:`lmee.progress.progress_printer`)."""
+
+    def __init__(self, progress: Callable):
+        self.progress = progress
+
+    def __call__(self, doc: Document) -> None:
+        if doc.kind == "progress":
+            d = doc.data
+            note = f"Op {d['op']}" + (f" cycle {d['cycle']}" if d["op"] in (3, 4) else "")
+            self.progress(d["done"], d["total"], note)
+
+
+@dataclass
+class Timers:
+    """Where the run's time went: CAN (moves), camera (grabs), physics (settling, sim only)."""
+
+    seconds: dict = field(default_factory=lambda: {"can": 0.0, "camera": 0.0, "physics": 0.0})
+
+    def __call__(self, doc: Document) -> None:
+        key = {"joint_state": "can", "frame": "camera", "settled": "physics"}.get(doc.kind)
+        if key is not None:
+            self.seconds[key] += doc.seconds

@@ -1,0 +1,79 @@
+"""The protocol as a plan: the steps a rig runner executes, knowing nothing of the rig.
+
+A plan is a tuple of steps built from :mod:`lmee.protocol`:
+
+* :class:`Boundary` — an operation starts or ends (``op_start`` / ``op_end``, op, cycle);
+* :class:`Move` — one basic motion: both joints to (θ_r, θ_l) [deg], its index in the path;
+* :class:`Look` — take a camera frame (at the start, every ``frame_every_steps`` moves, and
+  at every operation's end, so every end point is seen).
+
+The runner (:mod:`hardware.runner`) executes it; the plan itself has no side effects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lmee.protocol import joint_path, paper_protocol
+
+__all__ = ["Boundary", "Move", "Look", "Plan", "protocol_plan"]
+
+
+@dataclass(frozen=True)
+class Boundary:
+    kind: str          # "op_start" or "op_end"
+    op: int
+    cycle: int
+
+
+@dataclass(frozen=True)
+class Move:
+    index: int         # basic motion index in the protocol, from 0
+    op: int
+    cycle: int
+    theta_r_deg: float
+    theta_l_deg: float
+
+
+@dataclass(frozen=True)
+class Look:
+    why: str           # "start", "every", "op_end"
+
+
+@dataclass(frozen=True)
+class Plan:
+    grasp_angle_deg: float
+    step_deg: float
+    frame_every_steps: int
+    steps: tuple
+
+    @property
+    def moves(self) -> int:
+        """Number of basic motions."""
+        return sum(isinstance(s, Move) for s in self.steps)
+
+
+def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_steps: int = 1) -> Plan:
+    """The paper's 7-operation protocol for one grasp angle as a :class:`Plan`."""
+    if not (isinstance(frame_every_steps, int) and frame_every_steps >= 1):
+        raise ValueError(f"frame_every_steps must be a positive integer, got {frame_every_steps!r}")
+    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    n = len(path)
+    steps: list = [Look("start")]                   # the start: the graphs' origin
+    current = None
+    for i in range(n):
+        op, cyc = int(path.op[i]), int(path.cycle[i])
+        if (op, cyc) != current:
+            if current is not None:
+                steps.append(Boundary("op_end", *current))
+            steps.append(Boundary("op_start", op, cyc))
+            current = (op, cyc)
+        steps.append(Move(i, op, cyc, float(path.theta_r_deg[i]), float(path.theta_l_deg[i])))
+        last_of_op = i == n - 1 or (int(path.op[i + 1]), int(path.cycle[i + 1])) != (op, cyc)
+        if last_of_op:
+            steps.append(Look("op_end"))
+        elif (i + 1) % frame_every_steps == 0:
+            steps.append(Look("every"))
+    if current is not None:
+        steps.append(Boundary("op_end", *current))
+    return Plan(float(grasp_angle_deg), float(step_deg), frame_every_steps, tuple(steps))

@@ -1,0 +1,162 @@
+"""The plan, the runner, its checks and subscribers, on the simulated rig."""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+import numpy as np
+import pytest
+
+from hardware.rig import load_rig_config, run_protocol
+from hardware.runner import RunAborted, Runner
+from lmee.extract import extract_poses
+from lmee.plan import Boundary, Look, Move, protocol_plan
+from lmee.protocol import joint_path, paper_protocol
+from lmee.runfile import RunReader
+
+_ids = itertools.count()
+STEP = 2.0                      # coarse basic motions: a whole protocol in a few seconds
+
+
+def _cfg(**over):
+    base = {"can.channel": f"runner-{os.getpid()}-{next(_ids)}", "sim.speed": 500, "sim.seed": 3,
+            "sim.bad_frame_rate": 0.0, "camera.frame_every_steps": 3}
+    return load_rig_config("sim", overrides={**base, **over})
+
+
+def test_plan_is_the_protocol_with_a_look_at_every_operation_end():
+    plan = protocol_plan(4.8, 0.5, frame_every_steps=4)
+    path = joint_path(paper_protocol(4.8), 0.5)
+    moves = [s for s in plan.steps if isinstance(s, Move)]
+    assert plan.moves == len(path) == len(moves)
+    assert np.array_equal([m.theta_r_deg for m in moves], path.theta_r_deg)
+    assert [m.index for m in moves] == list(range(len(path)))
+    assert isinstance(plan.steps[0], Look) and plan.steps[0].why == "start"
+    # after the last move of every (op, cycle) comes a look, then that operation's end
+    for i, s in enumerate(plan.steps):
+        if isinstance(s, Boundary) and s.kind == "op_end":
+            assert isinstance(plan.steps[i - 1], Look) and plan.steps[i - 1].why == "op_end"
+            assert isinstance(plan.steps[i - 2], Move) and (plan.steps[i - 2].op, plan.steps[i - 2].cycle) == (s.op,
+                                                                                                           s.cycle)
+    starts = [(s.op, s.cycle) for s in plan.steps if isinstance(s, Boundary) and s.kind == "op_start"]
+    assert starts == [(1, 1), (2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3), (6, 1), (7, 1)]
+    with pytest.raises(ValueError, match="frame_every_steps"):
+        protocol_plan(4.8, 0.5, frame_every_steps=0)
+
+
+class _Docs:
+    def __init__(self):
+        self.docs = []
+
+    def __call__(self, doc):
+        self.docs.append(doc)
+
+
+def _drive_states(rig):
+    return {n: d.state for n, d in rig.emulator.drives.items()}
+
+
+def test_failing_subscriber_is_dropped_and_the_run_completes(tmp_path):
+    calls = {"n": 0}
+
+    def broken(doc):
+        calls["n"] += 1
+        raise RuntimeError("display went away")
+
+    seen = _Docs()
+    s = run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, subscribers=[broken, seen])
+    assert calls["n"] == 1                                  # dropped after its first failure
+    assert s.path.name == "r.mcap" and RunReader(s.path).scan().complete
+    last = [d for d in seen.docs if d.kind != "message"][-1]       # CAN frames go on until the bus closes
+    assert last.kind == "end" and "error" not in last.data
+    kinds = {d.kind for d in seen.docs}
+    assert {"start", "joint_command", "joint_state", "frame", "event", "message", "end"} <= kinds
+
+
+def test_recorder_failure_is_a_fault_hand_stopped_run_kept_as_failed(tmp_path, monkeypatch):
+    from lmee.runfile import RunWriter
+
+    real = RunWriter.log_image
+    n = {"frames": 0}
+
+    def failing(self, *a, **k):
+        n["frames"] += 1
+        if n["frames"] == 5:
+            raise OSError(28, "No space left on device")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(RunWriter, "log_image", failing)
+    states = {}
+
+    class AtEnd:
+        def __init__(self):
+            self.runner = None
+
+        def __call__(self, doc):
+            if doc.kind == "end":
+                states.update(_drive_states(self.runner.state.rig))
+                states["enabled"] = self.runner.state.rig.hand.enabled
+
+    at_end = AtEnd()
+    runner = Runner(subscribers=[at_end])
+    at_end.runner = runner
+    with pytest.raises(OSError, match="No space"):
+        run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner)
+    assert states == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED", "enabled": False}
+    assert not (tmp_path / "r.mcap").exists()
+    failed = tmp_path / "r.failed.mcap"
+    r = RunReader(failed)
+    events = [m.data for m in r.messages(["/rig/event"])]
+    assert events[-1]["kind"] == "run_failed" and "No space" in events[-1]["message"]
+
+
+def test_stop_request_ends_the_run_between_moves(tmp_path):
+    runner = Runner()
+    states = {}
+
+    def stop_at_20(doc):
+        if doc.kind == "progress" and doc.data["done"] == 20:
+            runner.request_stop("operator pressed stop")
+        if doc.kind == "end":
+            states.update(_drive_states(runner.state.rig))
+
+    runner.subscribers.append(stop_at_20)
+    with pytest.raises(RunAborted, match="operator pressed stop"):
+        run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner)
+    assert states == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED"}
+    commands = list(RunReader(tmp_path / "r.failed.mcap").messages(["/hand/joint_command"]))
+    assert len(commands) == 20                         # no command after the request
+
+
+def test_hold_keeps_the_hand_still_and_the_run_is_the_same(tmp_path):
+    plain = run_protocol(_cfg(), tmp_path / "plain.mcap", 4.8, step_deg=STEP)
+    held = {"polls": 0, "positions": []}
+
+    def hold_at_12(state):
+        if state.step == 12 and held["polls"] < 4:
+            held["polls"] += 1
+            held["positions"].append(state.rig.emulator.positions())
+            return "interlock: door open"
+        return None
+
+    seen = _Docs()
+    run = run_protocol(_cfg(), tmp_path / "held.mcap", 4.8, step_deg=STEP, checks=[hold_at_12], subscribers=[seen])
+    assert held["polls"] == 4 and all(p == held["positions"][0] for p in held["positions"])
+    kinds = [(d.kind, d.data.get("kind")) for d in seen.docs if d.kind in ("event", "joint_command")]
+    i, j = kinds.index(("event", "suspended")), kinds.index(("event", "resumed"))
+    assert i < j and all(k != "joint_command" for k, _ in kinds[i:j])   # no target while suspended
+    events = [m.data for m in RunReader(run.path).messages(["/rig/event"])]
+    assert [e["kind"] for e in events if e["kind"] in ("suspended", "resumed")] == ["suspended", "resumed"]
+    assert "door open" in next(e for e in events if e["kind"] == "suspended")["message"]
+    a, b = extract_poses(plain.path).table, extract_poses(run.path).table
+    cols = ["op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"]
+    assert a[cols].equals(b[cols])                     # seeded: identical to the last digit
+
+
+def test_hold_too_long_aborts(tmp_path):
+    runner = Runner(max_hold_s=0.2, hold_poll_s=0.02)
+    with pytest.raises(RunAborted, match="suspended for more than 0.2 s"):
+        run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner,
+                     checks=[lambda st: "lights off" if st.step >= 5 else None])
+    assert (tmp_path / "r.failed.mcap").exists()
