@@ -11,11 +11,11 @@ import time
 
 import numpy as np
 
-from lmee.identify import identify, run_data_from_poses, sensitivity
-from lmee.params import load_params, with_overrides
+from lmee.analysis.identify import identify, run_data_from_poses, sensitivity
+from lmee.model.params import load_params, with_overrides
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
-from lmee.simulation import simulate
-from lmee.solvers import solve_path
+from lmee.model.simulation import simulate
+from lmee.model.solvers import solve_path
 
 
 def main():

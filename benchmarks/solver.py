@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 
-from lmee.params import load_params
+from lmee.model.params import load_params
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
-from lmee.solvers import solve_path
+from lmee.model.solvers import solve_path
 
 
 def best_of(fn, repeat):

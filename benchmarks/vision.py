@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lmee.vision import measure_blob
+from lmee.vision.blob import measure_blob
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -50,7 +50,7 @@ def full_image_moments(img):
 
 
 def bench_extract(n=600):
-    from lmee.extract import extract_poses
+    from lmee.vision.extract import extract_poses
     from runs import synthetic_poses, write_synthetic_run
 
     with tempfile.TemporaryDirectory() as d:

@@ -21,7 +21,7 @@ hand:
     source: >-
       §VI-C / Fig. 9: end points at about ±28 mm. With the other values here, the mean
       |x| at the end of Operation 2 over the five grasp angles (0.1 deg steps) is 28.00 mm
-      (lmee.calibrate.calibrate_finger_length; tests/test_paper_claims.py checks it).
+      (lmee.analysis.calibrate.calibrate_finger_length; tests/test_paper_claims.py checks it).
   W_fi_mm:
     value: 54.5
     provenance: assumed

@@ -53,7 +53,7 @@ class CameraConfig:
 
 
 def camera_config_from_mapping(rig: dict | None, where: str = "rig config") -> CameraConfig:
-    from lmee.sections import dataclass_from_section
+    from lmee.config import dataclass_from_section
 
     cfg = dataclass_from_section(CameraConfig, (rig or {}).get("camera"), "camera", where)
     if cfg.backend not in CAMERA_BACKENDS:

@@ -29,6 +29,8 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from hardware.cia402 import (CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
+                             CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, SW_SETPOINT_ACK, SW_TARGET_REACHED, state_of)
 from hardware.hand import FINGERS, Hand, HandConfig, HandFault
 
 log = logging.getLogger(__name__)
@@ -37,21 +39,7 @@ __all__ = ["CanopenHand"]
 
 _RPDO1 = struct.Struct("<Hi")
 _TPDO1 = struct.Struct("<Hi")
-CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE = 0x00, 0x02, 0x06, 0x07, 0x0F
-CW_NEW_SETPOINT, CW_CHANGE_IMMEDIATELY, CW_FAULT_RESET = 0x10, 0x20, 0x80
-SW_FAULT, SW_TARGET_REACHED, SW_SETPOINT_ACK = 0x0008, 0x0400, 0x1000
-STATES = {"SWITCH ON DISABLED": (0x4F, 0x40), "READY TO SWITCH ON": (0x6F, 0x21),
-          "SWITCHED ON": (0x6F, 0x23), "OPERATION ENABLED": (0x6F, 0x27),
-          "QUICK STOP ACTIVE": (0x6F, 0x07), "FAULT": (0x4F, 0x08), "FAULT REACTION ACTIVE": (0x4F, 0x0F),
-          "NOT READY TO SWITCH ON": (0x4F, 0x00)}
-DEFAULT_EDS = Path(__file__).resolve().parent / "sim" / "cia402_stepper.eds"
-
-
-def state_of(sw: int) -> str:
-    for name, (mask, value) in STATES.items():
-        if sw & mask == value:
-            return name
-    return f"unknown (0x{sw:04X})"
+DEFAULT_EDS = Path(__file__).resolve().parent / "cia402_stepper.eds"   # the drives' object dictionary
 
 
 def _map_pdo(pdo, cob_id: int, objects, event_timer_ms: int | None = None) -> None:

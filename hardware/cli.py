@@ -17,7 +17,7 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     from hardware.rig import load_rig_config, run_protocol
     from hardware.runner import RunAborted
     from lmee.errors import InputError
-    from lmee.params import PARAMETER_KEYS, load_params, parse_overrides
+    from lmee.model.params import PARAMETER_KEYS, load_params, parse_overrides
     from lmee.progress import progress_printer
     from lmee.runfile import final_path_for
 
@@ -33,8 +33,8 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     if final_path_for(out).exists():
         raise InputError(f"{final_path_for(out)}: a complete run with this name exists; it is never overwritten")
     if cfg.kind == "sim":
-        log.info("SIMULATED RIG: emulated CiA 402 drives on a python-can virtual bus, twin physics, rendered "
-                 "camera - not a physical hand")
+        from lmee.provenance import SIMULATED_RIG
+        log.info("%s", SIMULATED_RIG)
     try:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
                                progress=progress_printer(f"rig run {args.grasp_angle:g} deg"))

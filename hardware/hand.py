@@ -21,7 +21,7 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Protocol
+from typing import Mapping, Protocol
 
 from lmee.errors import ConfigError
 
@@ -94,6 +94,38 @@ class HandConfig:
     def deg_from_counts(self, finger: str, counts: int) -> float:
         return counts * int(self.direction[finger]) / self.counts_per_deg
 
+    def __post_init__(self):
+        def bad(key, msg):
+            raise ValueError(f"{key}: {msg}")
+
+        if self.backend not in BACKENDS:
+            bad("hand.backend", f"unknown backend {self.backend!r}; known: {', '.join(BACKENDS)}")
+        for name in ("nodes", "direction", "limits_deg"):
+            m = getattr(self, name)
+            if not isinstance(m, Mapping) or set(m) != set(FINGERS):
+                bad(f"hand.{name}", f"must give both fingers (right, left), got {m!r}")
+        ids = [self.nodes[f] for f in FINGERS]
+        if not all(isinstance(n, int) and 1 <= n <= 127 for n in ids) or ids[0] == ids[1]:
+            bad("hand.nodes", f"two distinct CANopen node ids 1..127, got {dict(self.nodes)}")
+        for f in FINGERS:
+            if self.direction[f] not in (1, -1):
+                bad(f"hand.direction.{f}", f"must be 1 or -1, got {self.direction[f]!r}")
+            lim = self.limits_deg[f]
+            if (not isinstance(lim, (list, tuple)) or len(lim) != 2
+                    or not all(isinstance(x, (int, float)) for x in lim) or not lim[0] < lim[1]):
+                bad(f"hand.limits_deg.{f}", f"must be [low, high] in degrees with low < high, got {lim!r}")
+        object.__setattr__(self, "limits_deg", {f: tuple(map(float, self.limits_deg[f])) for f in FINGERS})
+        for key in ("steps_per_rev", "microsteps", "gear_ratio", "profile_velocity_deg_s",
+                    "profile_acceleration_deg_s2", "quick_stop_deceleration_deg_s2", "move_timeout_s",
+                    "state_timeout_s", "sdo_timeout_s", "heartbeat_period_ms", "heartbeat_timeout_factor"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
+                bad(f"hand.{key}", f"must be a positive number, got {v!r}")
+        if not isinstance(self.bitrate, int) or isinstance(self.bitrate, bool) or self.bitrate <= 0:
+            bad("can.bitrate", f"must be a positive integer, got {self.bitrate!r}")
+        if not isinstance(self.interface, str) or not self.interface:
+            bad("can.interface", "must name a python-can interface (socketcan, pcan, kvaser, virtual, ...)")
+
     def check_limits(self, theta_r_deg: float, theta_l_deg: float) -> None:
         for finger, v in zip(FINGERS, (theta_r_deg, theta_l_deg)):
             lo, hi = self.limits_deg[finger]
@@ -104,66 +136,23 @@ class HandConfig:
                                       f"[{lo:g}, {hi:g}] deg (hand.limits_deg.{finger}); nothing was sent")
 
 
-_FIELDS = {f: t for f, t in HandConfig.__annotations__.items()}
+_CAN_KEYS = ("interface", "channel", "bitrate")
 
 
 def hand_config_from_mapping(rig: Mapping | None, where: str = "rig config") -> HandConfig:
     """Build a :class:`HandConfig` from a rig config's ``can`` and ``hand`` sections."""
+    from lmee.config import check_section, dataclass_from_section
+
     rig = rig or {}
     can = dict(rig.get("can") or {})
-    hand = dict(rig.get("hand") or {})
-    kw: dict[str, Any] = {}
-    for k, v in can.items():
-        if k not in ("interface", "channel", "bitrate"):
-            raise ConfigError(f"{where}: unknown key can.{k}; known: interface, channel, bitrate")
-        kw[k] = v
-    known = set(_FIELDS) - {"interface", "channel", "bitrate"}
-    for k, v in hand.items():
-        if k not in known:
-            raise ConfigError(f"{where}: unknown key hand.{k}; known: {', '.join(sorted(known))}")
-        kw[k] = v
-    cfg = HandConfig(**kw)
-    _validate(cfg, where)
-    if "limits_deg" in kw:
-        cfg = _replace(cfg, limits_deg={f: tuple(map(float, cfg.limits_deg[f])) for f in FINGERS})
-    return cfg
-
-
-def _replace(cfg: HandConfig, **kw) -> HandConfig:
-    import dataclasses
-    return dataclasses.replace(cfg, **kw)
-
-
-def _validate(c: HandConfig, where: str) -> None:
-    def bad(key, msg):
-        raise ConfigError(f"{where}: {key}: {msg}")
-
-    if c.backend not in BACKENDS:
-        bad("hand.backend", f"unknown backend {c.backend!r}; known: {', '.join(BACKENDS)}")
-    for name in ("nodes", "direction", "limits_deg"):
-        m = getattr(c, name)
-        if not isinstance(m, Mapping) or set(m) != set(FINGERS):
-            bad(f"hand.{name}", f"must give both fingers (right, left), got {m!r}")
-    ids = [c.nodes[f] for f in FINGERS]
-    if not all(isinstance(n, int) and 1 <= n <= 127 for n in ids) or ids[0] == ids[1]:
-        bad("hand.nodes", f"two distinct CANopen node ids 1..127, got {dict(c.nodes)}")
-    for f in FINGERS:
-        if c.direction[f] not in (1, -1):
-            bad(f"hand.direction.{f}", f"must be 1 or -1, got {c.direction[f]!r}")
-        lim = c.limits_deg[f]
-        if (not isinstance(lim, (list, tuple)) or len(lim) != 2
-                or not all(isinstance(x, (int, float)) for x in lim) or not lim[0] < lim[1]):
-            bad(f"hand.limits_deg.{f}", f"must be [low, high] in degrees with low < high, got {lim!r}")
-    for key in ("steps_per_rev", "microsteps", "gear_ratio", "profile_velocity_deg_s",
-                "profile_acceleration_deg_s2", "quick_stop_deceleration_deg_s2", "move_timeout_s",
-                "state_timeout_s", "sdo_timeout_s", "heartbeat_period_ms", "heartbeat_timeout_factor"):
-        v = getattr(c, key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or not math.isfinite(v):
-            bad(f"hand.{key}", f"must be a positive number, got {v!r}")
-    if not isinstance(c.bitrate, int) or c.bitrate <= 0:
-        bad("can.bitrate", f"must be a positive integer, got {c.bitrate!r}")
-    if not isinstance(c.interface, str) or not c.interface:
-        bad("can.interface", "must name a python-can interface (socketcan, pcan, kvaser, virtual, ...)")
+    for k in can:
+        if k not in _CAN_KEYS:
+            raise ConfigError(f"{where}: unknown key can.{k}; known: {', '.join(_CAN_KEYS)}")
+    hand = check_section(rig.get("hand"), HandConfig, "hand", where)
+    for k in hand:
+        if k in _CAN_KEYS:
+            raise ConfigError(f"{where}: hand.{k} belongs in the can section")
+    return dataclass_from_section(HandConfig, {**can, **hand}, "hand", where)
 
 
 class Hand:

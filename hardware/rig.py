@@ -34,11 +34,11 @@ log = logging.getLogger(__name__)
 __all__ = ["RigConfig", "Rig", "load_rig_config", "rig_config_from_mapping", "open_rig", "run_protocol",
            "RunSummary", "default_rig_file"]
 
-RIG_DIR = Path(__file__).resolve().parents[1] / "config" / "rigs"
-
-
 def default_rig_file(kind: str) -> Path:
-    return RIG_DIR / f"{kind}.yaml"
+    """``config/rigs/<kind>.yaml``, shipped in the package as ``hardware/rigs/`` (a link in a
+    checkout, a copy in an installed wheel)."""
+    from importlib.resources import files
+    return Path(str(files("hardware") / "rigs" / f"{kind}.yaml"))
 
 
 @dataclass(frozen=True)
@@ -47,35 +47,20 @@ class RigConfig:
     hand: HandConfig
     camera: CameraConfig
     sim: Any = None                 # hardware.sim.rig.SimSettings on the simulated rig
-    calibration: Any = None         # lmee.calibration.CalibrationSettings
+    calibration: Any = None         # lmee.vision.calibration.CalibrationSettings (the checkerboard)
+    marker: Any = None              # lmee.vision.calibration.MarkerSettings (the black paper on the object)
     raw: dict = field(default_factory=dict, compare=False)
     source: str = ""
 
 
-def _set_dotted(d: dict, key: str, value) -> None:
-    parts = key.split(".")
-    cur = d
-    for p in parts[:-1]:
-        nxt = cur.get(p)
-        if nxt is None:
-            nxt = cur[p] = {}
-        if not isinstance(nxt, dict):
-            raise ConfigError(f"--set {key}: {p} is not a section")
-        cur = nxt
-    cur[parts[-1]] = value
-
-
 def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: str = "rig config") -> RigConfig:
-    import yaml
-
-    from lmee.calibration import CalibrationSettings
+    from lmee.config import apply_overrides, dataclass_from_section
+    from lmee.vision.calibration import CalibrationSettings, MarkerSettings
 
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping")
-    raw = copy.deepcopy(data)
-    for key, value in (overrides or {}).items():
-        _set_dotted(raw, key, yaml.safe_load(value) if isinstance(value, str) else value)
-    known = {"kind", "can", "hand", "camera", "sim", "calibration"}
+    raw = apply_overrides(data, overrides)
+    known = {"kind", "can", "hand", "camera", "sim", "calibration", "marker"}
     for k in raw:
         if k not in known:
             raise ConfigError(f"{where}: unknown section {k!r}; known: {', '.join(sorted(known))}")
@@ -92,12 +77,9 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
             raise ConfigError(f"{where}: the simulated rig runs on can.interface: virtual, not {hand.interface!r}")
     elif "sim" in raw:
         raise ConfigError(f"{where}: a lab rig has no sim section")
-    cal = raw.get("calibration") or {}
-    try:
-        calibration = CalibrationSettings(**cal)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: calibration: {exc}") from None
-    return RigConfig(kind, hand, camera, sim, calibration, raw, where)
+    calibration = dataclass_from_section(CalibrationSettings, raw.get("calibration"), "calibration", where)
+    marker = dataclass_from_section(MarkerSettings, raw.get("marker"), "marker", where)
+    return RigConfig(kind, hand, camera, sim, calibration, marker, raw, where)
 
 
 def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
@@ -144,8 +126,8 @@ class Rig:
         raw["simulated"] = self.simulated
         raw["config_file"] = self.config.source
         if self.simulated:
-            raw["note"] = ("SIMULATED RIG: emulated CiA 402 drives on a python-can virtual bus, twin physics "
-                           "(not the LMEE solver) and a rendered camera; not a physical hand")
+            from lmee.provenance import SIMULATED_RIG
+            raw["note"] = SIMULATED_RIG
         return raw
 
     def close(self) -> None:
@@ -163,7 +145,7 @@ class Rig:
 def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
     """Open the rig: on the simulated one start the emulated drives first (same code path
     for the hand and camera as the lab otherwise)."""
-    from lmee.params import load_params
+    from lmee.model.params import load_params
 
     params = params or load_params()
     stack = contextlib.ExitStack()
@@ -176,7 +158,7 @@ def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
                                                             speed=config.sim.speed, **config.sim.faults))
             hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
             world = SimWorld(params, config.sim, config.hand, emulator)
-            camera = stack.enter_context(SimCamera(config.camera, world, config.sim))
+            camera = stack.enter_context(SimCamera(config.camera, world, config.sim, config.calibration, config.marker))
         else:
             hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
             camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
@@ -224,7 +206,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     partial run was kept as ``NAME.failed.mcap``.
     """
     from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, Timers
-    from lmee.params import load_params
+    from lmee.model.params import load_params
     from lmee.plan import protocol_plan
     from lmee.runfile import RunWriter
 

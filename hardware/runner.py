@@ -195,7 +195,7 @@ class Runner:
 
     def _calibrate(self, board, settings) -> None:
         """The checkerboard frame's calibration as the run's ``calibration`` record."""
-        from lmee.calibration import CalibrationError, calibrate_checkerboard
+        from lmee.vision.calibration import CalibrationError, calibrate_checkerboard
 
         try:
             cal = calibrate_checkerboard(board, settings)

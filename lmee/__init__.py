@@ -2,7 +2,7 @@
 (Inoue & Hirai), its solvers, and the analysis around it.
 
 ``lmee.simulate(grasp_angle_deg, params=None, step_deg=0.1, solver="exact")`` runs the
-paper's protocol and returns a pandas DataFrame; see :mod:`lmee.simulation`.
+paper's protocol and returns a pandas DataFrame; see :mod:`lmee.model.simulation`.
 """
 
 from importlib import import_module
@@ -14,9 +14,9 @@ except PackageNotFoundError:  # pragma: no cover - running from a bare checkout
     __version__ = "0+unknown"
 
 _LAZY = {
-    "simulate": ("lmee.simulation", "simulate"),
-    "load_params": ("lmee.params", "load_params"),
-    "Params": ("lmee.params", "Params"),
+    "simulate": ("lmee.model.simulation", "simulate"),
+    "load_params": ("lmee.model.params", "load_params"),
+    "Params": ("lmee.model.params", "Params"),
 }
 
 

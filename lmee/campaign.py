@@ -1,4 +1,5 @@
-"""Campaign config: validation against the workflow's schema, defaults, hash, and the plan.
+"""Campaign config: validation against the workflow's schema, defaults, hash, the plan of
+runs and each run's rig settings.
 
 Used by ``workflow/rules/common.smk`` once per workflow invocation, so a wrong key, type or
 range fails before any job, with a message naming the key.
@@ -16,7 +17,8 @@ from pathlib import Path
 
 from lmee.errors import ConfigError
 
-__all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "run_id_for", "read_run_angle"]
+__all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "run_id_for",
+           "read_run_angle", "acquire_settings"]
 
 
 def _with_defaults(validator_class):
@@ -148,62 +150,3 @@ def acquire_settings(config: dict, run: PlannedRun) -> dict:
         base = int(config["rig_set"].get("sim.seed", 0))
         out["sim.seed"] = base + 1000 * run.repetition + int(round(10 * run.grasp_angle_deg))
     return out
-
-
-def provenance_line(prov: dict) -> str:
-    """One line saying where data came from, for every output."""
-    rig = prov.get("rig", "?")
-    if prov.get("simulated"):
-        rig = "SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a physical hand)"
-    elif rig == "lab":
-        rig = "lab rig (physical hand)"
-    elif rig == "archive":
-        rig = "archived runs (see each run's rig metadata)"
-    code = f" (code {prov['lmee_code']})" if prov.get("lmee_code") else ""
-    config = f" | config {prov['config_hash']}" if prov.get("config_hash") else ""
-    return f"data: {rig}{config} | lmee {prov.get('lmee_version', '?')}{code}"
-
-
-def script_logging(snakemake) -> None:
-    """Send a workflow script's logging to its rule's log file."""
-    import logging
-    import sys
-    logging.basicConfig(filename=str(snakemake.log[0]), level=logging.INFO,
-                        format="%(asctime)s %(name)s: %(message)s", force=True)
-
-    from lmee.errors import InputError
-
-    def hook(kind, value, tb):   # the error into the rule's log too
-        if issubclass(kind, InputError):       # bad input: one line naming the file, no traceback
-            logging.getLogger("lmee.workflow").error("%s", value)
-            sys.stderr.write(f"lmee: error: {value}\n")
-            return
-        logging.getLogger("lmee.workflow").error("failed", exc_info=(kind, value, tb))
-        sys.__excepthook__(kind, value, tb)
-
-    sys.excepthook = hook
-
-
-def write_commented_csv(table, path, comments) -> None:
-    """A CSV after one ``# `` line per comment (read with comment='#'; :func:`read_csv`)."""
-    with open(path, "w") as f:
-        for c in comments:
-            f.write(f"# {c}\n")
-        table.to_csv(f, index=False, float_format="%.9g")
-
-
-def write_csv(table, path, prov: dict) -> None:
-    """A CSV whose first line is a ``#`` comment with the provenance (read with comment='#')."""
-    write_commented_csv(table, path, [provenance_line(prov)])
-
-
-def read_csv(path):
-    import pandas as pd
-    return pd.read_csv(path, comment="#", keep_default_na=False, na_values=[""])
-
-
-def load_poses_and_sims(runs, pose_files, angles, sim_files):
-    """The campaign's tables: run id → pose table, grasp angle → simulation table."""
-    poses = {r: read_csv(f) for r, f in zip(runs, pose_files)}
-    sims = {float(a): read_csv(f) for a, f in zip(angles, sim_files)}
-    return poses, sims

@@ -14,8 +14,14 @@ from pathlib import Path
 
 from lmee.errors import InputError
 from lmee.progress import progress_printer
+from lmee.tables import write_table
 
 log = logging.getLogger("lmee")
+
+
+def _cli_provenance() -> dict:
+    from lmee import __version__
+    return {"lmee_version": __version__, "command": " ".join(["lmee", *sys.argv[1:]])}
 
 
 def write_atomically(path: Path, write) -> None:
@@ -38,33 +44,32 @@ def write_atomically(path: Path, write) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from lmee.params import load_params, parse_overrides
-    from lmee.simulation import simulate
+    from lmee.model.params import load_params, parse_overrides
+    from lmee.model.simulation import simulate
 
     params = load_params(args.config, parse_overrides(args.set))
     progress = progress_printer(f"simulate {args.grasp_angle:g} deg") if args.solver == "nelder-mead" else None
     table = simulate(args.grasp_angle, params=params, step_deg=args.step, solver=args.solver, progress=progress)
-    write_atomically(Path(args.output), lambda p: table.to_csv(p, index=False, float_format="%.12g"))
+    write_table(table, Path(args.output), provenance=_cli_provenance(), title="LMEE simulation of the protocol",
+                float_format="%.12g",
+                simulation={"grasp_angle_deg": args.grasp_angle, "protocol_step_deg": args.step,
+                            "solver": args.solver, "parameters": params.as_dict()})
     lost = int((~table["contact"]).sum())
     log.info("wrote %s: %d basic motions, %d without contact", args.output, len(table), lost)
     return 0
 
 
 def _cmd_appendix(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from lmee.appendix import appendix_table
-    from lmee.params import load_params, parse_overrides
+    from lmee.model.appendix import appendix_grid
+    from lmee.model.params import load_params, parse_overrides
     from lmee.plots import plot_appendix
 
-    params = load_params(args.config, parse_overrides(args.set))
-    a = params.hand.a_mm
-    d_values = np.round(np.linspace(0.05, 0.6, 12) * a, 3)
-    table = appendix_table(params.hand.E_MPa, a, d_values, [0, 10, 20, 30, 40])
+    table = appendix_grid(load_params(args.config, parse_overrides(args.set)))
     out = Path(args.output)
     if out.suffix.lower() == ".csv":
         raise InputError(f"{out}: give the figure's name (e.g. appendix.png); the table goes beside it as .csv")
-    write_atomically(out.with_suffix(".csv"), lambda p: table.to_csv(p, index=False, float_format="%.10g"))
+    write_table(table, out.with_suffix(".csv"), provenance=_cli_provenance(), title="the Appendix check",
+                float_format="%.10g")
     write_atomically(out, lambda p: plot_appendix(table, p))
     upright = table[table["theta_p_deg"] == 0]
     first, last = upright.iloc[0], upright.iloc[-1]
@@ -75,8 +80,8 @@ def _cmd_appendix(args: argparse.Namespace) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from lmee.extract import extract_poses, load_extract_settings
-    from lmee.params import parse_overrides
+    from lmee.vision.extract import extract_poses, load_extract_settings
+    from lmee.model.params import parse_overrides
 
     settings = load_extract_settings(args.config, parse_overrides(args.set))
     out = Path(args.output)
@@ -86,14 +91,11 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     res = extract_poses(args.run, settings, progress=progress)
     if progress is not None and sys.stderr.isatty():
         sys.stderr.write("\n")
-    from lmee import __version__
-    from lmee.campaign import provenance_line
-    from lmee.extract import write_poses
+    from lmee.vision.extract import write_poses
 
-    kind = res.run.get("rig_kind", "?")
-    prov = provenance_line({"rig": kind, "simulated": bool(res.run.get("simulated")),
-                            "lmee_version": __version__}) + f" | run file {Path(args.run).name}"
-    write_atomically(out, lambda p: write_poses(res.table, p, prov, res.run))
+    prov = {**_cli_provenance(), "rig": res.run.get("rig_kind", "?"), "simulated": bool(res.run.get("simulated")),
+            "source_run": str(Path(args.run).resolve())}
+    write_poses(res.table, out, prov, res.run)
     bad = ", ".join(f"{n} {r}" for r, n in sorted(res.bad_reasons.items())) or "none"
     cal = res.calibration
     how = "none" if cal is None else f"{cal.method} ({cal.mm_per_px:.4f} mm/px, rotation {cal.rotation_deg:.2f} deg)"
@@ -116,52 +118,41 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 3 if rep.lost_something else 0
 
 
-def _pose_table_step(path, given: float | None) -> float:
-    """The basic motion of a pose table's run: its ``# run:`` header, or --step; both must agree."""
-    from lmee.extract import read_pose_header
-    from lmee.runfile import RunFileError
-
-    try:
-        recorded = read_pose_header(path).get("protocol_step_deg")
-    except RunFileError as exc:
-        raise InputError(str(exc)) from None
-    if recorded is None and given is None:
-        raise InputError(f"{path}: the table does not say its run's basic motion (no '# run:' header from "
-                         "lmee extract); give --step")
-    if recorded is not None and given is not None and abs(float(recorded) - given) > 1e-9:
-        raise InputError(f"{path}: --step {given:g} but the run was recorded at {float(recorded):g} deg steps")
-    return float(recorded if recorded is not None else given)
+def _parse_bounds(items, keys) -> dict:
+    """``--bounds KEY=LO:HI`` → {key: (lo, hi)}; the key must be one being fitted."""
+    out = {}
+    for item in items:
+        key, sep, rng = item.partition("=")
+        lo, sep2, hi = rng.partition(":")
+        try:
+            if not (sep and sep2):
+                raise ValueError
+            lo_v, hi_v = float(lo), float(hi)
+        except ValueError:
+            raise InputError(f"--bounds {item!r}: expected KEY=LO:HI, e.g. hand.d_fi_mm=2:30") from None
+        if key not in keys:
+            raise InputError(f"--bounds {item!r}: {key} is not one of the fitted parameters ({', '.join(keys)})")
+        if not lo_v < hi_v:
+            raise InputError(f"--bounds {item!r}: LO must be below HI")
+        out[key] = (lo_v, hi_v)
+    return out
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
     import json
 
-    import pandas as pd
-
-    from lmee.identify import identify, run_data_from_poses
-    from lmee.params import load_params
+    from lmee.analysis.identify import identify, load_runs
+    from lmee.model.params import load_params
 
     base = load_params(args.config)
     keys = [k.strip() for k in args.params.split(",") if k.strip()]
     for k in keys:
         base.get(k)                      # raises for an unknown key
-    runs, excluded = [], {}
-    for f in args.poses:
-        try:
-            table = pd.read_csv(f, comment="#", keep_default_na=False, na_values=[""])
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{f}: cannot read pose table ({exc})") from None
-        missing = {"op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"} - set(table)
-        if missing:
-            raise InputError(f"{f}: not a pose table from lmee extract (missing {', '.join(sorted(missing))})")
-        step = _pose_table_step(f, args.step)
-        try:
-            runs.append(run_data_from_poses(table, str(f), step))
-        except InputError as exc:
-            excluded[str(f)] = str(exc)
-            log.warning("%s", exc)
+    runs, excluded = load_runs(((str(f), f) for f in args.poses), step_deg=args.step)
+    for why in excluded.values():
+        log.warning("%s", why)
     fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded,
-                   determined_within=args.determined_within)
+                   determined_within=args.determined_within, bounds=_parse_bounds(args.bounds, keys))
     doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
     write_atomically(Path(args.output), lambda p: p.write_text(json.dumps(doc, indent=1)))
     for k in keys:
@@ -241,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--determined-within", type=float, default=0.1, metavar="FRACTION",
                      help="report a parameter not determined when its interval's half-width exceeds this "
                           "fraction of its value (default 0.1)")
+    idf.add_argument("--bounds", action="append", default=[], metavar="KEY=LO:HI",
+                     help="search a parameter only in [LO, HI] (default: from ±30 %% of the start, widened while "
+                          "the fit stops at an edge, never past what makes a hand)")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
 

@@ -21,7 +21,7 @@ def _pyplot():
 def plot_appendix(table, path: str | Path) -> Path:
     """The Appendix check: eq. (2) against the spring integral (13), and Fig. 11's ∬kQT².
 
-    ``table`` is :func:`lmee.appendix.appendix_table`. Writes a PNG (or any format
+    ``table`` is :func:`lmee.model.appendix.appendix_table`. Writes a PNG (or any format
     matplotlib infers from the suffix) and returns its path.
     """
     plt = _pyplot()
@@ -105,9 +105,9 @@ def plot_fig8(rows, path: str | Path, footer: str | None = None, extra=None) -> 
 def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = 28.0, footer: str | None = None) -> Path:
     """Fig. 9: all experimental paths together, the manipulation end points marked.
 
-    ``rows``: list of (grasp_angle_deg, [pose tables]); ``ends``: :func:`lmee.analysis.endpoint_table`.
+    ``rows``: list of (grasp_angle_deg, [pose tables]); ``ends``: :func:`lmee.analysis.endpoints.endpoint_table`.
     """
-    from lmee.analysis import MANIPULATION_ENDS
+    from lmee.analysis.endpoints import MANIPULATION_ENDS
 
     plt = _pyplot()
     path = Path(path)
@@ -134,7 +134,7 @@ def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = 28.0, footer: 
 
 def plot_tornado(slopes, path: str | Path, rel_range: float = 0.1, footer: str | None = None) -> Path:
     """Tornado plot: the change of the LMEE end point (mean |x|) when each parameter moves
-    by ±rel_range; ``slopes`` is :func:`lmee.identify.sensitivity_slopes`."""
+    by ±rel_range; ``slopes`` is :func:`lmee.analysis.identify.sensitivity_slopes`."""
     plt = _pyplot()
     path = Path(path)
     t = slopes.assign(width=(slopes["high"] - slopes["low"]).abs()).sort_values("width")

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from lmee.params import load_params
+from lmee.model.params import load_params
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
-from lmee.solvers import solve_path
+from lmee.model.solvers import solve_path
 
 
 @pytest.fixture(scope="session")

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from lmee import appendix
-from lmee.model import elastic_energy
+from lmee.model import appendix
+from lmee.model.equations import elastic_energy
 
 E, A = 0.2, 20.0
 

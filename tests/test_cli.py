@@ -10,7 +10,7 @@ import pytest
 
 import lmee
 from lmee.errors import InputError
-from lmee.simulation import COLUMNS
+from lmee.model.simulation import COLUMNS
 
 
 def lmee_cli(*args, cwd=None):

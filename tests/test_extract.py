@@ -7,9 +7,10 @@ import pandas as pd
 import pytest
 
 from hardware.sim.camera import PinholeCamera, render_checkerboard
-from lmee.calibration import Calibration, CalibrationSettings, calibrate_checkerboard
+from lmee.vision.calibration import Calibration, CalibrationSettings, calibrate_checkerboard
 from lmee.cli import main
-from lmee.extract import POSE_COLUMNS, extract_poses, read_pose_header, settings_from_mapping
+from lmee.tables import table_info
+from lmee.vision.extract import POSE_COLUMNS, extract_poses, read_pose_header, settings_from_mapping
 from lmee.errors import ConfigError
 from runs import synthetic_poses, write_synthetic_run
 
@@ -50,7 +51,7 @@ def test_bad_frames_are_rows_with_reasons(run_file):
         assert not row["ok"] and row["reason"] and np.isnan(row["x_mm"])
     assert "no dark pixels" in t.iloc[11]["reason"]         # all white
     assert "touches the frame edge" in t.iloc[5]["reason"]  # all black: one blob, the whole frame
-    assert "undecodable" in t.iloc[17]["reason"] or "too small" in t.iloc[17]["reason"]
+    assert t.iloc[17]["reason"] == "frame 0x0 is too small"           # an empty image message
 
 
 def test_joint_state_op_and_time_columns(run_file):
@@ -90,9 +91,9 @@ def test_checkerboard_gives_scale_and_camera_yaw():
         cam = PinholeCamera(yaw_deg=yaw, tilt_x_deg=0.0, tilt_y_deg=0.0, k1=0.0, k2=0.0)
         cal = calibrate_checkerboard(render_checkerboard(cam, 9, 7, 8.0), CalibrationSettings(distortion=False))
         assert cal.mm_per_px == pytest.approx(400.0 / 1800.0, rel=2e-3)
-        # a camera turned by +yaw about its (downward) optical axis sees the hand turned by -yaw
-        # on screen; the Σ_R x axis's angle on screen is what rotation_deg reports
-        assert abs(abs(cal.rotation_deg) - abs(yaw)) < 0.05
+        # rotation_deg is the camera's yaw about its optical axis, with its sign: the homography
+        # maps the image to Σ_R, so a sign error in it (or in the alignment) fails here
+        assert cal.rotation_deg == pytest.approx(yaw, abs=0.05)
         assert cal.rms_px < 0.1
         rec = Calibration.from_record(cal.to_record())
         np.testing.assert_allclose(rec.to_mm([[100, 200]]), cal.to_mm([[100, 200]]))
@@ -137,11 +138,15 @@ def test_extract_cli(run_file, tmp_path, capsys):
     path, poses = run_file
     out = tmp_path / "poses.csv"
     assert main(["extract", str(path), "--set", "vision.threshold=110", "-o", str(out)]) == 0
-    t = pd.read_csv(out, comment="#", keep_default_na=False, na_values=[""])
+    t = pd.read_csv(out)                                          # a plain CSV: no options needed
     assert list(t.columns) == list(POSE_COLUMNS) and len(t) == len(poses)
-    head = out.read_text().splitlines()[:2]
-    assert head[0].startswith("# data: ") and f"run file {path.name}" in head[0]
+    assert not out.read_text().startswith("#")
+    info = table_info(out)                                        # the provenance: in datapackage.json beside it
+    assert info["provenance"]["source_run"] == str(path.resolve()) and "lmee_version" in info["provenance"]
     assert read_pose_header(out)["run_id"] == "test"             # what the synthetic run's metadata says
+    from frictionless import validate
+    report = validate(str(tmp_path / "datapackage.json"))
+    assert report.valid, report.flatten(["type", "note"])
     assert main(["extract", str(path), "--set", "vision.threshold=abc", "-o", str(tmp_path / "x.csv")]) == 2
     assert "vision.threshold" in capsys.readouterr().err
     foreign = tmp_path / "foreign.mcap"

@@ -230,7 +230,7 @@ def test_independent_canopen_master_completes_a_profile_position_move():
 
 
 def test_emulated_profile_is_trapezoidal_in_emulator_time():
-    from hardware.sim.drives import DriveEmulator, _Faults, EmulatedDrive, SimClock
+    from hardware.sim.drives import _Faults, EmulatedDrive, SimClock
 
     clock = SimClock(1.0)
     d = EmulatedDrive(1, clock, _Faults())
@@ -252,7 +252,6 @@ def test_emulated_profile_is_trapezoidal_in_emulator_time():
     assert abs(t - 2.15) < 0.02
     peak = max(v for _, _, v in samples)
     assert peak == pytest.approx(10000, rel=1e-6)
-    assert DriveEmulator  # imported for the public name
 
 
 def test_hand_config_validation():

@@ -9,11 +9,11 @@ import pytest
 
 from lmee.cli import main
 from lmee.errors import InputError
-from lmee.extract import write_poses
-from lmee.identify import (end_point_metrics, identify, random_effects, run_data_from_poses, sensitivity,
+from lmee.vision.extract import write_poses
+from lmee.analysis.identify import (end_point_metrics, identify, random_effects, run_data_from_poses, sensitivity,
                            sensitivity_slopes)
-from lmee.params import load_params, with_overrides
-from lmee.simulation import simulate
+from lmee.model.params import load_params, with_overrides
+from lmee.model.simulation import simulate
 
 ANGLES = (2.4, 4.8, 7.2)
 
@@ -90,7 +90,7 @@ def test_E_is_refused_not_fitted(truth_runs):
 def test_a_mostly_bad_run_is_excluded_with_a_reason(tmp_path):
     base = load_params()
     rng = np.random.default_rng(1)
-    good = _synthetic_poses(base, 4.8, rng)
+    good = _synthetic_poses(with_overrides(base, {"hand.L_mm": 84.0}), 4.8, rng)   # not the start: the fit must move
     bad = good.copy()
     bad.loc[bad.index[: int(len(bad) * 0.7)], "ok"] = False
     with pytest.raises(InputError, match="frames usable"):
@@ -103,7 +103,7 @@ def test_a_mostly_bad_run_is_excluded_with_a_reason(tmp_path):
     assert main(["identify", *map(str, files), "--params", "hand.L_mm", "--bootstrap", "0", "-o", str(out)]) == 0
     doc = json.loads(out.read_text())["fit"]
     assert list(doc["excluded"]) == [str(files[1])] and "excluded, not fitted" in doc["excluded"][str(files[1])]
-    assert doc["estimate"]["hand.L_mm"] == pytest.approx(base.hand.L_mm, abs=0.02)
+    assert doc["estimate"]["hand.L_mm"] == pytest.approx(84.0, abs=0.02)
     assert main(["identify", str(files[0]), "--params", "hand.E_MPa", "-o", str(tmp_path / "e.json")]) == 2
 
 
@@ -116,19 +116,20 @@ def test_a_run_at_another_step_is_refused_naming_the_step(tmp_path):
         run_data_from_poses(t, "r", step_deg=0.1)
 
 
-def test_the_step_comes_from_the_table_header_or_from_step(tmp_path, capsys):
+def test_the_step_comes_from_the_datapackage_or_from_step(tmp_path, capsys):
     base = load_params()
-    t = simulate(4.8, base, 0.5)
+    t = simulate(4.8, with_overrides(base, {"hand.L_mm": 83.0}), 0.5)
     t["ok"] = True
     with_header, bare = tmp_path / "h.csv", tmp_path / "b.csv"
-    write_poses(t, with_header, "data: test", {"protocol_step_deg": 0.5})
+    write_poses(t, with_header, {"lmee_version": "test"}, {"protocol_step_deg": 0.5})
     t.to_csv(bare, index=False)
     fit = ["--params", "hand.L_mm", "--bootstrap", "0", "-o", str(tmp_path / "f.json")]
     assert main(["identify", str(with_header), *fit]) == 0                       # 0.5 from the header
-    assert json.loads((tmp_path / "f.json").read_text())["fit"]["residual_rms"][str(with_header)]["x_mm"] < 1e-6
+    got = json.loads((tmp_path / "f.json").read_text())["fit"]
+    assert got["residual_rms"][str(with_header)]["x_mm"] < 1e-5 and got["estimate"]["hand.L_mm"] == pytest.approx(83.0, abs=1e-3)
     assert main(["identify", str(bare), "--step", "0.5", *fit]) == 0
     assert main(["identify", str(bare), *fit]) == 2
-    assert "b.csv: the table does not say its run's basic motion" in capsys.readouterr().err
+    assert "b.csv: nothing says its run's basic motion" in capsys.readouterr().err
     assert main(["identify", str(with_header), "--step", "0.1", *fit]) == 2
     assert "--step 0.1 but the run was recorded at 0.5 deg steps" in capsys.readouterr().err
 
@@ -236,3 +237,50 @@ def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
         assert dlo <= d <= dhi or "hand.d_fi_mm" in fit["not_determined"], lines[-1]
     print("\n".join(lines))
     assert covered >= 9, "\n".join(lines)
+
+
+@pytest.mark.parametrize("true_values", [{"hand.L_mm": 84.0, "hand.d_fi_mm": 16.0},     # d_fi +60 %
+                                         {"hand.L_mm": 110.0, "hand.d_fi_mm": 6.0}])   # L +34 %, d_fi -40 %
+def test_a_hand_far_outside_the_old_box_is_found(true_values):
+    """The old search was ±30 % of the start: these hands lie outside it. On noise-only LMEE
+    data the fit widens the box until the estimate is interior and recovers the truth."""
+    base = load_params()
+    true = with_overrides(base, true_values)
+    rng = np.random.default_rng(5)
+    runs = [run_data_from_poses(_synthetic_poses(true, g, rng), f"g{g}") for g in ANGLES]
+    fit = identify(runs, list(true_values), base, bootstrap=0)
+    assert fit.extra["bound_expansions"] >= 1
+    for k, v in true_values.items():
+        assert fit.estimate[k] == pytest.approx(v, rel=2e-3), (k, fit.estimate, fit.bounds)
+        lo, hi = fit.ci[k]
+        assert lo <= v <= hi
+        b_lo, b_hi = fit.bounds[k]
+        assert b_lo < fit.estimate[k] < b_hi                 # interior, not the box's edge
+    assert not any("search bound" in f for f in fit.not_separable)
+
+
+def test_user_bounds_hold_and_a_fit_at_them_is_flagged():
+    base = load_params()
+    true = with_overrides(base, {"hand.d_fi_mm": 16.0})
+    rng = np.random.default_rng(6)
+    runs = [run_data_from_poses(_synthetic_poses(true, g, rng), f"g{g}") for g in ANGLES]
+    fit = identify(runs, ["hand.d_fi_mm"], base, bootstrap=0, bounds={"hand.d_fi_mm": (5.0, 15.0)})
+    assert fit.bounds["hand.d_fi_mm"] == (5.0, 15.0)
+    assert fit.estimate["hand.d_fi_mm"] == pytest.approx(15.0)
+    assert any("--bounds" in f for f in fit.not_separable)
+    with pytest.raises(InputError, match="must contain the start value"):
+        identify(runs, ["hand.d_fi_mm"], base, bootstrap=0, bounds={"hand.d_fi_mm": (12.0, 15.0)})
+
+
+def test_physical_edge_of_the_search():
+    from lmee.analysis.identify import hand_problem, search_bounds
+
+    base = load_params()
+    assert hand_problem(base, ANGLES) is None
+    assert "rim" in hand_problem(with_overrides(base, {"hand.L_mm": 400.0}), ANGLES)
+    assert "reach" in hand_problem(with_overrides(base, {"hand.W_fi_mm": 80.0}), ANGLES)
+    start = np.array([base.hand.d_fi_mm, base.hand.L_mm])
+    lo, hi, edge, fixed = search_bounds(base, ["hand.d_fi_mm", "hand.L_mm"], start, ANGLES, rel=5.0)
+    assert lo[0] > 0 and edge[0, 0]                        # d_fi > 0 is the physical edge
+    assert hand_problem(with_overrides(base, {"hand.L_mm": hi[1]}), ANGLES) is None
+    assert hand_problem(with_overrides(base, {"hand.L_mm": hi[1] * 1.01}), ANGLES) is not None

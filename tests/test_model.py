@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from lmee import model
-from lmee.params import with_overrides
+from lmee.model import equations as model
+from lmee.model.params import with_overrides
 
 
 def test_force_and_energy_follow_eqs_1_and_2():

@@ -3,26 +3,36 @@
 import numpy as np
 import pytest
 
-from lmee.calibrate import mean_abs_op2_end_mm, op_end_x_mm
+from lmee.analysis.endpoints import MANIPULATION_ENDS, simulated_end_points
+from lmee.analysis.identify import calibrate_finger_length, end_point_metrics
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG
 
 
-def test_end_points_agree_across_grasp_angles_near_28_mm(params):
-    op2 = np.array([op_end_x_mm(params, g, 2)[0] for g in PAPER_GRASP_ANGLES_DEG])
-    op3 = np.array([op_end_x_mm(params, g, 3) for g in PAPER_GRASP_ANGLES_DEG])  # (5 angles, 3 cycles)
-    # CCW moves the object left, CW right.
-    assert np.all(op2 < 0) and np.all(op3 > 0)
-    # Independent of the grasp force: the spread across the five angles is well under 1 mm ...
-    assert np.ptp(op2) < 0.5
-    for c in range(3):
-        assert np.ptp(op3[:, c]) < 0.5
-    # ... and the end points are at about ±28 mm.
-    assert np.all(np.abs(np.abs(op2) - 28.0) < 0.5)
-    assert np.all(np.abs(op3 - 28.0) < 0.5)
-    # Every Operation 3 ends where the first one did (the back-and-forth is repeatable).
-    assert np.abs(op3 - op3[:, :1]).max() < 0.01
+def _ends(params):
+    e = simulated_end_points(params, PAPER_GRASP_ANGLES_DEG)
+    return {key: g["x_mm"].to_numpy() for key, g in e.groupby(["op", "cycle"])}   # (op, cycle) -> x per angle
 
 
-def test_calibrated_finger_length_reproduces_28_mm(params):
+def test_end_points_do_not_depend_on_the_grasp_angle(params):
+    """The paper's real claim: whatever the grasp force, each manipulation end point is the same."""
+    ends = _ends(params)
+    assert set(ends) == set(MANIPULATION_ENDS)
+    # CCW (Op 2, Op 4) moves the object left, CW (Op 3) right
+    for (op, _), x in ends.items():
+        assert np.all(x < 0) if op in (2, 4) else np.all(x > 0)
+    # the spread of one end point across the five grasp angles is well under the 1 mm "about"
+    for x in ends.values():
+        assert np.ptp(x) < 0.5
+    # every Operation 3 ends where the first one did (the back-and-forth is repeatable)
+    for op in (3, 4):
+        assert np.abs(ends[(op, 2)] - ends[(op, 1)]).max() < 0.01
+        assert np.abs(ends[(op, 3)] - ends[(op, 1)]).max() < 0.01
+
+
+def test_regression_calibrated_L_puts_the_end_points_at_28_mm(params):
+    """A regression check, not a test of the paper: L (hand.yaml) was calibrated so that the
+    manipulation end points average |x| = 28 mm; the code must still give that."""
     assert params.provenance["hand.L_mm"] == "calibrated"
-    assert mean_abs_op2_end_mm(params) == pytest.approx(28.0, abs=0.01)
+    mean_abs, _ = end_point_metrics(params, PAPER_GRASP_ANGLES_DEG)
+    assert mean_abs == pytest.approx(28.0, abs=0.01)
+    assert calibrate_finger_length(params) == pytest.approx(params.hand.L_mm, abs=0.01)

@@ -1,7 +1,7 @@
 import pytest
 
 from lmee.errors import ConfigError
-from lmee.params import PARAMETER_KEYS, PROVENANCES, load_params, parse_overrides, with_overrides
+from lmee.model.params import PARAMETER_KEYS, PROVENANCES, load_params, parse_overrides, with_overrides
 
 
 def test_default_file_has_every_key_with_provenance(params):

@@ -6,10 +6,10 @@ import numpy as np
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from lmee.params import with_overrides
+from lmee.model.params import with_overrides
 from lmee.protocol import Segment, joint_path, paper_protocol
-from lmee.simulation import max_grasp_angle_deg, simulate, simulate_path
-from lmee.solvers import STATUS_NAMES
+from lmee.model.simulation import max_grasp_angle_deg, simulate, simulate_path
+from lmee.model.solvers import STATUS_NAMES
 
 geometry = st.fixed_dictionaries({
     "hand.a_mm": st.floats(8, 35),

@@ -15,11 +15,12 @@ import pytest
 from hardware.rig import load_rig_config, run_protocol
 from hardware.sim.twin import TwinPhysics
 from lmee.cli import main
-from lmee.extract import extract_poses
-from lmee.params import load_params
+from lmee.vision.extract import extract_poses
+from lmee.model.params import load_params
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
+from lmee.provenance import SIMULATED_RIG
 from lmee.runfile import RunReader
-from lmee.simulation import simulate
+from lmee.model.simulation import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -64,7 +65,7 @@ def test_run_file_contents(full_run):
         topics[m.topic] = topics.get(m.topic, 0) + 1
     md = r.metadata
     assert md["run"]["grasp_angle_deg"] == 4.8 and md["run"]["seed"] == 7 and md["run"]["simulated"] is True
-    assert md["rig"]["kind"] == "sim" and "SIMULATED RIG" in md["rig"]["note"]
+    assert md["rig"]["kind"] == "sim" and md["rig"]["note"] == SIMULATED_RIG
     assert md["calibration"]["method"] == "checkerboard" and md["calibration"]["rms_px"] < 0.2
     assert md["hand"]["parameters"]["hand.L_mm"] == pytest.approx(81.99)
     assert topics["/hand/joint_command"] == full_run.steps

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lmee.cli import main
+from lmee.errors import InputError
 from lmee.runfile import (PROFILE, TOPICS, RunFileError, RunReader, RunWriter, image_from_json,
                           image_from_message, recover_run)
 
@@ -108,7 +109,7 @@ def test_writer_names_part_final_and_failed_files(tmp_path):
     assert (tmp_path / "r1.part.mcap").exists() and not target.exists()
     w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, T)
     assert w.close() == target and target.exists() and not (tmp_path / "r1.part.mcap").exists()
-    with pytest.raises(Exception, match="exists; it is never overwritten"):
+    with pytest.raises(InputError, match="exists; it is never overwritten"):
         RunWriter(target)
     before = target.read_bytes()
 
@@ -125,7 +126,7 @@ def test_writer_names_part_final_and_failed_files(tmp_path):
 
 def test_writer_refuses_a_stale_part_file(tmp_path):
     (tmp_path / "r.part.mcap").write_bytes(b"left by a crash")
-    with pytest.raises(Exception, match="unfinished run"):
+    with pytest.raises(InputError, match="unfinished run"):
         RunWriter(tmp_path / "r.mcap")
     assert (tmp_path / "r.part.mcap").read_bytes() == b"left by a crash"
 
@@ -177,24 +178,36 @@ def test_cut_files_are_read_up_to_the_last_complete_chunk_or_rejected(sample, tm
     assert counts == sorted(counts) and counts[-1] > len(msgs) // 2 and counts[0] == 0
 
 
-def test_corrupted_bytes_never_crash(sample, tmp_path):
+def test_corrupted_bytes_never_crash_nor_return_wrong_data(sample, tmp_path):
+    """Whatever a damaged file gives back is the original's messages, unchanged and in order
+    (the chunk CRCs are checked); what cannot be read raises RunFileError naming the file."""
     path, msgs, _ = sample
+    original = list(RunReader(path).messages())
     data = bytearray(path.read_bytes())
     rng = np.random.default_rng(1)
+    read_whole = 0
     for i in range(40):
         bad = bytearray(data)
         at = int(rng.integers(8, len(bad) - 8))
         bad[at:at + 4] = rng.integers(0, 256, 4, dtype=np.uint8).tobytes()
         p = tmp_path / f"bad{i}.mcap"
         p.write_bytes(bytes(bad))
+        got = []
         try:
-            list(RunReader(p).messages())
+            for m in RunReader(p).messages():
+                got.append(m)
         except RunFileError as exc:
             assert str(p) in str(exc)
+        assert got == original[:len(got)]
+        read_whole += len(got) == len(original)
         try:
             recover_run(p, tmp_path / f"rec{i}.mcap")
-        except RunFileError:
-            pass
+        except RunFileError as exc:
+            assert str(p) in str(exc)
+        else:
+            rec = list(RunReader(tmp_path / f"rec{i}.mcap").messages())
+            assert rec == original[:len(rec)]
+    assert read_whole < 40                     # the damage was seen somewhere
 
 
 def test_foreign_and_newer_files_are_rejected_clearly(tmp_path):
@@ -232,5 +245,11 @@ def test_recover_cli_exit_codes(sample, tmp_path, capsys):
     assert "nothing could be read" in capsys.readouterr().err
     assert not (tmp_path / "g2.mcap").exists()
     # never overwrites
+    before = (tmp_path / "fixed.mcap").read_bytes()
     assert main(["recover", str(cut), "-o", str(tmp_path / "fixed.mcap")]) == 2
-    assert all(t in TOPICS for t in {m[0] for m in msgs})
+    assert (tmp_path / "fixed.mcap").read_bytes() == before
+    # the recovered file holds the original's first messages, unchanged, and the metadata
+    rec, orig = RunReader(tmp_path / "fixed.mcap"), RunReader(path)
+    got = list(rec.messages())
+    assert 0 < len(got) < len(msgs) and got == list(orig.messages())[:len(got)]
+    assert rec.metadata == orig.metadata and {m.topic for m in got} <= set(TOPICS)

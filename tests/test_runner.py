@@ -10,7 +10,7 @@ import pytest
 
 from hardware.rig import load_rig_config, run_protocol
 from hardware.runner import RunAborted, Runner
-from lmee.extract import extract_poses
+from lmee.vision.extract import extract_poses
 from lmee.plan import Boundary, Look, Move, protocol_plan
 from lmee.protocol import joint_path, paper_protocol
 from lmee.runfile import RunReader

@@ -7,10 +7,10 @@ import pytest
 from scipy import optimize
 
 from conftest import run_protocol
-from lmee import _kernel, model
-from lmee.params import with_overrides
+from lmee.model import _kernel, equations as model
+from lmee.model.params import with_overrides
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, Segment, joint_path, mirrored, paper_protocol
-from lmee.solvers import _constrained_state, solve_path
+from lmee.model.solvers import _constrained_state, solve_path
 
 
 def residuals_at(params, res, i):
@@ -95,6 +95,8 @@ def _agree(params, path):
 
 
 def test_numba_kernel_equals_the_python_loop(params, paper_runs):
+    if _kernel.compiled_exact_path() is _kernel.exact_path:
+        pytest.skip("numba is not importable: the solver runs the Python loop, there is no compiled one to compare")
     path, res = paper_runs[3.6]
     out, status = _kernel.empty_outputs(len(path))
     h, o = params.hand, params.object

@@ -8,7 +8,7 @@ import pytest
 from skimage.filters import threshold_otsu
 from skimage.measure import label, regionprops
 
-from lmee.vision import VisionSettings, measure_blob, unwrap_orientation_deg
+from lmee.vision.blob import VisionSettings, blob_region, darkness_weights, measure_blob, unwrap_orientation_deg
 
 
 def render(kind, cx, cy, a, b, angle_deg, noise=8.0, seed=0, shape=(480, 640)):
@@ -119,3 +119,66 @@ def test_orientation_is_unwrapped_through_a_run():
     good = np.isfinite(wrapped)
     assert np.allclose(out[good] - out[good][0], true[good] - true[good][0], atol=1e-9)
     assert np.isnan(out[[5, 50]]).all()
+
+
+def _affine_calibration(scale=0.2, angle_deg=20.0, t=(3.0, -7.0)):
+    from lmee.vision.calibration import Calibration
+
+    a = np.radians(angle_deg)
+    # image (u right, v down) -> Σ_R (x right, y up), rotated and scaled: an affine homography
+    H = np.array([[scale * np.cos(a), scale * np.sin(a), t[0]],
+                  [scale * np.sin(a), -scale * np.cos(a), t[1]],
+                  [0.0, 0.0, 1.0]])
+    return Calibration(method="test", homography=tuple(map(tuple, H))), H
+
+
+def test_plane_moments_against_moments_computed_here():
+    """An affine calibration: every pixel has the same area on the plane, so the plane moments
+    are the weighted moments of the pixel centres mapped by H, computed here by hand."""
+    from skimage.draw import polygon
+
+    cal, H = _affine_calibration()
+    rows, cols = 120, 160
+    rng = np.random.default_rng(4)
+    w = np.zeros((rows, cols))
+    rr, cc = polygon([30, 40, 95, 80], [20, 130, 120, 25], (rows, cols))
+    w[rr, cc] = rng.uniform(0.5, 1.0, len(rr))                  # a weighted, irregular blob
+    x0, y0 = 7, 5
+    sub = w[y0:y0 + 100, x0:x0 + 140]
+    xc, yc, theta, area = cal.plane_moments(sub, x0, y0, (rows, cols))
+    v, u = np.nonzero(sub)
+    q = H @ np.vstack([u + x0, v + y0, np.ones(len(u))])
+    X, Y, m = q[0], q[1], sub[v, u]
+    px_area = abs(np.linalg.det(H[:2, :2]))
+    assert area == pytest.approx(m.sum() * px_area, rel=1e-9)
+    ex, ey = (m * X).sum() / m.sum(), (m * Y).sum() / m.sum()
+    assert (xc, yc) == (pytest.approx(ex, abs=1e-9), pytest.approx(ey, abs=1e-9))
+    mu20, mu02 = (m * (X - ex) ** 2).sum() / m.sum(), (m * (Y - ey) ** 2).sum() / m.sum()
+    mu11 = (m * (X - ex) * (Y - ey)).sum() / m.sum()
+    expected = 0.5 * np.degrees(np.arctan2(2 * mu11, mu20 - mu02))
+    assert theta == pytest.approx(expected, abs=1e-7)
+
+
+def test_darkness_weights_measure_the_marker_area_to_a_fraction_of_a_pixel():
+    """A rectangle rendered with exact sub-pixel coverage (independent of the threshold): the
+    weights' sum is its true area, where the binary mask is off by a good part of its perimeter."""
+    rows, cols = 100, 140
+    x_lo, x_hi, y_lo, y_hi = 30.3, 101.65, 25.7, 61.2            # edges between pixel centres
+    u = np.arange(cols) + 0.5
+    v = np.arange(rows) + 0.5
+    cov_u = np.clip(np.minimum(u + 0.5, x_hi) - np.maximum(u - 0.5, x_lo), 0, 1)
+    cov_v = np.clip(np.minimum(v + 0.5, y_hi) - np.maximum(v - 0.5, y_lo), 0, 1)
+    coverage = np.outer(cov_v, cov_u)
+    paper, marker = 220.0, 30.0
+    gray = np.round(paper + (marker - paper) * coverage).astype(np.uint8)
+    m, mask, x0, y0 = blob_region(gray, VisionSettings(threshold=125, reject_border=False))
+    assert m.ok
+    weights, wx, wy = darkness_weights(gray, mask, x0, y0)
+    true_area = (x_hi - x_lo) * (y_hi - y_lo)
+    assert weights.sum() == pytest.approx(true_area, abs=0.5)       # grey levels are rounded: ~0.1 px² here
+    assert abs((mask != 0).sum() - true_area) > 5 * abs(weights.sum() - true_area)
+    # the weighted centroid is the rectangle's centre (pixel centres at +0.5)
+    vv, uu = np.mgrid[wy:wy + weights.shape[0], wx:wx + weights.shape[1]]
+    cx = (weights * (uu + 0.5)).sum() / weights.sum()
+    cy = (weights * (vv + 0.5)).sum() / weights.sum()
+    assert cx == pytest.approx((x_lo + x_hi) / 2, abs=0.02) and cy == pytest.approx((y_lo + y_hi) / 2, abs=0.02)

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
@@ -81,34 +82,53 @@ def test_reduced_campaign_outputs(campaign):
     assert doc["provenance"]["rig"] == "sim" and doc["provenance"]["simulated"] is True
     for k in ("mean_abs_x_mm", "spread_mm", "tolerance_mm", "holds"):
         assert k in claim
-    assert 25 < claim["mean_abs_x_mm"] < 31 and 0 <= claim["spread_mm"] < 2
-    # the verdict is computed from the end points in the same file
-    from lmee.analysis import claim_verdict
-    again = claim_verdict(pd.DataFrame(doc["ends"]))
-    assert again.holds == claim["holds"] and again.mean_abs_x_mm == pytest.approx(claim["mean_abs_x_mm"])
-    assert claim["holds"] == (abs(claim["mean_abs_x_mm"] - 28) <= claim["tolerance_mm"]
-                              and claim["spread_mm"] <= claim["tolerance_mm"])
+    # the claim's numbers, recomputed here by hand from the end points in the same file
+    ends = pd.DataFrame(doc["ends"])
+    manip = ends[[(o, c) in {(2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3)}
+                  for o, c in zip(ends["op"], ends["cycle"])]]
+    assert len(manip) == 7 * 2
+    assert claim["mean_abs_x_mm"] == pytest.approx(float(np.mean(np.abs(manip["exp_x_mm"]))), abs=1e-12)
+    spread = max(float(np.ptp(g.groupby("grasp_angle_deg")["exp_x_mm"].mean())) for _, g in manip.groupby(["op", "cycle"]))
+    assert claim["spread_mm"] == pytest.approx(spread, abs=1e-12)
+    assert claim["end_point_mm"] == 28.0 and claim["statement"].startswith("the manipulation end points agree at "
+                                                                           "about ±28 mm")
+    # the twin's end points are those README reports (28.0-28.1 mm, spread well under 0.1 mm): it holds
+    assert 27.9 < claim["mean_abs_x_mm"] < 28.2 and claim["spread_mm"] < 0.1 and claim["tolerance_mm"] == 1.0
+    assert claim["holds"] is True
     md = (out / "endpoints.md").read_text()
     assert "SIMULATED" in md and doc["provenance"]["config_hash"] in md
-    comp = pd.read_csv(out / "comparison.csv", comment="#")
+    comp = pd.read_csv(out / "comparison.csv")
     assert set(comp["run"]) == {"g2.4deg_r1", "g7.2deg_r1"}
     assert (comp["rms_x_mm"].dropna() < 5).all() and (comp["force_max_N"] > 0).all()
-    acc = pd.read_csv(out / "accuracy.csv", comment="#")
+    acc = pd.read_csv(out / "accuracy.csv")
     assert (acc["max_x_mm"] < 0.2).all() and (acc["max_theta_obj_deg"] < 0.2).all()
     for f in ("fig8.png", "fig8.pdf", "fig9.png", "appendix.png"):
         assert (out / f).stat().st_size > 20_000, f
     summary = (out / "summary.md").read_text()
     assert "SIMULATED" in summary
-    assert "the claim **survives**" in summary or "the claim **does not survive**" in summary
+    assert "the claim **survives**" in summary
     fit = json.loads((out / "fit.json").read_text())
     assert set(fit["fit"]["estimate"]) == {"hand.L_mm", "hand.d_fi_mm"}
     for run in fit["fit"]["residual_rms"]:                   # each run's residual and own fit are shown
         assert f"| {run} | " in summary
-    assert 70 < fit["fit"]["estimate"]["hand.L_mm"] < 95 and fit["configured"]["hand.L_mm"] == pytest.approx(81.99)
+    # the twin has the configured hand: L is found within the bias README reports (+0.2 mm)
+    assert fit["configured"]["hand.L_mm"] == pytest.approx(81.99)
+    assert abs(fit["fit"]["estimate"]["hand.L_mm"] - 81.99) < 0.6, fit["fit"]["estimate"]
     assert (out / "tornado.png").stat().st_size > 20_000
-    sens = pd.read_csv(out / "sensitivity.csv", comment="#").set_index("key")
+    sens = pd.read_csv(out / "sensitivity.csv").set_index("key")
     assert sens.loc["hand.L_mm", "d_mean_abs_x_per_unit"] > 0
-    assert (out / "poses" / "g2.4deg_r1.csv").read_text().startswith("# data: SIMULATED")
+    # every table opens with a plain pandas.read_csv; each folder's descriptor validates and
+    # says where its tables came from
+    from frictionless import validate
+    for folder in (out, out / "poses", out / "sim", out / "sim" / "fitted", out / "truth"):
+        for f in folder.glob("*.csv"):
+            assert len(pd.read_csv(f)) > 0, f
+        report = validate(str(folder / "datapackage.json"))
+        assert report.valid, (folder, report.flatten(["type", "note"]))
+    from lmee.tables import table_info
+    info = table_info(out / "poses" / "g2.4deg_r1.csv")
+    assert info["provenance"]["simulated"] is True and info["run"]["grasp_angle_deg"] == 2.4
+    assert info["run"]["protocol_step_deg"] == 1.0 and info["provenance"]["source_run"].endswith("g2.4deg_r1.mcap")
 
 
 def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_path):

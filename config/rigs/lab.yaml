@@ -32,6 +32,7 @@ camera:
   frame_every_steps: 1
   grab_retries: 3
   calibration_frame: ask      # prompts to lay the checkerboard before the run
+marker: {width_mm: 40.0, height_mm: 20.0}   # the black paper on the object
 calibration:
   board_cols: 9
   board_rows: 7

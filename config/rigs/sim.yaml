@@ -28,10 +28,11 @@ camera:
   frame_every_steps: 1        # a frame after every basic motion
   calibration_frame: auto     # the simulated camera renders a checkerboard before the run
 calibration:                  # the checkerboard (inner corners) and lens model fitted from it
-  board_cols: 9
+  board_cols: 9               # (the simulated camera renders this board)
   board_rows: 7
   square_mm: 8.0
   distortion: true
+marker: {width_mm: 40.0, height_mm: 20.0}   # the black paper on the object (rendered on the sim rig)
 sim:
   speed: 20.0                 # emulator clock, times real time
   seed: 0                     # seeds the camera noise and the bad frames
@@ -50,8 +51,5 @@ sim:
     tilt_y_deg: -0.8
     yaw_deg: 1.5
   scene:
-    marker_w_mm: 40.0
-    marker_h_mm: 20.0
     noise_sigma: 2.0
     blur_sigma_px: 0.7
-  board: {cols: 9, rows: 7, square_mm: 8.0}

@@ -105,8 +105,6 @@ class PinholeCamera:
 class Scene:
     """Grey levels and sizes of what the camera sees."""
 
-    marker_w_mm: float = 40.0
-    marker_h_mm: float = 20.0
     object_mm: float = 49.0
     background: float = 185.0
     object_level: float = 235.0
@@ -141,15 +139,19 @@ def _add_noise_to_uint8(img: np.ndarray, sigma: float, rng: np.random.Generator 
 
 def render_marker(camera: PinholeCamera, x_mm: float, y_mm: float, theta_deg: float,
                   scene: Scene | None = None, rng: np.random.Generator | None = None,
-                  object_offset_mm: tuple = (0.0, 0.0)) -> np.ndarray:
-    """A mono8 frame of the object whose marker centre is at (x, y) in Σ_R, turned by θ.
+                  object_offset_mm: tuple = (0.0, 0.0), marker=None) -> np.ndarray:
+    """A mono8 frame of the object whose marker centre is at (x, y) in Σ_R, turned by θ;
+    ``marker`` is the rig's :class:`lmee.vision.calibration.MarkerSettings` (default 40 × 20 mm).
 
     Only the object's neighbourhood is rendered and blurred (its projected bounding box
     plus a margin); the rest of the frame is the plain background plus sensor noise.
     """
     import cv2
 
+    from lmee.vision.calibration import MarkerSettings
+
     sc = scene or Scene()
+    mk = marker or MarkerSettings()
     X, Y, fp = camera.plane_points
     th = math.radians(theta_deg)
     c, s = math.cos(th), math.sin(th)
@@ -168,7 +170,7 @@ def render_marker(camera: PinholeCamera, x_mm: float, y_mm: float, theta_deg: fl
     if c1 > c0 and r1 > r0:
         Xs, Ys = X[r0:r1, c0:c1], Y[r0:r1, c0:c1]
         obj = _coverage(_box_distance(Xs, Ys, ox, oy, th, sc.object_mm, sc.object_mm), fp)
-        mark = _coverage(_box_distance(Xs, Ys, x_mm, y_mm, th, sc.marker_w_mm, sc.marker_h_mm), fp)
+        mark = _coverage(_box_distance(Xs, Ys, x_mm, y_mm, th, mk.width_mm, mk.height_mm), fp)
         sub = sc.background + (sc.object_level - sc.background) * obj
         sub = sub + (sc.marker_level - sub) * mark
         if sc.blur_sigma_px > 0:

@@ -42,32 +42,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+from hardware.cia402 import STATE_BITS, SW_FOLLOWING_ERROR, SW_REMOTE, SW_SETPOINT_ACK, SW_TARGET_REACHED, SW_VOLTAGE
+
 log = logging.getLogger(__name__)
 
-EDS_PATH = Path(__file__).with_name("cia402_stepper.eds")
+EDS_PATH = Path(__file__).resolve().parents[1] / "cia402_stepper.eds"     # the same dictionary as the driver's
 
-__all__ = ["EDS_PATH", "EmulatedDrive", "DriveEmulator", "emulated_drives", "SW_MASKS"]
+__all__ = ["EDS_PATH", "EmulatedDrive", "DriveEmulator", "emulated_drives"]
 
-# statusword bits
-SW_READY, SW_SWITCHED_ON, SW_OP_ENABLED, SW_FAULT = 0x0001, 0x0002, 0x0004, 0x0008
-SW_VOLTAGE, SW_QUICK_STOP, SW_SWITCH_ON_DISABLED = 0x0010, 0x0020, 0x0040
-SW_REMOTE, SW_TARGET_REACHED, SW_SETPOINT_ACK, SW_FOLLOWING_ERROR = 0x0200, 0x0400, 0x1000, 0x2000
-
-# state → statusword bits 0..6 (CiA 402 table; mask 0x6F or 0x4F)
-_STATE_BITS = {
-    "NOT READY TO SWITCH ON": 0x00,
-    "SWITCH ON DISABLED": 0x40,
-    "READY TO SWITCH ON": 0x21,
-    "SWITCHED ON": 0x23,
-    "OPERATION ENABLED": 0x27,
-    "QUICK STOP ACTIVE": 0x07,
-    "FAULT REACTION ACTIVE": 0x0F,
-    "FAULT": 0x08,
-}
-SW_MASKS = {"NOT READY TO SWITCH ON": (0x4F, 0x00), "SWITCH ON DISABLED": (0x4F, 0x40),
-            "READY TO SWITCH ON": (0x6F, 0x21), "SWITCHED ON": (0x6F, 0x23),
-            "OPERATION ENABLED": (0x6F, 0x27), "QUICK STOP ACTIVE": (0x6F, 0x07),
-            "FAULT REACTION ACTIVE": (0x4F, 0x0F), "FAULT": (0x4F, 0x08)}
 
 EMCY_FOLLOWING_ERROR = 0x8611
 _DT = 2e-4          # emulator integration step, s of emulator time
@@ -144,7 +126,7 @@ class EmulatedDrive:
 
     @property
     def statusword(self) -> int:
-        sw = _STATE_BITS[self.state] | SW_VOLTAGE * (self.state not in ("NOT READY TO SWITCH ON",
+        sw = STATE_BITS[self.state] | SW_VOLTAGE * (self.state not in ("NOT READY TO SWITCH ON",
                                                                          "SWITCH ON DISABLED")) | SW_REMOTE
         if self.target_reached:
             sw |= SW_TARGET_REACHED
@@ -467,7 +449,7 @@ class DriveEmulator:
                 if int(n) not in ids:
                     raise ValueError(f"{name}: node {n} is not one of the emulated nodes {ids}")
         for state in (refuse_transition or {}).values():
-            if state not in _STATE_BITS:
+            if state not in STATE_BITS:
                 raise ValueError(f"refuse_transition: unknown CiA 402 state {state!r}")
         self.channel = channel
         self.clock = SimClock(speed)

@@ -112,6 +112,6 @@ def eds_text() -> str:
 
 
 if __name__ == "__main__":
-    out = Path(__file__).with_name("cia402_stepper.eds")
+    out = Path(__file__).resolve().parents[1] / "cia402_stepper.eds"
     out.write_text(eds_text())
     print(f"wrote {out}")

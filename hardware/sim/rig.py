@@ -21,7 +21,7 @@ from hardware.camera import Camera, CameraConfig
 from hardware.sim.camera import PinholeCamera, Scene, render_checkerboard, render_marker
 from hardware.sim.twin import TwinPhysics, TwinSettings
 from lmee.errors import ConfigError
-from lmee.sections import check_section, dataclass_from_section
+from lmee.config import check_section, dataclass_from_section
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ class SimSettings:
     twin_hand: dict = field(default_factory=dict)      # twin geometry overrides, e.g. {"L_mm": 83.0}
     camera: PinholeCamera = PinholeCamera()
     scene: Scene = Scene()
-    board: tuple = (9, 7, 8.0)                          # inner corners per row, per column; square mm
     faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
 
 
@@ -51,7 +50,7 @@ def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> Si
     def sub(name, cls):
         return dataclass_from_section(cls, sec.get(name), f"sim.{name}", where)
 
-    kw = {k: v for k, v in sec.items() if k not in ("twin", "camera", "scene", "board")}
+    kw = {k: v for k, v in sec.items() if k not in ("twin", "camera", "scene")}
     faults = kw.get("faults") or {}
     allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition"}
     if not isinstance(faults, dict) or not set(faults) <= allowed:
@@ -59,11 +58,6 @@ def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> Si
     kw["twin"] = sub("twin", TwinSettings)
     kw["camera"] = sub("camera", PinholeCamera)
     kw["scene"] = sub("scene", Scene)
-    if "board" in sec:
-        b = sec["board"]
-        if not (isinstance(b, dict) and set(b) <= {"cols", "rows", "square_mm"}):
-            raise ConfigError(f"{where}: sim.board must have cols, rows, square_mm")
-        kw["board"] = (int(b.get("cols", 9)), int(b.get("rows", 7)), float(b.get("square_mm", 8.0)))
     s = SimSettings(**kw)
     if not (isinstance(s.speed, (int, float)) and s.speed > 0):
         raise ConfigError(f"{where}: sim.speed must be a positive number, got {s.speed!r}")
@@ -80,7 +74,7 @@ class SimWorld:
     def __init__(self, params, settings: SimSettings, hand_config, emulator):
         twin_params = params
         if settings.twin_hand:
-            from lmee.params import with_overrides
+            from lmee.model.params import with_overrides
             try:
                 twin_params = with_overrides(params, {f"hand.{k}": v for k, v in settings.twin_hand.items()})
             except Exception as exc:
@@ -115,12 +109,18 @@ class SimWorld:
 
 
 class SimCamera(Camera):
-    """Renders the twin's object; bad frames at ``bad_frame_rate`` (never the first)."""
+    """Renders the twin's object with the rig's marker, and the rig's checkerboard (the
+    ``marker`` and ``calibration`` sections: what the lab says it has is what is there);
+    bad frames at ``bad_frame_rate`` (never the first)."""
 
-    def __init__(self, config: CameraConfig, world: SimWorld, settings: SimSettings):
+    def __init__(self, config: CameraConfig, world: SimWorld, settings: SimSettings, board=None, marker=None):
+        from lmee.vision.calibration import CalibrationSettings, MarkerSettings
+
         super().__init__(config)
         self.world = world
         self.settings = settings
+        self.board = board or CalibrationSettings()
+        self.marker = marker or MarkerSettings()
         cam = settings.camera
         if (cam.width_px, cam.height_px) != (config.width_px, config.height_px):
             cam = dataclasses.replace(cam, width_px=config.width_px, height_px=config.height_px)
@@ -135,8 +135,9 @@ class SimCamera(Camera):
     def calibration_frame(self) -> np.ndarray | None:
         if self.config.calibration_frame == "none":
             return None
-        cols, rows, sq = self.settings.board
-        return render_checkerboard(self.camera, cols, rows, sq, scene=self.settings.scene, rng=self.rng)
+        b = self.board
+        return render_checkerboard(self.camera, b.board_cols, b.board_rows, b.square_mm, scene=self.settings.scene,
+                                   rng=self.rng)
 
     def grab(self) -> np.ndarray | None:
         s = self.world.state
@@ -147,7 +148,8 @@ class SimCamera(Camera):
             self.bad[kind] += 1
         if kind == "dropped":
             return None
-        img = render_marker(self.camera, s.x_mm, s.y_mm, s.theta_obj_deg, scene=self.settings.scene, rng=self.rng)
+        img = render_marker(self.camera, s.x_mm, s.y_mm, s.theta_obj_deg, scene=self.settings.scene, rng=self.rng,
+                            marker=self.marker)
         if kind == "overexposed":
             img[:] = 255
         elif kind == "occluded":

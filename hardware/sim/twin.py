@@ -5,7 +5,7 @@ is the geometry (finger feet, fingertip origins, eqs. 3–4) and the hand's para
 differs:
 
 1. **Fingertip energy** from the Appendix's virtual springs, integrated numerically over
-   the hemisphere (:func:`lmee.appendix.spring_energy`, tabulated once over depth d and
+   the hemisphere (:func:`lmee.model.appendix.spring_energy`, tabulated once over depth d and
    tilt θ_p and interpolated with a bicubic spline), instead of eq. (2).
 2. **The contact sticks.** LMEE's rolling constraints (10)–(11) move the contact along the
    object by (a − d)·Δθ_obj only: a finger turning while the object does not slides on
@@ -30,8 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmee.model import fingertip_origins
-from lmee.params import Params
+from lmee.model.equations import fingertip_origins
+from lmee.model.params import Params
 
 __all__ = ["TwinSettings", "TwinState", "TwinPhysics"]
 
@@ -74,7 +74,7 @@ class _SpringTable:
     """P(d, θ_p) of the virtual springs, tabulated and spline-interpolated (even in θ_p).
 
     Where the spring model does not hold (the tilted cap reaches below the fingertip's
-    base: large d and θ_p together, :func:`lmee.appendix.max_tilt_rad`) the table is
+    base: large d and θ_p together, :func:`lmee.model.appendix.max_tilt_rad`) the table is
     continued with the 1/cos θ_p law the integral follows inside (the Appendix check),
     matched at the boundary of validity.
     """
@@ -82,7 +82,7 @@ class _SpringTable:
     def __init__(self, E_MPa: float, a_mm: float, d_max: float, tilt_max_rad: float):
         from scipy.interpolate import RectBivariateSpline
 
-        from lmee.appendix import max_tilt_rad, spring_energy
+        from lmee.model.appendix import max_tilt_rad, spring_energy
 
         d = np.linspace(0.0, d_max, 33)
         t = np.linspace(0.0, tilt_max_rad, 21)

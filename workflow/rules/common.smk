@@ -1,11 +1,11 @@
 # Config validation (once, before any job), the campaign plan, input functions.
-import json
 import sys
 from pathlib import Path
 
 from lmee import __version__ as LMEE_VERSION
 from lmee.campaign import code_fingerprint, config_hash, plan_runs, validate_campaign
 from lmee.errors import ConfigError
+from lmee.provenance import SIMULATED_RIG
 
 _SCHEMA = Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml"
 try:
@@ -32,6 +32,8 @@ PROVENANCE = {
     "lmee_version": LMEE_VERSION,
     "lmee_code": LMEE_CODE,
 }
+if SIMULATED:
+    PROVENANCE["note"] = SIMULATED_RIG
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
@@ -52,6 +54,10 @@ def run_file(wildcards):
 
 def sim_file(angle):
     return f"{R}/sim/g{angle_tag(angle)}deg.csv"
+
+
+def fitted_sim_file(angle):
+    return f"{R}/sim/fitted/g{angle_tag(angle)}deg.csv"
 
 
 def final_outputs():

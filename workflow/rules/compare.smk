@@ -52,7 +52,6 @@ rule identify:
         fit_keys=config["identify"]["params"],
         bootstrap=config["identify"]["bootstrap"],
         determined_within=config["identify"]["determined_within"],
-        step=config["protocol_step_deg"],
     conda:
         "../envs/lmee.yaml"
     log:
@@ -93,6 +92,7 @@ rule figures:
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         sims=[sim_file(a) for a in ANGLES],
+        fitted=[fitted_sim_file(a) for a in ANGLES],
         endpoints=f"{R}/endpoints.json",
         fit=f"{R}/fit.json",
     output:
@@ -105,7 +105,6 @@ rule figures:
         angles={r: RUN_BY_ID[r].grasp_angle_deg for r in COMPARABLE},
         sim_angles=ANGLES,
         end_point_mm=config["claim"]["end_point_mm"],
-        step=SIM_STEP,
     conda:
         "../envs/lmee.yaml"
     log:

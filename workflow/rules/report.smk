@@ -6,11 +6,13 @@ rule summary:
         endpoints=f"{R}/endpoints.json",
         fit=f"{R}/fit.json",
         sensitivity=f"{R}/sensitivity.csv",
+        fitted=[fitted_sim_file(a) for a in ANGLES],
     output:
         summary=report(f"{R}/summary.md", caption="../report/summary.rst", category="0. Summary"),
     params:
         lmee_code=LMEE_CODE,
         config=_validated,
+        angles=ANGLES,
     conda:
         "../envs/lmee.yaml"
     log:

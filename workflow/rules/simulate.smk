@@ -21,6 +21,29 @@ rule simulate:
         "../scripts/simulate.py"
 
 
+rule simulate_fitted:
+    # the same simulation with the hand identified from the runs (fit.json), once for the
+    # figures and the summary
+    input:
+        params=config["params"],
+        fit=f"{R}/fit.json",
+    output:
+        sim=f"{R}/sim/fitted/g{{angle}}deg.csv",
+    params:
+        lmee_code=LMEE_CODE,
+        solver=config["simulation"]["solver"],
+        step=SIM_STEP,
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/simulate/fitted_g{{angle}}deg.log",
+    resources:
+        mem_mb=500,
+        runtime=10,
+    script:
+        "../scripts/simulate.py"
+
+
 rule appendix:
     input:
         params=config["params"],

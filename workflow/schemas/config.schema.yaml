@@ -58,7 +58,7 @@ properties:
     minimum: 1
     default: 2
   vision:
-    description: Blob detection (lmee.vision.VisionSettings).
+    description: Blob detection (lmee.vision.blob.VisionSettings).
     type: object
     additionalProperties: false
     default: {}
@@ -79,7 +79,7 @@ properties:
       width_mm: {description: Long side, mm., type: number, exclusiveMinimum: 0, default: 40.0}
       height_mm: {description: Short side, mm., type: number, exclusiveMinimum: 0, default: 20.0}
   calibration:
-    description: Pixel to mm (lmee.calibration.CalibrationSettings).
+    description: Pixel to mm (lmee.vision.calibration.CalibrationSettings).
     type: object
     additionalProperties: false
     default: {}
@@ -98,7 +98,7 @@ properties:
       solver: {description: exact (fast) or nelder-mead (the paper's search)., enum: [exact, nelder-mead], default: exact}
       step_deg: {description: Basic motion of the simulation, deg; null for protocol_step_deg., type: [number, "null"], exclusiveMinimum: 0, default: null}
   claim:
-    description: The paper's end-point claim and how it is tested (lmee.analysis.claim_verdict).
+    description: The paper's end-point claim and how it is tested (lmee.analysis.endpoints.claim_verdict).
     type: object
     additionalProperties: false
     default: {}
@@ -107,7 +107,7 @@ properties:
       floor_mm: {description: Smallest tolerance (the paper says "about"), mm., type: number, exclusiveMinimum: 0, default: 1.0}
       k_sigma: {description: Tolerance in units of the measured repeatability., type: number, exclusiveMinimum: 0, default: 4.0}
   identify:
-    description: Fitting the hand's geometry to the runs (lmee.identify.identify).
+    description: Fitting the hand's geometry to the runs (lmee.analysis.identify.identify).
     type: object
     additionalProperties: false
     default: {}
@@ -121,7 +121,7 @@ properties:
       bootstrap: {description: Bootstrap refits over runs (0 for none)., type: integer, minimum: 0, default: 30}
       determined_within: {description: "Report a parameter not determined when its 95 % interval (model error included) is wider than ± this fraction of its value.", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.1}
   sensitivity:
-    description: How the end-point claim moves with each parameter (lmee.identify.sensitivity).
+    description: How the end-point claim moves with each parameter (lmee.analysis.identify.sensitivity).
     type: object
     additionalProperties: false
     default: {}

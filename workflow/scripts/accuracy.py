@@ -1,23 +1,17 @@
 """accuracy: extraction against the simulated rig's truth, per run."""
-import sys  # noqa: E402
-from pathlib import Path as _P  # noqa: E402
-
-sys.path.insert(0, str(_P(snakemake.scriptdir).resolve().parents[1]))  # noqa: F821  lmee from the source tree
+import _source_tree  # noqa: F401  (first: lmee from this source tree)
 import pandas as pd
 
-from lmee.analysis import accuracy_against_truth
-from lmee.campaign import read_csv, script_logging, write_csv
+from lmee.analysis.endpoints import accuracy_against_truth
+from lmee.tables import read_table, table_info, write_table
+from lmee.workflow import script_setup
 
-script_logging(snakemake)  # noqa: F821
-PROV = snakemake.config["_provenance"]  # noqa: F821
+PROV = script_setup(snakemake)
 rows = []
-for run, pf, tf in zip(snakemake.params.runs, snakemake.input.poses, snakemake.input.truth):  # noqa: F821
-    pose = read_csv(pf)
-    with open(tf) as f:
-        start = int(f.readline().split()[-1])
-    truth = read_csv(tf)
-    frame_t = start + (pose["t_s"].to_numpy() * 1e9).round().astype("int64")
+for run, pf, tf in zip(snakemake.params.runs, snakemake.input.poses, snakemake.input.truth):
+    pose, truth = read_table(pf), read_table(tf)
+    frame_t = int(table_info(tf)["start_ns"]) + (pose["t_s"].to_numpy() * 1e9).round().astype("int64")
     acc = accuracy_against_truth(pose, frame_t, truth["t_ns"].to_numpy(),
                                  truth[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy())
     rows.append({"run": run, **acc})
-write_csv(pd.DataFrame(rows), snakemake.output.table, PROV)  # noqa: F821
+write_table(pd.DataFrame(rows), snakemake.output.table, PROV, title="extraction against the twin's truth")

@@ -1,19 +1,12 @@
-"""appendix: eq. (2) against the virtual-spring integral (lmee.appendix)."""
-import sys  # noqa: E402
-from pathlib import Path as _P  # noqa: E402
-
-sys.path.insert(0, str(_P(snakemake.scriptdir).resolve().parents[1]))  # noqa: F821  lmee from the source tree
-import numpy as np
-
-from lmee.appendix import appendix_table
-from lmee.campaign import script_logging, write_csv
-from lmee.params import load_params
+"""appendix: eq. (2) against the virtual-spring integral (lmee.model.appendix)."""
+import _source_tree  # noqa: F401  (first: lmee from this source tree)
+from lmee.model.appendix import appendix_grid
+from lmee.model.params import load_params
 from lmee.plots import plot_appendix
+from lmee.tables import write_table
+from lmee.workflow import script_setup
 
-script_logging(snakemake)  # noqa: F821
-PROV = snakemake.config["_provenance"]  # noqa: F821
-params = load_params(snakemake.input.params)  # noqa: F821
-a = params.hand.a_mm
-table = appendix_table(params.hand.E_MPa, a, np.round(np.linspace(0.05, 0.6, 12) * a, 3), [0, 10, 20, 30, 40])
-write_csv(table, snakemake.output.table, PROV)  # noqa: F821
-plot_appendix(table, snakemake.output.fig)  # noqa: F821
+PROV = script_setup(snakemake)
+table = appendix_grid(load_params(snakemake.input.params))
+write_table(table, snakemake.output.table, PROV, title="the Appendix check")
+plot_appendix(table, snakemake.output.fig)

@@ -1,20 +1,16 @@
-"""extract: poses from one run file (lmee.extract). The run file is only read."""
-import sys  # noqa: E402
-from pathlib import Path as _P  # noqa: E402
-
-sys.path.insert(0, str(_P(snakemake.scriptdir).resolve().parents[1]))  # noqa: F821  lmee from the source tree
+"""extract: poses from one run file (lmee.vision.extract). The run file is only read."""
+import _source_tree  # noqa: F401  (first: lmee from this source tree)
 import logging
 
-from lmee.campaign import provenance_line, script_logging
-from lmee.extract import extract_poses, settings_from_mapping, write_poses
+from lmee.vision.extract import extract_poses, settings_from_mapping, write_poses
+from lmee.workflow import script_setup
 
-script_logging(snakemake)  # noqa: F821
-PROV = snakemake.config["_provenance"]  # noqa: F821
-p = snakemake.params  # noqa: F821
+PROV = script_setup(snakemake)
+p = snakemake.params
 settings = settings_from_mapping({"vision": dict(p.vision), "marker": dict(p.marker),
                                   "calibration": dict(p.calibration)}, where="config")
-res = extract_poses(snakemake.input.run, settings)  # noqa: F821
-write_poses(res.table, snakemake.output.poses, provenance_line(PROV), res.run)  # noqa: F821
+res = extract_poses(snakemake.input.run, settings)
+write_poses(res.table, snakemake.output.poses, {**PROV, "source_run": str(snakemake.input.run)}, res.run)
 cal = res.calibration
 logging.getLogger("extract").info("%d frames, %d usable, bad %s, calibration %s, complete %s", res.frames,
                                   res.ok_frames, res.bad_reasons, cal.method if cal else None, res.complete)

@@ -1,15 +1,20 @@
-"""simulate: the LMEE simulation of the protocol for one grasp angle."""
-import sys  # noqa: E402
-from pathlib import Path as _P  # noqa: E402
+"""simulate: the LMEE simulation of the protocol for one grasp angle, with the configured
+hand or (``params.fit``) the hand identified from the runs."""
+import _source_tree  # noqa: F401  (first: lmee from this source tree)
+import json
 
-sys.path.insert(0, str(_P(snakemake.scriptdir).resolve().parents[1]))  # noqa: F821  lmee from the source tree
-from lmee.campaign import script_logging, write_csv
-from lmee.params import load_params
-from lmee.simulation import simulate
+from lmee.model.params import load_params, with_overrides
+from lmee.model.simulation import simulate
+from lmee.tables import write_table
+from lmee.workflow import script_setup
 
-script_logging(snakemake)  # noqa: F821
-PROV = snakemake.config["_provenance"]  # noqa: F821
-p = snakemake.params  # noqa: F821
-table = simulate(float(snakemake.wildcards.angle), load_params(snakemake.input.params),  # noqa: F821
-                 step_deg=p.step, solver=p.solver)
-write_csv(table, snakemake.output.sim, PROV)  # noqa: F821
+PROV = script_setup(snakemake)
+p = snakemake.params
+params = load_params(snakemake.input.params)
+if snakemake.input.get("fit"):
+    params = with_overrides(params, json.load(open(snakemake.input.fit))["fit"]["estimate"])
+angle = float(snakemake.wildcards.angle)
+table = simulate(angle, params, step_deg=p.step, solver=p.solver)
+write_table(table, snakemake.output.sim, PROV, title="LMEE simulation of the protocol",
+            simulation={"grasp_angle_deg": angle, "protocol_step_deg": p.step, "solver": p.solver,
+                        "parameters": params.as_dict()})

@@ -11,9 +11,10 @@ import pandas as pd
 from scipy import optimize
 
 from lmee.errors import InputError
-from lmee.params import Params, load_params
+from lmee.model.equations import elastic_energy, elastic_force
+from lmee.model.params import Params, load_params
 from lmee.protocol import JointPath, joint_path, paper_protocol
-from lmee.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
+from lmee.model.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
 
 __all__ = [
     "COLUMNS",
@@ -72,15 +73,15 @@ def table_from_result(path: JointPath, result: PathResult, params: Params) -> pd
     """The simulation table of a solved joint path (positions relative to the start)."""
     E = params.hand.E_MPa
     x0, y0, _ = result.start
-    c_r = np.cos(result.theta_r - result.theta_obj)
-    c_l = np.cos(result.theta_l + result.theta_obj)
+    p_r = result.theta_r - result.theta_obj         # each fingertip's θ_p
+    p_l = result.theta_l + result.theta_obj
     d_r, d_l = result.d_r, result.d_l
     contact = result.contact
-    # Eqs. (1), (2) and (12); zero where the object is not held.
+    # Eqs. (1), (2) and (12) (lmee.model.equations); zero where the object is not held.
     with np.errstate(divide="ignore", invalid="ignore"):
-        energy = np.where(contact, np.pi * E / 3 * (d_r**3 / c_r**2 + d_l**3 / c_l**2), 0.0)
-        force_r = np.where(contact, np.pi * E * d_r**2 / c_r, 0.0)
-        force_l = np.where(contact, np.pi * E * d_l**2 / c_l, 0.0)
+        energy = np.where(contact, elastic_energy(E, d_r, p_r) + elastic_energy(E, d_l, p_l), 0.0)
+        force_r = np.where(contact, elastic_force(E, d_r, p_r), 0.0)
+        force_l = np.where(contact, elastic_force(E, d_l, p_l), 0.0)
     names = np.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype=object)
     return pd.DataFrame({
         "op": path.op.astype(np.int64),

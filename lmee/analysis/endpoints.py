@@ -1,7 +1,7 @@
 """Experiment against simulation: operation end points, the ±28 mm claim, path differences.
 
-Pure functions on tables: pose tables from :func:`lmee.extract.extract_poses` (one row per
-camera frame) and simulation tables from :func:`lmee.simulation.simulate` (one row per
+Pure functions on tables: pose tables from :func:`lmee.vision.extract.extract_poses` (one row per
+camera frame) and simulation tables from :func:`lmee.model.simulation.simulate` (one row per
 basic motion), both in Σ_R relative to the start (mm, deg).
 """
 
@@ -15,22 +15,70 @@ import pandas as pd
 
 from lmee.protocol import nearest_motion
 
-__all__ = ["MANIPULATION_ENDS", "op_ends", "endpoint_table", "claim_verdict", "path_differences",
-           "accuracy_against_truth", "ClaimVerdict"]
+__all__ = ["MANIPULATION_ENDS", "end_indices", "op_ends", "end_point_numbers", "simulated_end_points",
+           "endpoint_table", "claim_verdict", "path_differences", "path_difference_table", "accuracy_against_truth", "ClaimVerdict"]
 
-#: (op, cycle) of the manipulation end points the paper's Fig. 9 is about
+#: (op, cycle) of the manipulation end points: the end of Operation 2 and of every Operation 3
+#: and 4 — the seven points of Fig. 9 (the object at the left or right of the start). The
+#: paper's ±28 mm is their mean |x|; its "whatever the grasp force" is the spread of each of
+#: them across the grasp angles. This one definition serves the claim's verdict, the
+#: calibration of L, identification's end point and the sensitivity sweep.
 MANIPULATION_ENDS = ((2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3))
 
 
+def end_indices(op, cycle) -> dict[tuple[int, int], int]:
+    """For arrays of operation and cycle labels (one per row, in protocol order), the index
+    of the last row of every (op, cycle) with op > 0: where that operation ended."""
+    op, cycle = np.asarray(op), np.asarray(cycle)
+    out: dict[tuple[int, int], int] = {}
+    for i in range(len(op)):
+        if op[i] > 0:
+            out[(int(op[i]), int(cycle[i]))] = i
+    return out
+
+
 def op_ends(table: pd.DataFrame, ok_column: str | None = "ok") -> pd.DataFrame:
-    """The last (usable) row of every (op, cycle): columns op, cycle, x_mm, y_mm, theta_obj_deg,
-    theta_r_deg, theta_l_deg. Rows before Op 1 (op 0) are not an operation."""
+    """The last (usable) row of every (op, cycle) (:func:`end_indices`): columns op, cycle,
+    x_mm, y_mm, theta_obj_deg, theta_r_deg, theta_l_deg. Rows before Op 1 (op 0) are not an
+    operation."""
     t = table
     if ok_column is not None and ok_column in t:
         t = t[t[ok_column].astype(bool)]
-    t = t[t["op"] > 0]
     cols = ["op", "cycle", "x_mm", "y_mm", "theta_obj_deg", "theta_r_deg", "theta_l_deg"]
-    return t.groupby(["op", "cycle"], sort=False).tail(1)[cols].reset_index(drop=True)
+    idx = sorted(end_indices(t["op"].to_numpy(), t["cycle"].to_numpy()).values())
+    return t.iloc[idx][cols].reset_index(drop=True)
+
+
+def end_point_numbers(ends: pd.DataFrame, x_column: str = "x_mm") -> tuple[float, float]:
+    """The claim's two numbers from end points (columns op, cycle, grasp_angle_deg, x):
+    the mean |x| over the manipulation ends, and the largest spread (max − min) of one end
+    across the grasp angles (each angle's runs averaged first; NaN with one angle)."""
+    m = ends[[(int(o), int(c)) in MANIPULATION_ENDS for o, c in zip(ends["op"], ends["cycle"])]]
+    m = m[np.isfinite(m[x_column])]
+    if m.empty:
+        return math.nan, math.nan
+    mean_abs = float(m[x_column].abs().mean())
+    if m["grasp_angle_deg"].nunique() < 2:
+        return mean_abs, math.nan
+    per_angle = m.groupby(["op", "cycle", "grasp_angle_deg"])[x_column].mean().reset_index()
+    spreads = per_angle.groupby(["op", "cycle"])[x_column].agg(lambda v: float(v.max() - v.min()))
+    return mean_abs, float(spreads.max())
+
+
+def simulated_end_points(params, angles, step_deg: float = 0.1) -> pd.DataFrame:
+    """The LMEE simulation's manipulation end points for each grasp angle: columns
+    grasp_angle_deg, op, cycle, x_mm (relative to the start). Array-level, for sweeps."""
+    from lmee.model.solvers import solve_path
+    from lmee.protocol import joint_path, paper_protocol
+
+    rows = []
+    for g in angles:
+        path = joint_path(paper_protocol(g), step_deg)
+        res = solve_path(params, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg), "exact")
+        ends = end_indices(path.op, path.cycle)
+        for key in MANIPULATION_ENDS:
+            rows.append((float(g), key[0], key[1], float(res.x[ends[key]] - res.start[0])))
+    return pd.DataFrame(rows, columns=["grasp_angle_deg", "op", "cycle", "x_mm"])
 
 
 def endpoint_table(poses: dict[str, pd.DataFrame], sims: dict[float, pd.DataFrame],
@@ -94,11 +142,8 @@ def claim_verdict(ends: pd.DataFrame, end_point_mm: float = 28.0, floor_mm: floa
     if m.empty:
         return ClaimVerdict(end_point_mm, math.nan, math.nan, math.nan, math.nan, False, 0, 0,
                             "no usable manipulation end points")
-    mean_abs = float(m["exp_x_mm"].abs().mean())
-    per_angle = m.groupby(["op", "cycle", "grasp_angle_deg"])["exp_x_mm"].mean().reset_index()
-    spreads = per_angle.groupby(["op", "cycle"])["exp_x_mm"].agg(lambda v: float(v.max() - v.min()))
+    mean_abs, spread = end_point_numbers(m, "exp_x_mm")
     n_angles = int(m["grasp_angle_deg"].nunique())
-    spread = float(spreads.max()) if n_angles > 1 else math.nan
     side = np.sign(m["exp_x_mm"])
     groups = m.assign(side=side).groupby(["run", "side"])["exp_x_mm"]
     var, dof = 0.0, 0
@@ -152,6 +197,19 @@ def path_differences(pose: pd.DataFrame, sim: pd.DataFrame) -> pd.DataFrame:
         row["force_max_N"] = float(np.max(f))
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def path_difference_table(poses: dict[str, pd.DataFrame], sims: dict[float, pd.DataFrame],
+                          angles: dict[str, float]) -> pd.DataFrame:
+    """:func:`path_differences` of every run against its grasp angle's simulation, with
+    columns run and grasp_angle_deg first (``comparison.csv``)."""
+    parts = []
+    for r, pose in poses.items():
+        d = path_differences(pose, sims[angles[r]])
+        d.insert(0, "grasp_angle_deg", angles[r])
+        d.insert(0, "run", r)
+        parts.append(d)
+    return pd.concat(parts, ignore_index=True)
 
 
 def accuracy_against_truth(pose: pd.DataFrame, frame_times_ns: np.ndarray, truth_times_ns: np.ndarray,

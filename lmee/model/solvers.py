@@ -2,12 +2,12 @@
 
 ``exact``
     The reduced form (a scalar Newton root for θ_obj, closed forms for the rest; see
-    :mod:`lmee._kernel`), compiled with numba. Fast.
+    :mod:`lmee.model._kernel`), compiled with numba. Fast.
 ``nelder-mead``
     The paper's method: search the local minimum of energy (12) on the set where the
     four constraints (6), (7), (10), (11) hold, with scipy's Nelder–Mead, warm-started
     from the previous basic motion. The constraints are imposed by elimination: for a
-    trial d_r, Newton's method on the *unreduced* residual functions of :mod:`lmee.model`
+    trial d_r, Newton's method on the *unreduced* residual functions of :mod:`lmee.model.equations`
     (with their analytic Jacobian) solves for (x, y, θ_obj, d_l), and Nelder–Mead
     searches d_r. It uses nothing of the reduction, so it is the reference that shows
     the exact solver finds the same local minimum. (A naive Nelder–Mead over all five
@@ -27,9 +27,9 @@ from typing import Callable
 import numpy as np
 from scipy import optimize
 
-from lmee import _kernel as K
-from lmee import model
-from lmee.params import Params
+from lmee.model import _kernel as K
+from lmee.model import equations as model
+from lmee.model.params import Params
 
 __all__ = [
     "SOLVERS",
@@ -148,8 +148,8 @@ def _anchor(params: Params, qr: float, ql: float, x: float, y: float, th: float)
 def _constrained_state(params, qr, ql, d_r, s_r, s_l, th_prev, guess):
     """(x, y, θ_obj, d_l) satisfying (6), (7), (10), (11) for a given d_r, or None.
 
-    Newton's method on the unreduced residuals of :mod:`lmee.model` with their
-    analytic Jacobian (:func:`lmee.model.constraint_jacobian`), from ``guess``.
+    Newton's method on the unreduced residuals of :mod:`lmee.model.equations` with their
+    analytic Jacobian (:func:`lmee.model.equations.constraint_jacobian`), from ``guess``.
     """
     z = np.array(guess, dtype=float)
     for _ in range(30):

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmee.errors import InputError
+from lmee.vision.blob import axis_angle_deg
 
 __all__ = ["CalibrationSettings", "MarkerSettings", "Calibration", "CalibrationError",
            "calibrate_checkerboard", "calibrate_from_marker"]
@@ -128,34 +129,6 @@ class Calibration:
         q = np.c_[p, np.ones(len(p))] @ H.T
         return q[:, :2] / q[:, 2:3]
 
-    def pose_to_mm(self, cx_px, cy_px, theta_px_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Centroids and screen-CCW axis angles in pixels → (x_mm, y_mm, theta_deg in Σ_R).
-
-        The axis is mapped through the local mapping (a short segment along it), so tilt
-        and distortion act on the angle too. NaN in gives NaN out.
-        """
-        cx = np.atleast_1d(np.asarray(cx_px, float))
-        cy = np.atleast_1d(np.asarray(cy_px, float))
-        th = np.radians(np.atleast_1d(np.asarray(theta_px_deg, float)))
-        ok = np.isfinite(cx) & np.isfinite(cy)
-        x = np.full(cx.shape, np.nan)
-        y = np.full(cx.shape, np.nan)
-        t = np.full(cx.shape, np.nan)
-        if ok.any():
-            c = np.c_[cx[ok], cy[ok]]
-            p0 = self.to_mm(c)
-            x[ok], y[ok] = p0[:, 0], p0[:, 1]
-            okt = np.isfinite(th[ok])
-            if okt.any():
-                h = 5.0  # px either side: long enough to be exact in floating point, short for curvature
-                d = np.c_[np.cos(th[ok][okt]), -np.sin(th[ok][okt])] * h   # screen CCW → image (rows down)
-                a = self.to_mm(c[okt] + d)
-                b = self.to_mm(c[okt] - d)
-                tt = np.full(okt.shape, np.nan)
-                tt[okt] = np.degrees(np.arctan2(a[:, 1] - b[:, 1], a[:, 0] - b[:, 0]))
-                t[ok] = tt
-        return x, y, t
-
     def plane_maps(self, rows: int, cols: int) -> tuple[np.ndarray, ...]:
         """Per pixel of a rows×cols frame: its area on the object plane (mm²) times
         1, X, Y, X², Y², X·Y (Σ_R mm, relative to the frame centre's point), and that point.
@@ -183,7 +156,7 @@ class Calibration:
         Each blob pixel counts with its own position and area on the plane, so perspective
         (a tilted camera) and lens distortion do not bias the centroid or the angle the way
         they bias image moments mapped afterwards. ``weights`` is a binary mask or the
-        sub-pixel coverage of :func:`lmee.vision.darkness_weights` over a box whose top-left
+        sub-pixel coverage of :func:`lmee.vision.blob.darkness_weights` over a box whose top-left
         pixel is (x0, y0) in a frame of ``shape``.
         """
         *maps, ref = self.plane_maps(*shape)
@@ -197,10 +170,7 @@ class Calibration:
         mu20 = m20 / m00 - xc * xc
         mu02 = m02 / m00 - yc * yc
         mu11 = m11 / m00 - xc * yc
-        theta = 0.5 * math.degrees(math.atan2(2.0 * mu11, mu20 - mu02))
-        if theta <= -90.0:
-            theta += 180.0
-        return xc + ref[0], yc + ref[1], theta, m00
+        return xc + ref[0], yc + ref[1], axis_angle_deg(mu20, mu02, mu11), m00
 
     # -- the run file's calibration record
     def to_record(self) -> dict:

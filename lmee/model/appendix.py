@@ -34,6 +34,7 @@ from functools import lru_cache
 import numpy as np
 
 __all__ = [
+    "appendix_grid",
     "spring_constant",
     "spring_energy",
     "qt2_integral",
@@ -141,7 +142,7 @@ def appendix_table(E_MPa: float, a_mm: float, d_values_mm, theta_p_values_deg):
     """
     import pandas as pd
 
-    from lmee.model import elastic_energy
+    from lmee.model.equations import elastic_energy
 
     rows = []
     for d in d_values_mm:
@@ -160,3 +161,15 @@ def appendix_table(E_MPa: float, a_mm: float, d_values_mm, theta_p_values_deg):
                 "qt2_integral_mJ": q, "qt2_ratio_to_theta0": q / q0 if q0 else float("nan"),
             })
     return pd.DataFrame(rows)
+
+
+#: the Appendix check's grid: d from 5 % to 60 % of the radius (12 values), θ_p in degrees
+APPENDIX_D_FRACTIONS = (0.05, 0.6, 12)
+APPENDIX_THETA_P_DEG = (0, 10, 20, 30, 40)
+
+
+def appendix_grid(params):
+    """:func:`appendix_table` over the standard grid for the given parameters (CLI and workflow)."""
+    a = params.hand.a_mm
+    lo, hi, n = APPENDIX_D_FRACTIONS
+    return appendix_table(params.hand.E_MPa, a, np.round(np.linspace(lo, hi, n) * a, 3), list(APPENDIX_THETA_P_DEG))

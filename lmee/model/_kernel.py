@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-# Status codes of one basic motion (also in lmee.solvers.STATUS_NAMES).
+# Status codes of one basic motion (also in lmee.model.solvers.STATUS_NAMES).
 OK = 0
 NO_CONTACT = 1        # total squeeze D ≤ 0: the fingers no longer touch the object
 FLIPPED = 2           # cos(θ_p) ≤ 0 on a fingertip: contact angle at or past 90°

@@ -40,11 +40,12 @@ import numpy as np
 import pandas as pd
 
 from lmee.errors import InputError
-from lmee.params import Params, with_overrides
-from lmee.protocol import joint_path, nearest_motion, paper_protocol
+from lmee.model.params import Params, with_overrides
+from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, nearest_motion, paper_protocol
 
-__all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "FitResult", "identify", "random_effects",
-           "sensitivity", "end_point_metrics"]
+__all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "load_runs", "pose_table_step", "FitResult", "identify", "random_effects",
+           "sensitivity", "sensitivity_slopes", "end_point_metrics", "calibrate_finger_length", "ClaimSurvival",
+           "claim_survival"]
 
 NOT_IDENTIFIABLE = {
     "hand.E_MPa": "E scales both fingertips' energy alike; the energy minimum, hence the path, does not depend on it",
@@ -96,8 +97,44 @@ def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
     return RunData(name, g, step_deg, idx, meas, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg))
 
 
+POSE_TABLE_COLUMNS = {"op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"}
+
+
+def pose_table_step(path, given: float | None = None) -> float:
+    """The basic motion of a pose table's run: what its folder's ``datapackage.json`` says
+    (written by ``lmee extract`` and the workflow), or ``given``; both must agree."""
+    from lmee.vision.extract import read_pose_header
+
+    recorded = read_pose_header(path).get("protocol_step_deg")
+    if recorded is None and given is None:
+        raise InputError(f"{path}: nothing says its run's basic motion (no entry in the datapackage.json beside it, "
+                         "as lmee extract writes); give --step")
+    if recorded is not None and given is not None and abs(float(recorded) - given) > 1e-9:
+        raise InputError(f"{path}: --step {given:g} but the run was recorded at {float(recorded):g} deg steps")
+    return float(recorded if recorded is not None else given)
+
+
+def load_runs(named_paths, step_deg: float | None = None) -> tuple[list[RunData], dict]:
+    """Pose tables ``(name, path)`` → (runs to fit, {name: why excluded}). A file that is not
+    a pose table, or whose step is unknown or disagrees, raises InputError naming it."""
+    from lmee.tables import read_table
+
+    runs, excluded = [], {}
+    for name, path in named_paths:
+        table = read_table(path)
+        missing = POSE_TABLE_COLUMNS - set(table)
+        if missing:
+            raise InputError(f"{path}: not a pose table from lmee extract (missing {', '.join(sorted(missing))})")
+        step = pose_table_step(path, step_deg)
+        try:
+            runs.append(run_data_from_poses(table, str(name), step))
+        except InputError as exc:
+            excluded[str(name)] = str(exc)
+    return runs, excluded
+
+
 def _simulate(params: Params, run: RunData) -> np.ndarray:
-    from lmee.solvers import solve_path
+    from lmee.model.solvers import solve_path
     res = solve_path(params, run.theta_r_rad, run.theta_l_rad, "exact")
     x0, y0, _ = res.start
     sim = np.c_[res.x - x0, res.y - y0, np.degrees(res.theta_obj)]
@@ -147,6 +184,71 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     return fun
 
 
+def hand_problem(params: Params, grasp_angles_deg) -> str | None:
+    """Why ``params`` is not a hand that can do these runs (None when it is): every length
+    positive and d_fi > 0, and at every grasp angle a symmetric grasp that touches the object
+    (the fingers reach it: squeeze > 0) before the hemisphere's rim (squeeze < a)."""
+    from lmee.model.simulation import max_grasp_angle_deg
+
+    h, o = params.hand, params.object
+    if min(h.a_mm, h.L_mm, h.W_fi_mm, h.E_MPa, o.W_mm) <= 0 or h.d_fi_mm <= 0:
+        return "a length is not positive"
+    gap = (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
+    g = math.radians(min(grasp_angles_deg))
+    if h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + gap <= 0:
+        return f"the fingertips do not reach the object at {min(grasp_angles_deg):g} deg"
+    if max_grasp_angle_deg(params) <= max(grasp_angles_deg):
+        return f"the fingertips are squeezed past their rim at {max(grasp_angles_deg):g} deg"
+    return None
+
+
+def _physical(base: Params, keys, values, angles) -> bool:
+    try:
+        p = with_overrides(base, dict(zip(keys, map(float, values))))
+    except InputError:
+        return False
+    return hand_problem(p, angles) is None
+
+
+def _physical_edge(base, keys, x, i, target, angles, rel_tol=1e-4) -> tuple[float, bool]:
+    """Move parameter i from x[i] (physical) towards ``target``; returns the farthest value
+    that is still a hand (bisection) and whether the physical edge was reached."""
+    trial = x.copy()
+    trial[i] = target
+    if _physical(base, keys, trial, angles):
+        return float(target), False
+    inside, outside = float(x[i]), float(target)
+    while abs(outside - inside) > rel_tol * max(abs(x[i]), 1e-3):
+        mid = 0.5 * (inside + outside)
+        trial[i] = mid
+        if _physical(base, keys, trial, angles):
+            inside = mid
+        else:
+            outside = mid
+    return inside, True
+
+
+def search_bounds(base: Params, keys, start, angles, user: dict | None = None, rel: float = 0.3):
+    """The first search box: ±``rel`` of each start value, cut at the physical edge
+    (:func:`hand_problem`); ``user`` (key → (lo, hi), from ``--bounds``) replaces it."""
+    why = hand_problem(with_overrides(base, dict(zip(keys, map(float, start)))), angles)
+    if why:
+        raise InputError(f"the starting parameters are not a hand for these runs: {why}")
+    lo, hi = start * (1 - rel), start * (1 + rel)
+    edge = np.zeros((len(keys), 2), bool)
+    fixed = np.zeros(len(keys), bool)
+    for i, k in enumerate(keys):
+        if user and k in user:
+            lo[i], hi[i] = map(float, user[k])
+            if not lo[i] < start[i] < hi[i]:
+                raise InputError(f"--bounds {k}={lo[i]:g}:{hi[i]:g} must contain the start value {start[i]:g}")
+            fixed[i] = True
+            continue
+        lo[i], edge[i, 0] = _physical_edge(base, keys, start, i, lo[i], angles)
+        hi[i], edge[i, 1] = _physical_edge(base, keys, start, i, hi[i], angles)
+    return lo, hi, edge, fixed
+
+
 def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None):
     from scipy.optimize import least_squares
 
@@ -192,11 +294,18 @@ def random_effects(est: np.ndarray, sd: np.ndarray) -> dict:
 
 def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
              bootstrap: int = 30, seed: int = 0, excluded: dict | None = None,
-             determined_within: float = 0.1, profile: bool = True) -> FitResult:
+             determined_within: float = 0.1, profile: bool = True, bounds: dict | None = None,
+             max_expansions: int = 12) -> FitResult:
     """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring.
 
     ``determined_within``: a parameter whose between-run 95 % half-width exceeds this
     fraction of its value is reported not determined.
+
+    The search starts in ±30 % of the configured values, cut where the geometry stops being
+    a hand (:func:`hand_problem`). A parameter that stops at a side of the box that is not
+    that physical edge is refitted with that side moved twice as far from the start, up to
+    ``max_expansions`` times, so a hand far from the configured one is found, not the box's
+    edge. ``bounds`` (key → (lo, hi), the CLI's ``--bounds``) fixes a parameter's box.
     """
     import time
 
@@ -207,11 +316,30 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         raise InputError("no run left to fit")
     t0 = time.perf_counter()
     start = np.array([base.get(k) for k in keys], float)
-    lo, hi = start * 0.7, start * 1.3
+    angles = sorted({r.grasp_angle_deg for r in runs})
+    lo, hi, edge, fixed = search_bounds(base, keys, start, angles, bounds)
     n = len(keys)
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi)
-    est = res.x
     evals = int(res.nfev)
+    expansions = 0
+    while expansions < max_expansions:
+        moved = False
+        for i in range(n):
+            if fixed[i]:
+                continue
+            tol = 1e-6 * abs(start[i])
+            for side, bound in ((0, lo), (1, hi)):
+                if edge[i, side] or abs(res.x[i] - bound[i]) > tol:
+                    continue
+                target = start[i] + 2 * (bound[i] - start[i])
+                bound[i], edge[i, side] = _physical_edge(base, keys, res.x, i, target, angles)
+                moved = True
+        if not moved:
+            break
+        expansions += 1
+        res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=np.clip(res.x, lo, hi))
+        evals += int(res.nfev)
+    est = res.x
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
         corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
@@ -232,8 +360,10 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
 
     for i, k in enumerate(keys):
         if at_bound(est, i):
-            flags.append(f"{k} stopped at the search bound ({est[i]:.4g}, range ±30 % of the start): "
-                         "the data pull it further, or compensate another parameter; not a determination")
+            why = ("the --bounds given" if fixed[i] else "the edge of what makes a hand (a length reaching zero, "
+                   "the fingertips missing the object or squeezed past their rim)")
+            flags.append(f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
+                         f"{why}): the data pull it further, or compensate another parameter; not a determination")
     ci_j = {k: (float(est[i] - 1.96 * sd[i]), float(est[i] + 1.96 * sd[i])) for i, k in enumerate(keys)}
 
     # each run alone: do the runs agree on the hand?
@@ -308,7 +438,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      not_determined, per_run, between, profiled,
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
-                     time.perf_counter() - t0)
+                     time.perf_counter() - t0, {"bound_expansions": expansions})
 
 
 # ----------------------------------------------------------------------------- sensitivity
@@ -316,22 +446,24 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
 
 def end_point_metrics(params: Params, angles, step_deg: float = 0.1) -> tuple[float, float]:
     """(mean |x| of the manipulation end points, largest spread of one end across angles) in mm,
-    from the LMEE simulation — the two numbers of the paper's claim."""
-    from lmee.analysis import MANIPULATION_ENDS
-    from lmee.solvers import solve_path
+    from the LMEE simulation — the two numbers of the paper's claim
+    (:func:`lmee.analysis.endpoints.end_point_numbers`)."""
+    from lmee.analysis.endpoints import end_point_numbers, simulated_end_points
 
-    ends = {}
-    for g in angles:
-        path = joint_path(paper_protocol(g), step_deg)
-        res = solve_path(params, np.radians(path.theta_r_deg), np.radians(path.theta_l_deg), "exact")
-        x = res.x - res.start[0]
-        for o, c in MANIPULATION_ENDS:
-            i = np.where((path.op == o) & (path.cycle == c))[0][-1]
-            ends.setdefault((o, c), []).append(float(x[i]))
-    allx = np.array([v for vals in ends.values() for v in vals])
-    mean_abs = float(np.mean(np.abs(allx)))
-    spread = float(max(max(v) - min(v) for v in ends.values())) if len(list(angles)) > 1 else math.nan
-    return mean_abs, spread
+    return end_point_numbers(simulated_end_points(params, angles, step_deg))
+
+
+def calibrate_finger_length(params: Params, target_mm: float = 28.0, grasp_angles_deg=PAPER_GRASP_ANGLES_DEG,
+                            step_deg: float = 0.1, bounds_mm: tuple[float, float] = (40.0, 200.0)) -> float:
+    """The finger length L for which the simulated manipulation end points average
+    ``target_mm`` in |x| (:func:`end_point_metrics`, the paper's §VI-C / Fig. 9 number);
+    only ``hand.L_mm`` is varied."""
+    from scipy import optimize
+
+    def miss(L):
+        return end_point_metrics(with_overrides(params, {"hand.L_mm": L}), grasp_angles_deg, step_deg)[0] - target_mm
+
+    return float(optimize.brentq(miss, *bounds_mm, xtol=1e-6))
 
 
 def _sweep_one(args):
@@ -383,3 +515,48 @@ def sensitivity_slopes(table: pd.DataFrame, base: Params) -> pd.DataFrame:
 
 def end_point_metrics_at(g: pd.DataFrame, v0: float) -> float:
     return float(np.interp(v0, g["value"].to_numpy(), g["mean_abs_x_mm"].to_numpy()))
+
+
+# ----------------------------------------------------------------------------- the claim's survival
+
+
+@dataclass(frozen=True)
+class ClaimSurvival:
+    end_point_mm: float          # the LMEE mean |x| of the manipulation ends with the fitted hand
+    delta_mm: float              # its 95 % half-width from the parameters' uncertainty
+    target_mm: float             # the paper's value
+    tolerance_mm: float
+    survives: bool
+    half_widths: dict            # key -> the parameter's 95 % half-width used
+    slopes: dict                 # key -> d(mean |x|)/d(parameter)
+
+
+def claim_survival(fit: dict, slopes: dict, end_point_mm: float, target_mm: float,
+                   tolerance_mm: float) -> ClaimSurvival:
+    """Does the claim hold whatever the hand's geometry within the fit's uncertainty?
+
+    Linear propagation: δ² = Σᵢⱼ gᵢ hᵢ Rᵢⱼ gⱼ hⱼ with gᵢ the slope of the end point's mean
+    |x| with parameter i (the sensitivity sweep), hᵢ the parameter's 95 % half-width and R
+    the fit's correlation matrix (``fit["correlation"]``, in ``fit["keys"]`` order). A
+    parameter the runs do not determine counts with half its whole search range and no
+    correlation (its interval is not the Jacobian's). It survives when
+    |end point − target| + δ ≤ tolerance.
+
+    ``fit`` is :meth:`FitResult.as_dict`; ``slopes`` maps key → slope (missing: 0).
+    """
+    keys = list(fit["keys"])
+    undetermined = fit.get("not_determined", {})
+    h = np.array([0.5 * ((fit["bounds"] if k in undetermined else fit["ci"])[k][1]
+                         - (fit["bounds"] if k in undetermined else fit["ci"])[k][0]) for k in keys])
+    g = np.array([float(slopes.get(k, 0.0)) for k in keys])
+    R = np.array(fit.get("correlation") or np.eye(len(keys)), dtype=float).reshape(len(keys), len(keys))
+    R = np.where(np.isfinite(R), R, 0.0)
+    for i, k in enumerate(keys):
+        if k in undetermined:
+            R[i, :] = R[:, i] = 0.0
+        R[i, i] = 1.0
+    gh = g * h
+    delta = float(math.sqrt(max(float(gh @ R @ gh), 0.0)))
+    survives = bool(abs(end_point_mm - target_mm) + delta <= tolerance_mm)
+    return ClaimSurvival(float(end_point_mm), delta, float(target_mm), float(tolerance_mm), survives,
+                         dict(zip(keys, h.tolist())), dict(zip(keys, g.tolist())))

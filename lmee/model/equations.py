@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 
-from lmee.params import Params
+import numpy as np
+
+from lmee.model.params import Params
 
 __all__ = [
     "elastic_force",
@@ -41,9 +43,9 @@ def elastic_force(E_MPa: float, d_mm: float, theta_p: float) -> float:
 
     Returns
     -------
-    float : force magnitude [N].
+    float : force magnitude [N] (an array for array arguments).
     """
-    return math.pi * E_MPa * d_mm * d_mm / math.cos(theta_p)
+    return math.pi * E_MPa * d_mm * d_mm / np.cos(theta_p)
 
 
 def elastic_energy(E_MPa: float, d_mm: float, theta_p: float) -> float:
@@ -51,9 +53,9 @@ def elastic_energy(E_MPa: float, d_mm: float, theta_p: float) -> float:
 
     P = π E d³ / (3 cos² θ_p)
 
-    Parameters as in :func:`elastic_force`. Returns the energy [N·mm = mJ].
+    Parameters as in :func:`elastic_force` (scalars or arrays). Returns the energy [N·mm = mJ].
     """
-    c = math.cos(theta_p)
+    c = np.cos(theta_p)
     return math.pi * E_MPa * d_mm**3 / (3.0 * c * c)
 
 

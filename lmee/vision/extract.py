@@ -1,6 +1,6 @@
 """Pose extraction: a run file's camera frames → the object's path in Σ_R (mm, deg).
 
-For every ``/camera/image`` frame: :func:`lmee.vision.measure_blob` in pixels, the
+For every ``/camera/image`` frame: :func:`lmee.vision.blob.measure_blob` in pixels, the
 calibration to Σ_R millimetres, the origin at the marker's centre in the first usable
 frame (the paper's graph origin), the orientation unwrapped through the run and taken
 relative to that frame too. A frame's joint angles are the last ``/hand/joint_state``
@@ -12,7 +12,6 @@ the joints back, then looks, so the nearest sample in time may be the *next* mov
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -21,12 +20,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from lmee.calibration import (Calibration, CalibrationError, CalibrationSettings, MarkerSettings,
+from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationSettings, MarkerSettings,
                               calibrate_checkerboard, calibrate_from_marker)
 from lmee.errors import ConfigError
-from lmee.sections import check_section
+from lmee.config import apply_overrides, dataclass_from_section
 from lmee.runfile import RunFileError, RunReader, image_from_json
-from lmee.vision import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
+from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
 
 log = logging.getLogger(__name__)
 
@@ -47,46 +46,19 @@ class ExtractSettings:
 _SECTIONS = {"vision": VisionSettings, "marker": MarkerSettings, "calibration": CalibrationSettings}
 
 
-def _coerce(value: Any, default: Any, key: str) -> Any:
-    """A --set string → the type of the field's default (via YAML scalars)."""
-    if not isinstance(value, str):
-        return value
-    import yaml
-    try:
-        parsed = yaml.safe_load(value)
-    except yaml.YAMLError:
-        raise ConfigError(f"--set {key}={value!r}: not a valid value") from None
-    if isinstance(default, float) and isinstance(parsed, int) and not isinstance(parsed, bool):
-        parsed = float(parsed)
-    return parsed
-
-
 def settings_from_mapping(data: Mapping | None, overrides: Mapping[str, Any] | None = None,
                           where: str = "config") -> ExtractSettings:
     """Build :class:`ExtractSettings` from the ``vision``, ``marker`` and ``calibration``
     sections of a config mapping (other sections are ignored) and dotted ``overrides``."""
-    data = data or {}
-    if not isinstance(data, Mapping):
+    if data is not None and not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
-    values: dict[str, dict] = {}
-    for name, cls in _SECTIONS.items():
-        values[name] = check_section(data.get(name), cls, name, where)
-    for key, raw in (overrides or {}).items():
-        name, _, field = key.partition(".")
-        if name not in _SECTIONS or not field:
+    for key in (overrides or {}):
+        name, _, field_name = key.partition(".")
+        if name not in _SECTIONS or not field_name:
             raise ConfigError(f"--set {key}: unknown key; expected vision.*, marker.* or calibration.*")
-        fields = {f.name: f for f in dataclasses.fields(_SECTIONS[name])}
-        if field not in fields:
-            raise ConfigError(f"--set {key}: unknown key; known: "
-                              + ", ".join(f"{name}.{f}" for f in sorted(fields)))
-        values[name][field] = _coerce(raw, fields[field].default, key)
-    built = {}
-    for name, cls in _SECTIONS.items():
-        try:
-            built[name] = cls(**values[name])
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{where}: {exc}") from None
-    return ExtractSettings(**built)
+    merged = apply_overrides({k: (data or {}).get(k) or {} for k in _SECTIONS}, overrides)
+    return ExtractSettings(**{name: dataclass_from_section(cls, merged[name], name, where)
+                              for name, cls in _SECTIONS.items()})
 
 
 def load_extract_settings(path=None, overrides=None) -> ExtractSettings:
@@ -120,29 +92,20 @@ class ExtractResult:
 RUN_KEYS = ("run_id", "grasp_angle_deg", "protocol_step_deg", "rig_kind", "simulated", "lmee_version")
 
 
-def write_poses(table, path, provenance: str | None = None, run: Mapping | None = None) -> None:
-    """A pose table as CSV after ``#`` header lines: the provenance line, and ``# run: {json}``
-    with the run's :data:`RUN_KEYS` (read with comment='#'; :func:`read_pose_header`)."""
-    from lmee.campaign import write_commented_csv
+def write_poses(table, path, provenance: dict | None = None, run: Mapping | None = None) -> None:
+    """A pose table as plain CSV, described in its folder's ``datapackage.json``
+    (:func:`lmee.tables.write_table`) with the provenance and the run's :data:`RUN_KEYS`."""
+    from lmee.tables import write_table
 
-    comments = [provenance] if provenance else []
-    if run:
-        comments.append(f"run: {json.dumps({k: run[k] for k in RUN_KEYS if k in run}, sort_keys=True)}")
-    write_commented_csv(table, path, comments)
+    write_table(table, path, provenance=provenance, title="object poses per camera frame",
+                run={k: run[k] for k in RUN_KEYS if k in (run or {})})
 
 
 def read_pose_header(path) -> dict:
-    """The ``# run:`` record of a pose table ({} when it has none)."""
-    with open(path) as f:
-        for line in f:
-            if not line.startswith("#"):
-                break
-            if line.startswith("# run: "):
-                try:
-                    return dict(json.loads(line[len("# run: "):]))
-                except ValueError:
-                    raise RunFileError(f"{path}: unreadable '# run:' header line") from None
-    return {}
+    """What a pose table says of its run (:data:`RUN_KEYS`; {} when nothing)."""
+    from lmee.tables import table_info
+
+    return dict(table_info(path).get("run") or {})
 
 
 def _bad_frame(reason: str) -> BlobMeasurement:

@@ -104,8 +104,10 @@ def _split_key(key: str) -> tuple[str, str]:
 
 
 def default_parameter_file() -> Path:
-    """``config/hand.yaml`` of the checkout this package is installed from."""
-    return Path(__file__).resolve().parent.parent / "config" / "hand.yaml"
+    """The default parameters: ``config/hand.yaml``, shipped in the package as
+    ``lmee/defaults/hand.yaml`` (a link to it in a checkout, a copy in an installed wheel)."""
+    from importlib.resources import files
+    return Path(str(files("lmee") / "defaults" / "hand.yaml"))
 
 
 def _as_float(value: Any, where: str) -> float:

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "darkness_weights", "unwrap_orientation_deg"]
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "axis_angle_deg", "darkness_weights",
+           "unwrap_orientation_deg"]
 
 
 @dataclass(frozen=True)
@@ -144,15 +145,24 @@ def blob_region(gray, settings: VisionSettings | None = None):
     half_diff = math.hypot(0.5 * (mu20 - mu02), mu11)
     mean = 0.5 * (mu20 + mu02)
     lam1, lam2 = mean + half_diff, mean - half_diff
-    # Image y points down, so the screen-CCW angle is minus the image-frame one.
-    theta = -0.5 * math.degrees(math.atan2(2.0 * mu11, mu20 - mu02))
-    if theta <= -90.0:
-        theta += 180.0
+    theta = axis_angle_deg(mu20, mu02, mu11, y_down=True)
     ratio = math.sqrt(lam1 / lam2) if lam2 > 0 else math.inf
     if ratio < s.min_axis_ratio:
         return _bad(f"blob is nearly isotropic (axis ratio {ratio:.3f} < {s.min_axis_ratio:g}): "
                     "orientation undefined", area, cx, cy), None, 0, 0
     return BlobMeasurement(cx, cy, theta, area, True, ""), roi, x0, y0
+
+
+def axis_angle_deg(mu20: float, mu02: float, mu11: float, y_down: bool = False) -> float:
+    """The major axis of second central moments, θ = ½·atan2(2μ11, μ20 − μ02) (the paper's
+    orientation), in degrees, counter-clockwise, in (−90, 90]. ``y_down``: the moments are
+    in image coordinates (rows down), so the counter-clockwise angle is minus that."""
+    theta = 0.5 * math.degrees(math.atan2(2.0 * mu11, mu20 - mu02))
+    if y_down:
+        theta = -theta
+    if theta <= -90.0:
+        theta += 180.0
+    return theta
 
 
 def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_px: int = 2):

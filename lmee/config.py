@@ -1,0 +1,80 @@
+"""Config sections → frozen dataclasses, the one way every config is read.
+
+A section is a mapping whose keys must be fields of the dataclass; the dataclass's own
+``__post_init__`` validates the values; ``--set KEY=VALUE`` overrides are dotted keys whose
+string values are read as YAML scalars. Errors are :class:`ConfigError` naming the file and
+the key. (The parameter file, with a value and a provenance per key, is its own format:
+:mod:`lmee.model.params`.)
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import typing
+from typing import Any, Mapping
+
+from lmee.errors import ConfigError
+
+__all__ = ["check_section", "dataclass_from_section", "apply_overrides", "yaml_scalar"]
+
+
+def yaml_scalar(value: Any, key: str) -> Any:
+    """A ``--set`` string read as YAML (``"120"`` → 120, ``"true"`` → True); others as they are."""
+    if not isinstance(value, str):
+        return value
+    import yaml
+    try:
+        return yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {key}={value!r}: not a valid value") from None
+
+
+def apply_overrides(data: Mapping | None, overrides: Mapping[str, Any] | None) -> dict:
+    """A deep copy of ``data`` with dotted ``overrides`` set (sections created as needed)."""
+    out = copy.deepcopy(dict(data or {}))
+    for key, value in (overrides or {}).items():
+        parts = key.split(".")
+        cur = out
+        for p in parts[:-1]:
+            nxt = cur.get(p)
+            if nxt is None:
+                nxt = cur[p] = {}
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {key}: {p} is not a section")
+            cur = nxt
+        cur[parts[-1]] = yaml_scalar(value, key)
+    return out
+
+
+def check_section(section: Any, cls, prefix: str, where: str) -> dict:
+    """``section`` as a dict whose keys are all fields of ``cls``; else ConfigError naming
+    the first unknown key (``prefix.key``) and the known ones."""
+    section = section or {}
+    if not isinstance(section, Mapping):
+        raise ConfigError(f"{where}: section {prefix!r} must be a mapping")
+    known = {f.name for f in dataclasses.fields(cls)}
+    for k in section:
+        if k not in known:
+            raise ConfigError(f"{where}: unknown key {prefix}.{k}; known: {', '.join(sorted(known))}")
+    return dict(section)
+
+
+def _as_declared(cls, values: dict) -> dict:
+    """An integer given for a float field becomes a float (YAML's ``50`` for ``50.0``)."""
+    hints = typing.get_type_hints(cls)
+    out = dict(values)
+    for k, v in values.items():
+        if hints.get(k) is float and isinstance(v, int) and not isinstance(v, bool):
+            out[k] = float(v)
+    return out
+
+
+def dataclass_from_section(cls, section: Any, prefix: str, where: str):
+    """Build ``cls`` from a checked section; its own validation errors become ConfigError."""
+    values = _as_declared(cls, check_section(section, cls, prefix, where))
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        msg = str(exc)
+        raise ConfigError(f"{where}: {msg if msg.startswith(prefix) else f'{prefix}: {msg}'}") from None

@@ -1,0 +1,28 @@
+"""Where data came from, in the one wording every output uses."""
+
+from __future__ import annotations
+
+__all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line"]
+
+#: what the simulated rig is, for reports, run-file metadata and logs (the brief: "say so plainly")
+SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a python-can virtual bus, twin "
+                 "physics (virtual-spring fingertips, sticking contact patches, gear backlash; not the LMEE solver "
+                 "it is compared with) and a rendered camera; not a physical hand. Everything downstream of the "
+                 "bus and the camera is the code a lab runs on its own hand.")
+
+#: the same, in one line for footers and tables
+SIMULATED_RIG_SHORT = "SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a physical hand)"
+
+
+def provenance_line(prov: dict) -> str:
+    """One line saying where data came from, for every output."""
+    rig = prov.get("rig", "?")
+    if prov.get("simulated"):
+        rig = SIMULATED_RIG_SHORT
+    elif rig == "lab":
+        rig = "lab rig (physical hand)"
+    elif rig == "archive":
+        rig = "archived runs (see each run's rig metadata)"
+    code = f" (code {prov['lmee_code']})" if prov.get("lmee_code") else ""
+    config = f" | config {prov['config_hash']}" if prov.get("config_hash") else ""
+    return f"data: {rig}{config} | lmee {prov.get('lmee_version', '?')}{code}"

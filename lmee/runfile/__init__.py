@@ -1,0 +1,32 @@
+"""Run files: one experiment run = one MCAP file (DESIGN.md §6; the format in docs/runfile.md).
+
+Format ``lmee-run`` version 1:
+
+* MCAP header profile ``lmee-run``; zstd-compressed chunks; every channel has
+  ``message_encoding = "json"`` and a JSON Schema (``schema encoding = "jsonschema"``).
+  Where a Foxglove well-known schema fits, its name and fields are used, so a run opens
+  in Foxglove: ``/camera/image`` is ``foxglove.RawImage`` (mono8), ``/rig/event`` is
+  ``foxglove.Log`` with extra fields.
+* Metadata records ``run``, ``rig``, ``hand``, ``calibration``: MCAP metadata are string
+  maps, so every value is stored JSON-encoded (``"40"``, ``"\\"sim\\""``, ``"[1, 2]"``)
+  and the reader decodes it back.
+* The writer (:mod:`lmee.runfile.writer`) writes ``NAME.part.mcap`` and, on close,
+  finishes the file (summary, indexes), fsyncs it and links it to ``NAME.mcap`` — never
+  over an existing file. On an exception inside ``with RunWriter(...)`` it records the
+  fault as an event, finishes the file and keeps it as ``NAME.failed.mcap``. A crash
+  leaves ``NAME.part.mcap``; :func:`recover_run` rewrites its complete records.
+* The reader (:mod:`lmee.runfile.reader`) scans the file linearly, so it reads unfinished
+  files without a summary; a truncated tail ends the scan and is reported
+  (:attr:`RunReader.problem`), corrupt input raises :class:`RunFileError` naming the file.
+  Recovery uses the same scan.
+"""
+
+from lmee.runfile.reader import RecoveryReport, RunMessage, RunReader, recover_run, truth_table
+from lmee.runfile.schema import (FORMAT_VERSION, METADATA_NAMES, PROFILE, SCHEMAS, TOPICS, RunFileError,
+                                 failed_path_for, final_path_for, image_from_json, image_from_message, image_json,
+                                 part_path_for)
+from lmee.runfile.writer import RunWriter
+
+__all__ = ["FORMAT_VERSION", "PROFILE", "TOPICS", "SCHEMAS", "METADATA_NAMES", "RunFileError", "RunWriter",
+           "RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table", "image_json", "image_from_message",
+           "image_from_json", "final_path_for", "part_path_for", "failed_path_for"]

@@ -1,0 +1,350 @@
+"""Reading a run by a linear scan (unfinished files too), and recovering a broken one
+from the same scan."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from lmee.errors import InputError
+from lmee.runfile.schema import _READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe
+
+__all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
+
+@dataclass(frozen=True)
+class RunMessage:
+    topic: str
+    log_time_ns: int
+    data: dict
+
+
+def truth_table(reader: "RunReader"):
+    """The simulated rig's ``/sim/truth`` as a DataFrame: t_ns, x_mm, y_mm, theta_obj_deg."""
+    import pandas as pd
+
+    rows = [{"t_ns": m.log_time_ns, "x_mm": m.data["x_mm"], "y_mm": m.data["y_mm"],
+             "theta_obj_deg": m.data["theta_obj_deg"]} for m in reader.messages(["/sim/truth"])]
+    return pd.DataFrame(rows, columns=["t_ns", "x_mm", "y_mm", "theta_obj_deg"])
+
+
+def _decode_metadata(values: dict[str, str]) -> dict:
+    out = {}
+    for k, v in values.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v           # written by someone else: keep the raw string
+    return out
+
+
+@dataclass
+class _ScanState:
+    schemas: dict = field(default_factory=dict)
+    channels: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+    header_profile: str | None = None
+    complete: bool = False
+    problem: str = ""
+    truncated: bool = False
+    messages: int = 0
+    good_end: int = 0
+
+
+class RunReader:
+    """Read a run file by a linear scan (works on unfinished files too).
+
+    ``metadata``, ``complete`` and ``problem`` are filled as the scan proceeds; use
+    :meth:`scan` once and then the attributes, or :meth:`messages` for a stream.
+    A file that is not MCAP, not an LMEE run, or of a newer format raises
+    :class:`RunFileError` when opened.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise RunFileError(f"{self.path}: no such run file")
+        self.size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            head = f.read(8)
+        if head != b"\x89MCAP0\r\n":
+            raise RunFileError(f"{self.path}: not an MCAP file (bad magic {head[:8]!r})")
+        self._state = _ScanState()
+        self._check_header()
+
+    def _stream_reader(self, f):
+        from mcap.stream_reader import StreamReader
+        return StreamReader(f, validate_crcs=True, record_size_limit=max(self.size, 1024))
+
+    def _check_header(self) -> None:
+        from mcap.records import Header
+        with open(self.path, "rb") as f:
+            try:
+                first = next(iter(self._stream_reader(f).records))
+            except _READ_ERRORS as exc:
+                raise RunFileError(f"{self.path}: unreadable MCAP header ({_describe(exc)})") from None
+        if not isinstance(first, Header):
+            raise RunFileError(f"{self.path}: MCAP file does not start with a header")
+        if first.profile != PROFILE:
+            raise RunFileError(f"{self.path}: not an LMEE run file (MCAP profile {first.profile!r}, "
+                               f"expected {PROFILE!r})")
+        self._state.header_profile = first.profile
+        self.library = first.library
+
+    @property
+    def metadata(self) -> dict[str, dict]:
+        return self._state.metadata
+
+    @property
+    def complete(self) -> bool:
+        """True when the scan reached the footer (the file was finished)."""
+        return self._state.complete
+
+    @property
+    def problem(self) -> str:
+        """Why the scan ended early ('' when it did not)."""
+        return self._state.problem
+
+    @property
+    def message_count(self) -> int:
+        return self._state.messages
+
+    def expected_counts(self) -> dict[str, int] | None:
+        """Messages per topic from the summary of a finished file, else None (cheap)."""
+        from mcap.reader import SeekingReader
+        try:
+            with open(self.path, "rb") as f:
+                summary = SeekingReader(f, record_size_limit=max(self.size, 1024)).get_summary()
+        except _READ_ERRORS:
+            return None
+        if summary is None or summary.statistics is None:
+            return None
+        counts = summary.statistics.channel_message_counts
+        return {summary.channels[cid].topic: n for cid, n in counts.items() if cid in summary.channels}
+
+    def _scan(self, prefetch: bool = True) -> Iterator[object]:
+        """Every complete MCAP record in file order. A cut or damaged tail ends the scan,
+        setting :attr:`problem` (``truncated ...`` or ``corrupt ...``) and, when read without
+        prefetch, ``good_end`` (the offset after the last complete record)."""
+        from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+        from mcap.records import Message
+
+        st = self._state = _ScanState(header_profile=self._state.header_profile)
+        with open(self.path, "rb") as f:
+            records = self._stream_reader(f).records
+            it = _prefetched(records) if prefetch else iter(records)
+            with contextlib.closing(it) if prefetch else contextlib.nullcontext():
+                while True:
+                    try:
+                        rec = next(it)
+                    except StopIteration:
+                        st.complete = True
+                        st.good_end = f.tell() if not prefetch else st.good_end
+                        return
+                    except _READ_ERRORS as exc:
+                        # A record running past the end of the file (its length exceeds what is
+                        # left) is what a cut looks like; anything else is damage.
+                        st.truncated = isinstance(exc, (EndOfFile, struct.error, EOFError,
+                                                        RecordLengthLimitExceeded))
+                        st.problem = (f"{'truncated' if st.truncated else 'corrupt'} after {st.messages} "
+                                      f"messages ({_describe(exc)})")
+                        return
+                    if not prefetch:
+                        st.good_end = f.tell()
+                    if isinstance(rec, Message):
+                        st.messages += 1
+                    yield rec
+
+    def records(self) -> Iterator[tuple[str, int, bytes, object]]:
+        """Yield ``(topic, log_time_ns, raw_json_bytes, message_record)`` in file order.
+
+        Stops quietly at a truncated tail (setting :attr:`problem`); raises
+        :class:`RunFileError` on corruption.
+        """
+        from mcap.records import Channel, Message, Metadata, Schema
+
+        for rec in self._scan():
+            st = self._state
+            if isinstance(rec, Message):
+                ch = st.channels.get(rec.channel_id)
+                if ch is None:
+                    raise RunFileError(f"{self.path}: message on unknown channel {rec.channel_id}")
+                yield ch.topic, rec.log_time, rec.data, rec
+            elif isinstance(rec, Schema):
+                st.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                st.channels[rec.id] = rec
+            elif isinstance(rec, Metadata):
+                st.metadata[rec.name] = _decode_metadata(rec.metadata)
+                self._check_version(rec)
+        if self._state.problem and not self._state.truncated:
+            raise RunFileError(f"{self.path}: {self._state.problem}")
+
+    def _check_version(self, rec) -> None:
+        if rec.name != "run":
+            return
+        version = self._state.metadata["run"].get("format_version")
+        if isinstance(version, int) and version > FORMAT_VERSION:
+            raise RunFileError(f"{self.path}: run format version {version} is newer than this lmee "
+                               f"reads ({FORMAT_VERSION}); update lmee")
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[RunMessage]:
+        """Decoded messages (JSON → dict) on ``topics`` (all when None), in file order."""
+        wanted = None if topics is None else set(topics)
+        for topic, t, raw, _ in self.records():
+            if wanted is not None and topic not in wanted:
+                continue
+            try:
+                data = json.loads(raw)
+            except ValueError as exc:
+                raise RunFileError(f"{self.path}: message on {topic} at {t} ns is not JSON ({exc})") from None
+            yield RunMessage(topic, t, data)
+
+    def scan(self) -> "RunReader":
+        """Read the whole file once (metadata, completeness); returns self."""
+        for _ in self.records():
+            pass
+        return self
+
+
+def _prefetched(records: Iterator, depth: int = 64) -> Iterator:
+    """Run a record iterator in a background thread, ``depth`` records ahead.
+
+    Chunk decompression (zstd) and CRC checks release the GIL, so on a multi-core
+    machine they overlap with the consumer's work (decoding and measuring frames).
+    Exceptions are re-raised in the consumer, in order; stopping early stops the thread.
+    """
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    _END = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work():
+        try:
+            for rec in records:
+                if not put((None, rec)):
+                    return
+            put((None, _END))
+        except BaseException as exc:  # handed over to the consumer
+            put((exc, None))
+
+    t = threading.Thread(target=work, name="lmee-runfile-reader", daemon=True)
+    t.start()
+    try:
+        while True:
+            exc, rec = q.get()
+            if exc is not None:
+                raise exc
+            if rec is _END:
+                return
+            yield rec
+    finally:
+        stop.set()
+        t.join(timeout=5)
+
+
+
+
+
+# ----------------------------------------------------------------------------- recovery
+
+
+@dataclass(frozen=True)
+class RecoveryReport:
+    kept_messages: int
+    kept_metadata: int
+    expected_messages: int | None   # from the file's own statistics, when it had them
+    complete: bool                  # the input was a finished file
+    lost_bytes: int                 # input bytes after the last complete record
+    problem: str
+
+    @property
+    def lost_something(self) -> bool:
+        """Bytes after the last complete record, or fewer messages than the file's statistics."""
+        if self.lost_bytes > 0:
+            return True
+        return self.expected_messages is not None and self.kept_messages < self.expected_messages
+
+
+def recover_run(src, dst) -> RecoveryReport:
+    """Rewrite every complete message and metadata record of ``src`` into a new file ``dst``.
+
+    Raises :class:`RunFileError` when nothing can be read (not MCAP, cut inside the
+    header) and :class:`InputError` when ``dst`` exists. ``dst`` is written to a
+    temporary name and appears only when finished.
+    """
+    from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
+    from mcap.writer import CompressionType, Writer
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise RunFileError(f"{src}: no such file")
+    if dst.exists():
+        raise InputError(f"{dst}: exists; recovery never overwrites a file")
+    if src.resolve() == dst.resolve():
+        raise InputError(f"{dst}: give a new name for the recovered file")
+    size = src.stat().st_size
+    try:
+        reader = RunReader(src)
+    except RunFileError as exc:
+        raise RunFileError(f"{src}: nothing could be read ({str(exc).removeprefix(f'{src}: ')})") from None
+    records = list(reader._scan(prefetch=False))
+    problem, complete, good_end = reader._state.problem, reader._state.complete, reader._state.good_end
+    header = next((r for r in records if isinstance(r, Header)), None)
+    if header is None:
+        raise RunFileError(f"{src}: nothing could be read ({problem or 'no MCAP header'})")
+    stats = next((r for r in records if isinstance(r, Statistics)), None)
+    messages = [r for r in records if isinstance(r, Message)]
+    metadata = [r for r in records if isinstance(r, Metadata)]
+    if not messages and not metadata:
+        raise RunFileError(f"{src}: nothing could be read ({problem or 'no messages'})")
+
+    tmp = dst.with_name(f".{dst.name}.recovering")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            w = Writer(out, compression=CompressionType.ZSTD)
+            w.start(profile=header.profile, library=header.library)
+            schema_ids, channel_ids = {}, {}
+            schemas = {r.id: r for r in records if isinstance(r, Schema)}
+            for rec in records:
+                if isinstance(rec, Channel):
+                    sid = 0
+                    if rec.schema_id:
+                        s = schemas.get(rec.schema_id)
+                        if s is None:
+                            continue
+                        if s.id not in schema_ids:
+                            schema_ids[s.id] = w.register_schema(s.name, s.encoding, s.data)
+                        sid = schema_ids[s.id]
+                    channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sid, rec.metadata)
+                elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                    w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, rec.metadata)
+                elif isinstance(rec, (DataEnd, Footer)):
+                    pass
+            w.finish()
+            out.flush()
+            os.fsync(out.fileno())
+        os.link(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    kept = sum(1 for r in messages if r.channel_id in channel_ids)
+    return RecoveryReport(kept, len(metadata), stats.message_count if stats else None, complete,
+                          0 if complete else max(size - good_end, 0), problem)

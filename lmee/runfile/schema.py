@@ -1,0 +1,201 @@
+"""The ``lmee-run`` format: topics and their JSON Schemas, file names, the image codec,
+and the errors a reader raises (format documented in ``docs/runfile.md``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from lmee.errors import InputError
+
+try:  # SIMD base64: ~14x faster than the standard library on a 640x480 frame
+    from pybase64 import b64decode as _b64decode, b64encode as _b64encode
+except ImportError:  # pragma: no cover
+    from base64 import b64decode as _b64decode, b64encode as _b64encode
+
+__all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "METADATA_NAMES", "RunFileError",
+           "final_path_for", "part_path_for", "failed_path_for", "image_json", "image_from_message",
+           "image_from_json", "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
+
+FORMAT_VERSION = 1
+PROFILE = "lmee-run"
+CHUNK_SIZE = 1 << 20
+
+_TIME = {
+    "type": "object", "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0},
+                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+    "required": ["sec", "nsec"],
+}
+
+
+def _schema(title: str, description: str, properties: dict, required: Iterable[str]) -> dict:
+    return {"title": title, "description": description, "type": "object",
+            "properties": {"timestamp": {**_TIME, "description": "time of the sample"}, **properties},
+            "required": ["timestamp", *required]}
+
+
+_JOINTS = {
+    "theta_r_deg": {"type": "number", "description": "right joint angle, deg, inward positive"},
+    "theta_l_deg": {"type": "number", "description": "left joint angle, deg, inward positive"},
+}
+_OP = {
+    "op": {"type": "integer", "minimum": 0, "description": "protocol operation (paper §V), 0 = none"},
+    "cycle": {"type": "integer", "minimum": 0,
+              "description": "repetition of Op 3/4 (1, 2, 3), 1 for the others, 0 before Op 1"},
+}
+_IMAGE = _schema("foxglove.RawImage", "A raw image (LMEE: mono8 camera frames)", {
+    "frame_id": {"type": "string", "description": "camera frame of reference"},
+    "width": {"type": "integer", "minimum": 0, "description": "image width, px"},
+    "height": {"type": "integer", "minimum": 0, "description": "image height, px"},
+    "encoding": {"type": "string", "description": "encoding of the raw data (mono8)"},
+    "step": {"type": "integer", "minimum": 0, "description": "bytes per row"},
+    "data": {"type": "string", "contentEncoding": "base64", "description": "raw image data"},
+}, ["width", "height", "encoding", "step", "data"])
+
+#: topic → JSON Schema of its messages (format version 1).
+SCHEMAS: dict[str, dict] = {
+    "/hand/joint_command": _schema("lmee.JointCommand", "Joint target sent to the hand",
+                                   {**_JOINTS, **_OP, "step": {"type": "integer", "minimum": 0,
+                                                               "description": "basic motion index"}},
+                                   ["theta_r_deg", "theta_l_deg"]),
+    "/hand/joint_state": _schema("lmee.JointState", "Actual joint angles read from the drives",
+                                 {**_JOINTS, **_OP}, ["theta_r_deg", "theta_l_deg"]),
+    "/can/frames": _schema("lmee.CanFrame", "One CAN frame on the hand's bus", {
+        "arbitration_id": {"type": "integer", "minimum": 0},
+        "is_extended_id": {"type": "boolean"},
+        "is_remote_frame": {"type": "boolean"},
+        "dlc": {"type": "integer", "minimum": 0, "maximum": 64},
+        "data": {"type": "string", "description": "payload, hex"},
+        "direction": {"enum": ["rx", "tx"], "description": "as seen by the rig"},
+        "channel": {"type": "string"},
+    }, ["arbitration_id", "data", "direction"]),
+    "/camera/image": _IMAGE,
+    "/camera/calibration_image": {**_IMAGE, "description": "Calibration target frame (checkerboard)"},
+    "/rig/event": _schema("foxglove.Log", "Rig event: operation boundaries, faults (foxglove.Log + fields)", {
+        "level": {"type": "integer", "minimum": 0, "maximum": 5,
+                  "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"},
+        "name": {"type": "string", "description": "emitter"},
+        "kind": {"type": "string", "description": "op_start, op_end, run_start, run_end, fault, ..."},
+        **_OP,
+        "node": {"type": "integer", "description": "CANopen node id a fault concerns"},
+    }, ["level", "message", "kind"]),
+    "/sim/truth": _schema("lmee.SimTruth", "Simulated rig only: the twin's true object pose", {
+        "x_mm": {"type": "number"}, "y_mm": {"type": "number"}, "theta_obj_deg": {"type": "number"},
+    }, ["x_mm", "y_mm", "theta_obj_deg"]),
+}
+TOPICS = tuple(SCHEMAS)
+METADATA_NAMES = ("run", "rig", "hand", "calibration")
+LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
+
+# Everything the python reader may raise on a cut or damaged file.
+
+
+def _read_errors():
+    from mcap.exceptions import McapError
+    errors = [McapError, struct.error, EOFError, ValueError, KeyError, IndexError,
+              UnicodeDecodeError, MemoryError, OverflowError]
+    try:
+        import zstandard
+        errors.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(errors)
+
+
+class RunFileError(InputError):
+    """A run file that cannot be read: foreign, corrupt, or from a newer format."""
+
+
+def final_path_for(path: os.PathLike | str) -> Path:
+    """``X.mcap`` for any of ``X.mcap``, ``X.part.mcap``, ``X.failed.mcap``."""
+    p = Path(path)
+    name = p.name
+    for suffix in (".part.mcap", ".failed.mcap"):
+        if name.endswith(suffix):
+            return p.with_name(name[: -len(suffix)] + ".mcap")
+    return p
+
+
+def part_path_for(path) -> Path:
+    p = final_path_for(path)
+    return p.with_name(p.name[: -len(".mcap")] + ".part.mcap") if p.name.endswith(".mcap") \
+        else p.with_name(p.name + ".part.mcap")
+
+
+def failed_path_for(path) -> Path:
+    p = final_path_for(path)
+    stem = p.name[: -len(".mcap")] if p.name.endswith(".mcap") else p.name
+    candidate = p.with_name(stem + ".failed.mcap")
+    n = 1
+    while candidate.exists():
+        candidate = p.with_name(f"{stem}.failed-{n}.mcap")
+        n += 1
+    return candidate
+
+
+def _stamp(t_ns: int) -> dict:
+    return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
+
+
+def image_json(gray: np.ndarray, t_ns: int, frame_id: str = "camera") -> bytes:
+    """A ``foxglove.RawImage`` mono8 message (JSON bytes) for a uint8 (rows, cols) frame.
+
+    Assembled directly: the base64 text needs no escaping, and ``json.dumps`` of 400 kB
+    costs a millisecond.
+    """
+    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    if gray.ndim != 2:
+        raise ValueError(f"image must be 2-D mono8, got shape {gray.shape}")
+    rows, cols = gray.shape
+    head = json.dumps({"timestamp": _stamp(t_ns), "frame_id": frame_id, "width": cols, "height": rows,
+                       "encoding": "mono8", "step": cols}, separators=(",", ":"))
+    return head[:-1].encode() + b',"data":"' + _b64encode(gray.data) + b'"}'
+
+
+def image_from_message(msg: dict) -> np.ndarray:
+    """The uint8 frame of a RawImage mono8 message (a bad message raises ValueError)."""
+    if msg.get("encoding") != "mono8":
+        raise ValueError(f"image encoding {msg.get('encoding')!r} is not mono8")
+    w, h, step = int(msg["width"]), int(msg["height"]), int(msg["step"])
+    data = msg["data"]
+    raw = _b64decode(data.encode("ascii") if isinstance(data, str) else data, validate=True)
+    if step < w or len(raw) < step * h:
+        raise ValueError(f"image data has {len(raw)} bytes, expected {step}x{h}")
+    return np.frombuffer(raw, np.uint8, count=step * h).reshape(h, step)[:, :w]
+
+
+_DATA_KEY = b'"data":"'
+
+
+def image_from_json(raw: bytes) -> tuple[dict, np.ndarray]:
+    """Decode a RawImage JSON message without parsing its big base64 string as JSON.
+
+    Returns ``(fields without data, image)``; raises ValueError on a bad message.
+    """
+    i = raw.find(_DATA_KEY)
+    j = raw.find(b'"', i + len(_DATA_KEY)) if i >= 0 else -1
+    if i < 0 or j < 0 or raw.find(b"\\", i, j) >= 0:   # unusual layout: the slow, general way
+        msg = json.loads(raw)
+        return {k: v for k, v in msg.items() if k != "data"}, image_from_message(msg)
+    head = raw[:i] + b'"data":""' + raw[j + 1:]
+    msg = json.loads(head)
+    msg["data"] = raw[i + len(_DATA_KEY):j]
+    img = image_from_message(msg)
+    del msg["data"]
+    return msg, img
+
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip() or "unexpected end of data"
+    return f"{type(exc).__name__}: {text}"
+
+
+_READ_ERRORS = _read_errors()

@@ -1,0 +1,272 @@
+"""Writing a run: ``NAME.part.mcap`` while recording, ``NAME.mcap`` when finished,
+``NAME.failed.mcap`` after an exception; encoding and compression in a writer thread."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lmee.errors import InputError
+from lmee.runfile.schema import (CHUNK_SIZE, FORMAT_VERSION, LEVEL_ERROR, LEVEL_INFO, PROFILE, SCHEMAS, TOPICS,
+                                 _stamp, failed_path_for, final_path_for, image_json, part_path_for)
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RunWriter"]
+
+class RunWriter:
+    """Write one run. Use as a context manager::
+
+        with RunWriter("results/c/runs/r1.mcap", metadata={"run": {...}}) as w:
+            w.log("/hand/joint_state", {...}, t_ns)
+            w.log_image(frame, t_ns)
+
+    The file is ``r1.part.mcap`` while open, ``r1.mcap`` after a clean exit and
+    ``r1.failed.mcap`` after an exception (which is recorded as a fault event and
+    re-raised). Opening refuses to touch an existing run or a crashed part file.
+    """
+
+    def __init__(self, path, metadata: dict[str, dict] | None = None, chunk_size: int = CHUNK_SIZE,
+                 clock_ns=time.time_ns, on_stale: str = "refuse", background: bool = True):
+        from mcap.writer import CompressionType, Writer
+
+        if on_stale not in ("refuse", "keep_aside"):
+            raise ValueError(f"on_stale must be 'refuse' or 'keep_aside', got {on_stale!r}")
+        self.final_path = final_path_for(path)
+        if not self.final_path.name.endswith(".mcap"):
+            raise InputError(f"{path}: a run file's name must end in .mcap")
+        if not self.final_path.parent.is_dir():
+            raise InputError(f"{path}: directory {self.final_path.parent} does not exist")
+        if self.final_path.exists():
+            raise InputError(f"{self.final_path}: a run with this name exists; it is never overwritten")
+        self.part_path = part_path_for(self.final_path)
+        self.set_aside: Path | None = None
+        fd = self._create_part(on_stale)
+        self._file = os.fdopen(fd, "wb")
+        self._clock = clock_ns
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        from lmee import __version__
+        self._writer.start(profile=PROFILE, library=f"lmee {__version__}")
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self._lock = threading.RLock()     # the hand logs CAN frames from its bus thread
+        self.closed = False
+        self.path = self.part_path
+        self.counts: dict[str, int] = {}
+        # Encoding and compressing frames (zstd releases the GIL) happen in a writer thread,
+        # in submission order, so recording overlaps with the rig's own work.
+        self._error: BaseException | None = None
+        self._queue = None
+        self._thread = None
+        if background:
+            import queue
+            self._queue = queue.Queue(maxsize=64)
+            self._thread = threading.Thread(target=self._work, name="lmee-run-writer", daemon=True)
+            self._thread.start()
+        meta = {k: dict(v) for k, v in (metadata or {}).items()}
+        run = meta.setdefault("run", {})
+        run.setdefault("format", PROFILE)
+        run.setdefault("format_version", FORMAT_VERSION)
+        run.setdefault("lmee_version", __version__)
+        run.setdefault("created_utc", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        for name, values in meta.items():
+            self.add_metadata(name, values)
+
+    def _create_part(self, on_stale: str) -> int:
+        """Create NAME.part.mcap exclusively and lock it; deal with a stale one."""
+        import fcntl
+
+        for _ in range(2):
+            try:
+                fd = os.open(self.part_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            except FileExistsError:
+                pass
+            else:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fd
+            # it exists: a run in progress holds its lock; a crashed one does not
+            probe = os.open(self.part_path, os.O_RDONLY)
+            try:
+                fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                stale = True
+            except OSError:
+                stale = False
+            finally:
+                os.close(probe)
+            if not stale:
+                raise InputError(f"{self.part_path}: another run is recording to this name right now")
+            if on_stale == "refuse":
+                raise InputError(f"{self.part_path}: an unfinished run with this name exists (a crash); "
+                                 "recover it with `lmee recover` or move it")
+            stem = self.final_path.name[: -len(".mcap")]
+            aside = self.final_path.with_name(f"{stem}.crashed.mcap")
+            n = 1
+            while aside.exists():
+                aside = self.final_path.with_name(f"{stem}.crashed-{n}.mcap")
+                n += 1
+            os.rename(self.part_path, aside)
+            self.set_aside = aside
+            log.warning("%s: an earlier run crashed while recording; its data is kept as %s "
+                        "(`lmee recover %s -o FIXED.mcap`)", self.part_path, aside, aside)
+        raise InputError(f"{self.part_path}: could not create the run file")
+
+    # -- the writer thread
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if self._error is None:
+                try:
+                    item()
+                except BaseException as exc:   # reported on the next call
+                    self._error = exc
+
+    def _submit(self, fn) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+        if self._queue is None:
+            fn()
+        else:
+            self._queue.put(fn)
+
+    # -- recording
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = SCHEMAS[topic]
+            sid = self._writer.register_schema(schema["title"], "jsonschema",
+                                               json.dumps(schema, sort_keys=True).encode())
+            cid = self._writer.register_channel(topic, "json", sid, {"lmee_format_version": str(FORMAT_VERSION)})
+            self._channels[topic] = cid
+        return cid
+
+    def _add(self, topic: str, t: int, data: bytes, seq: int) -> None:
+        self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t, sequence=seq)
+
+    def _log_bytes(self, topic: str, data: bytes, t: int) -> None:
+        if topic not in SCHEMAS:
+            raise ValueError(f"unknown run-file topic {topic!r}; known: {', '.join(TOPICS)}")
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"{self.final_path}: run writer is closed")
+            seq = self._sequence.get(topic, 0)
+            self._sequence[topic] = seq + 1
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+            self._submit(lambda: self._add(topic, t, data, seq))
+
+    def log(self, topic: str, message: dict, t_ns: int | None = None) -> None:
+        """Record one message; ``t_ns`` (log time, ns) defaults to now. Adds ``timestamp``.
+
+        Thread-safe (the hand logs received CAN frames from its bus thread).
+        """
+        t = self._clock() if t_ns is None else int(t_ns)
+        if "timestamp" not in message:
+            message = {"timestamp": _stamp(t), **message}
+        self._log_bytes(topic, json.dumps(message, separators=(",", ":")).encode(), t)
+
+    def log_image(self, gray: np.ndarray, t_ns: int | None = None, topic: str = "/camera/image",
+                  frame_id: str = "camera") -> None:
+        """Record a mono8 frame as ``foxglove.RawImage`` (:func:`image_json`)."""
+        t = self._clock() if t_ns is None else int(t_ns)
+        self._log_bytes(topic, image_json(gray, t, frame_id), t)
+
+    def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
+                  **fields) -> None:
+        """An event on ``/rig/event`` (``op_start``/``op_end`` with op, cycle; ``fault`` …).
+
+        Events flush the current chunk, so a crash loses at most what followed the last one.
+        """
+        msg = {"level": int(level), "message": message, "name": "lmee.rig", "kind": kind}
+        msg.update({k: v for k, v in fields.items() if v is not None})
+        self.log("/rig/event", msg, t_ns)
+        self.flush()
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        """A metadata record; values are stored JSON-encoded."""
+        record = {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()}
+        with self._lock:
+            self._submit(lambda: self._writer.add_metadata(name, record))
+
+    def flush(self) -> None:
+        """Close the current chunk and write it out (so a crash cannot lose it)."""
+        def _flush():
+            self._writer.flush()
+        with self._lock:
+            if not self.closed:
+                self._submit(_flush)
+
+    # -- ending
+    def _finish(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._submit(self._writer.finish)
+            finally:
+                if self._thread is not None:
+                    self._queue.put(None)
+                    self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            self._file.close()
+            raise err
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def _move(self, target: Path) -> Path:
+        try:
+            os.link(self.part_path, target)      # fails rather than overwrite
+            os.unlink(self.part_path)
+        except FileExistsError:
+            raise InputError(f"{target}: appeared while the run was recorded; "
+                             f"the run stays in {self.part_path}") from None
+        except OSError:                          # no hard links on this file system
+            if target.exists():
+                raise InputError(f"{target} exists; the run stays in {self.part_path}") from None
+            os.rename(self.part_path, target)
+        self.path = target
+        return target
+
+    def close(self) -> Path:
+        """Finish the file and give it its final name; returns that path."""
+        if self.closed:
+            return self.path
+        self._finish()
+        return self._move(self.final_path)
+
+    def abort(self, reason: str) -> Path:
+        """Record ``reason`` as a fault, finish, and keep the file as ``NAME.failed.mcap``."""
+        if self.closed:
+            return self.path
+        try:
+            self.log_event("run_failed", reason, level=LEVEL_ERROR)
+            self._finish()
+        except Exception:  # the writer itself failed: leave the .part file for recover
+            log.exception("could not finish %s", self.part_path)
+            self.closed = True
+            if self._thread is not None and self._thread.is_alive():
+                self._queue.put(None)
+            return self.part_path
+        return self._move(failed_path_for(self.final_path))
+
+    def __enter__(self) -> "RunWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            reason = f"{exc_type.__name__}: {exc}" if str(exc) else exc_type.__name__
+            where = self.abort(reason)
+            log.error("run failed (%s); partial run kept as %s", reason, where)
+

@@ -1,0 +1,64 @@
+"""The claim's survival of the parameters' uncertainty, and the end-point documents."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+import pytest
+
+from lmee.analysis.endpoints import claim_verdict
+from lmee.analysis.identify import claim_survival
+from lmee.analysis.report import endpoints_document, endpoints_markdown
+
+
+def _fit(ci, corr, bounds=None, not_determined=()):
+    keys = list(ci)
+    return {"keys": keys, "ci": ci, "correlation": corr, "bounds": bounds or {k: (0.0, 100.0) for k in keys},
+            "not_determined": {k: "why" for k in not_determined}}
+
+
+def test_survival_by_hand():
+    # slopes 2 and 3 mm per unit, 95 % half-widths 0.5 and 0.2, correlation +0.5:
+    # δ² = (2·0.5)² + (3·0.2)² + 2·0.5·(2·0.5)(3·0.2) = 1 + 0.36 + 0.6 = 1.96, δ = 1.4
+    fit = _fit({"a": (9.5, 10.5), "b": (4.8, 5.2)}, [[1.0, 0.5], [0.5, 1.0]])
+    s = claim_survival(fit, {"a": 2.0, "b": 3.0}, end_point_mm=28.3, target_mm=28.0, tolerance_mm=1.0)
+    assert s.delta_mm == pytest.approx(1.4, abs=1e-12) and s.survives is False       # 0.3 + 1.4 > 1
+    # anti-correlated: δ² = 1 + 0.36 − 0.6 = 0.76; 0.3 + 0.872 > 1 still fails, at tolerance 1.2 it holds
+    fit["correlation"] = [[1.0, -0.5], [-0.5, 1.0]]
+    s = claim_survival(fit, {"a": 2.0, "b": 3.0}, 28.3, 28.0, 1.2)
+    assert s.delta_mm == pytest.approx(math.sqrt(0.76), abs=1e-12) and s.survives is True
+    # ignoring the correlation (the old summary) would give sqrt(1.36): the correlation matters
+    assert abs(s.delta_mm - math.sqrt(1.36)) > 0.2
+
+
+def test_a_parameter_not_determined_counts_with_its_whole_range_uncorrelated():
+    fit = _fit({"a": (9.9, 10.1), "b": (4.99, 5.01)}, [[1.0, 0.9], [0.9, 1.0]],
+               bounds={"a": (7.0, 13.0), "b": (3.0, 7.0)}, not_determined=["a"])
+    s = claim_survival(fit, {"a": 0.1, "b": 1.0}, 28.0, 28.0, 1.0)
+    assert s.half_widths == {"a": 3.0, "b": pytest.approx(0.01)}
+    assert s.delta_mm == pytest.approx(math.sqrt(0.3 ** 2 + 0.01 ** 2), abs=1e-12)
+    assert claim_survival(fit, {"b": 1.0}, 28.0, 28.0, 1.0).slopes == {"a": 0.0, "b": 1.0}   # no slope: no effect
+
+
+def _ends(x_left, x_right, angles=(2.4, 7.2)):
+    rows = []
+    for g in angles:
+        for op, cyc in ((2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3)):
+            x = x_right if op == 3 else x_left
+            rows.append({"run": f"g{g}", "grasp_angle_deg": g, "op": op, "cycle": cyc, "exp_x_mm": x,
+                         "sim_x_mm": x, "exp_y_mm": 0.0, "sim_y_mm": 0.0, "exp_theta_obj_deg": 0.0,
+                         "sim_theta_obj_deg": 0.0})
+    return pd.DataFrame(rows)
+
+
+def test_the_claimed_value_comes_from_the_config_not_a_literal():
+    ends = _ends(-30.0, 30.0)
+    v = claim_verdict(ends, end_point_mm=30.0)
+    prov = {"rig": "sim", "simulated": True, "config_hash": "abc", "lmee_version": "0"}
+    doc = endpoints_document(ends, v, prov)
+    assert "±30 mm" in doc["claim"]["statement"] and "28" not in doc["claim"]["statement"]
+    assert doc["claim"]["holds"] is True and doc["claim"]["end_point_mm"] == 30.0
+    md = endpoints_markdown(ends, v, prov, 1.0, 4.0)
+    assert md.startswith("# End points and the ±30 mm claim") and "SIMULATED" in md and "config abc" in md
+    assert "does not hold" in endpoints_markdown(ends, claim_verdict(ends, end_point_mm=28.0), prov, 1.0, 4.0)
