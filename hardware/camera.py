@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmee.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -51,24 +50,23 @@ class CameraConfig:
     grab_retries: int = 3
     calibration_frame: str = "auto"
 
+    def __post_init__(self):
+        if self.backend not in CAMERA_BACKENDS:
+            raise ValueError(f"camera.backend: unknown backend {self.backend!r}; known: {', '.join(CAMERA_BACKENDS)}")
+        for k in ("width_px", "height_px", "frame_every_steps"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"camera.{k} must be a positive integer, got {v!r}")
+        if isinstance(self.grab_retries, bool) or not isinstance(self.grab_retries, int) or self.grab_retries < 0:
+            raise ValueError(f"camera.grab_retries must be an integer >= 0, got {self.grab_retries!r}")
+        if self.calibration_frame not in ("auto", "ask", "none"):
+            raise ValueError(f"camera.calibration_frame must be auto, ask or none, got {self.calibration_frame!r}")
+
 
 def camera_config_from_mapping(rig: dict | None, where: str = "rig config") -> CameraConfig:
     from lmee.config import dataclass_from_section
 
-    cfg = dataclass_from_section(CameraConfig, (rig or {}).get("camera"), "camera", where)
-    if cfg.backend not in CAMERA_BACKENDS:
-        raise ConfigError(f"{where}: camera.backend: unknown backend {cfg.backend!r}; known: "
-                          f"{', '.join(CAMERA_BACKENDS)}")
-    for k in ("width_px", "height_px", "frame_every_steps"):
-        v = getattr(cfg, k)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"{where}: camera.{k} must be a positive integer, got {v!r}")
-    if isinstance(cfg.grab_retries, bool) or not isinstance(cfg.grab_retries, int) or cfg.grab_retries < 0:
-        raise ConfigError(f"{where}: camera.grab_retries must be an integer >= 0, got {cfg.grab_retries!r}")
-    if cfg.calibration_frame not in ("auto", "ask", "none"):
-        raise ConfigError(f"{where}: camera.calibration_frame must be auto, ask or none, "
-                          f"got {cfg.calibration_frame!r}")
-    return cfg
+    return dataclass_from_section(CameraConfig, (rig or {}).get("camera"), "camera", where)
 
 
 class Camera:

@@ -43,29 +43,24 @@ class SimSettings:
     scene: Scene = Scene()
     faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
 
+    def __post_init__(self):
+        allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition"}
+        if not isinstance(self.faults, dict) or not set(self.faults) <= allowed:
+            raise ValueError(f"sim.faults may set {', '.join(sorted(allowed))}")
+        if isinstance(self.speed, bool) or not (isinstance(self.speed, (int, float)) and self.speed > 0):
+            raise ValueError(f"sim.speed must be a positive number, got {self.speed!r}")
+        if not (isinstance(self.bad_frame_rate, (int, float)) and 0 <= self.bad_frame_rate < 1):
+            raise ValueError(f"sim.bad_frame_rate must be in [0, 1), got {self.bad_frame_rate!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"sim.seed must be an integer, got {self.seed!r}")
+
 
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
+    """The ``sim`` section, its sub-sections ``twin``, ``camera``, ``scene`` as their dataclasses."""
     sec = check_section(sec, SimSettings, "sim", where)
-
-    def sub(name, cls):
-        return dataclass_from_section(cls, sec.get(name), f"sim.{name}", where)
-
-    kw = {k: v for k, v in sec.items() if k not in ("twin", "camera", "scene")}
-    faults = kw.get("faults") or {}
-    allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition"}
-    if not isinstance(faults, dict) or not set(faults) <= allowed:
-        raise ConfigError(f"{where}: sim.faults may set {', '.join(sorted(allowed))}")
-    kw["twin"] = sub("twin", TwinSettings)
-    kw["camera"] = sub("camera", PinholeCamera)
-    kw["scene"] = sub("scene", Scene)
-    s = SimSettings(**kw)
-    if not (isinstance(s.speed, (int, float)) and s.speed > 0):
-        raise ConfigError(f"{where}: sim.speed must be a positive number, got {s.speed!r}")
-    if not (isinstance(s.bad_frame_rate, (int, float)) and 0 <= s.bad_frame_rate < 1):
-        raise ConfigError(f"{where}: sim.bad_frame_rate must be in [0, 1), got {s.bad_frame_rate!r}")
-    if isinstance(s.seed, bool) or not isinstance(s.seed, int):
-        raise ConfigError(f"{where}: sim.seed must be an integer, got {s.seed!r}")
-    return s
+    for name, cls in (("twin", TwinSettings), ("camera", PinholeCamera), ("scene", Scene)):
+        sec[name] = dataclass_from_section(cls, sec.get(name), f"sim.{name}", where)
+    return dataclass_from_section(SimSettings, sec, "sim", where)
 
 
 class SimWorld:
