@@ -79,6 +79,11 @@ class Camera:
     def grab(self) -> np.ndarray | None:
         raise NotImplementedError
 
+    def probe(self) -> np.ndarray | None:
+        """A look that is not part of the record (a suspender asking whether the light is
+        back); by default a grab."""
+        return self.grab()
+
     def calibration_frame(self) -> np.ndarray | None:
         return None
 
@@ -122,6 +127,11 @@ class OpenCVCamera(Camera):
             log.warning("camera grab failed (attempt %d of %d)", attempt + 1, self.config.grab_retries + 1)
             time.sleep(0.05)
         raise CameraFault(f"camera {self.config.device!r}: {self.config.grab_retries + 1} grabs failed in a row")
+
+    def probe(self) -> np.ndarray | None:
+        """A look that is not part of the record (a suspender asking whether the light is
+        back); by default a grab."""
+        return self.grab()
 
     def calibration_frame(self) -> np.ndarray | None:
         if self.config.calibration_frame != "ask":

@@ -95,6 +95,7 @@ class CanopenHand(Hand):
 
     def __init__(self, config: HandConfig, recorder=None, clock_ns=time.time_ns, eds: str | Path | None = None):
         super().__init__(config, recorder)
+        self._warnings: dict[int, str] = {}
         self._clock_ns = clock_ns
         self._eds = str(eds or DEFAULT_EDS)
         self._cond = threading.Condition()
@@ -145,10 +146,20 @@ class CanopenHand(Hand):
             self._cond.notify_all()
 
     def _on_emcy(self, d: _Drive, err) -> None:
+        """A fault (error register set) stops the hand; a warning (error register 0, e.g. a
+        temperature warning) is kept in :meth:`warnings` until the drive sends EMCY 0x0000."""
         if err.code == 0:
+            self._warnings.pop(d.id, None)
+            return
+        if err.register == 0:
+            self._warnings[d.id] = f"EMCY 0x{err.code:04X} ({err.get_desc() or 'no description'}), a warning"
+            log.warning("node %d (%s finger): %s", d.id, d.finger, self._warnings[d.id])
             return
         self._async_fault(HandFault(d.id, f"EMCY 0x{err.code:04X} ({err.get_desc() or 'no description'})",
                                     d.finger))
+
+    def warnings(self) -> dict[int, str]:
+        return dict(self._warnings)
 
     def _on_heartbeat(self, d: _Drive, state: int) -> None:
         d.last_heartbeat = time.monotonic()

@@ -208,6 +208,10 @@ class Hand:
             self._on_fault(HandFault(None, "interrupted (Ctrl-C)"))
             raise
 
+    def warnings(self) -> dict[int, str]:
+        """Active drive warnings (node id → text): not faults, the hand keeps running."""
+        return {}
+
     def read_joints(self) -> tuple[float, float]:
         """Actual joint angles (θ_r, θ_l) in degrees."""
         self._guard()

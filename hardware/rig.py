@@ -49,6 +49,7 @@ class RigConfig:
     sim: Any = None                 # hardware.sim.rig.SimSettings on the simulated rig
     calibration: Any = None         # lmee.vision.calibration.CalibrationSettings (the checkerboard)
     marker: Any = None              # lmee.vision.calibration.MarkerSettings (the black paper on the object)
+    suspenders: Any = None          # hardware.suspenders.SuspenderSettings
     raw: dict = field(default_factory=dict, compare=False)
     source: str = ""
 
@@ -60,7 +61,7 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping")
     raw = apply_overrides(data, overrides)
-    known = {"kind", "can", "hand", "camera", "sim", "calibration", "marker"}
+    known = {"kind", "can", "hand", "camera", "sim", "calibration", "marker", "suspenders"}
     for k in raw:
         if k not in known:
             raise ConfigError(f"{where}: unknown section {k!r}; known: {', '.join(sorted(known))}")
@@ -79,7 +80,9 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
         raise ConfigError(f"{where}: a lab rig has no sim section")
     calibration = dataclass_from_section(CalibrationSettings, raw.get("calibration"), "calibration", where)
     marker = dataclass_from_section(MarkerSettings, raw.get("marker"), "marker", where)
-    return RigConfig(kind, hand, camera, sim, calibration, marker, raw, where)
+    from hardware.suspenders import SuspenderSettings
+    suspenders = dataclass_from_section(SuspenderSettings, raw.get("suspenders"), "suspenders", where)
+    return RigConfig(kind, hand, camera, sim, calibration, marker, suspenders, raw, where)
 
 
 def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
@@ -200,27 +203,63 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
 
     The plan (:func:`lmee.plan.protocol_plan`) is executed by a :class:`hardware.runner.Runner`
     whose subscribers are the run-file recorder, the timers, the progress callback
-    ``progress(done, total, note)`` if given, and ``subscribers``; ``checks`` are asked
-    before every move. Raises the fault (:class:`hardware.hand.HandFault`,
+    ``progress(done, total, note)`` if given, a status file when ``$LMEE_STATUS_FILE`` is set
+    (the queue worker), and ``subscribers``; the rig config's suspenders and ``checks`` are
+    asked before every move. The rig lock (:mod:`lmee.lab.riglock`) is held throughout, and
+    SIGTERM ends the run like a fault. Raises the fault (:class:`hardware.hand.HandFault`,
     :class:`hardware.camera.CameraFault`, :class:`hardware.runner.RunAborted`) after the
-    partial run was kept as ``NAME.failed.mcap``.
+    partial run was kept as ``NAME.failed.mcap``; :class:`lmee.lab.riglock.RigBusy` when
+    another process holds the rig.
     """
-    from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, Timers
+    from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, StatusSubscriber, Timers
+    from hardware.suspenders import build_checks
+    from lmee.lab import riglock
     from lmee.model.params import load_params
     from lmee.plan import protocol_plan
     from lmee.runfile import RunWriter
 
     params = params or load_params()
     plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps)
-    meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
-    t0 = time.perf_counter()
-    timers = Timers()
-    runner = runner or Runner()
-    with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:
-        runner.subscribers[:0] = [RunFileRecorder(writer), timers,
-                                  *([ProgressSubscriber(progress)] if progress is not None else []), *subscribers]
-        runner.checks.extend(checks)
-        with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
-            state = runner.run(rig, plan, meta["run"])
+    s = rig_config.suspenders
+    if runner is None:
+        runner = Runner(max_hold_s=s.max_suspend_s if s is not None else None,
+                        resume_after_s=s.resume_after_s if s is not None else 0.0,
+                        hold_poll_s=min(0.05, s.poll_s) if s is not None else 0.05)
+    status = os.environ.get("LMEE_STATUS_FILE")
+    with riglock.hold(riglock.rig_lock_path(), f"lmee rig run {Path(output).name}"), _sigterm_aborts():
+        meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
+        t0 = time.perf_counter()
+        timers = Timers()
+        with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:
+            runner.subscribers[:0] = [RunFileRecorder(writer), timers,
+                                      *([ProgressSubscriber(progress)] if progress is not None else []),
+                                      *([StatusSubscriber(status)] if status else []), *subscribers]
+            runner.checks.extend([*build_checks(s), *checks])
+            with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
+                state = runner.run(rig, plan, meta["run"])
     return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
                       dict(timers.seconds))
+
+
+@contextlib.contextmanager
+def _sigterm_aborts():
+    """SIGTERM (the queue's abort, a service stop) raises RunAborted in the main thread, so the
+    runner stops and disables the hand and the partial run is kept."""
+    import signal
+    import threading
+
+    from hardware.runner import RunAborted
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)      # once: the cleanup is not interrupted again
+        raise RunAborted("terminated (SIGTERM)")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)

@@ -32,7 +32,8 @@ from lmee.plan import Boundary, Look, Move, Plan
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Document", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber", "Timers"]
+__all__ = ["Document", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber", "StatusSubscriber",
+           "Timers"]
 
 LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
 
@@ -93,11 +94,11 @@ class Runner:
     """Executes plans on a rig; see the module docstring."""
 
     def __init__(self, subscribers: Iterable[Callable] = (), checks: Iterable[Callable] = (),
-                 hold_poll_s: float = 0.05, max_hold_s: float | None = None, clock_ns=time.time_ns,
-                 sleep=time.sleep):
+                 hold_poll_s: float = 0.05, max_hold_s: float | None = None, resume_after_s: float = 0.0,
+                 clock_ns=time.time_ns, sleep=time.sleep):
         self.subscribers = list(subscribers)
         self.checks = list(checks)
-        self.hold_poll_s, self.max_hold_s = float(hold_poll_s), max_hold_s
+        self.hold_poll_s, self.max_hold_s, self.resume_after_s = float(hold_poll_s), max_hold_s, float(resume_after_s)
         self._clock, self._sleep = clock_ns, sleep
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -169,7 +170,7 @@ class Runner:
         for step in plan.steps:
             self._raise_critical()
             if isinstance(step, Move):
-                self._between_steps(rig, st)
+                self._hold(st)
                 self.emit("joint_command", {"theta_r_deg": step.theta_r_deg, "theta_l_deg": step.theta_l_deg,
                                             "op": step.op, "cycle": step.cycle, "step": step.index})
                 a = time.perf_counter()
@@ -212,6 +213,19 @@ class Runner:
         a = time.perf_counter()
         img = rig.camera.grab()
         grabbed = time.perf_counter() - a
+        frame_checks = [c for c in self.checks if hasattr(c, "frame")]
+        while img is not None and frame_checks:         # a frame a check refuses is not recorded
+            why = next((w for w in (c.frame(img) for c in frame_checks) if w), None)
+            if not why:
+                break
+            for c in frame_checks:
+                if hasattr(c, "_at"):
+                    c._at = float("-inf")               # ask the camera afresh while holding
+            self._hold(st, why)
+            t = self._clock()
+            a = time.perf_counter()
+            img = rig.camera.grab()
+            grabbed = time.perf_counter() - a
         if img is None:
             st.dropped += 1
         else:
@@ -224,31 +238,42 @@ class Runner:
         if err is not None:
             raise err
 
-    def _between_steps(self, rig, st: RunState) -> None:
-        """The stop request and the checks; hold (no new target) while a check says so."""
-        held_since = None
+    def _hold(self, st: RunState, tripped: str | None = None) -> None:
+        """Between steps: the stop request and the checks; hold (no new target) while a check
+        says so (or ``tripped``, a frame check's reason), until all have been clear for
+        ``resume_after_s``."""
+        held_since = clear_since = None
         while True:
             if self._stop.is_set():
                 raise RunAborted(self._stop_reason)
-            reasons = []
+            reasons = [tripped] if tripped else []
+            tripped = None
             for check in self.checks:
                 why = check(st)
                 if why:
                     reasons.append(str(why))
-            if not reasons:
-                break
             now = time.monotonic()
-            if held_since is None:
-                held_since = now
-                st.suspended = "; ".join(reasons)
-                self.event("suspended", st.suspended, level=LEVEL_WARNING)
-                log.warning("suspended: %s", st.suspended)
-            elif self.max_hold_s is not None and now - held_since > self.max_hold_s:
-                raise RunAborted(f"suspended for more than {self.max_hold_s:g} s ({'; '.join(reasons)})")
+            if not reasons:
+                if held_since is None:
+                    break
+                clear_since = clear_since if clear_since is not None else now
+                if now - clear_since >= self.resume_after_s:
+                    break
+            else:
+                clear_since = None
+                if held_since is None:
+                    held_since = now
+                    st.suspended = "; ".join(reasons)
+                    self.event("suspended", st.suspended, level=LEVEL_WARNING, step=st.step)
+                    log.warning("suspended: %s", st.suspended)
+                    self.emit("status", {"suspended": st.suspended})
+            if held_since is not None and self.max_hold_s is not None and now - held_since > self.max_hold_s:
+                raise RunAborted(f"suspended for more than {self.max_hold_s:g} s ({st.suspended})")
             self._sleep(self.hold_poll_s)
         if held_since is not None:
-            self.event("resumed", f"after {time.monotonic() - held_since:.2f} s ({st.suspended})")
+            self.event("resumed", f"after {time.monotonic() - held_since:.2f} s ({st.suspended})", step=st.step)
             st.suspended = None       # the next move is followed by the usual settle before any frame
+            self.emit("status", {"suspended": None})
 
 
 def _stop_hand(hand) -> None:
@@ -306,6 +331,46 @@ class ProgressSubscriber:
             d = doc.data
             note = f"Op {d['op']}" + (f" cycle {d['cycle']}" if d["op"] in (3, 4) else "")
             self.progress(d["done"], d["total"], note)
+
+
+class StatusSubscriber:
+    """Writes what the run is doing to a JSON file (atomically, at most every ``every_s``):
+    pid, run id, grasp angle, op, cycle, step/total, suspended and why, since when. The
+    queue worker's ``lmee queue status`` reads it."""
+
+    def __init__(self, path, every_s: float = 0.25, runner: "Runner | None" = None):
+        from pathlib import Path
+        self.path, self.every_s, self.runner = Path(path), every_s, runner
+        self._last = 0.0
+        self._doc: dict = {}
+
+    def _write(self) -> None:
+        import json
+        import os
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps(self._doc))
+        os.replace(tmp, self.path)
+        self._last = time.monotonic()
+
+    def __call__(self, doc: Document) -> None:
+        import os
+        d = self._doc
+        if doc.kind == "start":
+            self._doc = {"pid": os.getpid(), "run_id": doc.data.get("run_id"),
+                         "grasp_angle_deg": doc.data.get("grasp_angle_deg"), "step": 0, "total": doc.data.get("steps"),
+                         "op": 0, "cycle": 0, "suspended": None, "since": doc.t_ns / 1e9, "state": "running"}
+            self._write()
+        elif doc.kind == "progress":
+            d.update(step=doc.data["done"], total=doc.data["total"], op=doc.data["op"], cycle=doc.data["cycle"])
+            if time.monotonic() - self._last >= self.every_s:
+                self._write()
+        elif doc.kind == "status":
+            d["suspended"] = doc.data.get("suspended")
+            d["suspended_since"] = doc.t_ns / 1e9 if d["suspended"] else None
+            self._write()
+        elif doc.kind == "end":
+            d["state"] = "failed: " + doc.data["error"] if "error" in doc.data else "done"
+            self._write()
 
 
 @dataclass

@@ -95,7 +95,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 
     prov = {**_cli_provenance(), "rig": res.run.get("rig_kind", "?"), "simulated": bool(res.run.get("simulated")),
             "source_run": str(Path(args.run).resolve())}
-    write_poses(res.table, out, prov, res.run)
+    write_poses(res.table, out, prov, res.run, res.suspensions)
     bad = ", ".join(f"{n} {r}" for r, n in sorted(res.bad_reasons.items())) or "none"
     cal = res.calibration
     how = "none" if cal is None else f"{cal.method} ({cal.mm_per_px:.4f} mm/px, rotation {cal.rotation_deg:.2f} deg)"
@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "the fit stops at an edge, never past what makes a hand)")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
+
+    from lmee.lab.cli import add_parsers
+    add_parsers(sub)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
     # which lmee must not import): entry points in the group "lmee.commands".

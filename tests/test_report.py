@@ -62,3 +62,26 @@ def test_the_claimed_value_comes_from_the_config_not_a_literal():
     md = endpoints_markdown(ends, v, prov, 1.0, 4.0)
     assert md.startswith("# End points and the ±30 mm claim") and "SIMULATED" in md and "config abc" in md
     assert "does not hold" in endpoints_markdown(ends, claim_verdict(ends, end_point_mm=28.0), prov, 1.0, 4.0)
+
+
+def test_the_summary_lists_every_suspension():
+    from lmee.analysis.identify import ClaimSurvival
+    from lmee.analysis.report import summary_markdown
+
+    ends = _ends(-28.0, 28.0)
+    v = claim_verdict(ends)
+    prov = {"rig": "sim", "simulated": True, "config_hash": "abc", "lmee_version": "0"}
+    fit = {"configured": {"hand.L_mm": 81.99}, "provenance_of_configured": {"hand.L_mm": "calibrated"},
+           "fit": {"estimate": {"hand.L_mm": 82.0}, "ci": {"hand.L_mm": [81.5, 82.5]},
+                   "ci_jacobian": {"hand.L_mm": [81.9, 82.1]}, "ci_bootstrap": None, "not_determined": {},
+                   "residual_rms": {}, "per_run": {}, "not_separable": [], "excluded": {}}}
+    cfg = {"campaign": "c", "grasp_angles_deg": [2.4, 7.2], "repetitions": 1, "protocol_step_deg": 0.1,
+           "frame_every_steps": 2}
+    surv = ClaimSurvival(28.0, 0.1, 28.0, 1.0, True, {}, {})
+    held = {"g2.4": [{"t_s": 12.5, "step": 40, "seconds": 3.25, "reason": "interlock: /tmp/door exists"},
+                     {"t_s": 30.0, "step": 90, "seconds": None, "reason": "camera dark: mean grey 11 < 60"}],
+            "g7.2": []}
+    md = summary_markdown(endpoints_document(ends, v, prov), fit, surv, cfg, prov, held)
+    assert "| g2.4 | 12.5 | 40 | 3.2 | interlock: /tmp/door exists |" in md
+    assert "| g2.4 | 30.0 | 90 | not resumed | camera dark: mean grey 11 < 60 |" in md and "g7.2 |" not in md
+    assert "No run was suspended" in summary_markdown(endpoints_document(ends, v, prov), fit, surv, cfg, prov, {})

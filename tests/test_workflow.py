@@ -106,7 +106,7 @@ def test_reduced_campaign_outputs(campaign):
         assert (out / f).stat().st_size > 20_000, f
     summary = (out / "summary.md").read_text()
     assert "SIMULATED" in summary
-    assert "the claim **survives**" in summary
+    assert "the claim **survives**" in summary and "No run was suspended" in summary
     fit = json.loads((out / "fit.json").read_text())
     assert set(fit["fit"]["estimate"]) == {"hand.L_mm", "hand.d_fi_mm"}
     for run in fit["fit"]["residual_rms"]:                   # each run's residual and own fit are shown

@@ -25,7 +25,10 @@ Injectable faults (keyword settings of :func:`emulated_drives`):
 * ``following_error_at_s={id: t}`` — at time t the drive faults with EMCY 0x8611
   (following error), statusword bits 3 and 13;
 * ``refuse_transition={id: "OPERATION ENABLED"}`` — the drive ignores the command that
-  would enter that state.
+  would enter that state;
+* ``warning_at_s={id: [t0, t1]}`` — from t0 to t1 the drive warns (not a fault): EMCY
+  0x4210 (temperature) with error register 0 and statusword bit 7 (warning) at t0, EMCY
+  0x0000 (no error) at t1; it keeps running.
 
 Times are on the emulator's clock: seconds since the drives started, times ``speed``.
 """
@@ -42,7 +45,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from hardware.cia402 import STATE_BITS, SW_FOLLOWING_ERROR, SW_REMOTE, SW_SETPOINT_ACK, SW_TARGET_REACHED, SW_VOLTAGE
+from hardware.cia402 import (STATE_BITS, SW_FOLLOWING_ERROR, SW_REMOTE, SW_SETPOINT_ACK, SW_TARGET_REACHED, SW_VOLTAGE,
+                             SW_WARNING)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +56,7 @@ __all__ = ["EDS_PATH", "EmulatedDrive", "DriveEmulator", "emulated_drives"]
 
 
 EMCY_FOLLOWING_ERROR = 0x8611
+EMCY_TEMPERATURE = 0x4210          # "temperature device": sent as a warning (error register 0)
 _DT = 2e-4          # emulator integration step, s of emulator time
 
 
@@ -82,6 +87,7 @@ class _Faults:
     heartbeat_loss_at: float | None = None
     following_error_at: float | None = None
     refuse: str | None = None
+    warning: tuple | None = None       # (t0, t1) emulator seconds
 
 
 class EmulatedDrive:
@@ -102,6 +108,7 @@ class EmulatedDrive:
         self.setpoint_ack = False
         self.target_reached = True
         self.following_error = False
+        self.warning = False
         self.dead = False
         self.lock = threading.RLock()
         self._rpdos: dict[int, list] = {}
@@ -134,6 +141,8 @@ class EmulatedDrive:
             sw |= SW_SETPOINT_ACK
         if self.following_error:
             sw |= SW_FOLLOWING_ERROR
+        if self.warning:
+            sw |= SW_WARNING
         return sw
 
     @property
@@ -402,6 +411,14 @@ class EmulatedDrive:
                     and self.state != "FAULT"):
                 f.following_error_at = None
                 self.fault(EMCY_FOLLOWING_ERROR, "following error")
+            if f.warning is not None and self.node.nmt.state == "OPERATIONAL":
+                on = f.warning[0] <= now < f.warning[1]
+                if on != self.warning:
+                    self.warning = on
+                    log.info("drive %d: warning %s (injected) at %.3f s", self.id, "on" if on else "off", now)
+                    self.node.emcy.send(EMCY_TEMPERATURE if on else 0x0000, 0x00, b"warn" if on else b"")
+                    if not on:
+                        f.warning = None
             if self._pdo_config_changed:
                 self._configure_pdos(network)
             if self.node.nmt.state != "OPERATIONAL":
@@ -438,13 +455,13 @@ class DriveEmulator:
 
     def __init__(self, channel: str, node_ids: list[int], speed: float = 1.0,
                  silent_nodes=(), heartbeat_loss_at_s=None, following_error_at_s=None,
-                 refuse_transition=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
+                 refuse_transition=None, warning_at_s=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
         ids = [int(n) for n in node_ids]
         if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
             raise ValueError(f"node_ids must be distinct CANopen node ids 1..127, got {node_ids!r}")
         for name, mapping in (("heartbeat_loss_at_s", heartbeat_loss_at_s),
                               ("following_error_at_s", following_error_at_s),
-                              ("refuse_transition", refuse_transition)):
+                              ("refuse_transition", refuse_transition), ("warning_at_s", warning_at_s)):
             for n in (mapping or {}):
                 if int(n) not in ids:
                     raise ValueError(f"{name}: node {n} is not one of the emulated nodes {ids}")
@@ -457,14 +474,23 @@ class DriveEmulator:
         self.silent = {int(n) for n in silent_nodes}
         self.drives: dict[int, EmulatedDrive] = {}
         for n in ids:
+            w = {int(k): v for k, v in (warning_at_s or {}).items()}.get(n)
             f = _Faults((heartbeat_loss_at_s or {}).get(n), (following_error_at_s or {}).get(n),
-                        (refuse_transition or {}).get(n))
+                        (refuse_transition or {}).get(n), tuple(map(float, w)) if w else None)
             self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
             self.drives[n].on_change = self.kick
         self.network = None
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
+
+    def warn(self, node_id: int, seconds: float) -> None:
+        """A warning on one drive from now for ``seconds`` of wall time (a drill; see warning_at_s)."""
+        now = self.clock.now()
+        d = self.drives[int(node_id)]
+        with d.lock:
+            d.faults.warning = (now, now + float(seconds) * self.clock.speed)
+        self.kick()
 
     def positions(self) -> dict[int, int]:
         """Actual positions (microsteps) of all drives — what the twin physics reads."""

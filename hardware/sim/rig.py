@@ -42,9 +42,11 @@ class SimSettings:
     camera: PinholeCamera = PinholeCamera()
     scene: Scene = Scene()
     faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
+    lights_off_s: tuple | None = None                   # [start, end] s after the camera opens: dark frames
 
     def __post_init__(self):
-        allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition"}
+        allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition",
+                   "warning_at_s"}
         if not isinstance(self.faults, dict) or not set(self.faults) <= allowed:
             raise ValueError(f"sim.faults may set {', '.join(sorted(allowed))}")
         if isinstance(self.speed, bool) or not (isinstance(self.speed, (int, float)) and self.speed > 0):
@@ -53,6 +55,11 @@ class SimSettings:
             raise ValueError(f"sim.bad_frame_rate must be in [0, 1), got {self.bad_frame_rate!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"sim.seed must be an integer, got {self.seed!r}")
+        if self.lights_off_s is not None:
+            lo = self.lights_off_s
+            if not (isinstance(lo, (list, tuple)) and len(lo) == 2 and 0 <= lo[0] < lo[1]):
+                raise ValueError(f"sim.lights_off_s must be [start, end] seconds, got {lo!r}")
+            object.__setattr__(self, "lights_off_s", (float(lo[0]), float(lo[1])))
 
 
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
@@ -124,6 +131,11 @@ class SimCamera(Camera):
         self.camera = dataclasses.replace(cam, look_at_mm=(0.0, L - 4.0))
         self.camera.plane_points          # the per-pixel rays, once
         self.rng = np.random.default_rng(settings.seed + 1)
+        self.probe_rng = np.random.default_rng(settings.seed + 2)   # probes never disturb the recorded noise
+        import time
+        self._clock = time.monotonic
+        self.opened = self._clock()
+        self._lights_off = None
         self.frames = 0
         self.bad: dict[str, int] = {k: 0 for k in BAD_KINDS}
 
@@ -134,7 +146,31 @@ class SimCamera(Camera):
         return render_checkerboard(self.camera, b.board_cols, b.board_rows, b.square_mm, scene=self.settings.scene,
                                    rng=self.rng)
 
+    def lights_off(self) -> bool:
+        lo = self._lights_off or self.settings.lights_off_s
+        return lo is not None and lo[0] <= self._clock() - self.opened < lo[1]
+
+    def switch_lights_off(self, seconds: float) -> None:
+        """Lights off from now for ``seconds`` (a drill, like the drives' injected faults)."""
+        now = self._clock() - self.opened
+        self._lights_off = (now, now + float(seconds))
+
+    def _dark(self) -> np.ndarray:
+        s = self.world.state
+        img = render_marker(self.camera, s.x_mm, s.y_mm, s.theta_obj_deg, scene=self.settings.scene,
+                            rng=self.probe_rng, marker=self.marker)
+        return (img * 0.06).astype(np.uint8)
+
+    def probe(self) -> np.ndarray | None:
+        if self.lights_off():
+            return self._dark()
+        s = self.world.state
+        return render_marker(self.camera, s.x_mm, s.y_mm, s.theta_obj_deg, scene=self.settings.scene,
+                             rng=self.probe_rng, marker=self.marker)
+
     def grab(self) -> np.ndarray | None:
+        if self.lights_off():      # a frame in the dark; it does not advance the seeded noise and bad frames
+            return self._dark()
         s = self.world.state
         self.frames += 1
         kind = None

@@ -50,9 +50,11 @@ def endpoints_markdown(ends: pd.DataFrame, verdict: ClaimVerdict, provenance: di
     return "\n".join(lines) + "\n"
 
 
-def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, provenance: dict) -> str:
+def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, provenance: dict,
+                     suspensions: dict | None = None) -> str:
     """``summary.md`` from ``endpoints.json``, ``fit.json``, the claim's survival
-    (:func:`lmee.analysis.identify.claim_survival`) and the validated campaign config."""
+    (:func:`lmee.analysis.identify.claim_survival`), the validated campaign config and each
+    run's suspensions (run → [{t_s, step, seconds, reason}])."""
     c = endpoints["claim"]
     lines = ["# LMEE campaign summary", "", provenance_line(provenance), ""]
     if provenance.get("simulated"):
@@ -91,4 +93,14 @@ def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, pro
               "determined with its whole search range); "
               f"the claim **{'survives' if s.survives else 'does not survive'}** "
               f"the parameter uncertainty at the tolerance of {s.tolerance_mm:.2f} mm."]
+    held = {r: v for r, v in (suspensions or {}).items() if v}
+    lines += ["", "## Suspensions", ""]
+    if not held:
+        lines.append("No run was suspended (the hand never had to hold for the lab).")
+    else:
+        lines += ["| run | at (s from its start) | basic motion | held (s) | why |", "|---|---|---|---|---|"]
+        for run, events in held.items():
+            for e in events:
+                secs = "not resumed" if e.get("seconds") is None else f"{e['seconds']:.1f}"
+                lines.append(f"| {run} | {e['t_s']:.1f} | {e.get('step')} | {secs} | {e.get('reason', '')} |")
     return "\n".join(lines) + "\n"

@@ -86,19 +86,22 @@ class ExtractResult:
     ok_frames: int
     bad_reasons: dict
     run: dict = field(default_factory=dict)   # what the run file says of itself (RUN_KEYS)
+    suspensions: list = field(default_factory=list)   # [{t_s, step, seconds, reason}] the hand held still
 
 
 # written into a pose table's header, so that its analysis needs no outside knowledge
 RUN_KEYS = ("run_id", "grasp_angle_deg", "protocol_step_deg", "rig_kind", "simulated", "lmee_version")
 
 
-def write_poses(table, path, provenance: dict | None = None, run: Mapping | None = None) -> None:
+def write_poses(table, path, provenance: dict | None = None, run: Mapping | None = None,
+                suspensions: list | None = None) -> None:
     """A pose table as plain CSV, described in its folder's ``datapackage.json``
-    (:func:`lmee.tables.write_table`) with the provenance and the run's :data:`RUN_KEYS`."""
+    (:func:`lmee.tables.write_table`) with the provenance, the run's :data:`RUN_KEYS` and
+    its suspensions (when, at which step, how long, why)."""
     from lmee.tables import write_table
 
     write_table(table, path, provenance=provenance, title="object poses per camera frame",
-                run={k: run[k] for k in RUN_KEYS if k in (run or {})})
+                run={k: run[k] for k in RUN_KEYS if k in (run or {})}, suspensions=list(suspensions or []))
 
 
 def read_pose_header(path) -> dict:
@@ -129,6 +132,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     times, blobs, poses = [], [], []
     joint_t, joint_r, joint_l = [], [], []
     ev_t, ev_op, ev_cycle = [], [], []
+    held: list[dict] = []
     board = None
     cal: Calibration | None = None
     t_first = None
@@ -162,6 +166,10 @@ def extract_poses(path, settings: ExtractSettings | None = None,
                 ev_t.append(t)
                 ev_op.append(int(d.get("op", 0)))
                 ev_cycle.append(int(d.get("cycle", 0)))
+            elif d.get("kind") == "suspended":
+                held.append({"t_ns": t, "step": d.get("step"), "reason": d.get("message", ""), "seconds": None})
+            elif d.get("kind") == "resumed" and held and held[-1]["seconds"] is None:
+                held[-1]["seconds"] = (t - held[-1]["t_ns"]) / 1e9
         elif topic == "/camera/calibration_image" and want_board and board is None:
             try:
                 board = image_from_json(raw)[1].copy()
@@ -203,8 +211,9 @@ def extract_poses(path, settings: ExtractSettings | None = None,
             key = b.reason.split(" (")[0]
             reasons[key] = reasons.get(key, 0) + 1
     run = reader.metadata.get("run", {})
+    suspensions = [{"t_s": (h.pop("t_ns") - t0) / 1e9, **h} for h in held]
     return ExtractResult(table, cal, reader.complete, reader.problem, len(blobs), int(ok.sum()), reasons,
-                         {k: run[k] for k in RUN_KEYS if k in run})
+                         {k: run[k] for k in RUN_KEYS if k in run}, suspensions)
 
 
 def _json(raw: bytes, reader: RunReader, topic: str) -> dict:

@@ -7,12 +7,14 @@ rule summary:
         fit=f"{R}/fit.json",
         sensitivity=f"{R}/sensitivity.csv",
         fitted=[fitted_sim_file(a) for a in ANGLES],
+        poses=expand(f"{R}/poses/{{run}}.csv", run=RUN_IDS),
     output:
         summary=report(f"{R}/summary.md", caption="../report/summary.rst", category="0. Summary"),
     params:
         lmee_code=LMEE_CODE,
         config=_validated,
         angles=ANGLES,
+        runs=RUN_IDS,
     conda:
         "../envs/lmee.yaml"
     log:

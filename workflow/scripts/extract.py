@@ -10,7 +10,8 @@ p = snakemake.params
 settings = settings_from_mapping({"vision": dict(p.vision), "marker": dict(p.marker),
                                   "calibration": dict(p.calibration)}, where="config")
 res = extract_poses(snakemake.input.run, settings)
-write_poses(res.table, snakemake.output.poses, {**PROV, "source_run": str(snakemake.input.run)}, res.run)
+write_poses(res.table, snakemake.output.poses, {**PROV, "source_run": str(snakemake.input.run)}, res.run,
+            res.suspensions)
 cal = res.calibration
 logging.getLogger("extract").info("%d frames, %d usable, bad %s, calibration %s, complete %s", res.frames,
                                   res.ok_frames, res.bad_reasons, cal.method if cal else None, res.complete)

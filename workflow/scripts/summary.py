@@ -8,7 +8,7 @@ import pandas as pd
 from lmee.analysis.endpoints import end_point_numbers, op_ends
 from lmee.analysis.identify import claim_survival
 from lmee.analysis.report import summary_markdown
-from lmee.tables import read_table
+from lmee.tables import read_table, table_info
 from lmee.workflow import script_setup
 
 PROV = script_setup(snakemake)
@@ -20,5 +20,6 @@ ends = [op_ends(read_table(f), ok_column=None).assign(grasp_angle_deg=float(a))
 m_fit, _ = end_point_numbers(pd.concat(ends, ignore_index=True))
 claim = endpoints["claim"]
 survival = claim_survival(fit["fit"], slopes, m_fit, claim["end_point_mm"], claim["tolerance_mm"])
+suspensions = {r: table_info(f).get("suspensions", []) for r, f in zip(snakemake.params.runs, snakemake.input.poses)}
 with open(snakemake.output.summary, "w") as f:
-    f.write(summary_markdown(endpoints, fit, survival, snakemake.params.config, PROV))
+    f.write(summary_markdown(endpoints, fit, survival, snakemake.params.config, PROV, suspensions))

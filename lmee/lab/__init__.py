@@ -1,0 +1,1 @@
+"""Operating a lab: the campaign queue and its worker, schedules, the rig lock, notifications."""

@@ -1,0 +1,313 @@
+"""``lmee queue ...`` and ``lmee schedule ...``: the campaign queue, its worker, schedules."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from lmee.errors import InputError
+
+log = logging.getLogger("lmee")
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _campaign(path: str, sets: list[str]) -> tuple[dict, dict]:
+    """A campaign file with --set overrides, validated against the workflow's schema now
+    (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
+    import yaml
+
+    from lmee.campaign import validate_campaign
+    from lmee.config import apply_overrides
+    from lmee.model.params import parse_overrides
+
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read campaign config ({exc.strerror or exc})") from None
+    except yaml.YAMLError:
+        raise InputError(f"{p}: not valid YAML") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{p}: a campaign config is a mapping of keys (see config/config.yaml)")
+    overrides = parse_overrides(sets)
+    merged = apply_overrides(data, overrides)
+    # what the workflow will see: config/config.yaml under the item's file (Snakemake merges them)
+    base = yaml.safe_load((_repo() / "config" / "config.yaml").read_text()) or {}
+    full = _merge(base, merged)
+    validate_campaign(full, _repo() / "workflow" / "schemas" / "config.schema.yaml", where=str(p))
+    return full, overrides
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _repo() -> Path:
+    """The workflow's folder: this checkout's, else the current directory (an installed lmee)."""
+    return REPO if (REPO / "Snakefile").is_file() else Path.cwd()
+
+
+def _queue(args):
+    from lmee.lab.queue import Queue
+    return Queue(args.queue)
+
+
+def _iso(t):
+    return None if t is None else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+
+
+def _print(doc, as_json: bool, lines) -> None:
+    if as_json:
+        print(json.dumps(doc, indent=1, default=str))
+    else:
+        for line in lines:
+            print(line)
+
+
+def _cmd_add(args) -> int:
+    config, overrides = _campaign(args.campaign, args.set)
+    with _queue(args) as q:
+        iid = q.add(config, str(Path(args.campaign).resolve()), overrides, name=args.name,
+                    on_failure=args.on_failure, retries=args.retries)
+    print(iid)
+    return 0
+
+
+def _cmd_list(args) -> int:
+    with _queue(args) as q:
+        items = [i.as_dict() for i in q.items()]
+    _print(items, args.json, [f"{i['id']:>4}  {i['status']:<8} {i['name']:<30} campaign {i['campaign']}  "
+                              f"on failure {i['on_failure']}, retries {i['retries']}, attempts {i['attempts']}"
+                              for i in items] or ["(the queue is empty)"])
+    return 0
+
+
+def _cmd_remove(args) -> int:
+    with _queue(args) as q:
+        q.remove(args.id)
+    return 0
+
+
+def _cmd_move(args) -> int:
+    with _queue(args) as q:
+        q.move(args.id, args.to)
+    return 0
+
+
+def _cmd_flag(key, value):
+    def cmd(args) -> int:
+        with _queue(args) as q:
+            q.set_flag(key, value)
+            w = q.flag("worker")
+        if not w and key in ("stop", "abort"):
+            log.warning("no worker is running this queue; the request waits for the next one")
+        return 0
+    return cmd
+
+
+def _cmd_status(args) -> int:
+    from lmee.lab.worker import status_of
+
+    with _queue(args) as q:
+        st = status_of(q)
+    lines = [f"worker: {'pid ' + str(st['worker']['pid']) + ' since ' + _iso(st['worker']['since']) if st['worker'] else 'not running'}"
+             + (" (paused)" if st["paused"] else ""),
+             f"pending items: {st['pending']}"]
+    cur = st["current"]
+    if cur:
+        lines.append(f"current: item {cur['item']} ({cur['name']}), since {_iso(cur['since'])}")
+        run = cur.get("run")
+        if run:
+            lines.append(f"  run {run.get('run_id')}: op {run.get('op')} cycle {run.get('cycle')}, step "
+                         f"{run.get('step')}/{run.get('total')}" + (f" — SUSPENDED: {run['suspended']}"
+                                                                   if run.get("suspended") else ""))
+    _print(st, args.json, lines)
+    return 0
+
+
+def _cmd_history(args) -> int:
+    with _queue(args) as q:
+        h = q.history()
+    _print(h, args.json, [f"{a['id']:>4}  {a['status']:<11} {a['name']:<30} {a['started']} .. {a['ended']}  exit "
+                          f"{a['exit_code']}" + (f"  failed: {', '.join(a['failed_jobs'])}" if a['failed_jobs'] else "")
+                          + (f"  report {a['report']}" if a['report'] else "") + f"  log {a['log']}"
+                          for a in h] or ["(no item has ended)"])
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from lmee.lab.queue import Queue
+    from lmee.lab.worker import Worker
+
+    q = Queue(args.queue)
+    try:
+        w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config))
+        code = w.run(until_empty=args.until_empty)
+    finally:
+        q.close()
+    return code
+
+
+def _notify_settings(q, lab_config):
+    """The queue's notification settings (``lmee queue notify``), else config/lab.yaml's ``notify``."""
+    from lmee.config import dataclass_from_section
+    from lmee.lab.notify import NotifySettings
+
+    stored = q.flag("notify")
+    if stored:
+        return dataclass_from_section(NotifySettings, stored, "notify", str(q.path))
+    p = Path(lab_config) if lab_config else _repo() / "config" / "lab.yaml"
+    if p.is_file():
+        import yaml
+        data = yaml.safe_load(p.read_text()) or {}
+        if data.get("notify"):
+            return dataclass_from_section(NotifySettings, data["notify"], "notify", str(p))
+    return None
+
+
+def _cmd_notify(args) -> int:
+    from lmee.config import dataclass_from_section
+    from lmee.lab.notify import NotifySettings
+
+    with _queue(args) as q:
+        if args.clear:
+            q.set_flag("notify", None)
+            return 0
+        cur = dict(q.flag("notify") or {})
+        for key in ("email_to", "email_from", "smtp_host", "smtp_port", "smtp_user", "smtp_password_env", "webhook",
+                    "command", "suspended_after_s"):
+            v = getattr(args, key)
+            if v is not None:
+                cur[key] = v
+        if args.starttls:
+            cur["smtp_starttls"] = True
+        dataclass_from_section(NotifySettings, cur, "notify", "lmee queue notify")   # refuse a bad value now
+        q.set_flag("notify", cur)
+        if args.test:
+            from lmee.lab.notify import notify
+            for channel, ok, detail in notify(dataclass_from_section(NotifySettings, cur, "notify", "x"),
+                                              {"name": "test", "status": "test", "message": "lmee queue notify --test"}):
+                print(f"{channel}: {'ok' if ok else 'FAILED'} ({detail})")
+        else:
+            print(json.dumps(cur, indent=1))
+    return 0
+
+
+# -- schedules
+def _cmd_schedule_add(args) -> int:
+    from lmee.lab.schedule import check_cron, check_timezone, item_name, next_occurrence
+
+    check_cron(args.cron)
+    check_timezone(args.timezone)
+    item_name(args.name, time.time(), args.timezone)             # a bad template is refused now
+    config, overrides = _campaign(args.campaign, args.set)
+    with _queue(args) as q:
+        sid = q.add_schedule(args.cron, args.timezone, config, str(Path(args.campaign).resolve()), overrides,
+                             args.name, args.catchup)
+    nxt = next_occurrence(args.cron, args.timezone, time.time())
+    print(sid)
+    log.info("schedule %d: next %s (%s)", sid, _iso(nxt), args.timezone)
+    return 0
+
+
+def _cmd_schedule_list(args) -> int:
+    from lmee.lab.schedule import next_occurrence
+
+    with _queue(args) as q:
+        rows = q.schedules()
+    out = [{"id": s["id"], "cron": s["cron"], "timezone": s["timezone"], "name": s["name"], "source": s["source"],
+            "catchup": s["catchup"], "enabled": s["enabled"], "last_fired": _iso(s["last_fired"]),
+            "next": _iso(next_occurrence(s["cron"], s["timezone"], time.time())) if s["enabled"] else None}
+           for s in rows]
+    _print(out, args.json, [f"{s['id']:>4}  {'on ' if s['enabled'] else 'off'}  {s['cron']:<15} {s['timezone']:<15} "
+                            f"{s['name']:<28} next {s['next']}" for s in out] or ["(no schedules)"])
+    return 0
+
+
+def _cmd_schedule_set(field, value):
+    def cmd(args) -> int:
+        with _queue(args) as q:
+            q.update_schedule(args.id, **{field: value})
+        return 0
+    return cmd
+
+
+def add_parsers(sub) -> None:
+    qp = sub.add_parser("queue", help="the campaign queue and its worker",
+                        description="A persistent queue of campaigns that one worker runs on the rig, one at a time.")
+    qp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
+    qs = qp.add_subparsers(dest="queue_command", required=True, metavar="ACTION")
+
+    a = qs.add_parser("add", help="queue a campaign; prints its id")
+    a.add_argument("campaign", metavar="CAMPAIGN.yaml")
+    a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a campaign key")
+    a.add_argument("--name", help="the item's name (default: the campaign's)")
+    a.add_argument("--on-failure", choices=("stop", "continue"), default="stop",
+                   help="stop (default): the item goes back to the front and the worker stops; continue: the next runs")
+    a.add_argument("--retries", type=int, default=0, metavar="N", help="retry a failed item N times first")
+    a.set_defaults(func=_cmd_add)
+    for name, helptext in (("list", "pending and running items, in order"),
+                           ("status", "the worker, the current item, its run, operation, step/total"),
+                           ("history", "every ended item (attempt) and how it ended")):
+        p = qs.add_parser(name, help=helptext)
+        p.add_argument("--json", action="store_true", help="one JSON document (fields in README)")
+        p.set_defaults(func={"list": _cmd_list, "status": _cmd_status, "history": _cmd_history}[name])
+    r = qs.add_parser("remove", help="remove a pending item")
+    r.add_argument("id", type=int)
+    r.set_defaults(func=_cmd_remove)
+    m = qs.add_parser("move", help="move a pending item")
+    m.add_argument("id", type=int)
+    m.add_argument("--to", type=int, required=True, metavar="POSITION", help="1 = next")
+    m.set_defaults(func=_cmd_move)
+    w = qs.add_parser("run", help="the worker (foreground)")
+    w.add_argument("--until-empty", action="store_true", help="exit 0 when the queue is empty")
+    w.add_argument("--lab-config", metavar="FILE", help="lab settings (default config/lab.yaml): notify")
+    w.set_defaults(func=_cmd_run)
+    for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
+                                       ("resume", "paused", None, "start items again"),
+                                       ("stop", "stop", True, "finish the current item, then the worker exits 0"),
+                                       ("abort", "abort", True, "stop now: the hand stopped and disabled, the item "
+                                                                "aborted")):
+        p = qs.add_parser(name, help=helptext)
+        p.set_defaults(func=_cmd_flag(key, value))
+    n = qs.add_parser("notify", help="where to send a message when an item ends")
+    n.add_argument("--email-to", metavar="A,B", help="recipients")
+    n.add_argument("--email-from", metavar="ADDR")
+    n.add_argument("--smtp-host", metavar="HOST")
+    n.add_argument("--smtp-port", type=int, metavar="PORT")
+    n.add_argument("--starttls", action="store_true", help="STARTTLS before sending")
+    n.add_argument("--smtp-user", metavar="USER")
+    n.add_argument("--smtp-password-env", metavar="VAR", help="the environment variable with the password")
+    n.add_argument("--webhook", metavar="URL", help="JSON POST to this URL")
+    n.add_argument("--command", metavar="CMD", help="run this command, the facts in LMEE_* variables")
+    n.add_argument("--suspended-after-s", type=float, metavar="S", help="also notify a suspension longer than this")
+    n.add_argument("--clear", action="store_true", help="no notifications")
+    n.add_argument("--test", action="store_true", help="send a test message now")
+    n.set_defaults(func=_cmd_notify)
+
+    sp = sub.add_parser("schedule", help="add campaigns to the queue at set times (cron)")
+    sp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
+    ss = sp.add_subparsers(dest="schedule_command", required=True, metavar="ACTION")
+    a = ss.add_parser("add", help="a schedule; prints its id")
+    a.add_argument("--cron", required=True, metavar="EXPR", help="minute hour day month weekday, e.g. '0 2 * * *'")
+    a.add_argument("campaign", metavar="CAMPAIGN.yaml")
+    a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    a.add_argument("--name", default="scheduled-{date:%Y%m%d-%H%M}", help="each occurrence's campaign name "
+                   "(default scheduled-{date:%%Y%%m%%d-%%H%%M})")
+    a.add_argument("--timezone", default="UTC", metavar="TZ", help="e.g. Europe/Berlin (default UTC)")
+    a.add_argument("--catchup", choices=("one", "none"), default="one",
+                   help="missed occurrences while no worker ran: one item (default) or none")
+    a.set_defaults(func=_cmd_schedule_add)
+    p = ss.add_parser("list", help="each schedule and its next occurrence")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_schedule_list)
+    for name, field, value in (("remove", "delete", True), ("enable", "enabled", 1), ("disable", "enabled", 0)):
+        p = ss.add_parser(name)
+        p.add_argument("id", type=int)
+        p.set_defaults(func=_cmd_schedule_set(field, value))

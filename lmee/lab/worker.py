@@ -1,0 +1,363 @@
+"""The queue worker: runs each queued campaign as the Snakemake workflow, one at a time.
+
+Per item: the merged campaign config is written beside the queue, the workflow runs in its
+own process group (same profile as ``make reproduce``) with its log kept with the item,
+then the HTML report; the item ends completed, failed (its policy: ``stop`` puts it back at
+the front and stops the worker, ``continue`` goes on; ``--retries`` first), aborted
+(``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found running with a dead worker
+when a worker starts). Every process of an item carries ``LMEE_QUEUE_ITEM`` in its
+environment, so the worker finds them all to stop them, and clears Snakemake's lock only
+when none is alive. The worker holds the rig lock; its acquisition jobs inherit it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from lmee.errors import InputError
+from lmee.lab import riglock
+from lmee.lab.notify import NotifySettings, notify
+from lmee.lab.queue import Queue
+from lmee.lab.schedule import due, item_name
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Worker", "item_processes", "ITEM_ENV", "STATUS_ENV"]
+
+ITEM_ENV = "LMEE_QUEUE_ITEM"
+STATUS_ENV = "LMEE_STATUS_FILE"
+
+
+def item_processes(token: str) -> list[int]:
+    """Pids of live processes whose environment has ``LMEE_QUEUE_ITEM=token``."""
+    want = f"{ITEM_ENV}={token}".encode()
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if stat.rsplit(")", 1)[-1].split()[0] == "Z":       # a zombie is gone already
+            continue
+        if want in env.split(b"\0"):
+            out.append(int(d.name))
+    return out
+
+
+def _pid_alive(pid: int | None) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _die_with_parent():
+    """preexec: the workflow gets SIGTERM if the worker dies (kill -9), and stops its jobs."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+_FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
+
+
+class Worker:
+    """One worker per queue (and per rig). ``clock`` and ``sleep`` are injectable for tests."""
+
+    def __init__(self, queue: Queue, repo: str | os.PathLike, profile: str = "workflow/profiles/default",
+                 notify_settings: NotifySettings | None = None, clock=time.time, sleep=time.sleep,
+                 poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0):
+        self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
+        self.notify_settings = notify_settings
+        self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
+        self.python, self.stop_timeout_s = python, stop_timeout_s
+        self.dir = queue.path.with_name(queue.path.name + ".d")
+        self.status_file = self.dir / "status.json"
+        self._signal: int | None = None
+        self.current = None
+
+    # -- locks and signals
+    def _worker_lock(self):
+        return riglock.hold(self.queue.path.with_name(self.queue.path.name + ".worker.lock"),
+                            f"lmee queue worker of {self.queue.path}", inherit=False)
+
+    def _on_signal(self, signum, frame):
+        self._signal = signum
+        log.warning("%s: the current item is aborted and the worker stops", signal.Signals(signum).name)
+
+    # -- the loop
+    def run(self, until_empty: bool = False) -> int:
+        """Run items until stopped (``until_empty``: until the queue is empty). Exit status:
+        0 stopped or empty, 1 an item failed under ``stop``, 130/143 a signal."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        (self.dir / "items").mkdir(exist_ok=True)
+        (self.dir / "logs").mkdir(exist_ok=True)
+        try:
+            wl = self._worker_lock()
+            wl.__enter__()
+        except riglock.RigBusy as exc:
+            raise InputError(f"a worker already runs this queue: {exc}") from None
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            with riglock.hold(riglock.rig_lock_path(), f"lmee queue worker of {self.queue.path}", inherit=False):
+                self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
+                self.recover()
+                return self._loop(until_empty)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            with contextlib.suppress(Exception):
+                self.queue.set_flag("worker", None)
+            wl.__exit__(None, None, None)
+
+    def _loop(self, until_empty: bool) -> int:
+        while True:
+            if self._signal is not None:
+                return 128 + self._signal
+            self.fire_schedules()
+            if self.queue.flag("stop"):
+                self.queue.set_flag("stop", None)
+                log.info("stop requested: the worker exits")
+                return 0
+            if self.queue.flag("paused"):
+                self.sleep(self.poll_s)
+                continue
+            item = self.queue.next_pending()
+            if item is None:
+                if until_empty:
+                    return 0
+                self.sleep(self.poll_s)
+                continue
+            status = self.run_item(item)
+            if status == "failed-stop":
+                log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
+                          item.id, item.name)
+                return 1
+            if status == "aborted" and self._signal is not None:
+                return 128 + self._signal
+
+    # -- schedules
+    def fire_schedules(self) -> list[int]:
+        """Add each due occurrence of every enabled schedule once; returns the new item ids."""
+        added = []
+        now = self.clock()
+        for s in self.queue.schedules():
+            if not s["enabled"]:
+                continue
+            since = s["last_fired"] if s["last_fired"] is not None else s["created"]
+            for t in due(s["cron"], s["timezone"], since, now, s["catchup"]):
+                name = item_name(s["name"], t, s["timezone"])
+                cfg = {**s["config"], "campaign": name}
+                added.append(self.queue.add(cfg, s["source"], s["overrides"], name=name, schedule_id=s["id"]))
+                log.info("schedule %d: queued %s (item %d)", s["id"], name, added[-1])
+            if now > since:
+                self.queue.update_schedule(s["id"], last_fired=now)
+        return added
+
+    # -- one item
+    def _token(self, item_id: int) -> str:
+        return f"{self.queue.path.resolve()}#{item_id}"
+
+    def _config_file(self, item) -> Path:
+        import yaml
+        p = self.dir / "items" / f"{item.id}.yaml"
+        p.write_text(yaml.safe_dump(item.config, sort_keys=True))
+        return p
+
+    def _snakemake(self, cfg: Path, *extra: str) -> list[str]:
+        return [self.python, "-m", "snakemake", "--profile", self.profile, "--configfile", str(cfg), *extra]
+
+    def run_item(self, item) -> str:
+        """Run one item; returns completed, failed, failed-stop, aborted or retry."""
+        attempt = self.queue.start(item.id, os.getpid())
+        cfg = self._config_file(item)
+        logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
+        token = self._token(item.id)
+        env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
+               STATUS_ENV: str(self.status_file)}
+        t0 = self.clock()
+        self.current = {"item": item.id, "attempt": attempt, "name": item.name, "since": t0}
+        log.info("item %d (%s): started, log %s", item.id, item.name, logf)
+        with open(logf, "ab") as out:
+            p = subprocess.Popen(self._snakemake(cfg), cwd=self.repo, stdout=out, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True,
+                                 preexec_fn=_die_with_parent)
+            self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
+            aborted = None
+            told = None
+            while p.poll() is None:
+                told = self._tell_long_suspension(item, told)
+                if self._signal is not None:
+                    aborted = f"the worker got {signal.Signals(self._signal).name}"
+                elif self.queue.flag("abort"):
+                    aborted = "lmee queue abort"
+                if aborted:
+                    self.queue.set_flag("abort", None)
+                    self.stop_item(token, cfg)
+                    break
+                self.sleep(self.poll_s)
+            code = p.wait()
+        self.current = None
+        results = Path(item.config.get("results", "results"))
+        results = results if results.is_absolute() else self.repo / results
+        campaign_dir = results / item.config["campaign"]
+        text = logf.read_text(errors="replace")
+        failed_jobs = sorted(set(_FAILED_RULE.findall(text)))
+        if aborted:
+            self.queue.finish(item.id, attempt, "aborted", code, failed_jobs, message=aborted)
+            self._notify(item, "aborted", code, failed_jobs, aborted, None, logf)
+            return "aborted"
+        if code == 0:
+            report = campaign_dir / "report.html"
+            r = subprocess.run(self._snakemake(cfg, "--report", str(report)), cwd=self.repo, env=env,
+                               stdin=subprocess.DEVNULL, capture_output=True, text=True)
+            with open(logf, "a") as out:
+                out.write(r.stdout + r.stderr)
+            msg = f"completed in {self.clock() - t0:.1f} s"
+            if r.returncode != 0:
+                msg += "; the HTML report failed (see the log)"
+                report = None
+            self.queue.finish(item.id, attempt, "completed", 0, message=msg, report=str(report) if report else None)
+            self._notify(item, "completed", 0, [], msg, report, logf)
+            return "completed"
+        why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
+        self.unlock_if_stale(token, cfg)
+        if item.attempts + 1 <= item.retries:
+            self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; retrying",
+                              requeue="front")
+            log.warning("item %d: %s; retry %d of %d", item.id, why, item.attempts + 1, item.retries)
+            return "retry"
+        if item.on_failure == "stop":
+            self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; policy stop: back at "
+                              "the front, the worker stopped", requeue="front")
+            self._notify(item, "failed", code, failed_jobs, why, None, logf)
+            return "failed-stop"
+        self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why)
+        self._notify(item, "failed", code, failed_jobs, why, None, logf)
+        return "failed"
+
+    def stop_item(self, token: str, cfg: Path | None) -> None:
+        """SIGTERM every process of the item (the hand is stopped and disabled by the runner,
+        the partial run kept), SIGKILL what is left after ``stop_timeout_s``, then clear a
+        stale Snakemake lock."""
+        pids = item_processes(token)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+        deadline = time.monotonic() + self.stop_timeout_s
+        while time.monotonic() < deadline and any(_pid_alive(p) for p in item_processes(token)):
+            time.sleep(0.1)
+        for pid in item_processes(token):
+            log.error("process %d of %s did not stop; killed", pid, token)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if cfg is not None:
+            self.unlock_if_stale(token, cfg)
+
+    def unlock_if_stale(self, token: str, cfg: Path) -> bool:
+        """``snakemake --unlock`` for the item's workflow, only when none of its processes lives."""
+        if item_processes(token):
+            log.warning("%s: processes still alive; the workflow lock is left alone", token)
+            return False
+        locks = self.repo / ".snakemake" / "locks"
+        if not (locks.is_dir() and any(locks.iterdir())):
+            return False
+        r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
+                           capture_output=True, text=True)
+        log.info("cleared the workflow lock of %s (exit %d)", token, r.returncode)
+        return r.returncode == 0
+
+    def recover(self) -> list[int]:
+        """Items marked running whose worker is dead: stop what is left of them, record them
+        interrupted and put them back at the front. Returns their ids."""
+        out = []
+        for a in self.queue.running_attempts():     # this worker holds the worker lock: any other is gone
+            token = self._token(a["item_id"])
+            cfg = self.dir / "items" / f"{a['item_id']}.yaml"
+            self.stop_item(token, cfg if cfg.exists() else None)
+            self.queue.finish(a["item_id"], a["id"], "interrupted",
+                              message=f"the worker (pid {a['worker_pid']}) died while it ran; re-queued at the front",
+                              requeue="front")
+            log.warning("item %d (%s) was interrupted (its worker died); re-queued at the front", a["item_id"],
+                        a["name"])
+            out.append(a["item_id"])
+        return out
+
+    def _tell_long_suspension(self, item, told):
+        """A run suspended for longer than the notification threshold: one message per suspension."""
+        s = self.notify_settings
+        if s is None:
+            return told
+        try:
+            run = json.loads(self.status_file.read_text())
+        except (OSError, ValueError):
+            return told
+        since = run.get("suspended_since")
+        if run.get("suspended") and since and since != told and self.clock() - since > s.suspended_after_s:
+            self._send(item, {"item": item.id, "name": item.name, "campaign": item.config.get("campaign"),
+                              "status": "suspended", "run": run.get("run_id"), "step": run.get("step"),
+                              "message": f"suspended for {self.clock() - since:.0f} s: {run['suspended']}"})
+            return since
+        return told
+
+    def _notify(self, item, status, code, failed_jobs, message, report, logf) -> None:
+        if self.notify_settings is None:
+            return
+        self._send(item, {"item": item.id, "name": item.name, "campaign": item.config.get("campaign"),
+                          "status": status, "exit_code": code, "failed_jobs": list(failed_jobs), "message": message,
+                          "report": str(report) if report else None, "log": str(logf)})
+
+    def _send(self, item, event: dict) -> None:
+        try:
+            results = notify(self.notify_settings, event)
+        except Exception as exc:       # a notification never fails the item
+            log.exception("notification failed")
+            results = [("notify", False, f"{type(exc).__name__}: {exc}")]
+        for channel, ok, detail in results:
+            self.queue.record_notification(item.id, channel, ok, detail)
+
+    def status(self) -> dict:
+        """The worker, the current item and what its run is doing (``lmee queue status``)."""
+        return status_of(self.queue, self.status_file)
+
+
+def status_of(queue: Queue, status_file: Path | None = None) -> dict:
+    status_file = status_file or queue.path.with_name(queue.path.name + ".d") / "status.json"
+    worker = queue.flag("worker")
+    if worker and not _pid_alive(worker.get("pid")):
+        worker = None
+    running = queue.running_attempts()
+    current = None
+    if running:
+        a = running[-1]
+        current = {"item": a["item_id"], "name": a["name"], "attempt": a["id"], "since": a["started"]}
+        try:
+            run = json.loads(status_file.read_text())
+            if run.get("pid") and _pid_alive(run["pid"]):
+                current["run"] = run
+        except (OSError, ValueError):
+            pass
+    return {"worker": worker, "paused": bool(queue.flag("paused")), "current": current,
+            "pending": len(queue.items(("pending",)))}
