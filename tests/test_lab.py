@@ -332,3 +332,30 @@ def test_a_suspension_longer_than_max_suspend_aborts_the_run(tmp_path):
         _run(tmp_path, "r", cfg)
     assert (tmp_path / "r.failed.mcap").exists() and not (tmp_path / "r.mcap").exists()
     assert _events(tmp_path / "r.failed.mcap")[-1]["kind"] == "run_failed"
+
+
+def test_a_long_suspension_is_notified_once(tmp_path):
+    from lmee.lab.queue import Item
+    from lmee.lab.worker import Worker
+
+    now = [1_000_000.0]
+    q = Queue(tmp_path / "q.sqlite", clock=lambda: now[0])
+    out = tmp_path / "said.txt"
+    w = Worker(q, REPO, clock=lambda: now[0],
+               notify_settings=NotifySettings(command=f"echo \"$LMEE_STATUS $LMEE_MESSAGE\" >> {out}",
+                                              suspended_after_s=300))
+    w.dir.mkdir(parents=True)
+    item = Item(7, "nightly", "nightly", "x.yaml", {"campaign": "nightly"}, {}, "stop", 0, 0, 1.0, "running",
+                now[0], None)
+    status = {"pid": os.getpid(), "run_id": "g4.8deg_r1", "step": 40, "suspended": "interlock: door",
+              "suspended_since": now[0] - 100}
+    w.status_file.write_text(json.dumps(status))
+    told = w._tell_long_suspension(item, None)
+    assert told is None and not out.exists()                 # 100 s: not yet
+    now[0] += 250
+    told = w._tell_long_suspension(item, told)
+    assert told == status["suspended_since"]
+    assert out.read_text() == "suspended suspended for 350 s: interlock: door\n"
+    now[0] += 600
+    assert w._tell_long_suspension(item, told) == told and out.read_text().count("\n") == 1     # once
+    assert [n["channel"] for n in q.notifications()] == ["command"]
