@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/can.py
 	$(BIN)/python benchmarks/rig.py
 	$(BIN)/python benchmarks/queue.py
+	$(BIN)/python benchmarks/view.py
 
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)

@@ -38,7 +38,7 @@ def _campaign(d: Path, name: str) -> Path:
 def overhead() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK": str(d / "rig.lock")}
+        env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
         direct = _campaign(d, "direct")
         t0 = time.perf_counter()
         smk = [sys.executable, "-m", "snakemake", "--profile", "workflow/profiles/default", "--configfile", str(direct)]
@@ -77,7 +77,7 @@ def reaction() -> None:
                 threading.Timer(0.5, door.unlink).start()
             return None
 
-        os.environ["LMEE_RIG_LOCK"] = str(d / "rig.lock")
+        os.environ["LMEE_RIG_LOCK_DIR"] = str(d)
         s = run_protocol(cfg, d / "r.mcap", 4.8, step_deg=0.5, checks=[open_at_10])
         ev = [m for m in RunReader(s.path).messages(["/rig/event", "/hand/joint_command"])]
         held = next(m for m in ev if m.topic == "/rig/event" and m.data["kind"] == "suspended")

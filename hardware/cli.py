@@ -35,15 +35,25 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     if cfg.kind == "sim":
         from lmee.provenance import SIMULATED_RIG
         log.info("%s", SIMULATED_RIG)
+    live = None
+    if args.live:
+        from hardware.live import LiveView, parse_address
+        host, port = parse_address(args.live)
+        live = LiveView(params, host, port, max_image_hz=args.live_max_image_hz)
+        print(f"lmee rig run: live view on ws://{host}:{live.port}", file=sys.stderr, flush=True)
     try:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
-                               progress=progress_printer(f"rig run {args.grasp_angle:g} deg"))
+                               progress=progress_printer(f"rig run {args.grasp_angle:g} deg"),
+                               subscribers=[live] if live else [])
     except (HandFault, CameraFault, RunAborted) as exc:
         print(f"lmee rig run: fault: {exc}; the partial run is kept (NAME.failed.mcap)", file=sys.stderr)
         return 1
     except JointLimitError as exc:
         print(f"lmee rig run: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if live is not None:
+            live.close()
     t = summary.timers
     log.info("wrote %s: %d basic motions, %d frames (%d dropped) in %.1f s (CAN %.1f s, physics %.1f s, "
              "camera %.1f s)", summary.path, summary.steps, summary.frames, summary.dropped,
@@ -66,5 +76,9 @@ def add_parser(sub) -> None:
     run.add_argument("--params", metavar="FILE", help="hand parameters (default config/hand.yaml)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a rig setting, e.g. --set sim.speed=50 --set can.channel=can1")
+    run.add_argument("--live", metavar="[HOST:]PORT", help="serve a live view for Foxglove (e.g. 8765 or "
+                     "127.0.0.1:8765; 0 picks a free port); the host defaults to 127.0.0.1")
+    run.add_argument("--live-max-image-hz", type=float, default=10.0, metavar="HZ",
+                     help="camera frames per second sent to the viewer at most (default 10)")
     run.add_argument("-o", "--output", required=True, metavar="RUN.mcap", help="run file (never overwritten)")
     run.set_defaults(func=_cmd_rig_run, command="rig run")

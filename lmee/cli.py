@@ -165,6 +165,18 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_review(args: argparse.Namespace) -> int:
+    from lmee.view import review_run
+
+    out = Path(args.output) if args.output else Path(args.run).with_suffix(".review.mcap")
+    res = review_run(args.run, out, every=args.every, progress=progress_printer(f"review {Path(args.run).name}"))
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
+    log.info("wrote %s: %d frames (%d images, %d poses) in %.1f s (%.0f frames/s)", out, res["frames"], res["images"],
+             res["poses"], res["seconds"], res["frames"] / max(res["seconds"], 1e-9))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from lmee import __version__
 
@@ -237,6 +249,16 @@ def build_parser() -> argparse.ArgumentParser:
                           "the fit stops at an edge, never past what makes a hand)")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
+
+    rev = sub.add_parser("review", help="a Foxglove-ready review file for a recorded run",
+                         description="Write REVIEW.mcap for a recorded or archived run: its frames (every n-th), "
+                                     "the measured pose, the LMEE prediction, their difference, transforms and "
+                                     "image annotations, all in Foxglove's well-known schemas. The run file is "
+                                     "only read.")
+    rev.add_argument("run", metavar="RUN.mcap")
+    rev.add_argument("-o", "--output", metavar="REVIEW.mcap", help="default: RUN.review.mcap beside the run")
+    rev.add_argument("--every", type=int, default=1, metavar="N", help="keep every n-th camera frame (default 1)")
+    rev.set_defaults(func=_cmd_review)
 
     from lmee.lab.cli import add_parsers
     add_parsers(sub)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_appendix", "plot_fig8", "plot_fig9", "plot_tornado"]
+__all__ = ["plot_appendix", "plot_fig8", "plot_fig9", "plot_tornado", "plot_contact_sheet"]
 
 
 def _pyplot():
@@ -54,11 +54,19 @@ def plot_appendix(table, path: str | Path) -> Path:
     return path
 
 
-def _footer(fig, text: str | None) -> None:
-    if text:
-        h = fig.get_size_inches()[1]
-        fig.get_layout_engine().set(rect=(0, 0.25 / h, 1, 1 - 0.25 / h))   # room for one line
-        fig.text(0.005, 0.003, text, fontsize=7, color="0.35", ha="left", va="bottom")
+def _footer(fig, text: str | None):
+    """The provenance line at the foot of a figure, wrapped to fit its width."""
+    if not text:
+        return None
+    import textwrap
+
+    w, h = fig.get_size_inches()
+    per_line = max(40, int(w * 72 / (7 * 0.62)))          # 7 pt characters across the figure
+    wrapped = textwrap.fill(text, per_line)
+    lines = wrapped.count("\n") + 1
+    room = 0.04 + 0.13 * lines                             # inches
+    fig.get_layout_engine().set(rect=(0, room / h, 1, 1 - room / h))
+    return fig.text(0.005, 0.003, wrapped, fontsize=7, color="0.35", ha="left", va="bottom")
 
 
 def plot_fig8(rows, path: str | Path, footer: str | None = None, extra=None) -> Path:
@@ -149,5 +157,47 @@ def plot_tornado(slopes, path: str | Path, rel_range: float = 0.1, footer: str |
     ax.legend(fontsize=8)
     _footer(fig, footer)
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_contact_sheet(frames, path: str | Path, title: str = "", footer: str | None = None) -> Path:
+    """A contact sheet: annotated camera frames with captions.
+
+    ``frames``: list of dicts with ``image`` (uint8), ``caption``, and when measured
+    ``blob`` (:class:`lmee.vision.blob.BlobMeasurement`) and ``outline`` ((N, 2) pixels).
+    """
+    import math
+
+    plt = _pyplot()
+    path = Path(path)
+    n = max(len(frames), 1)
+    cols = min(4, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.2 * rows + 0.4), constrained_layout=True,
+                             squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, f in zip(axes.ravel(), frames):
+        img = f["image"]
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255)
+        m = f.get("blob")
+        if m is not None and m.ok:
+            ax.plot([m.cx_px], [m.cy_px], "+", color="lime", ms=10, mew=1.5)
+            half = 0.7 * math.sqrt(max(m.area_px, 1.0))
+            c, s = math.cos(math.radians(m.theta_deg)), -math.sin(math.radians(m.theta_deg))
+            ax.plot([m.cx_px - half * c, m.cx_px + half * c], [m.cy_px - half * s, m.cy_px + half * s], "-",
+                    color="lime", lw=1.2)
+            o = f.get("outline")
+            if o is not None and len(o):
+                ax.plot(np.r_[o[:, 0], o[:1, 0]], np.r_[o[:, 1], o[:1, 1]], "-", color="red", lw=0.8)
+            pad = 4 * half
+            ax.set_xlim(max(m.cx_px - pad, 0), min(m.cx_px + pad, img.shape[1]))
+            ax.set_ylim(min(m.cy_px + pad, img.shape[0]), max(m.cy_px - pad, 0))
+        ax.set_title(f["caption"], fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    _footer(fig, footer)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -1,5 +1,12 @@
+import os
+import tempfile
+
 import numpy as np
 import pytest
+
+# The tests drive simulated rigs: they hold a rig lock of their own, never the machine's
+# (a lab's worker or a second test session on the same machine is not disturbed).
+os.environ.setdefault("LMEE_RIG_LOCK_DIR", tempfile.mkdtemp(prefix="lmee-test-locks-"))
 
 from lmee.model.params import load_params
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol

@@ -190,17 +190,25 @@ def test_notifications_arrive_at_local_servers_and_a_failure_is_only_recorded(tm
 def test_the_rig_lock_refuses_a_second_driver_naming_the_holder(tmp_path, monkeypatch, capsys):
     from lmee.lab import riglock
 
-    lock = tmp_path / "rig.lock"
-    monkeypatch.setenv("LMEE_RIG_LOCK", str(lock))
+    monkeypatch.setenv("LMEE_RIG_LOCK_DIR", str(tmp_path))
     monkeypatch.delenv(riglock.OWNER_ENV, raising=False)
+    lock = riglock.rig_lock_path("sim-virtual-lmee-sim")          # config/rigs/sim.yaml's bus
+    assert riglock.rig_identity_of_campaign({"rig": "sim"}, REPO) == "sim-virtual-lmee-sim"
+    assert riglock.rig_identity_of_campaign({"rig": "sim", "rig_set": {"can.channel": "x"}}, REPO) == "sim-virtual-x"
     with riglock.hold(lock, "lmee queue worker of q"):
         p = subprocess.run([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8",
                             "-o", str(tmp_path / "r.mcap")], capture_output=True, text=True, timeout=60,
-                           env={**os.environ, "LMEE_RIG_LOCK": str(lock)})
+                           env={**os.environ, "LMEE_RIG_LOCK_DIR": str(tmp_path)})
         assert p.returncode == 2
         err = p.stderr.strip().splitlines()
         assert len(err) == 1 and f"held by pid {os.getpid()} (lmee queue worker of q)" in err[0], err
         assert not (tmp_path / "r.mcap").exists() and not (tmp_path / "r.part.mcap").exists()
+        # a simulated rig on another virtual bus is another rig: it runs
+        p2 = subprocess.run([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step",
+                             "2", "--set", "can.channel=other-bus", "--set", "sim.speed=500", "-o",
+                             str(tmp_path / "r2.mcap")], capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "LMEE_RIG_LOCK_DIR": str(tmp_path)})
+        assert p2.returncode == 0, p2.stderr
         # the holder's own children (the worker's jobs) go ahead
         monkeypatch.setenv(riglock.OWNER_ENV, str(os.getpid()))
         with riglock.hold(lock, "a job") as fd:
@@ -212,11 +220,11 @@ def test_the_rig_lock_refuses_a_second_driver_naming_the_holder(tmp_path, monkey
 def test_a_second_worker_is_refused(tmp_path, monkeypatch):
     from lmee.lab.worker import Worker
 
-    monkeypatch.setenv("LMEE_RIG_LOCK", str(tmp_path / "rig.lock"))
+    monkeypatch.setenv("LMEE_RIG_LOCK_DIR", str(tmp_path))
     q = tmp_path / "q.sqlite"
     Queue(q).close()
     first = subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "--queue", str(q), "run"],
-                             env={**os.environ, "LMEE_RIG_LOCK": str(tmp_path / "rig.lock")},
+                             env={**os.environ, "LMEE_RIG_LOCK_DIR": str(tmp_path)},
                              stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20

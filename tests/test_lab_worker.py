@@ -31,7 +31,7 @@ def _campaign(d: Path, name: str, angles=(2.4, 7.2), **extra) -> Path:
 
 
 def _lmee(d: Path, *args, check=True, timeout=120):
-    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK": str(d / "rig.lock")}
+    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
     p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=timeout,
                        env=env, stdin=subprocess.DEVNULL)
     if check and p.returncode != 0:
@@ -40,7 +40,7 @@ def _lmee(d: Path, *args, check=True, timeout=120):
 
 
 def _worker(d: Path, *args):
-    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK": str(d / "rig.lock")}
+    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
     return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", *args], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

@@ -85,3 +85,37 @@ def test_the_summary_lists_every_suspension():
     assert "| g2.4 | 12.5 | 40 | 3.2 | interlock: /tmp/door exists |" in md
     assert "| g2.4 | 30.0 | 90 | not resumed | camera dark: mean grey 11 < 60 |" in md and "g7.2 |" not in md
     assert "No run was suspended" in summary_markdown(endpoints_document(ends, v, prov), fit, surv, cfg, prov, {})
+
+
+def test_a_long_footer_fits_inside_the_figure():
+    from lmee.plots import _footer, _pyplot
+
+    plt = _pyplot()
+    for width in (4.0, 8.0, 12.0):
+        fig, ax = plt.subplots(figsize=(width, 3), constrained_layout=True)
+        text = _footer(fig, "data: SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a "
+                            "physical hand) | config 77488b401072 | lmee 0.1.0 (code b502a9f92bc1)")
+        fig.canvas.draw()
+        box = text.get_window_extent(fig.canvas.get_renderer())
+        assert box.x0 >= 0 and box.x1 <= fig.bbox.x1 and box.y0 >= 0, (width, box, fig.bbox)
+        plt.close(fig)
+
+
+def test_contact_frames_start_every_operation_end_and_the_largest_difference():
+    from lmee.analysis.endpoints import contact_frames
+    from lmee.model.params import load_params
+    from lmee.model.simulation import simulate
+
+    sim = simulate(4.8, load_params(), 0.5)
+    pose = sim[["op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg"]].copy()
+    pose["frame"] = range(len(pose))
+    pose["ok"] = True
+    pose.loc[len(pose) // 2, "x_mm"] += 3.0                   # one frame far from the model
+    frames = contact_frames(pose, sim)
+    whys = [f["why"] for f in frames]
+    assert whys[0] == "start" and len([w for w in whys if w.startswith("end of Op")]) == 10
+    last = frames[-1]
+    assert last["why"].startswith("largest difference (3.00") and last["frame"] == len(pose) // 2
+    assert last["predicted"][0] == pytest.approx(sim["x_mm"].iloc[len(pose) // 2])
+    op2 = next(f for f in frames if f["why"] == "end of Op 2")
+    assert op2["measured"] == pytest.approx(op2["predicted"])     # matched within its own operation

@@ -191,6 +191,10 @@ def test_html_report(campaign):
     assert report.stat().st_size > 200_000
     assert "SIMULATED" in html and doc["provenance"]["config_hash"] in html
     assert "fig8.png" in html and "fig9.png" in html and "endpoints" in html
+    # the first page states the verdict and its numbers, not only a pointer to the summary
+    assert "Verdict: the claim holds" in html and f"{doc['claim']['mean_abs_x_mm']:.2f} mm" in html
+    for run in ("g2.4deg_r1", "g7.2deg_r1"):                 # a contact sheet per run
+        assert (out / "frames" / f"{run}.png").stat().st_size > 50_000 and f"{run}.png" in html
 
 
 def _sha(p: Path) -> str:

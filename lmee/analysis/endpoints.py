@@ -16,7 +16,7 @@ import pandas as pd
 from lmee.protocol import nearest_motion
 
 __all__ = ["MANIPULATION_ENDS", "end_indices", "op_ends", "end_point_numbers", "simulated_end_points",
-           "endpoint_table", "claim_verdict", "path_differences", "path_difference_table", "accuracy_against_truth", "ClaimVerdict"]
+           "endpoint_table", "claim_verdict", "path_differences", "path_difference_table", "contact_frames", "accuracy_against_truth", "ClaimVerdict"]
 
 #: (op, cycle) of the manipulation end points: the end of Operation 2 and of every Operation 3
 #: and 4 — the seven points of Fig. 9 (the object at the left or right of the start). The
@@ -210,6 +210,51 @@ def path_difference_table(poses: dict[str, pd.DataFrame], sims: dict[float, pd.D
         d.insert(0, "run", r)
         parts.append(d)
     return pd.concat(parts, ignore_index=True)
+
+
+def contact_frames(pose: pd.DataFrame, sim: pd.DataFrame) -> list[dict]:
+    """The frames a contact sheet shows: the start (first usable frame), each operation's
+    end (its last usable frame) and the frame with the largest experiment − simulation
+    difference (x, y in mm and θ in deg, the largest of the three); each with its basic
+    motion (matched by the joint angles, as :func:`path_differences`), the measured and
+    the predicted pose. ``frame`` is the pose table's frame index."""
+    p = pose[pose["ok"].astype(bool)]
+    if p.empty:
+        return []
+    sop, scyc = sim["op"].to_numpy(), sim["cycle"].to_numpy()
+    sj = sim[["theta_r_deg", "theta_l_deg"]].to_numpy()
+
+    def motion(op, cyc, r, l) -> int:
+        """The simulated basic motion with these joints within the same operation and cycle."""
+        cand = np.flatnonzero((sop == op) & (scyc == cyc))
+        if op <= 0 or not cand.size:
+            return -1
+        return int(cand[nearest_motion(np.array([[r, l]]), sj[cand])[0][0]])
+
+    out = []
+
+    def entry(row, why):
+        i = motion(row.op, row.cycle, row.theta_r_deg, row.theta_l_deg)
+        pred = (0.0, 0.0, 0.0) if i < 0 else tuple(float(sim[c].iloc[i]) for c in ("x_mm", "y_mm", "theta_obj_deg"))
+        return {"frame": int(row.frame), "why": why, "step": i + 1, "op": int(row.op), "cycle": int(row.cycle),
+                "measured": (float(row.x_mm), float(row.y_mm), float(row.theta_obj_deg)), "predicted": pred}
+
+    first = p.iloc[0]
+    out.append(entry(first, "start"))
+    ends = end_indices(p["op"].to_numpy(), p["cycle"].to_numpy())
+    for (op, cyc), i in ends.items():
+        out.append(entry(p.iloc[i], f"end of Op {op}" + (f" (cycle {cyc})" if op in (3, 4) else "")))
+    moving = p[p["op"] > 0]
+    idx = np.array([motion(r.op, r.cycle, r.theta_r_deg, r.theta_l_deg) for r in moving.itertuples()], int)
+    moving = moving[idx >= 0]
+    idx = idx[idx >= 0]
+    if len(moving):
+        d = np.abs(np.c_[moving["x_mm"].to_numpy() - sim["x_mm"].to_numpy()[idx],
+                         moving["y_mm"].to_numpy() - sim["y_mm"].to_numpy()[idx],
+                         moving["theta_obj_deg"].to_numpy() - sim["theta_obj_deg"].to_numpy()[idx]]).max(axis=1)
+        k = int(np.argmax(d))
+        out.append(entry(moving.iloc[k], f"largest difference ({d[k]:.2f})"))
+    return out
 
 
 def accuracy_against_truth(pose: pd.DataFrame, frame_times_ns: np.ndarray, truth_times_ns: np.ndarray,

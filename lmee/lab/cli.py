@@ -147,7 +147,7 @@ def _cmd_run(args) -> int:
 
     q = Queue(args.queue)
     try:
-        w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config))
+        w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config), live=args.live)
         code = w.run(until_empty=args.until_empty)
     finally:
         q.close()
@@ -268,6 +268,8 @@ def add_parsers(sub) -> None:
     w = qs.add_parser("run", help="the worker (foreground)")
     w.add_argument("--until-empty", action="store_true", help="exit 0 when the queue is empty")
     w.add_argument("--lab-config", metavar="FILE", help="lab settings (default config/lab.yaml): notify")
+    w.add_argument("--live", metavar="[HOST:]PORT", help="each run serves the live view for Foxglove there "
+                   "(host default 127.0.0.1)")
     w.set_defaults(func=_cmd_run)
     for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
                                        ("resume", "paused", None, "start items again"),

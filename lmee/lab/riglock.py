@@ -1,9 +1,11 @@
-"""One process drives the rig at a time: a lock file held (``fcntl.flock``) by the queue
-worker and by every acquisition alike. A second one is refused with one line naming the
-holder. The worker's own acquisition jobs inherit its hold (``LMEE_RIG_LOCK_OWNER``).
+"""One process drives a rig at a time: a lock file per rig (``fcntl.flock``) held by the
+queue worker while it runs an item on that rig and by every acquisition alike. A second one
+is refused with one line naming the holder. The worker's own acquisition jobs inherit its
+hold (``LMEE_RIG_LOCK_OWNER``).
 
-Path: ``$LMEE_RIG_LOCK``, else ``$XDG_RUNTIME_DIR/lmee-rig.lock``, else
-``/tmp/lmee-rig-<uid>.lock``.
+A rig is its kind and its CAN bus (``lab-socketcan-can0``; a simulated rig is its virtual
+channel, so simulated rigs on different channels run side by side). The lock files live in
+``$LMEE_RIG_LOCK_DIR``, else ``$XDG_RUNTIME_DIR``, else ``/tmp``.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 
 from lmee.errors import InputError
 
-__all__ = ["RigBusy", "rig_lock_path", "hold", "OWNER_ENV"]
+__all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "OWNER_ENV"]
 
 OWNER_ENV = "LMEE_RIG_LOCK_OWNER"
 
@@ -24,11 +26,33 @@ class RigBusy(InputError):
     """The lock is held by another process."""
 
 
-def rig_lock_path() -> Path:
-    if os.environ.get("LMEE_RIG_LOCK"):
-        return Path(os.environ["LMEE_RIG_LOCK"])
-    run = os.environ.get("XDG_RUNTIME_DIR")
-    return Path(run) / "lmee-rig.lock" if run else Path(f"/tmp/lmee-rig-{os.getuid()}.lock")
+def rig_identity(kind: str, rig: dict) -> str:
+    """``<kind>-<can.interface>-<can.channel>`` of a rig config mapping."""
+    can = (rig or {}).get("can") or {}
+    return f"{kind}-{can.get('interface', '?')}-{can.get('channel', '?')}"
+
+
+def rig_identity_of_campaign(config: dict, repo) -> str:
+    """The rig a campaign drives: its rig config file (``rig_config`` or
+    ``config/rigs/<rig>.yaml``) with the campaign's ``rig_set`` overrides."""
+    import yaml
+
+    from lmee.config import apply_overrides
+
+    path = Path(config.get("rig_config") or Path(repo) / "config" / "rigs" / f"{config.get('rig', 'sim')}.yaml")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise InputError(f"{path}: cannot read the campaign's rig config ({exc})") from None
+    rig_set = {k: v for k, v in (config.get("rig_set") or {}).items() if k.startswith("can.")}
+    return rig_identity(config.get("rig", "sim"), apply_overrides(data, rig_set))
+
+
+def rig_lock_path(identity: str) -> Path:
+    """The lock file of the rig ``identity`` (:func:`rig_identity`)."""
+    folder = os.environ.get("LMEE_RIG_LOCK_DIR") or os.environ.get("XDG_RUNTIME_DIR") or "/tmp"
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in identity)
+    return Path(folder) / f"lmee-rig-{safe}-{os.getuid()}.lock"
 
 
 def _holder(path: Path) -> str:

@@ -88,13 +88,15 @@ class Worker:
 
     def __init__(self, queue: Queue, repo: str | os.PathLike, profile: str = "workflow/profiles/default",
                  notify_settings: NotifySettings | None = None, clock=time.time, sleep=time.sleep,
-                 poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0):
+                 poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0,
+                 live: str | None = None):
         self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
         self.notify_settings = notify_settings
         self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
         self.python, self.stop_timeout_s = python, stop_timeout_s
         self.dir = queue.path.with_name(queue.path.name + ".d")
         self.status_file = self.dir / "status.json"
+        self.live = live                       # [HOST:]PORT: each acquisition serves the live view there
         self._signal: int | None = None
         self.current = None
 
@@ -121,10 +123,9 @@ class Worker:
             raise InputError(f"a worker already runs this queue: {exc}") from None
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
-            with riglock.hold(riglock.rig_lock_path(), f"lmee queue worker of {self.queue.path}", inherit=False):
-                self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
-                self.recover()
-                return self._loop(until_empty)
+            self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
+            self.recover()
+            return self._loop(until_empty)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
@@ -190,13 +191,24 @@ class Worker:
         return [self.python, "-m", "snakemake", "--profile", self.profile, "--configfile", str(cfg), *extra]
 
     def run_item(self, item) -> str:
-        """Run one item; returns completed, failed, failed-stop, aborted or retry."""
+        """Run one item, holding its rig's lock; returns completed, failed, failed-stop, aborted or retry."""
+        try:
+            lock = riglock.rig_lock_path(riglock.rig_identity_of_campaign(item.config, self.repo))
+            with riglock.hold(lock, f"lmee queue worker of {self.queue.path}, item {item.id}", inherit=False):
+                return self._run_item(item)
+        except riglock.RigBusy as exc:
+            attempt = self.queue.start(item.id, os.getpid())
+            self.queue.finish(item.id, attempt, "failed", None, message=f"the rig is busy: {exc}", requeue="front")
+            log.error("item %d: %s; it stays at the front, the worker stops", item.id, exc)
+            return "failed-stop"
+
+    def _run_item(self, item) -> str:
         attempt = self.queue.start(item.id, os.getpid())
         cfg = self._config_file(item)
         logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
         token = self._token(item.id)
         env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
-               STATUS_ENV: str(self.status_file)}
+               STATUS_ENV: str(self.status_file), **({"LMEE_LIVE": self.live} if self.live else {})}
         t0 = self.clock()
         self.current = {"item": item.id, "attempt": attempt, "name": item.name, "since": t0}
         log.info("item %d (%s): started, log %s", item.id, item.name, logf)

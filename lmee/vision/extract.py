@@ -30,7 +30,7 @@ from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkn
 log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
-           "load_extract_settings"]
+           "load_extract_settings", "measure_frame", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
                 "theta_obj_deg", "area_px", "ok", "reason")
@@ -111,6 +111,46 @@ def read_pose_header(path) -> dict:
     return dict(table_info(path).get("run") or {})
 
 
+def measure_frame(img, vision: VisionSettings, calibration) -> tuple[BlobMeasurement, tuple, tuple | None]:
+    """One frame's pose in Σ_R, absolute (before the run's origin and unwrapping):
+    (measurement, (x_mm, y_mm, theta_deg) or NaNs, (mask, x0, y0) or None). ``calibration``
+    is a :class:`Calibration` or a function of the first usable measurement returning one.
+    The one per-frame measurement of ``lmee extract``, the live view and review files."""
+    m, mask, x0, y0 = blob_region(img, vision)
+    if not m.ok:
+        return m, (math.nan, math.nan, math.nan), None
+    cal = calibration(m) if callable(calibration) else calibration
+    return m, tuple(cal.plane_moments(*darkness_weights(img, mask, x0, y0), img.shape)[:3]), (mask, x0, y0)
+
+
+class RelativePose:
+    """The run's origin (the first usable frame) and the orientation unwrapped through the
+    run, frame by frame: the same numbers :func:`extract_poses` computes over the whole run."""
+
+    def __init__(self):
+        self.origin = None
+        self._raw2 = None
+        self._correction = 0.0
+
+    def __call__(self, x: float, y: float, theta: float) -> tuple[float, float, float]:
+        if not (math.isfinite(x) and math.isfinite(theta)):
+            return math.nan, math.nan, math.nan
+        r2 = float(np.radians(theta)) * 2.0                 # numpy.unwrap on 2θ, one step at a time
+        if self._raw2 is not None:
+            d = r2 - self._raw2
+            dd = (d + math.pi) % (2 * math.pi) - math.pi
+            if dd == -math.pi and d > 0:
+                dd = math.pi
+            if abs(d) >= math.pi:
+                self._correction += dd - d
+        self._raw2 = r2
+        th = float(np.degrees((r2 + self._correction) / 2.0))
+        if self.origin is None:
+            self.origin = (x, y, th)
+        x0, y0, t0 = self.origin
+        return x - x0, y - y0, th - t0
+
+
 def _bad_frame(reason: str) -> BlobMeasurement:
     return BlobMeasurement(math.nan, math.nan, math.nan, 0, False, reason)
 
@@ -143,11 +183,13 @@ def extract_poses(path, settings: ExtractSettings | None = None,
             pose = (math.nan, math.nan, math.nan)
             try:
                 _, img = image_from_json(raw)
-                m, mask, x0, y0 = blob_region(img, s.vision)
-                if m.ok:
-                    if cal is None:    # decided at the first usable frame: record, board, or this blob
+
+                def calibration(m):    # decided at the first usable frame: record, board, or this blob
+                    nonlocal cal
+                    if cal is None:
                         cal = _choose_calibration(path, s, reader.metadata, board, m)
-                    pose = cal.plane_moments(*darkness_weights(img, mask, x0, y0), img.shape)[:3]
+                    return cal
+                m, pose, _ = measure_frame(img, s.vision, calibration)
             except (ValueError, KeyError, TypeError) as exc:
                 m = _bad_frame(f"undecodable frame ({exc})")
             times.append(t)

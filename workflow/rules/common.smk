@@ -34,7 +34,19 @@ PROVENANCE = {
 }
 if SIMULATED:
     PROVENANCE["note"] = SIMULATED_RIG
+
+
+def _verdict():
+    """The claim's verdict for the report's first page (read when the report is made, after
+    compare has run; nothing before)."""
+    import json
+    p = Path(config["results"]) / config["campaign"] / "endpoints.json"
+    try:
+        return json.loads(p.read_text())["claim"]
+    except (OSError, ValueError, KeyError):
+        return None
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
+config["_verdict"] = _verdict()
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
 RUN_IDS = [r.run_id for r in RUNS]
@@ -65,6 +77,9 @@ def final_outputs():
            f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
     if SIMULATED:
         out.append(f"{R}/accuracy.csv")
+    out += expand(f"{R}/frames/{{run}}.png", run=COMPARABLE)
+    if config["review"]:
+        out += expand(f"{R}/review/{{run}}.mcap", run=RUN_IDS)
     if ARCHIVE:      # every archive file gets its own extract job, even one compare cannot use
         out += expand(f"{R}/poses/{{run}}.csv", run=RUN_IDS)
     return out

@@ -88,6 +88,28 @@ rule sensitivity:
         "../scripts/sensitivity.py"
 
 
+rule contact_sheet:
+    input:
+        run=run_file,
+        poses=f"{R}/poses/{{run}}.csv",
+        sim=lambda w: sim_file(RUN_BY_ID[w.run].grasp_angle_deg),
+    output:
+        sheet=report(f"{R}/frames/{{run}}.png", caption="../report/frames.rst", category="6. Frames",
+                     subcategory="{run}"),
+    params:
+        lmee_code=LMEE_CODE,
+        vision=config["vision"],
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/contact_sheet/{{run}}.log",
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    script:
+        "../scripts/contact_sheet.py"
+
+
 rule figures:
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),

@@ -22,6 +22,25 @@ rule extract:
         "../scripts/extract.py"
 
 
+rule review:
+    # a Foxglove-ready file per run (config review: true): frames, pose, prediction, transforms
+    input:
+        run=run_file,
+    output:
+        review=f"{R}/review/{{run}}.mcap",
+    params:
+        lmee_code=LMEE_CODE,
+    conda:
+        "../envs/lmee.yaml"
+    log:
+        f"{R}/logs/review/{{run}}.log",
+    resources:
+        mem_mb=1000,
+        runtime=10,
+    script:
+        "../scripts/review.py"
+
+
 rule truth:
     # the simulated rig only: the twin's true pose, for the extraction-accuracy table
     input:

@@ -134,6 +134,10 @@ properties:
         default: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm]
       rel_range: {description: Sweep each parameter over ± this fraction of its value., type: number, exclusiveMinimum: 0, maximum: 0.3, default: 0.1}
       points: {description: Points per parameter., type: integer, minimum: 3, default: 250}
+  review:
+    description: Also write a Foxglove review file per run (review/<run>.mcap; lmee review) - off by default, they duplicate the frames.
+    type: boolean
+    default: false
   archive:
     description: Reanalysis of recorded runs instead of acquiring; null to acquire.
     type: [object, "null"]

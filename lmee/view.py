@@ -1,0 +1,378 @@
+"""What a person looks at in Foxglove: the camera image with the measured pose drawn on it,
+the measured pose and the LMEE prediction in the hand's frame, their difference, the
+transforms, the joints and the run's status — for the live view of a run in progress
+(``lmee rig run --live``) and for review files of recorded runs (``lmee review``).
+
+Every channel uses a Foxglove well-known schema (through the official ``foxglove-sdk``):
+
+========================  ==========================  =========================================
+topic                     schema                      what
+========================  ==========================  =========================================
+/camera/image             foxglove.RawImage           mono8 frames (at most ``max_image_hz``)
+/camera/annotations       foxglove.ImageAnnotations   centroid, major axis, outline, x/y/θ text
+/object/pose              foxglove.PoseInFrame        the measured pose, frame ``hand`` = Σ_R
+/lmee/prediction          foxglove.PoseInFrame        LMEE at the current basic motion
+/lmee/difference          foxglove.PoseInFrame        measured − predicted (position, rotation)
+/tf                       foxglove.FrameTransforms    hand → object, camera, each fingertip
+/hand/joint_command       foxglove.JointStates        the target of each basic motion (deg)
+/hand/joint_state         foxglove.JointStates        the joints read back (deg)
+/rig/status               foxglove.Log                op, cycle, step/total, suspended and why
+========================  ==========================  =========================================
+
+Positions are in metres (Foxglove's unit): Σ_R millimetres / 1000. The object's position
+in ``hand`` is the LMEE start position plus the measured displacement from the run's first
+usable frame — the same displacement ``lmee extract`` writes (the same code:
+:func:`lmee.vision.extract.measure_frame` and :class:`~lmee.vision.extract.RelativePose`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["TOPICS", "ViewPublisher"]
+
+TOPICS = {
+    "/camera/image": "foxglove.RawImage",
+    "/camera/annotations": "foxglove.ImageAnnotations",
+    "/object/pose": "foxglove.PoseInFrame",
+    "/lmee/prediction": "foxglove.PoseInFrame",
+    "/lmee/difference": "foxglove.PoseInFrame",
+    "/tf": "foxglove.FrameTransforms",
+    "/hand/joint_command": "foxglove.JointStates",
+    "/hand/joint_state": "foxglove.JointStates",
+    "/rig/status": "foxglove.Log",
+}
+#: the channels a review file carries: all of the live view's
+REVIEW_TOPICS = tuple(TOPICS)
+
+_MM = 1e-3
+
+
+def _stamp(t_ns: int):
+    from foxglove.messages import Timestamp
+    return Timestamp(sec=int(t_ns // 1_000_000_000), nsec=int(t_ns % 1_000_000_000))
+
+
+def _pose(t_ns, x_mm, y_mm, theta_deg, frame="hand"):
+    from foxglove.messages import Pose, PoseInFrame, Quaternion, Vector3
+    h = math.radians(theta_deg) / 2
+    return PoseInFrame(timestamp=_stamp(t_ns), frame_id=frame,
+                       pose=Pose(position=Vector3(x=x_mm * _MM, y=y_mm * _MM, z=0.0),
+                                 orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h))))
+
+
+class ViewPublisher:
+    """Turns a run's documents (live from the runner, or replayed from a run file) into the
+    view's channels in a ``foxglove.Context``; a WebSocket server or an MCAP file attached to
+    that context receives them.
+
+    ``handle(kind, t_ns, data)`` takes the runner's document kinds: start, metadata,
+    joint_command, joint_state, frame, event, progress, end.
+    """
+
+    def __init__(self, context, params, vision=None, max_image_hz: float | None = 10.0, topics=None,
+                 clock=time.monotonic):
+        import foxglove.channels as ch
+
+        from lmee.vision.blob import VisionSettings
+
+        self.params, self.vision = params, vision or VisionSettings()
+        self.max_image_hz, self.clock = max_image_hz, clock
+        wanted = set(topics or TOPICS)
+        make = {"foxglove.RawImage": ch.RawImageChannel, "foxglove.ImageAnnotations": ch.ImageAnnotationsChannel,
+                "foxglove.PoseInFrame": ch.PoseInFrameChannel, "foxglove.FrameTransforms": ch.FrameTransformsChannel,
+                "foxglove.JointStates": ch.JointStatesChannel, "foxglove.Log": ch.LogChannel}
+        self.ch = {t: make[s](t, context=context) for t, s in TOPICS.items() if t in wanted}
+        self.calibration = None
+        self.relative = None
+        self.prediction = None           # (x_mm, y_mm, theta_deg) arrays per basic motion
+        self.start_xy = (0.0, 0.0)
+        self.step = -1                   # the basic motion the joints are at (-1: the start)
+        self.joints = (0.0, 0.0)
+        self.run: dict = {}
+        self.status: dict = {"op": 0, "cycle": 0, "step": 0, "total": 0, "suspended": None}
+        self._last_image = self._last_status = -math.inf
+        self.poses = 0
+        self.images = 0
+
+    # -- documents
+    def handle(self, kind: str, t_ns: int, data: dict) -> None:
+        if kind == "start":
+            self._start(data)
+        elif kind == "metadata" and data.get("name") == "calibration":
+            from lmee.vision.calibration import Calibration
+            self.calibration = Calibration.from_record(data["values"])
+        elif kind in ("joint_command", "joint_state"):
+            r, l = float(data["theta_r_deg"]), float(data["theta_l_deg"])
+            if kind == "joint_command":
+                self.step = int(data.get("step", self.step))
+            else:
+                self.joints = (r, l)
+            self._joints(f"/hand/{kind}", t_ns, r, l)
+        elif kind == "frame":
+            if data.get("image") is not None:
+                self.frame(t_ns, data["image"])
+        elif kind == "event":
+            if data["kind"] in ("suspended", "resumed"):
+                self.status["suspended"] = data["message"] if data["kind"] == "suspended" else None
+                self._status(t_ns, level=3 if data["kind"] == "suspended" else 2)
+            elif data["kind"] == "op_start":
+                self.status.update({k: data["fields"][k] for k in ("op", "cycle") if k in data.get("fields", {})})
+                self._status(t_ns)
+            elif data["kind"] in ("run_end", "fault", "run_failed"):
+                self._status(t_ns, level=4 if data["kind"] in ("fault", "run_failed") else 2, text=data["message"])
+        elif kind == "progress":
+            self.status.update(step=data["done"], total=data["total"], op=data["op"], cycle=data["cycle"])
+            now = self.clock() if self.max_image_hz is not None else t_ns / 1e9    # review: by log time
+            if now - self._last_status >= 0.5:           # the status at most twice a second
+                self._last_status = now
+                self._status(t_ns)
+        elif kind == "end":
+            self._status(t_ns, level=4 if "error" in data else 2, text=data.get("error") or "run ended")
+
+    def _start(self, run: dict) -> None:
+        from lmee.model.simulation import simulate
+        from lmee.model.solvers import solve_path
+        from lmee.protocol import joint_path, paper_protocol
+        from lmee.vision.extract import RelativePose
+
+        self.run = dict(run)
+        self.relative = RelativePose()
+        self.status["total"] = int(run.get("steps") or 0)
+        g, step = run.get("grasp_angle_deg"), run.get("protocol_step_deg")
+        if g is None or step is None:
+            return
+        t = simulate(float(g), self.params, step_deg=float(step))
+        self.prediction = (t["x_mm"].to_numpy(), t["y_mm"].to_numpy(), t["theta_obj_deg"].to_numpy())
+        path = joint_path(paper_protocol(float(g)), float(step))
+        res = solve_path(self.params, np.radians(path.theta_r_deg[:1]), np.radians(path.theta_l_deg[:1]))
+        self.start_xy = (float(res.start[0]), float(res.start[1]))
+
+    def _joints(self, topic, t_ns, r, l) -> None:
+        from foxglove.messages import JointState, JointStates
+        c = self.ch.get(topic)
+        if c is not None:
+            c.log(JointStates(timestamp=_stamp(t_ns), joints=[JointState(name="theta_r", position=r),
+                                                              JointState(name="theta_l", position=l)]),
+                  log_time=t_ns)
+
+    def _status(self, t_ns, level=2, text=None) -> None:
+        from foxglove.messages import Log, LogLevel
+        c = self.ch.get("/rig/status")
+        if c is None:
+            return
+        s = self.status
+        msg = text or (f"op {s['op']} cycle {s['cycle']}, step {s['step']}/{s['total']}"
+                       + (f" — SUSPENDED: {s['suspended']}" if s["suspended"] else ""))
+        item = os.environ.get("LMEE_QUEUE_ITEM")
+        if item:
+            msg += f" | queue item {item.rsplit('#', 1)[-1]}"
+        lv = {2: LogLevel.Info, 3: LogLevel.Warning, 4: LogLevel.Error}.get(level, LogLevel.Info)
+        c.log(Log(timestamp=_stamp(t_ns), level=lv, message=msg, name="lmee.rig",
+                  file="", line=0), log_time=t_ns)
+
+    # -- a frame
+    def predicted(self) -> tuple[float, float, float]:
+        if self.prediction is None or self.step < 0:
+            return 0.0, 0.0, 0.0
+        i = min(self.step, len(self.prediction[0]) - 1)
+        return tuple(float(a[i]) for a in self.prediction)
+
+    def frame(self, t_ns: int, img, force_image: bool = False) -> tuple | None:
+        """Measure one frame and publish its pose, prediction, difference and transforms
+        (and the image and its annotations when due); returns the relative pose or None."""
+        from lmee.vision.calibration import calibrate_from_marker
+        from lmee.vision.extract import measure_frame
+
+        def cal(m):
+            if self.calibration is None:
+                self.calibration = calibrate_from_marker(m.area_px)
+            return self.calibration
+
+        m, (xa, ya, ta), region = measure_frame(img, self.vision, cal)
+        rel = self.relative(xa, ya, ta) if self.relative is not None and m.ok else None
+        now = self.clock()
+        due = force_image or self.max_image_hz is None or now - self._last_image >= 1.0 / self.max_image_hz
+        if due:
+            self._last_image = now
+            self._image(t_ns, img, m, region, rel)
+        if rel is None:
+            return None
+        x, y, th = rel
+        X, Y = self.start_xy[0] + x, self.start_xy[1] + y
+        px, py, pt = self.predicted()
+        self._log("/object/pose", _pose(t_ns, X, Y, th), t_ns)
+        self._log("/lmee/prediction", _pose(t_ns, self.start_xy[0] + px, self.start_xy[1] + py, pt), t_ns)
+        self._log("/lmee/difference", _pose(t_ns, x - px, y - py, th - pt, frame="prediction"), t_ns)
+        self._tf(t_ns, X, Y, th)
+        self.poses += 1
+        return rel
+
+    def _log(self, topic, msg, t_ns) -> None:
+        c = self.ch.get(topic)
+        if c is not None:
+            c.log(msg, log_time=t_ns)
+
+    def _tf(self, t_ns, X, Y, th) -> None:
+        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
+        from lmee.model.equations import fingertip_origins
+
+        if "/tf" not in self.ch:
+            return
+
+        def tf(child, x_mm, y_mm, z_mm=0.0, yaw_deg=0.0, flip=False):
+            h = math.radians(yaw_deg) / 2
+            q = Quaternion(x=1.0, y=0.0, z=0.0, w=0.0) if flip else Quaternion(x=0.0, y=0.0, z=math.sin(h),
+                                                                                w=math.cos(h))
+            return FrameTransform(timestamp=_stamp(t_ns), parent_frame_id="hand", child_frame_id=child,
+                                  translation=Vector3(x=x_mm * _MM, y=y_mm * _MM, z=z_mm * _MM), rotation=q)
+
+        (rx, ry), (lx, ly) = fingertip_origins(self.params, math.radians(self.joints[0]), math.radians(self.joints[1]))
+        transforms = [tf("object", X, Y, yaw_deg=th), tf("prediction", X, Y, yaw_deg=th),
+                      tf("camera", self.start_xy[0], self.start_xy[1], 400.0, flip=True),
+                      tf("fingertip_r", rx, ry), tf("fingertip_l", lx, ly)]
+        px, py, pt = self.predicted()
+        transforms[1] = tf("prediction", self.start_xy[0] + px, self.start_xy[1] + py, yaw_deg=pt)
+        self.ch["/tf"].log(FrameTransforms(transforms=transforms), log_time=t_ns)
+
+    def _image(self, t_ns, img, m, region, rel) -> None:
+        from foxglove.messages import (CircleAnnotation, Color, ImageAnnotations, Point2, PointsAnnotation,
+                                       PointsAnnotationType, RawImage, TextAnnotation)
+
+        img = np.ascontiguousarray(img, dtype=np.uint8)
+        rows, cols = img.shape
+        c = self.ch.get("/camera/image")
+        if c is not None:
+            c.log(RawImage(timestamp=_stamp(t_ns), frame_id="camera", width=cols, height=rows, encoding="mono8",
+                           step=cols, data=img.tobytes()), log_time=t_ns)
+            self.images += 1
+        a = self.ch.get("/camera/annotations")
+        if a is None:
+            return
+        green, red = Color(r=0.1, g=0.9, b=0.2, a=1.0), Color(r=1.0, g=0.2, b=0.2, a=1.0)
+        circles, points, texts = [], [], []
+        if m.ok:
+            circles.append(CircleAnnotation(timestamp=_stamp(t_ns), position=Point2(x=m.cx_px, y=m.cy_px),
+                                            diameter=8.0, thickness=2.0, outline_color=green))
+            half = 0.5 * math.sqrt(max(m.area_px, 1.0)) * 1.4
+            c_, s_ = math.cos(math.radians(m.theta_deg)), -math.sin(math.radians(m.theta_deg))   # rows point down
+            points.append(PointsAnnotation(timestamp=_stamp(t_ns), type=PointsAnnotationType.LineList,
+                                           points=[Point2(x=m.cx_px - half * c_, y=m.cy_px - half * s_),
+                                                   Point2(x=m.cx_px + half * c_, y=m.cy_px + half * s_)],
+                                           outline_color=green, thickness=2.0))
+            if region is not None:
+                points.append(PointsAnnotation(timestamp=_stamp(t_ns), type=PointsAnnotationType.LineLoop,
+                                               points=_outline(*region), outline_color=red, thickness=1.5))
+            label = ("x {:+.2f} mm  y {:+.2f} mm  θ {:+.2f}°".format(*rel) if rel is not None else "")
+            px, py, pt = self.predicted()
+            texts.append(TextAnnotation(timestamp=_stamp(t_ns), position=Point2(x=10.0, y=24.0), font_size=18.0,
+                                        text=f"{label}   LMEE x {px:+.2f} y {py:+.2f} θ {pt:+.2f}°",
+                                        text_color=Color(r=1, g=1, b=1, a=1), background_color=Color(r=0, g=0, b=0,
+                                                                                                        a=0.6)))
+        else:
+            texts.append(TextAnnotation(timestamp=_stamp(t_ns), position=Point2(x=10.0, y=24.0), font_size=18.0,
+                                        text=f"no pose: {m.reason}", text_color=red,
+                                        background_color=Color(r=0, g=0, b=0, a=0.6)))
+        a.log(ImageAnnotations(circles=circles, points=points, texts=texts), log_time=t_ns)
+
+
+def _outline(mask, x0: int, y0: int, max_points: int = 200) -> list:
+    """The blob's outer contour in image pixels (at most ``max_points``)."""
+    import cv2
+    from foxglove.messages import Point2
+
+    contours, _ = cv2.findContours((mask != 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+    c = max(contours, key=len)[:, 0, :]
+    c = c[:: max(1, len(c) // max_points)]
+    return [Point2(x=float(x0 + p[0]), y=float(y0 + p[1])) for p in c]
+
+
+def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, Any]:
+    """``lmee review``: a Foxglove-ready file for a recorded run (only read): every
+    ``every``-th frame with its annotations, and for every frame the pose, prediction,
+    difference and transforms; metadata ``lmee.review``. Returns counts and timing."""
+    import json as _json
+    from pathlib import Path
+
+    import foxglove
+
+    from lmee import __version__
+    from lmee.errors import InputError
+    from lmee.model.params import load_params, params_from_mapping
+    from lmee.runfile import RunReader, image_from_json
+
+    run_path, out_path = Path(run_path), Path(out_path)
+    if out_path.exists():
+        raise InputError(f"{out_path}: exists; a review file is never written over")
+    if out_path.resolve() == run_path.resolve():
+        raise InputError(f"{out_path}: give a new name; the run file is never modified")
+    reader = RunReader(run_path)
+    ctx = foxglove.Context()
+    t0 = time.perf_counter()
+    tmp = out_path.with_name(f".{out_path.name}.writing")
+    tmp.unlink(missing_ok=True)
+    pub = None
+    frames = 0
+    writer = foxglove.open_mcap(str(tmp), context=ctx)
+    try:
+        for topic, t, raw, _ in reader.records():
+            if pub is None:
+                md = reader.metadata
+                hand = md.get("hand", {}).get("parameters")
+                params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
+                pub = ViewPublisher(ctx, params, max_image_hz=None, topics=REVIEW_TOPICS)
+                pub.handle("start", t, md.get("run", {}))
+            if topic == "/camera/image" and not frames:        # the run's calibration record, as lmee extract
+                cal = reader.metadata.get("calibration") or {}
+                if "homography" in cal:
+                    pub.handle("metadata", t, {"name": "calibration", "values": cal})
+            if topic == "/camera/image":
+                try:
+                    _, img = image_from_json(raw)
+                except (ValueError, KeyError, TypeError):
+                    continue
+                if every > 1 and frames % every:
+                    pub.max_image_hz, pub._last_image = 1e-9, pub.clock()      # this frame: no image
+                else:
+                    pub.max_image_hz = None
+                pub.frame(t, img)
+                frames += 1
+                if progress is not None:
+                    progress(frames, None)
+            elif topic in ("/hand/joint_command", "/hand/joint_state"):
+                d = _json.loads(raw)
+                pub.handle(topic.rsplit("/", 1)[-1], t, d)
+                if topic == "/hand/joint_command" and "step" in d:
+                    pub.handle("progress", t, {"done": int(d["step"]) + 1, "total": pub.status["total"],
+                                               "op": int(d.get("op", 0)), "cycle": int(d.get("cycle", 0))})
+            elif topic == "/rig/event":
+                d = _json.loads(raw)
+                pub.handle("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
+                                        "fields": {k: d[k] for k in ("op", "cycle") if k in d}})
+        writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
+                                              "every": str(every), "frames": str(frames),
+                                              "run_complete": str(reader.complete).lower()})
+    finally:
+        writer.close()
+    if not frames:
+        tmp.unlink(missing_ok=True)
+        from lmee.runfile import RunFileError
+        raise RunFileError(f"{run_path}: no camera frames to review")
+    os.link(tmp, out_path)
+    tmp.unlink()
+    return {"frames": frames, "images": pub.images, "poses": pub.poses, "seconds": time.perf_counter() - t0}
+
+
+def _params_from_flat(flat: dict, params_from_mapping):
+    nested: dict = {}
+    for k, v in flat.items():
+        section, name = k.split(".", 1)
+        nested.setdefault(section, {})[name] = v
+    return params_from_mapping(nested, where="the run's hand metadata")
