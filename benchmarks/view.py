@@ -52,12 +52,18 @@ def main():
     from lmee.view import review_run
 
     def cfg(i):
-        return load_rig_config("sim", overrides={"can.channel": f"bench-view-{i}", "sim.speed": 50,
+        return load_rig_config("sim", overrides={"can.channel": f"bench-view-{i}", "sim.speed": float(os.environ.get("LMEE_BENCH_SPEED", 50)),
                                                  "camera.frame_every_steps": 1})
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         times = {}
+        run_protocol(cfg(9), d / "warm.mcap", 4.8, step_deg=0.5)        # imports, numba, caches: not counted
+        from lmee.model.simulation import simulate
+        t0 = time.perf_counter()
+        simulate(4.8, load_params(), 0.5)                                  # what the view does once at a start
+        print(f"the view's one-off start in a fresh process (the LMEE prediction, numba's cache): "
+              f"{time.perf_counter() - t0:.2f} s")
         t0 = time.perf_counter()
         run_protocol(cfg(0), d / "a.mcap", 4.8, step_deg=0.5)
         times["plain 1"] = time.perf_counter() - t0
@@ -86,6 +92,9 @@ def main():
         res = review_run(run.path, d / "b.review.mcap")
         print(f"lmee review: {res['frames']} frames (every one with its image) in {res['seconds']:.2f} s = "
               f"{res['frames'] / res['seconds']:.0f} frames/s (goal >= 500)")
+        res = review_run(run.path, d / "b.review5.mcap", every=5)
+        print(f"lmee review --every 5: {res['frames']} frames ({res['images']} images) in {res['seconds']:.2f} s = "
+              f"{res['frames'] / res['seconds']:.0f} frames/s")
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ class LiveView:
     """A runner subscriber serving the live view (``view.port`` is the bound port)."""
 
     def __init__(self, params, host: str = "127.0.0.1", port: int = 8765, max_image_hz: float = 10.0,
-                 queue_size: int = 256, client_backlog: int = 64):
+                 queue_size: int = 256, client_backlog: int = 64, max_pose_hz: float | None = 20.0):
         import foxglove
 
         from lmee.view import ViewPublisher
@@ -45,7 +45,7 @@ class LiveView:
         self.context = foxglove.Context()
         self.server = foxglove.start_server(name="lmee", host=host, port=port, context=self.context,
                                             message_backlog_size=client_backlog)
-        self.publisher = ViewPublisher(self.context, params, max_image_hz=max_image_hz)
+        self.publisher = ViewPublisher(self.context, params, max_image_hz=max_image_hz, max_pose_hz=max_pose_hz)
         self._q: collections.deque = collections.deque(maxlen=queue_size)
         self._wake = threading.Event()
         self._stop = threading.Event()

@@ -76,13 +76,14 @@ class ViewPublisher:
     """
 
     def __init__(self, context, params, vision=None, max_image_hz: float | None = 10.0, topics=None,
-                 clock=time.monotonic):
+                 clock=time.monotonic, max_pose_hz: float | None = None):
         import foxglove.channels as ch
 
         from lmee.vision.blob import VisionSettings
 
         self.params, self.vision = params, vision or VisionSettings()
-        self.max_image_hz, self.clock = max_image_hz, clock
+        self.max_image_hz, self.max_pose_hz, self.clock = max_image_hz, max_pose_hz, clock
+        self._last_pose = -math.inf
         wanted = set(topics or TOPICS)
         make = {"foxglove.RawImage": ch.RawImageChannel, "foxglove.ImageAnnotations": ch.ImageAnnotationsChannel,
                 "foxglove.PoseInFrame": ch.PoseInFrameChannel, "foxglove.FrameTransforms": ch.FrameTransformsChannel,
@@ -194,10 +195,14 @@ class ViewPublisher:
                 self.calibration = calibrate_from_marker(m.area_px)
             return self.calibration
 
-        m, (xa, ya, ta), region = measure_frame(img, self.vision, cal)
-        rel = self.relative(xa, ya, ta) if self.relative is not None and m.ok else None
         now = self.clock()
         due = force_image or self.max_image_hz is None or now - self._last_image >= 1.0 / self.max_image_hz
+        if (not due and self.max_pose_hz is not None and self.relative is not None and self.relative.origin
+                is not None and now - self._last_pose < 1.0 / self.max_pose_hz):
+            return None                     # live: a pose at most max_pose_hz (the run's frames come faster)
+        self._last_pose = now
+        m, (xa, ya, ta), region = measure_frame(img, self.vision, cal)
+        rel = self.relative(xa, ya, ta) if self.relative is not None and m.ok else None
         if due:
             self._last_image = now
             self._image(t_ns, img, m, region, rel)

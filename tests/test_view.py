@@ -90,7 +90,7 @@ def test_parse_address():
 
 def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
     params = load_params()
-    live = LiveView(params, "127.0.0.1", 0, max_image_hz=1000)
+    live = LiveView(params, "127.0.0.1", 0, max_image_hz=1000, max_pose_hz=None)     # every frame, to compare
     try:
         client = _Client(live.port)
         stalled = _Client(live.port, topics={"/camera/image"}, read=False)
