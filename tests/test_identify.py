@@ -191,7 +191,7 @@ def _rig_run(tmp_path, rep, g, hand):
     lmee = [sys.executable, "-m", "lmee.cli", "-q"]
     subprocess.run([*lmee, "rig", "run", "--grasp-angle", str(g), "--step", "0.5", "-o", str(run),
                     "--set", "sim.speed=50", "--set", f"sim.seed={rep * 10 + int(g * 10)}",
-                    "--set", "camera.frame_every_steps=2",
+                    "--set", "camera.frame_every_steps=2", "--set", f"can.channel=ident-{rep}-{g}",   # a rig each
                     "--set", f"sim.twin_hand={{L_mm: {hand[0]:.3f}, d_fi_mm: {hand[1]:.3f}}}"], check=True)
     subprocess.run([*lmee, "extract", str(run), "-o", str(poses)], check=True)
     run.chmod(0o644)
