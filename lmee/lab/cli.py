@@ -35,7 +35,8 @@ def _campaign(path: str, sets: list[str]) -> tuple[dict, dict]:
     overrides = parse_overrides(sets)
     merged = apply_overrides(data, overrides)
     # what the workflow will see: config/config.yaml under the item's file (Snakemake merges them)
-    base = yaml.safe_load((_repo() / "config" / "config.yaml").read_text()) or {}
+    base_file = _repo() / "config" / "config.yaml"
+    base = (yaml.safe_load(base_file.read_text()) or {}) if base_file.is_file() else {}
     full = _merge(base, merged)
     validate_campaign(full, _repo() / "workflow" / "schemas" / "config.schema.yaml", where=str(p))
     return full, overrides
@@ -58,8 +59,15 @@ def _queue(args):
     return Queue(args.queue)
 
 
-def _iso(t):
-    return None if t is None else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+def _iso(t, timezone: str | None = None):
+    """A time for people: local time, or in ``timezone`` (a schedule's), with the offset."""
+    if t is None:
+        return None
+    import datetime as dt
+    if timezone:
+        from lmee.lab.schedule import check_timezone
+        return dt.datetime.fromtimestamp(t, check_timezone(timezone)).strftime("%Y-%m-%d %H:%M %Z")
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
 
 
 def _print(doc, as_json: bool, lines) -> None:
@@ -182,7 +190,7 @@ def _cmd_notify(args) -> int:
         cur = dict(q.flag("notify") or {})
         for key in ("email_to", "email_from", "smtp_host", "smtp_port", "smtp_user", "smtp_password_env", "webhook",
                     "command", "suspended_after_s"):
-            v = getattr(args, key)
+            v = getattr(args, "notify_command" if key == "command" else key)
             if v is not None:
                 cur[key] = v
         if args.starttls:
@@ -212,7 +220,7 @@ def _cmd_schedule_add(args) -> int:
                              args.name, args.catchup)
     nxt = next_occurrence(args.cron, args.timezone, time.time())
     print(sid)
-    log.info("schedule %d: next %s (%s)", sid, _iso(nxt), args.timezone)
+    log.info("schedule %d: next %s", sid, _iso(nxt, args.timezone))
     return 0
 
 
@@ -223,7 +231,8 @@ def _cmd_schedule_list(args) -> int:
         rows = q.schedules()
     out = [{"id": s["id"], "cron": s["cron"], "timezone": s["timezone"], "name": s["name"], "source": s["source"],
             "catchup": s["catchup"], "enabled": s["enabled"], "last_fired": _iso(s["last_fired"]),
-            "next": _iso(next_occurrence(s["cron"], s["timezone"], time.time())) if s["enabled"] else None}
+            "next": _iso(next_occurrence(s["cron"], s["timezone"], time.time()), s["timezone"]) if s["enabled"]
+            else None}
            for s in rows]
     _print(out, args.json, [f"{s['id']:>4}  {'on ' if s['enabled'] else 'off'}  {s['cron']:<15} {s['timezone']:<15} "
                             f"{s['name']:<28} next {s['next']}" for s in out] or ["(no schedules)"])
@@ -287,7 +296,8 @@ def add_parsers(sub) -> None:
     n.add_argument("--smtp-user", metavar="USER")
     n.add_argument("--smtp-password-env", metavar="VAR", help="the environment variable with the password")
     n.add_argument("--webhook", metavar="URL", help="JSON POST to this URL")
-    n.add_argument("--command", metavar="CMD", help="run this command, the facts in LMEE_* variables")
+    n.add_argument("--command", dest="notify_command", metavar="CMD",
+                   help="run this command, the facts in LMEE_* variables")
     n.add_argument("--suspended-after-s", type=float, metavar="S", help="also notify a suspension longer than this")
     n.add_argument("--clear", action="store_true", help="no notifications")
     n.add_argument("--test", action="store_true", help="send a test message now")
