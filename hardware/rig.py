@@ -211,8 +211,11 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     partial run was kept as ``NAME.failed.mcap``; :class:`lmee.lab.riglock.RigBusy` when
     another process holds the rig.
     """
-    from hardware.runner import Runner
+    from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, StatusSubscriber, Timers
+    from hardware.suspenders import build_checks
+    from lmee.lab import riglock
     from lmee.model.params import load_params
+    from lmee.runfile import RunWriter
     from lmee.plan import protocol_plan
 
     params = params or load_params()
@@ -223,31 +226,17 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                         resume_after_s=s.resume_after_s if s is not None else 0.0,
                         hold_poll_s=min(0.05, s.poll_s) if s is not None else 0.05)
     status = os.environ.get("LMEE_STATUS_FILE")
-    live = None
-    if os.environ.get("LMEE_LIVE"):            # the queue worker's --live: each run serves the view in turn
-        from hardware.live import LiveView, parse_address
-        host, port = parse_address(os.environ["LMEE_LIVE"])
-        try:
-            live = LiveView(params, host, port)
-        except Exception as exc:               # a view that cannot start never stops the run
-            log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
-    try:
-        return _run(rig_config, output, plan, params, run_id, progress, extra_metadata, subscribers, checks, runner,
-                    s, status, live)
-    finally:
-        if live is not None:
-            live.close()
-
-
-def _run(rig_config, output, plan, params, run_id, progress, extra_metadata, subscribers, checks, runner, s, status,
-         live) -> RunSummary:
-    from hardware.runner import ProgressSubscriber, RunFileRecorder, StatusSubscriber, Timers
-    from hardware.suspenders import build_checks
-    from lmee.lab import riglock
-    from lmee.runfile import RunWriter
-
     lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.kind, rig_config.raw))
-    with riglock.hold(lock, f"lmee rig run {Path(output).name}"), _sigterm_aborts():
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(riglock.hold(lock, f"lmee rig run {Path(output).name}"))
+        stack.enter_context(_sigterm_aborts())
+        live = None
+        if os.environ.get("LMEE_LIVE"):        # the queue worker's --live: each run serves the view in turn
+            from hardware.live import LiveView, parse_address
+            try:
+                live = stack.enter_context(LiveView(params, *parse_address(os.environ["LMEE_LIVE"])))
+            except Exception as exc:           # a view that cannot start never stops the run
+                log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
         t0 = time.perf_counter()
         timers = Timers()

@@ -219,8 +219,8 @@ class Runner:
             if not why:
                 break
             for c in frame_checks:
-                if hasattr(c, "_at"):
-                    c._at = float("-inf")               # ask the camera afresh while holding
+                if hasattr(c, "refresh"):
+                    c.refresh()                         # ask the camera afresh while holding
             self._hold(st, why)
             t = self._clock()
             a = time.perf_counter()

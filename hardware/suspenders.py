@@ -59,6 +59,10 @@ class _Polled:
         self.poll_s, self.clock = poll_s, clock
         self._at, self._answer = -math.inf, None
 
+    def refresh(self) -> None:
+        """Forget the kept answer: the next call asks again."""
+        self._at = -math.inf
+
     def __call__(self, state):
         now = self.clock()
         if now - self._at >= self.poll_s:

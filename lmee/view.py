@@ -66,30 +66,46 @@ def _pose(t_ns, x_mm, y_mm, theta_deg, frame="hand"):
                                  orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h))))
 
 
+class _Calibration:
+    """What a view measures with: the run's calibration record when it has one, else the
+    marker's size at the first usable frame (as ``lmee extract`` decides)."""
+
+    def __init__(self):
+        self.calibration = None
+
+    def __call__(self, m):
+        if self.calibration is None:
+            from lmee.vision.calibration import calibrate_from_marker
+            self.calibration = calibrate_from_marker(m.area_px)
+        return self.calibration
+
+
 class ViewPublisher:
     """Turns a run's documents (live from the runner, or replayed from a run file) into the
     view's channels in a ``foxglove.Context``; a WebSocket server or an MCAP file attached to
     that context receives them.
 
     ``handle(kind, t_ns, data)`` takes the runner's document kinds: start, metadata,
-    joint_command, joint_state, frame, event, progress, end.
+    joint_command, joint_state, frame, event, progress, end. ``replay``: the documents come
+    from a recorded run (review files), so the status is paced by their log time and the
+    caller says which frames carry their image.
     """
 
     def __init__(self, context, params, vision=None, max_image_hz: float | None = 10.0, topics=None,
-                 clock=time.monotonic, max_pose_hz: float | None = None):
+                 clock=time.monotonic, max_pose_hz: float | None = None, replay: bool = False):
         import foxglove.channels as ch
 
         from lmee.vision.blob import VisionSettings
 
         self.params, self.vision = params, vision or VisionSettings()
-        self.max_image_hz, self.max_pose_hz, self.clock = max_image_hz, max_pose_hz, clock
+        self.max_image_hz, self.max_pose_hz, self.clock, self.replay = max_image_hz, max_pose_hz, clock, replay
         self._last_pose = -math.inf
         wanted = set(topics or TOPICS)
         make = {"foxglove.RawImage": ch.RawImageChannel, "foxglove.ImageAnnotations": ch.ImageAnnotationsChannel,
                 "foxglove.PoseInFrame": ch.PoseInFrameChannel, "foxglove.FrameTransforms": ch.FrameTransformsChannel,
                 "foxglove.JointStates": ch.JointStatesChannel, "foxglove.Log": ch.LogChannel}
         self.ch = {t: make[s](t, context=context) for t, s in TOPICS.items() if t in wanted}
-        self.calibration = None
+        self.calibration = _Calibration()
         self.relative = None
         self.prediction = None           # (x_mm, y_mm, theta_deg) arrays per basic motion
         self.start_xy = (0.0, 0.0)
@@ -107,7 +123,7 @@ class ViewPublisher:
             self._start(data)
         elif kind == "metadata" and data.get("name") == "calibration":
             from lmee.vision.calibration import Calibration
-            self.calibration = Calibration.from_record(data["values"])
+            self.calibration.calibration = Calibration.from_record(data["values"])
         elif kind in ("joint_command", "joint_state"):
             r, l = float(data["theta_r_deg"]), float(data["theta_l_deg"])
             if kind == "joint_command":
@@ -117,7 +133,7 @@ class ViewPublisher:
             self._joints(f"/hand/{kind}", t_ns, r, l)
         elif kind == "frame":
             if data.get("image") is not None:
-                self.frame(t_ns, data["image"])
+                self.frame(t_ns, data["image"], measured=data.get("measured"), image=data.get("with_image"))
         elif kind == "event":
             if data["kind"] in ("suspended", "resumed"):
                 self.status["suspended"] = data["message"] if data["kind"] == "suspended" else None
@@ -129,7 +145,7 @@ class ViewPublisher:
                 self._status(t_ns, level=4 if data["kind"] in ("fault", "run_failed") else 2, text=data["message"])
         elif kind == "progress":
             self.status.update(step=data["done"], total=data["total"], op=data["op"], cycle=data["cycle"])
-            now = self.clock() if self.max_image_hz is not None else t_ns / 1e9    # review: by log time
+            now = t_ns / 1e9 if self.replay else self.clock()
             if now - self._last_status >= 0.5:           # the status at most twice a second
                 self._last_status = now
                 self._status(t_ns)
@@ -137,8 +153,7 @@ class ViewPublisher:
             self._status(t_ns, level=4 if "error" in data else 2, text=data.get("error") or "run ended")
 
     def _start(self, run: dict) -> None:
-        from lmee.model.simulation import simulate
-        from lmee.model.solvers import solve_path
+        from lmee.model.simulation import simulate_path
         from lmee.protocol import joint_path, paper_protocol
         from lmee.vision.extract import RelativePose
 
@@ -148,10 +163,8 @@ class ViewPublisher:
         g, step = run.get("grasp_angle_deg"), run.get("protocol_step_deg")
         if g is None or step is None:
             return
-        t = simulate(float(g), self.params, step_deg=float(step))
+        t, res = simulate_path(joint_path(paper_protocol(float(g)), float(step)), self.params)
         self.prediction = (t["x_mm"].to_numpy(), t["y_mm"].to_numpy(), t["theta_obj_deg"].to_numpy())
-        path = joint_path(paper_protocol(float(g)), float(step))
-        res = solve_path(self.params, np.radians(path.theta_r_deg[:1]), np.radians(path.theta_l_deg[:1]))
         self.start_xy = (float(res.start[0]), float(res.start[1]))
 
     def _joints(self, topic, t_ns, r, l) -> None:
@@ -184,27 +197,24 @@ class ViewPublisher:
         i = min(self.step, len(self.prediction[0]) - 1)
         return tuple(float(a[i]) for a in self.prediction)
 
-    def frame(self, t_ns: int, img, force_image: bool = False, measured=None) -> tuple | None:
+    def frame(self, t_ns: int, img, measured=None, image: bool | None = None) -> tuple | None:
         """Measure one frame (unless ``measured`` = :func:`~lmee.vision.extract.measure_frame`'s
-        result is given) and publish its pose, prediction, difference and transforms (and the
-        image and its annotations when due); returns the relative pose or None."""
-        from lmee.vision.calibration import calibrate_from_marker
+        result is given) and publish its pose, prediction, difference and transforms, and the
+        image with its annotations when ``image`` (None: when due at ``max_image_hz``);
+        returns the relative pose or None."""
         from lmee.vision.extract import measure_frame
 
-        def cal(m):
-            if self.calibration is None:
-                self.calibration = calibrate_from_marker(m.area_px)
-            return self.calibration
-
         now = self.clock()
-        due = force_image or self.max_image_hz is None or now - self._last_image >= 1.0 / self.max_image_hz
-        if (not due and self.max_pose_hz is not None and self.relative is not None and self.relative.origin
+        if image is None:
+            image = self.max_image_hz is None or now - self._last_image >= 1.0 / self.max_image_hz
+        if (not image and self.max_pose_hz is not None and self.relative is not None and self.relative.origin
                 is not None and now - self._last_pose < 1.0 / self.max_pose_hz):
             return None                     # live: a pose at most max_pose_hz (the run's frames come faster)
         self._last_pose = now
-        m, (xa, ya, ta), region = measured if measured is not None else measure_frame(img, self.vision, cal)
+        m, (xa, ya, ta), region = measured if measured is not None else measure_frame(img, self.vision,
+                                                                                      self.calibration)
         rel = self.relative(xa, ya, ta) if self.relative is not None and m.ok else None
-        if due:
+        if image:
             self._last_image = now
             self._image(t_ns, img, m, region, rel)
         if rel is None:
@@ -212,10 +222,11 @@ class ViewPublisher:
         x, y, th = rel
         X, Y = self.start_xy[0] + x, self.start_xy[1] + y
         px, py, pt = self.predicted()
+        PX, PY = self.start_xy[0] + px, self.start_xy[1] + py
         self._log("/object/pose", _pose(t_ns, X, Y, th), t_ns)
-        self._log("/lmee/prediction", _pose(t_ns, self.start_xy[0] + px, self.start_xy[1] + py, pt), t_ns)
+        self._log("/lmee/prediction", _pose(t_ns, PX, PY, pt), t_ns)
         self._log("/lmee/difference", _pose(t_ns, x - px, y - py, th - pt, frame="prediction"), t_ns)
-        self._tf(t_ns, X, Y, th)
+        self._tf(t_ns, (X, Y, th), (PX, PY, pt))
         self.poses += 1
         return rel
 
@@ -224,7 +235,8 @@ class ViewPublisher:
         if c is not None:
             c.log(msg, log_time=t_ns)
 
-    def _tf(self, t_ns, X, Y, th) -> None:
+    def _tf(self, t_ns, measured, predicted) -> None:
+        """hand → object (measured), prediction, camera, fingertips; poses as (x_mm, y_mm, θ_deg)."""
         from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
         from lmee.model.equations import fingertip_origins
 
@@ -239,11 +251,10 @@ class ViewPublisher:
                                   translation=Vector3(x=x_mm * _MM, y=y_mm * _MM, z=z_mm * _MM), rotation=q)
 
         (rx, ry), (lx, ly) = fingertip_origins(self.params, math.radians(self.joints[0]), math.radians(self.joints[1]))
-        transforms = [tf("object", X, Y, yaw_deg=th), tf("prediction", X, Y, yaw_deg=th),
+        (X, Y, th), (PX, PY, pt) = measured, predicted
+        transforms = [tf("object", X, Y, yaw_deg=th), tf("prediction", PX, PY, yaw_deg=pt),
                       tf("camera", self.start_xy[0], self.start_xy[1], 400.0, flip=True),
                       tf("fingertip_r", rx, ry), tf("fingertip_l", lx, ly)]
-        px, py, pt = self.predicted()
-        transforms[1] = tf("prediction", self.start_xy[0] + px, self.start_xy[1] + py, yaw_deg=pt)
         self.ch["/tf"].log(FrameTransforms(transforms=transforms), log_time=t_ns)
 
     def _image(self, t_ns, img, m, region, rel) -> None:
@@ -348,28 +359,16 @@ def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, A
             if pub is None:
                 hand = md.get("hand", {}).get("parameters")
                 params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
-                pub = ViewPublisher(ctx, params, max_image_hz=None, topics=REVIEW_TOPICS)
+                pub = ViewPublisher(ctx, params, max_image_hz=None, topics=REVIEW_TOPICS, replay=True)
                 pub.handle("start", t, md.get("run", {}))
             if kind == "frame":
-                img, measured, cal = payload
-                if pub.calibration is None:
-                    pub.calibration = cal
-                pub.max_image_hz = None if every <= 1 or frames % every == 0 else 1e-9
-                pub._last_image = pub.clock() if pub.max_image_hz else pub._last_image
-                pub.frame(t, img, measured=measured)
+                payload["with_image"] = every <= 1 or frames % every == 0
                 frames += 1
                 if progress is not None:
                     progress(frames, None)
-            elif kind in ("/hand/joint_command", "/hand/joint_state"):
-                d = payload
-                pub.handle(kind.rsplit("/", 1)[-1], t, d)
-                if kind == "/hand/joint_command" and "step" in d:
-                    pub.handle("progress", t, {"done": int(d["step"]) + 1, "total": pub.status["total"],
-                                               "op": int(d.get("op", 0)), "cycle": int(d.get("cycle", 0))})
-            elif kind == "/rig/event":
-                d = payload
-                pub.handle("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
-                                        "fields": {k: d[k] for k in ("op", "cycle") if k in d}})
+            elif kind == "progress":
+                payload["total"] = pub.status["total"]
+            pub.handle(kind, t, payload)
         writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
                                               "every": str(every), "frames": str(frames),
                                               "run_complete": str(reader.complete).lower()})
@@ -386,41 +385,42 @@ def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, A
 
 
 def _review_reader(reader, items) -> None:
-    """The review's reading thread: (kind, log time, payload, metadata) in file order; frames
-    decoded and measured with the run's calibration record (as ``lmee extract``), else the
-    marker's size; None at the end, an exception handed over."""
+    """The review's reading thread: the run file as the runner's documents, ``(kind, log
+    time, data, metadata)`` in file order, frames decoded and measured (the run's calibration
+    record, else the marker's size, as ``lmee extract``); None at the end, an exception
+    handed over."""
     import json as _json
 
     from lmee.runfile import image_from_json
     from lmee.vision.blob import VisionSettings
-    from lmee.vision.calibration import Calibration, calibrate_from_marker
+    from lmee.vision.calibration import Calibration
     from lmee.vision.extract import measure_frame
 
-    vision = VisionSettings()
-    state = {"cal": None, "first": True}
-
-    def cal(m):
-        if state["cal"] is None:
-            state["cal"] = calibrate_from_marker(m.area_px)
-        return state["cal"]
-
+    vision, cal, first = VisionSettings(), _Calibration(), True
     try:
         for topic, t, raw, _ in reader.records():
             md = reader.metadata
             if topic == "/camera/image":
-                if state["first"]:
-                    state["first"] = False
+                if first:
+                    first = False
                     rec = md.get("calibration") or {}
                     if "homography" in rec:
-                        state["cal"] = Calibration.from_record(rec)
+                        cal.calibration = Calibration.from_record(rec)
                 try:
                     _, img = image_from_json(raw)
                 except (ValueError, KeyError, TypeError):
                     continue
-                measured = measure_frame(img, vision, cal)
-                items.put(("frame", t, (img, measured, state["cal"]), md))
-            elif topic in ("/hand/joint_command", "/hand/joint_state", "/rig/event"):
-                items.put((topic, t, _json.loads(raw), md))
+                items.put(("frame", t, {"image": img, "measured": measure_frame(img, vision, cal)}, md))
+            elif topic in ("/hand/joint_command", "/hand/joint_state"):
+                d = _json.loads(raw)
+                items.put((topic.rsplit("/", 1)[-1], t, d, md))
+                if topic == "/hand/joint_command" and "step" in d:
+                    items.put(("progress", t, {"done": int(d["step"]) + 1, "op": int(d.get("op", 0)),
+                                               "cycle": int(d.get("cycle", 0))}, md))
+            elif topic == "/rig/event":
+                d = _json.loads(raw)
+                items.put(("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
+                                        "fields": {k: d[k] for k in ("op", "cycle") if k in d}}, md))
     except BaseException as exc:          # handed to the consumer
         items.put(exc)
     items.put(None)

@@ -118,6 +118,12 @@ def _iso(t: float | None) -> str | None:
                                                                                                    time.localtime(t))
 
 
+def _end_position(c: sqlite3.Connection, front: bool) -> float:
+    """A position before the first pending item (``front``) or after the last."""
+    lo, hi = c.execute("SELECT MIN(position), MAX(position) FROM items WHERE status='pending'").fetchone()
+    return ((lo if lo is not None else 1.0) - 1.0) if front else ((hi if hi is not None else 0.0) + 1.0)
+
+
 class Queue:
     """The queue database. Methods are short transactions; safe from several processes."""
 
@@ -166,9 +172,7 @@ class Queue:
         if not (isinstance(retries, int) and retries >= 0):
             raise InputError(f"--retries {retries!r}: a whole number >= 0")
         with self.transaction() as c:
-            row = c.execute("SELECT MIN(position), MAX(position) FROM items WHERE status='pending'").fetchone()
-            lo, hi = row[0], row[1]
-            pos = ((lo if lo is not None else 1.0) - 1.0) if front else ((hi if hi is not None else 0.0) + 1.0)
+            pos = _end_position(c, front)
             cur = c.execute(
                 "INSERT INTO items (name, campaign, source, config, overrides, on_failure, retries, position, status, "
                 "submitted, schedule_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?)",
@@ -249,11 +253,8 @@ class Queue:
                       "WHERE id=?", (self.clock(), status, exit_code, json.dumps(list(failed_jobs)), message, report,
                                      attempt_id))
             if requeue:
-                row = c.execute("SELECT MIN(position), MAX(position) FROM items WHERE status='pending'").fetchone()
-                lo, hi = row[0], row[1]
-                pos = ((lo if lo is not None else 1.0) - 1.0) if requeue == "front" else (
-                    (hi if hi is not None else 0.0) + 1.0)
-                c.execute("UPDATE items SET status='pending', position=? WHERE id=?", (pos, item_id))
+                c.execute("UPDATE items SET status='pending', position=? WHERE id=?",
+                          (_end_position(c, requeue == "front"), item_id))
             else:
                 c.execute("UPDATE items SET status=? WHERE id=?", (status, item_id))
 

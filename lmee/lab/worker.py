@@ -37,6 +37,14 @@ ITEM_ENV = "LMEE_QUEUE_ITEM"
 STATUS_ENV = "LMEE_STATUS_FILE"
 
 
+def _is_zombie(pid) -> bool:
+    """True for a process that has exited but not been reaped (or is gone): it holds nothing."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
 def item_processes(token: str) -> list[int]:
     """Pids of live processes whose environment has ``LMEE_QUEUE_ITEM=token``."""
     want = f"{ITEM_ENV}={token}".encode()
@@ -46,12 +54,9 @@ def item_processes(token: str) -> list[int]:
             continue
         try:
             env = (d / "environ").read_bytes()
-            stat = (d / "stat").read_text()
         except OSError:
             continue
-        if stat.rsplit(")", 1)[-1].split()[0] == "Z":       # a zombie is gone already
-            continue
-        if want in env.split(b"\0"):
+        if want in env.split(b"\0") and not _is_zombie(d.name):
             out.append(int(d.name))
     return out
 
@@ -65,10 +70,7 @@ def _pid_alive(pid: int | None) -> bool:
         return False
     except PermissionError:
         return True
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
-    except OSError:
-        return False
+    return not _is_zombie(pid)
 
 
 def _die_with_parent():
