@@ -299,16 +299,11 @@ class ViewPublisher:
 
 
 def _outline(mask, x0: int, y0: int, max_points: int = 200) -> list:
-    """The blob's outer contour in image pixels (at most ``max_points``)."""
-    import cv2
+    """The blob's outline as annotation points (at most ``max_points``)."""
     from foxglove.messages import Point2
 
-    contours, _ = cv2.findContours((mask != 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
-        return []
-    c = max(contours, key=len)[:, 0, :]
-    c = c[:: max(1, len(c) // max_points)]
-    return [Point2(x=float(x0 + p[0]), y=float(y0 + p[1])) for p in c]
+    from lmee.vision.blob import blob_outline
+    return [Point2(x=float(u), y=float(v)) for u, v in blob_outline(mask, x0, y0, max_points)]
 
 
 def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, Any]:

@@ -182,3 +182,13 @@ def test_darkness_weights_measure_the_marker_area_to_a_fraction_of_a_pixel():
     cx = (weights * (uu + 0.5)).sum() / weights.sum()
     cy = (weights * (vv + 0.5)).sum() / weights.sum()
     assert cx == pytest.approx((x_lo + x_hi) / 2, abs=0.02) and cy == pytest.approx((y_lo + y_hi) / 2, abs=0.02)
+
+
+def test_blob_outline_follows_the_mask_border():
+    from lmee.vision.blob import blob_outline
+
+    mask = np.zeros((40, 60), np.uint8)
+    mask[10:30, 5:50] = 255
+    o = blob_outline(mask, 100, 200)
+    assert {tuple(p) for p in o} == {(105, 210), (149, 210), (149, 229), (105, 229)}   # the corners, offset
+    assert len(blob_outline(np.zeros((5, 5), np.uint8), 0, 0)) == 0

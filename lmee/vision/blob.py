@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "axis_angle_deg", "darkness_weights",
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "blob_outline", "axis_angle_deg", "darkness_weights",
            "unwrap_orientation_deg"]
 
 
@@ -163,6 +163,20 @@ def axis_angle_deg(mu20: float, mu02: float, mu11: float, y_down: bool = False) 
     if theta <= -90.0:
         theta += 180.0
     return theta
+
+
+def blob_outline(mask: np.ndarray, x0: int, y0: int, max_points: int | None = None) -> np.ndarray:
+    """The outer contour of a blob's mask (from :func:`blob_region`, top-left pixel (x0, y0))
+    in frame pixels, (N, 2) column, row; every ``len // max_points``-th point when given."""
+    import cv2
+
+    contours, _ = cv2.findContours((mask != 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.empty((0, 2), int)
+    c = max(contours, key=len)[:, 0, :]
+    if max_points:
+        c = c[:: max(1, len(c) // max_points)]
+    return c + [x0, y0]
 
 
 def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_px: int = 2):

@@ -7,7 +7,7 @@ from lmee.plots import plot_contact_sheet
 from lmee.provenance import provenance_line
 from lmee.runfile import RunReader, image_from_json
 from lmee.tables import read_table
-from lmee.vision.blob import VisionSettings, blob_region
+from lmee.vision.blob import VisionSettings, blob_outline, blob_region
 from lmee.workflow import script_setup
 
 PROV = script_setup(snakemake)
@@ -25,12 +25,7 @@ frames = []
 for c in chosen:
     img = images[c["frame"]]
     m, mask, x0, y0 = blob_region(img, vision)
-    outline = None
-    if m.ok:
-        import cv2
-        import numpy as np
-        cs, _ = cv2.findContours((mask != 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        outline = max(cs, key=len)[:, 0, :] + [x0, y0] if cs else None
+    outline = blob_outline(mask, x0, y0) if m.ok else None
     (x, y, t), (px, py, pt) = c["measured"], c["predicted"]
     frames.append({"image": img, "blob": m, "outline": outline,
                    "caption": f"{c['why']}, step {c['step']}\nmeasured x {x:+.2f} y {y:+.2f} mm θ {t:+.2f}°\n"
