@@ -44,7 +44,7 @@ bench: $(STAMP)
 
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)
-	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --output-file requirements.lock pyproject.toml
+	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --extra cluster --output-file requirements.lock pyproject.toml
 
 clean:
 	rm -rf $(VENV) $(VENV)-tools .pytest_cache .hypothesis

@@ -72,8 +72,11 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
 
 
 def config_hash(config: dict) -> str:
-    """12 hex digits of the SHA-256 of the config's canonical JSON."""
-    canon = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    """12 hex digits of the SHA-256 of the config's canonical JSON, without ``results``:
+    where the outputs go is not part of what they are (the same analysis written to two
+    folders, e.g. locally and on a cluster, has one hash)."""
+    canon = json.dumps({k: v for k, v in config.items() if k != "results"}, sort_keys=True,
+                       separators=(",", ":"), default=str)
     return hashlib.sha256(canon.encode()).hexdigest()[:12]
 
 

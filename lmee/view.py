@@ -386,7 +386,7 @@ def _review_reader(reader, items) -> None:
     handed over."""
     import json as _json
 
-    from lmee.runfile import image_from_json
+    from lmee.runfile import image_from_json, stamp_ns
     from lmee.vision.blob import VisionSettings
     from lmee.vision.calibration import Calibration
     from lmee.vision.extract import measure_frame
@@ -402,18 +402,21 @@ def _review_reader(reader, items) -> None:
                     if "homography" in rec:
                         cal.calibration = Calibration.from_record(rec)
                 try:
-                    _, img = image_from_json(raw)
+                    head, img = image_from_json(raw)
                 except (ValueError, KeyError, TypeError):
                     continue
+                t = stamp_ns(head, t)                    # the exposure's start
                 items.put(("frame", t, {"image": img, "measured": measure_frame(img, vision, cal)}, md))
             elif topic in ("/hand/joint_command", "/hand/joint_state"):
                 d = _json.loads(raw)
+                t = stamp_ns(d, t)
                 items.put((topic.rsplit("/", 1)[-1], t, d, md))
                 if topic == "/hand/joint_command" and "step" in d:
                     items.put(("progress", t, {"done": int(d["step"]) + 1, "op": int(d.get("op", 0)),
                                                "cycle": int(d.get("cycle", 0))}, md))
             elif topic == "/rig/event":
                 d = _json.loads(raw)
+                t = stamp_ns(d, t)
                 items.put(("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
                                         "fields": {k: d[k] for k in ("op", "cycle") if k in d}}, md))
     except BaseException as exc:          # handed to the consumer

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import signal
 import subprocess
@@ -10,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from hardware.rig import load_rig_config, run_protocol
@@ -28,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _truth_by_time(path):
     t, v = [], []
     for m in RunReader(path).messages(["/sim/truth"]):
-        t.append(m.log_time_ns)
+        t.append(m.t_ns)                       # the frame's exposure start, as the poses' t_s
         v.append((m.data["x_mm"], m.data["y_mm"], m.data["theta_obj_deg"]))
     return np.array(t), np.array(v)
 
@@ -56,6 +59,49 @@ def test_full_protocol_extracts_within_0_2_mm_and_deg_of_truth(full_run):
     assert bad == sum(res.bad_reasons.values()) and bad > 0           # bad frames are counted
     assert res.frames + full_run.dropped == full_run.steps + 1        # one frame per step, plus the start
     assert full_run.dropped > 0
+
+
+def test_a_recorded_run_is_in_log_time_order_with_frames_stamped_at_their_exposure(full_run):
+    """Format v2: in file order (the plain mcap reader, no sorting) log times never
+    decrease; a frame's own timestamp is the start of its exposure, at or before its log
+    time, and the truth record has the same timestamp."""
+    from mcap.reader import make_reader
+
+    from lmee.runfile import stamp_ns
+
+    last, n, later = 0, 0, 0
+    frames, truths = [], []
+    with open(full_run.path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            assert m.log_time >= last, (ch.topic, m.log_time, last)
+            last, n = m.log_time, n + 1
+            if ch.topic in ("/camera/image", "/sim/truth"):
+                head = json.loads(m.data[:200].split(b',"data"')[0] + b"}") if ch.topic == "/camera/image" \
+                    else json.loads(m.data)
+                t = stamp_ns(head, -1)
+                assert 0 < t <= m.log_time
+                later += t < m.log_time
+                (frames if ch.topic == "/camera/image" else truths).append(t)
+    assert n > 10_000 and len(frames) == full_run.frames and len(truths) == full_run.frames + full_run.dropped
+    assert set(frames) <= set(truths)           # each frame's truth record, stamped alike
+    assert later > 0                      # frames whose exposure began before messages written ahead of them
+    assert RunReader(full_run.path).scan().metadata["run"]["format_version"] == 2
+
+
+def test_a_v1_archive_still_extracts_to_the_poses_v1_extracted():
+    """tests/data/lmee-run-v1.mcap was recorded by lmee with format v1 (frames logged at
+    their exposure's start, after later CAN frames) and its poses extracted then."""
+    from mcap.reader import make_reader
+
+    v1 = REPO / "tests" / "data" / "lmee-run-v1.mcap"
+    with open(v1, "rb") as f:
+        t = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert any(b < a for a, b in zip(t, t[1:]))                     # the v1 order, as archived
+    assert RunReader(v1).scan().metadata["run"]["format_version"] == 1
+    want = pd.read_csv(REPO / "tests" / "data" / "lmee-run-v1.poses.csv")
+    got = pd.read_csv(io.StringIO(extract_poses(v1).table.to_csv(index=False)))
+    assert len(want) == 19 and want["ok"].sum() == 18
+    pd.testing.assert_frame_equal(got, want, check_dtype=False, rtol=1e-8, atol=1e-8)
 
 
 def test_run_file_contents(full_run):

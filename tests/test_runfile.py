@@ -72,7 +72,7 @@ def test_round_trip_returns_every_message_unchanged(sample):
             assert m.data["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9}
     assert r.metadata["rig"] == {"kind": "sim", "nodes": [1, 2]}
     assert r.metadata["hand"] == {"hand.L_mm": 81.99}
-    assert r.metadata["run"]["format"] == PROFILE and r.metadata["run"]["format_version"] == 1
+    assert r.metadata["run"]["format"] == PROFILE and r.metadata["run"]["format_version"] == 2
     counts = r.expected_counts()
     assert sum(counts.values()) == len(msgs)
 
@@ -253,3 +253,25 @@ def test_recover_cli_exit_codes(sample, tmp_path, capsys):
     got = list(rec.messages())
     assert 0 < len(got) < len(msgs) and got == list(orig.messages())[:len(got)]
     assert rec.metadata == orig.metadata and {m.topic for m in got} <= set(TOPICS)
+
+
+def test_a_message_older_than_the_last_is_logged_in_order_with_its_own_timestamp(tmp_path):
+    """Format v2: log times never decrease; the sample time stays in ``timestamp``."""
+    from mcap.reader import make_reader
+
+    from lmee.runfile import stamp_ns
+
+    img = np.zeros((8, 8), np.uint8)
+    with RunWriter(tmp_path / "r.mcap") as w:
+        w.log("/can/frames", {"arbitration_id": 1, "data": "00", "direction": "rx"}, 2_000)
+        w.log_image(img, 1_000)                       # a frame whose exposure began earlier
+        w.log("/sim/truth", {"x_mm": 0.0, "y_mm": 0.0, "theta_obj_deg": 0.0}, 1_000)
+        w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, 3_000)
+    with open(w.path, "rb") as f:
+        got = [(ch.topic, m.log_time) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == [("/can/frames", 2_000), ("/camera/image", 2_000), ("/sim/truth", 2_000),
+                   ("/hand/joint_state", 3_000)]
+    stamps = [(m.topic, m.t_ns) for m in RunReader(w.path).messages()]
+    assert stamps == [("/can/frames", 2_000), ("/camera/image", 1_000), ("/sim/truth", 1_000),
+                      ("/hand/joint_state", 3_000)]
+    assert stamp_ns({}, 7) == 7 and stamp_ns({"timestamp": {"sec": 1, "nsec": 5}}, 7) == 1_000_000_005

@@ -228,3 +228,71 @@ def test_reanalysis_of_archives_through_a_cluster_executor(campaign, tmp_path):
     doc = json.loads((res / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
     assert not (res / "accuracy.csv").exists()
+
+
+def _slurm_missing() -> str | None:
+    """Why the SLURM test cannot run here (None: it can)."""
+    if shutil.which("sinfo") is None or shutil.which("sacct") is None:
+        return "no SLURM here (sinfo/sacct not found; ci/slurm-up.sh brings up a one-node cluster)"
+    try:
+        p = subprocess.run(["sinfo", "-h", "-o", "%a %t"], capture_output=True, text=True, timeout=20)
+    except subprocess.TimeoutExpired:
+        return "sinfo did not answer within 20 s"
+    if p.returncode != 0 or not any(line.split()[:1] == ["up"] for line in p.stdout.splitlines()):
+        return f"sinfo shows no partition up: {(p.stdout + p.stderr).strip()[:200]}"
+    try:
+        import snakemake_executor_plugin_slurm  # noqa: F401
+    except ImportError:
+        return "snakemake-executor-plugin-slurm is not installed (pip install -e '.[cluster]')"
+    return None
+
+
+@pytest.mark.slurm
+def test_reanalysis_through_a_real_slurm_equals_the_local_one(campaign, tmp_path):
+    """The archive reanalysis through workflow/profiles/slurm on a real SLURM: every analysis
+    job is a SLURM job that sacct shows COMPLETED, and the outputs equal the local run's.
+    On CI (LMEE_REQUIRE_SLURM=1) a missing cluster fails instead of skipping."""
+    import re
+    import time
+
+    why = _slurm_missing()
+    if why:
+        if os.environ.get("LMEE_REQUIRE_SLURM"):
+            pytest.fail(f"LMEE_REQUIRE_SLURM is set but {why}")
+        pytest.skip(why)
+    _, out = campaign
+    archive = tmp_path / "archive"
+    archive.mkdir()
+    for f in sorted((out / "runs").glob("*.mcap")):
+        shutil.copy(f, archive / f.name)
+    res, secs = {}, {}
+    for where, args in (("local", ["--profile", "workflow/profiles/default"]),
+                        # the shipped profile unchanged, but the first status check after 1 s, not 40
+                        ("slurm", ["--profile", "workflow/profiles/slurm", "--slurm-init-seconds-before-status-checks",
+                                   "1"])):
+        cfg = write_config(tmp_path / f"{where}.yaml", campaign="re", results=str(tmp_path / where),
+                           archive={"runs": [str(archive / "*.mcap")]})
+        t0 = time.perf_counter()
+        p = smk(*args, "--configfile", str(cfg), timeout=600)
+        secs[where] = time.perf_counter() - t0
+        res[where] = tmp_path / where / "re"
+    log = p.stdout + p.stderr
+    submitted = dict(re.findall(r"submitted with SLURM jobid (\d+) \(log: \S*/rule_(\w+)/", log))
+    stats = jobs_of(log)
+    analysis = {rule: n for rule, n in stats.items() if rule != "all"}          # `all` is a localrule
+    assert analysis and sorted(submitted.values()) == sorted(r for r, n in analysis.items() for _ in range(n))
+    q = subprocess.run(["sacct", "-n", "-X", "-P", "-j", ",".join(submitted), "-o", "JobID,State,Comment"],
+                       capture_output=True, text=True, timeout=30, check=True)
+    states = {line.split("|")[0]: line.split("|")[1:] for line in q.stdout.splitlines() if line}
+    assert set(states) == set(submitted), q.stdout
+    for jid, (state, comment) in states.items():
+        assert state == "COMPLETED" and comment.startswith(f"rule_{submitted[jid]}"), (jid, state, comment)
+    for name in ("endpoints.json", "comparison.csv", "endpoints.md", "summary.md",
+                 *(f"poses/{f.stem}.csv" for f in archive.glob("*.mcap"))):
+        assert (res["slurm"] / name).read_bytes() == (res["local"] / name).read_bytes(), name
+    def timeless(d):                                           # fit.json says how long the fit took
+        return {k: timeless(v) for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d
+    local_fit, slurm_fit = (timeless(json.loads((res[w] / "fit.json").read_text())) for w in ("local", "slurm"))
+    assert local_fit == slurm_fit
+    print(f"reanalysis of {len(list(archive.glob('*.mcap')))} runs: local {secs['local']:.1f} s, "
+          f"SLURM {secs['slurm']:.1f} s ({len(submitted)} SLURM jobs)")

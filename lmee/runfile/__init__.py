@@ -1,6 +1,6 @@
 """Run files: one experiment run = one MCAP file (DESIGN.md §6; the format in docs/runfile.md).
 
-Format ``lmee-run`` version 1:
+Format ``lmee-run`` version 2 (version 1 archives read the same way):
 
 * MCAP header profile ``lmee-run``; zstd-compressed chunks; every channel has
   ``message_encoding = "json"`` and a JSON Schema (``schema encoding = "jsonschema"``).
@@ -10,6 +10,10 @@ Format ``lmee-run`` version 1:
 * Metadata records ``run``, ``rig``, ``hand``, ``calibration``: MCAP metadata are string
   maps, so every value is stored JSON-encoded (``"40"``, ``"\\"sim\\""``, ``"[1, 2]"``)
   and the reader decodes it back.
+* Log times never decrease in file order (v2): a message is logged when the recorder
+  writes it; its own time (a frame's: the start of its exposure) is its ``timestamp``,
+  which readers pair by (:func:`stamp_ns`). In v1 the two were equal, and a frame could
+  follow messages with later log times.
 * The writer (:mod:`lmee.runfile.writer`) writes ``NAME.part.mcap`` and, on close,
   finishes the file (summary, indexes), fsyncs it and links it to ``NAME.mcap`` — never
   over an existing file. On an exception inside ``with RunWriter(...)`` it records the
@@ -24,9 +28,9 @@ Format ``lmee-run`` version 1:
 from lmee.runfile.reader import RecoveryReport, RunMessage, RunReader, recover_run, truth_table
 from lmee.runfile.schema import (FORMAT_VERSION, METADATA_NAMES, PROFILE, SCHEMAS, TOPICS, RunFileError,
                                  failed_path_for, final_path_for, image_from_json, image_from_message, image_json,
-                                 part_path_for)
+                                 part_path_for, stamp_ns)
 from lmee.runfile.writer import RunWriter
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "TOPICS", "SCHEMAS", "METADATA_NAMES", "RunFileError", "RunWriter",
            "RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table", "image_json", "image_from_message",
-           "image_from_json", "final_path_for", "part_path_for", "failed_path_for"]
+           "image_from_json", "stamp_ns", "final_path_for", "part_path_for", "failed_path_for"]

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from lmee.errors import InputError
-from lmee.runfile.schema import _READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe
+from lmee.runfile.schema import _READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, stamp_ns
 
 __all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
 
@@ -22,12 +22,17 @@ class RunMessage:
     log_time_ns: int
     data: dict
 
+    @property
+    def t_ns(self) -> int:
+        """The message's own time (its ``timestamp``; the log time when it has none)."""
+        return stamp_ns(self.data, self.log_time_ns)
+
 
 def truth_table(reader: "RunReader"):
     """The simulated rig's ``/sim/truth`` as a DataFrame: t_ns, x_mm, y_mm, theta_obj_deg."""
     import pandas as pd
 
-    rows = [{"t_ns": m.log_time_ns, "x_mm": m.data["x_mm"], "y_mm": m.data["y_mm"],
+    rows = [{"t_ns": m.t_ns, "x_mm": m.data["x_mm"], "y_mm": m.data["y_mm"],
              "theta_obj_deg": m.data["theta_obj_deg"]} for m in reader.messages(["/sim/truth"])]
     return pd.DataFrame(rows, columns=["t_ns", "x_mm", "y_mm", "theta_obj_deg"])
 

@@ -20,9 +20,9 @@ except ImportError:  # pragma: no cover
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "METADATA_NAMES", "RunFileError",
            "final_path_for", "part_path_for", "failed_path_for", "image_json", "image_from_message",
-           "image_from_json", "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
+           "image_from_json", "stamp_ns", "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 PROFILE = "lmee-run"
 CHUNK_SIZE = 1 << 20
 
@@ -58,7 +58,7 @@ _IMAGE = _schema("foxglove.RawImage", "A raw image (LMEE: mono8 camera frames)",
     "data": {"type": "string", "contentEncoding": "base64", "description": "raw image data"},
 }, ["width", "height", "encoding", "step", "data"])
 
-#: topic → JSON Schema of its messages (format version 1).
+#: topic → JSON Schema of its messages (format versions 1 and 2: the same).
 SCHEMAS: dict[str, dict] = {
     "/hand/joint_command": _schema("lmee.JointCommand", "Joint target sent to the hand",
                                    {**_JOINTS, **_OP, "step": {"type": "integer", "minimum": 0,
@@ -142,6 +142,17 @@ def failed_path_for(path) -> Path:
 
 def _stamp(t_ns: int) -> dict:
     return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
+
+
+def stamp_ns(message: dict, default: int) -> int:
+    """A message's own time, its ``timestamp`` {sec, nsec} in ns (the exposure's start for a
+    frame), else ``default`` (its log time). In format v1 the two are equal; in v2 the log
+    time is when the message was written, which for a frame is after its exposure."""
+    ts = message.get("timestamp")
+    try:
+        return int(ts["sec"]) * 1_000_000_000 + int(ts["nsec"])
+    except (TypeError, KeyError, ValueError):
+        return int(default)
 
 
 def image_json(gray: np.ndarray, t_ns: int, frame_id: str = "camera") -> bytes:

@@ -55,6 +55,7 @@ class RunWriter:
         self._writer.start(profile=PROFILE, library=f"lmee {__version__}")
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._last_log_time = 0
         self._lock = threading.RLock()     # the hand logs CAN frames from its bus thread
         self.closed = False
         self.path = self.part_path
@@ -157,13 +158,19 @@ class RunWriter:
         with self._lock:
             if self.closed:
                 raise ValueError(f"{self.final_path}: run writer is closed")
+            # Format v2: log times never decrease in the file. A message whose own time is
+            # earlier than one already written (a frame, stamped with the start of its
+            # exposure, arrives after the CAN traffic of the exposure) is logged at the
+            # latest log time so far; its own time stays in its ``timestamp``.
+            t = self._last_log_time = max(t, self._last_log_time)
             seq = self._sequence.get(topic, 0)
             self._sequence[topic] = seq + 1
             self.counts[topic] = self.counts.get(topic, 0) + 1
             self._submit(lambda: self._add(topic, t, data, seq))
 
     def log(self, topic: str, message: dict, t_ns: int | None = None) -> None:
-        """Record one message; ``t_ns`` (log time, ns) defaults to now. Adds ``timestamp``.
+        """Record one message taken at ``t_ns`` (ns, default now), its ``timestamp`` unless it
+        has one; logged at that time, or the latest log time so far if that is later.
 
         Thread-safe (the hand logs received CAN frames from its bus thread).
         """

@@ -24,7 +24,7 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
                               calibrate_checkerboard, calibrate_from_marker)
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
-from lmee.runfile import RunFileError, RunReader, image_from_json
+from lmee.runfile import RunFileError, RunReader, image_from_json, stamp_ns
 from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
 
 log = logging.getLogger(__name__)
@@ -181,8 +181,10 @@ def extract_poses(path, settings: ExtractSettings | None = None,
             t_first = t
         if topic == "/camera/image":
             pose = (math.nan, math.nan, math.nan)
+            t_frame = t
             try:
-                _, img = image_from_json(raw)
+                head, img = image_from_json(raw)
+                t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
 
                 def calibration(m):    # decided at the first usable frame: record, board, or this blob
                     nonlocal cal
@@ -192,18 +194,19 @@ def extract_poses(path, settings: ExtractSettings | None = None,
                 m, pose, _ = measure_frame(img, s.vision, calibration)
             except (ValueError, KeyError, TypeError) as exc:
                 m = _bad_frame(f"undecodable frame ({exc})")
-            times.append(t)
+            times.append(t_frame)
             blobs.append(m)
             poses.append(pose)
             if progress is not None:
                 progress(len(blobs), total)
         elif topic == "/hand/joint_state":
             d = _json(raw, reader, topic)
-            joint_t.append(t)
+            joint_t.append(stamp_ns(d, t))
             joint_r.append(float(d.get("theta_r_deg", math.nan)))
             joint_l.append(float(d.get("theta_l_deg", math.nan)))
         elif topic == "/rig/event":
             d = _json(raw, reader, topic)
+            t = stamp_ns(d, t)
             if d.get("kind") == "op_start":
                 ev_t.append(t)
                 ev_op.append(int(d.get("op", 0)))
