@@ -105,7 +105,8 @@ class CanopenHand(Hand):
         self._stop_watchdog = threading.Event()
         self.network = _LoggingNetwork(self._log_tx)
         try:
-            self.network.connect(interface=config.interface, channel=config.channel, bitrate=config.bitrate)
+            self.network.connect(interface=config.interface, channel=config.channel, bitrate=config.bitrate,
+                                 **dict(config.options))
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise HandFault(None, f"cannot open CAN bus {config.interface}:{config.channel} ({exc})") from None
         self.network.notifier.add_listener(_RxLogger(self._log_rx))

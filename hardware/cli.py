@@ -68,8 +68,10 @@ def add_parser(sub) -> None:
     run = rsub.add_parser("run", help="one run: one grasp angle, the whole protocol",
                           description="Run the 7-operation protocol for one grasp angle and record RUN.mcap "
                                       "(CAN frames, joint commands and states, camera frames, events, metadata).")
-    run.add_argument("--rig", choices=("sim", "lab"), default="sim",
-                     help="sim: emulated drives + twin physics + rendered camera (default); lab: the real hand")
+    run.add_argument("--rig", default="sim", metavar="RIG",
+                     help="sim: emulated drives + twin physics + rendered camera (default); sim-lab: the same "
+                          "with the drives in their own process behind an emulated slcan adapter; lab: the real "
+                          "hand (config/rigs/RIG.yaml)")
     run.add_argument("--grasp-angle", type=float, required=True, metavar="DEG", help="Operation 1 joint angle")
     run.add_argument("--step", type=float, default=0.1, metavar="DEG", help="basic motion, deg (default 0.1)")
     run.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")

@@ -68,6 +68,7 @@ class HandConfig:
     interface: str = "virtual"
     channel: str = "lmee-sim"
     bitrate: int = 1_000_000
+    options: Mapping[str, object] = field(default_factory=dict)   # further python-can Bus arguments
     nodes: Mapping[str, int] = field(default_factory=lambda: {"right": 1, "left": 2})
     steps_per_rev: int = 200
     microsteps: int = 16
@@ -123,6 +124,8 @@ class HandConfig:
                 bad(f"hand.{key}", f"must be a positive number, got {v!r}")
         if not isinstance(self.bitrate, int) or isinstance(self.bitrate, bool) or self.bitrate <= 0:
             bad("can.bitrate", f"must be a positive integer, got {self.bitrate!r}")
+        if not isinstance(self.options, Mapping) or not all(isinstance(k, str) for k in self.options):
+            bad("can.options", f"must map python-can Bus argument names to values, got {self.options!r}")
         if not isinstance(self.interface, str) or not self.interface:
             bad("can.interface", "must name a python-can interface (socketcan, pcan, kvaser, virtual, ...)")
 
@@ -136,7 +139,7 @@ class HandConfig:
                                       f"[{lo:g}, {hi:g}] deg (hand.limits_deg.{finger}); nothing was sent")
 
 
-_CAN_KEYS = ("interface", "channel", "bitrate")
+_CAN_KEYS = ("interface", "channel", "bitrate", "options")
 
 
 def hand_config_from_mapping(rig: Mapping | None, where: str = "rig config") -> HandConfig:

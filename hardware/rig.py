@@ -16,6 +16,7 @@ partial run as ``NAME.failed.mcap``.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import copy
 import logging
 import os
@@ -74,8 +75,13 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
     if kind == "sim":
         from hardware.sim.rig import sim_settings_from_mapping
         sim = sim_settings_from_mapping(raw.get("sim"), where)
-        if hand.interface != "virtual":
-            raise ConfigError(f"{where}: the simulated rig runs on can.interface: virtual, not {hand.interface!r}")
+        if hand.interface not in ("virtual", "slcan"):
+            raise ConfigError(f"{where}: the simulated rig runs on can.interface: virtual (in process) or slcan "
+                              f"(its drives in a process of their own behind an emulated adapter), "
+                              f"not {hand.interface!r}")
+        if hand.interface == "slcan" and hand.channel != "auto":
+            raise ConfigError(f"{where}: can.channel: on the simulated rig with slcan it must be auto (the "
+                              f"emulated adapter's pty), not {hand.channel!r}")
     elif "sim" in raw:
         raise ConfigError(f"{where}: a lab rig has no sim section")
     calibration = dataclass_from_section(CalibrationSettings, raw.get("calibration"), "calibration", where)
@@ -91,6 +97,9 @@ def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
     import yaml
 
     p = Path(path) if path is not None else default_rig_file(rig)
+    if path is None and not p.exists():
+        known = sorted(f.stem for f in p.parent.glob("*.yaml"))
+        raise ConfigError(f"--rig {rig}: no such rig; known: {', '.join(known)}")
     try:
         data = yaml.safe_load(p.read_text())
     except OSError as exc:
@@ -98,7 +107,7 @@ def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
     except yaml.YAMLError:
         raise ConfigError(f"{p}: not valid YAML") from None
     cfg = rig_config_from_mapping(data, overrides, where=str(p))
-    if cfg.kind != rig:
+    if cfg.kind != rig.split("-")[0]:             # sim-lab is a sim rig, lab-2 a lab rig
         raise ConfigError(f"{p}: is a {cfg.kind} rig config, but --rig {rig} was asked for")
     return cfg
 
@@ -128,6 +137,7 @@ class Rig:
         raw["kind"] = self.config.kind
         raw["simulated"] = self.simulated
         raw["config_file"] = self.config.source
+        raw.setdefault("can", {})["channel"] = self.hand.config.channel     # slcan: the pty it opened
         if self.simulated:
             from lmee.provenance import SIMULATED_RIG
             raw["note"] = SIMULATED_RIG
@@ -158,8 +168,11 @@ def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
             from hardware.sim import emulated_drives
             from hardware.sim.rig import SimCamera, SimWorld
             emulator = stack.enter_context(emulated_drives(config.hand.channel, list(config.hand.nodes.values()),
+                                                            transport=config.hand.interface,
                                                             speed=config.sim.speed, **config.sim.faults))
-            hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
+            # slcan: the master opens the emulated adapter's pty with python-can's slcan backend
+            hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
+            hand = stack.enter_context(open_hand(hand_config, recorder=recorder))
             world = SimWorld(params, config.sim, config.hand, emulator)
             camera = stack.enter_context(SimCamera(config.camera, world, config.sim, config.calibration, config.marker))
         else:

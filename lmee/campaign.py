@@ -149,7 +149,7 @@ def acquire_settings(config: dict, run: PlannedRun) -> dict:
     """Rig overrides of one run: the campaign's, its frame rate, and (simulated rig) a seed of
     its own, so repetitions and grasp angles do not share noise and bad frames."""
     out = {**config["rig_set"], "camera.frame_every_steps": config["frame_every_steps"]}
-    if config["rig"] == "sim":
+    if config["rig"] in ("sim", "sim-lab"):
         base = int(config["rig_set"].get("sim.seed", 0))
         out["sim.seed"] = base + 1000 * run.repetition + int(round(10 * run.grasp_angle_deg))
     return out

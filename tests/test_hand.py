@@ -1,7 +1,10 @@
 """The hand over CAN: our driver on emulated CiA 402 drives, an independent canopen master,
 injected faults, limits, and the bus log.
 
-``TestHand`` runs against the emulated drives on a python-can virtual bus; set
+``TestHand`` and the fault cases run against the emulated drives twice: on a python-can
+virtual bus in this process, and in a process of their own behind an emulated slcan
+USB–CAN adapter on a pty, which the master opens with python-can's own ``slcan`` backend
+(``hardware.sim.drive_server``). Set
 ``LMEE_CAN_INTERFACE`` and ``LMEE_CAN_CHANNEL`` (and optionally ``LMEE_CAN_NODES=1,2``) to
 run the same class against a real bus with two drives, which must be free to move a few
 degrees.
@@ -40,22 +43,34 @@ class Recorder:
         self.events.append({"kind": kind, "message": message, "level": level, **fields})
 
 
+TRANSPORTS = ("virtual", "slcan")
+# python-can's slcan backend sleeps 2 s after opening the port by default (for adapters that
+# reset on open); the emulated adapter does not
+_OPTIONS = {"virtual": {}, "slcan": {"sleep_after_open": 0}}
+
+
 def _channel():
     return f"lmee-test-{os.getpid()}-{next(_counter)}"
 
 
-@pytest.fixture
-def bus():
+def _config(emu, **kw) -> HandConfig:
+    """The master's config for an emulator's bus (virtual channel or the adapter's pty)."""
+    return HandConfig(interface=emu.interface, channel=emu.channel, options=_OPTIONS[emu.interface], **kw)
+
+
+@pytest.fixture(params=TRANSPORTS)
+def bus(request):
     """(HandConfig, emulator or None) — the emulated drives unless a real bus is named."""
     if REAL:
+        if request.param != "virtual":
+            pytest.skip("a real bus is named: run once")
         nodes = [int(n) for n in os.environ.get("LMEE_CAN_NODES", "1,2").split(",")]
         cfg = HandConfig(interface=REAL, channel=os.environ["LMEE_CAN_CHANNEL"],
                          nodes={"right": nodes[0], "left": nodes[1]})
         yield cfg, None
         return
-    ch = _channel()
-    with emulated_drives(ch, [1, 2], speed=20.0) as emu:
-        yield HandConfig(channel=ch), emu
+    with emulated_drives(_channel(), [1, 2], transport=request.param, speed=20.0) as emu:
+        yield _config(emu), emu
 
 
 def _states(emu):
@@ -91,7 +106,8 @@ class TestHand:
     def test_out_of_range_is_refused_before_anything_is_sent(self, bus):
         cfg, _ = bus
         rec = Recorder()
-        sniffer = can.Bus(interface=cfg.interface, channel=cfg.channel) if not REAL else None
+        # a second listener on the bus (a serial port has one owner: not on slcan)
+        sniffer = can.Bus(interface=cfg.interface, channel=cfg.channel) if cfg.interface == "virtual" else None
         try:
             with open_hand(cfg, recorder=rec) as hand:
                 hand.enable()
@@ -120,13 +136,12 @@ class TestHand:
                 sniffer.shutdown()
 
 
-def _fault_case(settings, action, expect_node, expect_cause, timeout=5.0):
-    ch = _channel()
+def _fault_case(settings, action, expect_node, expect_cause, transport, timeout=5.0):
     rec = Recorder()
     before = set(threading.enumerate())
     t0 = time.monotonic()
-    with emulated_drives(ch, [1, 2], speed=20.0, **settings) as emu:
-        cfg = HandConfig(channel=ch)
+    with emulated_drives(_channel(), [1, 2], transport=transport, speed=20.0, **settings) as emu:
+        cfg = _config(emu)
         with pytest.raises(HandFault) as info:
             with open_hand(cfg, recorder=rec) as hand:
                 action(hand)
@@ -156,37 +171,42 @@ def _enable_and_move(hand, n=2000):
         hand.move_to(5.0 * (i % 2), -5.0 * (i % 2))
 
 
-def test_fault_drive_never_answers():
-    _fault_case({"silent_nodes": [2]}, lambda h: h.enable(), 2, "no answer")
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_fault_drive_never_answers(transport):
+    _fault_case({"silent_nodes": [2]}, lambda h: h.enable(), 2, "no answer", transport)
 
 
-def test_fault_heartbeat_loss():
-    _, states = _fault_case({"heartbeat_loss_at_s": {1: 12.0}}, _enable_and_move, 1, "heartbeat lost")
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_fault_heartbeat_loss(transport):
+    _, states = _fault_case({"heartbeat_loss_at_s": {1: 12.0}}, _enable_and_move, 1, "heartbeat lost", transport)
 
 
-def test_fault_following_error_emcy():
-    _, states = _fault_case({"following_error_at_s": {2: 12.0}}, _enable_and_move, 2, "EMCY 0x8611")
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_fault_following_error_emcy(transport):
+    _, states = _fault_case({"following_error_at_s": {2: 12.0}}, _enable_and_move, 2, "EMCY 0x8611", transport)
     assert states[2] == "FAULT"
 
 
-def test_fault_refused_state_transition():
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_fault_refused_state_transition(transport):
     _fault_case({"refuse_transition": {1: "OPERATION ENABLED"}}, lambda h: h.enable(), 1,
-                "refused transition to OPERATION ENABLED")
+                "refused transition to OPERATION ENABLED", transport)
 
 
-def test_fault_target_not_reached_in_time():
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_fault_target_not_reached_in_time(transport):
     def act(h):
         h.enable()
         h.move_to(30.0, 30.0, timeout=0.005)
-    _fault_case({}, act, 1, "target not reached")
+    _fault_case({}, act, 1, "target not reached", transport)
 
 
-def test_ctrl_c_stops_both_drives():
-    ch = _channel()
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_ctrl_c_stops_both_drives(transport):
     rec = Recorder()
-    with emulated_drives(ch, [1, 2], speed=1.0) as emu:
+    with emulated_drives(_channel(), [1, 2], transport=transport, speed=1.0) as emu:
         with pytest.raises(KeyboardInterrupt):
-            with open_hand(HandConfig(channel=ch, profile_velocity_deg_s=5.0), recorder=rec) as hand:
+            with open_hand(_config(emu, profile_velocity_deg_s=5.0), recorder=rec) as hand:
                 hand.enable()
                 threading.Timer(0.2, _thread.interrupt_main).start()
                 hand.move_to(30.0, 30.0, timeout=20)          # ~6 s: interrupted
@@ -195,13 +215,13 @@ def test_ctrl_c_stops_both_drives():
     assert [e["message"] for e in rec.events if e["kind"] == "fault"] == ["hand: interrupted (Ctrl-C)"]
 
 
-def test_independent_canopen_master_completes_a_profile_position_move():
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_independent_canopen_master_completes_a_profile_position_move(transport):
     import canopen
 
-    ch = _channel()
-    with emulated_drives(ch, [5], speed=10.0) as emu:
+    with emulated_drives(_channel(), [5], transport=transport, speed=10.0) as emu:
         net = canopen.Network()
-        net.connect(interface="virtual", channel=ch)
+        net.connect(interface=emu.interface, channel=emu.channel, **_OPTIONS[transport])
         try:
             node = canopen.BaseNode402(5, str(EDS_PATH))
             net.add_node(node)

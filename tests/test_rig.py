@@ -236,3 +236,27 @@ def test_lab_rig_config_and_a_missing_camera(tmp_path):
     with pytest.raises(CameraFault, match="cannot open camera"):
         OpenCVCamera(camera_config_from_mapping({"camera": {"backend": "opencv",
                                                             "device": str(tmp_path / "none.mp4")}}))
+
+
+def test_sim_lab_rig_runs_the_full_protocol_over_slcan_as_the_in_process_rig(tmp_path, capsys):
+    """--rig sim-lab: the drives in their own process behind the emulated slcan adapter on a
+    pty, the master on python-can's slcan backend; the same protocol, twin and camera as
+    --rig sim, so with the same seed the extracted poses are the same, and as close to the
+    twin's truth."""
+    runs = {}
+    for rig in ("sim-lab", "sim"):
+        out = tmp_path / f"{rig}.mcap"
+        args = ["rig", "run", "--rig", rig, "--grasp-angle", "4.8", "--step", "0.5", "--set", "sim.speed=50",
+                "--set", "sim.seed=11", "-o", str(out)]
+        if rig == "sim":
+            args[-2:-2] = ["--set", f"can.channel=rig-simlab-{os.getpid()}"]
+        assert main(args) == 0, capsys.readouterr().err
+        runs[rig] = out
+    md = RunReader(runs["sim-lab"]).scan().metadata["rig"]
+    assert md["can"]["interface"] == "slcan" and md["can"]["channel"].startswith("/dev/pts/")
+    a, b = (extract_poses(runs[r]).table for r in ("sim-lab", "sim"))
+    cols = ["op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"]
+    assert len(a) > 500
+    pd.testing.assert_frame_equal(a[cols], b[cols])
+    frames = sum(1 for _ in RunReader(runs["sim-lab"]).messages(["/can/frames"]))
+    assert frames > 4 * 580                                   # the bus traffic is recorded as on the lab

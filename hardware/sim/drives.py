@@ -469,6 +469,7 @@ class DriveEmulator:
             if state not in STATE_BITS:
                 raise ValueError(f"refuse_transition: unknown CiA 402 state {state!r}")
         self.channel = channel
+        self.interface = "virtual"
         self.clock = SimClock(speed)
         self.tick_s = float(tick_s)
         self.silent = {int(n) for n in silent_nodes}
@@ -552,13 +553,25 @@ class DriveEmulator:
 
 
 @contextlib.contextmanager
-def emulated_drives(channel: str, node_ids: list[int], **settings) -> Iterator[DriveEmulator]:
-    """Run emulated CiA 402 drives on the python-can virtual bus ``channel`` until exit.
+def emulated_drives(channel: str, node_ids: list[int], transport: str = "virtual",
+                    **settings) -> Iterator[DriveEmulator]:
+    """Run emulated CiA 402 drives on the python-can virtual bus ``channel`` until exit; or,
+    with ``transport="slcan"``, in a process of their own behind an emulated slcan USB–CAN
+    adapter on a pty (:mod:`hardware.sim.drive_server`; ``channel`` is then unused). Either
+    way the result's ``interface`` and ``channel`` are what the master connects to.
 
     Settings: ``speed`` (emulator clock factor, default 1), ``silent_nodes``,
     ``heartbeat_loss_at_s``, ``following_error_at_s``, ``refuse_transition`` (see the
     module docstring), ``tick_s`` (scheduling granularity while moving, wall seconds).
     """
+    if transport == "slcan":
+        from hardware.sim.drive_server import remote_drives
+
+        with remote_drives(node_ids, **settings) as rd:
+            yield rd
+        return
+    if transport != "virtual":
+        raise ValueError(f"transport must be 'virtual' or 'slcan', got {transport!r}")
     emu = DriveEmulator(channel, node_ids, **settings)
     emu.start()
     try:

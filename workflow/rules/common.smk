@@ -19,7 +19,7 @@ config.update(_validated)
 
 R = f"{config['results']}/{config['campaign']}"
 ARCHIVE = config["archive"] is not None
-SIMULATED = (config["rig"] == "sim") and not ARCHIVE
+SIMULATED = config["rig"] in ("sim", "sim-lab") and not ARCHIVE
 CONFIG_HASH = config_hash(_validated)
 # the analysis rules carry this as a parameter, so a change of lmee's code reruns them (the
 # profiles' rerun triggers leave out "code", which sees the rule scripts only); acquisition

@@ -17,8 +17,9 @@ properties:
     type: string
     default: results
   rig:
-    description: sim (emulated drives, twin physics, rendered camera) or lab (the real hand).
-    enum: [sim, lab]
+    description: sim (emulated drives, twin physics, rendered camera), sim-lab (the same, the drives
+      in their own process behind an emulated slcan USB-CAN adapter) or lab (the real hand).
+    enum: [sim, sim-lab, lab]
     default: sim
   rig_config:
     description: Rig config file; null for config/rigs/<rig>.yaml.
