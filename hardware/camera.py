@@ -39,6 +39,12 @@ class CameraConfig:
     grab_retries : failed grabs in a row before the camera is declared faulty.
     calibration_frame : ``auto`` (the sim camera renders one; a lab camera: none),
         ``ask`` (prompt the operator to lay the board, then grab), or ``none``.
+    latency_s : opencv: the longest time from an exposure's start to its frame's arrival
+        (exposure, read-out, encoding, transport). A grab returns the first frame that
+        arrives at least this long after the grab was asked for, so its exposure began
+        after it (OpenCV's and the stream's buffers hold older frames). None: a plain
+        ``read()``, which may hand out a frame from before the last move.
+    grab_timeout_s : opencv: how long a grab waits for such a frame.
     """
 
     backend: str = "sim"
@@ -49,6 +55,8 @@ class CameraConfig:
     frame_every_steps: int = 1
     grab_retries: int = 3
     calibration_frame: str = "auto"
+    latency_s: float | None = 0.1
+    grab_timeout_s: float = 2.0
 
     def __post_init__(self):
         if self.backend not in CAMERA_BACKENDS:
@@ -59,6 +67,12 @@ class CameraConfig:
                 raise ValueError(f"camera.{k} must be a positive integer, got {v!r}")
         if isinstance(self.grab_retries, bool) or not isinstance(self.grab_retries, int) or self.grab_retries < 0:
             raise ValueError(f"camera.grab_retries must be an integer >= 0, got {self.grab_retries!r}")
+        if self.latency_s is not None and (isinstance(self.latency_s, bool) or not isinstance(
+                self.latency_s, (int, float)) or self.latency_s < 0):
+            raise ValueError(f"camera.latency_s must be seconds >= 0 or null, got {self.latency_s!r}")
+        if isinstance(self.grab_timeout_s, bool) or not isinstance(self.grab_timeout_s, (int, float)) \
+                or not self.grab_timeout_s > 0:
+            raise ValueError(f"camera.grab_timeout_s must be seconds > 0, got {self.grab_timeout_s!r}")
         if self.calibration_frame not in ("auto", "ask", "none"):
             raise ValueError(f"camera.calibration_frame must be auto, ask or none, got {self.calibration_frame!r}")
 
@@ -103,7 +117,13 @@ class Camera:
 
 
 class OpenCVCamera(Camera):
-    """A camera through ``cv2.VideoCapture`` (USB device index or stream URL)."""
+    """A camera through ``cv2.VideoCapture`` (USB device index or stream URL).
+
+    With ``camera.latency_s`` set (the default) a thread reads the capture continuously and
+    keeps the newest frame with its arrival time; :meth:`grab` waits for a frame that
+    arrived ``latency_s`` or more after it was called, i.e. one exposed after the hand
+    stopped, never one from OpenCV's buffer. ``last_arrival`` is that frame's arrival
+    (``time.monotonic``)."""
 
     def __init__(self, config: CameraConfig):
         import cv2
@@ -116,11 +136,55 @@ class OpenCVCamera(Camera):
         self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, config.height_px)
         if config.exposure is not None:
             self._cap.set(cv2.CAP_PROP_EXPOSURE, float(config.exposure))
+        self.last_arrival = None
+        self._reader = None
+        if config.latency_s is not None:
+            import threading
+            self._cond = threading.Condition()
+            self._latest = None                 # (arrival, frame)
+            self._failures = 0
+            self._closing = False
+            self._reader = threading.Thread(target=self._read_loop, name="opencv-camera-reader", daemon=True)
+            self._reader.start()
+
+    def _read_loop(self) -> None:
+        while not self._closing:
+            ok, frame = self._cap.read()
+            now = time.monotonic()
+            with self._cond:
+                if ok and frame is not None:
+                    self._latest, self._failures = (now, frame), 0
+                else:
+                    self._failures += 1
+                self._cond.notify_all()
+            if not ok:
+                time.sleep(0.02)
+
+    def _fresh(self) -> np.ndarray | None:
+        """The first frame to arrive ``latency_s`` after now (None on a timeout)."""
+        asked = time.monotonic()
+        due, deadline = asked + self.config.latency_s, asked + self.config.grab_timeout_s
+        with self._cond:
+            while True:
+                if self._latest is not None and self._latest[0] >= due:
+                    self.last_arrival = self._latest[0]
+                    return self._latest[1]
+                left = deadline - time.monotonic()
+                if left <= 0 or self._failures > 50:
+                    return None
+                self._cond.wait(min(left, 0.1))
 
     def grab(self) -> np.ndarray:
         import cv2
 
         for attempt in range(self.config.grab_retries + 1):
+            if self._reader is not None:
+                frame = self._fresh()
+                if frame is not None:
+                    return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+                log.warning("camera: no fresh frame within %.1f s (attempt %d of %d)", self.config.grab_timeout_s,
+                            attempt + 1, self.config.grab_retries + 1)
+                continue
             ok, frame = self._cap.read()
             if ok and frame is not None:
                 return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
@@ -142,6 +206,9 @@ class OpenCVCamera(Camera):
         return frame
 
     def _close(self) -> None:
+        if self._reader is not None:
+            self._closing = True
+            self._reader.join(timeout=self.config.grab_timeout_s + 1)
         self._cap.release()
 
 

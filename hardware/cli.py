@@ -61,6 +61,33 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_rig_check(args: argparse.Namespace) -> int:
+    import json
+
+    from hardware.check import check_rig, format_lines
+    from hardware.rig import load_rig_config
+    from lmee.model.params import PARAMETER_KEYS, load_params, parse_overrides
+
+    overrides = parse_overrides(args.set)
+    hand_keys = {k: v for k, v in overrides.items() if k in PARAMETER_KEYS}
+    cfg = load_rig_config(args.rig, args.config, {k: v for k, v in overrides.items() if k not in hand_keys})
+    from lmee.lab.riglock import RigBusy
+    try:
+        lines = check_rig(cfg, load_params(args.params, hand_keys))
+    except RigBusy as exc:
+        print(f"lmee rig check: {exc}; check when it is free", file=sys.stderr)
+        return 3
+    failed = [line for line in lines if not line.ok]
+    if args.json:
+        print(json.dumps({"rig": args.rig, "config": cfg.source, "ok": not failed,
+                          "lines": [line.to_dict() for line in lines]}, indent=1))
+    else:
+        print(format_lines(lines))
+        print(f"lmee rig check: {args.rig}: " + (f"{len(failed)} FAIL of {len(lines)} checks" if failed
+                                                  else f"all {len(lines)} checks ok"))
+    return 1 if failed else 0
+
+
 def add_parser(sub) -> None:
     rig = sub.add_parser("rig", help="run the protocol on a rig (simulated or lab)",
                          description="Drive the hand through the paper's protocol and record a run file.")
@@ -84,3 +111,12 @@ def add_parser(sub) -> None:
                      help="camera frames per second sent to the viewer at most (default 10)")
     run.add_argument("-o", "--output", required=True, metavar="RUN.mcap", help="run file (never overwritten)")
     run.set_defaults(func=_cmd_rig_run, command="rig run")
+    chk = rsub.add_parser("check", help="preflight: is the rig fit to run? (CAN, drives, limits, camera)",
+                          description="One line per check, ok or FAIL with a hint for the fix; exit 1 on any FAIL. "
+                                      "On the simulated rigs the emulators are started and checked as a lab is.")
+    chk.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
+    chk.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    chk.add_argument("--params", metavar="FILE", help="hand parameters (default config/hand.yaml)")
+    chk.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+    chk.add_argument("--json", action="store_true", help="the lines as JSON (for the queue worker)")
+    chk.set_defaults(func=_cmd_rig_check, command="rig check")

@@ -166,7 +166,7 @@ def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
         world = emulator = None
         if config.kind == "sim":
             from hardware.sim import emulated_drives
-            from hardware.sim.rig import SimCamera, SimWorld
+            from hardware.sim.rig import SimWorld, open_sim_camera
             emulator = stack.enter_context(emulated_drives(config.hand.channel, list(config.hand.nodes.values()),
                                                             transport=config.hand.interface,
                                                             speed=config.sim.speed, **config.sim.faults))
@@ -174,7 +174,7 @@ def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
             hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
             hand = stack.enter_context(open_hand(hand_config, recorder=recorder))
             world = SimWorld(params, config.sim, config.hand, emulator)
-            camera = stack.enter_context(SimCamera(config.camera, world, config.sim, config.calibration, config.marker))
+            camera = stack.enter_context(open_sim_camera(config, world))
         else:
             hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
             camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))

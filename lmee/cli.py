@@ -279,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="lmee: %(message)s", stream=sys.stderr)
+    for chatty in ("canopen", "can"):     # every SDO transfer and NMT change at INFO: only their warnings
+        logging.getLogger(chatty).setLevel(logging.WARNING)
     try:
         return args.func(args)
     except InputError as exc:

@@ -5,9 +5,10 @@ from __future__ import annotations
 __all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line"]
 
 #: what the simulated rig is, for reports, run-file metadata and logs (the brief: "say so plainly")
-SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a python-can virtual bus, twin "
+SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a python-can virtual bus (or, as "
+                 "sim-lab, in their own process behind an emulated slcan USB-CAN adapter), twin "
                  "physics (virtual-spring fingertips, sticking contact patches, gear backlash; not the LMEE solver "
-                 "it is compared with) and a rendered camera; not a physical hand. Everything downstream of the "
+                 "it is compared with) and a rendered camera (sim-lab: served as an MJPEG stream read through OpenCV); not a physical hand. Everything downstream of the "
                  "bus and the camera is the code a lab runs on its own hand.")
 
 #: the same, in one line for footers and tables

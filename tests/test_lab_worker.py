@@ -72,8 +72,9 @@ def _history(d: Path) -> list:
 
 
 def test_failure_policies_and_retries(tmp_path):
-    """A drive that never answers fails acquisition at once: continue with one retry runs it
-    twice and goes on; the next item under stop halts the worker and is at the front again."""
+    """A drive that never answers fails the item at the preflight (`lmee rig check`, before
+    any job): continue with one retry runs it twice and goes on; the next item under stop
+    halts the worker and is at the front again."""
     silent = {"rig_set": {"sim.faults": "{silent_nodes: [2]}"}}
     a = _campaign(tmp_path, "fail-a", angles=(4.8,), **silent)
     b = _campaign(tmp_path, "fail-b", angles=(4.8,), **silent)
@@ -84,12 +85,14 @@ def test_failure_policies_and_retries(tmp_path):
     assert w.returncode == 1, out
     h = _history(tmp_path)
     assert [(x["id"], x["status"]) for x in h] == [(ia, "failed"), (ia, "failed"), (ib, "failed")]
-    assert all("acquire" in x["failed_jobs"] for x in h)
+    assert all(x["failed_jobs"] == [] and "rig check failed: node 2 (left) answers: no answer" in x["message"]
+               for x in h)
     assert "retrying" in h[0]["message"] and "policy stop" in h[2]["message"]
+    assert not (tmp_path / "results").exists()                       # nothing ran
     pending = json.loads(_lmee(tmp_path, "queue", "list", "--json").stdout)
     assert [(p["id"], p["status"]) for p in pending] == [(ib, "pending")]
     log = Path(h[0]["log"]).read_text()
-    assert "no answer reading device type" in log                   # the hand's own one-line reason
+    assert "FAIL  node 2 (left) answers" not in log and '"name": "node 2 (left) answers"' in log   # the check's JSON
 
 
 def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):

@@ -238,25 +238,42 @@ def test_lab_rig_config_and_a_missing_camera(tmp_path):
                                                             "device": str(tmp_path / "none.mp4")}}))
 
 
-def test_sim_lab_rig_runs_the_full_protocol_over_slcan_as_the_in_process_rig(tmp_path, capsys):
+def _truth_error(path):
+    """Max |extracted − twin's truth| of a run's usable frames: (x mm, y mm, θ deg)."""
+    res = extract_poses(path)
+    t_truth, truth = _truth_by_time(path)
+    start = RunReader(path).scan().metadata["run"]["start_ns"]
+    t_frames = start + np.round(res.table["t_s"].to_numpy() * 1e9).astype(np.int64)
+    idx = np.clip(np.searchsorted(t_truth, t_frames), 0, len(t_truth) - 1)
+    assert np.abs(t_truth[idx] - t_frames).max() < 1000
+    ok = res.table["ok"].to_numpy()
+    return res.table, np.abs(res.table[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()[ok] - truth[idx][ok]).max(axis=0)
+
+
+def test_sim_lab_rig_runs_the_full_protocol_over_slcan_and_mjpeg(tmp_path, capsys):
     """--rig sim-lab: the drives in their own process behind the emulated slcan adapter on a
-    pty, the master on python-can's slcan backend; the same protocol, twin and camera as
-    --rig sim, so with the same seed the extracted poses are the same, and as close to the
+    pty (python-can's slcan backend), the camera an MJPEG stream read by the OpenCV backend;
+    the same protocol and twin as --rig sim, so the same joints, and poses as close to the
     twin's truth."""
     runs = {}
     for rig in ("sim-lab", "sim"):
         out = tmp_path / f"{rig}.mcap"
-        args = ["rig", "run", "--rig", rig, "--grasp-angle", "4.8", "--step", "0.5", "--set", "sim.speed=50",
-                "--set", "sim.seed=11", "-o", str(out)]
+        args = ["rig", "run", "--rig", rig, "--grasp-angle", "4.8", "--step", "1.0", "--set", "sim.speed=50",
+                "--set", "sim.seed=11", "--set", "camera.frame_every_steps=2", "--set", "sim.bad_frame_rate=0",
+                "-o", str(out)]
         if rig == "sim":
             args[-2:-2] = ["--set", f"can.channel=rig-simlab-{os.getpid()}"]
         assert main(args) == 0, capsys.readouterr().err
         runs[rig] = out
     md = RunReader(runs["sim-lab"]).scan().metadata["rig"]
     assert md["can"]["interface"] == "slcan" and md["can"]["channel"].startswith("/dev/pts/")
-    a, b = (extract_poses(runs[r]).table for r in ("sim-lab", "sim"))
-    cols = ["op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"]
-    assert len(a) > 500
-    pd.testing.assert_frame_equal(a[cols], b[cols])
+    assert md["camera"]["backend"] == "opencv"
+    (a, err_lab), (b, err_sim) = (_truth_error(runs[r]) for r in ("sim-lab", "sim"))
+    assert len(a) == len(b) > 100
+    pd.testing.assert_frame_equal(a[["op", "cycle", "theta_r_deg", "theta_l_deg"]],
+                                  b[["op", "cycle", "theta_r_deg", "theta_l_deg"]])
+    assert err_lab[:2].max() < 0.02 and err_lab[2] < 0.05, err_lab        # in-process: ~0.004 mm, 0.015 deg
+    assert err_sim[:2].max() < 0.02 and err_sim[2] < 0.05, err_sim
+    print(f"extraction against the twin's truth: sim-lab {err_lab.round(4)}, sim {err_sim.round(4)} (mm, mm, deg)")
     frames = sum(1 for _ in RunReader(runs["sim-lab"]).messages(["/can/frames"]))
-    assert frames > 4 * 580                                   # the bus traffic is recorded as on the lab
+    assert frames > 4 * 290                                   # the bus traffic is recorded as on the lab

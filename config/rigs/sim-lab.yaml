@@ -2,7 +2,8 @@
 # behind an emulated USB-CAN adapter speaking slcan (Lawicel) on a pseudo-terminal, as a
 # CANable or USBtin appears; the master opens it with python-can's own slcan backend, as a
 # lab does (can.interface: slcan, can.channel: /dev/ttyACM0 there). Frames take their
-# transmission time at the bit rate. Otherwise as sim.yaml.
+# transmission time at the bit rate. The camera is served as an MJPEG stream on 127.0.0.1
+# and read by the lab's OpenCV backend (cv2.VideoCapture). Otherwise as sim.yaml.
 kind: sim
 can:
   interface: slcan            # python-can interface
@@ -25,12 +26,14 @@ hand:
   sdo_timeout_s: 0.3
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 3.0
-camera:
-  backend: sim
+camera:                       # the lab's OpenCV backend on the rendered camera's MJPEG stream
+  backend: opencv
+  device: auto                # http://127.0.0.1:PORT/stream of the stream below, chosen when the rig opens
   width_px: 640
   height_px: 480
   frame_every_steps: 1        # a frame after every basic motion
-  calibration_frame: auto     # the simulated camera renders a checkerboard before the run
+  calibration_frame: auto     # the stream shows the checkerboard for one fresh frame before the run
+  latency_s: 0.06             # exposure start -> arrival, at most: a grab waits for a frame arriving this much later
 calibration:                  # the checkerboard (inner corners) and lens model fitted from it
   board_cols: 9               # (the simulated camera renders this board)
   board_rows: 7
@@ -46,6 +49,7 @@ sim:
     friction: 0.3
     backlash_deg: 0.1
   twin_hand: {}               # the twin's own geometry, e.g. {L_mm: 83.0}; default: config/hand.yaml
+  stream: {fps: 30.0, latency_s: 0.03, quality: 95}   # the MJPEG-over-HTTP camera on 127.0.0.1
   camera:                     # pinhole model of the simulated camera
     f_px: 1800.0
     k1: -0.08

@@ -28,7 +28,12 @@ Injectable faults (keyword settings of :func:`emulated_drives`):
   would enter that state;
 * ``warning_at_s={id: [t0, t1]}`` — from t0 to t1 the drive warns (not a fault): EMCY
   0x4210 (temperature) with error register 0 and statusword bit 7 (warning) at t0, EMCY
-  0x0000 (no error) at t1; it keeps running.
+  0x0000 (no error) at t1; it keeps running;
+* ``no_heartbeat=[id]`` — the drive answers SDO and PDO but its heartbeat producer never
+  sends (a producer time that does not stick);
+* ``error_register={id: code}`` — the drive boots with an error recorded: error register
+  0x1001 = 0x01 (generic) and ``code`` in its pre-defined error field 0x1003 (a drive
+  that faulted before this power cycle and kept its error history).
 
 Times are on the emulator's clock: seconds since the drives started, times ``speed``.
 """
@@ -455,13 +460,14 @@ class DriveEmulator:
 
     def __init__(self, channel: str, node_ids: list[int], speed: float = 1.0,
                  silent_nodes=(), heartbeat_loss_at_s=None, following_error_at_s=None,
-                 refuse_transition=None, warning_at_s=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
+                 refuse_transition=None, warning_at_s=None, error_register=None, no_heartbeat=(), tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
         ids = [int(n) for n in node_ids]
         if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
             raise ValueError(f"node_ids must be distinct CANopen node ids 1..127, got {node_ids!r}")
         for name, mapping in (("heartbeat_loss_at_s", heartbeat_loss_at_s),
                               ("following_error_at_s", following_error_at_s),
-                              ("refuse_transition", refuse_transition), ("warning_at_s", warning_at_s)):
+                              ("refuse_transition", refuse_transition), ("warning_at_s", warning_at_s),
+                              ("error_register", error_register)):
             for n in (mapping or {}):
                 if int(n) not in ids:
                     raise ValueError(f"{name}: node {n} is not one of the emulated nodes {ids}")
@@ -480,6 +486,14 @@ class DriveEmulator:
                         (refuse_transition or {}).get(n), tuple(map(float, w)) if w else None)
             self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
             self.drives[n].on_change = self.kick
+            if n in {int(k) for k in no_heartbeat}:
+                self.drives[n].node.nmt.start_heartbeat = lambda *_: None
+            code = {int(k): v for k, v in (error_register or {}).items()}.get(n)
+            if code is not None:
+                d = self.drives[n]
+                d._store(0x1001, 0, 0x01)
+                d._store(0x1003, 0, 1)
+                d._store(0x1003, 1, int(code))
         self.network = None
         self._stop = threading.Event()
         self._wake = threading.Event()

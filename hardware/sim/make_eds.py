@@ -5,7 +5,9 @@
 The objects are those a CiA 402 stepper drive in Profile Position mode offers (CiA 301
 communication objects, CiA 402 device profile objects), with the default PDO mapping:
 RPDO1 = controlword + target position, TPDO1 = statusword + position actual value
-(event-driven, event timer 20 ms), TPDO2 = mode display + velocity actual.
+(event-driven, event timer 20 ms), TPDO2 = mode display + velocity actual. Homing mode (6):
+method 0x6098, speeds 0x6099, acceleration 0x609A, home offset 0x607C, the home switch on
+digital input 0x60FD bit 2. The pre-defined error field 0x1003 lists active errors.
 """
 
 from __future__ import annotations
@@ -35,7 +37,11 @@ VARS = [  # index, name, type, access, default, pdo-mappable
     (0x6083, "Profile acceleration", U32, "rw", "200000", 0),
     (0x6084, "Profile deceleration", U32, "rw", "200000", 0),
     (0x6085, "Quick stop deceleration", U32, "rw", "1000000", 0),
-    (0x6502, "Supported drive modes", U32, "ro", "0x00000001", 0),
+    (0x6502, "Supported drive modes", U32, "ro", "0x00000021", 0),   # profile position, homing
+    (0x607C, "Home offset", I32, "rw", "0", 0),
+    (0x6098, "Homing method", I8, "rw", "37", 0),
+    (0x609A, "Homing acceleration", U32, "rw", "200000", 0),
+    (0x60FD, "Digital inputs", U32, "ro", "0", 1),
 ]
 
 
@@ -71,6 +77,11 @@ RECORDS = [
     _pdo_comm(0x1801, "TPDO2 communication parameter", "$NODEID+0x280", 255, 100),
     _pdo_map(0x1A00, "TPDO1 mapping parameter", ["0x60410010", "0x60640020"]),
     _pdo_map(0x1A01, "TPDO2 mapping parameter", ["0x60610008", "0x606C0020"]),
+    (0x1003, "Pre-defined error field", [("Number of errors", U8, "rw", "0"),
+                                         *((f"Standard error field {k}", U32, "ro", "0") for k in range(1, 5))]),
+    (0x6099, "Homing speeds", [("Highest sub-index supported", U8, "ro", "2"),
+                               ("Speed during search for switch", U32, "rw", "20000"),
+                               ("Speed during search for zero", U32, "rw", "2000")]),
     (0x607D, "Software position limit", [("Highest sub-index supported", U8, "ro", "2"),
                                          ("Min position limit", I32, "rw", "-2147483648"),
                                          ("Max position limit", I32, "rw", "2147483647")]),

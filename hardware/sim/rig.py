@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.camera import Camera, CameraConfig
+from hardware.camera import Camera, CameraConfig, OpenCVCamera
 from hardware.sim.camera import PinholeCamera, Scene, render_checkerboard, render_marker
 from hardware.sim.twin import TwinPhysics, TwinSettings
 from lmee.errors import ConfigError
@@ -25,9 +25,19 @@ from lmee.config import check_section, dataclass_from_section
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SimSettings", "SimCamera", "SimWorld", "sim_settings_from_mapping"]
+__all__ = ["SimSettings", "StreamSettings", "SimCamera", "SimStreamCamera", "SimWorld", "open_sim_camera",
+           "sim_settings_from_mapping"]
 
 BAD_KINDS = ("dropped", "overexposed", "occluded")
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """``sim.stream``: the rendered camera as an MJPEG stream (``camera.backend: opencv``)."""
+
+    fps: float = 30.0
+    latency_s: float = 0.03           # exposure start → frame sent
+    quality: int = 95                 # JPEG
 
 
 @dataclass(frozen=True)
@@ -41,12 +51,13 @@ class SimSettings:
     twin_hand: dict = field(default_factory=dict)      # twin geometry overrides, e.g. {"L_mm": 83.0}
     camera: PinholeCamera = PinholeCamera()
     scene: Scene = Scene()
+    stream: StreamSettings = StreamSettings()
     faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
     lights_off_s: tuple | None = None                   # [start, end] s after the camera opens: dark frames
 
     def __post_init__(self):
         allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition",
-                   "warning_at_s"}
+                   "warning_at_s", "error_register", "no_heartbeat"}
         if not isinstance(self.faults, dict) or not set(self.faults) <= allowed:
             raise ValueError(f"sim.faults may set {', '.join(sorted(allowed))}")
         if isinstance(self.speed, bool) or not (isinstance(self.speed, (int, float)) and self.speed > 0):
@@ -63,9 +74,9 @@ class SimSettings:
 
 
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
-    """The ``sim`` section, its sub-sections ``twin``, ``camera``, ``scene`` as their dataclasses."""
+    """The ``sim`` section, its sub-sections ``twin``, ``camera``, ``scene``, ``stream`` as their dataclasses."""
     sec = check_section(sec, SimSettings, "sim", where)
-    for name, cls in (("twin", TwinSettings), ("camera", PinholeCamera), ("scene", Scene)):
+    for name, cls in (("twin", TwinSettings), ("camera", PinholeCamera), ("scene", Scene), ("stream", StreamSettings)):
         sec[name] = dataclass_from_section(cls, sec.get(name), f"sim.{name}", where)
     return dataclass_from_section(SimSettings, sec, "sim", where)
 
@@ -189,3 +200,54 @@ class SimCamera(Camera):
             c0 = max(col - 30, 0)
             img[: self.camera.height_px * 2 // 3, c0:c0 + 60] = 30
         return img
+
+
+class SimStreamCamera(OpenCVCamera):
+    """The lab's OpenCV backend on the rendered camera served as an MJPEG stream
+    (:class:`hardware.sim.mjpeg.MjpegServer`, started here on 127.0.0.1). Only the
+    calibration frame is the simulator's: ``calibration_frame: auto`` has the stream show the
+    checkerboard (an operator laying the board), grabs a fresh frame of it, and takes it away."""
+
+    def __init__(self, config: CameraConfig, source: SimCamera, stream: StreamSettings):
+        from hardware.sim.mjpeg import MjpegServer
+
+        self.source = source
+        self.server = MjpegServer(source.grab, truth=source.world.truth, fps=stream.fps, latency_s=stream.latency_s,
+                                  quality=stream.quality, board=source.calibration_frame).start()
+        try:
+            super().__init__(dataclasses.replace(config, device=self.server.url))
+        except BaseException:
+            self.server.stop()
+            raise
+
+    @property
+    def world(self):
+        return self.source.world
+
+    @property
+    def bad(self):
+        return self.source.bad
+
+    def calibration_frame(self):
+        if self.config.calibration_frame != "auto":
+            return super().calibration_frame()
+        self.server.show_board(True)
+        try:
+            return self.grab()
+        finally:
+            self.server.show_board(False)
+
+    def _close(self) -> None:
+        try:
+            super()._close()
+        finally:
+            self.server.stop()
+
+
+def open_sim_camera(config, world: SimWorld) -> Camera:
+    """The simulated rig's camera for a rig config: the renderer itself (``camera.backend:
+    sim``), or the lab's OpenCV backend reading the renderer's MJPEG stream (``opencv``)."""
+    source = SimCamera(config.camera, world, config.sim, config.calibration, config.marker)
+    if config.camera.backend == "opencv":
+        return SimStreamCamera(config.camera, source, config.sim.stream)
+    return source

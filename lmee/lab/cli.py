@@ -155,7 +155,8 @@ def _cmd_run(args) -> int:
 
     q = Queue(args.queue)
     try:
-        w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config), live=args.live)
+        w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config), live=args.live,
+                   rig_check=not args.no_rig_check)
         code = w.run(until_empty=args.until_empty)
     finally:
         q.close()
@@ -279,6 +280,8 @@ def add_parsers(sub) -> None:
     w.add_argument("--lab-config", metavar="FILE", help="lab settings (default config/lab.yaml): notify")
     w.add_argument("--live", metavar="[HOST:]PORT", help="each run serves the live view for Foxglove there "
                    "(host default 127.0.0.1)")
+    w.add_argument("--no-rig-check", action="store_true", help="skip `lmee rig check` before each item that "
+                   "acquires (default: an item whose rig fails the check fails with the check's lines)")
     w.set_defaults(func=_cmd_run)
     for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
                                        ("resume", "paused", None, "start items again"),

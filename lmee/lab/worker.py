@@ -91,7 +91,7 @@ class Worker:
     def __init__(self, queue: Queue, repo: str | os.PathLike, profile: str = "workflow/profiles/default",
                  notify_settings: NotifySettings | None = None, clock=time.time, sleep=time.sleep,
                  poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0,
-                 live: str | None = None):
+                 live: str | None = None, rig_check: bool = True):
         self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
         self.notify_settings = notify_settings
         self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
@@ -99,6 +99,7 @@ class Worker:
         self.dir = queue.path.with_name(queue.path.name + ".d")
         self.status_file = self.dir / "status.json"
         self.live = live                       # [HOST:]PORT: each acquisition serves the live view there
+        self.rig_check = rig_check             # `lmee rig check` before each item that acquires
         self._signal: int | None = None
         self.current = None
 
@@ -212,6 +213,12 @@ class Worker:
         env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
                STATUS_ENV: str(self.status_file), **({"LMEE_LIVE": self.live} if self.live else {})}
         t0 = self.clock()
+        self.queue.set_attempt(attempt, log=str(logf))
+        failed_checks = self._check_rig(item, logf, env) if self.rig_check else []
+        if failed_checks:
+            why = "rig check failed: " + "; ".join(failed_checks)
+            log.error("item %d: %s", item.id, why)
+            return self._failed(item, attempt, None, [], why, logf)
         self.current = {"item": item.id, "attempt": attempt, "name": item.name, "since": t0}
         log.info("item %d (%s): started, log %s", item.id, item.name, logf)
         with open(logf, "ab") as out:
@@ -258,6 +265,33 @@ class Worker:
             return "completed"
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
+        return self._failed(item, attempt, code, failed_jobs, why, logf)
+
+    def _check_rig(self, item, logf: Path, env: dict) -> list[str]:
+        """``lmee rig check --json`` on the item's rig (items that acquire); its FAIL lines."""
+        import yaml
+
+        c = item.config
+        if c.get("archive") is not None:
+            return []
+        cmd = [self.python, "-m", "lmee.cli", "-q", "rig", "check", "--rig", str(c.get("rig", "sim")), "--json"]
+        if c.get("rig_config"):
+            cmd += ["--config", str(c["rig_config"])]
+        for k, v in (c.get("rig_set") or {}).items():
+            cmd += ["--set", f"{k}={v if isinstance(v, str) else yaml.safe_dump(v, default_flow_style=True).strip()}"]
+        p = subprocess.run(cmd, cwd=self.repo, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                           timeout=120)
+        with open(logf, "a") as out:
+            out.write(f"$ {' '.join(cmd)}\n{p.stdout}{p.stderr}")
+        try:
+            doc = json.loads(p.stdout)
+        except ValueError:
+            return [f"lmee rig check exited {p.returncode}: {(p.stderr.strip().splitlines() or ['no output'])[-1]}"]
+        return [f"{x['name']}: {x['detail']}" + (f" (fix: {x['hint']})" if x.get("hint") else "")
+                for x in doc["lines"] if not x["ok"]]
+
+    def _failed(self, item, attempt: int, code, failed_jobs: list, why: str, logf: Path) -> str:
+        """An attempt failed: retry, or the item's policy (stop: back at the front; continue)."""
         if item.attempts + 1 <= item.retries:
             self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; retrying",
                               requeue="front")

@@ -1,0 +1,341 @@
+"""Preflight: ``lmee rig check`` — is the rig fit to run? One line per check, ok or FAIL
+with a hint for the fix.
+
+CAN: the interface opens (an error becomes a sentence a lab understands); per drive, with
+the independent ``canopen`` master and the object dictionary (EDS): it answers (device type
+0x1000), its identity 0x1018 is the dictionary's, its heartbeat arrives at the configured
+period, its error register 0x1001 and pre-defined error field 0x1003 are clear, its CiA 402
+state. The joint limits and gearing: the full protocol at the largest grasp angle stays
+inside the limits and the drives' position range. The camera: it opens, delivers frames of
+the configured size, neither dark nor saturated, the marker is found and measurable, and the
+checkerboard (when the camera shows one) calibrates.
+
+On the simulated rigs the check starts their emulators first and then checks them as it
+checks a lab. The pure parts (:func:`can_open_hint`, :func:`limits_line`,
+:func:`exposure_line`, :func:`marker_line`) take values, not devices.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CheckLine", "check_rig", "can_open_hint", "limits_line", "exposure_line", "marker_line", "format_lines"]
+
+PAPER_MAX_GRASP_DEG = 7.2
+
+
+@dataclass(frozen=True)
+class CheckLine:
+    name: str
+    ok: bool
+    detail: str = ""
+    hint: str = ""
+
+    def text(self) -> str:
+        s = f"{'ok  ' if self.ok else 'FAIL'}  {self.name}: {self.detail}"
+        return s + (f"\n      fix: {self.hint}" if not self.ok and self.hint else "")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def format_lines(lines) -> str:
+    return "\n".join(line.text() for line in lines)
+
+
+# ----------------------------------------------------------------------------- CAN
+
+def can_open_hint(exc: BaseException, interface: str, channel: str, bitrate: int) -> tuple[str, str]:
+    """(what happened, how to fix it) for a CAN bus that does not open."""
+    text = str(exc)
+    code = getattr(exc, "errno", None)
+    cause = exc.__cause__ or exc.__context__
+    code = code if code is not None else getattr(cause, "errno", None)
+    up = f"sudo ip link set {channel} up type can bitrate {bitrate}"
+    if interface == "socketcan":
+        if code == errno.EAFNOSUPPORT or "Address family not supported" in text:
+            return ("this machine's kernel has no SocketCAN (address family AF_CAN not supported)",
+                    "run on the rig's PC, or load the modules: sudo modprobe can can_raw (and the adapter's "
+                    "driver, e.g. gs_usb or peak_usb)")
+        if code == errno.ENODEV or "No such device" in text:
+            return (f"there is no CAN interface {channel!r}",
+                    f"plug in the adapter and bring it up: {up} (ip -details link show lists the interfaces; "
+                    "can.channel names it)")
+        if code == errno.ENETDOWN or "Network is down" in text:
+            return f"CAN interface {channel!r} is down", f"bring it up: {up}"
+    if interface == "slcan":
+        if "could not open port" in text or code == errno.ENOENT or "No such file" in text:
+            return (f"serial port {channel!r} does not exist",
+                    "plug in the USB-CAN adapter and name its port in can.channel (ls /dev/ttyACM* /dev/ttyUSB*)")
+        if code == errno.EACCES or "Permission denied" in text:
+            return (f"no permission to open {channel!r}", "add yourself to the dialout group (sudo usermod -aG "
+                    "dialout $USER) and log in again")
+    if "No module named" in text or "not installed" in text:
+        return text, f"install the python-can backend for {interface!r} (see python-can's interface list)"
+    return f"{type(exc).__name__}: {text}", f"check can.interface ({interface}), can.channel ({channel}) and " \
+                                              "can.bitrate in the rig config"
+
+
+def _od_default(od, index: int, sub: int = 0) -> int:
+    entry = od[index]
+    if sub or not hasattr(entry, "default"):
+        entry = entry[sub]
+    return int(entry.default)
+
+
+def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
+    import canopen
+    from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+    from hardware.cia402 import state_of
+
+    _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, OSError)
+
+    who = f"node {node_id} ({finger})"
+    node = canopen.RemoteNode(node_id, str(eds))
+    node.sdo.RESPONSE_TIMEOUT = hand.sdo_timeout_s
+    net.add_node(node)
+    od = node.object_dictionary
+    wiring = (f"check the node id (hand.nodes.{finger} = {node_id}), the drive's power and its CAN wiring, "
+              f"termination (120 Ω at both ends) and bit rate (can.bitrate = {hand.bitrate})")
+    out = []
+
+    def upload(index, sub=0) -> int:
+        return int.from_bytes(node.sdo.upload(index, sub), "little")
+
+    try:
+        dt = upload(0x1000)
+    except _SDO_ERRORS as exc:
+        return [CheckLine(f"{who} answers", False, f"no answer to SDO 0x1000 within {hand.sdo_timeout_s:g} s "
+                                                  f"({type(exc).__name__})", wiring)]
+    want = _od_default(od, 0x1000)
+    out.append(CheckLine(f"{who} answers", dt == want, f"device type 0x{dt:08X}" +
+                         ("" if dt == want else f", the object dictionary says 0x{want:08X}"),
+                         "" if dt == want else "a different device answers at this node id: check hand.nodes"))
+    try:
+        ident = {name: upload(0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
+    except _SDO_ERRORS as exc:
+        out.append(CheckLine(f"{who} identity 0x1018", False, f"cannot read ({exc})", wiring))
+    else:
+        want = {name: _od_default(od, 0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
+        same = ident == want
+        out.append(CheckLine(f"{who} identity 0x1018", same,
+                             " ".join(f"{k} 0x{v:X}" for k, v in ident.items()) +
+                             ("" if same else "; the EDS says " + " ".join(f"{k} 0x{v:X}" for k, v in want.items())),
+                             "" if same else "the drive is not the one the object dictionary describes: use its "
+                                             "own EDS (hardware/cia402_stepper.eds is the emulated drive's)"))
+    # heartbeat: set the producer time as the driver does, then time what arrives
+    seen: list[float] = []
+    net.subscribe(0x700 + node_id, lambda *_: seen.append(time.monotonic()))
+    period = hand.heartbeat_period_ms / 1000.0
+    try:
+        node.sdo.download(0x1017, 0, int(hand.heartbeat_period_ms).to_bytes(2, "little"))
+    except _SDO_ERRORS:
+        pass                                 # a read-only producer time: what arrives is what counts
+    seen.clear()
+    time.sleep(period * 5.5)
+    if len(seen) < 2:
+        out.append(CheckLine(f"{who} heartbeat", False, f"{len(seen)} heartbeat(s) in {period * 5.5:.2f} s, "
+                                                        f"expected one every {hand.heartbeat_period_ms} ms",
+                             "the drive answers SDO but sends no heartbeat: set its producer time 0x1017 "
+                             "(hand.heartbeat_period_ms) or replace the drive's firmware/settings"))
+    else:
+        got = float(np.median(np.diff(seen)))
+        fine = 0.5 * period <= got <= 1.5 * period
+        out.append(CheckLine(f"{who} heartbeat", fine, f"every {got * 1000:.0f} ms (configured "
+                                                       f"{hand.heartbeat_period_ms} ms)",
+                             "" if fine else "the producer time 0x1017 does not stick: check the drive's settings"))
+    try:
+        er = upload(0x1001)
+        n_err = upload(0x1003, 0)
+        errors = [upload(0x1003, k) for k in range(1, min(n_err, 4) + 1)]
+    except _SDO_ERRORS as exc:
+        out.append(CheckLine(f"{who} error register", False, f"cannot read 0x1001/0x1003 ({exc})", wiring))
+    else:
+        out.append(CheckLine(f"{who} error register 0x1001", er == 0, f"0x{er:02X}",
+                             "" if er == 0 else "the drive reports an error: find its cause (0x1003 below), "
+                                                "then fault-reset or power-cycle the drive"))
+        out.append(CheckLine(f"{who} error field 0x1003", n_err == 0,
+                             "empty" if n_err == 0 else f"{n_err} error(s): " + ", ".join(f"0x{e:08X}" for e in errors),
+                             "" if n_err == 0 else "read the codes in the drive's manual; clear the history by "
+                                                   "writing 0 to 0x1003 sub 0 once the cause is fixed"))
+    try:
+        sw = upload(0x6041)
+    except _SDO_ERRORS as exc:
+        out.append(CheckLine(f"{who} state", False, f"cannot read the statusword ({exc})", wiring))
+    else:
+        state = state_of(sw)
+        bad = state in ("FAULT", "FAULT REACTION ACTIVE")
+        out.append(CheckLine(f"{who} state", not bad, f"{state} (statusword 0x{sw:04X})",
+                             "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else ""))
+    return out
+
+
+def can_lines(hand, eds=None) -> list[CheckLine]:
+    """The CAN checks on ``hand`` (a HandConfig whose channel is the one to open)."""
+    import canopen
+
+    from hardware.sim import EDS_PATH
+
+    eds = eds or EDS_PATH
+    net = canopen.Network()
+    try:
+        net.connect(interface=hand.interface, channel=hand.channel, bitrate=hand.bitrate, **dict(hand.options))
+    except Exception as exc:      # noqa: BLE001 — every backend raises its own; the line says which
+        what, fix = can_open_hint(exc, hand.interface, hand.channel, hand.bitrate)
+        return [CheckLine(f"CAN interface {hand.interface}:{hand.channel} opens", False, what, fix)]
+    out = [CheckLine(f"CAN interface {hand.interface}:{hand.channel} opens", True, f"{hand.bitrate} bit/s")]
+    try:
+        for finger, node_id in hand.nodes.items():
+            out += _node_lines(net, finger, node_id, hand, eds)
+    finally:
+        net.disconnect()
+    return out
+
+
+# ----------------------------------------------------------------------------- limits
+
+def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: float = 0.1) -> CheckLine:
+    """The full protocol at ``grasp_angle_deg`` against the joint limits and the drives'
+    32-bit position range (gearing)."""
+    from lmee.protocol import joint_path, paper_protocol
+
+    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    problems = []
+    for finger, angles in (("right", path.theta_r_deg), ("left", path.theta_l_deg)):
+        lo, hi = hand.limits_deg[finger]
+        a, b = float(np.min(angles)), float(np.max(angles))
+        if a < lo or b > hi:
+            problems.append(f"{finger} needs [{a:g}, {b:g}] deg, limits [{lo:g}, {hi:g}]")
+        counts = max(abs(hand.counts_from_deg(finger, a)), abs(hand.counts_from_deg(finger, b)))
+        if counts >= 2 ** 31:
+            problems.append(f"{finger}: {counts} microsteps overflow the drive's 32-bit position")
+    if problems:
+        return CheckLine("joint limits and gearing", False, "; ".join(problems),
+                         "widen hand.limits_deg if the hand allows it, or check steps_per_rev, microsteps, "
+                         "gear_ratio")
+    return CheckLine("joint limits and gearing", True,
+                     f"the protocol at {grasp_angle_deg:g} deg spans right [{np.min(path.theta_r_deg):g}, "
+                     f"{np.max(path.theta_r_deg):g}], left [{np.min(path.theta_l_deg):g}, "
+                     f"{np.max(path.theta_l_deg):g}] deg; {hand.counts_per_deg:.1f} microsteps/deg")
+
+
+# ----------------------------------------------------------------------------- camera
+
+def exposure_line(img: np.ndarray, dark_p99: int = 40, saturated_fraction: float = 0.05) -> CheckLine:
+    """Neither dark (99th percentile below ``dark_p99``) nor saturated (more than
+    ``saturated_fraction`` of the pixels at 255)."""
+    p1, p50, p99 = (float(v) for v in np.percentile(img, [1, 50, 99]))
+    sat = float(np.mean(img >= 255))
+    detail = f"grey levels 1/50/99 % = {p1:.0f}/{p50:.0f}/{p99:.0f}, {100 * sat:.1f} % saturated"
+    if p99 < dark_p99:
+        return CheckLine("camera exposure", False, "dark: " + detail,
+                         "switch the lights on, open the aperture or raise camera.exposure")
+    if sat > saturated_fraction:
+        return CheckLine("camera exposure", False, "saturated: " + detail,
+                         "lower camera.exposure or the light; the marker's edges are lost in white")
+    return CheckLine("camera exposure", True, detail)
+
+
+def marker_line(img: np.ndarray, vision=None) -> CheckLine:
+    from lmee.vision.blob import measure_blob
+
+    m = measure_blob(img, vision)
+    if not m.ok:
+        return CheckLine("marker found and measurable", False, m.reason,
+                         "put the object with its dark marker in view on the light background; vision.threshold "
+                         "sets dark")
+    return CheckLine("marker found and measurable", True, f"{m.area_px:.0f} px at ({m.cx_px:.1f}, {m.cy_px:.1f}), "
+                                                          f"θ {m.theta_deg:+.2f} deg")
+
+
+def camera_lines(camera, config, n_frames: int = 10) -> list[CheckLine]:
+    from lmee.vision.calibration import CalibrationError, calibrate_checkerboard
+
+    out = []
+    frames, t0 = [], time.perf_counter()
+    for _ in range(n_frames):
+        try:
+            img = camera.grab()
+        except Exception as exc:      # noqa: BLE001 — a camera fault is a FAIL line
+            out.append(CheckLine("camera delivers frames", False, str(exc), "check camera.device and the cable"))
+            return out
+        if img is not None:
+            frames.append(img)
+    dt = time.perf_counter() - t0
+    want = (config.camera.height_px, config.camera.width_px)
+    shapes = {f.shape for f in frames}
+    good = len(frames) >= n_frames // 2 and shapes == {want}
+    out.append(CheckLine("camera delivers frames", good,
+                         f"{len(frames)} of {n_frames} frames, {' '.join(f'{s[1]}x{s[0]}' for s in shapes) or 'none'}, "
+                         f"{len(frames) / dt:.1f} frames/s",
+                         "" if good else f"camera.width_px × height_px is {want[1]}x{want[0]}: set the camera's "
+                                         "resolution or the config; dropped frames point at the cable or the bus"))
+    if not frames:
+        return out
+    # one bad frame (a passing arm, a dropped packet) is not a bad camera: the median frame's
+    # exposure, and the marker in most frames
+    img = sorted(frames, key=lambda f: float(f.mean()))[len(frames) // 2]
+    out.append(exposure_line(img))
+    marks = [marker_line(f) for f in frames]
+    good_marks = [m for m in marks if m.ok]
+    out.append(good_marks[0] if len(good_marks) * 2 >= len(marks) else next(m for m in marks if not m.ok))
+    board = None if config.camera.calibration_frame == "ask" else camera.calibration_frame()
+    if board is not None:
+        try:
+            cal = calibrate_checkerboard(board, config.calibration)
+        except CalibrationError as exc:
+            out.append(CheckLine("checkerboard calibrates", False, str(exc),
+                                 "the whole board in view, flat, lit evenly; calibration.board_cols/rows count "
+                                 "inner corners"))
+        else:
+            out.append(CheckLine("checkerboard calibrates", True, f"RMS {cal.rms_px:.3f} px, {cal.mm_per_px:.4f} "
+                                                                  f"mm/px, rotation {cal.rotation_deg:+.2f} deg"))
+    return out
+
+
+# ----------------------------------------------------------------------------- the rig
+
+def check_rig(config, params=None) -> list[CheckLine]:
+    """All the checks of one rig config (see the module docstring); never raises for a
+    faulty rig: every problem is a FAIL line."""
+    from hardware.camera import camera_class
+    from lmee.lab import riglock
+
+    lines: list[CheckLine] = []
+    with contextlib.ExitStack() as stack:
+        # a second master on the bus mid-run would collide with the run's SDO traffic
+        stack.enter_context(riglock.hold(riglock.rig_lock_path(riglock.rig_identity(config.kind, config.raw)),
+                                         "lmee rig check"))
+        hand = config.hand
+        emulator = None
+        if config.kind == "sim":
+            from hardware.sim import emulated_drives
+            emulator = stack.enter_context(emulated_drives(hand.channel, list(hand.nodes.values()),
+                                                           transport=hand.interface, speed=config.sim.speed,
+                                                           **config.sim.faults))
+            hand = dataclasses.replace(hand, channel=emulator.channel)
+        lines += can_lines(hand)
+        lines.append(limits_line(hand))
+        try:
+            if config.kind == "sim":
+                from hardware.sim.rig import SimWorld, open_sim_camera
+                from lmee.model.params import load_params
+                world = SimWorld(params or load_params(), config.sim, config.hand, emulator)
+                camera = stack.enter_context(open_sim_camera(config, world))
+            else:
+                camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
+        except Exception as exc:      # noqa: BLE001
+            lines.append(CheckLine("camera opens", False, str(exc),
+                                   f"check camera.device ({config.camera.device!r}) and that no other program "
+                                   "holds the camera"))
+            return lines
+        lines.append(CheckLine("camera opens", True, f"{config.camera.backend} {config.camera.device!r}"))
+        lines += camera_lines(camera, config)
+    return lines
