@@ -38,7 +38,11 @@ class CameraConfig:
     frame_every_steps : a frame after every n-th basic motion.
     grab_retries : failed grabs in a row before the camera is declared faulty.
     calibration_frame : ``auto`` (the sim camera renders one; a lab camera: none),
-        ``ask`` (prompt the operator to lay the board, then grab), or ``none``.
+        ``ask`` (prompt the operator to lay the board, then grab — at a terminal only),
+        ``file`` (no frame: the run embeds the current calibration file of
+        ``lmee rig calibrate``, see :mod:`hardware.calibfile`), or ``none``.
+    calibration_file : that file (None: the default place, :func:`hardware.calibfile.calibration_path`).
+    calibration_max_age_h : a run refuses an older calibration file (None: any age).
     latency_s : opencv: the longest time from an exposure's start to its frame's arrival
         (exposure, read-out, encoding, transport). A grab returns the first frame that
         arrives at least this long after the grab was asked for, so its exposure began
@@ -57,6 +61,8 @@ class CameraConfig:
     calibration_frame: str = "auto"
     latency_s: float | None = 0.1
     grab_timeout_s: float = 2.0
+    calibration_file: str | None = None
+    calibration_max_age_h: float | None = 24.0
 
     def __post_init__(self):
         if self.backend not in CAMERA_BACKENDS:
@@ -73,8 +79,12 @@ class CameraConfig:
         if isinstance(self.grab_timeout_s, bool) or not isinstance(self.grab_timeout_s, (int, float)) \
                 or not self.grab_timeout_s > 0:
             raise ValueError(f"camera.grab_timeout_s must be seconds > 0, got {self.grab_timeout_s!r}")
-        if self.calibration_frame not in ("auto", "ask", "none"):
-            raise ValueError(f"camera.calibration_frame must be auto, ask or none, got {self.calibration_frame!r}")
+        if self.calibration_frame not in ("auto", "ask", "file", "none"):
+            raise ValueError(f"camera.calibration_frame must be auto, ask, file or none, got {self.calibration_frame!r}")
+        if self.calibration_max_age_h is not None and (isinstance(self.calibration_max_age_h, bool) or not isinstance(
+                self.calibration_max_age_h, (int, float)) or not self.calibration_max_age_h > 0):
+            raise ValueError(f"camera.calibration_max_age_h must be hours > 0 or null, got "
+                             f"{self.calibration_max_age_h!r}")
 
 
 def camera_config_from_mapping(rig: dict | None, where: str = "rig config") -> CameraConfig:
@@ -200,6 +210,11 @@ class OpenCVCamera(Camera):
     def calibration_frame(self) -> np.ndarray | None:
         if self.config.calibration_frame != "ask":
             return None
+        import sys
+        if not (sys.stdin is not None and sys.stdin.isatty()):
+            raise CameraFault("camera.calibration_frame: ask needs an operator at a terminal, and this run has "
+                              "none (a queued or scheduled run would wait forever): record a calibration with "
+                              "`lmee rig calibrate` and set camera.calibration_frame: file")
         input("Lay the checkerboard flat on the object plane, rows along the hand's x axis; press Enter ")
         frame = self.grab()
         input("Remove the checkerboard; press Enter to start the run ")

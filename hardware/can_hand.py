@@ -30,7 +30,8 @@ import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from hardware.cia402 import (CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
-                             CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, SW_SETPOINT_ACK, SW_TARGET_REACHED, state_of)
+                             CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, MODE_HOMING, MODE_PROFILE_POSITION,
+                             SW_HOMING_ATTAINED, SW_HOMING_ERROR, SW_SETPOINT_ACK, SW_TARGET_REACHED, state_of)
 from hardware.hand import FINGERS, Hand, HandConfig, HandFault
 
 log = logging.getLogger(__name__)
@@ -314,6 +315,56 @@ class CanopenHand(Hand):
         with self._cond:
             return (c.deg_from_counts("right", self._drives["right"].position),
                     c.deg_from_counts("left", self._drives["left"].position))
+
+    def _set_mode(self, d: _Drive, mode: int) -> None:
+        self._sdo_write(d, 0x6060, 0, mode, "mode of operation")
+        got = self._sdo_read(d, 0x6061, "mode of operation display")
+        if got != mode:
+            raise HandFault(d.id, f"mode of operation reads back {got}, not {mode}", d.finger)
+
+    def _homed(self) -> dict[str, bool]:
+        out = {}
+        for d in self._drives.values():
+            self._set_mode(d, MODE_HOMING)            # bit 12 means "homing attained" in mode 6 only
+            try:
+                out[d.finger] = bool(self._sdo_read(d, 0x6041, "statusword") & SW_HOMING_ATTAINED)
+            finally:
+                self._set_mode(d, MODE_PROFILE_POSITION)
+        return out
+
+    def _home(self, timeout: float) -> tuple[float, float]:
+        c, h = self.config, self.config.homing
+        cpd = c.counts_per_deg
+        drives = list(self._drives.values())
+        for d in drives:
+            self._sdo_write(d, 0x6098, 0, int(h["method"]), "homing method")
+            self._sdo_write(d, 0x6099, 1, int(round(h["speed_deg_s"] * cpd)), "homing speed (switch)")
+            self._sdo_write(d, 0x6099, 2, int(round(h["zero_speed_deg_s"] * cpd)), "homing speed (zero)")
+            self._sdo_write(d, 0x609A, 0, int(round(h["acceleration_deg_s2"] * cpd)), "homing acceleration")
+            self._sdo_write(d, 0x607C, 0, c.counts_from_deg(d.finger, float(h["offset_deg"])), "home offset")
+            self._set_mode(d, MODE_HOMING)
+            self._rpdo(d, CW_ENABLE)
+        for d in drives:
+            self._rpdo(d, CW_ENABLE | CW_NEW_SETPOINT)       # bit 4: homing operation start
+
+        def settled(d):
+            sw = d.statusword
+            if sw is not None and sw & SW_HOMING_ERROR:
+                raise HandFault(d.id, f"homing error (method {h['method']}; statusword 0x{sw:04X}): check the home "
+                                      "switch and hand.homing", d.finger)
+            return sw is not None and sw & SW_HOMING_ATTAINED and sw & SW_TARGET_REACHED
+
+        time.sleep(0.05)                                     # the drive's answer to the start
+        for d in drives:
+            self._wait(lambda d=d: settled(d), timeout,
+                       lambda d=d: HandFault(d.id, f"homing not attained within {timeout:g} s", d.finger))
+        for d in drives:
+            self._rpdo(d, CW_ENABLE)
+            self._set_mode(d, MODE_PROFILE_POSITION)
+            pos = self._sdo_read(d, 0x6064, "position actual")
+            with self._cond:
+                d.position = d.target = pos
+        return self._read()
 
     def _read(self) -> tuple[float, float]:
         with self._cond:

@@ -174,6 +174,17 @@ def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
         bad = state in ("FAULT", "FAULT REACTION ACTIVE")
         out.append(CheckLine(f"{who} state", not bad, f"{state} (statusword 0x{sw:04X})",
                              "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else ""))
+    if not hand.absolute_encoders:
+        try:                                 # bit 12 is "homing attained" in homing mode (6) only
+            node.sdo.download(0x6060, 0, (6).to_bytes(1, "little", signed=True))
+            homed = bool(upload(0x6041) & 0x1000)
+            node.sdo.download(0x6060, 0, (1).to_bytes(1, "little", signed=True))
+        except _SDO_ERRORS as exc:
+            out.append(CheckLine(f"{who} homed", False, f"cannot ask ({exc})", wiring))
+        else:
+            out.append(CheckLine(f"{who} homed", homed, "homing attained" if homed else "not homed since power-up",
+                                 "" if homed else "lmee rig home (hand.homing), or hand.absolute_encoders: true if "
+                                                  "the encoders keep their zero"))
     return out
 
 
@@ -317,9 +328,9 @@ def check_rig(config, params=None) -> list[CheckLine]:
         emulator = None
         if config.kind == "sim":
             from hardware.sim import emulated_drives
+            from hardware.sim.rig import emulator_settings
             emulator = stack.enter_context(emulated_drives(hand.channel, list(hand.nodes.values()),
-                                                           transport=hand.interface, speed=config.sim.speed,
-                                                           **config.sim.faults))
+                                                           **emulator_settings(config)))
             hand = dataclasses.replace(hand, channel=emulator.channel)
         lines += can_lines(hand)
         lines.append(limits_line(hand))

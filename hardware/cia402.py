@@ -14,6 +14,12 @@ CW_NEW_SETPOINT, CW_CHANGE_IMMEDIATELY, CW_FAULT_RESET = 0x10, 0x20, 0x80
 SW_READY, SW_SWITCHED_ON, SW_OP_ENABLED, SW_FAULT = 0x0001, 0x0002, 0x0004, 0x0008
 SW_VOLTAGE, SW_QUICK_STOP, SW_SWITCH_ON_DISABLED, SW_WARNING = 0x0010, 0x0020, 0x0040, 0x0080
 SW_REMOTE, SW_TARGET_REACHED, SW_SETPOINT_ACK, SW_FOLLOWING_ERROR = 0x0200, 0x0400, 0x1000, 0x2000
+# in homing mode (6) bits 12 and 13 mean: homing attained, homing error
+SW_HOMING_ATTAINED, SW_HOMING_ERROR = 0x1000, 0x2000
+MODE_PROFILE_POSITION, MODE_HOMING = 1, 6
+#: homing methods the driver and the emulated drive know: 35 and 37 "the current position is
+#: home"; 19 a home switch on the positive side, 21 on the negative side (home at its edge)
+HOMING_METHODS = (19, 21, 35, 37)
 
 #: state → (mask, value) of statusword bits 0..6 (CiA 402 table)
 STATES = {"NOT READY TO SWITCH ON": (0x4F, 0x00), "SWITCH ON DISABLED": (0x4F, 0x40),

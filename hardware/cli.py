@@ -88,6 +88,73 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _cmd_rig_home(args: argparse.Namespace) -> int:
+    from hardware.hand import HandFault
+    from hardware.rig import load_rig_config, open_rig
+    from lmee.lab import riglock
+    from lmee.model.params import parse_overrides
+
+    cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
+    h = cfg.hand.homing
+    if cfg.hand.absolute_encoders:
+        print(f"lmee rig home: {args.rig}: hand.absolute_encoders is true: nothing to home", file=sys.stderr)
+        return 0
+    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.kind, cfg.raw))
+    try:
+        with riglock.hold(lock, "lmee rig home"), open_rig(cfg, hand_only=True) as rig:
+            before = rig.hand.homed()
+            r, l = rig.hand.home()
+            after = rig.hand.homed()
+            rig.hand.disable()
+    except HandFault as exc:
+        print(f"lmee rig home: fault: {exc}", file=sys.stderr)
+        return 1
+    for finger, angle in (("right", r), ("left", l)):
+        print(f"{finger}: homed with method {h['method']} (was {'homed' if before[finger] else 'not homed'}); "
+              f"the joint now reads {angle:+.3f} deg (hand.homing.offset_deg {float(h['offset_deg']):+g})")
+    if cfg.kind == "sim":
+        print("(simulated rig: its emulated drives live as long as this command; a run starts them afresh, "
+              "as sim.drives_homed says)")
+    return 0 if all(after.values()) else 1
+
+
+def _cmd_rig_calibrate(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from hardware.calibfile import calibration_path, camera_identity, write_calibration
+    from hardware.camera import CameraFault
+    from hardware.rig import load_rig_config, open_rig
+    from lmee.lab import riglock
+    from lmee.model.params import parse_overrides
+    from lmee.vision.calibration import CalibrationError, calibrate_checkerboard
+
+    cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
+    out = Path(args.output) if args.output else calibration_path(cfg)
+    # the board frame: rendered (sim), shown by the stream (sim-lab), laid by the operator (lab)
+    how = "auto" if cfg.kind == "sim" else "ask"
+    cam_cfg = cfg if cfg.camera.calibration_frame == how else dataclasses.replace(
+        cfg, camera=dataclasses.replace(cfg.camera, calibration_frame=how))
+    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.kind, cfg.raw))
+    try:
+        with riglock.hold(lock, "lmee rig calibrate"), open_rig(cam_cfg) as rig:
+            board = rig.camera.calibration_frame()
+    except CameraFault as exc:
+        print(f"lmee rig calibrate: {exc}", file=sys.stderr)
+        return 1
+    if board is None:
+        print("lmee rig calibrate: the camera gave no frame of the board", file=sys.stderr)
+        return 1
+    try:
+        cal = calibrate_checkerboard(board, cfg.calibration)
+    except CalibrationError as exc:
+        print(f"lmee rig calibrate: the board does not calibrate: {exc}", file=sys.stderr)
+        return 1
+    path = write_calibration(out, cfg, cal, board)
+    print(f"lmee rig calibrate: wrote {path}: RMS {cal.rms_px:.3f} px, {cal.mm_per_px:.4f} mm/px, rotation "
+          f"{cal.rotation_deg:+.2f} deg, camera {camera_identity(cfg)}")
+    return 0
+
+
 def add_parser(sub) -> None:
     rig = sub.add_parser("rig", help="run the protocol on a rig (simulated or lab)",
                          description="Drive the hand through the paper's protocol and record a run file.")
@@ -120,3 +187,21 @@ def add_parser(sub) -> None:
     chk.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
     chk.add_argument("--json", action="store_true", help="the lines as JSON (for the queue worker)")
     chk.set_defaults(func=_cmd_rig_check, command="rig check")
+    home = rsub.add_parser("home", help="home the drives (CiA 402 homing, hand.homing): the joints' zero",
+                           description="Run each drive's homing method (hand.homing: method, speeds, acceleration, "
+                                       "offset) so that the joint angles count from the hand's zero.")
+    home.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
+    home.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    home.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+    home.set_defaults(func=_cmd_rig_home, command="rig home")
+    cal = rsub.add_parser("calibrate", help="record the checkerboard and the camera calibration to a file",
+                          description="Record the checkerboard frame and the calibration it gives (with the time, "
+                                      "the camera's identity and the RMS) to the rig's calibration file; runs with "
+                                      "camera.calibration_frame: file embed it without prompting. On the lab rig "
+                                      "the operator lays the board (at a terminal).")
+    cal.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
+    cal.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    cal.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+    cal.add_argument("-o", "--output", metavar="FILE.json", help="calibration file (default: camera.calibration_file, "
+                     "else $LMEE_CALIBRATION_DIR or ~/.local/state/lmee/calibration/<rig>.json)")
+    cal.set_defaults(func=_cmd_rig_calibrate, command="rig calibrate")

@@ -40,6 +40,10 @@ class HandFault(RuntimeError):
         super().__init__(f"{who}: {cause}")
 
 
+class NotHomed(HandFault):
+    """A run asked of drives whose joint zero is not known (not homed this power cycle)."""
+
+
 class JointLimitError(ValueError):
     """A joint command outside the configured limits (nothing was sent)."""
 
@@ -84,6 +88,11 @@ class HandConfig:
     sdo_timeout_s: float = 0.3
     heartbeat_period_ms: int = 100
     heartbeat_timeout_factor: float = 3.0
+    # Homing (CiA 402 mode 6): method (35/37: the current position is home; 19/21: a home
+    # switch on the positive/negative side, home at its edge), speeds, acceleration, the joint
+    # angle the home position is (0x607C, home offset), and how long it may take.
+    homing: Mapping[str, object] = field(default_factory=lambda: dict(HOMING_DEFAULTS))
+    absolute_encoders: bool = False      # true: joint zero survives a power cycle, no homing needed
 
     @property
     def counts_per_deg(self) -> float:
@@ -124,6 +133,21 @@ class HandConfig:
                 bad(f"hand.{key}", f"must be a positive number, got {v!r}")
         if not isinstance(self.bitrate, int) or isinstance(self.bitrate, bool) or self.bitrate <= 0:
             bad("can.bitrate", f"must be a positive integer, got {self.bitrate!r}")
+        from hardware.cia402 import HOMING_METHODS
+        h = {**HOMING_DEFAULTS, **dict(self.homing or {})}
+        unknown = set(h) - set(HOMING_DEFAULTS)
+        if unknown:
+            bad(f"hand.homing.{sorted(unknown)[0]}", f"unknown key; known: {', '.join(HOMING_DEFAULTS)}")
+        if h["method"] not in HOMING_METHODS:
+            bad("hand.homing.method", f"one of {', '.join(map(str, HOMING_METHODS))}, got {h['method']!r}")
+        for k in ("speed_deg_s", "zero_speed_deg_s", "acceleration_deg_s2", "timeout_s"):
+            if isinstance(h[k], bool) or not isinstance(h[k], (int, float)) or not h[k] > 0:
+                bad(f"hand.homing.{k}", f"must be a positive number, got {h[k]!r}")
+        if isinstance(h["offset_deg"], bool) or not isinstance(h["offset_deg"], (int, float)):
+            bad("hand.homing.offset_deg", f"must be a number of degrees, got {h['offset_deg']!r}")
+        object.__setattr__(self, "homing", h)
+        if not isinstance(self.absolute_encoders, bool):
+            bad("hand.absolute_encoders", f"must be true or false, got {self.absolute_encoders!r}")
         if not isinstance(self.options, Mapping) or not all(isinstance(k, str) for k in self.options):
             bad("can.options", f"must map python-can Bus argument names to values, got {self.options!r}")
         if not isinstance(self.interface, str) or not self.interface:
@@ -140,6 +164,8 @@ class HandConfig:
 
 
 _CAN_KEYS = ("interface", "channel", "bitrate", "options")
+HOMING_DEFAULTS = {"method": 37, "speed_deg_s": 5.0, "zero_speed_deg_s": 0.5, "acceleration_deg_s2": 50.0,
+                   "offset_deg": 0.0, "timeout_s": 60.0}
 
 
 def hand_config_from_mapping(rig: Mapping | None, where: str = "rig config") -> HandConfig:
@@ -204,6 +230,30 @@ class Hand:
         try:
             return self._move(float(theta_r_deg), float(theta_l_deg),
                               self.config.move_timeout_s if timeout is None else float(timeout))
+        except HandFault as exc:
+            self._on_fault(exc)
+            raise self._fault from None
+        except KeyboardInterrupt:
+            self._on_fault(HandFault(None, "interrupted (Ctrl-C)"))
+            raise
+
+    def homed(self) -> dict[str, bool]:
+        """finger → whether its drive reports homing attained (this power cycle)."""
+        self._guard()
+        try:
+            return self._homed()
+        except HandFault as exc:
+            self._on_fault(exc)
+            raise self._fault from None
+
+    def home(self) -> tuple[float, float]:
+        """Home both drives with ``hand.homing`` (enabling them first); returns the joint
+        angles after homing (the home offset, for methods 35/37 and at a switch's edge)."""
+        self._guard()
+        if not self.enabled:
+            self.enable()
+        try:
+            return self._home(float(self.config.homing["timeout_s"]))
         except HandFault as exc:
             self._on_fault(exc)
             raise self._fault from None
@@ -279,6 +329,8 @@ class Hand:
     def _move(self, theta_r: float, theta_l: float, timeout: float) -> tuple[float, float]: raise NotImplementedError
     def _read(self) -> tuple[float, float]: raise NotImplementedError
     def _shutdown(self) -> None: raise NotImplementedError
+    def _homed(self) -> dict[str, bool]: raise NotImplementedError
+    def _home(self, timeout: float) -> tuple[float, float]: raise NotImplementedError
 
 
 #: backend name → "module:class", imported on first use.

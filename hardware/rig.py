@@ -155,9 +155,10 @@ class Rig:
         self.close()
 
 
-def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
+def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = False) -> Rig:
     """Open the rig: on the simulated one start the emulated drives first (same code path
-    for the hand and camera as the lab otherwise)."""
+    for the hand and camera as the lab otherwise). ``hand_only``: no camera (and on the
+    simulated rig no twin), for homing and other work on the drives alone."""
     from lmee.model.params import load_params
 
     params = params or load_params()
@@ -167,16 +168,20 @@ def open_rig(config: RigConfig, params=None, recorder=None) -> Rig:
         if config.kind == "sim":
             from hardware.sim import emulated_drives
             from hardware.sim.rig import SimWorld, open_sim_camera
+            from hardware.sim.rig import emulator_settings
             emulator = stack.enter_context(emulated_drives(config.hand.channel, list(config.hand.nodes.values()),
-                                                            transport=config.hand.interface,
-                                                            speed=config.sim.speed, **config.sim.faults))
+                                                            **emulator_settings(config)))
             # slcan: the master opens the emulated adapter's pty with python-can's slcan backend
             hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
             hand = stack.enter_context(open_hand(hand_config, recorder=recorder))
+            if hand_only:
+                return Rig(config, hand, None, None, emulator, stack)
             world = SimWorld(params, config.sim, config.hand, emulator)
             camera = stack.enter_context(open_sim_camera(config, world))
         else:
             hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
+            if hand_only:
+                return Rig(config, hand, None, None, None, stack)
             camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
         return Rig(config, hand, camera, world, emulator, stack)
     except BaseException:
@@ -251,6 +256,15 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
             except Exception as exc:           # a view that cannot start never stops the run
                 log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
+        if rig_config.camera.calibration_frame == "file":    # refused here, before anything is recorded
+            from hardware.calibfile import calibration_for_run
+            meta["calibration"] = calibration_for_run(rig_config)
+        elif rig_config.camera.calibration_frame == "ask" and rig_config.camera.backend != "sim" and not (
+                sys.stdin is not None and sys.stdin.isatty()):
+            from lmee.errors import InputError
+            raise InputError("camera.calibration_frame: ask needs an operator at a terminal, and this run has none "
+                             "(a queued or scheduled run would wait forever): record a calibration with "
+                             "`lmee rig calibrate` and set camera.calibration_frame: file")
         t0 = time.perf_counter()
         timers = Timers()
         with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:

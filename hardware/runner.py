@@ -158,6 +158,7 @@ class Runner:
         return st
 
     def _run(self, rig, plan: Plan, st: RunState) -> None:
+        self._require_homed(rig)
         self.emit("metadata", {"name": "rig", "values": rig.metadata()})
         self.event("run_start", f"grasp angle {plan.grasp_angle_deg:g} deg, {plan.moves} basic motions")
         board = rig.camera.calibration_frame()
@@ -193,6 +194,21 @@ class Runner:
             self.emit("metadata", {"name": "sim_bad_frames", "values": dict(rig.camera.bad)})
         self.emit("end", {"moves": plan.moves, "frames": st.frames, "dropped": st.dropped})
         self._raise_critical()
+
+    @staticmethod
+    def _require_homed(rig) -> None:
+        """Refuse drives whose joint zero is unknown, unless their encoders are absolute."""
+        from hardware.hand import NotHomed
+
+        if rig.config.hand.absolute_encoders:
+            return
+        homed = rig.hand.homed()
+        missing = [f for f, ok in homed.items() if not ok]
+        if missing:
+            raise NotHomed(None, f"the drives are not homed ({', '.join(missing)}): their joint zero is wherever "
+                                 f"they were at power-up. Run `lmee rig home` with this rig config "
+                                 f"({rig.config.source}) first, or set hand.absolute_encoders: true if their "
+                                 "encoders keep their zero")
 
     def _calibrate(self, board, settings) -> None:
         """The checkerboard frame's calibration as the run's ``calibration`` record."""

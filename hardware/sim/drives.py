@@ -31,6 +31,11 @@ Injectable faults (keyword settings of :func:`emulated_drives`):
   0x0000 (no error) at t1; it keeps running;
 * ``no_heartbeat=[id]`` — the drive answers SDO and PDO but its heartbeat producer never
   sends (a producer time that does not stick);
+* ``homed=False`` — the drives start unhomed (homing attained clear) and, with
+  ``power_up_counts={id: n}``, with their counters reading 0 where the motor is n microsteps
+  from the joint's zero; ``home_switch={id: [edge, "below"|"above"]}`` puts a home switch
+  (digital input 0x60FD bit 2) active below or above that physical position, for homing
+  methods 21 and 19;
 * ``error_register={id: code}`` — the drive boots with an error recorded: error register
   0x1001 = 0x01 (generic) and ``code`` in its pre-defined error field 0x1003 (a drive
   that faulted before this power cycle and kept its error history).
@@ -50,8 +55,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from hardware.cia402 import (STATE_BITS, SW_FOLLOWING_ERROR, SW_REMOTE, SW_SETPOINT_ACK, SW_TARGET_REACHED, SW_VOLTAGE,
-                             SW_WARNING)
+from hardware.cia402 import (MODE_HOMING, STATE_BITS, SW_FOLLOWING_ERROR, SW_HOMING_ATTAINED, SW_HOMING_ERROR,
+                             SW_REMOTE, SW_SETPOINT_ACK, SW_TARGET_REACHED, SW_VOLTAGE, SW_WARNING)
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +90,7 @@ class _Motion:
     target: float = 0.0
     moving: bool = False
     decel_override: float | None = None   # quick stop / halt
+    vmax_override: float | None = None    # homing speeds
 
 
 @dataclass
@@ -115,6 +121,14 @@ class EmulatedDrive:
         self.following_error = False
         self.warning = False
         self.dead = False
+        # homing: the counter is the physical position (what the twin sees) minus phys_offset;
+        # at power-up it reads 0 wherever the motor is, until homing sets it
+        self.phys_offset = 0
+        self.homed = True
+        self.home_switch = None          # (edge counts, physical; "above" or "below": where it is active)
+        self.homing_active = False
+        self.homing_error = False
+        self._homing_final = None        # (edge in counter counts) while homing moves to a switch edge
         self.lock = threading.RLock()
         self._rpdos: dict[int, list] = {}
         self._tpdo_last: dict[int, tuple[bytes, float]] = {}
@@ -140,12 +154,20 @@ class EmulatedDrive:
     def statusword(self) -> int:
         sw = STATE_BITS[self.state] | SW_VOLTAGE * (self.state not in ("NOT READY TO SWITCH ON",
                                                                          "SWITCH ON DISABLED")) | SW_REMOTE
-        if self.target_reached:
-            sw |= SW_TARGET_REACHED
-        if self.setpoint_ack:
-            sw |= SW_SETPOINT_ACK
-        if self.following_error:
-            sw |= SW_FOLLOWING_ERROR
+        if self.mode == MODE_HOMING:
+            if not self.homing_active:
+                sw |= SW_TARGET_REACHED
+            if self.homed and not self.homing_active:
+                sw |= SW_HOMING_ATTAINED
+            if self.homing_error:
+                sw |= SW_HOMING_ERROR
+        else:
+            if self.target_reached:
+                sw |= SW_TARGET_REACHED
+            if self.setpoint_ack:
+                sw |= SW_SETPOINT_ACK
+            if self.following_error:
+                sw |= SW_FOLLOWING_ERROR
         if self.warning:
             sw |= SW_WARNING
         return sw
@@ -154,6 +176,17 @@ class EmulatedDrive:
     def position(self) -> int:
         """Position actual value: whole microsteps."""
         return int(round(self.motion.p))
+
+    @property
+    def physical(self) -> int:
+        """Where the motor is, microsteps from the joint's true zero (what the twin reads)."""
+        return self.position + self.phys_offset
+
+    def _switch_active(self) -> bool:
+        if self.home_switch is None:
+            return False
+        edge, side = self.home_switch
+        return self.physical >= edge if side == "above" else self.physical <= edge
 
     def _on_read(self, index, subindex, od):
         with self.lock:
@@ -167,6 +200,8 @@ class EmulatedDrive:
                 return int(round(self.motion.v))
             if index == 0x6061:
                 return self.mode
+            if index == 0x60FD:
+                return 0x4 if self._switch_active() else 0      # bit 2: home switch
         return None
 
     def _on_write(self, index, subindex, od, data):
@@ -306,7 +341,46 @@ class EmulatedDrive:
                 if self._enter("OPERATION ENABLED"):
                     self.motion.target = self.motion.p
             if self.state == "OPERATION ENABLED":
-                self._profile_position(cw, prev)
+                if self.mode == MODE_HOMING:
+                    self._homing(cw, prev)
+                else:
+                    self._profile_position(cw, prev)
+
+    def _homing(self, cw: int, prev: int) -> None:
+        """Homing mode: bit 4's rising edge starts the method in 0x6098 (see HOMING_METHODS)."""
+        if cw & 0x100:                               # halt: homing interrupted
+            self._begin_stop(self._raw(0x6084))
+            self.homing_active = False
+            return
+        if not (cw & 0x10 and not prev & 0x10):
+            return
+        method = self._raw(0x6098)
+        self._advance(self.clock.now())
+        self.homing_error = False
+        if method in (35, 37):                       # the current position is home
+            self._set_home(self.position)
+            return
+        if method not in (19, 21) or self.home_switch is None or \
+                self.home_switch[1] != ("above" if method == 19 else "below"):
+            self.homing_error, self.homed = True, False
+            log.info("drive %d: homing method %d: no such home switch here", self.id, method)
+            return
+        edge_counter = self.home_switch[0] - self.phys_offset
+        # search at the switch speed towards the edge; the last part at the zero speed
+        self.homing_active = True
+        self.motion.target = float(edge_counter)
+        self.motion.vmax_override = float(self._raw(0x6099, 1) if not self._switch_active() else self._raw(0x6099, 2))
+        self.motion.moving = True
+        self._homing_final = edge_counter
+
+    def _set_home(self, at_counter: int) -> None:
+        """The counter at ``at_counter`` becomes the home offset 0x607C."""
+        offset = self._raw(0x607C)
+        self.phys_offset += at_counter - offset
+        self.motion.p = self.motion.target = float(offset)
+        self.motion.v, self.motion.moving, self.motion.vmax_override = 0.0, False, None
+        self.homed, self.homing_active, self._homing_final = True, False, None
+        self.target_reached = True
 
     def _profile_position(self, cw: int, prev: int) -> None:
         if self.mode != 1:
@@ -328,6 +402,7 @@ class EmulatedDrive:
             self.setpoint_ack = False
 
     def _stop_now(self) -> None:
+        self.homing_active, self._homing_final, self.motion.vmax_override = False, None, None
         self.motion.v = 0.0
         self.motion.target = self.motion.p
         self.motion.moving = False
@@ -362,9 +437,9 @@ class EmulatedDrive:
         self.last_t = now
         if not m.moving:
             return
-        vmax = max(float(self._raw(0x6081)), 1.0)
-        acc = max(float(self._raw(0x6083)), 1.0)
-        dec = m.decel_override or max(float(self._raw(0x6084)), 1.0)
+        vmax = max(m.vmax_override or float(self._raw(0x6081)), 1.0)
+        acc = max(float(self._raw(0x609A) if m.vmax_override else self._raw(0x6083)), 1.0)
+        dec = m.decel_override or (acc if m.vmax_override else max(float(self._raw(0x6084)), 1.0))
         while t < now and m.moving:
             dt = min(_DT, now - t)
             t += dt
@@ -387,6 +462,8 @@ class EmulatedDrive:
                 self.state = "SWITCH ON DISABLED"    # quick stop option code 2
             m.decel_override = None
             self.target_reached = True
+            if self._homing_final is not None and self.homing_active:
+                self._set_home(self._homing_final)
 
     def time_to_target(self) -> float:
         """Emulator seconds until the current move ends (an estimate for scheduling)."""
@@ -460,14 +537,16 @@ class DriveEmulator:
 
     def __init__(self, channel: str, node_ids: list[int], speed: float = 1.0,
                  silent_nodes=(), heartbeat_loss_at_s=None, following_error_at_s=None,
-                 refuse_transition=None, warning_at_s=None, error_register=None, no_heartbeat=(), tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
+                 refuse_transition=None, warning_at_s=None, error_register=None, no_heartbeat=(), homed=True,
+                 power_up_counts=None, home_switch=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
         ids = [int(n) for n in node_ids]
         if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
             raise ValueError(f"node_ids must be distinct CANopen node ids 1..127, got {node_ids!r}")
         for name, mapping in (("heartbeat_loss_at_s", heartbeat_loss_at_s),
                               ("following_error_at_s", following_error_at_s),
                               ("refuse_transition", refuse_transition), ("warning_at_s", warning_at_s),
-                              ("error_register", error_register)):
+                              ("error_register", error_register), ("power_up_counts", power_up_counts),
+                              ("home_switch", home_switch)):
             for n in (mapping or {}):
                 if int(n) not in ids:
                     raise ValueError(f"{name}: node {n} is not one of the emulated nodes {ids}")
@@ -486,6 +565,14 @@ class DriveEmulator:
                         (refuse_transition or {}).get(n), tuple(map(float, w)) if w else None)
             self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
             self.drives[n].on_change = self.kick
+            d = self.drives[n]
+            d.homed = bool(homed)
+            d.phys_offset = int({int(k): v for k, v in (power_up_counts or {}).items()}.get(n, 0))
+            sw = {int(k): v for k, v in (home_switch or {}).items()}.get(n)
+            if sw is not None:
+                if not (isinstance(sw, (list, tuple)) and len(sw) == 2 and sw[1] in ("above", "below")):
+                    raise ValueError(f"home_switch: node {n}: [edge microsteps, 'above' or 'below'], got {sw!r}")
+                d.home_switch = (int(sw[0]), sw[1])
             if n in {int(k) for k in no_heartbeat}:
                 self.drives[n].node.nmt.start_heartbeat = lambda *_: None
             code = {int(k): v for k, v in (error_register or {}).items()}.get(n)
@@ -508,13 +595,14 @@ class DriveEmulator:
         self.kick()
 
     def positions(self) -> dict[int, int]:
-        """Actual positions (microsteps) of all drives — what the twin physics reads."""
+        """Actual positions (microsteps from each joint's true zero) of all drives — what the
+        twin physics reads; the drives' own counters equal them once homed."""
         out = {}
         now = self.clock.now()
         for n, d in self.drives.items():
             with d.lock:
                 d._advance(now)
-                out[n] = d.position
+                out[n] = d.physical
         return out
 
     def start(self) -> "DriveEmulator":

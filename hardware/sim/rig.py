@@ -54,6 +54,9 @@ class SimSettings:
     stream: StreamSettings = StreamSettings()
     faults: dict = field(default_factory=dict)          # passed to emulated_drives (tests, drills)
     lights_off_s: tuple | None = None                   # [start, end] s after the camera opens: dark frames
+    drives_homed: bool = True          # the emulated drives start homed (false: homing attained clear)
+    power_up_deg: dict = field(default_factory=dict)    # finger → joint angle at power-up (counter reads 0 there)
+    home_switch_deg: float | None = -20.0               # a home switch active at joint angles at or below this
 
     def __post_init__(self):
         allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition",
@@ -71,6 +74,23 @@ class SimSettings:
             if not (isinstance(lo, (list, tuple)) and len(lo) == 2 and 0 <= lo[0] < lo[1]):
                 raise ValueError(f"sim.lights_off_s must be [start, end] seconds, got {lo!r}")
             object.__setattr__(self, "lights_off_s", (float(lo[0]), float(lo[1])))
+        if not isinstance(self.drives_homed, bool):
+            raise ValueError(f"sim.drives_homed must be true or false, got {self.drives_homed!r}")
+        if not isinstance(self.power_up_deg, dict) or not set(self.power_up_deg) <= {"right", "left"}:
+            raise ValueError(f"sim.power_up_deg maps right/left to degrees, got {self.power_up_deg!r}")
+
+
+def emulator_settings(config) -> dict:
+    """The :func:`hardware.sim.emulated_drives` settings of a simulated rig config: clock,
+    injected faults, and the homing state (power-up counters, the home switches)."""
+    hand, sim = config.hand, config.sim
+    out = {"transport": hand.interface, "speed": sim.speed, "homed": sim.drives_homed, **sim.faults}
+    if sim.power_up_deg:
+        out["power_up_counts"] = {hand.nodes[f]: hand.counts_from_deg(f, float(v)) for f, v in sim.power_up_deg.items()}
+    if sim.home_switch_deg is not None:
+        out["home_switch"] = {hand.nodes[f]: [hand.counts_from_deg(f, float(sim.home_switch_deg)),
+                                              "below" if hand.direction[f] > 0 else "above"] for f in hand.nodes}
+    return out
 
 
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
@@ -151,7 +171,7 @@ class SimCamera(Camera):
         self.bad: dict[str, int] = {k: 0 for k in BAD_KINDS}
 
     def calibration_frame(self) -> np.ndarray | None:
-        if self.config.calibration_frame == "none":
+        if self.config.calibration_frame in ("none", "file"):
             return None
         b = self.board
         return render_checkerboard(self.camera, b.board_cols, b.board_rows, b.square_mm, scene=self.settings.scene,
