@@ -155,6 +155,13 @@ def _cmd_rig_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rig_arguments(p) -> None:
+    """--rig, --config, --set: which rig, as every rig command names it."""
+    p.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
+    p.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+
+
 def add_parser(sub) -> None:
     rig = sub.add_parser("rig", help="run the protocol on a rig (simulated or lab)",
                          description="Drive the hand through the paper's protocol and record a run file.")
@@ -181,27 +188,21 @@ def add_parser(sub) -> None:
     chk = rsub.add_parser("check", help="preflight: is the rig fit to run? (CAN, drives, limits, camera)",
                           description="One line per check, ok or FAIL with a hint for the fix; exit 1 on any FAIL. "
                                       "On the simulated rigs the emulators are started and checked as a lab is.")
-    chk.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
-    chk.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
+    _rig_arguments(chk)
     chk.add_argument("--params", metavar="FILE", help="hand parameters (default config/hand.yaml)")
-    chk.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
     chk.add_argument("--json", action="store_true", help="the lines as JSON (for the queue worker)")
     chk.set_defaults(func=_cmd_rig_check, command="rig check")
     home = rsub.add_parser("home", help="home the drives (CiA 402 homing, hand.homing): the joints' zero",
                            description="Run each drive's homing method (hand.homing: method, speeds, acceleration, "
                                        "offset) so that the joint angles count from the hand's zero.")
-    home.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
-    home.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
-    home.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+    _rig_arguments(home)
     home.set_defaults(func=_cmd_rig_home, command="rig home")
     cal = rsub.add_parser("calibrate", help="record the checkerboard and the camera calibration to a file",
                           description="Record the checkerboard frame and the calibration it gives (with the time, "
                                       "the camera's identity and the RMS) to the rig's calibration file; runs with "
                                       "camera.calibration_frame: file embed it without prompting. On the lab rig "
                                       "the operator lays the board (at a terminal).")
-    cal.add_argument("--rig", default="sim", metavar="RIG", help="sim, sim-lab or lab (config/rigs/RIG.yaml)")
-    cal.add_argument("--config", metavar="FILE", help="rig config (default config/rigs/<rig>.yaml)")
-    cal.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a rig setting")
+    _rig_arguments(cal)
     cal.add_argument("-o", "--output", metavar="FILE.json", help="calibration file (default: camera.calibration_file, "
                      "else $LMEE_CALIBRATION_DIR or ~/.local/state/lmee/calibration/<rig>.json)")
     cal.set_defaults(func=_cmd_rig_calibrate, command="rig calibrate")

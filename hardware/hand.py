@@ -227,9 +227,13 @@ class Hand:
         self._guard()
         if not self.enabled:
             raise HandFault(None, "move_to before enable()")
-        try:
-            return self._move(float(theta_r_deg), float(theta_l_deg),
+        return self._faulting(self._move, float(theta_r_deg), float(theta_l_deg),
                               self.config.move_timeout_s if timeout is None else float(timeout))
+
+    def _faulting(self, hook, *args):
+        """Run a backend hook: a HandFault or Ctrl-C stops the hand (once) and propagates."""
+        try:
+            return hook(*args)
         except HandFault as exc:
             self._on_fault(exc)
             raise self._fault from None
@@ -240,11 +244,7 @@ class Hand:
     def homed(self) -> dict[str, bool]:
         """finger → whether its drive reports homing attained (this power cycle)."""
         self._guard()
-        try:
-            return self._homed()
-        except HandFault as exc:
-            self._on_fault(exc)
-            raise self._fault from None
+        return self._faulting(self._homed)
 
     def home(self) -> tuple[float, float]:
         """Home both drives with ``hand.homing`` (enabling them first); returns the joint
@@ -252,14 +252,7 @@ class Hand:
         self._guard()
         if not self.enabled:
             self.enable()
-        try:
-            return self._home(float(self.config.homing["timeout_s"]))
-        except HandFault as exc:
-            self._on_fault(exc)
-            raise self._fault from None
-        except KeyboardInterrupt:
-            self._on_fault(HandFault(None, "interrupted (Ctrl-C)"))
-            raise
+        return self._faulting(self._home, float(self.config.homing["timeout_s"]))
 
     def warnings(self) -> dict[int, str]:
         """Active drive warnings (node id → text): not faults, the hand keeps running."""

@@ -250,6 +250,7 @@ def _truth_error(path):
     return res.table, np.abs(res.table[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()[ok] - truth[idx][ok]).max(axis=0)
 
 
+@pytest.mark.slow
 def test_sim_lab_rig_runs_the_full_protocol_over_slcan_and_mjpeg(tmp_path, capsys):
     """--rig sim-lab: the drives in their own process behind the emulated slcan adapter on a
     pty (python-can's slcan backend), the camera an MJPEG stream read by the OpenCV backend;
