@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import queue
 import subprocess
 import sys
 import threading
@@ -81,6 +82,8 @@ class RemoteDrives:
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         self._lock = threading.Lock()
+        self._lines: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read_lines, name="drive-server-replies", daemon=True).start()
         hello = self._readline(timeout_s)
         if not hello:
             self.stop()
@@ -88,12 +91,17 @@ class RemoteDrives:
         info = json.loads(hello)
         self.interface, self.channel, self.pid = info["interface"], info["channel"], info["pid"]
 
+    def _read_lines(self) -> None:
+        with self.proc.stdout:
+            for line in self.proc.stdout:       # until the server exits
+                self._lines.put(line)
+        self._lines.put("")
+
     def _readline(self, timeout_s: float) -> str:
-        box: list[str] = []
-        t = threading.Thread(target=lambda: box.append(self.proc.stdout.readline()), daemon=True)
-        t.start()
-        t.join(timeout_s)
-        return box[0] if box else ""
+        try:
+            return self._lines.get(timeout=timeout_s)
+        except queue.Empty:
+            return ""
 
     def _ask(self, req: dict) -> dict:
         with self._lock:
@@ -134,8 +142,6 @@ class RemoteDrives:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
-        with contextlib.suppress(OSError, ValueError):
-            self.proc.stdout.close()
 
 
 @contextlib.contextmanager
