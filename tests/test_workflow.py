@@ -296,3 +296,23 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(campaign, tmp_path
     assert local_fit == slurm_fit
     print(f"reanalysis of {len(list(archive.glob('*.mcap')))} runs: local {secs['local']:.1f} s, "
           f"SLURM {secs['slurm']:.1f} s ({len(submitted)} SLURM jobs)")
+
+
+@pytest.mark.slow
+def test_a_campaign_on_the_sim_lab_rig(tmp_path):
+    """rig: sim-lab end to end: the drives over slcan in their own process, the camera over
+    MJPEG and OpenCV; the runs' metadata say so, and the claim is judged as on sim."""
+    from lmee.runfile import RunReader
+
+    cfg = write_config(tmp_path / "simlab.yaml", campaign="simlab", results=str(tmp_path / "results"), rig="sim-lab",
+                       rig_set={"sim.speed": 50, "sim.seed": 3}, grasp_angles_deg=[2.4, 7.2], repetitions=1,
+                       protocol_step_deg=2.0, frame_every_steps=2, identify={"bootstrap": 0},
+                       sensitivity={"points": 3})
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    out = tmp_path / "results" / "simlab"
+    doc = json.loads((out / "endpoints.json").read_text())
+    assert doc["provenance"]["rig"] == "sim-lab" and doc["provenance"]["simulated"] is True
+    assert doc["claim"]["holds"] and abs(doc["claim"]["mean_abs_x_mm"] - 28.0) < 1.0
+    md = RunReader(out / "runs" / "g2.4deg_r1.mcap").scan().metadata["rig"]
+    assert md["can"]["interface"] == "slcan" and md["camera"]["backend"] == "opencv"
+    assert (out / "accuracy.csv").exists() and "SIMULATED" in (out / "summary.md").read_text()
