@@ -28,6 +28,19 @@ class CameraFault(RuntimeError):
     """The camera cannot deliver frames."""
 
 
+#: why ``calibration_frame: ask`` is refused where nobody can answer
+ASK_NEEDS_A_TERMINAL = ("camera.calibration_frame: ask needs an operator at a terminal, and this run has none (a "
+                        "queued or scheduled run would wait forever): record a calibration with `lmee rig "
+                        "calibrate` and set camera.calibration_frame: file")
+
+
+def would_prompt_without_terminal(config: "CameraConfig") -> bool:
+    """``ask`` on a camera that prompts (not the simulated one), with no terminal to answer."""
+    import sys
+    return (config.calibration_frame == "ask" and config.backend != "sim"
+            and not (sys.stdin is not None and sys.stdin.isatty()))
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """The ``camera`` section of a rig config.
@@ -210,11 +223,8 @@ class OpenCVCamera(Camera):
     def calibration_frame(self) -> np.ndarray | None:
         if self.config.calibration_frame != "ask":
             return None
-        import sys
-        if not (sys.stdin is not None and sys.stdin.isatty()):
-            raise CameraFault("camera.calibration_frame: ask needs an operator at a terminal, and this run has "
-                              "none (a queued or scheduled run would wait forever): record a calibration with "
-                              "`lmee rig calibrate` and set camera.calibration_frame: file")
+        if would_prompt_without_terminal(self.config):
+            raise CameraFault(ASK_NEEDS_A_TERMINAL)
         input("Lay the checkerboard flat on the object plane, rows along the hand's x axis; press Enter ")
         frame = self.grab()
         input("Remove the checkerboard; press Enter to start the run ")

@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from hardware.camera import Camera, CameraConfig, camera_class, camera_config_from_mapping
+from hardware.camera import (ASK_NEEDS_A_TERMINAL, Camera, CameraConfig, camera_class, camera_config_from_mapping,
+                             would_prompt_without_terminal)
 from hardware.hand import Hand, HandConfig, hand_config_from_mapping, open_hand
 from lmee.errors import ConfigError
 
@@ -259,12 +260,9 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         if rig_config.camera.calibration_frame == "file":    # refused here, before anything is recorded
             from hardware.calibfile import calibration_for_run
             meta["calibration"] = calibration_for_run(rig_config)
-        elif rig_config.camera.calibration_frame == "ask" and rig_config.camera.backend != "sim" and not (
-                sys.stdin is not None and sys.stdin.isatty()):
+        elif would_prompt_without_terminal(rig_config.camera):
             from lmee.errors import InputError
-            raise InputError("camera.calibration_frame: ask needs an operator at a terminal, and this run has none "
-                             "(a queued or scheduled run would wait forever): record a calibration with "
-                             "`lmee rig calibrate` and set camera.calibration_frame: file")
+            raise InputError(ASK_NEEDS_A_TERMINAL)
         t0 = time.perf_counter()
         timers = Timers()
         with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:
