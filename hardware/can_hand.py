@@ -345,16 +345,21 @@ class CanopenHand(Hand):
             self._set_mode(d, MODE_HOMING)
             self._rpdo(d, CW_ENABLE)
         for d in drives:
+            with self._cond:
+                d.updates_at_cmd = d.updates
             self._rpdo(d, CW_ENABLE | CW_NEW_SETPOINT)       # bit 4: homing operation start
 
         def settled(d):
+            # a statusword sent after the start (the TPDO's event timer sends one at the latest),
+            # not the "attained" of an earlier homing
+            if d.updates < d.updates_at_cmd + 2:
+                return False
             sw = d.statusword
             if sw is not None and sw & SW_HOMING_ERROR:
                 raise HandFault(d.id, f"homing error (method {h['method']}; statusword 0x{sw:04X}): check the home "
                                       "switch and hand.homing", d.finger)
             return sw is not None and sw & SW_HOMING_ATTAINED and sw & SW_TARGET_REACHED
 
-        time.sleep(0.05)                                     # the drive's answer to the start
         for d in drives:
             self._wait(lambda d=d: settled(d), timeout,
                        lambda d=d: HandFault(d.id, f"homing not attained within {timeout:g} s", d.finger))

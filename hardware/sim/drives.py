@@ -366,7 +366,8 @@ class EmulatedDrive:
             log.info("drive %d: homing method %d: no such home switch here", self.id, method)
             return
         edge_counter = self.home_switch[0] - self.phys_offset
-        # search at the switch speed towards the edge; the last part at the zero speed
+        # towards the edge: at the switch-search speed, or at the zero-search speed when it
+        # starts on the switch (one approach; a real drive may also back off and return slowly)
         self.homing_active = True
         self.motion.target = float(edge_counter)
         self.motion.vmax_override = float(self._raw(0x6099, 1) if not self._switch_active() else self._raw(0x6099, 2))
@@ -559,25 +560,26 @@ class DriveEmulator:
         self.tick_s = float(tick_s)
         self.silent = {int(n) for n in silent_nodes}
         self.drives: dict[int, EmulatedDrive] = {}
+        def of(mapping, n, default=None):          # a per-node setting (node ids may come as strings)
+            return {int(k): v for k, v in (mapping or {}).items()}.get(n, default)
+
         for n in ids:
-            w = {int(k): v for k, v in (warning_at_s or {}).items()}.get(n)
-            f = _Faults((heartbeat_loss_at_s or {}).get(n), (following_error_at_s or {}).get(n),
-                        (refuse_transition or {}).get(n), tuple(map(float, w)) if w else None)
-            self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
-            self.drives[n].on_change = self.kick
-            d = self.drives[n]
+            w = of(warning_at_s, n)
+            f = _Faults(of(heartbeat_loss_at_s, n), of(following_error_at_s, n), of(refuse_transition, n),
+                        tuple(map(float, w)) if w else None)
+            d = self.drives[n] = EmulatedDrive(n, self.clock, f, Path(eds))
+            d.on_change = self.kick
             d.homed = bool(homed)
-            d.phys_offset = int({int(k): v for k, v in (power_up_counts or {}).items()}.get(n, 0))
-            sw = {int(k): v for k, v in (home_switch or {}).items()}.get(n)
+            d.phys_offset = int(of(power_up_counts, n, 0))
+            sw = of(home_switch, n)
             if sw is not None:
                 if not (isinstance(sw, (list, tuple)) and len(sw) == 2 and sw[1] in ("above", "below")):
                     raise ValueError(f"home_switch: node {n}: [edge microsteps, 'above' or 'below'], got {sw!r}")
                 d.home_switch = (int(sw[0]), sw[1])
             if n in {int(k) for k in no_heartbeat}:
-                self.drives[n].node.nmt.start_heartbeat = lambda *_: None
-            code = {int(k): v for k, v in (error_register or {}).items()}.get(n)
+                d.node.nmt.start_heartbeat = lambda *_: None
+            code = of(error_register, n)
             if code is not None:
-                d = self.drives[n]
                 d._store(0x1001, 0, 0x01)
                 d._store(0x1003, 0, 1)
                 d._store(0x1003, 1, int(code))
