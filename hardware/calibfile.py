@@ -13,6 +13,7 @@ A new calibration never overwrites the previous one: that is renamed with its ti
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -37,14 +38,9 @@ def camera_identity(rig_config) -> str:
     c = rig_config.camera
     ident = f"{c.backend}:{c.device}:{c.width_px}x{c.height_px}"
     if rig_config.kind == "sim":
-        model = json.dumps(_asdict(rig_config.sim.camera), sort_keys=True, default=str)
+        model = json.dumps(dataclasses.asdict(rig_config.sim.camera), sort_keys=True, default=str)
         ident += f":sim-camera-{hashlib.sha256(model.encode()).hexdigest()[:10]}"
     return ident
-
-
-def _asdict(obj) -> dict:
-    import dataclasses
-    return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(obj)
 
 
 def calibration_path(rig_config) -> Path:
@@ -74,24 +70,19 @@ def write_calibration(path: Path, rig_config, calibration, board_frame, now: flo
         raise InputError(f"{frame}: cannot write the board frame")
     doc = {"format": FORMAT, "version": 1, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now)),
            "created_unix": now, "rig_config": rig_config.source, "camera": camera_identity(rig_config),
-           "board": _asdict(rig_config.calibration), "rms_px": float(calibration.rms_px),
+           "board": dataclasses.asdict(rig_config.calibration), "rms_px": float(calibration.rms_px),
            "mm_per_px": float(calibration.mm_per_px), "frame": frame.name, "record": calibration.to_record()}
     if path.exists():
-        old = read_calibration(path) if _readable(path) else {}
+        try:
+            old = read_calibration(path)
+        except CalibrationFileError:
+            old = {}
         keep = path.with_name(f"{path.stem}.{(old.get('created_utc') or 'previous').replace(':', '')}.json")
         os.replace(path, keep)
     tmp = path.with_name(f".{path.name}.writing")
     tmp.write_text(json.dumps(doc, indent=1))
     os.replace(tmp, path)
     return path
-
-
-def _readable(path: Path) -> bool:
-    try:
-        read_calibration(path)
-        return True
-    except CalibrationFileError:
-        return False
 
 
 def read_calibration(path: Path) -> dict:

@@ -93,7 +93,7 @@ def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
     import canopen
     from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-    from hardware.cia402 import state_of
+    from hardware.cia402 import MODE_HOMING, MODE_PROFILE_POSITION, SW_HOMING_ATTAINED, state_of
 
     _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, OSError)
 
@@ -176,9 +176,9 @@ def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
                              "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else ""))
     if not hand.absolute_encoders:
         try:                                 # bit 12 is "homing attained" in homing mode (6) only
-            node.sdo.download(0x6060, 0, (6).to_bytes(1, "little", signed=True))
-            homed = bool(upload(0x6041) & 0x1000)
-            node.sdo.download(0x6060, 0, (1).to_bytes(1, "little", signed=True))
+            node.sdo.download(0x6060, 0, MODE_HOMING.to_bytes(1, "little", signed=True))
+            homed = bool(upload(0x6041) & SW_HOMING_ATTAINED)
+            node.sdo.download(0x6060, 0, MODE_PROFILE_POSITION.to_bytes(1, "little", signed=True))
         except _SDO_ERRORS as exc:
             out.append(CheckLine(f"{who} homed", False, f"cannot ask ({exc})", wiring))
         else:
