@@ -68,6 +68,9 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
     # a second pass fills defaults inside objects created by the first
     for _ in validator.iter_errors(cfg):
         pass
+    if cfg.get("analysis") is False and cfg.get("archive") is not None:
+        raise ConfigError(f"{where}: key analysis: false records runs only, and an archive reanalysis records "
+                          "nothing; leave analysis out (or true) with archive")
     return cfg
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -69,8 +70,19 @@ def test_a_non_editable_install_finds_its_defaults(tmp_path):
     """pip install . (a wheel, not the checkout): lmee and the rig find hand.yaml, the rig
     configs and the object dictionary inside the installed packages."""
     py = sys.executable
+    # built from a copy of the checkout's files: setuptools writes build/ and *.egg-info beside
+    # the sources, and the suite leaves the checkout alone
+    src = tmp_path / "src"
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout.decode()
+    for rel in filter(None, files.split("\0")):
+        a, b = REPO / rel, src / rel
+        b.parent.mkdir(parents=True, exist_ok=True)
+        if a.is_symlink():
+            b.symlink_to(os.readlink(a))
+        elif a.is_file():
+            shutil.copy2(a, b)
     subprocess.run([py, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(tmp_path / "site"),
-                    str(REPO)], check=True, timeout=300)
+                    str(src)], check=True, timeout=300)
     code = ("import lmee, hardware.rig, hardware.can_hand as c; from lmee.model.params import default_parameter_file as d;"
             "p = d(); assert 'site' in str(p) and p.is_file(), p;"
             "cfg = hardware.rig.load_rig_config('sim'); assert cfg.kind == 'sim';"

@@ -181,62 +181,74 @@ def test_random_effects_pooling():
     assert r["t"] == pytest.approx(stats.t.ppf(0.975, 3))
 
 
-def _rig_run(tmp_path, rep, g, hand):
-    """One simulated-rig run and its poses, through the user's commands (lmee rig run,
-    lmee extract) in a subprocess; the run file is removed once extracted (~55 MB)."""
-    import subprocess
-    import sys
+def _rig_poses(out_dir: str, name: str, g: float, step: float, sets: tuple) -> str:
+    """One simulated-rig run and its poses through the user's commands (lmee rig run, lmee
+    extract), in this process; the run file is removed once extracted. Top level, so that a
+    process pool can call it."""
+    from pathlib import Path
 
-    run, poses = tmp_path / f"r{rep}-{g}.mcap", tmp_path / f"r{rep}-{g}.csv"
-    lmee = [sys.executable, "-m", "lmee.cli", "-q"]
-    subprocess.run([*lmee, "rig", "run", "--grasp-angle", str(g), "--step", "0.5", "-o", str(run),
-                    "--set", "sim.speed=50", "--set", f"sim.seed={rep * 10 + int(g * 10)}",
-                    "--set", "camera.frame_every_steps=2", "--set", f"can.channel=ident-{rep}-{g}",   # a rig each
-                    "--set", f"sim.twin_hand={{L_mm: {hand[0]:.3f}, d_fi_mm: {hand[1]:.3f}}}"], check=True)
-    subprocess.run([*lmee, "extract", str(run), "-o", str(poses)], check=True)
+    run, poses = Path(out_dir) / f"{name}.mcap", Path(out_dir) / f"{name}.csv"
+    rig = ["rig", "run", "--grasp-angle", str(g), "--step", str(step), "-o", str(run)]
+    for s in sets:
+        rig += ["--set", s]
+    assert main(["-q", *rig]) == 0
+    assert main(["-q", "extract", str(run), "-o", str(poses)]) == 0
     run.chmod(0o644)
     run.unlink()
-    return poses
+    return str(poses)
+
+
+# (L_mm, d_fi_mm) of three twins, each at least 1.5 mm of L from hand.yaml's 81.99: a fit that
+# stayed at the start fails
+TWINS = ((79.8, 9.2), (84.6, 11.4), (83.5, 10.6))
+RIG_ANGLES = (2.4, 4.8, 7.2)
 
 
 @pytest.mark.slow
 def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
-    """Ten seeded repetitions, each five simulated-rig runs (2.4..7.2 deg, 0.5 deg steps)
-    whose twin has its own geometry drawn away from the defaults (L 81.99, d_fi 10 mm).
+    """Three twins, each with its own geometry away from the defaults (L 81.99, d_fi 10 mm),
+    each recorded at three grasp angles (1 deg steps) on the simulated rig and
+    identified from the extracted poses with `lmee identify`, as a user would.
 
     The twin is not LMEE: its object sinks further in Op 1 and turns differently, as the
     paper's real one did, and that model error — not the camera — dominates the residual.
-    What must hold: L is recovered within 0.5 mm, inside its interval in >= 9 of 10
-    repetitions, and never reported not determined; d_fi is never reported with false
-    precision — it is inside its interval or flagged not determined (on the twin it is
-    flagged: its per-run fits disagree, the model error decides it, and L's interval then
-    includes the refits with d_fi at either end of d_fi's interval).
+    What must hold for every twin: L is recovered within 0.5 mm, inside its interval, and never
+    reported not determined; d_fi is never reported with false precision — it is inside its
+    interval or flagged not determined. (Coverage over many repetitions is shown on LMEE's own
+    data in test_interval_coverage_over_seeded_repetitions; here each twin must be covered.)
     """
-    from concurrent.futures import ThreadPoolExecutor
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-    rng = np.random.default_rng(2026)
-    truths = [(float(rng.uniform(79, 85)), float(rng.uniform(9, 12))) for _ in range(10)]
-    with ThreadPoolExecutor(max_workers=2) as ex:          # two subprocesses at a time, one per core
-        futures = {(rep, g): ex.submit(_rig_run, tmp_path, rep, g, truths[rep])
-                   for rep in range(10) for g in (2.4, 3.6, 4.8, 6.0, 7.2)}
-        poses = {key: f.result() for key, f in futures.items()}
-    covered, lines = 0, []
+    truths = TWINS
+    jobs = {}
+    # two worker processes (one per core), each running many rig runs in itself
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        for rep, (L, d) in enumerate(truths):
+            for g in RIG_ANGLES:
+                sets = ("sim.speed=500", f"sim.seed={rep * 10 + int(g * 10)}", "camera.frame_every_steps=1",
+                        f"can.channel=ident-{rep}-{g}", f"sim.twin_hand={{L_mm: {L:.3f}, d_fi_mm: {d:.3f}}}")
+                jobs[(rep, g)] = ex.submit(_rig_poses, str(tmp_path), f"r{rep}-{g}", g, 1.0, sets)
+        poses = {key: f.result() for key, f in jobs.items()}
+    lines = []
     for rep, (L, d) in enumerate(truths):
         out = tmp_path / f"fit{rep}.json"
-        files = [str(poses[(rep, g)]) for g in (2.4, 3.6, 4.8, 6.0, 7.2)]
+        files = [poses[(rep, g)] for g in RIG_ANGLES]
         assert main(["-q", "identify", *files, "--bootstrap", "0", "-o", str(out)]) == 0    # step from the tables
         fit = json.loads(out.read_text())["fit"]
         eL, (lo, hi) = fit["estimate"]["hand.L_mm"], fit["ci"]["hand.L_mm"]
         lines.append(f"L {L:.2f} -> {eL:.3f} [{lo:.2f}, {hi:.2f}]; d_fi {d:.2f} -> "
                      f"{fit['estimate']['hand.d_fi_mm']:.2f} {fit['ci']['hand.d_fi_mm']} "
                      f"{'not determined' if 'hand.d_fi_mm' in fit['not_determined'] else ''}")
-        assert abs(eL - L) < 0.5, lines[-1]
-        assert "hand.L_mm" not in fit["not_determined"], lines[-1]
-        covered += lo <= L <= hi
-        dlo, dhi = fit["ci"]["hand.d_fi_mm"]
-        assert dlo <= d <= dhi or "hand.d_fi_mm" in fit["not_determined"], lines[-1]
     print("\n".join(lines))
-    assert covered >= 9, "\n".join(lines)
+    for rep, (L, d) in enumerate(truths):
+        fit = json.loads((tmp_path / f"fit{rep}.json").read_text())["fit"]
+        eL, (lo, hi) = fit["estimate"]["hand.L_mm"], fit["ci"]["hand.L_mm"]
+        assert abs(eL - L) < 0.5 and lo <= L <= hi, lines[rep]
+        assert abs(eL - 81.99) > 1.0, lines[rep]                               # it moved from the start
+        assert "hand.L_mm" not in fit["not_determined"], lines[rep]
+        dlo, dhi = fit["ci"]["hand.d_fi_mm"]
+        assert dlo <= d <= dhi or "hand.d_fi_mm" in fit["not_determined"], lines[rep]
 
 
 @pytest.mark.parametrize("true_values", [{"hand.L_mm": 84.0, "hand.d_fi_mm": 16.0},     # d_fi +60 %

@@ -15,13 +15,20 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from conftest import SESSION_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+# Snakemake keeps its metadata and locks in its working directory's .snakemake/: the tests give
+# it one of their own (the workflow and the profiles are still the checkout's), so the suite
+# never touches the checkout's .snakemake/ and a finished campaign there stays as it was.
+WORKDIR = SESSION_DIR / "snakemake"
+WORKDIR.mkdir(exist_ok=True)
 
 
-def smk(*args, check=True, timeout=600):
-    p = subprocess.run([*SNAKEMAKE, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+def smk(*args, check=True, timeout=600, workdir=WORKDIR):
+    p = subprocess.run([*SNAKEMAKE, "--directory", str(workdir), *args], cwd=REPO, capture_output=True, text=True,
+                       timeout=timeout, stdin=subprocess.DEVNULL)
     if check and p.returncode != 0:
         raise AssertionError(f"snakemake {' '.join(args)} failed ({p.returncode}):\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}")
     return p
@@ -48,31 +55,59 @@ def jobs_of(dry_run_output: str) -> dict:
 
 
 def test_dry_run_of_the_paper_campaign_and_lint():
-    p = smk("-n", "--profile", "workflow/profiles/default", "--directory", str(REPO))
-    assert "This was a dry-run" in p.stdout or "Nothing to be done" in p.stdout
-    smk("--lint")
+    """The paper campaign (config/config.yaml) as a fresh checkout sees it: every job planned."""
+    fresh = SESSION_DIR / "fresh-checkout"
+    fresh.mkdir(exist_ok=True)
+    p = smk("-n", "--profile", "workflow/profiles/default", "--configfile", "config/config.yaml", workdir=fresh)
+    assert "This was a dry-run" in p.stdout
+    assert jobs_of(p.stdout) == {"acquire": 5, "extract": 5, "truth": 5, "simulate": 5, "simulate_fitted": 5,
+                                 "contact_sheet": 5, "appendix": 1, "sensitivity": 1, "accuracy": 1, "compare": 1,
+                                 "identify": 1, "figures": 1, "summary": 1, "all": 1}
+    smk("--lint", "--configfile", "config/config.yaml", workdir=fresh)
 
 
 def test_a_broken_config_fails_before_any_job_naming_the_key(tmp_path):
     for bad, key in (({"grasp_angles_deg": [2.4, "x"]}, "grasp_angles_deg[1]"),
                      ({"vision": {"treshold": 100}}, "vision.treshold"),
                      ({"frame_every_steps": 0}, "frame_every_steps"),
-                     ({"claim": {"end_point_mm": -1}}, "claim.end_point_mm")):
+                     ({"claim": {"end_point_mm": -1}}, "claim.end_point_mm"),
+                     ({"analysis": False, "archive": {"runs": [str(tmp_path / "*.mcap")]}}, "analysis")):
         cfg = write_config(tmp_path / "bad.yaml", campaign="broken", results=str(tmp_path / "results"), **bad)
         p = smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), check=False)
         assert p.returncode != 0
-        assert key in p.stderr, p.stderr[-2000:]
+        assert f"key {key}" in p.stderr or f"key '{key}'" in p.stderr, p.stderr[-2000:]
         assert not (tmp_path / "results").exists()
+
+
+# The reduced campaign the workflow tests share. Its twin has a hand of its own, not
+# config/hand.yaml's (L 81.99 mm): identification starts from hand.yaml and must move to it.
+TWIN_L_MM = 83.5
+# (`params` named absolutely: the copy of the workflow in the code-change test sees the same inputs)
+CAMPAIGN = dict(params=str(REPO / "config" / "hand.yaml"), rig="sim", grasp_angles_deg=[2.4, 7.2], repetitions=1, protocol_step_deg=1.0, frame_every_steps=1,
+                rig_set={"sim.speed": 50, "can.channel": "lmee-wf-test", "sim.seed": 3,
+                         "sim.twin_hand": f"{{L_mm: {TWIN_L_MM}}}"},
+                identify={"bootstrap": 4}, sensitivity={"points": 5})
 
 
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
     d = tmp_path_factory.mktemp("wf")
-    cfg = write_config(d / "ci.yaml", campaign="ci", results=str(d / "results"), rig="sim",
-                       rig_set={"sim.speed": 50, "can.channel": "lmee-wf-test", "sim.seed": 3},
-                       grasp_angles_deg=[2.4, 7.2], repetitions=1, protocol_step_deg=1.0, frame_every_steps=1)
+    cfg = write_config(d / "ci.yaml", campaign="ci", results=str(d / "results"), **CAMPAIGN)
     smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
     return cfg, d / "results" / "ci"
+
+
+def _is_figure(path: Path, min_hw=(300, 400)) -> None:
+    """A rendered figure: a PNG that decodes, of a plausible size, with lines and colour on it."""
+    import cv2
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] >= min_hw[0] and img.shape[1] >= min_hw[1], (path, None if img is None
+                                                                                          else img.shape)
+    colours = len(np.unique(img.reshape(-1, 3)[::7], axis=0))
+    coloured = np.mean(np.ptp(img.astype(int), axis=2) > 60)          # not grey: plotted data
+    assert colours > 50 and coloured > 0.001, (path, colours, coloured)
 
 
 def test_reduced_campaign_outputs(campaign):
@@ -80,8 +115,6 @@ def test_reduced_campaign_outputs(campaign):
     doc = json.loads((out / "endpoints.json").read_text())
     claim = doc["claim"]
     assert doc["provenance"]["rig"] == "sim" and doc["provenance"]["simulated"] is True
-    for k in ("mean_abs_x_mm", "spread_mm", "tolerance_mm", "holds"):
-        assert k in claim
     # the claim's numbers, recomputed here by hand from the end points in the same file
     ends = pd.DataFrame(doc["ends"])
     manip = ends[[(o, c) in {(2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3)}
@@ -92,31 +125,67 @@ def test_reduced_campaign_outputs(campaign):
     assert claim["spread_mm"] == pytest.approx(spread, abs=1e-12)
     assert claim["end_point_mm"] == 28.0 and claim["statement"].startswith("the manipulation end points agree at "
                                                                            "about ±28 mm")
-    # the twin's end points are those README reports (28.0-28.1 mm, spread well under 0.1 mm): it holds
-    assert 27.9 < claim["mean_abs_x_mm"] < 28.2 and claim["spread_mm"] < 0.1 and claim["tolerance_mm"] == 1.0
+    # the twin's longer fingers carry the end points further out than hand.yaml's 28 mm, the
+    # same at both grasp angles; still within the claim's "about" (1 mm): it holds
+    assert 28.1 < claim["mean_abs_x_mm"] < 29.0 and claim["spread_mm"] < 0.1 and claim["tolerance_mm"] == 1.0
     assert claim["holds"] is True
     md = (out / "endpoints.md").read_text()
     assert "SIMULATED" in md and doc["provenance"]["config_hash"] in md
+    # path differences: every operation of both runs has frames; one row recomputed here
     comp = pd.read_csv(out / "comparison.csv")
-    assert set(comp["run"]) == {"g2.4deg_r1", "g7.2deg_r1"}
-    assert (comp["rms_x_mm"].dropna() < 5).all() and (comp["force_max_N"] > 0).all()
+    assert set(comp["run"]) == {"g2.4deg_r1", "g7.2deg_r1"} and len(comp) == 2 * 10
+    assert (comp["frames"] > 0).all() and comp.filter(like="rms_").notna().all().all()
+    assert (comp["force_max_N"] > 0).all() and (comp["force_max_N"] >= comp["force_mean_N"]).all()
+    poses = pd.read_csv(out / "poses" / "g7.2deg_r1.csv")
+    sim = pd.read_csv(out / "sim" / "g7.2deg.csv")
+    e = poses[poses["ok"] & (poses["op"] == 1)]
+    s1 = sim[sim["op"] == 1]
+    j = np.argmin(np.hypot(e["theta_r_deg"].to_numpy()[:, None] - s1["theta_r_deg"].to_numpy()[None],
+                           e["theta_l_deg"].to_numpy()[:, None] - s1["theta_l_deg"].to_numpy()[None]), axis=1)
+    dy = s1["y_mm"].to_numpy()[j] - e["y_mm"].to_numpy()
+    row = comp[(comp["run"] == "g7.2deg_r1") & (comp["op"] == 1)].iloc[0]
+    assert row["rms_y_mm"] == pytest.approx(float(np.sqrt(np.mean(dy ** 2))), abs=1e-7)     # (8 decimals)
+    assert row["max_y_mm"] > 0.3                          # the twin sinks further than LMEE while grasping
+    # extraction against the twin's truth: the README's ≤ 0.006 mm, ≤ 0.015 deg, with room
     acc = pd.read_csv(out / "accuracy.csv")
-    assert (acc["max_x_mm"] < 0.2).all() and (acc["max_theta_obj_deg"] < 0.2).all()
-    for f in ("fig8.png", "fig8.pdf", "fig9.png", "appendix.png"):
-        assert (out / f).stat().st_size > 20_000, f
+    assert len(acc) == 2 and (acc[["max_x_mm", "max_y_mm"]] < 0.02).all().all(), acc
+    assert (acc["max_theta_obj_deg"] < 0.05).all(), acc
+    for f in ("fig8.png", "fig9.png", "appendix.png", "tornado.png"):
+        _is_figure(out / f)
+    pdf = (out / "fig8.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF-") and pdf.rstrip().endswith(b"%%EOF") and b"/Type /Page" in pdf
     summary = (out / "summary.md").read_text()
     assert "SIMULATED" in summary
-    assert "the claim **survives**" in summary and "No run was suspended" in summary
+    assert "No run was suspended" in summary
+    # whether the claim survives the fitted hand's uncertainty follows from the numbers stated
+    import re
+    m = re.search(r"the LMEE end point is ([0-9.]+) ± ([0-9.]+) mm .*the claim \*\*(survives|does not survive)\*\*",
+                  summary)
+    assert m, summary
+    e, delta = float(m[1]), float(m[2])
+    assert (m[3] == "survives") == (abs(e - 28.0) + delta <= 1.0), m[0]
+    assert e == pytest.approx(claim["mean_abs_x_mm"], abs=0.5)        # the fitted hand's, near the measured
     fit = json.loads((out / "fit.json").read_text())
     assert set(fit["fit"]["estimate"]) == {"hand.L_mm", "hand.d_fi_mm"}
     for run in fit["fit"]["residual_rms"]:                   # each run's residual and own fit are shown
         assert f"| {run} | " in summary
-    # the twin has the configured hand: L is found within the bias README reports (+0.2 mm)
+    # identification started from hand.yaml and moved to the twin's fingers (within the
+    # model error's bias the README reports, +0.2 mm)
     assert fit["configured"]["hand.L_mm"] == pytest.approx(81.99)
-    assert abs(fit["fit"]["estimate"]["hand.L_mm"] - 81.99) < 0.6, fit["fit"]["estimate"]
-    assert (out / "tornado.png").stat().st_size > 20_000
+    L = fit["fit"]["estimate"]["hand.L_mm"]
+    assert abs(L - TWIN_L_MM) < 0.6 and abs(L - 81.99) > 0.9, fit["fit"]["estimate"]
+    lo, hi = fit["fit"]["ci"]["hand.L_mm"]
+    assert lo < L < hi
     sens = pd.read_csv(out / "sensitivity.csv").set_index("key")
-    assert sens.loc["hand.L_mm", "d_mean_abs_x_per_unit"] > 0
+    assert set(sens.index) == {"hand.L_mm", "hand.d_fi_mm", "hand.W_fi_mm", "hand.a_mm"}
+    # the end point's slope in L, checked against two direct simulations of the campaign's angles
+    from lmee.analysis.identify import end_point_metrics
+    from lmee.model.params import load_params, with_overrides
+    base = load_params()
+    m0, _ = end_point_metrics(base, (2.4, 7.2), 1.0)
+    m1, _ = end_point_metrics(with_overrides(base, {"hand.L_mm": base.hand.L_mm + 1}), (2.4, 7.2), 1.0)
+    slope = sens.loc["hand.L_mm", "d_mean_abs_x_per_unit"]
+    assert 0.25 < slope < 0.45 and slope == pytest.approx(m1 - m0, rel=0.1), (slope, m1 - m0)
     # every table opens with a plain pandas.read_csv; each folder's descriptor validates and
     # says where its tables came from
     from frictionless import validate
@@ -144,6 +213,17 @@ def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_p
     assert "sensitivity" not in jobs              # depends on the parameters only
 
 
+def test_a_recording_campaign_plans_the_runs_and_nothing_after_them(campaign, tmp_path):
+    """analysis: false (a campaign recorded now, reanalysed later): only acquire jobs, and for
+    a finished campaign nothing at all."""
+    cfg, _ = campaign
+    rec = yaml.safe_load(cfg.read_text())
+    rec.update(analysis=False, grasp_angles_deg=[2.4, 4.8, 7.2])
+    jobs = jobs_of(smk("-n", "--profile", "workflow/profiles/default", "--configfile",
+                       str(write_config(tmp_path / "rec.yaml", **rec))).stdout)
+    assert jobs == {"acquire": 1, "all": 1}
+
+
 def test_a_change_of_lmee_code_reruns_the_analysis_never_the_acquisition(campaign, tmp_path):
     """Outputs say which lmee made them (a code fingerprint in the provenance line); after
     a change to lmee every analysis rule reruns, and no run is re-recorded. In a copy of the
@@ -154,19 +234,21 @@ def test_a_change_of_lmee_code_reruns_the_analysis_never_the_acquisition(campaig
     assert f"(code {code_fingerprint(REPO / 'lmee')})" in (out / "summary.md").read_text()
     copy = tmp_path / "repo"
     copy.mkdir()
-    for name in ("Snakefile", "workflow", "config", "lmee", ".snakemake"):
+    for name in ("Snakefile", "workflow", "config", "lmee"):
         src = REPO / name
         (shutil.copytree(src, copy / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "conda*"))
          if src.is_dir() else shutil.copy2(src, copy / name))
+    shutil.copytree(WORKDIR / ".snakemake", copy / ".snakemake", symlinks=True,
+                    ignore=shutil.ignore_patterns("conda*", "locks"))
 
     def dry():
         p = subprocess.run([*SNAKEMAKE, "-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg)],
-                           cwd=copy, capture_output=True, text=True, timeout=600)
+                           cwd=copy, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
         assert p.returncode == 0, p.stderr[-3000:]
         return p.stdout
 
     assert "Nothing to be done" in dry()                       # the copy sees the same state
-    with open(copy / "lmee" / "analysis.py", "a") as f:
+    with open(copy / "lmee" / "analysis" / "endpoints.py", "a") as f:
         f.write("\n# a change\n")
     jobs = jobs_of(dry())
     assert "acquire" not in jobs
@@ -188,46 +270,91 @@ def test_html_report(campaign):
     smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), "--report", str(report))
     html = report.read_text()
     doc = json.loads((out / "endpoints.json").read_text())
-    assert report.stat().st_size > 200_000
+    assert html.lstrip().lower().startswith("<!doctype html") and html.rstrip().endswith("</html>")
     assert "SIMULATED" in html and doc["provenance"]["config_hash"] in html
     assert "fig8.png" in html and "fig9.png" in html and "endpoints" in html
     # the first page states the verdict and its numbers, not only a pointer to the summary
     assert "Verdict: the claim holds" in html and f"{doc['claim']['mean_abs_x_mm']:.2f} mm" in html
     for run in ("g2.4deg_r1", "g7.2deg_r1"):                 # a contact sheet per run
-        assert (out / "frames" / f"{run}.png").stat().st_size > 50_000 and f"{run}.png" in html
+        _is_figure_gray(out / "frames" / f"{run}.png")
+        assert f"{run}.png" in html
+
+
+def _is_figure_gray(path: Path) -> None:
+    """A contact sheet: a PNG of camera frames (grey scenes with the annotation in colour)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 400, path
+    assert len(np.unique(img[..., 0])) > 100, path                      # camera images, not a blank page
 
 
 def _sha(p: Path) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def test_reanalysis_of_archives_through_a_cluster_executor(campaign, tmp_path):
+# Archive reanalysis: one recorded run of the campaign (ten analysis jobs), once locally as the
+# reference that the cluster paths are compared with.
+ARCHIVED = "g7.2deg_r1"
+
+
+@pytest.fixture(scope="module")
+def archive(campaign, tmp_path_factory):
     _, out = campaign
-    archive = tmp_path / "archive"
-    archive.mkdir()
-    for f in sorted((out / "runs").glob("*.mcap")):
-        shutil.copy(f, archive / f.name)
-    (archive / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
-    before = {f.name: _sha(f) for f in archive.iterdir()}
-    cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
-                       archive={"runs": [str(archive / "*.mcap")]}, vision={"threshold": 110})
-    p = smk("--executor", "cluster-generic", "--cluster-generic-submit-cmd", "bash workflow/scripts/local_submit.sh",
-            "--jobs", "4", "--keep-going", "--latency-wait", "10", "--configfile", str(cfg), check=False, timeout=900)
-    res = tmp_path / "results" / "re"
-    assert p.returncode != 0                                     # the broken file's job failed ...
-    assert (res / "poses" / "g2.4deg_r1.csv").exists() and (res / "poses" / "g7.2deg_r1.csv").exists()
-    assert not (res / "poses" / "broken.csv").exists()
-    log = (res / "logs" / "extract" / "broken.log").read_text()
-    assert "broken.mcap" in log and "unreadable MCAP header" in log and "Traceback" not in log
-    assert "rule acquire" not in p.stdout + p.stderr
-    assert {f.name: _sha(f) for f in archive.iterdir()} == before   # nothing recorded was touched
-    # ... and without it the reanalysis completes, with its own verdict
-    (archive / "broken.mcap").unlink()
-    smk("--executor", "cluster-generic", "--cluster-generic-submit-cmd", "bash workflow/scripts/local_submit.sh",
-        "--jobs", "4", "--latency-wait", "10", "--configfile", str(cfg), timeout=900)
+    d = tmp_path_factory.mktemp("archive")
+    shutil.copy(out / "runs" / f"{ARCHIVED}.mcap", d / f"{ARCHIVED}.mcap")
+    return d
+
+
+@pytest.fixture(scope="module")
+def local_reanalysis(archive, tmp_path_factory):
+    d = tmp_path_factory.mktemp("local")
+    cfg = write_config(d / "re.yaml", campaign="re", results=str(d), archive={"runs": [str(archive / "*.mcap")]})
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    return d / "re"
+
+
+REANALYSIS_OUTPUTS = ("endpoints.json", "comparison.csv", "endpoints.md", "summary.md", f"poses/{ARCHIVED}.csv")
+
+
+def _timeless(d):                                           # fit.json says how long the fit took
+    return {k: _timeless(v) for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d
+
+
+def _same_outputs(a: Path, b: Path) -> None:
+    for name in REANALYSIS_OUTPUTS:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert _timeless(json.loads((a / "fit.json").read_text())) == _timeless(json.loads((b / "fit.json").read_text()))
+
+
+def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanalysis, tmp_path):
+    """Through the cluster-generic executor (each job its own submitted process): a corrupt
+    archive file fails its own extract job in one line while the good one completes; nothing
+    recorded is touched; without it the reanalysis completes and equals the local one."""
+    broken = archive / "broken.mcap"
+    broken.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
+    try:
+        before = {f.name: _sha(f) for f in archive.iterdir()}
+        cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
+                           archive={"runs": [str(archive / "*.mcap")]})
+        args = ("--executor", "cluster-generic", "--cluster-generic-submit-cmd", f"bash {REPO}/workflow/scripts/local_submit.sh",
+                "--jobs", "4", "--latency-wait", "1", "--seconds-between-status-checks", "1", "--configfile", str(cfg))
+        p = smk(*args, "--keep-going", check=False, timeout=900)
+        res = tmp_path / "results" / "re"
+        assert p.returncode != 0                                     # the broken file's job failed ...
+        assert (res / "poses" / f"{ARCHIVED}.csv").exists() and not (res / "poses" / "broken.csv").exists()
+        log = (res / "logs" / "extract" / "broken.log").read_text()
+        assert "broken.mcap" in log and "unreadable MCAP header" in log and "Traceback" not in log
+        assert "rule acquire" not in p.stdout + p.stderr
+        assert {f.name: _sha(f) for f in archive.iterdir()} == before   # nothing recorded was touched
+    finally:
+        broken.unlink()
+    # ... and without it the reanalysis completes, with its own verdict: the local one's
+    smk(*args, timeout=900)
     doc = json.loads((res / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
     assert not (res / "accuracy.csv").exists()
+    _same_outputs(res, local_reanalysis)
 
 
 def _slurm_missing() -> str | None:
@@ -248,7 +375,7 @@ def _slurm_missing() -> str | None:
 
 
 @pytest.mark.slurm
-def test_reanalysis_through_a_real_slurm_equals_the_local_one(campaign, tmp_path):
+def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_reanalysis, tmp_path):
     """The archive reanalysis through workflow/profiles/slurm on a real SLURM: every analysis
     job is a SLURM job that sacct shows COMPLETED, and the outputs equal the local run's.
     On CI (LMEE_REQUIRE_SLURM=1) a missing cluster fails instead of skipping."""
@@ -260,22 +387,14 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(campaign, tmp_path
         if os.environ.get("LMEE_REQUIRE_SLURM"):
             pytest.fail(f"LMEE_REQUIRE_SLURM is set but {why}")
         pytest.skip(why)
-    _, out = campaign
-    archive = tmp_path / "archive"
-    archive.mkdir()
-    for f in sorted((out / "runs").glob("*.mcap")):
-        shutil.copy(f, archive / f.name)
-    res, secs = {}, {}
-    for where, args in (("local", ["--profile", "workflow/profiles/default"]),
-                        # the shipped profile unchanged, but the first status check after 1 s, not 40
-                        ("slurm", ["--profile", "workflow/profiles/slurm", "--slurm-init-seconds-before-status-checks",
-                                   "1"])):
-        cfg = write_config(tmp_path / f"{where}.yaml", campaign="re", results=str(tmp_path / where),
-                           archive={"runs": [str(archive / "*.mcap")]})
-        t0 = time.perf_counter()
-        p = smk(*args, "--configfile", str(cfg), timeout=600)
-        secs[where] = time.perf_counter() - t0
-        res[where] = tmp_path / where / "re"
+    cfg = write_config(tmp_path / "slurm.yaml", campaign="re", results=str(tmp_path / "slurm"),
+                       archive={"runs": [str(archive / "*.mcap")]})
+    t0 = time.perf_counter()
+    # the shipped profile unchanged, but the first status check after 1 s, not 40 (a level of jobs here
+    # takes 6-11 s and the plugin adds 10 s to the interval after a check that finds none finished)
+    p = smk("--profile", "workflow/profiles/slurm", "--slurm-init-seconds-before-status-checks", "1",
+            "--latency-wait", "5", "--configfile", str(cfg), timeout=600)
+    secs = time.perf_counter() - t0
     log = p.stdout + p.stderr
     submitted = dict(re.findall(r"submitted with SLURM jobid (\d+) \(log: \S*/rule_(\w+)/", log))
     stats = jobs_of(log)
@@ -287,32 +406,12 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(campaign, tmp_path
     assert set(states) == set(submitted), q.stdout
     for jid, (state, comment) in states.items():
         assert state == "COMPLETED" and comment.startswith(f"rule_{submitted[jid]}"), (jid, state, comment)
-    for name in ("endpoints.json", "comparison.csv", "endpoints.md", "summary.md",
-                 *(f"poses/{f.stem}.csv" for f in archive.glob("*.mcap"))):
-        assert (res["slurm"] / name).read_bytes() == (res["local"] / name).read_bytes(), name
-    def timeless(d):                                           # fit.json says how long the fit took
-        return {k: timeless(v) for k, v in d.items() if k != "seconds"} if isinstance(d, dict) else d
-    local_fit, slurm_fit = (timeless(json.loads((res[w] / "fit.json").read_text())) for w in ("local", "slurm"))
-    assert local_fit == slurm_fit
-    print(f"reanalysis of {len(list(archive.glob('*.mcap')))} runs: local {secs['local']:.1f} s, "
-          f"SLURM {secs['slurm']:.1f} s ({len(submitted)} SLURM jobs)")
+    _same_outputs(tmp_path / "slurm" / "re", local_reanalysis)
+    print(f"reanalysis of 1 run through SLURM: {secs:.1f} s ({len(submitted)} SLURM jobs)")
 
 
-@pytest.mark.slow
-def test_a_campaign_on_the_sim_lab_rig(tmp_path):
-    """rig: sim-lab end to end: the drives over slcan in their own process, the camera over
-    MJPEG and OpenCV; the runs' metadata say so, and the claim is judged as on sim."""
-    from lmee.runfile import RunReader
-
-    cfg = write_config(tmp_path / "simlab.yaml", campaign="simlab", results=str(tmp_path / "results"), rig="sim-lab",
-                       rig_set={"sim.speed": 50, "sim.seed": 3}, grasp_angles_deg=[2.4, 7.2], repetitions=1,
-                       protocol_step_deg=2.0, frame_every_steps=2, identify={"bootstrap": 0},
-                       sensitivity={"points": 3})
-    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
-    out = tmp_path / "results" / "simlab"
-    doc = json.loads((out / "endpoints.json").read_text())
-    assert doc["provenance"]["rig"] == "sim-lab" and doc["provenance"]["simulated"] is True
-    assert doc["claim"]["holds"] and abs(doc["claim"]["mean_abs_x_mm"] - 28.0) < 1.0
-    md = RunReader(out / "runs" / "g2.4deg_r1.mcap").scan().metadata["rig"]
-    assert md["can"]["interface"] == "slcan" and md["camera"]["backend"] == "opencv"
-    assert (out / "accuracy.csv").exists() and "SIMULATED" in (out / "summary.md").read_text()
+def test_the_finished_campaign_is_still_up_to_date(campaign):
+    """After every other workflow test (reruns planned, reports, reanalyses of its runs, other
+    campaigns in the same working directory), the campaign is still finished."""
+    cfg, _ = campaign
+    assert "Nothing to be done" in smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg)).stdout

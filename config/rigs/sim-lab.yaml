@@ -9,7 +9,8 @@ can:
   interface: slcan            # python-can interface
   channel: auto               # the emulated adapter's pty (/dev/pts/N), chosen when the rig opens
   bitrate: 1000000
-  options: {}                 # python-can Bus arguments, e.g. {sleep_after_open: 0} (default 2 s)
+  options: {sleep_after_open: 0}   # python-can Bus arguments: the emulated adapter answers at once (a real
+                                   # adapter may need python-can's default 2 s after the port opens: remove it)
 hand:
   backend: canopen
   nodes: {right: 1, left: 2}  # CANopen node ids

@@ -156,7 +156,7 @@ def _cmd_run(args) -> int:
     q = Queue(args.queue)
     try:
         w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config), live=args.live,
-                   rig_check=not args.no_rig_check)
+                   rig_check=not args.no_rig_check, workdir=args.workdir)
         code = w.run(until_empty=args.until_empty)
     finally:
         q.close()
@@ -282,6 +282,8 @@ def add_parsers(sub) -> None:
                    "(host default 127.0.0.1)")
     w.add_argument("--no-rig-check", action="store_true", help="skip `lmee rig check` before each item that "
                    "acquires (default: an item whose rig fails the check fails with the check's lines)")
+    w.add_argument("--workdir", metavar="DIR", help="Snakemake's working directory: its .snakemake/ metadata and "
+                   "locks, and relative `results` paths (default: the workflow's folder)")
     w.set_defaults(func=_cmd_run)
     for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
                                        ("resume", "paused", None, "start items again"),

@@ -74,6 +74,7 @@ def hold(path: str | os.PathLike, what: str, inherit: bool = True):
     if inherit and owner and _holder(path).startswith(f"pid {owner} "):
         yield None
         return
+    path.parent.mkdir(parents=True, exist_ok=True)       # $LMEE_RIG_LOCK_DIR may name a new folder
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
     try:
         try:

@@ -91,8 +91,11 @@ class Worker:
     def __init__(self, queue: Queue, repo: str | os.PathLike, profile: str = "workflow/profiles/default",
                  notify_settings: NotifySettings | None = None, clock=time.time, sleep=time.sleep,
                  poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0,
-                 live: str | None = None, rig_check: bool = True):
+                 live: str | None = None, rig_check: bool = True, workdir: str | os.PathLike | None = None):
         self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
+        # Snakemake's working directory: its .snakemake/ (metadata, locks) and relative results
+        # paths; the checkout unless told otherwise (``lmee queue run --workdir``)
+        self.workdir = Path(workdir).resolve() if workdir is not None else self.repo
         self.notify_settings = notify_settings
         self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
         self.python, self.stop_timeout_s = python, stop_timeout_s
@@ -191,7 +194,8 @@ class Worker:
         return p
 
     def _snakemake(self, cfg: Path, *extra: str) -> list[str]:
-        return [self.python, "-m", "snakemake", "--profile", self.profile, "--configfile", str(cfg), *extra]
+        where = [] if self.workdir == self.repo else ["--directory", str(self.workdir)]
+        return [self.python, "-m", "snakemake", "--profile", self.profile, *where, "--configfile", str(cfg), *extra]
 
     def run_item(self, item) -> str:
         """Run one item, holding its rig's lock; returns completed, failed, failed-stop, aborted or retry."""
@@ -242,7 +246,7 @@ class Worker:
             code = p.wait()
         self.current = None
         results = Path(item.config.get("results", "results"))
-        results = results if results.is_absolute() else self.repo / results
+        results = results if results.is_absolute() else self.workdir / results
         campaign_dir = results / item.config["campaign"]
         text = logf.read_text(errors="replace")
         failed_jobs = sorted(set(_FAILED_RULE.findall(text)))
@@ -329,7 +333,7 @@ class Worker:
         if item_processes(token):
             log.warning("%s: processes still alive; the workflow lock is left alone", token)
             return False
-        locks = self.repo / ".snakemake" / "locks"
+        locks = self.workdir / ".snakemake" / "locks"
         if not (locks.is_dir() and any(locks.iterdir())):
             return False
         r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,

@@ -21,6 +21,12 @@ R = f"{config['results']}/{config['campaign']}"
 ARCHIVE = config["archive"] is not None
 SIMULATED = config["rig"] in ("sim", "sim-lab") and not ARCHIVE
 CONFIG_HASH = config_hash(_validated)
+# A relative `params` file is the working directory's; where it has none (Snakemake run with
+# --directory elsewhere, as the tests and `lmee queue run --workdir` do) the workflow's own.
+# In the checkout the path stays as written, so a finished campaign's inputs are unchanged.
+if not Path(config["params"]).is_absolute() and not Path(config["params"]).exists() \
+        and (Path(workflow.basedir) / config["params"]).is_file():
+    config["params"] = str(Path(workflow.basedir) / config["params"])
 # the analysis rules carry this as a parameter, so a change of lmee's code reruns them (the
 # profiles' rerun triggers leave out "code", which sees the rule scripts only); acquisition
 # never depends on it: a recorded run is not re-recorded because the analysis changed
@@ -73,6 +79,8 @@ def fitted_sim_file(angle):
 
 
 def final_outputs():
+    if not config.get("analysis", True):      # a recording campaign: the run files and nothing else
+        return expand(f"{R}/runs/{{run}}.mcap", run=RUN_IDS)
     out = [f"{R}/fig8.png", f"{R}/fig8.pdf", f"{R}/fig9.png", f"{R}/endpoints.json", f"{R}/endpoints.md",
            f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
     if SIMULATED:

@@ -135,6 +135,9 @@ properties:
         default: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm]
       rel_range: {description: Sweep each parameter over ± this fraction of its value., type: number, exclusiveMinimum: 0, maximum: 0.3, default: 0.1}
       points: {description: Points per parameter., type: integer, minimum: 3, default: 250}
+  analysis:
+    description: "Analyse what is recorded (the default, true); false: record the runs only - acquisition and nothing after it, the runs reanalysed later (archive:, or this set back to true). Not with archive. No default is filled in, so a campaign that leaves it out keeps its config hash."
+    type: boolean
   review:
     description: Also write a Foxglove review file per run (review/<run>.mcap; lmee review) - off by default, they duplicate the frames.
     type: boolean
