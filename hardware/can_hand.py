@@ -105,6 +105,7 @@ class CanopenHand(Hand):
         self._watchdog: threading.Thread | None = None
         self._stop_watchdog = threading.Event()
         self.network = _LoggingNetwork(self._log_tx)
+        self.network.NOTIFIER_CYCLE = 0.1     # closing the hand waits at most this for the receive loop (canopen: 1 s)
         try:
             self.network.connect(interface=config.interface, channel=config.channel, bitrate=config.bitrate,
                                  **dict(config.options))

@@ -89,7 +89,10 @@ def _od_default(od, index: int, sub: int = 0) -> int:
     return int(entry.default)
 
 
-def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
+def _node_lines(net, finger: str, node_id: int, hand, eds):
+    """A generator of one node's check lines, in two halves: up to the heartbeat's producer time
+    (it yields ``None`` there while the caller listens, for every node at once), then the rest;
+    its return value (StopIteration) is the node's lines."""
     import canopen
     from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
@@ -139,7 +142,7 @@ def _node_lines(net, finger: str, node_id: int, hand, eds) -> list[CheckLine]:
     except _SDO_ERRORS:
         pass                                 # a read-only producer time: what arrives is what counts
     seen.clear()
-    time.sleep(period * 5.5)
+    yield None                               # the caller listens to every node's heartbeat at once
     if len(seen) < 2:
         out.append(CheckLine(f"{who} heartbeat", False, f"{len(seen)} heartbeat(s) in {period * 5.5:.2f} s, "
                                                         f"expected one every {hand.heartbeat_period_ms} ms",
@@ -196,6 +199,7 @@ def can_lines(hand, eds=None) -> list[CheckLine]:
 
     eds = eds or EDS_PATH
     net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.1                  # the disconnect waits at most this for the receive loop
     try:
         net.connect(interface=hand.interface, channel=hand.channel, bitrate=hand.bitrate, **dict(hand.options))
     except Exception as exc:      # noqa: BLE001 — every backend raises its own; the line says which
@@ -203,8 +207,27 @@ def can_lines(hand, eds=None) -> list[CheckLine]:
         return [CheckLine(f"CAN interface {hand.interface}:{hand.channel} opens", False, what, fix)]
     out = [CheckLine(f"CAN interface {hand.interface}:{hand.channel} opens", True, f"{hand.bitrate} bit/s")]
     try:
-        for finger, node_id in hand.nodes.items():
-            out += _node_lines(net, finger, node_id, hand, eds)
+        nodes = [_node_lines(net, finger, node_id, hand, eds) for finger, node_id in hand.nodes.items()]
+        done: dict[int, list[CheckLine]] = {}
+        listening = []
+        for i, gen in enumerate(nodes):               # each up to its heartbeat ...
+            try:
+                next(gen)
+                listening.append(i)
+            except StopIteration as stop:
+                done[i] = stop.value
+        if listening:
+            time.sleep(hand.heartbeat_period_ms / 1000.0 * 5.5)      # ... listened to at once
+        for i in listening:
+            try:
+                next(gen := nodes[i])
+            except StopIteration as stop:
+                done[i] = stop.value
+            else:
+                gen.close()
+                raise RuntimeError("a node's check yielded twice")
+        for i in range(len(nodes)):
+            out += done[i]
     finally:
         net.disconnect()
     return out

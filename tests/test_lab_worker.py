@@ -16,16 +16,18 @@ import yaml
 from lmee.lab.queue import Queue
 from lmee.runfile import RunReader
 
-REPO = Path(__file__).resolve().parents[1]
 
 
-def _campaign(d: Path, name: str, angles=(2.4, 7.2), **extra) -> Path:
-    cfg = {"campaign": name, "results": str(d / "results"), "rig": "sim",
+def _campaign(d: Path, name: str, angles=(2.4, 7.2), file: str | None = None, **extra) -> Path:
+    """A recording campaign (analysis: false): what the worker does with an item — order,
+    policies, signals, the rig — needs its acquisition only; the analysis a finished item runs
+    is the workflow's, tested in test_workflow.py."""
+    cfg = {"campaign": name, "results": str(d / "results"), "rig": "sim", "analysis": False,
            "rig_set": {"sim.speed": 200, "can.channel": f"lmee-q-{name}-{os.getpid()}", "sim.seed": 3,
                        **extra.pop("rig_set", {})},
            "grasp_angles_deg": list(angles), "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 2,
-           "identify": {"bootstrap": 0}, "sensitivity": {"points": 3}, **extra}
-    p = d / f"{name}.yaml"
+           **extra}
+    p = d / (file or f"{name}.yaml")
     p.write_text(yaml.safe_dump(cfg))
     return p
 
@@ -40,8 +42,10 @@ def _lmee(d: Path, *args, check=True, timeout=120):
 
 
 def _worker(d: Path, *args):
+    """The worker, its Snakemake working directory in the test's folder (not the checkout)."""
     env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
-    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", *args], env=env,
+    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--workdir", str(d / "wd"), *args],
+                            env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -97,8 +101,8 @@ def test_failure_policies_and_retries(tmp_path):
 
 def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     q = tmp_path / "q.sqlite"
-    slow = {"rig_set": {"sim.speed": 5}}              # a few seconds per run: time to look and to kill
-    c1 = _campaign(tmp_path, "c1", **slow)
+    slow = {"rig_set": {"sim.speed": 5}}              # ~8 s per run: time to look and to abort
+    c1 = _campaign(tmp_path, "c1", rig_set={"sim.speed": 20})      # ~4 s per run: time to look and to kill
     i1 = int(_lmee(tmp_path, "queue", "add", str(c1)).stdout)
     w1 = _worker(tmp_path)
     c2 = _campaign(tmp_path, "c2", angles=(4.8,))
@@ -124,8 +128,10 @@ def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     assert "worker (pid" in h[0]["message"]
     assert (first.stat().st_ino, first.stat().st_mtime_ns) == before          # not re-recorded
     assert (runs1 / f"{second}.mcap").exists()
-    for x in h[1:]:
-        assert Path(x["report"]).stat().st_size > 100_000
+    for x, name in zip(h[1:], ("c1", "c2")):
+        html = Path(x["report"]).read_text()
+        assert html.lstrip().lower().startswith("<!doctype html")
+        assert name in html and "Recorded only" in html
     with Queue(q) as qq:
         assert qq.integrity() == "ok"
 
@@ -133,7 +139,8 @@ def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     # released; the next item (the same campaign) needs no --unlock and records the run anew
     c3 = _campaign(tmp_path, "c3", angles=(4.8,), **slow)
     i3 = int(_lmee(tmp_path, "queue", "add", str(c3)).stdout)
-    i4 = int(_lmee(tmp_path, "queue", "add", str(c3), "--name", "c3-again").stdout)
+    c3_fast = _campaign(tmp_path, "c3", angles=(4.8,), file="c3-fast.yaml")    # the same campaign, usual speed
+    i4 = int(_lmee(tmp_path, "queue", "add", str(c3_fast), "--name", "c3-again").stdout)
     w3 = _worker(tmp_path, "--until-empty")
     _wait(lambda: _run_status(tmp_path).get("run_id") == "g4.8deg_r1" and _run_status(tmp_path).get("step", 0) > 20
           and _run_status(tmp_path).get("state") == "running", what="acquisition under way")
@@ -155,4 +162,4 @@ def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
         if d["direction"] == "tx" and d["arbitration_id"] in (0x201, 0x202):
             last_cw[d["arbitration_id"]] = int(d["data"][:4][2:4] + d["data"][:2], 16)
     assert last_cw == {0x201: 0x00, 0x202: 0x00}, last_cw
-    assert not list((REPO / ".snakemake" / "locks").glob("*"))
+    assert (tmp_path / "wd" / ".snakemake").is_dir() and not list((tmp_path / "wd" / ".snakemake" / "locks").glob("*"))

@@ -611,6 +611,8 @@ class DriveEmulator:
         import canopen
 
         self.network = canopen.Network()
+        # the receive loop's cycle bounds how long a disconnect waits for it (canopen: 1 s)
+        self.network.NOTIFIER_CYCLE = 0.05
         self.network.connect(interface="virtual", channel=self.channel, receive_own_messages=False)
         for n, d in self.drives.items():
             if n in self.silent:
@@ -648,9 +650,17 @@ class DriveEmulator:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
+        senders = []
         for d in self.drives.values():
+            # python-can's cyclic send thread behind canopen's heartbeat task: stopped, then
+            # waited for (it ends at its next period), so a stopped emulator leaves no thread
+            task = getattr(getattr(d.node.nmt, "_send_task", None), "_task", None)
+            senders.append(getattr(task, "thread", None))
             with contextlib.suppress(Exception):
                 d.node.nmt.stop_heartbeat()
+        for t in senders:
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout=1.0)
         if self.network is not None:
             self.network.disconnect()
             self.network = None
