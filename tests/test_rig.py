@@ -36,17 +36,27 @@ def _truth_by_time(path):
     return np.array(t), np.array(v)
 
 
+STEP = 0.5      # the whole protocol in 580 basic motions, a frame after each: every property below holds at
+                # any step (make reproduce records the paper's 0.1 deg)
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rig") / "g4.8.mcap"
     cfg = load_rig_config("sim", overrides={"can.channel": f"rig-test-{os.getpid()}", "sim.bad_frame_rate": 0.03,
-                                            "sim.seed": 7})
-    summary = run_protocol(cfg, out, 4.8, step_deg=0.1)
+                                            "sim.seed": 7, "sim.speed": 200})
+    summary = run_protocol(cfg, out, 4.8, step_deg=STEP)
     return summary
 
 
-def test_full_protocol_extracts_within_0_2_mm_and_deg_of_truth(full_run):
-    res = extract_poses(full_run.path)
+@pytest.fixture(scope="module")
+def full_poses(full_run):
+    """The run extracted once, for every test that reads its poses."""
+    return extract_poses(full_run.path)
+
+
+def test_full_protocol_extracts_within_0_02_mm_and_0_05_deg_of_truth(full_run, full_poses):
+    res = full_poses
     t_truth, truth = _truth_by_time(full_run.path)
     start = RunReader(full_run.path).scan().metadata["run"]["start_ns"]
     t_frames = start + np.round(res.table["t_s"].to_numpy() * 1e9).astype(np.int64)
@@ -54,7 +64,8 @@ def test_full_protocol_extracts_within_0_2_mm_and_deg_of_truth(full_run):
     assert np.abs(t_truth[idx] - t_frames).max() < 1000        # each frame has its truth sample
     ok = res.table["ok"].to_numpy()
     err = np.abs(res.table[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()[ok] - truth[idx][ok])
-    assert err[:, 0].max() < 0.2 and err[:, 1].max() < 0.2 and err[:, 2].max() < 0.2, err.max(axis=0)
+    # measured: ~0.004 mm and ~0.015 deg (README); the bound leaves room for the seed, not for a bias
+    assert err[:, 0].max() < 0.02 and err[:, 1].max() < 0.02 and err[:, 2].max() < 0.05, err.max(axis=0)
     bad = (~ok).sum()
     assert bad == sum(res.bad_reasons.values()) and bad > 0           # bad frames are counted
     assert res.frames + full_run.dropped == full_run.steps + 1        # one frame per step, plus the start
@@ -82,7 +93,7 @@ def test_a_recorded_run_is_in_log_time_order_with_frames_stamped_at_their_exposu
                 assert 0 < t <= m.log_time
                 later += t < m.log_time
                 (frames if ch.topic == "/camera/image" else truths).append(t)
-    assert n > 10_000 and len(frames) == full_run.frames and len(truths) == full_run.frames + full_run.dropped
+    assert n > 2_000 and len(frames) == full_run.frames and len(truths) == full_run.frames + full_run.dropped
     assert set(frames) <= set(truths)           # each frame's truth record, stamped alike
     assert later > 0                      # frames whose exposure began before messages written ahead of them
     assert RunReader(full_run.path).scan().metadata["run"]["format_version"] == 2
@@ -123,14 +134,14 @@ def test_run_file_contents(full_run):
     assert starts == [(1, 1), (2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3), (6, 1), (7, 1)]
 
 
-def test_each_frame_carries_the_joints_it_shows(full_run):
+def test_each_frame_carries_the_joints_it_shows(full_run, full_poses):
     """A frame is taken after its move and the read-back, and before the next move's: its
     joint angles are those of the last move commanded before it (quantised to microsteps),
     although the next move's read-back is often nearer in time."""
     import json
 
-    res = extract_poses(full_run.path)
-    assert res.run["protocol_step_deg"] == 0.1 and res.run["grasp_angle_deg"] == 4.8 and res.run["simulated"]
+    res = full_poses
+    assert res.run["protocol_step_deg"] == STEP and res.run["grasp_angle_deg"] == 4.8 and res.run["simulated"]
     t = res.table
     cmd_t, cmd_r, frame_t = [0], [0.0], []
     for topic, log_t, raw, _ in RunReader(full_run.path).records():
@@ -146,7 +157,7 @@ def test_each_frame_carries_the_joints_it_shows(full_run):
     assert t["theta_r_deg"].iloc[0] == 0.0 and t["op"].iloc[0] == 0
 
 
-def _twin_path(params, g, step=0.1, counts_per_deg=200 * 16 * 50 / 360):
+def _twin_path(params, g, step=0.2, counts_per_deg=200 * 16 * 50 / 360):
     jp = joint_path(paper_protocol(g), step)
     tw = TwinPhysics(params)
     q = lambda a: np.round(a * counts_per_deg) / counts_per_deg     # noqa: E731  the drives' microsteps
@@ -157,6 +168,8 @@ def _twin_path(params, g, step=0.1, counts_per_deg=200 * 16 * 50 / 360):
 
 
 def test_twin_reproduces_the_end_points_and_differs_from_lmee():
+    """At 0.2 deg basic motions (the twin steps in Python, ~0.7 ms each), compared with LMEE at
+    the same ones."""
     p = load_params()
     ends2, ends3, diffs = [], [], []
     for g in PAPER_GRASP_ANGLES_DEG:
@@ -165,7 +178,7 @@ def test_twin_reproduces_the_end_points_and_differs_from_lmee():
         i3 = np.where(jp.op == 3)[0][-1]
         ends2.append(xyz[i2, 0])
         ends3.append(xyz[i3, 0])
-        sim = simulate(g, p, 0.1)[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()
+        sim = simulate(g, p, 0.2)[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()
         diffs.append(np.abs(sim - xyz).max(axis=0))
     ends2, ends3, diffs = np.array(ends2), np.array(ends3), np.array(diffs)
     assert np.ptp(ends2) < 1.0 and np.ptp(ends3) < 1.0
@@ -179,7 +192,7 @@ def test_twin_sinks_during_grasping_like_the_paper_says():
     p = load_params()
     jp, xyz = _twin_path(p, 7.2)
     i1 = np.where(jp.op == 1)[0][-1]
-    lmee = simulate(7.2, p, 0.1)
+    lmee = simulate(7.2, p, 0.2)                              # the same basic motions as the twin's
     assert xyz[i1, 1] < lmee["y_mm"].iloc[i1] - 1.0          # more than a millimetre lower
     assert abs(xyz[i1, 0]) < 1e-6 and abs(xyz[i1, 2]) < 1e-6  # symmetric grasp: no sideways motion
 
@@ -236,45 +249,3 @@ def test_lab_rig_config_and_a_missing_camera(tmp_path):
     with pytest.raises(CameraFault, match="cannot open camera"):
         OpenCVCamera(camera_config_from_mapping({"camera": {"backend": "opencv",
                                                             "device": str(tmp_path / "none.mp4")}}))
-
-
-def _truth_error(path):
-    """Max |extracted − twin's truth| of a run's usable frames: (x mm, y mm, θ deg)."""
-    res = extract_poses(path)
-    t_truth, truth = _truth_by_time(path)
-    start = RunReader(path).scan().metadata["run"]["start_ns"]
-    t_frames = start + np.round(res.table["t_s"].to_numpy() * 1e9).astype(np.int64)
-    idx = np.clip(np.searchsorted(t_truth, t_frames), 0, len(t_truth) - 1)
-    assert np.abs(t_truth[idx] - t_frames).max() < 1000
-    ok = res.table["ok"].to_numpy()
-    return res.table, np.abs(res.table[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()[ok] - truth[idx][ok]).max(axis=0)
-
-
-@pytest.mark.slow
-def test_sim_lab_rig_runs_the_full_protocol_over_slcan_and_mjpeg(tmp_path, capsys):
-    """--rig sim-lab: the drives in their own process behind the emulated slcan adapter on a
-    pty (python-can's slcan backend), the camera an MJPEG stream read by the OpenCV backend;
-    the same protocol and twin as --rig sim, so the same joints, and poses as close to the
-    twin's truth."""
-    runs = {}
-    for rig in ("sim-lab", "sim"):
-        out = tmp_path / f"{rig}.mcap"
-        args = ["rig", "run", "--rig", rig, "--grasp-angle", "4.8", "--step", "1.0", "--set", "sim.speed=50",
-                "--set", "sim.seed=11", "--set", "camera.frame_every_steps=2", "--set", "sim.bad_frame_rate=0",
-                "-o", str(out)]
-        if rig == "sim":
-            args[-2:-2] = ["--set", f"can.channel=rig-simlab-{os.getpid()}"]
-        assert main(args) == 0, capsys.readouterr().err
-        runs[rig] = out
-    md = RunReader(runs["sim-lab"]).scan().metadata["rig"]
-    assert md["can"]["interface"] == "slcan" and md["can"]["channel"].startswith("/dev/pts/")
-    assert md["camera"]["backend"] == "opencv"
-    (a, err_lab), (b, err_sim) = (_truth_error(runs[r]) for r in ("sim-lab", "sim"))
-    assert len(a) == len(b) > 100
-    pd.testing.assert_frame_equal(a[["op", "cycle", "theta_r_deg", "theta_l_deg"]],
-                                  b[["op", "cycle", "theta_r_deg", "theta_l_deg"]])
-    assert err_lab[:2].max() < 0.02 and err_lab[2] < 0.05, err_lab        # in-process: ~0.004 mm, 0.015 deg
-    assert err_sim[:2].max() < 0.02 and err_sim[2] < 0.05, err_sim
-    print(f"extraction against the twin's truth: sim-lab {err_lab.round(4)}, sim {err_sim.round(4)} (mm, mm, deg)")
-    frames = sum(1 for _ in RunReader(runs["sim-lab"]).messages(["/can/frames"]))
-    assert frames > 4 * 290                                   # the bus traffic is recorded as on the lab

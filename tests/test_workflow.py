@@ -415,3 +415,43 @@ def test_the_finished_campaign_is_still_up_to_date(campaign):
     campaigns in the same working directory), the campaign is still finished."""
     cfg, _ = campaign
     assert "Nothing to be done" in smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg)).stdout
+
+
+@pytest.mark.slow
+def test_a_campaign_on_the_sim_lab_rig(tmp_path):
+    """rig: sim-lab end to end: the drives over slcan in their own process (python-can's slcan
+    backend on a pty), the camera an MJPEG stream read by the lab's OpenCV backend (a fresh frame
+    after every move: ~65 ms a frame, so coarse steps). Against the same runs on the in-process
+    sim rig (seed, twin, steps): the same joints in every frame, poses as close to the twin's
+    truth; the bus traffic recorded; the claim judged as on sim."""
+    from hardware.rig import load_rig_config, run_protocol
+    from lmee.runfile import RunReader
+    from lmee.vision.extract import extract_poses
+
+    rig_set = {"sim.speed": 50, "sim.seed": 11, "sim.bad_frame_rate": 0}
+    cfg = write_config(tmp_path / "simlab.yaml", campaign="simlab", results=str(tmp_path / "results"), rig="sim-lab",
+                       rig_set=rig_set, grasp_angles_deg=[2.4, 7.2], repetitions=1, protocol_step_deg=2.0,
+                       frame_every_steps=2, identify={"bootstrap": 0}, sensitivity={"points": 3})
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    out = tmp_path / "results" / "simlab"
+    doc = json.loads((out / "endpoints.json").read_text())
+    assert doc["provenance"]["rig"] == "sim-lab" and doc["provenance"]["simulated"] is True
+    assert doc["claim"]["holds"] and abs(doc["claim"]["mean_abs_x_mm"] - 28.0) < 1.0
+    for g in (2.4, 7.2):
+        run = f"g{g}deg_r1"
+        r = RunReader(out / "runs" / f"{run}.mcap")
+        counts = r.expected_counts()              # the summary's message counts per topic
+        md = r.scan().metadata["rig"]
+        assert md["can"]["interface"] == "slcan" and md["can"]["channel"].startswith("/dev/pts/")
+        assert md["camera"]["backend"] == "opencv"
+        assert counts["/can/frames"] > 4 * counts["/hand/joint_command"]     # the bus traffic, as on a lab
+        sim_cfg = load_rig_config("sim", overrides={**rig_set, "sim.speed": 200, "camera.frame_every_steps": 2,
+                                                    "can.channel": f"wf-simlab-{os.getpid()}-{g}"})
+        sim = extract_poses(run_protocol(sim_cfg, tmp_path / f"sim-{run}.mcap", g, step_deg=2.0).path).table
+        lab = pd.read_csv(out / "poses" / f"{run}.csv")
+        cols = ["op", "cycle", "theta_r_deg", "theta_l_deg"]
+        assert len(lab) == len(sim) > 50
+        pd.testing.assert_frame_equal(lab[cols], sim[cols], check_dtype=False)
+    acc = pd.read_csv(out / "accuracy.csv")                   # in-process sim: ~0.004 mm, 0.015 deg
+    assert (acc[["max_x_mm", "max_y_mm"]] < 0.02).all().all() and (acc["max_theta_obj_deg"] < 0.05).all(), acc
+    assert "SIMULATED" in (out / "summary.md").read_text()
