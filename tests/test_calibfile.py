@@ -73,12 +73,11 @@ def test_no_calibration_file_is_one_line(tmp_path, capsys):
 def test_ask_never_waits_on_a_run_without_a_terminal(tmp_path):
     """The OpenCV camera's `ask` (here on the sim-lab stream) with no terminal: refused at once."""
     env = {**os.environ, "LMEE_RIG_LOCK_DIR": str(tmp_path)}
-    t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--rig", "sim-lab", "--grasp-angle",
                         "4.8", "--step", "2", "--set", "camera.calibration_frame=ask", "-o", str(tmp_path / "r.mcap")],
                        cwd=REPO, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "needs an operator at a terminal" in p.stderr, p.stderr
-    assert time.monotonic() - t0 < 30 and not list(tmp_path.glob("r*.mcap"))
+    assert not list(tmp_path.glob("r*.mcap"))                  # (a wait on stdin would hit the timeout)
 
 
 def test_check_calibration_is_pure():

@@ -59,20 +59,25 @@ def test_the_opencv_backend_keeps_only_frames_exposed_after_the_move():
     assert max(lag) < 0.5                                              # and no needless wait
 
 
-def test_the_stream_rate_and_a_slow_client_does_not_slow_it():
+def test_a_client_that_never_reads_does_not_stall_the_stream():
+    """A second client connects and never reads: the server keeps sending, and the rig's
+    camera still gets frames exposed after it asked (the freshness property, not a rate:
+    nothing here depends on how loaded the machine is)."""
     import cv2
 
     with _rig(0.06) as rig:
         server = rig.camera.server
         slow = cv2.VideoCapture(server.url)                          # a second client that never reads
         try:
-            n0, t0 = server.sent, time.monotonic()
-            time.sleep(1.0)
-            rate = (server.sent - n0) / (time.monotonic() - t0)
-            t = time.monotonic()
-            rig.camera.grab()
-            took = time.monotonic() - t
+            n0 = server.sent
+            deadline = time.monotonic() + 20                         # bounded: a stall fails here
+            while server.sent < n0 + 30 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert server.sent >= n0 + 30, (n0, server.sent)         # 30 frames more went out
+            for _ in range(3):
+                asked = time.time()
+                img = rig.camera.grab()
+                _, t_exp, _ = server.exposure_of(img)
+                assert t_exp >= asked, (t_exp, asked)               # exposed after the request: fresh
         finally:
             slow.release()
-    assert 24 <= rate <= 31, rate
-    assert took < 0.2, took

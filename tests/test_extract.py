@@ -108,7 +108,8 @@ def test_calibration_record_in_the_run_is_used(tmp_path):
     res = extract_poses(path, settings_from_mapping({"calibration": {"source": "record"}}))
     assert res.calibration.method == "checkerboard"
     assert np.abs(res.table["x_mm"].to_numpy() - _truth(poses)[:, 0]).max() < 0.1
-    with pytest.raises(Exception, match="no /camera/calibration_image"):
+    from lmee.vision.calibration import CalibrationError
+    with pytest.raises(CalibrationError, match="no /camera/calibration_image"):
         extract_poses(path, settings_from_mapping({"calibration": {"source": "checkerboard"}}))
 
 

@@ -139,8 +139,8 @@ def test_sensitivity_of_the_end_point():
     t = sensitivity(base, ["hand.L_mm", "hand.d_fi_mm"], rel_range=0.05, points=5, angles=ANGLES, step_deg=0.2,
                     workers=1)
     s = sensitivity_slopes(t, base).set_index("key")
-    # the end point moves with the finger length (it was calibrated with it), about 1:3 here
-    assert 0.1 < s.loc["hand.L_mm", "d_mean_abs_x_per_unit"] < 1.0
+    # the end point moves with the finger length (it was calibrated with it), about 1:3 (0.35) here
+    assert 0.25 < s.loc["hand.L_mm", "d_mean_abs_x_per_unit"] < 0.45
     m0, _ = end_point_metrics(base, ANGLES, 0.2)
     m1, _ = end_point_metrics(with_overrides(base, {"hand.L_mm": base.hand.L_mm + 1}), ANGLES, 0.2)
     assert m1 - m0 == pytest.approx(s.loc["hand.L_mm", "d_mean_abs_x_per_unit"], rel=0.1)

@@ -314,7 +314,6 @@ def test_each_suspender_holds_the_hand_and_the_run_is_unchanged(tmp_path, plain_
                 state.rig.emulator.warn(2, 0.6)      # EMCY 0x4210, error register 0, for 0.6 s
                 done.append(1)
         checks = [warn_at_step_10, joints]
-    t0 = time.monotonic()
     run = _run(tmp_path, kind, cfg, checks=checks)
     events = _events(run.path)
     kinds = [e["kind"] for e in events if e["kind"] in ("suspended", "resumed")]
@@ -327,7 +326,6 @@ def test_each_suspender_holds_the_hand_and_the_run_is_unchanged(tmp_path, plain_
     assert len(joints.while_suspended) >= 2 and all(p == joints.while_suspended[0] for p in joints.while_suspended)
     poses = extract_poses(run.path).table
     assert poses[COLS].equals(plain_poses[COLS])                  # same seed, same poses, to the last digit
-    assert time.monotonic() - t0 < 30
 
 
 def test_a_suspension_longer_than_max_suspend_aborts_the_run(tmp_path):

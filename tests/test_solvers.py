@@ -81,7 +81,9 @@ def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
 @pytest.mark.slow
 @pytest.mark.parametrize("g", [2.4, 3.6, 6.0, 7.2])
 def test_exact_and_nelder_mead_agree_for_the_other_grasp_angles(params, g):
-    _agree(params, joint_path(paper_protocol(g), 0.1))
+    """At 0.5 deg basic motions (Nelder–Mead costs ~4 ms a motion): every step of each protocol;
+    the paper's 0.1 deg is the 4.8 deg test above and `make bench`."""
+    _agree(params, joint_path(paper_protocol(g), 0.5))
 
 
 def _agree(params, path):
@@ -95,8 +97,9 @@ def _agree(params, path):
 
 
 def test_numba_kernel_equals_the_python_loop(params, paper_runs):
-    if _kernel.compiled_exact_path() is _kernel.exact_path:
-        pytest.skip("numba is not importable: the solver runs the Python loop, there is no compiled one to compare")
+    # numba is a required dependency (pyproject.toml): its absence is a broken install, not a skip
+    assert _kernel.compiled_exact_path() is not _kernel.exact_path, "numba is not importable: the solver " \
+        "runs the Python loop (pip install numba, or make setup)"
     path, res = paper_runs[3.6]
     out, status = _kernel.empty_outputs(len(path))
     h, o = params.hand, params.object

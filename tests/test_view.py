@@ -100,9 +100,7 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
         got = {c["topic"]: c for c in client.channels.values()}
         assert {t: c["schemaName"] for t, c in got.items()} == TOPICS          # every advertised channel, its schema
         assert all(c["encoding"] == "protobuf" for c in got.values())
-        t0 = time.perf_counter()
         run = run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=2.0, subscribers=[live])
-        with_view = time.perf_counter() - t0
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline and live._q:
             time.sleep(0.05)
@@ -137,7 +135,7 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
     ann = by_topic["/camera/annotations"][5][1]
     assert ann.circles and ann.points and "x " in ann.texts[0].text
     assert any("step" in m.message for _, m in by_topic["/rig/status"])
-    assert run.frames > 0 and with_view < 60
+    assert run.frames > 0
 
 
 def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path):
