@@ -21,12 +21,13 @@ os.environ["LMEE_QUEUE"] = str(SESSION_DIR / "queue.sqlite")
 for _name in ("LMEE_LIVE", "LMEE_STATUS_FILE", "LMEE_QUEUE_ITEM", "LMEE_RIG_LOCK_OWNER"):
     os.environ.pop(_name, None)
 
-try:                                   # hypothesis keeps its example database out of the checkout
-    from hypothesis import settings as _hsettings
-    _hsettings.register_profile("lmee", database=None)
-    _hsettings.load_profile("lmee")
-except ImportError:                    # pragma: no cover - hypothesis is a test dependency
-    pass
+# hypothesis keeps its example database and caches out of the checkout (it writes ./.hypothesis)
+from hypothesis import settings as _hsettings  # noqa: E402
+from hypothesis.configuration import set_hypothesis_home_dir  # noqa: E402
+
+set_hypothesis_home_dir(SESSION_DIR / "hypothesis")
+_hsettings.register_profile("lmee", database=None)
+_hsettings.load_profile("lmee")
 
 from lmee.model.params import load_params  # noqa: E402
 from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol  # noqa: E402

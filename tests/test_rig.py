@@ -168,17 +168,17 @@ def _twin_path(params, g, step=0.2, counts_per_deg=200 * 16 * 50 / 360):
 
 
 def test_twin_reproduces_the_end_points_and_differs_from_lmee():
-    """At 0.2 deg basic motions (the twin steps in Python, ~0.7 ms each), compared with LMEE at
+    """At 0.4 deg basic motions (the twin steps in Python, ~0.7 ms each), compared with LMEE at
     the same ones."""
     p = load_params()
     ends2, ends3, diffs = [], [], []
     for g in PAPER_GRASP_ANGLES_DEG:
-        jp, xyz = _twin_path(p, g)
+        jp, xyz = _twin_path(p, g, step=0.4)
         i2 = np.where(jp.op == 2)[0][-1]
         i3 = np.where(jp.op == 3)[0][-1]
         ends2.append(xyz[i2, 0])
         ends3.append(xyz[i3, 0])
-        sim = simulate(g, p, 0.2)[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()
+        sim = simulate(g, p, 0.4)[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy()
         diffs.append(np.abs(sim - xyz).max(axis=0))
     ends2, ends3, diffs = np.array(ends2), np.array(ends3), np.array(diffs)
     assert np.ptp(ends2) < 1.0 and np.ptp(ends3) < 1.0

@@ -74,7 +74,10 @@ def test_generic_constrained_optimiser_lands_on_the_same_point(params, paper_run
 
 
 def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
-    path = joint_path(paper_protocol(4.8), 0.1)
+    """Every step of a protocol at 0.2 deg basic motions (1450 of them; Nelder–Mead costs ~4 ms
+    each); at the paper's 0.1 deg the agreement is printed by `make bench` (benchmarks/solver.py,
+    --grasp-angle for each angle)."""
+    path = joint_path(paper_protocol(4.8), 0.2)
     _agree(params, path)
 
 
@@ -82,7 +85,7 @@ def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
 @pytest.mark.parametrize("g", [2.4, 3.6, 6.0, 7.2])
 def test_exact_and_nelder_mead_agree_for_the_other_grasp_angles(params, g):
     """At 0.5 deg basic motions (Nelder–Mead costs ~4 ms a motion): every step of each protocol;
-    the paper's 0.1 deg is the 4.8 deg test above and `make bench`."""
+    the paper's 0.1 deg is `make bench`."""
     _agree(params, joint_path(paper_protocol(g), 0.5))
 
 

@@ -101,10 +101,12 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
         assert {t: c["schemaName"] for t, c in got.items()} == TOPICS          # every advertised channel, its schema
         assert all(c["encoding"] == "protobuf" for c in got.values())
         run = run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=2.0, subscribers=[live])
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and live._q:
+        res = extract_poses(run.path)
+        t = res.table[res.table["ok"]]
+        pose_channel = next(cid for cid, c in client.channels.items() if c["topic"] == "/object/pose")
+        deadline = time.monotonic() + 20                 # bounded: until the client has every pose
+        while time.monotonic() < deadline and sum(m[0] == pose_channel for m in client.messages) < len(t):
             time.sleep(0.05)
-        time.sleep(1.0)
     finally:
         client.stop.set()
         stalled.stop.set()
@@ -115,8 +117,6 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
         by_topic.setdefault(client.channels[cid]["topic"], []).append((ts, dec[cid].FromString(payload)))
     assert set(by_topic) == set(TOPICS), set(TOPICS) - set(by_topic)
     poses = by_topic["/object/pose"]
-    res = extract_poses(run.path)
-    t = res.table[res.table["ok"]]
     start = RunReader(run.path).scan().metadata["run"]["start_ns"]
     assert len(poses) == len(t)
     p0 = poses[0][1].pose.position
