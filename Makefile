@@ -28,11 +28,14 @@ reproduce: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html
 	@echo "outputs in $(OUT)/ (report: $(OUT)/report.html)"
 
+# both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once)
+PYTEST_PAR := -n 2 --dist loadfile
+
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(PYTEST_PAR)
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest $(PYTEST_PAR) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py

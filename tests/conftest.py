@@ -57,19 +57,76 @@ def checkout_state() -> dict:
     return state
 
 
+def _is_worker(config) -> bool:
+    return hasattr(config, "workerinput")           # a pytest-xdist worker (make test runs two)
+
+
 def pytest_sessionstart(session):
-    session.config._lmee_checkout_before = checkout_state()
+    if not _is_worker(session.config):
+        session.config._lmee_checkout_before = checkout_state()
+    session.config._lmee_modules = set()
+
+
+def _project_modules() -> set[str]:
+    out = set()
+    for pkg in ("lmee", "hardware"):
+        for f in (REPO / pkg).rglob("*.py"):
+            parts = f.relative_to(REPO).with_suffix("").parts
+            out.add(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return out
+
+
+def _imported_project_modules() -> set[str]:
+    import sys
+    return {m for m in _project_modules() if m in sys.modules}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """(controller) a worker's imported modules, for the module check below."""
+    node.config._lmee_modules |= set(getattr(node, "workeroutput", {}).get("lmee_modules", ()))
+
+
+def _whole_suite(config) -> bool:
+    """The run is `make test` or `make test-fast`: every test file, no -k."""
+    args = [a.rstrip("/") for a in config.args]
+    return not config.option.keyword and args in ([], ["tests"], [str(REPO / "tests")])
 
 
 def pytest_sessionfinish(session, exitstatus):
     import shutil
+
+    config = session.config
+    if _is_worker(config):
+        config.workeroutput["lmee_modules"] = sorted(_imported_project_modules())
+        shutil.rmtree(SESSION_DIR, ignore_errors=True)
+        return
     shutil.rmtree(SESSION_DIR, ignore_errors=True)
-
-
-def pytest_collection_modifyitems(session, config, items):
-    # the checkout test runs last, after everything it watches
-    last = [i for i in items if i.nodeid.endswith("test_the_suite_leaves_the_checkout_alone")]
-    items[:] = [i for i in items if i not in last] + last
+    problems = []
+    # 1. The suite leaves the checkout alone: nothing new, changed or gone since the session
+    #    started (results/ and .snakemake/ included, so a finished campaign stays up to date).
+    from test_checkout import checkout_diff
+    changes = checkout_diff(config._lmee_checkout_before, checkout_state())
+    if changes:
+        problems.append("the tests wrote into the checkout (or it was edited during the run):\n  "
+                        + "\n  ".join(changes[:40]))
+    # 2. The whole suite, and the fast one (a newcomer's check before a commit), import every
+    #    module of lmee/ and hardware/.
+    if _whole_suite(config) and exitstatus in (0, 1):
+        seen = config._lmee_modules | _imported_project_modules()
+        missing = sorted(_project_modules() - seen)
+        if missing:
+            problems.append("no test imports these modules: " + ", ".join(missing))
+    if problems:
+        tr = config.pluginmanager.get_plugin("terminalreporter")
+        if tr is not None:
+            tr.ensure_newline()
+        for text in problems:
+            if tr is not None:
+                tr.write_line(f"lmee suite check FAILED: {text}", red=True, bold=True)
+            else:
+                print(f"lmee suite check FAILED: {text}")
+        session.exitstatus = 1
 
 
 @pytest.fixture(scope="session")

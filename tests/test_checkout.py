@@ -1,16 +1,18 @@
 """The suite leaves the checkout alone: no test writes into it (Snakemake runs in the tests'
-own working directories, installs build out of tree, the queue, locks and calibrations live
-in the session's temporary folder), so a finished campaign in results/ — its files and
-Snakemake's metadata in .snakemake/ — is exactly as it was, and still up to date.
+own working directories, installs build out of tree, hypothesis, the queue, locks and
+calibrations live in the session's temporary folder), so a finished campaign in results/ — its
+files and Snakemake's metadata in .snakemake/ — is exactly as it was, and still up to date.
 
-conftest.py takes the checkout's state when the session starts and runs this test last."""
+conftest.py takes the checkout's state when the session starts (`checkout_state`: every file
+git does not track cleanly, with its size and mtime) and compares it when the session ends
+(in the controller, after every xdist worker): a difference fails the run, naming the files.
+This module holds the comparison and its test."""
 
 from __future__ import annotations
 
-from conftest import checkout_state
 
-
-def _diff(before: dict, after: dict) -> list[str]:
+def checkout_diff(before: dict, after: dict) -> list[str]:
+    """What is new, gone or changed between two :func:`conftest.checkout_state` readings."""
     out = [f"new: {k}" for k in sorted(set(after) - set(before))]
     out += [f"gone: {k}" for k in sorted(set(before) - set(after))]
     out += [f"changed: {k} {before[k]} -> {after[k]}" for k in sorted(set(before) & set(after))
@@ -21,11 +23,23 @@ def _diff(before: dict, after: dict) -> list[str]:
 def test_the_diff_sees_a_new_a_changed_and_a_removed_file():
     before = {"results/paper/fig8.png": ("!!", 10, 1), "results/paper/fit.json": ("!!", 5, 1)}
     after = {"results/paper/fig8.png": ("!!", 10, 2), ".snakemake/metadata/x": ("!!", 1, 1)}
-    assert _diff(before, after) == ["new: .snakemake/metadata/x", "gone: results/paper/fit.json",
-                                    "changed: results/paper/fig8.png ('!!', 10, 1) -> ('!!', 10, 2)"]
+    assert checkout_diff(before, after) == ["new: .snakemake/metadata/x", "gone: results/paper/fit.json",
+                                            "changed: results/paper/fig8.png ('!!', 10, 1) -> ('!!', 10, 2)"]
+    assert checkout_diff(before, dict(before)) == []
 
 
-def test_the_suite_leaves_the_checkout_alone(request):
-    before = request.config._lmee_checkout_before
-    changes = _diff(before, checkout_state())
-    assert not changes, "the tests wrote into the checkout:\n" + "\n".join(changes[:40])
+def test_the_state_names_an_untracked_file_and_skips_python_caches(tmp_path, monkeypatch):
+    import subprocess
+
+    import conftest
+
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    (tmp_path / "tracked.txt").write_text("x")
+    subprocess.run(["git", "-C", str(tmp_path), "add", "tracked.txt"], check=True)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "run.mcap").write_bytes(b"1234")
+    (tmp_path / "__pycache__").mkdir()
+    (tmp_path / "__pycache__" / "m.pyc").write_bytes(b"")
+    monkeypatch.setattr(conftest, "REPO", tmp_path)
+    state = conftest.checkout_state()
+    assert set(state) == {"tracked.txt", "results/run.mcap"} and state["results/run.mcap"][1] == 4
