@@ -88,9 +88,12 @@ def pytest_testnodedown(node, error):
 
 
 def _whole_suite(config) -> bool:
-    """The run is `make test` or `make test-fast`: every test file, no -k."""
+    """The run is (the parallel part of) `make test` or `make test-fast`: every test file, no -k,
+    markers used only to exclude (``not slow``, ``not serial``)."""
+    import re
     args = [a.rstrip("/") for a in config.args]
-    return not config.option.keyword and args in ([], ["tests"], [str(REPO / "tests")])
+    chosen = re.sub(r"\bnot\s+\w+|\band\b|\bor\b", "", config.option.markexpr or "")
+    return not config.option.keyword and args in ([], ["tests"], [str(REPO / "tests")]) and not chosen.strip()
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -8,6 +8,8 @@ from __future__ import annotations
 import os
 import time
 
+import pytest
+
 
 from hardware.rig import load_rig_config, open_rig
 
@@ -50,6 +52,7 @@ def test_a_plain_read_after_each_move_hands_out_frames_from_before_the_move():
     assert len(_stale(records)) >= len(records) // 2, records       # what the fresh grab is for
 
 
+@pytest.mark.serial      # a timing assumption until issue 21 (item 9): run alone, not under the suite's load
 def test_the_opencv_backend_keeps_only_frames_exposed_after_the_move():
     with _rig(0.06) as rig:
         records = _moves_and_frames(rig)
@@ -59,6 +62,7 @@ def test_the_opencv_backend_keeps_only_frames_exposed_after_the_move():
     assert max(lag) < 0.5                                              # and no needless wait
 
 
+@pytest.mark.serial
 def test_a_client_that_never_reads_does_not_stall_the_stream():
     """A second client connects and never reads: the server keeps sending, and the rig's
     camera still gets frames exposed after it asked (the freshness property, not a rate:

@@ -418,6 +418,7 @@ def test_the_finished_campaign_is_still_up_to_date(campaign):
 
 
 @pytest.mark.slow
+@pytest.mark.serial     # frames over MJPEG go stale under load until issue 21 (item 9): run alone
 def test_a_campaign_on_the_sim_lab_rig(tmp_path):
     """rig: sim-lab end to end: the drives over slcan in their own process (python-can's slcan
     backend on a pty), the camera an MJPEG stream read by the lab's OpenCV backend (a fresh frame
