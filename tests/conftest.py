@@ -123,7 +123,7 @@ def pytest_sessionfinish(session, exitstatus):
     if problems:
         tr = config.pluginmanager.get_plugin("terminalreporter")
         if tr is not None:
-            tr.ensure_newline()
+            tr.write_line("")
         for text in problems:
             if tr is not None:
                 tr.write_line(f"lmee suite check FAILED: {text}", red=True, bold=True)

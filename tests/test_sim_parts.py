@@ -1,0 +1,87 @@
+"""Small parts with no other fast test of their own: the emulated slcan adapter against
+python-can's own slcan backend, the object dictionary's generator against the shipped EDS, and
+the workflow scripts' glue (lmee.workflow)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from types import SimpleNamespace
+
+import can
+import pytest
+
+from hardware.sim.slcan import SlcanAdapter, encode_frame, frame_bits, parse_frame
+
+
+def test_the_emulated_adapter_carries_frames_both_ways_for_python_can_s_slcan_backend():
+    """The lab's side is python-can's slcan backend on the adapter's pty; the drives' side a
+    virtual bus. A standard and an extended frame cross, each way, bit for bit."""
+    channel = f"slcan-unit-{os.getpid()}"
+    adapter = SlcanAdapter(channel).start()
+    try:
+        host = can.Bus(interface="slcan", channel=adapter.path, bitrate=1_000_000, sleep_after_open=0)
+        peer = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            for msg in (can.Message(arbitration_id=0x601, is_extended_id=False, data=bytes([0x40, 0x00, 0x10, 0, 0, 0, 0, 0])),
+                        can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\xaa\x55")):
+                host.send(msg)
+                got = peer.recv(timeout=5)
+                assert got is not None and (got.arbitration_id, got.is_extended_id, bytes(got.data)) == \
+                    (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+                peer.send(msg)
+                back = host.recv(timeout=5)
+                assert back is not None and (back.arbitration_id, back.is_extended_id, bytes(back.data)) == \
+                    (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+        finally:
+            host.shutdown()
+            peer.shutdown()
+        assert adapter.frames == {"to_bus": 2, "to_host": 2} and adapter.bitrate == 1_000_000
+    finally:
+        adapter.stop()
+
+
+def test_slcan_lines_round_trip_and_bad_ones_are_refused():
+    for msg in (can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b""), can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x01\x02\x03"),
+                can.Message(arbitration_id=0x1FFFFFFF, is_extended_id=True, data=bytes(range(8))),
+                can.Message(arbitration_id=0x701, is_extended_id=False, is_remote_frame=True, dlc=1)):
+        back = parse_frame(encode_frame(msg).decode())
+        assert (back.arbitration_id, back.is_extended_id, back.is_remote_frame, back.dlc, bytes(back.data)) == \
+            (msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, bytes(msg.data))
+    assert encode_frame(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\xab\xcd")) == b"t1232ABCD"
+    for bad in ("x1232ABCD", "t1239", "t8002ABCD", "t1232AB"):
+        with pytest.raises(ValueError):
+            parse_frame(bad)
+    assert frame_bits(8) == 111 and frame_bits(0, extended=True) == 67 and frame_bits(8, remote=True) == 47
+
+
+def test_the_shipped_object_dictionary_is_the_generator_s():
+    """hardware/cia402_stepper.eds is written by `python -m hardware.sim.make_eds`: one source."""
+    from hardware.can_hand import DEFAULT_EDS
+    from hardware.sim.make_eds import eds_text
+
+    assert DEFAULT_EDS.read_text() == eds_text()
+
+
+def test_a_workflow_script_logs_to_its_rule_log_and_bad_input_is_one_line(tmp_path, capsys):
+    from lmee.errors import InputError
+    from lmee.workflow import script_setup
+
+    log = tmp_path / "rule.log"
+    smk = SimpleNamespace(log=[str(log)], config={"_provenance": {"rig": "sim", "config_hash": "abc"}})
+    hook, handlers = sys.excepthook, logging.getLogger().handlers[:]
+    try:
+        assert script_setup(smk) == {"rig": "sim", "config_hash": "abc"}
+        logging.getLogger("lmee.test").info("extracting")
+        sys.excepthook(InputError, InputError("x.mcap: unreadable MCAP header"), None)
+    finally:
+        sys.excepthook = hook
+        for h in logging.getLogger().handlers[:]:
+            if h not in handlers:
+                logging.getLogger().removeHandler(h)
+                h.close()
+        logging.getLogger().handlers[:] = handlers
+    assert capsys.readouterr().err == "lmee: error: x.mcap: unreadable MCAP header\n"
+    text = log.read_text()
+    assert "lmee.test: extracting" in text and "x.mcap: unreadable MCAP header" in text and "Traceback" not in text
