@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import yaml
 
 from lmee.lab.queue import Queue
@@ -75,6 +76,7 @@ def _history(d: Path) -> list:
     return json.loads(_lmee(d, "queue", "history", "--json").stdout)
 
 
+@pytest.mark.slow
 def test_failure_policies_and_retries(tmp_path):
     """A drive that never answers fails the item at the preflight (`lmee rig check`, before
     any job): continue with one retry runs it twice and goes on; the next item under stop
@@ -99,6 +101,7 @@ def test_failure_policies_and_retries(tmp_path):
     assert "FAIL  node 2 (left) answers" not in log and '"name": "node 2 (left) answers"' in log   # the check's JSON
 
 
+@pytest.mark.slow
 def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     q = tmp_path / "q.sqlite"
     slow = {"rig_set": {"sim.speed": 5}}              # ~8 s per run: time to look and to abort

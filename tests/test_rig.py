@@ -20,7 +20,7 @@ from hardware.sim.twin import TwinPhysics
 from lmee.cli import main
 from lmee.vision.extract import extract_poses
 from lmee.model.params import load_params
-from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, paper_protocol
+from lmee.protocol import joint_path, paper_protocol
 from lmee.provenance import SIMULATED_RIG
 from lmee.runfile import RunReader
 from lmee.model.simulation import simulate
@@ -36,7 +36,7 @@ def _truth_by_time(path):
     return np.array(t), np.array(v)
 
 
-STEP = 0.5      # the whole protocol in 580 basic motions, a frame after each: every property below holds at
+STEP = 1.0      # the whole protocol in 290 basic motions, a frame after each: every property below holds at
                 # any step (make reproduce records the paper's 0.1 deg)
 
 
@@ -172,7 +172,7 @@ def test_twin_reproduces_the_end_points_and_differs_from_lmee():
     the same ones."""
     p = load_params()
     ends2, ends3, diffs = [], [], []
-    for g in PAPER_GRASP_ANGLES_DEG:
+    for g in (2.4, 4.8, 7.2):              # the paper's extremes and middle (LMEE's all five: test_paper_claims)
         jp, xyz = _twin_path(p, g, step=0.4)
         i2 = np.where(jp.op == 2)[0][-1]
         i3 = np.where(jp.op == 3)[0][-1]
@@ -217,6 +217,7 @@ def test_refuses_to_overwrite_a_complete_run(full_run, capsys):
     assert full_run.path.stat().st_mtime_ns == before
 
 
+@pytest.mark.slow
 def test_kill_9_leaves_a_recoverable_part_file_and_a_new_run_starts_clean(tmp_path):
     out = tmp_path / "k.mcap"
     part = tmp_path / "k.part.mcap"

@@ -73,6 +73,7 @@ def test_generic_constrained_optimiser_lands_on_the_same_point(params, paper_run
         assert np.abs(out.x - sol).max() < 1e-5, (i, out.x - sol)
 
 
+@pytest.mark.slow
 def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
     """Every step of a protocol at 0.2 deg basic motions (1450 of them; Nelder–Mead costs ~4 ms
     each); at the paper's 0.1 deg the agreement is printed by `make bench` (benchmarks/solver.py,

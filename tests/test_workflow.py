@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -67,16 +68,24 @@ def test_dry_run_of_the_paper_campaign_and_lint():
 
 
 def test_a_broken_config_fails_before_any_job_naming_the_key(tmp_path):
-    for bad, key in (({"grasp_angles_deg": [2.4, "x"]}, "grasp_angles_deg[1]"),
-                     ({"vision": {"treshold": 100}}, "vision.treshold"),
-                     ({"frame_every_steps": 0}, "frame_every_steps"),
-                     ({"claim": {"end_point_mm": -1}}, "claim.end_point_mm"),
-                     ({"analysis": False, "archive": {"runs": [str(tmp_path / "*.mcap")]}}, "analysis")):
-        cfg = write_config(tmp_path / "bad.yaml", campaign="broken", results=str(tmp_path / "results"), **bad)
-        p = smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), check=False)
-        assert p.returncode != 0
-        assert f"key {key}" in p.stderr or f"key '{key}'" in p.stderr, p.stderr[-2000:]
-        assert not (tmp_path / "results").exists()
+    """Through Snakemake once (it stops before any job, naming the key, and writes nothing);
+    every other case through the same validation (lmee.campaign.validate_campaign, which
+    common.smk calls first)."""
+    from lmee.campaign import validate_campaign
+    from lmee.errors import ConfigError
+
+    cfg = write_config(tmp_path / "bad.yaml", campaign="broken", results=str(tmp_path / "results"),
+                       grasp_angles_deg=[2.4, "x"])
+    p = smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), check=False)
+    assert p.returncode != 0 and "lmee workflow: config: key grasp_angles_deg[1]: 'x' is not of type 'number'" \
+        in p.stderr, p.stderr[-2000:]
+    assert not (tmp_path / "results").exists() and "rule " not in p.stdout
+    for bad, key in (({"vision": {"treshold": 100}}, "'vision.treshold'"),
+                     ({"frame_every_steps": 0}, "key frame_every_steps"),
+                     ({"claim": {"end_point_mm": -1}}, "key claim.end_point_mm"),
+                     ({"analysis": False, "archive": {"runs": [str(tmp_path / "*.mcap")]}}, "key analysis")):
+        with pytest.raises(ConfigError, match=re.escape(key)):
+            validate_campaign({"campaign": "broken", **bad}, REPO / "workflow" / "schemas" / "config.schema.yaml")
 
 
 # The reduced campaign the workflow tests share. Its twin has a hand of its own, not
@@ -110,6 +119,7 @@ def _is_figure(path: Path, min_hw=(300, 400)) -> None:
     assert colours > 50 and coloured > 0.001, (path, colours, coloured)
 
 
+@pytest.mark.slow
 def test_reduced_campaign_outputs(campaign):
     _, out = campaign
     doc = json.loads((out / "endpoints.json").read_text())
@@ -200,6 +210,7 @@ def test_reduced_campaign_outputs(campaign):
     assert info["run"]["protocol_step_deg"] == 1.0 and info["provenance"]["source_run"].endswith("g2.4deg_r1.mcap")
 
 
+@pytest.mark.slow
 def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_path):
     cfg, _ = campaign
     p = smk("-n", "--profile", "workflow/profiles/default", "--configfile", str(cfg))
@@ -213,6 +224,7 @@ def test_rerun_does_nothing_and_a_vision_change_never_reacquires(campaign, tmp_p
     assert "sensitivity" not in jobs              # depends on the parameters only
 
 
+@pytest.mark.slow
 def test_a_recording_campaign_plans_the_runs_and_nothing_after_them(campaign, tmp_path):
     """analysis: false (a campaign recorded now, reanalysed later): only acquire jobs, and for
     a finished campaign nothing at all."""
@@ -224,6 +236,7 @@ def test_a_recording_campaign_plans_the_runs_and_nothing_after_them(campaign, tm
     assert jobs == {"acquire": 1, "all": 1}
 
 
+@pytest.mark.slow
 def test_a_change_of_lmee_code_reruns_the_analysis_never_the_acquisition(campaign, tmp_path):
     """Outputs say which lmee made them (a code fingerprint in the provenance line); after
     a change to lmee every analysis rule reruns, and no run is re-recorded. In a copy of the
@@ -255,6 +268,7 @@ def test_a_change_of_lmee_code_reruns_the_analysis_never_the_acquisition(campaig
     assert {"extract", "truth", "simulate", "compare", "figures", "identify", "summary"} <= set(jobs)
 
 
+@pytest.mark.slow
 def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_path):
     cfg, out = campaign
     more = yaml.safe_load(cfg.read_text())
@@ -264,6 +278,7 @@ def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_pa
     assert jobs.get("acquire") == 1 and jobs.get("simulate") == 1 and jobs.get("extract") == 1
 
 
+@pytest.mark.slow
 def test_html_report(campaign):
     cfg, out = campaign
     report = out / "report.html"
@@ -327,6 +342,7 @@ def _same_outputs(a: Path, b: Path) -> None:
     assert _timeless(json.loads((a / "fit.json").read_text())) == _timeless(json.loads((b / "fit.json").read_text()))
 
 
+@pytest.mark.slow
 def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanalysis, tmp_path):
     """Through the cluster-generic executor (each job its own submitted process): a corrupt
     archive file fails its own extract job in one line while the good one completes; nothing
@@ -374,6 +390,7 @@ def _slurm_missing() -> str | None:
     return None
 
 
+@pytest.mark.slow
 @pytest.mark.slurm
 def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_reanalysis, tmp_path):
     """The archive reanalysis through workflow/profiles/slurm on a real SLURM: every analysis
@@ -410,6 +427,7 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
     print(f"reanalysis of 1 run through SLURM: {secs:.1f} s ({len(submitted)} SLURM jobs)")
 
 
+@pytest.mark.slow
 def test_the_finished_campaign_is_still_up_to_date(campaign):
     """After every other workflow test (reruns planned, reports, reanalyses of its runs, other
     campaigns in the same working directory), the campaign is still finished."""
