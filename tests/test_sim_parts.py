@@ -37,6 +37,10 @@ def test_the_emulated_adapter_carries_frames_both_ways_for_python_can_s_slcan_ba
         finally:
             host.shutdown()
             peer.shutdown()
+        import time
+        deadline = time.monotonic() + 5                     # (it counts a frame after handing it over)
+        while adapter.frames != {"to_bus": 2, "to_host": 2} and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert adapter.frames == {"to_bus": 2, "to_host": 2} and adapter.bitrate == 1_000_000
     finally:
         adapter.stop()
