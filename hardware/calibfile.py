@@ -54,7 +54,7 @@ def calibration_path(rig_config) -> Path:
     if not base:
         state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
         base = os.path.join(state, "lmee", "calibration")
-    return Path(base) / f"{rig_identity(rig_config.kind, rig_config.raw)}.json"
+    return Path(base) / f"{rig_identity(rig_config.raw)}.json"
 
 
 def write_calibration(path: Path, rig_config, calibration, board_frame, now: float | None = None) -> Path:

@@ -345,7 +345,7 @@ def check_rig(config, params=None) -> list[CheckLine]:
     lines: list[CheckLine] = []
     with contextlib.ExitStack() as stack:
         # a second master on the bus mid-run would collide with the run's SDO traffic
-        stack.enter_context(riglock.hold(riglock.rig_lock_path(riglock.rig_identity(config.kind, config.raw)),
+        stack.enter_context(riglock.hold(riglock.rig_lock_path(riglock.rig_identity(config.raw)),
                                          "lmee rig check"))
         hand = config.hand
         emulator = None

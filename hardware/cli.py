@@ -99,7 +99,7 @@ def _cmd_rig_home(args: argparse.Namespace) -> int:
     if cfg.hand.absolute_encoders:
         print(f"lmee rig home: {args.rig}: hand.absolute_encoders is true: nothing to home", file=sys.stderr)
         return 0
-    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.kind, cfg.raw))
+    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.raw))
     try:
         with riglock.hold(lock, "lmee rig home"), open_rig(cfg, hand_only=True) as rig:
             before = rig.hand.homed()
@@ -134,7 +134,7 @@ def _cmd_rig_calibrate(args: argparse.Namespace) -> int:
     how = "auto" if cfg.kind == "sim" else "ask"
     cam_cfg = cfg if cfg.camera.calibration_frame == how else dataclasses.replace(
         cfg, camera=dataclasses.replace(cfg.camera, calibration_frame=how))
-    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.kind, cfg.raw))
+    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.raw))
     try:
         with riglock.hold(lock, "lmee rig calibrate"), open_rig(cam_cfg) as rig:
             board = rig.camera.calibration_frame()

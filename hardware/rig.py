@@ -245,7 +245,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                         resume_after_s=s.resume_after_s if s is not None else 0.0,
                         hold_poll_s=min(0.05, s.poll_s) if s is not None else 0.05)
     status = os.environ.get("LMEE_STATUS_FILE")
-    lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.kind, rig_config.raw))
+    lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.raw))
     with contextlib.ExitStack() as stack:
         stack.enter_context(riglock.hold(lock, f"lmee rig run {Path(output).name}"))
         stack.enter_context(_sigterm_aborts())

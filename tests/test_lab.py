@@ -217,6 +217,36 @@ def test_the_rig_lock_refuses_a_second_driver_naming_the_holder(tmp_path, monkey
         pass
 
 
+@pytest.mark.parametrize("rig", ["sim-lab", "lab-2"])
+def test_a_rig_named_otherwise_than_its_kind_is_one_rig_for_every_holder(tmp_path, monkeypatch, capsys, rig):
+    """The worker's lock is the one its acquisitions, `lmee rig home`, `calibrate` and `check`
+    take, whatever the rig is called: `sim-lab` (a sim rig on slcan) and a lab's `lab-2` (a lab
+    rig config of its own, kind lab). While the worker holds it, each is refused naming it."""
+    from hardware.rig import load_rig_config
+    from lmee.lab import riglock
+
+    monkeypatch.setenv("LMEE_RIG_LOCK_DIR", str(tmp_path))
+    monkeypatch.delenv(riglock.OWNER_ENV, raising=False)
+    args = ["--rig", rig]
+    campaign = {"rig": rig}
+    if rig == "lab-2":
+        text = (REPO / "config" / "rigs" / "lab.yaml").read_text().replace("channel: can0", "channel: can1")
+        assert "channel: can1" in text
+        (tmp_path / "lab-2.yaml").write_text(text)
+        args += ["--config", str(tmp_path / "lab-2.yaml")]
+        campaign["rig_config"] = str(tmp_path / "lab-2.yaml")
+    cfg = load_rig_config(rig, campaign.get("rig_config"))
+    ident = riglock.rig_identity_of_campaign(campaign, REPO)
+    assert ident == riglock.rig_identity(cfg.raw) == {"sim-lab": "sim-slcan-auto", "lab-2": "lab-socketcan-can1"}[rig]
+    with riglock.hold(riglock.rig_lock_path(ident), "lmee queue worker of q"):
+        for cmd in (["rig", "home"], ["rig", "calibrate", "-o", str(tmp_path / "cal.json")],
+                    ["rig", "run", "--grasp-angle", "4.8", "--step", "2", "-o", str(tmp_path / "r.mcap")]):
+            assert main([*cmd, *args]) == 2, cmd
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and f"held by pid {os.getpid()} (lmee queue worker of q)" in err[0], (cmd, err)
+        assert not list(tmp_path.glob("r*.mcap")) and not (tmp_path / "cal.json").exists()
+
+
 def test_a_second_worker_is_refused(tmp_path, monkeypatch):
     from lmee.lab.worker import Worker
 

@@ -26,15 +26,21 @@ class RigBusy(InputError):
     """The lock is held by another process."""
 
 
-def rig_identity(kind: str, rig: dict) -> str:
-    """``<kind>-<can.interface>-<can.channel>`` of a rig config mapping."""
-    can = (rig or {}).get("can") or {}
-    return f"{kind}-{can.get('interface', '?')}-{can.get('channel', '?')}"
+def rig_identity(rig: dict) -> str:
+    """``<kind>-<can.interface>-<can.channel>`` of a rig config mapping (a loaded rig config's
+    ``raw``, or a file's mapping with its overrides): the one identity of a physical rig, used
+    by every holder — the worker, an acquisition, ``lmee rig check``, ``home``, ``calibrate``.
+    The kind is the config's ``kind:``, never the rig's name (``sim-lab`` is a sim rig on its
+    own bus, a lab's ``lab-2`` a lab rig)."""
+    rig = rig or {}
+    can = rig.get("can") or {}
+    return f"{rig.get('kind', '?')}-{can.get('interface', '?')}-{can.get('channel', '?')}"
 
 
 def rig_identity_of_campaign(config: dict, repo) -> str:
     """The rig a campaign drives: its rig config file (``rig_config`` or
-    ``config/rigs/<rig>.yaml``) with the campaign's ``rig_set`` overrides."""
+    ``config/rigs/<rig>.yaml``) with the campaign's ``rig_set`` overrides, as its
+    acquisitions load it."""
     import yaml
 
     from lmee.config import apply_overrides
@@ -45,7 +51,7 @@ def rig_identity_of_campaign(config: dict, repo) -> str:
     except (OSError, yaml.YAMLError) as exc:
         raise InputError(f"{path}: cannot read the campaign's rig config ({exc})") from None
     rig_set = {k: v for k, v in (config.get("rig_set") or {}).items() if k.startswith("can.")}
-    return rig_identity(config.get("rig", "sim"), apply_overrides(data, rig_set))
+    return rig_identity(apply_overrides(data, rig_set))
 
 
 def rig_lock_path(identity: str) -> Path:
