@@ -13,7 +13,7 @@ log = logging.getLogger("lmee")
 
 def _cmd_rig_run(args: argparse.Namespace) -> int:
     from hardware.camera import CameraFault
-    from hardware.hand import HandFault, JointLimitError
+    from hardware.hand import HandFault, JointLimitError, NotHomed
     from hardware.rig import load_rig_config, run_protocol
     from hardware.runner import RunAborted
     from lmee.errors import InputError
@@ -45,8 +45,14 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
                                progress=progress_printer(f"rig run {args.grasp_angle:g} deg"),
                                subscribers=[live] if live else [])
+    except NotHomed as exc:
+        print(f"lmee rig run: refused: {exc}; nothing was recorded", file=sys.stderr)
+        return 1
     except (HandFault, CameraFault, RunAborted) as exc:
-        print(f"lmee rig run: fault: {exc}; the partial run is kept (NAME.failed.mcap)", file=sys.stderr)
+        from lmee.runfile import failed_path_for
+        failed = failed_path_for(out)
+        kept = f"the partial run is kept as {failed}" if failed.exists() else "nothing was recorded"
+        print(f"lmee rig run: fault: {exc}; {kept}", file=sys.stderr)
         return 1
     except JointLimitError as exc:
         print(f"lmee rig run: error: {exc}", file=sys.stderr)

@@ -257,7 +257,12 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
             except Exception as exc:           # a view that cannot start never stops the run
                 log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
-        if rig_config.camera.calibration_frame == "file":    # refused here, before anything is recorded
+        from hardware.check import limits_line          # refused here, before anything is recorded
+        limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg)
+        if not limits.ok:
+            from hardware.hand import JointLimitError
+            raise JointLimitError(f"{rig_config.source}: {limits.detail}")
+        if rig_config.camera.calibration_frame == "file":
             from hardware.calibfile import calibration_for_run
             meta["calibration"] = calibration_for_run(rig_config)
         elif would_prompt_without_terminal(rig_config.camera):
@@ -265,7 +270,9 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
             raise InputError(ASK_NEEDS_A_TERMINAL)
         t0 = time.perf_counter()
         timers = Timers()
-        with RunWriter(Path(output), metadata=meta, on_stale="keep_aside") as writer:
+        # deferred: the file is created when the runner starts the run, after its own refusals
+        # (drives not homed): a refused run leaves no file
+        with RunWriter(Path(output), metadata=meta, on_stale="keep_aside", deferred=True) as writer:
             runner.subscribers[:0] = [RunFileRecorder(writer), timers,
                                       *([ProgressSubscriber(progress)] if progress is not None else []),
                                       *([StatusSubscriber(status)] if status else []),

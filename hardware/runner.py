@@ -144,7 +144,8 @@ class Runner:
         """Execute ``plan`` on ``rig`` (see :func:`hardware.rig.open_rig`). Any exception stops
         and disables the hand before it propagates."""
         st = self.state = RunState(total=plan.moves, started_ns=self._clock(), rig=rig)
-        self.emit("start", dict(metadata or {}))
+        self._require_homed(rig)     # a refusal comes before `start`: nothing is recorded (the recorder
+        self.emit("start", dict(metadata or {}))      # begins its file there)
         try:
             self._run(rig, plan, st)
         except BaseException as exc:
@@ -158,7 +159,6 @@ class Runner:
         return st
 
     def _run(self, rig, plan: Plan, st: RunState) -> None:
-        self._require_homed(rig)
         self.emit("metadata", {"name": "rig", "values": rig.metadata()})
         self.event("run_start", f"grasp angle {plan.grasp_angle_deg:g} deg, {plan.moves} basic motions")
         board = rig.camera.calibration_frame()
@@ -317,7 +317,9 @@ class RunFileRecorder:
 
     def __call__(self, doc: Document) -> None:
         w, d = self.writer, doc.data
-        if doc.kind == "message":
+        if doc.kind == "start":
+            w.begin()                # a deferred writer's file exists from here (the preflight passed)
+        elif doc.kind == "message":
             w.log(d["topic"], d["message"], doc.t_ns)
         elif doc.kind in ("joint_command", "joint_state"):
             w.log(f"/hand/{doc.kind}", d, doc.t_ns)

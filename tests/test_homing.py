@@ -84,9 +84,10 @@ def test_a_run_on_unhomed_drives_is_refused_unless_the_encoders_are_absolute(tmp
     base = ["rig", "run", "--grasp-angle", "4.8", "--step", "2", "--set", f"can.channel={_ch()}",
             "--set", "sim.drives_homed=false", "--set", "sim.speed=50"]
     assert main([*base, "-o", str(tmp_path / "a.mcap")]) == 1
-    err = capsys.readouterr().err
-    assert "not homed (right, left)" in err and "lmee rig home" in err and "hand.absolute_encoders" in err
-    assert not (tmp_path / "a.mcap").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "refused" in err[0] and "nothing was recorded" in err[0], err
+    assert "not homed (right, left)" in err[0] and "lmee rig home" in err[0] and "hand.absolute_encoders" in err[0]
+    assert list(tmp_path.iterdir()) == []             # a refusal creates no file: no .part, no .failed
     assert main([*base, "--set", "hand.absolute_encoders=true", "-o", str(tmp_path / "b.mcap")]) == 0
     assert (tmp_path / "b.mcap").exists()
 
@@ -99,3 +100,12 @@ def test_rig_home_and_rig_check_on_unhomed_drives(capsys):
     assert main(["rig", "home", "--rig", "sim", *sets, "--set", "hand.homing={method: 21, offset_deg: -20.0}"]) == 0
     out = capsys.readouterr().out
     assert "right: homed with method 21 (was not homed); the joint now reads -20.000 deg" in out
+
+
+def test_a_protocol_outside_the_joint_limits_is_refused_before_any_file(tmp_path, capsys):
+    assert main(["rig", "run", "--grasp-angle", "4.8", "--step", "2", "--set", f"can.channel={_ch()}",
+                 "--set", "hand.limits_deg={right: [-5.0, 20.0], left: [-25.0, 35.0]}",
+                 "-o", str(tmp_path / "a.mcap")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "right needs [" in err[0] and "limits [-5, 20]" in err[0], err
+    assert list(tmp_path.iterdir()) == []

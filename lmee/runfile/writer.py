@@ -33,7 +33,8 @@ class RunWriter:
     """
 
     def __init__(self, path, metadata: dict[str, dict] | None = None, chunk_size: int = CHUNK_SIZE,
-                 clock_ns=time.time_ns, on_stale: str = "refuse", background: bool = True):
+                 clock_ns=time.time_ns, on_stale: str = "refuse", background: bool = True,
+                 deferred: bool = False):
         from mcap.writer import CompressionType, Writer
 
         if on_stale not in ("refuse", "keep_aside"):
@@ -47,8 +48,10 @@ class RunWriter:
             raise InputError(f"{self.final_path}: a run with this name exists; it is never overwritten")
         self.part_path = part_path_for(self.final_path)
         self.set_aside: Path | None = None
-        fd = self._create_part(on_stale)
-        self._file = os.fdopen(fd, "wb")
+        # deferred: nothing exists on disk until begin() (a preflight refusal before it leaves
+        # no file at all); what is recorded before is kept in memory and written first
+        self._on_stale = on_stale
+        self._file = _Deferred() if deferred else os.fdopen(self._create_part(on_stale), "wb")
         self._clock = clock_ns
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         from lmee import __version__
@@ -116,6 +119,32 @@ class RunWriter:
             log.warning("%s: an earlier run crashed while recording; its data is kept as %s "
                         "(`lmee recover %s -o FIXED.mcap`)", self.part_path, aside, aside)
         raise InputError(f"{self.part_path}: could not create the run file")
+
+    @property
+    def begun(self) -> bool:
+        """Whether the part file exists (always, unless ``deferred`` and before :meth:`begin`)."""
+        return not isinstance(self._file, _Deferred)
+
+    def begin(self) -> None:
+        """Create ``NAME.part.mcap`` and write what was recorded so far (``deferred`` writers;
+        a no-op otherwise). Raises the same refusals as opening a writer does."""
+        if self.begun:
+            return
+        with self._lock:
+            self._drain()
+            f = os.fdopen(self._create_part(self._on_stale), "wb")
+            self._file.attach(f)
+            self._file = f
+
+    def _drain(self) -> None:
+        """Wait until the writer thread has done everything submitted so far."""
+        if self._queue is not None:
+            done = threading.Event()
+            self._submit(done.set)
+            done.wait()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
     # -- the writer thread
     def _work(self) -> None:
@@ -248,8 +277,18 @@ class RunWriter:
         """Finish the file and give it its final name; returns that path."""
         if self.closed:
             return self.path
+        self.begin()
         self._finish()
         return self._move(self.final_path)
+
+    def discard(self) -> None:
+        """A deferred writer that never began: drop what it holds; no file is created."""
+        with self._lock:
+            self.closed = True
+        if self._thread is not None and self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._error = None
 
     def abort(self, reason: str) -> Path:
         """Record ``reason`` as a fault, finish, and keep the file as ``NAME.failed.mcap``."""
@@ -272,8 +311,37 @@ class RunWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.close()
+        elif not self.begun:              # refused before recording began: nothing to keep
+            self.discard()
+            log.info("run refused before recording began (%s: %s); no file was created", exc_type.__name__, exc)
         else:
             reason = f"{exc_type.__name__}: {exc}" if str(exc) else exc_type.__name__
             where = self.abort(reason)
             log.error("run failed (%s); partial run kept as %s", reason, where)
 
+
+class _Deferred:
+    """The stream a deferred writer's MCAP writer holds: bytes in memory until the file exists,
+    then that file."""
+
+    def __init__(self):
+        import io
+        self._buf, self._file = io.BytesIO(), None
+
+    def write(self, data) -> int:
+        return (self._file or self._buf).write(data)
+
+    def tell(self) -> int:
+        return (self._file or self._buf).tell()
+
+    def flush(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+    def attach(self, f) -> None:
+        f.write(self._buf.getvalue())
+        self._buf, self._file = None, f
