@@ -199,8 +199,10 @@ def test_twin_sinks_during_grasping_like_the_paper_says():
 
 def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys):
     out = tmp_path / "f.mcap"
+    # the fault 40 s of emulator time (2 s at sim.speed 20) after the drives start: inside the
+    # run (a fault before the run starts is a refusal that records nothing, test_homing)
     rc = main(["rig", "run", "--grasp-angle", "4.8", "--step", "0.5", "--set", f"can.channel=rig-fault-{os.getpid()}",
-               "--set", "sim.faults={following_error_at_s: {2: 12.0}}", "-o", str(out)])
+               "--set", "sim.faults={following_error_at_s: {2: 40.0}}", "-o", str(out)])
     err = capsys.readouterr().err
     assert rc == 1 and "node 2" in err and "EMCY 0x8611" in err
     failed = tmp_path / "f.failed.mcap"
