@@ -131,7 +131,10 @@ class Runner:
 
     def event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
               **fields) -> None:
-        self.emit("event", {"kind": kind, "message": message, "level": int(level),
+        from lmee.runfile.writer import source_location
+
+        file, line = source_location()          # the code that raised it, for foxglove.Log's file/line
+        self.emit("event", {"kind": kind, "message": message, "level": int(level), "file": file, "line": line,
                             "fields": {k: v for k, v in fields.items() if v is not None}}, t_ns)
 
     def request_stop(self, reason: str = "stop requested") -> None:
@@ -331,7 +334,8 @@ class RunFileRecorder:
             if d.get("truth") is not None:
                 w.log("/sim/truth", d["truth"], doc.t_ns)
         elif doc.kind == "event":
-            w.log_event(d["kind"], d["message"], doc.t_ns, level=d["level"], **d["fields"])
+            w.log_event(d["kind"], d["message"], doc.t_ns, level=d["level"], file=d.get("file"), line=d.get("line"),
+                        **d["fields"])
         elif doc.kind == "metadata":
             w.add_metadata(d["name"], d["values"])
         elif doc.kind == "calibration_frame":

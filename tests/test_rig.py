@@ -99,6 +99,29 @@ def test_a_recorded_run_is_in_log_time_order_with_frames_stamped_at_their_exposu
     assert RunReader(full_run.path).scan().metadata["run"]["format_version"] == 2
 
 
+def test_the_channels_named_after_foxglove_schemas_validate_against_the_official_ones(full_run):
+    """/rig/event says foxglove.Log and the frames foxglove.RawImage: every event and frame of a
+    recorded run validates against the official JSON Schema (tests/data/foxglove-jsonschema,
+    from foxglove-sdk), file and line included."""
+    from jsonschema import Draft202012Validator
+    from mcap.reader import make_reader
+
+    official = {n: Draft202012Validator(json.loads((REPO / "tests" / "data" / "foxglove-jsonschema" / f"{n}.json")
+                                                   .read_text())) for n in ("Log", "RawImage")}
+    checked = {}
+    with open(full_run.path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(
+                topics=["/rig/event", "/camera/image", "/camera/calibration_image"]):
+            name = schema.name.removeprefix("foxglove.")
+            errors = [e.message for e in official[name].iter_errors(json.loads(message.data))]
+            assert not errors, (channel.topic, errors[:3])
+            checked[channel.topic] = checked.get(channel.topic, 0) + 1
+    assert checked["/rig/event"] > 10 and checked["/camera/image"] == full_run.frames
+    assert checked["/camera/calibration_image"] == 1
+    events = [m.data for m in RunReader(full_run.path).messages(["/rig/event"])]
+    assert {e["file"] for e in events} >= {"hardware/runner.py"} and all(e["line"] > 0 for e in events)
+
+
 def test_a_v1_archive_still_extracts_to_the_poses_v1_extracted():
     """tests/data/lmee-run-v1.mcap was recorded by lmee with format v1 (frames logged at
     their exposure's start, after later CAN frames) and its poses extracted then."""

@@ -82,6 +82,8 @@ SCHEMAS: dict[str, dict] = {
                   "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
         "message": {"type": "string"},
         "name": {"type": "string", "description": "emitter"},
+        "file": {"type": "string", "description": "source file that raised the event (foxglove.Log)"},
+        "line": {"type": "integer", "minimum": 0, "description": "its line (foxglove.Log)"},
         "kind": {"type": "string", "description": "op_start, op_end, run_start, run_end, fault, ..."},
         **_OP,
         "node": {"type": "integer", "description": "CANopen node id a fault concerns"},

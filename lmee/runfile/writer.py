@@ -215,12 +215,17 @@ class RunWriter:
         self._log_bytes(topic, image_json(gray, t, frame_id), t)
 
     def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
-                  **fields) -> None:
-        """An event on ``/rig/event`` (``op_start``/``op_end`` with op, cycle; ``fault`` …).
+                  file: str | None = None, line: int | None = None, **fields) -> None:
+        """An event on ``/rig/event`` (``op_start``/``op_end`` with op, cycle; ``fault`` …): a
+        ``foxglove.Log`` with every field its official schema requires — ``file`` and ``line``
+        the code that raised the event (default: this method's caller) — and lmee's fields.
 
         Events flush the current chunk, so a crash loses at most what followed the last one.
         """
-        msg = {"level": int(level), "message": message, "name": "lmee.rig", "kind": kind}
+        if file is None:
+            file, line = source_location()
+        msg = {"level": int(level), "message": message, "name": "lmee.rig", "file": file, "line": int(line or 0),
+               "kind": kind}
         msg.update({k: v for k, v in fields.items() if v is not None})
         self.log("/rig/event", msg, t_ns)
         self.flush()
@@ -345,3 +350,24 @@ class _Deferred:
     def attach(self, f) -> None:
         f.write(self._buf.getvalue())
         self._buf, self._file = None, f
+
+
+_PLUMBING = ("log_event", "event", "emit", "__call__", "abort", "__exit__")
+_ROOT = Path(__file__).resolve().parents[2]
+
+
+def source_location() -> tuple[str, int]:
+    """(file, line) of the code an event comes from: the first caller outside the plumbing
+    that carries events (the writer, the runner's ``event``/``emit``, its recorders); a file
+    inside lmee's source tree is named relative to it (``hardware/runner.py``)."""
+    import sys
+
+    f = sys._getframe(1)
+    while f is not None and f.f_code.co_name in _PLUMBING and f.f_back is not None:
+        f = f.f_back
+    path = Path(f.f_code.co_filename)
+    try:
+        name = path.resolve().relative_to(_ROOT).as_posix()
+    except ValueError:
+        name = path.name
+    return name, f.f_lineno
