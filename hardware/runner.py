@@ -101,6 +101,7 @@ class Runner:
         self.hold_poll_s, self.max_hold_s, self.resume_after_s = float(hold_poll_s), max_hold_s, float(resume_after_s)
         self._clock, self._sleep = clock_ns, sleep
         self._lock = threading.RLock()
+        self._calling: dict[int, threading.RLock] = {}      # id(subscriber) -> its call lock
         self._stop = threading.Event()
         self._stop_reason = ""
         self._critical_error: BaseException | None = None
@@ -111,23 +112,32 @@ class Runner:
     def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
         doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
         with self._lock:
-            subs = list(self.subscribers)
-        for sub in subs:
-            try:
-                sub(doc)
-            except Exception as exc:
-                if getattr(sub, "critical", False):
-                    with self._lock:
-                        if self._critical_error is None:
-                            self._critical_error = exc
-                    if threading.current_thread() is threading.main_thread() or kind != "message":
-                        raise
-                    log.error("recording failed on the bus thread: %s", exc)
-                else:
-                    log.warning("subscriber %r failed on %s (%s); it is dropped, the run goes on", sub, kind, exc)
-                    with self._lock:
-                        if sub in self.subscribers:
-                            self.subscribers.remove(sub)
+            subs = [(sub, self._calling.setdefault(id(sub), threading.RLock())) for sub in self.subscribers]
+        for sub, calling in subs:
+            # one call at a time per subscriber (the main and the CAN receive thread both emit): a
+            # subscriber need not be thread-safe, and one that failed is never called again
+            with calling:
+                with self._lock:
+                    if sub not in self.subscribers:
+                        continue
+                self._call(sub, doc, kind)
+
+    def _call(self, sub, doc: Document, kind: str) -> None:
+        try:
+            sub(doc)
+        except Exception as exc:
+            if getattr(sub, "critical", False):
+                with self._lock:
+                    if self._critical_error is None:
+                        self._critical_error = exc
+                if threading.current_thread() is threading.main_thread() or kind != "message":
+                    raise
+                log.error("recording failed on the bus thread: %s", exc)
+            else:
+                log.warning("subscriber %r failed on %s (%s); it is dropped, the run goes on", sub, kind, exc)
+                with self._lock:
+                    if sub in self.subscribers:
+                        self.subscribers.remove(sub)
 
     def event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
               **fields) -> None:

@@ -352,7 +352,7 @@ class _Deferred:
         self._buf, self._file = None, f
 
 
-_PLUMBING = ("log_event", "event", "emit", "__call__", "abort", "__exit__")
+_PLUMBING = ("log_event", "event", "emit", "_call", "__call__", "abort", "__exit__")
 _ROOT = Path(__file__).resolve().parents[2]
 
 
