@@ -57,6 +57,15 @@ def checkout_state() -> dict:
     return state
 
 
+def checkout_diff(before: dict, after: dict) -> list[str]:
+    """What is new, gone or changed between two :func:`checkout_state` readings."""
+    out = [f"new: {k}" for k in sorted(set(after) - set(before))]
+    out += [f"gone: {k}" for k in sorted(set(before) - set(after))]
+    out += [f"changed: {k} {before[k]} -> {after[k]}" for k in sorted(set(before) & set(after))
+            if before[k] != after[k]]
+    return out
+
+
 def _is_worker(config) -> bool:
     return hasattr(config, "workerinput")           # a pytest-xdist worker (make test runs two)
 
@@ -100,15 +109,13 @@ def pytest_sessionfinish(session, exitstatus):
     import shutil
 
     config = session.config
+    shutil.rmtree(SESSION_DIR, ignore_errors=True)
     if _is_worker(config):
         config.workeroutput["lmee_modules"] = sorted(_imported_project_modules())
-        shutil.rmtree(SESSION_DIR, ignore_errors=True)
         return
-    shutil.rmtree(SESSION_DIR, ignore_errors=True)
     problems = []
     # 1. The suite leaves the checkout alone: nothing new, changed or gone since the session
     #    started (results/ and .snakemake/ included, so a finished campaign stays up to date).
-    from test_checkout import checkout_diff
     changes = checkout_diff(config._lmee_checkout_before, checkout_state())
     if changes:
         problems.append("the tests wrote into the checkout (or it was edited during the run):\n  "

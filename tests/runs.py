@@ -69,3 +69,20 @@ def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: 
                 w.log("/hand/joint_state", {"theta_r_deg": 0.1 * (i + 1), "theta_l_deg": -0.1 * (i + 1)},
                       t + next_state_ns)
     return w.path
+
+
+def assert_is_figure(path, min_hw=(300, 400)) -> None:
+    """A rendered figure: a PNG that decodes, larger than ``min_hw`` (rows, columns), with many
+    colours and plotted colour on it (not a blank page, not arbitrary bytes)."""
+    import cv2
+
+    from pathlib import Path
+
+    path = Path(path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] > min_hw[0] and img.shape[1] > min_hw[1], (path, None if img is None
+                                                                                        else img.shape)
+    colours = len(np.unique(img.reshape(-1, 3)[::7], axis=0))
+    coloured = np.mean(np.ptp(img.astype(int), axis=2) > 60)          # not grey: plotted data
+    assert colours > 50 and coloured > 0.001, (path, colours, coloured)

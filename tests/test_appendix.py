@@ -65,7 +65,5 @@ def test_table_and_plot(tmp_path):
     assert {"ratio_springs_to_eq2", "qt2_ratio_to_theta0"} <= set(table.columns)
     assert len(table) == 12 - 1    # 45 deg at d = 10 mm reaches below the base and is left out
     out = plot_appendix(table, tmp_path / "appendix.png")
-    import cv2
-    img = cv2.imread(str(out), cv2.IMREAD_COLOR)                 # a figure that decodes, with plotted colour
-    assert img is not None and img.shape[0] > 300 and img.shape[1] > 400, out
-    assert len(np.unique(img.reshape(-1, 3)[::7], axis=0)) > 50 and np.mean(np.ptp(img.astype(int), axis=2) > 60) > 0.001
+    from runs import assert_is_figure
+    assert_is_figure(out)

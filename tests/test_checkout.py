@@ -6,18 +6,11 @@ files and Snakemake's metadata in .snakemake/ — is exactly as it was, and stil
 conftest.py takes the checkout's state when the session starts (`checkout_state`: every file
 git does not track cleanly, with its size and mtime) and compares it when the session ends
 (in the controller, after every xdist worker): a difference fails the run, naming the files.
-This module holds the comparison and its test."""
+This module tests the reading and the comparison."""
 
 from __future__ import annotations
 
-
-def checkout_diff(before: dict, after: dict) -> list[str]:
-    """What is new, gone or changed between two :func:`conftest.checkout_state` readings."""
-    out = [f"new: {k}" for k in sorted(set(after) - set(before))]
-    out += [f"gone: {k}" for k in sorted(set(before) - set(after))]
-    out += [f"changed: {k} {before[k]} -> {after[k]}" for k in sorted(set(before) & set(after))
-            if before[k] != after[k]]
-    return out
+from conftest import checkout_diff
 
 
 def test_the_diff_sees_a_new_a_changed_and_a_removed_file():

@@ -17,6 +17,7 @@ import pandas as pd
 import pytest
 import yaml
 from conftest import SESSION_DIR
+from runs import assert_is_figure
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
@@ -106,19 +107,6 @@ def campaign(tmp_path_factory):
     return cfg, d / "results" / "ci"
 
 
-def _is_figure(path: Path, min_hw=(300, 400)) -> None:
-    """A rendered figure: a PNG that decodes, of a plausible size, with lines and colour on it."""
-    import cv2
-
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    assert img is not None and img.shape[0] >= min_hw[0] and img.shape[1] >= min_hw[1], (path, None if img is None
-                                                                                          else img.shape)
-    colours = len(np.unique(img.reshape(-1, 3)[::7], axis=0))
-    coloured = np.mean(np.ptp(img.astype(int), axis=2) > 60)          # not grey: plotted data
-    assert colours > 50 and coloured > 0.001, (path, colours, coloured)
-
-
 @pytest.mark.slow
 def test_reduced_campaign_outputs(campaign):
     _, out = campaign
@@ -161,7 +149,7 @@ def test_reduced_campaign_outputs(campaign):
     assert len(acc) == 2 and (acc[["max_x_mm", "max_y_mm"]] < 0.02).all().all(), acc
     assert (acc["max_theta_obj_deg"] < 0.05).all(), acc
     for f in ("fig8.png", "fig9.png", "appendix.png", "tornado.png"):
-        _is_figure(out / f)
+        assert_is_figure(out / f)
     pdf = (out / "fig8.pdf").read_bytes()
     assert pdf.startswith(b"%PDF-") and pdf.rstrip().endswith(b"%%EOF") and b"/Type /Page" in pdf
     summary = (out / "summary.md").read_text()
