@@ -22,6 +22,7 @@ no new target), a ``suspended`` event is emitted, and the runner asks again ever
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -112,11 +113,14 @@ class Runner:
     def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
         doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
         with self._lock:
-            subs = [(sub, self._calling.setdefault(id(sub), threading.RLock())) for sub in self.subscribers]
+            subs = [(sub, None if getattr(sub, "thread_safe", False)
+                     else self._calling.setdefault(id(sub), threading.RLock())) for sub in self.subscribers]
         for sub, calling in subs:
             # one call at a time per subscriber (the main and the CAN receive thread both emit): a
-            # subscriber need not be thread-safe, and one that failed is never called again
-            with calling:
+            # subscriber need not be thread-safe, and one that failed is never called again; one
+            # that says it is thread-safe (the recorder: its writer locks) is called concurrently,
+            # so the receive thread never waits behind a frame being encoded
+            with calling or contextlib.nullcontext():
                 with self._lock:
                     if sub not in self.subscribers:
                         continue
@@ -324,6 +328,7 @@ class RunFileRecorder:
     """Records every document into a :class:`lmee.runfile.RunWriter` (DESIGN.md §6)."""
 
     critical = True
+    thread_safe = True          # RunWriter serialises its own records
 
     def __init__(self, writer):
         self.writer = writer

@@ -63,6 +63,7 @@ def test_the_opencv_backend_keeps_only_frames_exposed_after_the_move():
 
 
 @pytest.mark.serial
+@pytest.mark.slow
 def test_a_client_that_never_reads_does_not_stall_the_stream():
     """A second client connects and never reads: the server keeps sending, and the rig's
     camera still gets frames exposed after it asked (the freshness property, not a rate:

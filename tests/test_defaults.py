@@ -66,6 +66,7 @@ def test_the_paper_campaign_states_only_what_differs_from_the_defaults():
             {"step_deg": None} if section == "simulation" else {})
 
 
+@pytest.mark.slow          # a pip build and install (~4 s)
 def test_a_non_editable_install_finds_its_defaults(tmp_path):
     """pip install . (a wheel, not the checkout): lmee and the rig find hand.yaml, the rig
     configs and the object dictionary inside the installed packages."""

@@ -187,6 +187,7 @@ def test_notifications_arrive_at_local_servers_and_a_failure_is_only_recorded(tm
         web.shutdown()
 
 
+@pytest.mark.slow          # two `lmee rig run` subprocesses; the refusal in process: the test below
 def test_the_rig_lock_refuses_a_second_driver_naming_the_holder(tmp_path, monkeypatch, capsys):
     from lmee.lab import riglock
 

@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from hardware.live import LiveView, parse_address
 from hardware.rig import load_rig_config, run_protocol
@@ -189,6 +190,7 @@ def test_the_shipped_layout_names_only_topics_that_exist():
         assert topic in text
 
 
+@pytest.mark.slow          # the CLI flag (the view itself: test_live_view_channels_poses_and_a_stalled_client)
 def test_rig_run_live_flag(tmp_path):
     import subprocess
     import sys
