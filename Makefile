@@ -28,17 +28,14 @@ reproduce: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html
 	@echo "outputs in $(OUT)/ (report: $(OUT)/report.html)"
 
-# both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once);
-# then the tests marked serial alone (timing-sensitive on the sim-lab camera, see pyproject.toml)
+# both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once)
 PYTEST_PAR := -n 2 --dist loadfile
 
 test: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_PAR) -m "not serial"
-	$(BIN)/python -m pytest -m serial
+	$(BIN)/python -m pytest $(PYTEST_PAR)
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_PAR) -m "not slow and not serial"
-	$(BIN)/python -m pytest -m "serial and not slow"
+	$(BIN)/python -m pytest $(PYTEST_PAR) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py

@@ -139,6 +139,8 @@ class Rig:
         raw["simulated"] = self.simulated
         raw["config_file"] = self.config.source
         raw.setdefault("can", {})["channel"] = self.hand.config.channel     # slcan: the pty it opened
+        if self.camera is not None:               # how the run's frames were shown fresh (after the move)
+            raw.setdefault("camera", {})["freshness"] = getattr(self.camera, "frame_time", "grabbed on request")
         if self.simulated:
             from lmee.provenance import SIMULATED_RIG
             raw["note"] = SIMULATED_RIG

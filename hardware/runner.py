@@ -49,7 +49,8 @@ class Document:
 
     start {run metadata}; metadata {name, values}; calibration_frame {image};
     joint_command / joint_state {theta_r_deg, theta_l_deg, op, cycle[, step]};
-    frame {image (None: dropped), truth (sim only, or None)}; event {kind, message, level, fields};
+    frame {image (None: dropped or not usable), truth (sim only, or None)[, reason (why None)]}
+    (t_ns: the exposure's start, by the frame's own time stamp where the camera has one); event {kind, message, level, fields};
     message {topic, message} (e.g. /can/frames); settled {}; progress {done, total, op, cycle};
     end {moves, frames, dropped[, error]} (after a failure: the hand already stopped and disabled).
     ``seconds``: the time the runner spent producing it (the move, the grab, the settle).
@@ -259,12 +260,17 @@ class Runner:
             a = time.perf_counter()
             img = rig.camera.grab()
             grabbed = time.perf_counter() - a
+        data = {"image": img, "truth": rig.truth()}
         if img is None:
             st.dropped += 1
+            data["reason"] = getattr(rig.camera, "drop_reason", None) or "camera delivered no frame"
         else:
             st.frames += 1
             st.last_frame = img
-        self.emit("frame", {"image": img, "truth": rig.truth()}, t, seconds=grabbed)
+            exposed = getattr(rig.camera, "last_exposure_ns", None)
+            if exposed is not None:
+                t = exposed                             # the frame's own exposure time stamp
+        self.emit("frame", data, t, seconds=grabbed)
 
     def _raise_critical(self) -> None:
         err = self._critical_error
@@ -343,7 +349,8 @@ class RunFileRecorder:
             w.log(f"/hand/{doc.kind}", d, doc.t_ns)
         elif doc.kind == "frame":
             if d["image"] is None:
-                w.log_event("frame_dropped", "camera delivered no frame", doc.t_ns, level=LEVEL_WARNING)
+                w.log_event("frame_dropped", d.get("reason") or "camera delivered no frame", doc.t_ns,
+                            level=LEVEL_WARNING)
             else:
                 w.log_image(d["image"], doc.t_ns)
             if d.get("truth") is not None:

@@ -98,7 +98,7 @@ def pytest_testnodedown(node, error):
 
 def _whole_suite(config) -> bool:
     """The run is (the parallel part of) `make test` or `make test-fast`: every test file, no -k,
-    markers used only to exclude (``not slow``, ``not serial``)."""
+    markers used only to exclude (``not slow``)."""
     import re
     args = [a.rstrip("/") for a in config.args]
     chosen = re.sub(r"\bnot\s+\w+|\band\b|\bor\b", "", config.option.markexpr or "")

@@ -86,3 +86,24 @@ def assert_is_figure(path, min_hw=(300, 400)) -> None:
     colours = len(np.unique(img.reshape(-1, 3)[::7], axis=0))
     coloured = np.mean(np.ptp(img.astype(int), axis=2) > 60)          # not grey: plotted data
     assert colours > 50 and coloured > 0.001, (path, colours, coloured)
+
+
+class busy_cores:
+    """``with busy_cores(6):`` — that many processes spinning on the CPU (another reanalysis on
+    the rig PC), each ending itself after ``seconds`` whatever happens to the test."""
+
+    def __init__(self, n: int = 6, seconds: float = 120.0):
+        self.n, self.seconds, self.procs = n, seconds, []
+
+    def __enter__(self):
+        import subprocess
+        import sys
+        code = f"import time\nend = time.time() + {self.seconds}\nwhile time.time() < end: pass"
+        self.procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL) for _ in range(self.n)]
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait(timeout=10)

@@ -424,11 +424,11 @@ def test_the_finished_campaign_is_still_up_to_date(campaign):
 
 
 @pytest.mark.slow
-@pytest.mark.serial     # frames over MJPEG go stale under load until issue 21 (item 9): run alone
 def test_a_campaign_on_the_sim_lab_rig(tmp_path):
     """rig: sim-lab end to end: the drives over slcan in their own process (python-can's slcan
-    backend on a pty), the camera an MJPEG stream read by the lab's OpenCV backend (a fresh frame
-    after every move: ~65 ms a frame, so coarse steps). Against the same runs on the in-process
+    backend on a pty), the camera an MJPEG stream read by the lab's mjpeg backend (a frame exposed
+    after every move, by its X-Timestamp: ~65 ms a frame, so coarse steps). Run beside the rest
+    of the suite's load, as any test. Against the same runs on the in-process
     sim rig (seed, twin, steps): the same joints in every frame, poses as close to the twin's
     truth; the bus traffic recorded; the claim judged as on sim."""
     from hardware.rig import load_rig_config, run_protocol
@@ -450,7 +450,8 @@ def test_a_campaign_on_the_sim_lab_rig(tmp_path):
         counts = r.expected_counts()              # the summary's message counts per topic
         md = r.scan().metadata["rig"]
         assert md["can"]["interface"] == "slcan" and md["can"]["channel"].startswith("/dev/pts/")
-        assert md["camera"]["backend"] == "opencv"
+        assert md["camera"]["backend"] == "mjpeg"
+        assert md["camera"]["freshness"] == "exposure time stamp (X-Timestamp)"   # fresh by proof (item 9)
         assert counts["/can/frames"] > 4 * counts["/hand/joint_command"]     # the bus traffic, as on a lab
         sim_cfg = load_rig_config("sim", overrides={**rig_set, "sim.speed": 200, "camera.frame_every_steps": 2,
                                                     "can.channel": f"wf-simlab-{os.getpid()}-{g}"})

@@ -36,8 +36,8 @@ hand:
     offset_deg: 0.0           # the joint angle at the home position (0x607C, home offset)
     timeout_s: 60.0
 camera:
-  backend: opencv
-  device: 0                   # cv2.VideoCapture index or a stream URL
+  backend: opencv             # or mjpeg: an MJPEG-over-HTTP stream (IP camera, mjpg-streamer, µStreamer)
+  device: 0                   # cv2.VideoCapture index or a stream URL (mjpeg: the stream's http:// URL)
   width_px: 640
   height_px: 480
   exposure: null              # null: the camera's automatic exposure
@@ -47,7 +47,11 @@ camera:
                               # at a terminal only; a queued run never prompts)
   calibration_file: null      # null: ~/.local/state/lmee/calibration/<rig>.json ($LMEE_CALIBRATION_DIR)
   calibration_max_age_h: 24   # a run refuses an older calibration, or one from another camera
-  latency_s: 0.1              # exposure start -> frame arrival, at most; a grab waits for a frame this fresh
+  frame_time: auto            # a frame is fresh by its own time stamp (V4L2 buffer time, the stream's
+                              # X-Timestamp) where it has one; arrival: by arrival only (a camera on
+                              # another clock)
+  latency_s: 0.1              # frames without a time stamp: exposure start -> arrival, at most; a grab
+                              # waits for a frame arriving this much after it asked (an assumption)
 marker: {width_mm: 40.0, height_mm: 20.0}   # the black paper on the object
 calibration:
   board_cols: 9

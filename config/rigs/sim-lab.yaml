@@ -2,8 +2,9 @@
 # behind an emulated USB-CAN adapter speaking slcan (Lawicel) on a pseudo-terminal, as a
 # CANable or USBtin appears; the master opens it with python-can's own slcan backend, as a
 # lab does (can.interface: slcan, can.channel: /dev/ttyACM0 there). Frames take their
-# transmission time at the bit rate. The camera is served as an MJPEG stream on 127.0.0.1
-# and read by the lab's OpenCV backend (cv2.VideoCapture). Otherwise as sim.yaml.
+# transmission time at the bit rate. The camera is served as an MJPEG stream on 127.0.0.1,
+# each frame with its exposure time (X-Timestamp, as mjpg-streamer sends it), and read by
+# the lab's mjpeg backend. Otherwise as sim.yaml.
 kind: sim
 can:
   interface: slcan            # python-can interface
@@ -27,14 +28,15 @@ hand:
   sdo_timeout_s: 0.3
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 3.0
-camera:                       # the lab's OpenCV backend on the rendered camera's MJPEG stream
-  backend: opencv
+camera:                       # the lab's stream backend on the rendered camera's MJPEG stream
+  backend: mjpeg              # opencv (cv2.VideoCapture) reads it too, but without the frames' time stamps
   device: auto                # http://127.0.0.1:PORT/stream of the stream below, chosen when the rig opens
   width_px: 640
   height_px: 480
   frame_every_steps: 1        # a frame after every basic motion
   calibration_frame: auto     # the stream shows the checkerboard for one fresh frame before the run
-  latency_s: 0.06             # exposure start -> arrival, at most: a grab waits for a frame arriving this much later
+  frame_time: auto            # a frame is fresh if its X-Timestamp is after the grab's request
+  latency_s: 0.06             # for frames without a time stamp: exposure start -> arrival, at most
 calibration:                  # the checkerboard (inner corners) and lens model fitted from it
   board_cols: 9               # (the simulated camera renders this board)
   board_rows: 7

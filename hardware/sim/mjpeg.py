@@ -90,6 +90,7 @@ class MjpegServer:
         self._board = False
         self._threads: list[threading.Thread] = []
         self.sent = 0
+        self.clock_offset_s = 0.0          # a drill: the camera's clock this far from the PC's (X-Timestamp)
 
     def show_board(self, on: bool) -> None:
         self._board = bool(on)
@@ -123,7 +124,7 @@ class MjpegServer:
                                                                                       self.quality])
                 if ok:
                     self.exposures.append((seq, t_exp, truth, img))
-                    pending.append((now + self.latency_s, seq, t_exp, jpeg.tobytes()))
+                    pending.append((now + self.latency_s, seq, t_exp + self.clock_offset_s, jpeg.tobytes()))
                     seq += 1
                 next_t += period
                 if next_t < now:                                # fell behind: skip, keep the rate

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.camera import Camera, CameraConfig, OpenCVCamera
+from hardware.camera import Camera, CameraConfig
 from hardware.sim.camera import PinholeCamera, Scene, render_checkerboard, render_marker
 from hardware.sim.twin import TwinPhysics, TwinSettings
 from lmee.errors import ConfigError
@@ -146,6 +146,8 @@ class SimCamera(Camera):
     ``marker`` and ``calibration`` sections: what the lab says it has is what is there);
     bad frames at ``bad_frame_rate`` (never the first)."""
 
+    frame_time = "rendered at the grab (the simulated camera)"
+
     def __init__(self, config: CameraConfig, world: SimWorld, settings: SimSettings, board=None, marker=None):
         from lmee.vision.calibration import CalibrationSettings, MarkerSettings
 
@@ -222,23 +224,31 @@ class SimCamera(Camera):
         return img
 
 
-class SimStreamCamera(OpenCVCamera):
-    """The lab's OpenCV backend on the rendered camera served as an MJPEG stream
+class SimStreamCamera(Camera):
+    """A lab backend (``opencv``: cv2.VideoCapture; ``mjpeg``: the stream reader with its
+    per-frame time stamps) on the rendered camera served as an MJPEG stream
     (:class:`hardware.sim.mjpeg.MjpegServer`, started here on 127.0.0.1). Only the
     calibration frame is the simulator's: ``calibration_frame: auto`` has the stream show the
     checkerboard (an operator laying the board), grabs a fresh frame of it, and takes it away."""
 
     def __init__(self, config: CameraConfig, source: SimCamera, stream: StreamSettings):
+        from hardware.camera import camera_class
         from hardware.sim.mjpeg import MjpegServer
 
         self.source = source
         self.server = MjpegServer(source.grab, truth=source.world.truth, fps=stream.fps, latency_s=stream.latency_s,
                                   quality=stream.quality, board=source.calibration_frame).start()
         try:
-            super().__init__(dataclasses.replace(config, device=self.server.url))
+            self.inner = camera_class(config.backend)(dataclasses.replace(config, device=self.server.url))
         except BaseException:
             self.server.stop()
             raise
+        super().__init__(self.inner.config)
+
+    def __getattr__(self, name):              # drop_reason, last_exposure_ns, frame_time, ...: the lab backend's
+        if name in ("inner", "source", "server"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
 
     @property
     def world(self):
@@ -248,9 +258,15 @@ class SimStreamCamera(OpenCVCamera):
     def bad(self):
         return self.source.bad
 
+    def grab(self):
+        return self.inner.grab()
+
+    def probe(self):
+        return self.inner.probe()
+
     def calibration_frame(self):
         if self.config.calibration_frame != "auto":
-            return super().calibration_frame()
+            return self.inner.calibration_frame()
         self.server.show_board(True)
         try:
             return self.grab()
@@ -259,15 +275,15 @@ class SimStreamCamera(OpenCVCamera):
 
     def _close(self) -> None:
         try:
-            super()._close()
+            self.inner.close()
         finally:
             self.server.stop()
 
 
 def open_sim_camera(config, world: SimWorld) -> Camera:
     """The simulated rig's camera for a rig config: the renderer itself (``camera.backend:
-    sim``), or the lab's OpenCV backend reading the renderer's MJPEG stream (``opencv``)."""
+    sim``), or a lab backend reading the renderer's MJPEG stream (``opencv``, ``mjpeg``)."""
     source = SimCamera(config.camera, world, config.sim, config.calibration, config.marker)
-    if config.camera.backend == "opencv":
+    if config.camera.backend in ("opencv", "mjpeg"):
         return SimStreamCamera(config.camera, source, config.sim.stream)
     return source
