@@ -57,6 +57,7 @@ def test_a_plain_read_after_each_move_hands_out_frames_from_before_the_move():
     assert len(_stale(records)) >= len(records) // 2, records       # what the fresh grab is for
 
 
+@pytest.mark.slow          # six spinning processes slow the other worker too: make test, not test-fast
 def test_the_mjpeg_backend_keeps_only_frames_exposed_after_the_move_under_load():
     """Six processes spinning on the two cores: frames arrive late, and a rule by arrival
     would keep stale ones (issue 21 item 9); by the frames' own X-Timestamp none is stale."""
@@ -126,6 +127,7 @@ def test_a_client_that_never_reads_does_not_stall_the_stream():
             slow.release()
 
 
+@pytest.mark.slow
 def test_a_sim_lab_run_under_load_is_within_0_02_mm_of_the_truth_or_says_which_frames_it_refused(tmp_path):
     """The issue's reproduction: a 2-deg run on sim-lab (drives over slcan in their own process,
     the camera an MJPEG stream) with six processes spinning on the two cores. Every pose
