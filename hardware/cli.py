@@ -39,7 +39,8 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     if args.live:
         from hardware.live import LiveView, parse_address
         host, port = parse_address(args.live)
-        live = LiveView(params, host, port, max_image_hz=args.live_max_image_hz)
+        from hardware.rig import view_settings
+        live = LiveView(params, host, port, max_image_hz=args.live_max_image_hz, settings=view_settings(cfg))
         print(f"lmee rig run: live view on ws://{host}:{live.port}", file=sys.stderr, flush=True)
     try:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,

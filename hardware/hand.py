@@ -193,6 +193,7 @@ class Hand:
         self.recorder = recorder
         self._fault: HandFault | None = None
         self._fault_lock = threading.Lock()
+        self._fault_seen = False
         self._closed = False
         self.enabled = False
 
@@ -297,23 +298,26 @@ class Hand:
             raise HandFault(None, "the hand is closed")
 
     def _on_fault(self, fault: HandFault) -> None:
-        """Stop both drives, record the fault once; later calls raise it."""
+        """Record the fault once, then stop both drives; later calls raise it. The record
+        comes first, so that whoever the fault stops (the runner, on another thread) has it
+        recorded before it ends the run."""
         with self._fault_lock:
-            if self._fault is not None:
+            if self._fault is not None or self._fault_seen:
                 return
-            self._fault = fault
+            self._fault_seen = True
         log.error("hand fault: %s", fault)
+        if self.recorder is not None:
+            try:
+                self.recorder.log_event("fault", str(fault), level=4, node=fault.node)
+            except Exception:
+                log.exception("could not record the fault")
+        self._fault = fault
         try:
             self._quick_stop()
             self._disable()
         except Exception:
             log.exception("while stopping the hand after a fault")
         self.enabled = False
-        if self.recorder is not None:
-            try:
-                self.recorder.log_event("fault", str(fault), level=4, node=fault.node)
-            except Exception:
-                log.exception("could not record the fault")
 
     # -- backend hooks
     def _enable(self) -> None: raise NotImplementedError

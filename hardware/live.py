@@ -1,8 +1,8 @@
 """The live view: a Foxglove WebSocket server (the official ``foxglove-sdk``) as a
 subscriber of the runner, publishing :mod:`lmee.view`'s channels while the hand moves.
 
-The runner hands each document to a bounded queue (the oldest dropped when full) and goes
-on; a thread measures frames and publishes. The SDK keeps a bounded backlog per client
+The runner hands each document to the view's bounded queue (the oldest dropped when full)
+and goes on; the view's own thread measures frames and publishes. The SDK keeps a bounded backlog per client
 (``message_backlog_size``) and drops the oldest for a client that does not read, so a slow
 or stalled viewer never slows the run. Default address 127.0.0.1:8765; any other only when
 given (``--live HOST:PORT``).
@@ -10,9 +10,7 @@ given (``--live HOST:PORT``).
 
 from __future__ import annotations
 
-import collections
 import logging
-import threading
 
 log = logging.getLogger(__name__)
 
@@ -34,10 +32,16 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 class LiveView:
-    """A runner subscriber serving the live view (``view.port`` is the bound port)."""
+    """A runner subscriber serving the live view (``view.port`` is the bound port). The runner
+    calls it from its own thread through a bounded queue (``queue_size``, the oldest dropped
+    when full), so measuring and publishing never delay a move."""
+
+    queue_size = 256
+    kinds = frozenset({"start", "metadata", "calibration_frame", "joint_command", "joint_state", "frame", "event",
+                       "progress", "status", "end"})       # not CAN frames, not settled
 
     def __init__(self, params, host: str = "127.0.0.1", port: int = 8765, max_image_hz: float = 10.0,
-                 queue_size: int = 256, client_backlog: int = 64, max_pose_hz: float | None = 20.0):
+                 client_backlog: int = 64, max_pose_hz: float | None = 20.0, settings=None):
         import foxglove
 
         from lmee.view import ViewPublisher
@@ -45,43 +49,24 @@ class LiveView:
         self.context = foxglove.Context()
         self.server = foxglove.start_server(name="lmee", host=host, port=port, context=self.context,
                                             message_backlog_size=client_backlog)
-        self.publisher = ViewPublisher(self.context, params, max_image_hz=max_image_hz, max_pose_hz=max_pose_hz)
-        self._q: collections.deque = collections.deque(maxlen=queue_size)
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self.dropped = 0
-        self._thread = threading.Thread(target=self._work, name="lmee-live-view", daemon=True)
-        self._thread.start()
+        self.publisher = ViewPublisher(self.context, params, settings=settings, max_image_hz=max_image_hz,
+                                       max_pose_hz=max_pose_hz)
         log.info("live view on ws://%s:%d (open it in Foxglove: Open connection, Foxglove WebSocket)", host,
                  self.port)
+
+    name = "live-view"
 
     @property
     def port(self) -> int:
         return int(self.server.port)
 
     def __call__(self, doc) -> None:
-        if doc.kind in ("message", "settled", "calibration_frame"):
-            return                                   # CAN frames and the board are not part of the view
-        if len(self._q) == self._q.maxlen:
-            self.dropped += 1
-        self._q.append(doc)
-        self._wake.set()
-
-    def _work(self) -> None:
-        while not self._stop.is_set() or self._q:
-            self._wake.wait(0.1)
-            self._wake.clear()
-            while self._q:
-                doc = self._q.popleft()
-                try:
-                    self.publisher.handle(doc.kind, doc.t_ns, doc.data)
-                except Exception:                    # the view must never take the run down
-                    log.exception("live view: could not publish a %s document", doc.kind)
+        try:
+            self.publisher.handle(doc.kind, doc.t_ns, doc.data)
+        except Exception:                            # the view must never take the run down
+            log.exception("live view: could not publish a %s document", doc.kind)
 
     def close(self, timeout: float = 10.0) -> None:
-        self._stop.set()
-        self._wake.set()
-        self._thread.join(timeout)
         self.server.stop()
 
     def __enter__(self) -> "LiveView":

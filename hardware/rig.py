@@ -146,6 +146,22 @@ class Rig:
             raw["note"] = SIMULATED_RIG
         return raw
 
+    def calibration_record(self, board) -> dict:
+        """The calibration of the checkerboard frame ``board`` with this rig's board and lens
+        model (its ``calibration`` section), as the run's ``calibration`` record. Raises
+        :class:`lmee.vision.calibration.CalibrationError`."""
+        from lmee.vision.calibration import calibrate_checkerboard
+
+        cal = calibrate_checkerboard(board, self.config.calibration)
+        log.info("calibrated: %.4f mm/px, rotation %.2f deg, rms %.3f px", cal.mm_per_px, cal.rotation_deg,
+                 cal.rms_px)
+        return cal.to_record()
+
+    def end_records(self) -> dict[str, dict]:
+        """Metadata records the rig adds at a run's end: on the simulated rig the bad frames
+        its camera made (``sim_bad_frames``)."""
+        return {"sim_bad_frames": dict(self.camera.bad)} if self.simulated and self.camera is not None else {}
+
     def close(self) -> None:
         if self._stack is not None:
             self._stack.close()
@@ -217,9 +233,23 @@ def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None
     }
 
 
+def view_settings(rig_config: RigConfig, settings=None):
+    """What a live view of this rig measures with: ``settings`` (a campaign's
+    :class:`lmee.vision.extract.ExtractSettings`), else the rig's own ``marker`` and
+    ``calibration`` sections with the default vision settings."""
+    from lmee.vision.extract import ExtractSettings
+
+    if settings is not None:
+        return settings
+    d = ExtractSettings()
+    return ExtractSettings(vision=d.vision, marker=rig_config.marker or d.marker,
+                           calibration=rig_config.calibration or d.calibration)
+
+
 def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
                  params=None, run_id: str | None = None, progress: Callable | None = None,
-                 extra_metadata: dict | None = None, subscribers=(), checks=(), runner=None) -> RunSummary:
+                 extra_metadata: dict | None = None, subscribers=(), checks=(), runner=None,
+                 view=None) -> RunSummary:
     """Run the paper's protocol for one grasp angle on the rig and record ``output``.
 
     The plan (:func:`lmee.plan.protocol_plan`) is executed by a :class:`hardware.runner.Runner`
@@ -227,12 +257,13 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     ``progress(done, total, note)`` if given, a status file when ``$LMEE_STATUS_FILE`` is set
     (the queue worker), and ``subscribers``; the rig config's suspenders and ``checks`` are
     asked before every move. The rig lock (:mod:`lmee.lab.riglock`) is held throughout, and
-    SIGTERM ends the run like a fault. Raises the fault (:class:`hardware.hand.HandFault`,
+    SIGTERM ends the run like a fault. ``view``: the extraction settings the queue worker's
+    live view (``$LMEE_LIVE``) measures with (:func:`view_settings`). Raises the fault (:class:`hardware.hand.HandFault`,
     :class:`hardware.camera.CameraFault`, :class:`hardware.runner.RunAborted`) after the
     partial run was kept as ``NAME.failed.mcap``; :class:`lmee.lab.riglock.RigBusy` when
     another process holds the rig.
     """
-    from hardware.runner import ProgressSubscriber, RunFileRecorder, Runner, StatusSubscriber, Timers
+    from hardware.runner import HoldTimings, ProgressSubscriber, RunFileRecorder, Runner, StatusSubscriber, Timers
     from hardware.suspenders import build_checks
     from lmee.lab import riglock
     from lmee.model.params import load_params
@@ -242,10 +273,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     params = params or load_params()
     plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps)
     s = rig_config.suspenders
-    if runner is None:
-        runner = Runner(max_hold_s=s.max_suspend_s if s is not None else None,
-                        resume_after_s=s.resume_after_s if s is not None else 0.0,
-                        hold_poll_s=min(0.05, s.poll_s) if s is not None else 0.05)
+    runner = runner or Runner()
     status = os.environ.get("LMEE_STATUS_FILE")
     lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.raw))
     with contextlib.ExitStack() as stack:
@@ -255,7 +283,8 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         if os.environ.get("LMEE_LIVE"):        # the queue worker's --live: each run serves the view in turn
             from hardware.live import LiveView, parse_address
             try:
-                live = stack.enter_context(LiveView(params, *parse_address(os.environ["LMEE_LIVE"])))
+                live = stack.enter_context(LiveView(params, *parse_address(os.environ["LMEE_LIVE"]),
+                                                    settings=view_settings(rig_config, view)))
             except Exception as exc:           # a view that cannot start never stops the run
                 log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
@@ -274,14 +303,15 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         timers = Timers()
         # deferred: the file is created when the runner starts the run, after its own refusals
         # (drives not homed): a refused run leaves no file
-        with RunWriter(Path(output), metadata=meta, on_stale="keep_aside", deferred=True) as writer:
-            runner.subscribers[:0] = [RunFileRecorder(writer), timers,
-                                      *([ProgressSubscriber(progress)] if progress is not None else []),
-                                      *([StatusSubscriber(status)] if status else []),
-                                      *([live] if live is not None else []), *subscribers]
-            runner.checks.extend([*build_checks(s), *checks])
+        # the recorder writes every record, metadata included, from the runner's documents
+        with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer:
+            subs = [RunFileRecorder(writer), timers, *([ProgressSubscriber(progress)] if progress is not None else []),
+                    *([StatusSubscriber(status)] if status else []), *([live] if live is not None else []),
+                    *subscribers]
             with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
-                state = runner.run(rig, plan, meta["run"])
+                # this run's subscribers, checks and hold timings (the rig's suspenders section)
+                state = runner.run(rig, plan, meta, subscribers=subs, checks=[*build_checks(s), *checks],
+                                   hold=HoldTimings.from_suspenders(s))
     return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
                       dict(timers.seconds))
 

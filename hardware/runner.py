@@ -1,16 +1,28 @@
 """The runner: the only code that moves the hand (DESIGN.md §8, the bluesky shape).
 
-    plan (lmee.plan) ──► Runner.run(rig, plan) ──► hand, camera
+    plan (lmee.plan) ──► Runner.run(rig, plan, metadata) ──► hand, camera
                             │ between steps: checks (stop request, suspenders)
-                            ▼ emits documents: start, metadata, calibration_frame, joint_command,
-                              joint_state, frame, event, message (CAN frames), end
-                         subscribers: run-file recorder │ progress │ timers │ (status, live view)
+                            ▼ emits documents (lmee.documents: start, metadata, calibration_frame,
+                              joint_command, joint_state, frame, event, message, settled, progress,
+                              status, end)
+                         subscribers: run-file recorder │ progress │ timers │ status │ live view
 
-A subscriber is a callable ``subscriber(doc)``. One marked ``critical = True`` (the run-file
-recorder) that raises is a fault: the hand is stopped and disabled and the run ends with
-that error (the recorder keeps the partial file as ``NAME.failed.mcap``). Any other
-subscriber that raises is logged and dropped; the run goes on. Documents are emitted
-between motions (CAN frames from the bus thread), so no subscriber interrupts a move.
+A subscriber is a callable ``subscriber(doc)``; ``kinds`` (optional) names the document
+kinds it takes (:data:`lmee.documents.KINDS`), the others never reach it. How it is called:
+
+* **queued** (the default): it has its own thread and a bounded queue (``queue_size``
+  documents, default 256); the runner and the CAN receive thread only put documents in it, so
+  a slow subscriber never delays a move or the heartbeat bookkeeping. One that falls behind
+  loses its oldest documents; how many is logged and recorded (a ``subscriber_behind`` event)
+  before the run's ``end``. At the end of a run the runner waits at most ``drain_s`` for the
+  queue to empty.
+* **synchronous** (``synchronous = True``, or ``critical = True``): called in the emitting
+  thread, one document at a time unless it says ``thread_safe = True`` (then concurrently).
+  For cheap bookkeeping (timers) and for the run-file recorder, which must lose nothing.
+
+One marked ``critical = True`` (the recorder) that raises is a fault: the hand is stopped and
+disabled and the run ends with that error. Any other subscriber that raises is logged and
+dropped; the run goes on.
 
 A check is a callable ``check(state) -> str | None`` asked before every move: None to go
 on, a reason to hold. While any check holds, the hand holds its position (drives enabled,
@@ -18,6 +30,9 @@ no new target), a ``suspended`` event is emitted, and the runner asks again ever
 ``hold_poll_s``; when all are clear the run goes on from the same basic motion
 (``resumed``). Held longer than ``max_hold_s``: the run is aborted (:class:`RunAborted`).
 :meth:`Runner.request_stop` (thread-safe) ends the run at the next step the same way.
+
+A runner runs any number of plans, one at a time: the subscribers and checks given to
+:meth:`Runner.run` (and its hold timings) are that run's, added to the runner's own.
 """
 
 from __future__ import annotations
@@ -33,10 +48,12 @@ from lmee.plan import Boundary, Look, Move, Plan
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Document", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber", "StatusSubscriber",
-           "Timers"]
+__all__ = ["Document", "HoldTimings", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber",
+           "StatusSubscriber", "Timers"]
 
 LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
+QUEUE_SIZE = 256          # a queued subscriber's documents in waiting
+DRAIN_S = 2.0             # at a run's end, the longest wait for a queued subscriber to catch up
 
 
 class RunAborted(RuntimeError):
@@ -45,21 +62,103 @@ class RunAborted(RuntimeError):
 
 @dataclass(frozen=True)
 class Document:
-    """One thing that happened in a run. ``data`` by kind:
-
-    start {run metadata}; metadata {name, values}; calibration_frame {image};
-    joint_command / joint_state {theta_r_deg, theta_l_deg, op, cycle[, step]};
-    frame {image (None: dropped or not usable), truth (sim only, or None)[, reason (why None)]}
-    (t_ns: the exposure's start, by the frame's own time stamp where the camera has one); event {kind, message, level, fields};
-    message {topic, message} (e.g. /can/frames); settled {}; progress {done, total, op, cycle};
-    end {moves, frames, dropped[, error]} (after a failure: the hand already stopped and disabled).
-    ``seconds``: the time the runner spent producing it (the move, the grab, the settle).
-    """
+    """One thing that happened in a run: its kind and fields as :data:`lmee.documents.KINDS`
+    declares them. ``t_ns``: when it happened (a frame's: its exposure start). ``seconds``:
+    the time the runner spent producing it (the move, the grab, the settle)."""
 
     kind: str
     t_ns: int
     data: dict
     seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class HoldTimings:
+    """How a run holds for its checks: poll every ``poll_s``, resume after ``resume_after_s``
+    clear, abort after ``max_hold_s`` held (None: never)."""
+
+    poll_s: float = 0.05
+    max_hold_s: float | None = None
+    resume_after_s: float = 0.0
+
+    @classmethod
+    def from_suspenders(cls, s) -> "HoldTimings":
+        """A rig config's ``suspenders`` section (:class:`hardware.suspenders.SuspenderSettings`)."""
+        if s is None:
+            return cls()
+        return cls(min(0.05, s.poll_s), s.max_suspend_s, s.resume_after_s)
+
+
+class _Delivery:
+    """A queued subscriber's thread and bounded queue (the oldest document lost when full)."""
+
+    def __init__(self, sub, on_error: Callable):
+        import collections
+
+        self.sub, self.on_error = sub, on_error
+        self.name = getattr(sub, "name", None) or getattr(sub, "__name__", None) or type(sub).__name__
+        self.q: collections.deque = collections.deque(maxlen=int(getattr(sub, "queue_size", QUEUE_SIZE)))
+        self.cond = threading.Condition()
+        self.lost = self.delivered = self.given = 0
+        self.closing = self.failed = self.reported = False
+        self.busy = False
+        self.thread = threading.Thread(target=self._work, name=f"lmee-subscriber-{self.name}", daemon=True)
+        self.thread.start()
+
+    def put(self, doc: Document) -> None:
+        with self.cond:
+            if self.failed or self.closing:
+                return
+            if len(self.q) == self.q.maxlen:
+                self.lost += 1
+                if self.lost == 1:
+                    log.warning("subscriber %s falls behind: its oldest documents are lost (queue of %d)",
+                                self.name, self.q.maxlen)
+            self.q.append(doc)
+            self.given += 1
+            self.cond.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self.cond:
+                while not self.q and not self.closing:
+                    self.cond.wait(0.5)
+                if not self.q:
+                    return
+                doc = self.q.popleft()
+                self.busy = True
+            try:
+                self.sub(doc)
+            except Exception as exc:
+                with self.cond:
+                    self.failed, self.busy = True, False
+                    self.q.clear()
+                self.on_error(self.sub, doc, exc)
+                return
+            with self.cond:
+                self.delivered += 1
+                self.busy = False
+                self.cond.notify_all()
+
+    def drain(self, timeout: float) -> None:
+        """Wait (at most ``timeout``) until every document given so far was handled."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while (self.q or self.busy) and not self.failed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self.cond.wait(min(left, 0.1))
+
+    def close(self, timeout: float) -> None:
+        """Drain (at most ``timeout``), then stop: what is still queued is lost."""
+        self.drain(timeout)
+        with self.cond:
+            self.closing = True
+            self.lost += len(self.q)
+            self.q.clear()
+            self.cond.notify_all()
+        self.thread.join(timeout=max(0.0, timeout))
 
 
 @dataclass
@@ -74,6 +173,7 @@ class RunState:
     dropped: int = 0
     last_frame: Any = None         # the last camera frame (uint8 array) or None
     suspended: str | None = None   # why the hand holds, or None
+    lost: dict = field(default_factory=dict)   # queued subscriber -> documents it lost (fell behind)
     started_ns: int = 0
     rig: Any = None                # the rig being run (a check may read its hand or camera)
 
@@ -97,34 +197,63 @@ class Runner:
 
     def __init__(self, subscribers: Iterable[Callable] = (), checks: Iterable[Callable] = (),
                  hold_poll_s: float = 0.05, max_hold_s: float | None = None, resume_after_s: float = 0.0,
-                 clock_ns=time.time_ns, sleep=time.sleep):
+                 clock_ns=time.time_ns, sleep=time.sleep, drain_s: float = DRAIN_S):
         self.subscribers = list(subscribers)
         self.checks = list(checks)
-        self.hold_poll_s, self.max_hold_s, self.resume_after_s = float(hold_poll_s), max_hold_s, float(resume_after_s)
+        self.hold = HoldTimings(float(hold_poll_s), max_hold_s, float(resume_after_s))
+        self.drain_s = float(drain_s)
         self._clock, self._sleep = clock_ns, sleep
         self._lock = threading.RLock()
         self._calling: dict[int, threading.RLock] = {}      # id(subscriber) -> its call lock
         self._stop = threading.Event()
         self._stop_reason = ""
         self._critical_error: BaseException | None = None
+        self._running = False
+        self._subs: list = []                               # this run's subscribers (runner's + run's)
+        self._checks: list = []
+        self._deliveries: dict[int, _Delivery] = {}        # id(queued subscriber) -> its delivery
+        self._timings = self.hold
         self.state = RunState()
         self.recorder = _HandRecorder(self)       # give this to open_rig / open_hand
 
+    @property
+    def hold_poll_s(self) -> float:
+        return self._timings.poll_s
+
+    @property
+    def max_hold_s(self) -> float | None:
+        return self._timings.max_hold_s
+
+    @property
+    def resume_after_s(self) -> float:
+        return self._timings.resume_after_s
+
     # -- documents
+    @staticmethod
+    def _synchronous(sub) -> bool:
+        return bool(getattr(sub, "critical", False) or getattr(sub, "synchronous", False))
+
     def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
         doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
         with self._lock:
-            subs = [(sub, None if getattr(sub, "thread_safe", False)
-                     else self._calling.setdefault(id(sub), threading.RLock())) for sub in self.subscribers]
-        for sub, calling in subs:
-            # one call at a time per subscriber (the main and the CAN receive thread both emit): a
-            # subscriber need not be thread-safe, and one that failed is never called again; one
-            # that says it is thread-safe (the recorder: its writer locks) is called concurrently,
-            # so the receive thread never waits behind a frame being encoded
+            subs = list(self._subs) if self._running else list(self.subscribers)
+            deliveries = dict(self._deliveries)
+        for sub in subs:
+            kinds = getattr(sub, "kinds", None)
+            if kinds is not None and kind not in kinds:
+                continue                   # it takes other kinds only (a live view: no CAN frames)
+            d = deliveries.get(id(sub))
+            if d is not None:              # queued: its own thread takes it from here
+                d.put(doc)
+                continue
+            # synchronous: one call at a time per subscriber (the main and the CAN receive thread
+            # both emit), unless it says it is thread-safe (the recorder: its writer locks)
+            calling = None if getattr(sub, "thread_safe", False) else self._calling.setdefault(id(sub),
+                                                                                            threading.RLock())
             with calling or contextlib.nullcontext():
                 with self._lock:
-                    if sub not in self.subscribers:
-                        continue
+                    if sub not in (self._subs if self._running else self.subscribers):
+                        continue           # dropped meanwhile
                 self._call(sub, doc, kind)
 
     def _call(self, sub, doc: Document, kind: str) -> None:
@@ -139,10 +268,14 @@ class Runner:
                     raise
                 log.error("recording failed on the bus thread: %s", exc)
             else:
-                log.warning("subscriber %r failed on %s (%s); it is dropped, the run goes on", sub, kind, exc)
-                with self._lock:
-                    if sub in self.subscribers:
-                        self.subscribers.remove(sub)
+                self._drop(sub, doc, exc)
+
+    def _drop(self, sub, doc: Document, exc: BaseException) -> None:
+        log.warning("subscriber %r failed on %s (%s); it is dropped, the run goes on", sub, doc.kind, exc)
+        with self._lock:
+            for group in (self._subs, self.subscribers):
+                if sub in group:
+                    group.remove(sub)
 
     def event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
               **fields) -> None:
@@ -153,28 +286,73 @@ class Runner:
                             "fields": {k: v for k, v in fields.items() if v is not None}}, t_ns)
 
     def request_stop(self, reason: str = "stop requested") -> None:
-        """End the run at the next step: the hand stopped and disabled, the run aborted."""
+        """End the run at the next step: the hand stopped and disabled, the run aborted. A
+        request made between runs ends the next one at its first step."""
         self._stop_reason = reason
         self._stop.set()
 
     # -- execution
-    def run(self, rig, plan: Plan, metadata: dict | None = None) -> RunState:
-        """Execute ``plan`` on ``rig`` (see :func:`hardware.rig.open_rig`). Any exception stops
-        and disables the hand before it propagates."""
+    def run(self, rig, plan: Plan, metadata: dict | None = None, subscribers: Iterable[Callable] = (),
+            checks: Iterable[Callable] = (), hold: HoldTimings | None = None) -> RunState:
+        """Execute ``plan`` on ``rig`` (see :func:`hardware.rig.open_rig`). ``metadata``: the
+        run's records by name (``run``, ``hand``, ``calibration``, …), emitted as ``start``
+        (the ``run`` record) and ``metadata`` documents; ``subscribers``, ``checks``, ``hold``:
+        this run's, beside the runner's own. Any exception stops and disables the hand before
+        it propagates."""
+        records = {k: dict(v) for k, v in (metadata or {}).items()}
+        with self._lock:
+            if self._running:
+                raise RuntimeError("this runner is running a plan already")
+            self._running = True
+            self._subs = [*self.subscribers, *subscribers]
+            self._checks = [*self.checks, *checks]
+            self._timings = hold or self.hold
+            self._critical_error = None
+            self._deliveries = {id(sub): _Delivery(sub, self._delivery_failed) for sub in self._subs
+                                if not self._synchronous(sub)}
         st = self.state = RunState(total=plan.moves, started_ns=self._clock(), rig=rig)
-        self._require_homed(rig)     # a refusal comes before `start`: nothing is recorded (the recorder
-        self.emit("start", dict(metadata or {}))      # begins its file there)
         try:
-            self._run(rig, plan, st)
-        except BaseException as exc:
-            _stop_hand(rig.hand)
-            try:             # the hand is stopped and disabled; tell the subscribers how it ended
-                self.emit("end", {"moves": st.step, "frames": st.frames, "dropped": st.dropped,
-                                  "error": f"{type(exc).__name__}: {exc}"})
-            except Exception:
-                log.debug("a subscriber failed on the end of a failed run", exc_info=True)
-            raise
+            self._require_homed(rig)     # a refusal comes before `start`: nothing is recorded (the
+            self.emit("start", records.get("run", {}))     # recorder begins its file there)
+            for name, values in records.items():
+                self.emit("metadata", {"name": name, "values": values})
+            try:
+                self._run(rig, plan, st)
+            except BaseException as exc:
+                _stop_hand(rig.hand)
+                try:             # the hand is stopped and disabled; tell the subscribers how it ended
+                    self._end(st, error=f"{type(exc).__name__}: {exc}")
+                except Exception:
+                    log.debug("a subscriber failed on the end of a failed run", exc_info=True)
+                raise
+        finally:
+            for d in self._deliveries.values():      # after `end`: the rest of what they were given
+                d.close(self.drain_s)
+            with self._lock:
+                self._running = False
+                self._deliveries = {}
+                self._stop.clear()
         return st
+
+    def _end(self, st: RunState, error: str | None = None) -> None:
+        """The queued subscribers catch up (at most ``drain_s``); any that lost documents is
+        recorded; then ``end``."""
+        for d in self._deliveries.values():
+            d.drain(self.drain_s)
+        for d in self._deliveries.values():
+            if d.lost and not d.reported:
+                d.reported = True
+                st.lost[d.name] = d.lost
+                self.event("subscriber_behind", f"subscriber {d.name} fell behind and lost {d.lost} of its "
+                                                f"{d.given} documents (queue of {d.q.maxlen})",
+                           level=LEVEL_WARNING, subscriber=d.name, lost=d.lost, documents=d.given)
+        data = {"moves": st.step, "frames": st.frames, "dropped": st.dropped}
+        if error is not None:
+            data["error"] = error
+        self.emit("end", data)
+
+    def _delivery_failed(self, sub, doc: Document, exc: BaseException) -> None:
+        self._drop(sub, doc, exc)
 
     def _run(self, rig, plan: Plan, st: RunState) -> None:
         self.emit("metadata", {"name": "rig", "values": rig.metadata()})
@@ -182,7 +360,14 @@ class Runner:
         board = rig.camera.calibration_frame()
         if board is not None:
             self.emit("calibration_frame", {"image": board})
-            self._calibrate(board, rig.config.calibration)
+            from lmee.vision.calibration import CalibrationError
+            try:
+                record = rig.calibration_record(board)      # the rig's board and lens model
+            except CalibrationError as exc:                 # extraction falls back
+                self.event("calibration_failed", str(exc), level=LEVEL_WARNING)
+                log.warning("calibration failed: %s; extraction will fall back", exc)
+            else:
+                self.emit("metadata", {"name": "calibration", "values": record})
         rig.hand.enable()
         r0, l0 = rig.hand.read_joints()                 # the joints the first frame sees
         self.emit("joint_state", {"theta_r_deg": r0, "theta_l_deg": l0, "op": 0, "cycle": 0})
@@ -208,9 +393,9 @@ class Runner:
                 self.event(step.kind, f"operation {step.op}", op=step.op, cycle=step.cycle)
         rig.hand.disable()
         self.event("run_end", f"{plan.moves} basic motions, {st.frames} frames, {st.dropped} dropped")
-        if rig.simulated:
-            self.emit("metadata", {"name": "sim_bad_frames", "values": dict(rig.camera.bad)})
-        self.emit("end", {"moves": plan.moves, "frames": st.frames, "dropped": st.dropped})
+        for name, values in rig.end_records().items():     # what the rig says of the run (sim: its bad frames)
+            self.emit("metadata", {"name": name, "values": values})
+        self._end(st)
         self._raise_critical()
 
     @staticmethod
@@ -228,26 +413,12 @@ class Runner:
                                  f"({rig.config.source}) first, or set hand.absolute_encoders: true if their "
                                  "encoders keep their zero")
 
-    def _calibrate(self, board, settings) -> None:
-        """The checkerboard frame's calibration as the run's ``calibration`` record."""
-        from lmee.vision.calibration import CalibrationError, calibrate_checkerboard
-
-        try:
-            cal = calibrate_checkerboard(board, settings)
-        except CalibrationError as exc:
-            self.event("calibration_failed", str(exc), level=LEVEL_WARNING)
-            log.warning("calibration failed: %s; extraction will fall back", exc)
-            return
-        self.emit("metadata", {"name": "calibration", "values": cal.to_record()})
-        log.info("calibrated: %.4f mm/px, rotation %.2f deg, rms %.3f px", cal.mm_per_px, cal.rotation_deg,
-                 cal.rms_px)
-
     def _look(self, rig, st: RunState) -> None:
         t = self._clock()                               # the exposure starts now
         a = time.perf_counter()
         img = rig.camera.grab()
         grabbed = time.perf_counter() - a
-        frame_checks = [c for c in self.checks if hasattr(c, "frame")]
+        frame_checks = [c for c in self._checks if hasattr(c, "frame")]
         while img is not None and frame_checks:         # a frame a check refuses is not recorded
             why = next((w for w in (c.frame(img) for c in frame_checks) if w), None)
             if not why:
@@ -287,7 +458,7 @@ class Runner:
                 raise RunAborted(self._stop_reason)
             reasons = [tripped] if tripped else []
             tripped = None
-            for check in self.checks:
+            for check in self._checks:
                 why = check(st)
                 if why:
                     reasons.append(str(why))
@@ -331,10 +502,17 @@ def _stop_hand(hand) -> None:
 
 
 class RunFileRecorder:
-    """Records every document into a :class:`lmee.runfile.RunWriter` (DESIGN.md §6)."""
+    """The run-file subscriber: every document into records of a
+    :class:`lmee.runfile.RunWriter` (DESIGN.md §6) — ``start`` begins a deferred writer's
+    file, ``metadata`` documents are its metadata records, ``end`` finishes it (with a
+    ``run_failed`` event when the run failed; the writer then keeps the file as
+    ``NAME.failed.mcap``). The file is finished by the writer's owner after the rig closed, so
+    the CAN frames of the hand's shutdown are recorded too."""
 
     critical = True
     thread_safe = True          # RunWriter serialises its own records
+    kinds = frozenset({"start", "metadata", "calibration_frame", "joint_command", "joint_state", "frame", "event",
+                       "message", "end"})
 
     def __init__(self, writer):
         self.writer = writer
@@ -362,10 +540,18 @@ class RunFileRecorder:
             w.add_metadata(d["name"], d["values"])
         elif doc.kind == "calibration_frame":
             w.log_image(d["image"], doc.t_ns, topic="/camera/calibration_image")
+        elif doc.kind == "end" and "error" in d:
+            # how it failed, recorded here (the writer then finishes the file as NAME.failed.mcap
+            # without a record of its own); the file stays open for the CAN frames of the hand's
+            # shutdown until the writer's owner closes it
+            w.log_event("run_failed", d["error"], doc.t_ns, level=LEVEL_ERROR)
+            w.failure_recorded = True
 
 
 class ProgressSubscriber:
     """Feeds ``progress(done, total, note)`` (e.g. :func:`lmee.progress.progress_printer`)."""
+
+    kinds = frozenset({"progress"})
 
     def __init__(self, progress: Callable):
         self.progress = progress
@@ -381,6 +567,8 @@ class StatusSubscriber:
     """Writes what the run is doing to a JSON file (atomically, at most every ``every_s``):
     pid, run id, grasp angle, op, cycle, step/total, suspended and why, since when. The
     queue worker's ``lmee queue status`` reads it."""
+
+    kinds = frozenset({"start", "progress", "status", "end"})
 
     def __init__(self, path, every_s: float = 0.25, runner: "Runner | None" = None):
         from pathlib import Path
@@ -420,6 +608,9 @@ class StatusSubscriber:
 @dataclass
 class Timers:
     """Where the run's time went: CAN (moves), camera (grabs), physics (settling, sim only)."""
+
+    synchronous = True          # a sum: cheap, and complete when the run returns
+    kinds = frozenset({"joint_state", "frame", "settled"})
 
     seconds: dict = field(default_factory=lambda: {"can": 0.0, "camera": 0.0, "physics": 0.0})
 

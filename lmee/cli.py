@@ -169,7 +169,11 @@ def _cmd_review(args: argparse.Namespace) -> int:
     from lmee.view import review_run
 
     out = Path(args.output) if args.output else Path(args.run).with_suffix(".review.mcap")
-    res = review_run(args.run, out, every=args.every, progress=progress_printer(f"review {Path(args.run).name}"))
+    from lmee.model.params import parse_overrides
+    from lmee.vision.extract import load_extract_settings
+    settings = load_extract_settings(args.config, parse_overrides(args.set))   # as `lmee extract` measures
+    res = review_run(args.run, out, every=args.every, progress=progress_printer(f"review {Path(args.run).name}"),
+                     settings=settings)
     if sys.stderr.isatty():
         sys.stderr.write("\n")
     log.info("wrote %s: %d frames (%d images, %d poses) in %.1f s (%.0f frames/s)", out, res["frames"], res["images"],
@@ -258,6 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
     rev.add_argument("run", metavar="RUN.mcap")
     rev.add_argument("-o", "--output", metavar="REVIEW.mcap", help="default: RUN.review.mcap beside the run")
     rev.add_argument("--every", type=int, default=1, metavar="N", help="keep every n-th camera frame (default 1)")
+    rev.add_argument("--config", metavar="FILE", help="YAML with vision/marker/calibration sections (as for "
+                                                      "`lmee extract`: the review's poses are extract's)")
+    rev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a vision.*, marker.* or calibration.* setting (repeatable)")
     rev.set_defaults(func=_cmd_review)
 
     from lmee.lab.cli import add_parsers

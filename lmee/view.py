@@ -66,38 +66,29 @@ def _pose(t_ns, x_mm, y_mm, theta_deg, frame="hand"):
                                  orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h))))
 
 
-class _Calibration:
-    """What a view measures with: the run's calibration record when it has one, else the
-    marker's size at the first usable frame (as ``lmee extract`` decides)."""
-
-    def __init__(self):
-        self.calibration = None
-
-    def __call__(self, m):
-        if self.calibration is None:
-            from lmee.vision.calibration import calibrate_from_marker
-            self.calibration = calibrate_from_marker(m.area_px)
-        return self.calibration
-
-
 class ViewPublisher:
     """Turns a run's documents (live from the runner, or replayed from a run file) into the
     view's channels in a ``foxglove.Context``; a WebSocket server or an MCAP file attached to
     that context receives them.
 
     ``handle(kind, t_ns, data)`` takes the runner's document kinds: start, metadata,
-    joint_command, joint_state, frame, event, progress, end. ``replay``: the documents come
+    calibration_frame, joint_command, joint_state, frame, event, progress, end. Frames are
+    measured with ``settings`` (:class:`lmee.vision.extract.ExtractSettings`: the campaign's
+    vision, marker and calibration sections) and the calibration
+    :func:`lmee.vision.extract.choose_calibration` picks from the run's metadata and
+    checkerboard frame — the poses ``lmee extract`` gives. ``replay``: the documents come
     from a recorded run (review files), so the status is paced by their log time and the
     caller says which frames carry their image.
     """
 
-    def __init__(self, context, params, vision=None, max_image_hz: float | None = 10.0, topics=None,
+    def __init__(self, context, params, settings=None, max_image_hz: float | None = 10.0, topics=None,
                  clock=time.monotonic, max_pose_hz: float | None = None, replay: bool = False):
         import foxglove.channels as ch
 
-        from lmee.vision.blob import VisionSettings
+        from lmee.vision.extract import CalibrationChooser, ExtractSettings
 
-        self.params, self.vision = params, vision or VisionSettings()
+        self.settings = settings or ExtractSettings()       # the campaign's vision, marker, calibration
+        self.params, self.vision = params, self.settings.vision
         self.max_image_hz, self.max_pose_hz, self.clock, self.replay = max_image_hz, max_pose_hz, clock, replay
         self._last_pose = -math.inf
         wanted = set(topics or TOPICS)
@@ -105,7 +96,8 @@ class ViewPublisher:
                 "foxglove.PoseInFrame": ch.PoseInFrameChannel, "foxglove.FrameTransforms": ch.FrameTransformsChannel,
                 "foxglove.JointStates": ch.JointStatesChannel, "foxglove.Log": ch.LogChannel}
         self.ch = {t: make[s](t, context=context) for t, s in TOPICS.items() if t in wanted}
-        self.calibration = _Calibration()
+        self.metadata: dict = {}                      # the run's records, from its metadata documents
+        self.calibration = CalibrationChooser(self.settings, self.metadata, where="the live run")
         self.relative = None
         self.prediction = None           # (x_mm, y_mm, theta_deg) arrays per basic motion
         self.start_xy = (0.0, 0.0)
@@ -121,9 +113,10 @@ class ViewPublisher:
     def handle(self, kind: str, t_ns: int, data: dict) -> None:
         if kind == "start":
             self._start(data)
-        elif kind == "metadata" and data.get("name") == "calibration":
-            from lmee.vision.calibration import Calibration
-            self.calibration.calibration = Calibration.from_record(data["values"])
+        elif kind == "metadata":
+            self.metadata[data["name"]] = data["values"]   # decided at the first usable frame, as extract does
+        elif kind == "calibration_frame":
+            self.calibration.board = data["image"]
         elif kind in ("joint_command", "joint_state"):
             r, l = float(data["theta_r_deg"]), float(data["theta_l_deg"])
             if kind == "joint_command":
@@ -306,10 +299,12 @@ def _outline(mask, x0: int, y0: int, max_points: int = 200) -> list:
     return [Point2(x=float(u), y=float(v)) for u, v in blob_outline(mask, x0, y0, max_points)]
 
 
-def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, Any]:
+def review_run(run_path, out_path, every: int = 1, progress=None, settings=None) -> dict[str, Any]:
     """``lmee review``: a Foxglove-ready file for a recorded run (only read): every
     ``every``-th frame with its annotations, and for every frame the pose, prediction,
-    difference and transforms; metadata ``lmee.review``. Returns counts and timing."""
+    difference and transforms; metadata ``lmee.review``. ``settings``: the extraction's
+    (:class:`lmee.vision.extract.ExtractSettings`, default its defaults), so the poses are
+    ``lmee extract``'s with the same settings. Returns counts and timing."""
     from pathlib import Path
 
     import queue
@@ -341,7 +336,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, A
     frames = 0
     # Reading, decoding and measuring frames run in a thread ahead of the publishing (NumPy,
     # OpenCV and zstd release the GIL), in file order.
-    worker = threading.Thread(target=_review_reader, args=(reader, items), name="lmee-review-reader", daemon=True)
+    worker = threading.Thread(target=_review_reader, args=(reader, items, settings), name="lmee-review-reader",
+                              daemon=True)
     worker.start()
     try:
         while True:
@@ -354,7 +350,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, A
             if pub is None:
                 hand = md.get("hand", {}).get("parameters")
                 params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
-                pub = ViewPublisher(ctx, params, max_image_hz=None, topics=REVIEW_TOPICS, replay=True)
+                pub = ViewPublisher(ctx, params, settings=settings, max_image_hz=None, topics=REVIEW_TOPICS,
+                                    replay=True)
                 pub.handle("start", t, md.get("run", {}))
             if kind == "frame":
                 payload["with_image"] = every <= 1 or frames % every == 0
@@ -379,34 +376,35 @@ def review_run(run_path, out_path, every: int = 1, progress=None) -> dict[str, A
     return {"frames": frames, "images": pub.images, "poses": pub.poses, "seconds": time.perf_counter() - t0}
 
 
-def _review_reader(reader, items) -> None:
+def _review_reader(reader, items, settings=None) -> None:
     """The review's reading thread: the run file as the runner's documents, ``(kind, log
-    time, data, metadata)`` in file order, frames decoded and measured (the run's calibration
-    record, else the marker's size, as ``lmee extract``); None at the end, an exception
-    handed over."""
+    time, data, metadata)`` in file order, frames decoded and measured with ``settings`` and
+    the calibration :func:`lmee.vision.extract.choose_calibration` picks (as ``lmee
+    extract``); None at the end, an exception handed over."""
     import json as _json
 
     from lmee.runfile import image_from_json, stamp_ns
-    from lmee.vision.blob import VisionSettings
-    from lmee.vision.calibration import Calibration
-    from lmee.vision.extract import measure_frame
+    from lmee.vision.extract import CalibrationChooser, ExtractSettings, measure_frame
 
-    vision, cal, first = VisionSettings(), _Calibration(), True
+    settings = settings or ExtractSettings()
+    cal = CalibrationChooser(settings, where=str(reader.path))
+    want_board = settings.calibration.source in ("auto", "checkerboard")
     try:
         for topic, t, raw, _ in reader.records():
             md = reader.metadata
             if topic == "/camera/image":
-                if first:
-                    first = False
-                    rec = md.get("calibration") or {}
-                    if "homography" in rec:
-                        cal.calibration = Calibration.from_record(rec)
                 try:
                     head, img = image_from_json(raw)
                 except (ValueError, KeyError, TypeError):
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
-                items.put(("frame", t, {"image": img, "measured": measure_frame(img, vision, cal)}, md))
+                cal.metadata = md                        # the run's records as read so far
+                items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}, md))
+            elif topic == "/camera/calibration_image" and want_board and cal.board is None:
+                try:
+                    cal.board = image_from_json(raw)[1].copy()
+                except (ValueError, KeyError, TypeError):
+                    pass
             elif topic in ("/hand/joint_command", "/hand/joint_state"):
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)

@@ -80,7 +80,7 @@ def test_the_opencv_backend_on_a_stream_says_its_frames_are_fresh_by_arrival_onl
 def test_a_stream_whose_clock_is_not_this_pcs_is_refused_in_a_sentence():
     with _rig(0.06, "mjpeg") as rig:
         rig.camera.server.clock_offset_s = 30.0                   # the camera's clock 30 s ahead
-        with pytest.raises(CameraFault, match=r"frame time stamps are \+3\d\.\d s from this PC's clock.*"
+        with pytest.raises(CameraFault, match=r"frame time stamps are \+(29|30)\.\d s from this PC's clock.*"
                                               r"camera.frame_time: arrival"):
             for _ in range(40):
                 rig.camera.grab()

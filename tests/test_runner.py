@@ -121,6 +121,7 @@ def test_stop_request_ends_the_run_between_moves(tmp_path):
         if doc.kind == "end":
             states.update(_drive_states(runner.state.rig))
 
+    stop_at_20.synchronous = True        # called in the runner's thread: the request is made at step 20
     runner.subscribers.append(stop_at_20)
     with pytest.raises(RunAborted, match="operator pressed stop"):
         run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner)
@@ -155,8 +156,95 @@ def test_hold_keeps_the_hand_still_and_the_run_is_the_same(tmp_path):
 
 
 def test_hold_too_long_aborts(tmp_path):
-    runner = Runner(max_hold_s=0.2, hold_poll_s=0.02)
+    """The rig's suspender timings are the run's, whatever runner runs it (a passed runner
+    no longer ignores them)."""
+    runner = Runner(max_hold_s=600)
     with pytest.raises(RunAborted, match="suspended for more than 0.2 s"):
-        run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner,
-                     checks=[lambda st: "lights off" if st.step >= 5 else None])
+        run_protocol(_cfg(**{"suspenders.max_suspend_s": 0.2, "suspenders.poll_s": 0.02}), tmp_path / "r.mcap", 4.8,
+                     step_deg=STEP, runner=runner, checks=[lambda st: "lights off" if st.step >= 5 else None])
     assert (tmp_path / "r.failed.mcap").exists()
+
+
+class _Checked:
+    """A synchronous subscriber that checks every document against lmee.documents.KINDS and
+    counts them up to the run's end."""
+
+    synchronous = True
+    thread_safe = True
+
+    def __init__(self):
+        import collections
+        self.counts, self.ended, self.errors = collections.Counter(), 0, []
+
+    def __call__(self, doc):
+        from lmee.documents import DocumentError, check_document
+        try:
+            check_document(doc.kind, doc.data, doc.t_ns)
+        except DocumentError as exc:
+            self.errors.append(str(exc))
+        if not self.ended:
+            self.counts[doc.kind if doc.kind != "message" else doc.data["topic"]] += 1
+            self.counts["image"] += doc.kind == "frame" and doc.data["image"] is not None
+        self.ended += doc.kind == "end"
+
+
+@pytest.mark.parametrize("rig", ["sim", pytest.param("sim-lab", marks=pytest.mark.slow)])
+def test_a_slow_subscriber_falls_behind_and_says_so_and_the_recorder_loses_nothing(tmp_path, rig):
+    """A non-critical subscriber that sleeps 50 ms per document: it has its own queue (16 here),
+    so the run neither faults (no false heartbeat loss: the CAN receive thread never waits on
+    it) nor waits for it; it loses its oldest documents, and the run file says how many. The
+    recorder records every document up to the end (counted by a synchronous subscriber)."""
+    import time as _time
+
+    got = []
+
+    def slow(doc):
+        got.append(doc.kind)
+        _time.sleep(0.05)
+
+    slow.queue_size = 16
+    seen = _Checked()
+    over = {"sim.speed": 50, "sim.seed": 3, "sim.bad_frame_rate": 0.0, "camera.frame_every_steps": 3}
+    if rig == "sim":
+        over["can.channel"] = f"runner-{os.getpid()}-{next(_ids)}"
+    run = run_protocol(load_rig_config(rig, overrides=over), tmp_path / "r.mcap", 4.8, step_deg=STEP,
+                       subscribers=[slow, seen])
+    r = RunReader(run.path)
+    assert r.scan().complete and seen.errors == []
+    counts = r.expected_counts()
+    for kind, topic in (("joint_command", "/hand/joint_command"), ("joint_state", "/hand/joint_state"),
+                        ("image", "/camera/image")):
+        assert counts[topic] == seen.counts[kind] > 0, (kind, counts[topic], seen.counts[kind])
+    assert counts["/can/frames"] >= seen.counts["/can/frames"] > 1000     # and those of the shutdown after it
+    behind = [m.data for m in r.messages(["/rig/event"]) if m.data["kind"] == "subscriber_behind"]
+    assert len(behind) == 1 and behind[0]["subscriber"] == "slow" and behind[0]["lost"] > 0
+    assert behind[0]["documents"] - behind[0]["lost"] >= len(got) - 40 and len(got) < behind[0]["documents"]
+    assert "fell behind and lost" in behind[0]["message"]
+
+
+def test_one_runner_runs_plans_again_and_again(tmp_path):
+    """A runner passed to two runs: each its own recorder and file (the second never writes to
+    the first's closed writer); the runner's own subscriber sees both runs."""
+    seen = _Checked()
+    runner = Runner(subscribers=[seen])
+    a = run_protocol(_cfg(), tmp_path / "a.mcap", 4.8, step_deg=STEP, runner=runner)
+    b = run_protocol(_cfg(), tmp_path / "b.mcap", 2.4, step_deg=STEP, runner=runner)
+    assert RunReader(a.path).scan().complete and RunReader(b.path).scan().complete
+    assert RunReader(b.path).scan().metadata["run"]["grasp_angle_deg"] == 2.4
+    assert seen.ended >= 2 and seen.errors == []
+    assert extract_poses(b.path).frames == b.frames
+
+
+def test_every_subscriber_takes_only_declared_kinds_and_the_runs_documents_follow_the_schema():
+    from hardware.live import LiveView
+    from hardware.runner import ProgressSubscriber, RunFileRecorder, StatusSubscriber, Timers
+    from lmee.documents import KINDS, DocumentError, check_document
+
+    for sub in (RunFileRecorder, ProgressSubscriber, StatusSubscriber, Timers, LiveView):
+        assert sub.kinds <= set(KINDS), (sub, sub.kinds - set(KINDS))
+    with pytest.raises(DocumentError, match="joint_state: missing field 'theta_l_deg'"):
+        check_document("joint_state", {"theta_r_deg": 1.0, "op": 1, "cycle": 0})
+    with pytest.raises(DocumentError, match="undeclared field 'speed'"):
+        check_document("progress", {"done": 1, "total": 2, "op": 1, "cycle": 0, "speed": 3})
+    with pytest.raises(DocumentError, match="unknown document kind 'frames'"):
+        check_document("frames", {})

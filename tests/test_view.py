@@ -200,3 +200,77 @@ def test_rig_run_live_flag(tmp_path):
                         "-o", str(tmp_path / "r.mcap")], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "live view on ws://127.0.0.1:" in p.stderr and (tmp_path / "r.mcap").exists()
+
+
+def _review_poses(path):
+    """The /object/pose messages of a review file, decoded by their own schema."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    out = []
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/object/pose"]):
+            pool = descriptor_pool.DescriptorPool()
+            for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                pool.Add(fd)
+            out.append(message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(
+                message.data))
+    return out
+
+
+def _relative(poses):
+    p0 = poses[0].pose.position
+    x = np.array([(p.pose.position.x - p0.x) * 1000 for p in poses])
+    y = np.array([(p.pose.position.y - p0.y) * 1000 for p in poses])
+    th = np.array([np.degrees(2 * np.arctan2(p.pose.orientation.z, p.pose.orientation.w)) for p in poses])
+    return x, y, th
+
+
+@pytest.mark.slow        # a sim-lab run (slcan, MJPEG) with calibration: in make test, not test-fast
+def test_on_the_lab_path_live_view_and_review_measure_as_extract_does(tmp_path, capsys):
+    """sim-lab (a rig name that is not its kind: drives over slcan, the camera an MJPEG stream)
+    with camera.calibration_frame: file from `lmee rig calibrate` and a campaign's own vision
+    settings (a fixed threshold, not Otsu): the calibration reaches the live view as the run's
+    metadata documents, and the view and the review file measure with the campaign's settings
+    and extract's calibration rule — their poses are `lmee extract`'s to 1e-6 mm."""
+    from lmee.cli import main
+    from lmee.view import review_run
+    from lmee.vision.extract import settings_from_mapping
+
+    cal_file = tmp_path / "cal" / "lab.json"
+    sets = {"sim.speed": 50, "sim.seed": 9, "sim.bad_frame_rate": 0, "camera.frame_every_steps": 2,
+            "camera.calibration_file": str(cal_file)}
+    assert main(["rig", "calibrate", "--rig", "sim-lab", *sum((["--set", f"{k}={v}"] for k, v in sets.items()),
+                                                             [])]) == 0
+    capsys.readouterr()
+    cfg = load_rig_config("sim-lab", overrides={**sets, "camera.calibration_frame": "file"})
+    settings = settings_from_mapping({"vision": {"threshold": 100}})          # the campaign's, not the default
+    live = LiveView(load_params(), "127.0.0.1", 0, max_image_hz=1000, max_pose_hz=None,
+                    settings=settings)
+    try:
+        client = _Client(live.port, topics={"/object/pose"})
+        client.start()
+        assert client.ready.wait(20)
+        run = run_protocol(cfg, tmp_path / "lab.mcap", 4.8, step_deg=2.0, subscribers=[live])
+        res = extract_poses(run.path, settings)
+        t = res.table[res.table["ok"]]
+        deadline = time.monotonic() + 20                 # bounded: until the client has every pose
+        while time.monotonic() < deadline and len(client.messages) < len(t):
+            time.sleep(0.05)
+    finally:
+        client.stop.set()
+        live.close()
+    assert res.calibration.method != "marker"                                   # the file's calibration
+    assert res.calibration.mm_per_px == json.loads(cal_file.read_text())["record"]["mm_per_px"]
+    default = extract_poses(run.path).table
+    assert np.abs(default["x_mm"] - res.table["x_mm"]).max() > 1e-4           # the settings matter here
+    dec = _decoders(client.channels.values())
+    live_poses = [dec[cid].FromString(payload) for cid, _, payload in client.messages]
+    review = tmp_path / "lab.review.mcap"
+    review_run(run.path, review, settings=settings)
+    for poses in (live_poses, _review_poses(review)):
+        assert len(poses) == len(t) > 30
+        x, y, th = _relative(poses)
+        assert np.abs(x - t["x_mm"].to_numpy()).max() < 1e-6
+        assert np.abs(y - t["y_mm"].to_numpy()).max() < 1e-6
+        assert np.abs(th - t["theta_obj_deg"].to_numpy()).max() < 1e-6

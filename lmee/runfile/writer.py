@@ -48,6 +48,7 @@ class RunWriter:
             raise InputError(f"{self.final_path}: a run with this name exists; it is never overwritten")
         self.part_path = part_path_for(self.final_path)
         self.set_aside: Path | None = None
+        self.failure_recorded = False      # the run's failure is in the file already (its recorder's run_failed)
         # deferred: nothing exists on disk until begin() (a preflight refusal before it leaves
         # no file at all); what is recorded before is kept in memory and written first
         self._on_stale = on_stale
@@ -73,13 +74,12 @@ class RunWriter:
             self._queue = queue.Queue(maxsize=64)
             self._thread = threading.Thread(target=self._work, name="lmee-run-writer", daemon=True)
             self._thread.start()
-        meta = {k: dict(v) for k, v in (metadata or {}).items()}
-        run = meta.setdefault("run", {})
-        run.setdefault("format", PROFILE)
-        run.setdefault("format_version", FORMAT_VERSION)
-        run.setdefault("lmee_version", __version__)
-        run.setdefault("created_utc", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-        for name, values in meta.items():
+        # a run record (with the file's own keys) beside the records given; metadata={}: no
+        # record now, the caller adds every one (the runner's recorder, from its documents)
+        records = {"run": {}} if metadata is None else dict(metadata)
+        if records and "run" not in records:
+            records = {"run": {}, **records}
+        for name, values in records.items():
             self.add_metadata(name, values)
 
     def _create_part(self, on_stale: str) -> int:
@@ -231,7 +231,12 @@ class RunWriter:
         self.flush()
 
     def add_metadata(self, name: str, values: dict) -> None:
-        """A metadata record; values are stored JSON-encoded."""
+        """A metadata record; values are stored JSON-encoded. The ``run`` record gets the
+        file's own keys (format, format_version, lmee_version, created_utc) where it has none."""
+        if name == "run":
+            from lmee import __version__
+            values = {"format": PROFILE, "format_version": FORMAT_VERSION, "lmee_version": __version__,
+                      "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **values}
         record = {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()}
         with self._lock:
             self._submit(lambda: self._writer.add_metadata(name, record))
@@ -295,12 +300,15 @@ class RunWriter:
             self._thread.join()
         self._error = None
 
-    def abort(self, reason: str) -> Path:
-        """Record ``reason`` as a fault, finish, and keep the file as ``NAME.failed.mcap``."""
+    def abort(self, reason: str | None) -> Path:
+        """Record ``reason`` as a fault (None: the caller recorded it), finish, and keep the
+        file as ``NAME.failed.mcap``."""
         if self.closed:
             return self.path
         try:
-            self.log_event("run_failed", reason, level=LEVEL_ERROR)
+            self.begin()
+            if reason is not None:
+                self.log_event("run_failed", reason, level=LEVEL_ERROR)
             self._finish()
         except Exception:  # the writer itself failed: leave the .part file for recover
             log.exception("could not finish %s", self.part_path)
@@ -321,7 +329,7 @@ class RunWriter:
             log.info("run refused before recording began (%s: %s); no file was created", exc_type.__name__, exc)
         else:
             reason = f"{exc_type.__name__}: {exc}" if str(exc) else exc_type.__name__
-            where = self.abort(reason)
+            where = self.abort(None if self.failure_recorded else reason)   # (a recorder recorded it)
             log.error("run failed (%s); partial run kept as %s", reason, where)
 
 

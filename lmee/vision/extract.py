@@ -30,6 +30,7 @@ from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkn
 log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
+           "choose_calibration", "CalibrationChooser",
            "load_extract_settings", "measure_frame", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
@@ -175,6 +176,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     held: list[dict] = []
     board = None
     cal: Calibration | None = None
+    chooser = CalibrationChooser(s, where=str(path))
     t_first = None
     for topic, t, raw, _ in reader.records():
         if t_first is None or t < t_first:
@@ -186,12 +188,9 @@ def extract_poses(path, settings: ExtractSettings | None = None,
                 head, img = image_from_json(raw)
                 t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
 
-                def calibration(m):    # decided at the first usable frame: record, board, or this blob
-                    nonlocal cal
-                    if cal is None:
-                        cal = _choose_calibration(path, s, reader.metadata, board, m)
-                    return cal
-                m, pose, _ = measure_frame(img, s.vision, calibration)
+                chooser.board, chooser.metadata = board, reader.metadata     # as read so far
+                m, pose, _ = measure_frame(img, s.vision, chooser)
+                cal = chooser.calibration
             except (ValueError, KeyError, TypeError) as exc:
                 m = _bad_frame(f"undecodable frame ({exc})")
             times.append(t_frame)
@@ -227,7 +226,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
         raise RunFileError(f"{path}: no camera frames on /camera/image")
     if cal is None:
         if s.calibration.source in ("record", "checkerboard"):
-            _choose_calibration(path, s, reader.metadata, board, None)   # raises the reason
+            choose_calibration(s, reader.metadata, board, None, where=str(path))   # raises the reason
         log.warning("%s: no usable marker in any of its %d frames", path, len(blobs))
 
     ok = np.array([b.ok for b in blobs])
@@ -271,7 +270,14 @@ def _json(raw: bytes, reader: RunReader, topic: str) -> dict:
     return d
 
 
-def _choose_calibration(path, s: ExtractSettings, metadata: dict, board, first_ok: BlobMeasurement | None) -> Calibration:
+def choose_calibration(s: ExtractSettings, metadata: Mapping, board, first_ok: BlobMeasurement | None,
+                       where: str = "the run") -> Calibration:
+    """The one rule that decides what a run's frames are measured with (``lmee extract``, the
+    live view, ``lmee review``), by ``calibration.source``: the run's ``calibration`` record
+    (from ``lmee rig calibrate``'s file or the rig's checkerboard frame), else the checkerboard
+    frame ``board`` calibrated with ``s.calibration``, else the marker's size at the first
+    usable frame ``first_ok`` (scale only). ``where`` names the run in errors."""
+    path = where
     src = s.calibration.source
     record = metadata.get("calibration")
     if src in ("auto", "record") and record and "homography" in record:
@@ -298,6 +304,24 @@ def _choose_calibration(path, s: ExtractSettings, metadata: dict, board, first_o
     log.warning("%s: calibrating from the marker size (%g x %g mm): scale only, no tilt or distortion",
                 path, s.marker.width_mm, s.marker.height_mm)
     return calibrate_from_marker(first.area_px, s.marker)
+
+
+class CalibrationChooser:
+    """A ``calibration(m)`` callable for :func:`measure_frame`: :func:`choose_calibration`,
+    decided once, at the first usable frame. ``metadata`` (the run's records by name) and
+    ``board`` may fill in until then; ``calibration`` is the decision (None before it)."""
+
+    def __init__(self, settings: ExtractSettings | None = None, metadata: Mapping | None = None, board=None,
+                 where: str = "the run"):
+        self.settings = settings or ExtractSettings()
+        self.metadata = {} if metadata is None else metadata
+        self.board, self.where = board, where
+        self.calibration: Calibration | None = None
+
+    def __call__(self, m: BlobMeasurement) -> Calibration:
+        if self.calibration is None:
+            self.calibration = choose_calibration(self.settings, self.metadata, self.board, m, self.where)
+        return self.calibration
 
 
 def _last_before(ts: list, values: list, t: np.ndarray, before) -> np.ndarray:

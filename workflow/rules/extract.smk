@@ -30,6 +30,9 @@ rule review:
         review=f"{R}/review/{{run}}.mcap",
     params:
         lmee_code=LMEE_CODE,
+        vision=config["vision"],          # measured as extract measures (the same poses)
+        marker=config["marker"],
+        calibration=config["calibration"],
     conda:
         "../envs/lmee.yaml"
     log:
