@@ -333,7 +333,7 @@ class CanopenHand(Hand):
                 self._set_mode(d, MODE_PROFILE_POSITION)
         return out
 
-    def _home(self, timeout: float) -> tuple[float, float]:
+    def _home(self, timeout: float, should_stop=None) -> tuple[float, float]:
         c, h = self.config, self.config.homing
         cpd = c.counts_per_deg
         drives = list(self._drives.values())
@@ -362,7 +362,7 @@ class CanopenHand(Hand):
             return sw is not None and sw & SW_HOMING_ATTAINED and sw & SW_TARGET_REACHED
 
         for d in drives:
-            self._wait(lambda d=d: settled(d), timeout,
+            self._wait(lambda d=d: (should_stop is not None and should_stop()) or settled(d), timeout,
                        lambda d=d: HandFault(d.id, f"homing not attained within {timeout:g} s", d.finger))
         for d in drives:
             self._rpdo(d, CW_ENABLE)

@@ -97,32 +97,34 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
 
 def _cmd_rig_home(args: argparse.Namespace) -> int:
     from hardware.hand import HandFault
-    from hardware.rig import load_rig_config, open_rig
-    from lmee.lab import riglock
+    from hardware.rig import home_rig, homing_path, load_rig_config
+    from hardware.runner import RunAborted
     from lmee.model.params import parse_overrides
+    from lmee.runfile import failed_path_for
 
     cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
     h = cfg.hand.homing
     if cfg.hand.absolute_encoders:
         print(f"lmee rig home: {args.rig}: hand.absolute_encoders is true: nothing to home", file=sys.stderr)
         return 0
-    lock = riglock.rig_lock_path(riglock.rig_identity(cfg.raw))
+    out = Path(args.output) if args.output else homing_path(args.rig)
     try:
-        with riglock.hold(lock, "lmee rig home"), open_rig(cfg, hand_only=True) as rig:
-            before = rig.hand.homed()
-            r, l = rig.hand.home()
-            after = rig.hand.homed()
-            rig.hand.disable()
-    except HandFault as exc:
-        print(f"lmee rig home: fault: {exc}", file=sys.stderr)
+        res = home_rig(cfg, out)                # RigBusy: the one-line error of every holder (exit 2)
+    except (HandFault, RunAborted) as exc:
+        failed = failed_path_for(out)
+        kept = f"the homing record is kept as {failed}" if failed.exists() else "nothing was recorded"
+        print(f"lmee rig home: {'fault' if isinstance(exc, HandFault) else 'stopped'}: {exc}; the drives are "
+              f"disabled; {kept}", file=sys.stderr)
         return 1
-    for finger, angle in (("right", r), ("left", l)):
-        print(f"{finger}: homed with method {h['method']} (was {'homed' if before[finger] else 'not homed'}); "
+    for finger, angle in zip(("right", "left"), res.joints_deg):
+        was = "homed" if res.homed_before.get(finger) else "not homed"
+        print(f"{finger}: {'homed' if res.homed.get(finger) else 'NOT homed'} with method {h['method']} (was {was}); "
               f"the joint now reads {angle:+.3f} deg (hand.homing.offset_deg {float(h['offset_deg']):+g})")
+    print(f"lmee rig home: recorded {res.path}")
     if cfg.kind == "sim":
         print("(simulated rig: its emulated drives live as long as this command; a run starts them afresh, "
               "as sim.drives_homed says)")
-    return 0 if all(after.values()) else 1
+    return 0 if res.homed and all(res.homed.values()) else 1
 
 
 def _cmd_rig_calibrate(args: argparse.Namespace) -> int:
@@ -201,8 +203,12 @@ def add_parser(sub) -> None:
     chk.set_defaults(func=_cmd_rig_check, command="rig check")
     home = rsub.add_parser("home", help="home the drives (CiA 402 homing, hand.homing): the joints' zero",
                            description="Run each drive's homing method (hand.homing: method, speeds, acceleration, "
-                                       "offset) so that the joint angles count from the hand's zero.")
+                                       "offset) so that the joint angles count from the hand's zero. Homing is a "
+                                       "plan the runner executes: the rig lock, the suspenders and a stop "
+                                       "(SIGTERM) apply, the drives end disabled, and it is recorded.")
     _rig_arguments(home)
+    home.add_argument("-o", "--output", metavar="HOMING.mcap", help="the homing's record (its CAN frames, events "
+                      "and result; default: $XDG_STATE_HOME/lmee/homing/RIG-TIME.mcap)")
     home.set_defaults(func=_cmd_rig_home, command="rig home")
     cal = rsub.add_parser("calibrate", help="record the checkerboard and the camera calibration to a file",
                           description="Record the checkerboard frame and the calibration it gives (with the time, "

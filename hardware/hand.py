@@ -247,13 +247,15 @@ class Hand:
         self._guard()
         return self._faulting(self._homed)
 
-    def home(self) -> tuple[float, float]:
+    def home(self, should_stop=None) -> tuple[float, float]:
         """Home both drives with ``hand.homing`` (enabling them first); returns the joint
-        angles after homing (the home offset, for methods 35/37 and at a switch's edge)."""
+        angles after homing (the home offset, for methods 35/37 and at a switch's edge).
+        ``should_stop()`` is asked while waiting; it ends the homing by raising (the runner's
+        stop request: the caller then stops and disables the hand)."""
         self._guard()
         if not self.enabled:
             self.enable()
-        return self._faulting(self._home, float(self.config.homing["timeout_s"]))
+        return self._faulting(self._home, float(self.config.homing["timeout_s"]), should_stop)
 
     def warnings(self) -> dict[int, str]:
         """Active drive warnings (node id → text): not faults, the hand keeps running."""
@@ -327,7 +329,7 @@ class Hand:
     def _read(self) -> tuple[float, float]: raise NotImplementedError
     def _shutdown(self) -> None: raise NotImplementedError
     def _homed(self) -> dict[str, bool]: raise NotImplementedError
-    def _home(self, timeout: float) -> tuple[float, float]: raise NotImplementedError
+    def _home(self, timeout: float, should_stop=None) -> tuple[float, float]: raise NotImplementedError
 
 
 #: backend name → "module:class", imported on first use.

@@ -34,7 +34,7 @@ from lmee.errors import ConfigError
 log = logging.getLogger(__name__)
 
 __all__ = ["RigConfig", "Rig", "load_rig_config", "rig_config_from_mapping", "open_rig", "run_protocol",
-           "RunSummary", "default_rig_file"]
+           "RunSummary", "default_rig_file", "home_rig", "HomingSummary", "homing_path"]
 
 def default_rig_file(kind: str) -> Path:
     """``config/rigs/<kind>.yaml``, shipped in the package as ``hardware/rigs/`` (a link in a
@@ -224,7 +224,7 @@ def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None
     from lmee.runfile import final_path_for
 
     return {
-        "run": {"run_id": run_id or final_path_for(output).name.removesuffix(".mcap"),
+        "run": {"run_id": run_id or final_path_for(output).name.removesuffix(".mcap"), "plan": plan.kind,
                 "grasp_angle_deg": plan.grasp_angle_deg, "protocol_step_deg": plan.step_deg, "steps": plan.moves,
                 "start_ns": time.time_ns(), "seed": rig_config.sim.seed if rig_config.sim is not None else None,
                 "rig_kind": rig_config.kind, "lmee_version": __version__,
@@ -314,6 +314,60 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                                    hold=HoldTimings.from_suspenders(s))
     return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
                       dict(timers.seconds))
+
+
+@dataclass
+class HomingSummary:
+    path: Path
+    homed: dict               # finger -> homed after it
+    homed_before: dict        # finger -> homed before it
+    joints_deg: tuple         # (right, left) read back after homing
+    seconds: float
+
+
+def homing_path(rig: str) -> Path:
+    """Where ``lmee rig home`` records a homing by default:
+    ``$XDG_STATE_HOME/lmee/homing/<rig>-<UTC time>.mcap`` (``~/.local/state``), beside the
+    calibration files."""
+    base = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "lmee" / "homing"
+    base.mkdir(parents=True, exist_ok=True)
+    return base / f"{rig}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
+
+
+def home_rig(rig_config: RigConfig, output, runner=None, checks=()) -> HomingSummary:
+    """Home the rig's drives as a plan the runner executes (:func:`lmee.plan.homing_plan`):
+    the rig lock held, SIGTERM and a stop request end it, the rig's suspenders (those that do
+    not need the camera) and ``checks`` hold it, any fault stops and disables the hand; the
+    homing is recorded in ``output`` (its CAN frames, events and result; ``NAME.failed.mcap``
+    when it failed). The hand ends disabled."""
+    from hardware.runner import HoldTimings, RunFileRecorder, Runner
+    from hardware.suspenders import build_checks
+    from lmee import __version__
+    from lmee.lab import riglock
+    from lmee.plan import homing_plan
+    from lmee.runfile import RunWriter, final_path_for
+
+    plan = homing_plan(rig_config.hand.homing["method"])
+    runner = runner or Runner()
+    s = rig_config.suspenders
+    meta = {"run": {"run_id": final_path_for(output).name.removesuffix(".mcap"), "plan": plan.kind, "steps": 0,
+                    "homing_method": int(rig_config.hand.homing["method"]), "start_ns": time.time_ns(),
+                    "rig_kind": rig_config.kind, "lmee_version": __version__, "simulated": rig_config.kind == "sim",
+                    "command": " ".join(sys.argv) if sys.argv else ""}}
+    lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.raw))
+    t0 = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(riglock.hold(lock, f"lmee rig home {Path(output).name}"))
+        stack.enter_context(_sigterm_aborts())
+        with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer:
+            with open_rig(rig_config, recorder=runner.recorder, hand_only=True) as rig:
+                state = runner.run(rig, plan, meta, subscribers=[RunFileRecorder(writer)],
+                                   checks=[*(c for c in build_checks(s) if not getattr(c, "needs_camera", False)),
+                                           *checks],
+                                   hold=HoldTimings.from_suspenders(s))
+                joints = rig.hand.read_joints()
+    return HomingSummary(writer.path, dict(state.homed or {}), dict(state.homed_before or {}), joints,
+                         time.perf_counter() - t0)
 
 
 @contextlib.contextmanager

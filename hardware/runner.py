@@ -44,7 +44,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
-from lmee.plan import Boundary, Look, Move, Plan
+from lmee.plan import Boundary, Home, Look, Move, Plan
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +174,8 @@ class RunState:
     last_frame: Any = None         # the last camera frame (uint8 array) or None
     suspended: str | None = None   # why the hand holds, or None
     lost: dict = field(default_factory=dict)   # queued subscriber -> documents it lost (fell behind)
+    homed: dict | None = None      # a homing plan: finger -> homed after it
+    homed_before: dict | None = None   # ... and before it
     started_ns: int = 0
     rig: Any = None                # the rig being run (a check may read its hand or camera)
 
@@ -312,7 +314,8 @@ class Runner:
                                 if not self._synchronous(sub)}
         st = self.state = RunState(total=plan.moves, started_ns=self._clock(), rig=rig)
         try:
-            self._require_homed(rig)     # a refusal comes before `start`: nothing is recorded (the
+            if plan.kind == "protocol":
+                self._require_homed(rig)     # a refusal comes before `start`: nothing is recorded (the
             self.emit("start", records.get("run", {}))     # recorder begins its file there)
             for name, values in records.items():
                 self.emit("metadata", {"name": name, "values": values})
@@ -356,8 +359,8 @@ class Runner:
 
     def _run(self, rig, plan: Plan, st: RunState) -> None:
         self.emit("metadata", {"name": "rig", "values": rig.metadata()})
-        self.event("run_start", f"grasp angle {plan.grasp_angle_deg:g} deg, {plan.moves} basic motions")
-        board = rig.camera.calibration_frame()
+        self.event("run_start", plan.description)
+        board = rig.camera.calibration_frame() if plan.kind == "protocol" and rig.camera is not None else None
         if board is not None:
             self.emit("calibration_frame", {"image": board})
             from lmee.vision.calibration import CalibrationError
@@ -391,12 +394,40 @@ class Runner:
                 self._look(rig, st)
             elif isinstance(step, Boundary):
                 self.event(step.kind, f"operation {step.op}", op=step.op, cycle=step.cycle)
+            elif isinstance(step, Home):
+                self._home(rig, step)
         rig.hand.disable()
-        self.event("run_end", f"{plan.moves} basic motions, {st.frames} frames, {st.dropped} dropped")
+        self.event("run_end", f"{plan.moves} basic motions, {st.frames} frames, {st.dropped} dropped"
+                   if plan.kind == "protocol" else "homing done")
         for name, values in rig.end_records().items():     # what the rig says of the run (sim: its bad frames)
             self.emit("metadata", {"name": name, "values": values})
         self._end(st)
         self._raise_critical()
+
+    def _home(self, rig, step: Home) -> None:
+        """Homing: the checks first (the hand holds, unmoving, while one holds), then the drives'
+        homing, which a stop request ends at once (the wait asks for it); the result recorded."""
+        self._hold(self.state)
+        before = self.state.homed_before = rig.hand.homed()
+        self.event("homing_start", f"method {step.method}", method=step.method,
+                   homed_before=",".join(f for f, ok in before.items() if ok) or "none")
+
+        def stopped():
+            if self._stop.is_set():
+                raise RunAborted(self._stop_reason)
+            return False
+
+        a = time.perf_counter()
+        r, l = rig.hand.home(should_stop=stopped)
+        homed = rig.hand.homed()
+        self.emit("joint_state", {"theta_r_deg": r, "theta_l_deg": l, "op": 0, "cycle": 0},
+                  seconds=time.perf_counter() - a)
+        ok = all(homed.values())
+        self.event("homing_done", f"homed: right {r:+.3f} deg, left {l:+.3f} deg" if ok else
+                   f"not homed: {', '.join(f for f, h in homed.items() if not h)}",
+                   level=LEVEL_INFO if ok else LEVEL_ERROR, method=step.method, right_deg=r, left_deg=l,
+                   homed=",".join(f for f, h in homed.items() if h) or "none")
+        self.state.homed = homed
 
     @staticmethod
     def _require_homed(rig) -> None:

@@ -98,6 +98,8 @@ class Interlock(_Polled):
 class CameraLight(_Polled):
     """The mean grey level of a frame against the configured range."""
 
+    needs_camera = True
+
     def __init__(self, s: SuspenderSettings, clock=time.monotonic):
         super().__init__(s.poll_s, clock)
         self.dark, self.bright = s.camera_dark_below, s.camera_saturated_above

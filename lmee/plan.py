@@ -5,7 +5,8 @@ A plan is a tuple of steps built from :mod:`lmee.protocol`:
 * :class:`Boundary` — an operation starts or ends (``op_start`` / ``op_end``, op, cycle);
 * :class:`Move` — one basic motion: both joints to (θ_r, θ_l) [deg], its index in the path;
 * :class:`Look` — take a camera frame (at the start, every ``frame_every_steps`` moves, and
-  at every operation's end, so every end point is seen).
+  at every operation's end, so every end point is seen);
+* :class:`Home` — home the drives (:func:`homing_plan`, what ``lmee rig home`` runs).
 
 The runner (:mod:`hardware.runner`) executes it; the plan itself has no side effects.
 """
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 from lmee.protocol import joint_path, paper_protocol
 
-__all__ = ["Boundary", "Move", "Look", "Plan", "protocol_plan"]
+__all__ = ["Boundary", "Move", "Look", "Home", "Plan", "protocol_plan", "homing_plan"]
 
 
 @dataclass(frozen=True)
@@ -41,11 +42,24 @@ class Look:
 
 
 @dataclass(frozen=True)
+class Home:
+    """Home both drives (CiA 402 homing mode, ``hand.homing``: to a switch or here)."""
+    method: int
+
+
+@dataclass(frozen=True)
 class Plan:
-    grasp_angle_deg: float
-    step_deg: float
+    grasp_angle_deg: float | None
+    step_deg: float | None
     frame_every_steps: int
     steps: tuple
+    kind: str = "protocol"         # "protocol" (the paper's; the drives must be homed) or "homing"
+
+    @property
+    def description(self) -> str:
+        if self.kind == "homing":
+            return f"homing (method {self.steps[0].method})"
+        return f"grasp angle {self.grasp_angle_deg:g} deg, {self.moves} basic motions"
 
     @property
     def moves(self) -> int:
@@ -77,3 +91,9 @@ def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_ste
     if current is not None:
         steps.append(Boundary("op_end", *current))
     return Plan(float(grasp_angle_deg), float(step_deg), frame_every_steps, tuple(steps))
+
+
+def homing_plan(method: int) -> Plan:
+    """Homing as a plan: one :class:`Home` step, run by the runner like any motion (its checks
+    and stop request apply, the hand ends disabled on any fault, the run is recorded)."""
+    return Plan(None, None, 1, (Home(int(method)),), kind="homing")

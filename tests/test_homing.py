@@ -109,3 +109,73 @@ def test_a_protocol_outside_the_joint_limits_is_refused_before_any_file(tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "right needs [" in err[0] and "limits [-5, 20]" in err[0], err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("rig", ["sim", "sim-lab"])
+def test_rig_home_is_a_recorded_plan_of_the_runner(tmp_path, capsys, rig):
+    """`lmee rig home` runs homing as a plan (the rig lock, checks, stop): the drives home on the
+    switch and end disabled, and the homing is recorded — its CAN frames, the homing events and
+    the result — in a run file that opens like any other. On sim and on sim-lab (a rig name that
+    is not its kind: the drives over slcan in their own process)."""
+    from lmee.runfile import RunReader
+
+    sets = ["--set", "sim.drives_homed=false", "--set", "hand.homing={method: 21, offset_deg: -20.0}"]
+    if rig == "sim":
+        sets += ["--set", f"can.channel={_ch()}"]
+    out = tmp_path / "home.mcap"
+    assert main(["rig", "home", "--rig", rig, *sets, "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "right: homed with method 21 (was not homed); the joint now reads -20.000 deg" in text
+    assert f"recorded {out}" in text
+    r = RunReader(out).scan()
+    assert r.complete and r.metadata["run"]["plan"] == "homing" and r.metadata["run"]["homing_method"] == 21
+    assert r.metadata["rig"]["can"]["interface"] == ("virtual" if rig == "sim" else "slcan")
+    events = [m.data for m in r.messages(["/rig/event"])]
+    kinds = [e["kind"] for e in events]
+    assert kinds[:2] == ["run_start", "homing_start"] and "homing_done" in kinds and kinds[-1] == "run_end"
+    done = next(e for e in events if e["kind"] == "homing_done")
+    assert done["homed"] == "right,left" and abs(done["right_deg"] + 20.0) < 1e-3
+    assert r.expected_counts()["/can/frames"] > 20                  # SDO writes, the homing's PDOs, heartbeats
+
+
+def test_homing_holds_for_an_interlock_and_a_stop_ends_it_with_the_drives_disabled(tmp_path, capsys):
+    """An interlock that holds: the homing does not start (the drives never move) and, held
+    past suspenders.max_suspend_s, the run is aborted, the drives disabled and the record kept
+    as NAME.failed.mcap. A stop request during the homing ends it the same way."""
+    from hardware.rig import home_rig, load_rig_config
+    from hardware.runner import RunAborted, Runner
+    from lmee.runfile import RunReader
+
+    door = tmp_path / "door-open"
+    door.write_text("")
+    over = {"can.channel": _ch(), "sim.drives_homed": "false", "sim.speed": "5",
+            "hand.homing": "{method: 21, offset_deg: -20.0}", "suspenders.interlock_file": str(door),
+            "suspenders.max_suspend_s": "0.3", "suspenders.poll_s": "0.05"}
+    out = tmp_path / "held.mcap"
+    assert main(["rig", "home", "--rig", "sim", *sum((["--set", f"{k}={v}"] for k, v in over.items()), []),
+                 "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "stopped: suspended for more than 0.3 s" in err and "the drives are disabled" in err
+    held = RunReader(tmp_path / "held.failed.mcap")
+    kinds = [m.data["kind"] for m in held.messages(["/rig/event"])]
+    assert "suspended" in kinds and "homing_start" not in kinds and kinds[-1] == "run_failed"
+
+    cfg = load_rig_config("sim", overrides={k: v for k, v in over.items() if not k.startswith("suspenders")}
+                          | {"can.channel": _ch()})
+    runner = Runner()
+    states = {}
+
+    def stop_when_homing_starts(doc):
+        if doc.kind == "event" and doc.data["kind"] == "homing_start":
+            runner.request_stop("operator pressed stop")
+        if doc.kind == "end":
+            rig = runner.state.rig
+            states.update({n: d.state for n, d in rig.emulator.drives.items()}, enabled=rig.hand.enabled)
+
+    stop_when_homing_starts.synchronous = True
+    runner.subscribers.append(stop_when_homing_starts)
+    with pytest.raises(RunAborted, match="operator pressed stop"):
+        home_rig(cfg, tmp_path / "stopped.mcap", runner=runner)
+    assert states == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED", "enabled": False}
+    kinds = [m.data["kind"] for m in RunReader(tmp_path / "stopped.failed.mcap").messages(["/rig/event"])]
+    assert "homing_start" in kinds and "homing_done" not in kinds and kinds[-1] == "run_failed"

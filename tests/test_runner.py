@@ -208,7 +208,7 @@ def test_a_slow_subscriber_falls_behind_and_says_so_and_the_recorder_loses_nothi
     if rig == "sim":
         over["can.channel"] = f"runner-{os.getpid()}-{next(_ids)}"
     run = run_protocol(load_rig_config(rig, overrides=over), tmp_path / "r.mcap", 4.8, step_deg=STEP,
-                       subscribers=[slow, seen])
+                       subscribers=[slow, seen], runner=Runner(drain_s=0.3))     # at the end, 0.3 s to catch up
     r = RunReader(run.path)
     assert r.scan().complete and seen.errors == []
     counts = r.expected_counts()
@@ -218,7 +218,7 @@ def test_a_slow_subscriber_falls_behind_and_says_so_and_the_recorder_loses_nothi
     assert counts["/can/frames"] >= seen.counts["/can/frames"] > 1000     # and those of the shutdown after it
     behind = [m.data for m in r.messages(["/rig/event"]) if m.data["kind"] == "subscriber_behind"]
     assert len(behind) == 1 and behind[0]["subscriber"] == "slow" and behind[0]["lost"] > 0
-    assert behind[0]["documents"] - behind[0]["lost"] >= len(got) - 40 and len(got) < behind[0]["documents"]
+    assert len(got) < behind[0]["documents"] - behind[0]["lost"] // 2        # it never had what it lost
     assert "fell behind and lost" in behind[0]["message"]
 
 
