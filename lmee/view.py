@@ -164,8 +164,9 @@ class ViewPublisher:
         from foxglove.messages import JointState, JointStates
         c = self.ch.get(topic)
         if c is not None:
-            c.log(JointStates(timestamp=_stamp(t_ns), joints=[JointState(name="theta_r", position=r),
-                                                              JointState(name="theta_l", position=l)]),
+            # foxglove.JointState's position is in radians for a revolute joint (its schema says so)
+            c.log(JointStates(timestamp=_stamp(t_ns), joints=[JointState(name="theta_r", position=math.radians(r)),
+                                                              JointState(name="theta_l", position=math.radians(l))]),
                   log_time=t_ns)
 
     def _status(self, t_ns, level=2, text=None) -> None:

@@ -107,3 +107,40 @@ class busy_cores:
             p.kill()
         for p in self.procs:
             p.wait(timeout=10)
+
+
+def foxglove_json(msg) -> dict:
+    """A decoded protobuf message of a Foxglove schema as the JSON its official JSON Schema
+    describes: every field (a protobuf reader sees the defaults of those not sent), times as
+    ``{sec, nsec}``, bytes base64, enums as numbers."""
+    import base64
+
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    def one(f, x):
+        if f.type == F.TYPE_MESSAGE:
+            if f.message_type.full_name in ("google.protobuf.Timestamp", "google.protobuf.Duration"):
+                return {"sec": x.seconds, "nsec": x.nanos}
+            return foxglove_json(x)
+        if f.type == F.TYPE_BYTES:
+            return base64.b64encode(x).decode()
+        return int(x) if f.type == F.TYPE_ENUM else x
+
+    out = {}
+    for f in msg.DESCRIPTOR.fields:
+        v = getattr(msg, f.name)
+        repeated = f.is_repeated if hasattr(f, "is_repeated") else f.label == F.LABEL_REPEATED
+        out[f.name] = [one(f, x) for x in v] if repeated else one(f, v)
+    return out
+
+
+def official_validators(*names):
+    """name (e.g. "Log") -> a JSON Schema validator of the official foxglove.<name> schema
+    (tests/data/foxglove-jsonschema, from foxglove-sdk)."""
+    import json
+    from pathlib import Path
+
+    from jsonschema import Draft202012Validator
+
+    base = Path(__file__).resolve().parent / "data" / "foxglove-jsonschema"
+    return {n: Draft202012Validator(json.loads((base / f"{n}.json").read_text())) for n in names}

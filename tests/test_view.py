@@ -20,6 +20,7 @@ from lmee.model.params import load_params
 from lmee.runfile import RunReader
 from lmee.vision.extract import extract_poses
 from lmee.view import TOPICS
+from runs import foxglove_json, official_validators
 
 _ids = itertools.count()
 
@@ -117,6 +118,16 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
     for cid, ts, payload in client.messages:
         by_topic.setdefault(client.channels[cid]["topic"], []).append((ts, dec[cid].FromString(payload)))
     assert set(by_topic) == set(TOPICS), set(TOPICS) - set(by_topic)
+    official = official_validators(*{s.removeprefix("foxglove.") for s in TOPICS.values()})
+    for topic, msgs in by_topic.items():        # every message validates against its official JSON Schema
+        v = official[TOPICS[topic].removeprefix("foxglove.")]
+        for _, m in msgs:
+            errors = [e.message for e in v.iter_errors(foxglove_json(m))]
+            assert not errors, (topic, errors[:3])
+    js = by_topic["/hand/joint_state"][-1][1].joints
+    last = RunReader(run.path).messages(["/hand/joint_state"])
+    *_, final = last
+    assert abs(js[0].position - np.radians(final.data["theta_r_deg"])) < 1e-12       # radians, the schema's unit
     poses = by_topic["/object/pose"]
     start = RunReader(run.path).scan().metadata["run"]["start_ns"]
     assert len(poses) == len(t)
@@ -153,6 +164,7 @@ def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
     counts, poses, meta = {}, [], {}
+    official = official_validators(*{s.removeprefix("foxglove.") for s in TOPICS.values()})
     with open(out, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
@@ -161,6 +173,9 @@ def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path
             for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
                 pool.Add(fd)
             msg = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(message.data)
+            errors = [e.message for e in official[schema.name.removeprefix("foxglove.")].iter_errors(
+                foxglove_json(msg))]
+            assert not errors, (channel.topic, errors[:3])          # the official JSON Schema of its schema
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == "/object/pose":
                 poses.append(msg)
