@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from lmee.errors import InputError
+from lmee.provenance import utc_iso
 
 __all__ = ["CalibrationFileError", "camera_identity", "calibration_path", "write_calibration",
            "read_calibration", "check_calibration", "calibration_for_run", "FORMAT"]
@@ -68,7 +69,7 @@ def write_calibration(path: Path, rig_config, calibration, board_frame, now: flo
     frame = path.with_name(f"{path.stem}.{stamp}.png")
     if not cv2.imwrite(str(frame), board_frame):
         raise InputError(f"{frame}: cannot write the board frame")
-    doc = {"format": FORMAT, "version": 1, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(now)),
+    doc = {"format": FORMAT, "version": 1, "created_utc": utc_iso(now),
            "created_unix": now, "rig_config": rig_config.source, "camera": camera_identity(rig_config),
            "board": dataclasses.asdict(rig_config.calibration), "rms_px": float(calibration.rms_px),
            "mm_per_px": float(calibration.mm_per_px), "frame": frame.name, "record": calibration.to_record()}

@@ -29,7 +29,7 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from hardware.cia402 import (CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
+from hardware.cia402 import (OD_MODE, OD_MODE_DISPLAY, OD_STATUSWORD, CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
                              CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, MODE_HOMING, MODE_PROFILE_POSITION,
                              SW_HOMING_ATTAINED, SW_HOMING_ERROR, SW_SETPOINT_ACK, SW_TARGET_REACHED, state_of)
 from hardware.hand import FINGERS, Hand, HandConfig, HandFault
@@ -318,19 +318,18 @@ class CanopenHand(Hand):
                     c.deg_from_counts("left", self._drives["left"].position))
 
     def _set_mode(self, d: _Drive, mode: int) -> None:
-        self._sdo_write(d, 0x6060, 0, mode, "mode of operation")
-        got = self._sdo_read(d, 0x6061, "mode of operation display")
+        self._sdo_write(d, OD_MODE, 0, mode, "mode of operation")
+        got = self._sdo_read(d, OD_MODE_DISPLAY, "mode of operation display")
         if got != mode:
             raise HandFault(d.id, f"mode of operation reads back {got}, not {mode}", d.finger)
 
     def _homed(self) -> dict[str, bool]:
         out = {}
+        from hardware.cia402 import read_homed
+
         for d in self._drives.values():
-            self._set_mode(d, MODE_HOMING)            # bit 12 means "homing attained" in mode 6 only
-            try:
-                out[d.finger] = bool(self._sdo_read(d, 0x6041, "statusword") & SW_HOMING_ATTAINED)
-            finally:
-                self._set_mode(d, MODE_PROFILE_POSITION)
+            out[d.finger] = read_homed(lambda m, d=d: self._set_mode(d, m),
+                                       lambda d=d: self._sdo_read(d, OD_STATUSWORD, "statusword"))
         return out
 
     def _home(self, timeout: float, should_stop=None) -> tuple[float, float]:

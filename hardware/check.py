@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CheckLine", "check_rig", "can_open_hint", "limits_line", "exposure_line", "marker_line", "format_lines"]
+from lmee.protocol import PAPER_MAX_GRASP_DEG     # the preflight's default grasp angle
 
-PAPER_MAX_GRASP_DEG = 7.2
+__all__ = ["CheckLine", "check_rig", "can_open_hint", "limits_line", "exposure_line", "marker_line", "format_lines"]
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ def _node_lines(net, finger: str, node_id: int, hand, eds):
     import canopen
     from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-    from hardware.cia402 import MODE_HOMING, MODE_PROFILE_POSITION, SW_HOMING_ATTAINED, state_of
+    from hardware.cia402 import state_of
 
     _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, OSError)
 
@@ -178,10 +178,10 @@ def _node_lines(net, finger: str, node_id: int, hand, eds):
         out.append(CheckLine(f"{who} state", not bad, f"{state} (statusword 0x{sw:04X})",
                              "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else ""))
     if not hand.absolute_encoders:
-        try:                                 # bit 12 is "homing attained" in homing mode (6) only
-            node.sdo.download(0x6060, 0, MODE_HOMING.to_bytes(1, "little", signed=True))
-            homed = bool(upload(0x6041) & SW_HOMING_ATTAINED)
-            node.sdo.download(0x6060, 0, MODE_PROFILE_POSITION.to_bytes(1, "little", signed=True))
+        from hardware.cia402 import OD_MODE, OD_STATUSWORD, read_homed
+        try:                                 # the driver's reading of "homed", through this master
+            homed = read_homed(lambda m: node.sdo.download(OD_MODE, 0, m.to_bytes(1, "little", signed=True)),
+                               lambda: upload(OD_STATUSWORD))
         except _SDO_ERRORS as exc:
             out.append(CheckLine(f"{who} homed", False, f"cannot ask ({exc})", wiring))
         else:
@@ -262,16 +262,16 @@ def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: fl
 
 # ----------------------------------------------------------------------------- camera
 
-def exposure_line(img: np.ndarray, dark_p99: int = 40, saturated_fraction: float = 0.05) -> CheckLine:
-    """Neither dark (99th percentile below ``dark_p99``) nor saturated (more than
-    ``saturated_fraction`` of the pixels at 255)."""
-    p1, p50, p99 = (float(v) for v in np.percentile(img, [1, 50, 99]))
-    sat = float(np.mean(img >= 255))
-    detail = f"grey levels 1/50/99 % = {p1:.0f}/{p50:.0f}/{p99:.0f}, {100 * sat:.1f} % saturated"
-    if p99 < dark_p99:
+def exposure_line(img: np.ndarray) -> CheckLine:
+    """Neither dark nor saturated by :func:`lmee.vision.blob.exposure_problem` (its defaults:
+    the rule the camera suspender applies with the rig's thresholds)."""
+    from lmee.vision.blob import exposure_problem
+
+    problem, detail = exposure_problem(img)
+    if problem == "dark":
         return CheckLine("camera exposure", False, "dark: " + detail,
                          "switch the lights on, open the aperture or raise camera.exposure")
-    if sat > saturated_fraction:
+    if problem == "saturated":
         return CheckLine("camera exposure", False, "saturated: " + detail,
                          "lower camera.exposure or the light; the marker's edges are lost in white")
     return CheckLine("camera exposure", True, detail)
@@ -350,10 +350,8 @@ def check_rig(config, params=None) -> list[CheckLine]:
         hand = config.hand
         emulator = None
         if config.kind == "sim":
-            from hardware.sim import emulated_drives
-            from hardware.sim.rig import emulator_settings
-            emulator = stack.enter_context(emulated_drives(hand.channel, list(hand.nodes.values()),
-                                                           **emulator_settings(config)))
+            from hardware.sim.rig import start_emulated_drives
+            emulator = stack.enter_context(start_emulated_drives(config))
             hand = dataclasses.replace(hand, channel=emulator.channel)
         lines += can_lines(hand)
         lines.append(limits_line(hand))

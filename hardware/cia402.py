@@ -4,7 +4,10 @@ the controlword commands, shared by the driver (hardware.can_hand) and the emula
 
 from __future__ import annotations
 
-__all__ = ["STATES", "STATE_BITS", "state_of"]
+__all__ = ["STATES", "STATE_BITS", "state_of", "read_homed"]
+
+# the objects of the 402 profile the driver, the preflight and the emulated drive use
+OD_CONTROLWORD, OD_STATUSWORD, OD_MODE, OD_MODE_DISPLAY = 0x6040, 0x6041, 0x6060, 0x6061
 
 # controlword commands and bits
 CW_DISABLE_VOLTAGE, CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, CW_ENABLE = 0x00, 0x02, 0x06, 0x07, 0x0F
@@ -37,3 +40,15 @@ def state_of(sw: int) -> str:
         if sw & mask == value:
             return name
     return f"unknown (0x{sw:04X})"
+
+
+def read_homed(set_mode, read_statusword) -> bool:
+    """Whether a drive reports homing attained — the one reading of "homed" (the driver's and
+    ``lmee rig check``'s). Statusword bit 12 means it in homing mode (6) only, so: mode 6, read
+    the statusword, back to profile position (also when the read fails). ``set_mode(mode)``
+    and ``read_statusword()`` are the caller's SDO access."""
+    set_mode(MODE_HOMING)
+    try:
+        return bool(read_statusword() & SW_HOMING_ATTAINED)
+    finally:
+        set_mode(MODE_PROFILE_POSITION)

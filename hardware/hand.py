@@ -218,6 +218,20 @@ class Hand:
     def quick_stop(self) -> None:
         self._quick_stop()
 
+    def stop_and_disable(self, always: bool = False) -> None:
+        """Quick stop (if enabled, or ``always``: after a fault) and disable both drives; never
+        raises (the one way a fault, an abort, a closing hand and a failed run end the motion:
+        each step logged if it fails)."""
+        try:
+            if self.enabled or always:
+                self._quick_stop()
+        except Exception:
+            log.exception("quick stop failed")
+        try:
+            self.disable()
+        except Exception:
+            log.exception("disable failed")
+
     def move_to(self, theta_r_deg: float, theta_l_deg: float, timeout: float | None = None) -> tuple[float, float]:
         """Move both joints to (θ_r, θ_l) in degrees and wait until both are reached.
 
@@ -272,11 +286,7 @@ class Hand:
             return
         self._closed = True
         try:
-            if self.enabled:
-                self._quick_stop()
-            self.disable()
-        except Exception:  # the drives may already be gone; still release the bus
-            log.exception("while disabling the hand")
+            self.stop_and_disable()      # the drives may already be gone; still release the bus
         finally:
             self._shutdown()
 
@@ -314,12 +324,7 @@ class Hand:
             except Exception:
                 log.exception("could not record the fault")
         self._fault = fault
-        try:
-            self._quick_stop()
-            self._disable()
-        except Exception:
-            log.exception("while stopping the hand after a fault")
-        self.enabled = False
+        self.stop_and_disable(always=True)
 
     # -- backend hooks
     def _enable(self) -> None: raise NotImplementedError

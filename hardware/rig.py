@@ -95,22 +95,14 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
 def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,
                     overrides: dict | None = None) -> RigConfig:
     """Read ``config/rigs/<rig>.yaml`` (or ``path``) and apply ``--set`` overrides."""
-    import yaml
+    from lmee.config import load_yaml
 
     p = Path(path) if path is not None else default_rig_file(rig)
     if path is None and not p.exists():
         known = sorted(f.stem for f in p.parent.glob("*.yaml"))
         raise ConfigError(f"--rig {rig}: no such rig; known: {', '.join(known)}")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read rig config ({exc.strerror or exc})") from None
-    except yaml.YAMLError:
-        raise ConfigError(f"{p}: not valid YAML") from None
-    cfg = rig_config_from_mapping(data, overrides, where=str(p))
-    if cfg.kind != rig.split("-")[0]:             # sim-lab is a sim rig, lab-2 a lab rig
-        raise ConfigError(f"{p}: is a {cfg.kind} rig config, but --rig {rig} was asked for")
-    return cfg
+    # what the rig is (sim or lab) is its file's kind:, never its name (sim-lab, a lab's lab-2)
+    return rig_config_from_mapping(load_yaml(p, "rig config", mapping=False), overrides, where=str(p))
 
 
 class Rig:
@@ -185,11 +177,8 @@ def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = Fa
     try:
         world = emulator = None
         if config.kind == "sim":
-            from hardware.sim import emulated_drives
-            from hardware.sim.rig import SimWorld, open_sim_camera
-            from hardware.sim.rig import emulator_settings
-            emulator = stack.enter_context(emulated_drives(config.hand.channel, list(config.hand.nodes.values()),
-                                                            **emulator_settings(config)))
+            from hardware.sim.rig import SimWorld, open_sim_camera, start_emulated_drives
+            emulator = stack.enter_context(start_emulated_drives(config))
             # slcan: the master opens the emulated adapter's pty with python-can's slcan backend
             hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
             hand = stack.enter_context(open_hand(hand_config, recorder=recorder))
@@ -274,19 +263,20 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps)
     s = rig_config.suspenders
     runner = runner or Runner()
-    status = os.environ.get("LMEE_STATUS_FILE")
+    from lmee.lab import LIVE_ENV, STATUS_ENV
+    status = os.environ.get(STATUS_ENV)
     lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.raw))
     with contextlib.ExitStack() as stack:
         stack.enter_context(riglock.hold(lock, f"lmee rig run {Path(output).name}"))
         stack.enter_context(_sigterm_aborts())
         live = None
-        if os.environ.get("LMEE_LIVE"):        # the queue worker's --live: each run serves the view in turn
+        if os.environ.get(LIVE_ENV):        # the queue worker's --live: each run serves the view in turn
             from hardware.live import LiveView, parse_address
             try:
-                live = stack.enter_context(LiveView(params, *parse_address(os.environ["LMEE_LIVE"]),
+                live = stack.enter_context(LiveView(params, *parse_address(os.environ[LIVE_ENV]),
                                                     settings=view_settings(rig_config, view)))
             except Exception as exc:           # a view that cannot start never stops the run
-                log.warning("live view on %s: %s; the run goes on without it", os.environ["LMEE_LIVE"], exc)
+                log.warning("live view on %s: %s; the run goes on without it", os.environ[LIVE_ENV], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
         from hardware.check import limits_line          # refused here, before anything is recorded
         limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg)

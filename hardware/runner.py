@@ -322,7 +322,7 @@ class Runner:
             try:
                 self._run(rig, plan, st)
             except BaseException as exc:
-                _stop_hand(rig.hand)
+                rig.hand.stop_and_disable()
                 try:             # the hand is stopped and disabled; tell the subscribers how it ended
                     self._end(st, error=f"{type(exc).__name__}: {exc}")
                 except Exception:
@@ -517,16 +517,7 @@ class Runner:
             self.emit("status", {"suspended": None})
 
 
-def _stop_hand(hand) -> None:
-    try:
-        if hand.enabled:
-            hand.quick_stop()
-    except Exception:
-        log.exception("quick stop failed")
-    try:
-        hand.disable()
-    except Exception:
-        log.exception("disable failed")
+
 
 
 # ----------------------------------------------------------------------------- subscribers

@@ -6,8 +6,10 @@ aborted after ``max_suspend_s``.
 * ``interlock_file``: suspended while this file exists (a door switch's script touches it;
   looked at before every move); ``interlock_command``: suspended while this command exits
   non-zero (run at most every ``poll_s``).
-* ``camera_dark_below`` / ``camera_saturated_above``: the mean grey level of a frame outside
-  that range (lights off, lid open). A frame that trips is not recorded: the runner holds,
+* ``camera_dark_below`` / ``camera_saturated_above``: grey levels; a frame whose 99th
+  percentile is below the first (lights off) or with more than 5 % of its pixels at the
+  second or brighter (lid open) — :func:`lmee.vision.blob.exposure_problem`, the preflight's
+  rule. A frame that trips is not recorded: the runner holds,
   probes the camera every ``poll_s`` and takes the frame again once it is clear.
 * ``drive_warnings``: a drive reports a warning (an EMCY that is not a fault).
 """
@@ -20,7 +22,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 __all__ = ["SuspenderSettings", "build_checks"]
 
@@ -96,7 +97,8 @@ class Interlock(_Polled):
 
 
 class CameraLight(_Polled):
-    """The mean grey level of a frame against the configured range."""
+    """A frame too dark or too bright by :func:`lmee.vision.blob.exposure_problem` with the
+    rig's ``camera_dark_below`` / ``camera_saturated_above`` (the preflight's rule)."""
 
     needs_camera = True
 
@@ -107,11 +109,13 @@ class CameraLight(_Polled):
     def frame(self, img) -> str | None:
         if img is None:
             return None
-        m = float(np.mean(img))
-        if self.dark is not None and m < self.dark:
-            return f"camera dark: mean grey {m:.0f} < {self.dark:g} (lights off?)"
-        if self.bright is not None and m > self.bright:
-            return f"camera saturated: mean grey {m:.0f} > {self.bright:g} (lid open?)"
+        from lmee.vision.blob import exposure_problem
+
+        problem, detail = exposure_problem(img, self.dark, self.bright)
+        if problem == "dark":
+            return f"camera dark: {detail}, 99 % below {self.dark:g} (lights off?)"
+        if problem == "saturated":
+            return f"camera saturated: {detail} (lid open?)"
         return None
 
     def ask(self, state):

@@ -49,10 +49,10 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
 
     Raises :class:`ConfigError` naming the first offending key.
     """
-    import yaml
     from jsonschema import Draft202012Validator
 
-    schema = yaml.safe_load(Path(schema_path).read_text())
+    from lmee.config import load_yaml
+    schema = load_yaml(schema_path, "config schema")
     cfg = copy.deepcopy(dict(config or {}))
     validator = _with_defaults(Draft202012Validator)(schema)
     errors = sorted(validator.iter_errors(cfg), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
@@ -148,11 +148,28 @@ def plan_runs(config: dict) -> list[PlannedRun]:
             for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
 
 
-def acquire_settings(config: dict, run: PlannedRun) -> dict:
+def campaign_rig_config(config: dict, repo=None) -> dict:
+    """The rig config mapping a campaign's acquisitions load: its ``rig_config`` file, else
+    ``config/rigs/<rig>.yaml`` of ``repo`` (default: this checkout), with the campaign's
+    ``rig_set`` overrides."""
+    from lmee.config import apply_overrides, load_yaml
+
+    repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[1]
+    path = Path(config.get("rig_config") or repo / "config" / "rigs" / f"{config.get('rig', 'sim')}.yaml")
+    return apply_overrides(load_yaml(path, "the campaign's rig config"), config.get("rig_set") or {})
+
+
+def campaign_is_simulated(config: dict, repo=None) -> bool:
+    """Whether a campaign's rig is a simulated one: its rig config's ``kind:`` (the one
+    definition; never the rig's name)."""
+    return campaign_rig_config(config, repo).get("kind") == "sim"
+
+
+def acquire_settings(config: dict, run: PlannedRun, repo=None) -> dict:
     """Rig overrides of one run: the campaign's, its frame rate, and (simulated rig) a seed of
     its own, so repetitions and grasp angles do not share noise and bad frames."""
     out = {**config["rig_set"], "camera.frame_every_steps": config["frame_every_steps"]}
-    if config["rig"] in ("sim", "sim-lab"):
+    if campaign_is_simulated(config, repo):
         base = int(config["rig_set"].get("sim.seed", 0))
         out["sim.seed"] = base + 1000 * run.repetition + int(round(10 * run.grasp_angle_deg))
     return out

@@ -16,7 +16,38 @@ from typing import Any, Mapping
 
 from lmee.errors import ConfigError
 
-__all__ = ["check_section", "dataclass_from_section", "apply_overrides", "yaml_scalar"]
+__all__ = ["check_section", "dataclass_from_section", "apply_overrides", "yaml_scalar", "load_yaml"]
+
+
+def load_yaml(path, what: str = "config", mapping: bool = True, missing_ok: bool = False) -> Any:
+    """Read a YAML file, the one way every file is read: a :class:`ConfigError` naming the file
+    for an unreadable file (``what`` says which: "rig config", "campaign config", ...) or for
+    YAML that does not parse (with its line); ``mapping``: it must be a mapping (an empty file
+    is ``{}``); ``missing_ok``: a missing file is ``{}``."""
+    from pathlib import Path
+
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        if missing_ok:
+            return {}
+        raise ConfigError(f"{p}: cannot read {what} (no such file)") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}: not valid YAML{at}") from None
+    if mapping:
+        data = {} if data is None else data
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: a {what} is a mapping of keys, got {type(data).__name__}")
+    return data
 
 
 def yaml_scalar(value: Any, key: str) -> Any:

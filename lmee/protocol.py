@@ -18,6 +18,9 @@ __all__ = [
     "Segment",
     "JointPath",
     "paper_protocol",
+    "PAPER_GRASP_ANGLES_DEG",
+    "PAPER_MAX_GRASP_DEG",
+    "PAPER_END_POINT_MM",
     "mirrored",
     "joint_path",
     "nearest_motion",
@@ -25,6 +28,10 @@ __all__ = [
 
 #: The five grasp angles of Operation 1 used in the paper (2.4 to 7.2 deg, step 1.2).
 PAPER_GRASP_ANGLES_DEG = (2.4, 3.6, 4.8, 6.0, 7.2)
+#: The largest of them (the protocol's widest joint range: the preflight's default)
+PAPER_MAX_GRASP_DEG = max(PAPER_GRASP_ANGLES_DEG)
+#: The manipulation end point the paper reports whatever the grasp force (Fig. 9), mm
+PAPER_END_POINT_MM = 28.0
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-__all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line"]
+__all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line", "utc_iso"]
+
+
+def utc_iso(t: float | None = None) -> str:
+    """``2026-12-16T12:00:00Z``: a time (seconds since the epoch, default now) as the files
+    lmee writes state it (run records, calibration files)."""
+    import time
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
 
 #: what the simulated rig is, for reports, run-file metadata and logs (the brief: "say so plainly")
 SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a python-can virtual bus (or, as "

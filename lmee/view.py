@@ -177,7 +177,8 @@ class ViewPublisher:
         s = self.status
         msg = text or (f"op {s['op']} cycle {s['cycle']}, step {s['step']}/{s['total']}"
                        + (f" — SUSPENDED: {s['suspended']}" if s["suspended"] else ""))
-        item = os.environ.get("LMEE_QUEUE_ITEM")
+        from lmee.lab import ITEM_ENV
+        item = os.environ.get(ITEM_ENV)
         if item:
             msg += f" | queue item {item.rsplit('#', 1)[-1]}"
         lv = {2: LogLevel.Info, 3: LogLevel.Warning, 4: LogLevel.Error}.get(level, LogLevel.Info)

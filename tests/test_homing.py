@@ -111,7 +111,7 @@ def test_a_protocol_outside_the_joint_limits_is_refused_before_any_file(tmp_path
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("rig", ["sim", "sim-lab"])
+@pytest.mark.parametrize("rig", ["sim", pytest.param("sim-lab", marks=pytest.mark.slow)])
 def test_rig_home_is_a_recorded_plan_of_the_runner(tmp_path, capsys, rig):
     """`lmee rig home` runs homing as a plan (the rig lock, checks, stop): the drives home on the
     switch and end disabled, and the homing is recorded — its CAN frames, the homing events and

@@ -396,3 +396,49 @@ def test_a_long_suspension_is_notified_once(tmp_path):
     now[0] += 600
     assert w._tell_long_suspension(item, told) == told and out.read_text().count("\n") == 1     # once
     assert [n["channel"] for n in q.notifications()] == ["command"]
+
+
+def test_one_definition_of_a_dark_or_saturated_frame_for_the_preflight_and_the_suspender():
+    """`lmee rig check`'s camera line and the camera suspender judge a frame by the same rule
+    (lmee.vision.blob.exposure_problem): they agree on a lit, a dark, a saturated frame and on
+    a dim one whose mean is dark but whose lit part is not (the old mean-grey rule differed)."""
+    import numpy as np
+
+    from hardware.check import exposure_line
+    from hardware.suspenders import CameraLight, SuspenderSettings
+
+    rng = np.random.default_rng(0)
+    lit = rng.integers(150, 240, (48, 64), dtype=np.uint8)
+    dark = (lit * 0.06).astype(np.uint8)
+    white = lit.copy()
+    white[:, :20] = 255
+    dim = np.zeros((48, 64), np.uint8)
+    dim[:, :4] = 200                               # mean 12.5, but a lit part
+    light = CameraLight(SuspenderSettings(camera_dark_below=40, camera_saturated_above=255))
+    verdicts = {}
+    for name, img in (("lit", lit), ("dark", dark), ("white", white), ("dim", dim)):
+        line = exposure_line(img)
+        assert line.ok == (light.frame(img) is None), name
+        verdicts[name] = line.ok
+    assert verdicts == {"lit": True, "dark": False, "white": False, "dim": True}
+
+
+def test_which_rig_is_simulated_is_its_config_kind_never_its_name(tmp_path):
+    """A lab's own simulated rig named `bench`: loaded by that name, the campaign is
+    simulated (its runs get a seed of their own), and the lock identity is a sim rig's."""
+    import yaml
+
+    from hardware.rig import load_rig_config
+    from lmee.campaign import PlannedRun, acquire_settings, campaign_is_simulated
+    from lmee.lab.riglock import rig_identity_of_campaign
+
+    bench = tmp_path / "bench.yaml"
+    bench.write_text((REPO / "config" / "rigs" / "sim.yaml").read_text())
+    assert load_rig_config("bench", bench).kind == "sim"
+    cfg = {"rig": "bench", "rig_config": str(bench), "rig_set": {"sim.seed": 5}, "frame_every_steps": 2}
+    assert campaign_is_simulated(cfg)
+    assert acquire_settings(cfg, PlannedRun("g4.8deg_r1", 4.8, 1))["sim.seed"] == 5 + 1000 + 48
+    assert rig_identity_of_campaign(cfg, REPO).startswith("sim-virtual-")
+    lab = tmp_path / "lab-2.yaml"
+    lab.write_text(yaml.safe_dump({**yaml.safe_load((REPO / "config" / "rigs" / "lab.yaml").read_text())}))
+    assert not campaign_is_simulated({"rig": "lab-2", "rig_config": str(lab), "rig_set": {}})

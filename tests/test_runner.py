@@ -242,6 +242,18 @@ def test_every_subscriber_takes_only_declared_kinds_and_the_runs_documents_follo
 
     for sub in (RunFileRecorder, ProgressSubscriber, StatusSubscriber, Timers, LiveView):
         assert sub.kinds <= set(KINDS), (sub, sub.kinds - set(KINDS))
+    import json
+
+    from hardware.runner import Document
+    from lmee.lab import STATUS_FIELDS
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:           # the status file holds the fields the worker reads
+        status = StatusSubscriber(f"{d}/status.json", every_s=0)
+        for kind, data in (("start", {"run_id": "r", "grasp_angle_deg": 4.8, "steps": 3}),
+                           ("progress", {"done": 1, "total": 3, "op": 1, "cycle": 0}),
+                           ("status", {"suspended": "door open"}), ("end", {"moves": 1, "frames": 1, "dropped": 0})):
+            status(Document(kind, 1_000_000_000, data))
+            assert set(json.loads(open(f"{d}/status.json").read())) <= set(STATUS_FIELDS)
     with pytest.raises(DocumentError, match="joint_state: missing field 'theta_l_deg'"):
         check_document("joint_state", {"theta_r_deg": 1.0, "op": 1, "cycle": 0})
     with pytest.raises(DocumentError, match="undeclared field 'speed'"):

@@ -56,7 +56,7 @@ def jobs_of(dry_run_output: str) -> dict:
     return out
 
 
-def test_dry_run_of_the_paper_campaign_and_lint():
+def test_dry_run_of_the_paper_campaign():
     """The paper campaign (config/config.yaml) as a fresh checkout sees it: every job planned."""
     fresh = SESSION_DIR / "fresh-checkout"
     fresh.mkdir(exist_ok=True)
@@ -65,6 +65,12 @@ def test_dry_run_of_the_paper_campaign_and_lint():
     assert jobs_of(p.stdout) == {"acquire": 5, "extract": 5, "truth": 5, "simulate": 5, "simulate_fitted": 5,
                                  "contact_sheet": 5, "appendix": 1, "sensitivity": 1, "accuracy": 1, "compare": 1,
                                  "identify": 1, "figures": 1, "summary": 1, "all": 1}
+
+
+@pytest.mark.slow          # ~10 s of Snakemake's linter: make test, not test-fast
+def test_the_workflow_passes_snakemakes_lint():
+    fresh = SESSION_DIR / "fresh-checkout"
+    fresh.mkdir(exist_ok=True)
     smk("--lint", "--configfile", "config/config.yaml", workdir=fresh)
 
 

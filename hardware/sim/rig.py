@@ -93,6 +93,14 @@ def emulator_settings(config) -> dict:
     return out
 
 
+def start_emulated_drives(config):
+    """The simulated rig's emulated drives for a rig config (a context manager): the one
+    start-up of them, for a run (:func:`hardware.rig.open_rig`) and the preflight
+    (:func:`hardware.check.check_rig`)."""
+    from hardware.sim import emulated_drives
+    return emulated_drives(config.hand.channel, list(config.hand.nodes.values()), **emulator_settings(config))
+
+
 def sim_settings_from_mapping(sec: dict | None, where: str = "rig config") -> SimSettings:
     """The ``sim`` section, its sub-sections ``twin``, ``camera``, ``scene``, ``stream`` as their dataclasses."""
     sec = check_section(sec, SimSettings, "sim", where)

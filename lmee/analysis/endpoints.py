@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from lmee.protocol import nearest_motion
+from lmee.protocol import PAPER_END_POINT_MM, nearest_motion
 
 __all__ = ["MANIPULATION_ENDS", "end_indices", "op_ends", "end_point_numbers", "simulated_end_points",
            "endpoint_table", "claim_verdict", "path_differences", "path_difference_table", "contact_frames", "accuracy_against_truth", "ClaimVerdict"]
@@ -118,7 +118,7 @@ class ClaimVerdict:
         return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else v) for k, v in self.__dict__.items()}
 
 
-def claim_verdict(ends: pd.DataFrame, end_point_mm: float = 28.0, floor_mm: float = 1.0,
+def claim_verdict(ends: pd.DataFrame, end_point_mm: float = PAPER_END_POINT_MM, floor_mm: float = 1.0,
                   k_sigma: float = 4.0) -> ClaimVerdict:
     """The paper's claim (Fig. 9): the manipulation end points agree at about ±end_point_mm
     whatever the grasp angle (the grasp force).

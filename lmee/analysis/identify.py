@@ -41,7 +41,7 @@ import pandas as pd
 
 from lmee.errors import InputError
 from lmee.model.params import Params, with_overrides
-from lmee.protocol import PAPER_GRASP_ANGLES_DEG, joint_path, nearest_motion, paper_protocol
+from lmee.protocol import PAPER_END_POINT_MM, PAPER_GRASP_ANGLES_DEG, joint_path, nearest_motion, paper_protocol
 
 __all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "load_runs", "pose_table_step", "FitResult", "identify", "random_effects",
            "sensitivity", "sensitivity_slopes", "end_point_metrics", "calibrate_finger_length", "ClaimSurvival",
@@ -453,7 +453,7 @@ def end_point_metrics(params: Params, angles, step_deg: float = 0.1) -> tuple[fl
     return end_point_numbers(simulated_end_points(params, angles, step_deg))
 
 
-def calibrate_finger_length(params: Params, target_mm: float = 28.0, grasp_angles_deg=PAPER_GRASP_ANGLES_DEG,
+def calibrate_finger_length(params: Params, target_mm: float = PAPER_END_POINT_MM, grasp_angles_deg=PAPER_GRASP_ANGLES_DEG,
                             step_deg: float = 0.1, bounds_mm: tuple[float, float] = (40.0, 200.0)) -> float:
     """The finger length L for which the simulated manipulation end points average
     ``target_mm`` in |x| (:func:`end_point_metrics`, the paper's §VI-C / Fig. 9 number);
@@ -476,7 +476,7 @@ def _sweep_one(args):
 
 
 def sensitivity(base: Params, keys: list[str], rel_range: float = 0.1, points: int = 250,
-                angles=(2.4, 3.6, 4.8, 6.0, 7.2), step_deg: float = 0.1, workers: int = 2) -> pd.DataFrame:
+                angles=PAPER_GRASP_ANGLES_DEG, step_deg: float = 0.1, workers: int = 2) -> pd.DataFrame:
     """Sweep each parameter over ±rel_range of its value: the claim's two numbers at each point.
 
     Columns: key, value, mean_abs_x_mm, spread_mm. Parameters are swept in parallel processes.

@@ -17,26 +17,19 @@ REPO = Path(__file__).resolve().parents[2]
 def _campaign(path: str, sets: list[str]) -> tuple[dict, dict]:
     """A campaign file with --set overrides, validated against the workflow's schema now
     (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
-    import yaml
-
     from lmee.campaign import validate_campaign
     from lmee.config import apply_overrides
     from lmee.model.params import parse_overrides
 
+    from lmee.config import load_yaml
+
     p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read campaign config ({exc.strerror or exc})") from None
-    except yaml.YAMLError:
-        raise InputError(f"{p}: not valid YAML") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{p}: a campaign config is a mapping of keys (see config/config.yaml)")
+    data = load_yaml(p, "campaign config")
     overrides = parse_overrides(sets)
     merged = apply_overrides(data, overrides)
     # what the workflow will see: config/config.yaml under the item's file (Snakemake merges them)
     base_file = _repo() / "config" / "config.yaml"
-    base = (yaml.safe_load(base_file.read_text()) or {}) if base_file.is_file() else {}
+    base = load_yaml(base_file, "campaign config", missing_ok=True)
     full = _merge(base, merged)
     validate_campaign(full, _repo() / "workflow" / "schemas" / "config.schema.yaml", where=str(p))
     return full, overrides
@@ -173,8 +166,8 @@ def _notify_settings(q, lab_config):
         return dataclass_from_section(NotifySettings, stored, "notify", str(q.path))
     p = Path(lab_config) if lab_config else _repo() / "config" / "lab.yaml"
     if p.is_file():
-        import yaml
-        data = yaml.safe_load(p.read_text()) or {}
+        from lmee.config import load_yaml
+        data = load_yaml(p, "lab config")
         if data.get("notify"):
             return dataclass_from_section(NotifySettings, data["notify"], "notify", str(p))
     return None

@@ -19,7 +19,7 @@ from lmee.errors import InputError
 
 __all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "OWNER_ENV"]
 
-OWNER_ENV = "LMEE_RIG_LOCK_OWNER"
+from lmee.lab import OWNER_ENV  # noqa: E402,F401  (defined once, with the queue's other names)
 
 
 class RigBusy(InputError):
@@ -41,17 +41,9 @@ def rig_identity_of_campaign(config: dict, repo) -> str:
     """The rig a campaign drives: its rig config file (``rig_config`` or
     ``config/rigs/<rig>.yaml``) with the campaign's ``rig_set`` overrides, as its
     acquisitions load it."""
-    import yaml
+    from lmee.campaign import campaign_rig_config
 
-    from lmee.config import apply_overrides
-
-    path = Path(config.get("rig_config") or Path(repo) / "config" / "rigs" / f"{config.get('rig', 'sim')}.yaml")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise InputError(f"{path}: cannot read the campaign's rig config ({exc})") from None
-    rig_set = {k: v for k, v in (config.get("rig_set") or {}).items() if k.startswith("can.")}
-    return rig_identity(apply_overrides(data, rig_set))
+    return rig_identity(campaign_rig_config(config, repo))
 
 
 def rig_lock_path(identity: str) -> Path:

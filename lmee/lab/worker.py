@@ -33,8 +33,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Worker", "item_processes", "ITEM_ENV", "STATUS_ENV"]
 
-ITEM_ENV = "LMEE_QUEUE_ITEM"
-STATUS_ENV = "LMEE_STATUS_FILE"
+from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV  # noqa: E402  (the names the runs share, defined once)
 
 
 def _is_zombie(pid) -> bool:
@@ -215,7 +214,7 @@ class Worker:
         logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
         token = self._token(item.id)
         env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
-               STATUS_ENV: str(self.status_file), **({"LMEE_LIVE": self.live} if self.live else {})}
+               STATUS_ENV: str(self.status_file), **({LIVE_ENV: self.live} if self.live else {})}
         t0 = self.clock()
         self.queue.set_attempt(attempt, log=str(logf))
         failed_checks = self._check_rig(item, logf, env) if self.rig_check else []

@@ -188,19 +188,10 @@ def load_params(path: str | Path | None = None,
     ------
     ConfigError : the file is missing or unreadable, or a key or value is wrong.
     """
-    import yaml
+    from lmee.config import load_yaml
 
     p = Path(path) if path is not None else default_parameter_file()
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read parameter file ({exc.strerror or exc})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{at}") from None
+    data = load_yaml(p, "parameter file", mapping=False)
     params = params_from_mapping(data, where=str(p))
     return with_overrides(params, overrides or {})
 

@@ -235,8 +235,9 @@ class RunWriter:
         file's own keys (format, format_version, lmee_version, created_utc) where it has none."""
         if name == "run":
             from lmee import __version__
+            from lmee.provenance import utc_iso
             values = {"format": PROFILE, "format_version": FORMAT_VERSION, "lmee_version": __version__,
-                      "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **values}
+                      "created_utc": utc_iso(), **values}
         record = {str(k): json.dumps(v, sort_keys=True) for k, v in values.items()}
         with self._lock:
             self._submit(lambda: self._writer.add_metadata(name, record))

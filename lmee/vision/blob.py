@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "blob_region", "blob_outline", "axis_angle_deg", "darkness_weights",
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "exposure_problem", "blob_region", "blob_outline", "axis_angle_deg", "darkness_weights",
            "unwrap_orientation_deg"]
 
 
@@ -235,3 +235,28 @@ def unwrap_orientation_deg(theta_deg) -> np.ndarray:
     if good.any():
         out[good] = np.degrees(np.unwrap(np.radians(t[good]) * 2.0) / 2.0)
     return out
+
+
+#: the preflight's defaults of :func:`exposure_problem` (a frame of the lit scene passes)
+DARK_BELOW, SATURATED_ABOVE, SATURATED_FRACTION = 40, 255, 0.05
+
+
+def exposure_problem(img: np.ndarray, dark_below: float | None = DARK_BELOW,
+                     saturated_above: float | None = SATURATED_ABOVE,
+                     saturated_fraction: float = SATURATED_FRACTION) -> tuple[str | None, str]:
+    """The one rule for a frame too dark or too bright to measure, used by ``lmee rig check``'s
+    camera line and by the camera suspender: **dark** when its 99th-percentile grey level is
+    below ``dark_below`` (nothing in view is lit), **saturated** when more than
+    ``saturated_fraction`` of its pixels are at ``saturated_above`` or brighter (the marker's
+    edges lost in white). None skips that test. Returns (None, "dark" or "saturated";
+    a detail with the grey levels)."""
+    p1, p50, p99 = (float(v) for v in np.percentile(img, [1, 50, 99]))
+    level = 255 if saturated_above is None else saturated_above
+    sat = float(np.mean(img >= level))
+    detail = f"grey levels 1/50/99 % = {p1:.0f}/{p50:.0f}/{p99:.0f}, {100 * sat:.1f} % at {level:g} or above"
+    if dark_below is not None and p99 < dark_below:
+        return "dark", detail
+    if saturated_above is not None and sat > saturated_fraction:
+        return "saturated", detail
+    return None, detail
+

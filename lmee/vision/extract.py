@@ -66,14 +66,8 @@ def load_extract_settings(path=None, overrides=None) -> ExtractSettings:
     """Read the extraction sections from a YAML config file (None: defaults only)."""
     data = None
     if path is not None:
-        import yaml
-        try:
-            with open(path) as f:
-                data = yaml.safe_load(f)
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config ({exc.strerror or exc})") from None
-        except yaml.YAMLError:
-            raise ConfigError(f"{path}: not valid YAML") from None
+        from lmee.config import load_yaml
+        data = load_yaml(path, "config", mapping=False)
     return settings_from_mapping(data, overrides, where=str(path) if path else "--set")
 
 

@@ -3,7 +3,7 @@ import sys
 from pathlib import Path
 
 from lmee import __version__ as LMEE_VERSION
-from lmee.campaign import code_fingerprint, config_hash, plan_runs, validate_campaign
+from lmee.campaign import campaign_is_simulated, code_fingerprint, config_hash, plan_runs, validate_campaign
 from lmee.errors import ConfigError
 from lmee.provenance import SIMULATED_RIG
 
@@ -11,6 +11,8 @@ _SCHEMA = Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml"
 try:
     _validated = validate_campaign(config, _SCHEMA, where="config")
     RUNS = plan_runs(_validated)
+    # whether the rig is simulated is its rig config's kind: (a lab's own sim rig, whatever its name)
+    _SIMULATED_RIG = _validated["archive"] is None and campaign_is_simulated(_validated, workflow.basedir)
 except ConfigError as _exc:
     sys.stderr.write(f"lmee workflow: {_exc}\n")
     raise SystemExit(1)
@@ -19,7 +21,7 @@ config.update(_validated)
 
 R = f"{config['results']}/{config['campaign']}"
 ARCHIVE = config["archive"] is not None
-SIMULATED = config["rig"] in ("sim", "sim-lab") and not ARCHIVE
+SIMULATED = _SIMULATED_RIG
 CONFIG_HASH = config_hash(_validated)
 # A relative `params` file is the working directory's; where it has none (Snakemake run with
 # --directory elsewhere, as the tests and `lmee queue run --workdir` do) the workflow's own.
