@@ -25,7 +25,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CameraFault", "CameraConfig", "Camera", "StreamCamera", "OpenCVCamera", "MjpegCamera", "CAMERA_BACKENDS", "camera_config_from_mapping"]
+__all__ = ["CameraFault", "CameraConfig", "Camera", "StreamCamera", "OpenCVCamera", "MjpegCamera", "CAMERA_BACKENDS",
+           "camera_config_from_mapping"]
 
 
 class CameraFault(RuntimeError):
@@ -266,7 +267,8 @@ class StreamCamera(Camera):
             if self._reader is None:                # latency_s: null — whatever the device hands out next
                 frame, exposed = self._read()
                 if frame is not None:
-                    self.last_arrival, self.last_exposure_ns = time.time(), None if exposed is None else int(exposed * 1e9)
+                    self.last_arrival = time.time()
+                    self.last_exposure_ns = None if exposed is None else int(exposed * 1e9)
                     return self._gray(frame)
                 log.warning("camera grab failed (attempt %d of %d)", attempt + 1, self.config.grab_retries + 1)
                 time.sleep(0.05)

@@ -29,7 +29,8 @@ import can
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from hardware.cia402 import (OD_MODE, OD_MODE_DISPLAY, OD_STATUSWORD, CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
+from hardware.cia402 import (OD_MODE, OD_MODE_DISPLAY, OD_STATUSWORD,
+                             CW_CHANGE_IMMEDIATELY, CW_DISABLE_VOLTAGE, CW_ENABLE, CW_FAULT_RESET, CW_NEW_SETPOINT,
                              CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, MODE_HOMING, MODE_PROFILE_POSITION,
                              SW_HOMING_ATTAINED, SW_HOMING_ERROR, SW_SETPOINT_ACK, SW_TARGET_REACHED, state_of)
 from hardware.hand import FINGERS, Hand, HandConfig, HandFault

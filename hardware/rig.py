@@ -247,7 +247,8 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     (the queue worker), and ``subscribers``; the rig config's suspenders and ``checks`` are
     asked before every move. The rig lock (:mod:`lmee.lab.riglock`) is held throughout, and
     SIGTERM ends the run like a fault. ``view``: the extraction settings the queue worker's
-    live view (``$LMEE_LIVE``) measures with (:func:`view_settings`). Raises the fault (:class:`hardware.hand.HandFault`,
+    live view (``$LMEE_LIVE``) measures with (:func:`view_settings`).
+    Raises the fault (:class:`hardware.hand.HandFault`,
     :class:`hardware.camera.CameraFault`, :class:`hardware.runner.RunAborted`) after the
     partial run was kept as ``NAME.failed.mcap``; :class:`lmee.lab.riglock.RigBusy` when
     another process holds the rig.

@@ -32,7 +32,8 @@ _joints = {"theta_r_deg": Field(_num, "deg"), "theta_l_deg": Field(_num, "deg"),
 #: kind → field name → Field
 KINDS: dict[str, dict[str, Field]] = {
     "start": {"run_id": Field(str), "plan": Field(str, doc="protocol or homing"),
-              "grasp_angle_deg": Field(_num, "deg", required=False), "protocol_step_deg": Field(_num, "deg", required=False),
+              "grasp_angle_deg": Field(_num, "deg", required=False),
+              "protocol_step_deg": Field(_num, "deg", required=False),
               "steps": Field(int, "basic motions"), "start_ns": Field(int, "ns"),
               "homing_method": Field(int, required=False),
               "seed": Field(int, required=False, nullable=True), "rig_kind": Field(str, required=False),

@@ -112,7 +112,8 @@ def plot_fig8(rows, path: str | Path, footer: str | None = None, extra=None) -> 
     return path
 
 
-def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = PAPER_END_POINT_MM, footer: str | None = None) -> Path:
+def plot_fig9(rows, ends, path: str | Path, end_point_mm: float = PAPER_END_POINT_MM,
+              footer: str | None = None) -> Path:
     """Fig. 9: all experimental paths together, the manipulation end points marked.
 
     ``rows``: list of (grasp_angle_deg, [pose tables]); ``ends``: :func:`lmee.analysis.endpoints.endpoint_table`.

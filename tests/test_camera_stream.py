@@ -95,7 +95,8 @@ def test_a_frame_that_cannot_be_shown_fresh_is_not_usable_with_its_reason():
                                             "camera.device": "auto", "camera.grab_timeout_s": 0.5})
     with open_rig(cfg) as rig:
         assert rig.camera.grab() is not None
-        rig.camera.server.clock_offset_s = -1.5                   # exposures stamped 1.5 s in the past: the newest, 0.5 s on, ~1 s before
+        # exposures stamped 1.5 s in the past: the newest, 0.5 s on, ~1 s before the request
+        rig.camera.server.clock_offset_s = -1.5
         time.sleep(0.2)
         assert rig.camera.grab() is None
         assert re.fullmatch(r"no frame exposed after the request within 0\.5 s \(the newest was exposed "

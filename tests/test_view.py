@@ -55,7 +55,9 @@ class _Client(threading.Thread):
     def run(self):
         from websockets.sync.client import connect
 
+        # close_timeout: a client that stopped reading is not waited for 10 s (websockets' default)
         with connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10,
+                     close_timeout=1,
                      max_size=None) as ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
             deadline = time.monotonic() + 10

@@ -453,7 +453,8 @@ def end_point_metrics(params: Params, angles, step_deg: float = 0.1) -> tuple[fl
     return end_point_numbers(simulated_end_points(params, angles, step_deg))
 
 
-def calibrate_finger_length(params: Params, target_mm: float = PAPER_END_POINT_MM, grasp_angles_deg=PAPER_GRASP_ANGLES_DEG,
+def calibrate_finger_length(params: Params, target_mm: float = PAPER_END_POINT_MM,
+                            grasp_angles_deg=PAPER_GRASP_ANGLES_DEG,
                             step_deg: float = 0.1, bounds_mm: tuple[float, float] = (40.0, 200.0)) -> float:
     """The finger length L for which the simulated manipulation end points average
     ``target_mm`` in |x| (:func:`end_point_metrics`, the paper's §VI-C / Fig. 9 number);
