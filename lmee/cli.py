@@ -154,6 +154,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded,
                    determined_within=args.determined_within, bounds=_parse_bounds(args.bounds, keys))
     doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
+    (log.info if fit.goodness["fits"] else log.warning)("%s", fit.goodness["line"])
     write_atomically(Path(args.output), lambda p: p.write_text(json.dumps(doc, indent=1)))
     for k in keys:
         lo, hi = fit.ci[k]

@@ -296,3 +296,74 @@ def test_physical_edge_of_the_search():
     assert lo[0] > 0 and edge[0, 0]                        # d_fi > 0 is the physical edge
     assert hand_problem(with_overrides(base, {"hand.L_mm": hi[1]}), ANGLES) is None
     assert hand_problem(with_overrides(base, {"hand.L_mm": hi[1] * 1.01}), ANGLES) is not None
+
+
+def _noise_runs(true, sigma=0.05, step=0.2, angles=ANGLES, seed=1):
+    """Noise-only LMEE runs at every basic motion (σ mm in x, y and σ deg in θ)."""
+    rng = np.random.default_rng(seed)
+    runs = []
+    for g in angles:
+        t = simulate(g, true, step)
+        for c in ("x_mm", "y_mm", "theta_obj_deg"):
+            t[c] = t[c] + rng.normal(0, sigma, len(t))
+        t["ok"] = True
+        runs.append(run_data_from_poses(t, f"g{g}", step))
+    return runs
+
+
+def test_a_hand_on_the_band_of_hands_is_found_with_no_flag_and_the_fit_explains_the_runs():
+    """Issue 22's case: a hand far from the configured one with W_fi - d_fi as configured's
+    +0.2 mm (L 70.5, d_fi 14.2, W_fi 58.7). The physical edge of W_fi depends on the others
+    (the set of hands is a band, not a box): it is found again from the estimate, so the fit no
+    longer stops on an edge computed at the start. The truth is inside every interval, nothing
+    is flagged, and chi2/nu with the stated noise is ~1."""
+    base = load_params()
+    truth = {"hand.L_mm": 70.5, "hand.d_fi_mm": 14.2, "hand.W_fi_mm": 58.7}
+    fit = identify(_noise_runs(with_overrides(base, truth)), list(truth), base, s_xy_mm=0.05, s_theta_deg=0.05,
+                   bootstrap=0)
+    for k, v in truth.items():
+        lo, hi = fit.ci[k]
+        assert lo <= v <= hi, (k, fit.estimate[k], fit.ci[k], fit.bounds[k])
+        assert fit.bounds[k][0] < fit.estimate[k] < fit.bounds[k][1]
+    assert fit.not_separable == [] and fit.not_determined == {}
+    g = fit.goodness
+    assert g["fits"] and abs(g["reduced"] - 1) < 0.05 and g["line"].startswith("the fit explains the runs")
+
+
+def test_a_fit_the_model_cannot_make_says_so_in_one_line_in_the_fit_and_the_summary():
+    """LMEE runs whose a_mm (not fitted) is 15 % off: L and d_fi compensate, the residuals stay
+    small to the eye, but chi2/nu with the stated noise is far above 1: the fit says it does not
+    explain the runs, first among its flags, and summary.md carries it beside the verdict."""
+    from lmee.analysis.identify import ClaimSurvival
+    from lmee.analysis.report import endpoints_document, summary_markdown
+    from lmee.analysis.endpoints import claim_verdict
+
+    base = load_params()
+    runs = _noise_runs(with_overrides(base, {"hand.L_mm": 80.0, "hand.a_mm": base.hand.a_mm * 1.15}))
+    fit = identify(runs, ["hand.L_mm", "hand.d_fi_mm"], base, s_xy_mm=0.05, s_theta_deg=0.05, bootstrap=0)
+    g = fit.goodness
+    assert not g["fits"] and g["reduced"] > 1.15 and g["dof"] > 10_000
+    assert fit.not_separable[0] == g["line"] and "does NOT explain the runs" in g["line"]
+    doc = {"configured": {k: base.get(k) for k in fit.keys}, "provenance_of_configured": {k: "x" for k in fit.keys},
+           "fit": json.loads(json.dumps(fit.as_dict()))}
+    import pandas as pd
+    ends = pd.DataFrame([{"run": "g2.4", "grasp_angle_deg": 2.4, "op": op, "cycle": cyc,
+                          "exp_x_mm": 28.0 if op == 3 else -28.0, "sim_x_mm": 28.0 if op == 3 else -28.0,
+                          "exp_y_mm": 0.0, "sim_y_mm": 0.0, "exp_theta_obj_deg": 0.0, "sim_theta_obj_deg": 0.0}
+                         for op, cyc in ((2, 1), (3, 1), (4, 1), (3, 2), (4, 2), (3, 3), (4, 3))])
+    prov = {"rig": "sim", "simulated": True, "config_hash": "abc", "lmee_version": "0"}
+    cfg = {"campaign": "c", "grasp_angles_deg": [2.4], "repetitions": 1, "protocol_step_deg": 0.2,
+           "frame_every_steps": 1}
+    md = summary_markdown(endpoints_document(ends, claim_verdict(ends), prov), doc,
+                          ClaimSurvival(28.0, 0.1, 28.0, 1.0, True, {}, {}), cfg, prov, {})
+    verdict = next(i for i, line in enumerate(md.splitlines()) if line.startswith("- verdict on"))
+    assert "does NOT explain the runs" in md.splitlines()[verdict + 1]
+
+
+def test_a_parameter_within_the_optimisers_resolution_of_an_edge_is_at_the_bound():
+    from lmee.analysis.identify import _near_bound
+
+    lo, hi = 10.0, 20.0
+    assert _near_bound(20.0 - 1e-5 * (hi - lo), hi, lo, hi)         # least_squares stops ~1e-5 inside
+    assert _near_bound(10.0 + 5e-5 * (hi - lo), lo, lo, hi)
+    assert not _near_bound(19.9, hi, lo, hi)

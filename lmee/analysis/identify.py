@@ -164,6 +164,7 @@ class FitResult:
     evaluations: int
     seconds: float
     extra: dict = field(default_factory=dict)
+    goodness: dict = field(default_factory=dict)   # {chi2, dof, reduced, p_value, noise_mm, noise_deg, fits, line}
 
     def as_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -228,6 +229,17 @@ def _physical_edge(base, keys, x, i, target, angles, rel_tol=1e-4) -> tuple[floa
     return inside, True
 
 
+def _resolution(lo: float, hi: float) -> float:
+    """How close to a side of its search range [lo, hi] the optimiser leaves a parameter it
+    pushes against that side (least_squares' trust region stops ~1e-5 of the range inside a
+    bound; measured up to 2e-5): closer than this counts as at the bound."""
+    return 1e-4 * (hi - lo)
+
+
+def _near_bound(x: float, bound: float, lo: float, hi: float) -> bool:
+    return abs(x - bound) <= _resolution(lo, hi)
+
+
 def search_bounds(base: Params, keys, start, angles, user: dict | None = None, rel: float = 0.3):
     """The first search box: ±``rel`` of each start value, cut at the physical edge
     (:func:`hand_problem`); ``user`` (key → (lo, hi), from ``--bounds``) replaces it."""
@@ -265,6 +277,28 @@ def _jacobian_sd(res, n_params: int) -> tuple[np.ndarray, np.ndarray]:
     except np.linalg.LinAlgError:
         return np.full(n_params, np.inf), np.full((n_params, n_params), np.nan)
     return np.sqrt(np.clip(np.diag(cov), 0, None)), cov
+
+
+def fit_goodness(scaled: np.ndarray, n_params: int, s_xy_mm: float, s_theta_deg: float) -> dict:
+    """Whether the model explains the runs: χ² of the residuals ``scaled`` by the stated noise
+    (σ_xy, σ_θ: the camera's repeatability) on ν = residuals − parameters degrees of freedom.
+    Noise alone gives χ²/ν ≈ 1 ± √(2/ν); the fit is said not to explain the runs when χ²/ν
+    exceeds 1 by more than five of those standard deviations and by more than 0.15 (noise
+    understated by ~7 %): the model, or a parameter left out of the fit, not the camera.
+    ``line`` says so in one sentence."""
+    from scipy import stats
+
+    chi2 = float(np.sum(np.square(scaled)))
+    dof = max(int(scaled.size) - int(n_params), 1)
+    red = chi2 / dof
+    fits = red <= 1 + max(0.15, 5 * math.sqrt(2 / dof))
+    noise = f"the stated noise {s_xy_mm:g} mm, {s_theta_deg:g} deg"
+    line = (f"the fit explains the runs: chi2/nu = {red:.3g} with {noise}" if fits else
+            f"the fit does NOT explain the runs: chi2/nu = {red:.3g} with {noise} (nu = {dof}): the model or the "
+            "parameter set does not explain them (or the noise is understated); the intervals then carry the "
+            "model error (the between-runs spread), not the camera's")
+    return {"chi2": chi2, "dof": dof, "reduced": red, "p_value": float(stats.chi2.sf(chi2, dof)),
+            "noise_mm": float(s_xy_mm), "noise_deg": float(s_theta_deg), "fits": bool(fits), "line": line}
 
 
 def random_effects(est: np.ndarray, sd: np.ndarray) -> dict:
@@ -327,12 +361,20 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         for i in range(n):
             if fixed[i]:
                 continue
-            tol = 1e-6 * abs(start[i])
             for side, bound in ((0, lo), (1, hi)):
-                if edge[i, side] or abs(res.x[i] - bound[i]) > tol:
+                if not _near_bound(res.x[i], bound[i], lo[i], hi[i]):
                     continue
-                target = start[i] + 2 * (bound[i] - start[i])
-                bound[i], edge[i, side] = _physical_edge(base, keys, res.x, i, target, angles)
+                if edge[i, side]:
+                    # a physical edge depends on the other parameters (the set of hands is a band,
+                    # not a box: the gap is W_fi - d_fi): find it again from the estimate
+                    target = start[i] + 2 * (bound[i] - start[i]) if bound[i] != start[i] else bound[i]
+                    new, at_edge = _physical_edge(base, keys, res.x, i, target, angles)
+                    if abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
+                        continue
+                    bound[i], edge[i, side] = new, at_edge
+                else:
+                    target = start[i] + 2 * (bound[i] - start[i])
+                    bound[i], edge[i, side] = _physical_edge(base, keys, res.x, i, target, angles)
                 moved = True
         if not moved:
             break
@@ -340,12 +382,13 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=np.clip(res.x, lo, hi))
         evals += int(res.nfev)
     est = res.x
+    goodness = fit_goodness(_residual_fn(keys, base, runs, s_xy_mm, s_theta_deg)(est), n, s_xy_mm, s_theta_deg)
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
         corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
     # scale columns by the parameter values: singular values of relative sensitivities
     sv = np.linalg.svd(res.jac * est[None, :], compute_uv=False)
-    flags = []
+    flags = [goodness["line"]] if not goodness["fits"] else []
     if sv[-1] < 1e-6 * sv[0]:
         flags.append(f"the Jacobian is rank deficient (singular values {', '.join(f'{v:.3g}' for v in sv)}): "
                      "the protocol does not separate the parameters")
@@ -355,8 +398,8 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                 flags.append(f"{keys[i]} and {keys[j]} are correlated {corr[i, j]:+.3f}: only a combination "
                              "of them is determined; their intervals are not to be read separately")
 
-    def at_bound(x, i):
-        return min(x[i] - lo[i], hi[i] - x[i]) < 1e-6 * abs(start[i])
+    def at_bound(x, i):              # within the optimiser's resolution of a side it did not choose
+        return _near_bound(x[i], lo[i], lo[i], hi[i]) or _near_bound(x[i], hi[i], lo[i], hi[i])
 
     for i, k in enumerate(keys):
         if at_bound(est, i):
@@ -438,7 +481,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      not_determined, per_run, between, profiled,
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
-                     time.perf_counter() - t0, {"bound_expansions": expansions})
+                     time.perf_counter() - t0, {"bound_expansions": expansions}, goodness)
 
 
 # ----------------------------------------------------------------------------- sensitivity

@@ -66,6 +66,9 @@ def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, pro
               f"- verdict on the ±{c['end_point_mm']:g} mm claim: **{'holds' if c['holds'] else 'does not hold'}** "
               f"— {c['reason']}"]
     f = fit_doc["fit"]
+    g = f.get("goodness") or {}
+    if g:                                  # beside the verdict: whether the fitted model explains the runs
+        lines.append(f"- the hand's fit: {'' if g['fits'] else '**'}{g['line']}{'' if g['fits'] else '**'}")
     undetermined = f.get("not_determined", {})
     lines += ["", "## The hand identified from the runs", "",
               "The 95 % interval includes the model error: each run is also fitted alone, and where the runs "
