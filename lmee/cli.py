@@ -148,10 +148,16 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     keys = [k.strip() for k in args.params.split(",") if k.strip()]
     for k in keys:
         base.get(k)                      # raises for an unknown key
+    try:
+        s_xy, s_th = (float(v) for v in args.noise.split(","))
+        if not (s_xy > 0 and s_th > 0):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--noise {args.noise!r}: expected MM,DEG, two positive numbers (e.g. 0.05,0.05)") from None
     runs, excluded = load_runs(((str(f), f) for f in args.poses), step_deg=args.step)
     for why in excluded.values():
         log.warning("%s", why)
-    fit = identify(runs, keys, base, bootstrap=args.bootstrap, excluded=excluded,
+    fit = identify(runs, keys, base, s_xy_mm=s_xy, s_theta_deg=s_th, bootstrap=args.bootstrap, excluded=excluded,
                    determined_within=args.determined_within, bounds=_parse_bounds(args.bounds, keys))
     doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
     (log.info if fit.goodness["fits"] else log.warning)("%s", fit.goodness["line"])
@@ -252,6 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--bounds", action="append", default=[], metavar="KEY=LO:HI",
                      help="search a parameter only in [LO, HI] (default: from ±30 %% of the start, widened while "
                           "the fit stops at an edge, never past what makes a hand)")
+    idf.add_argument("--noise", default="0.1,0.2", metavar="MM,DEG",
+                     help="the camera's repeatability, x/y in mm and θ in deg (default 0.1,0.2): the residuals' scale "
+                          "and the chi2/nu that says whether the fit explains the runs")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
 

@@ -261,11 +261,51 @@ def search_bounds(base: Params, keys, start, angles, user: dict | None = None, r
     return lo, hi, edge, fixed
 
 
-def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None):
+#: finite-difference steps (relative): the search's is coarse enough to see across the whole
+#: basic motions at which contact begins (the objective is flat between them at 1e-6, so a
+#: fine step sees no slope and the fit stops short); the final polish's is fine, for the
+#: Jacobian the intervals come from
+SEARCH_DIFF_STEP, POLISH_DIFF_STEP = 1e-3, 1e-6
+
+
+def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None, diff_step=SEARCH_DIFF_STEP):
     from scipy.optimize import least_squares
 
     return least_squares(_residual_fn(keys, base, runs, s_xy, s_th), start if x0 is None else x0, bounds=(lo, hi),
-                         loss="soft_l1", f_scale=1.0, x_scale=start * 0.01, diff_step=1e-6)
+                         loss="soft_l1", f_scale=1.0, x_scale=start * 0.01, diff_step=diff_step)
+
+
+#: restarts around an estimate, (parameter, shift in mm): along the lengths the contact onset
+#: and the band of hands depend on (the gap W_fi − d_fi, through W_fi; the finger length L)
+RESTART_SHIFTS = tuple(((k, s),) for k, s in (("hand.W_fi_mm", -2.0), ("hand.W_fi_mm", -1.0), ("hand.W_fi_mm", 1.0),
+                                               ("hand.W_fi_mm", 2.0), ("hand.L_mm", -3.0), ("hand.L_mm", -1.0),
+                                               ("hand.L_mm", 1.0), ("hand.L_mm", 3.0))) + (
+    (("hand.L_mm", 2.0), ("hand.W_fi_mm", 0.5)), (("hand.L_mm", -2.0), ("hand.W_fi_mm", -0.5)))   # along the band
+
+
+def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
+    """The best of the fits restarted from ``res.x`` shifted by each of :data:`RESTART_SHIFTS`
+    (those inside the search range that are hands), or ``res`` when none is better: the
+    objective has flat steps and ridges where contact begins, so one descent can stop short
+    of the best fit. Returns (best, evaluations)."""
+    best, evals = res, 0
+    for shifts in RESTART_SHIFTS:
+        if any(k not in keys for k, _ in shifts):
+            continue
+        x0 = res.x.copy()
+        for k, s in shifts:
+            x0[keys.index(k)] += s
+        if not _physical(base, keys, x0, angles):
+            continue
+        # a hand beyond a physical edge found elsewhere: the edge moved with the others (the band)
+        lo1, hi1 = np.minimum(lo, x0), np.maximum(hi, x0)
+        r = _fit(keys, base, runs, s_xy, s_th, start, lo1, hi1, x0=np.clip(x0, lo1 + 1e-12, hi1 - 1e-12))
+        evals += int(r.nfev)
+        if r.cost < best.cost * (1 - 1e-9):
+            best, best_box = r, (lo1, hi1)
+    if best is not res:
+        lo[:], hi[:] = np.minimum(lo, best_box[0]), np.maximum(hi, best_box[1])   # the box it was found in
+    return best, evals
 
 
 def _jacobian_sd(res, n_params: int) -> tuple[np.ndarray, np.ndarray]:
@@ -356,6 +396,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi)
     evals = int(res.nfev)
     expansions = 0
+    restarts = 0
     while expansions < max_expansions:
         moved = False
         for i in range(n):
@@ -377,10 +418,17 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                     bound[i], edge[i, side] = _physical_edge(base, keys, res.x, i, target, angles)
                 moved = True
         if not moved:
-            break
+            better, e = _restart(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, res, angles)
+            evals += e
+            if better is res or restarts >= 4:
+                break
+            res, restarts = better, restarts + 1       # a better fit elsewhere: its bounds looked at again
+            continue
         expansions += 1
         res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=np.clip(res.x, lo, hi))
         evals += int(res.nfev)
+    res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=res.x, diff_step=POLISH_DIFF_STEP)
+    evals += int(res.nfev)
     est = res.x
     goodness = fit_goodness(_residual_fn(keys, base, runs, s_xy_mm, s_theta_deg)(est), n, s_xy_mm, s_theta_deg)
     sd, cov = _jacobian_sd(res, n)
@@ -401,12 +449,13 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     def at_bound(x, i):              # within the optimiser's resolution of a side it did not choose
         return _near_bound(x[i], lo[i], lo[i], hi[i]) or _near_bound(x[i], hi[i], lo[i], hi[i])
 
+    at_edge = {}                     # an estimate at an edge it did not choose is not a determination
     for i, k in enumerate(keys):
         if at_bound(est, i):
             why = ("the --bounds given" if fixed[i] else "the edge of what makes a hand (a length reaching zero, "
                    "the fingertips missing the object or squeezed past their rim)")
-            flags.append(f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
-                         f"{why}): the data pull it further, or compensate another parameter; not a determination")
+            at_edge[k] = (f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
+                          f"{why}): the data pull it further, or compensate another parameter; not a determination")
     ci_j = {k: (float(est[i] - 1.96 * sd[i]), float(est[i] + 1.96 * sd[i])) for i, k in enumerate(keys)}
 
     # each run alone: do the runs agree on the hand?
@@ -438,6 +487,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     else:
         flags.append(f"only {len(runs)} run(s): the interval is the Jacobian's (camera noise only) and does not "
                      "include the model error; fit three or more runs to measure it")
+    not_determined.update(at_edge)
     flags.extend(not_determined.values())
 
     # a parameter left free by the data makes the others uncertain too: refit them with it
@@ -481,7 +531,8 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      not_determined, per_run, between, profiled,
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
-                     time.perf_counter() - t0, {"bound_expansions": expansions}, goodness)
+                     time.perf_counter() - t0, {"bound_expansions": expansions, "restarts_improved": restarts},
+                     goodness)
 
 
 # ----------------------------------------------------------------------------- sensitivity
