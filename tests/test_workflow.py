@@ -284,6 +284,9 @@ def test_html_report(campaign):
     assert "fig8.png" in html and "fig9.png" in html and "endpoints" in html
     # the first page states the verdict and its numbers, not only a pointer to the summary
     assert "Verdict: the claim holds" in html and f"{doc['claim']['mean_abs_x_mm']:.2f} mm" in html
+    goodness = json.loads((out / "fit.json").read_text())["fit"]["goodness"]    # and whether the fit explains the runs
+    assert f"chi2/nu = {goodness['reduced']:.3g}" in html
+    assert f"chi2/nu = {goodness['reduced']:.3g}" in (out / "summary.md").read_text()
     for run in ("g2.4deg_r1", "g7.2deg_r1"):                 # a contact sheet per run
         _is_figure_gray(out / "frames" / f"{run}.png")
         assert f"{run}.png" in html

@@ -53,8 +53,20 @@ def _verdict():
         return json.loads(p.read_text())["claim"]
     except (OSError, ValueError, KeyError):
         return None
+def _fit_goodness():
+    """Whether the identified hand explains the runs (fit.json's goodness), for the report's
+    first page beside the verdict (None before identify has run, or without it)."""
+    import json
+    p = Path(config["results"]) / config["campaign"] / "fit.json"
+    try:
+        return json.loads(p.read_text())["fit"].get("goodness") or None
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
 config["_verdict"] = _verdict()
+config["_fit_goodness"] = _fit_goodness()
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
 RUN_IDS = [r.run_id for r in RUNS]
