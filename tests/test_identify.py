@@ -249,6 +249,8 @@ def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
         assert "hand.L_mm" not in fit["not_determined"], lines[rep]
         dlo, dhi = fit["ci"]["hand.d_fi_mm"]
         assert dlo <= d <= dhi or "hand.d_fi_mm" in fit["not_determined"], lines[rep]
+        # the twin is not LMEE: with the stated noise the fit says it does not explain the runs
+        assert not fit["goodness"]["fits"] and fit["not_separable"][0] == fit["goodness"]["line"], lines[rep]
 
 
 @pytest.mark.parametrize("true_values", [{"hand.L_mm": 84.0, "hand.d_fi_mm": 16.0},     # d_fi +60 %
