@@ -49,6 +49,19 @@ def main() -> None:
     dth = np.degrees(np.abs(ex.theta_obj - nm.theta_obj)).max()
     print(f"agreement    max {dpos:.2e} mm, {dth:.2e} deg  (goal < 1e-6)")
 
+    # the public API against the compiled kernel alone, same protocol, side by side
+    from lmee.model import _kernel as K
+    from lmee.model.simulation import simulate
+    from lmee.model.solvers import _geometry
+    out, status = K.empty_outputs(n)
+    kernel, geom = K.compiled_exact_path(), _geometry(params)
+    qr_c, ql_c = np.ascontiguousarray(qr), np.ascontiguousarray(ql)
+    simulate(args.grasp_angle, params, args.step)
+    t_k, _ = best_of(lambda: kernel(qr_c, ql_c, *geom, out, status), 200)
+    t_s, _ = best_of(lambda: simulate(args.grasp_angle, params, args.step), 200)
+    print(f"lmee.simulate {t_s / n * 1e6:9.3f} us/step, kernel alone {t_k / n * 1e6:.3f} us/step: "
+          f"{t_s / t_k:.2f} x  (goal <= 2 x; the protocol's path is built once per angle and step)")
+
     paths = [joint_path(paper_protocol(g), 0.01) for g in PAPER_GRASP_ANGLES_DEG]
     angles = [(np.radians(p.theta_r_deg), np.radians(p.theta_l_deg)) for p in paths]
     total = sum(len(p) for p in paths)

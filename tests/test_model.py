@@ -58,3 +58,26 @@ def test_total_energy_is_eq_12(params):
     qr, ql, th, dr, dl = 0.3, 0.1, 0.05, 2.0, 3.0
     expect = math.pi * E / 3 * (dr**3 / math.cos(qr - th) ** 2 + dl**3 / math.cos(ql + th) ** 2)
     assert model.total_energy(params, qr, ql, th, dr, dl) == pytest.approx(expect, rel=1e-14)
+
+
+def test_simulate_builds_its_path_once_and_its_tables_are_the_composition():
+    """lmee.simulate shares the protocol's path per (grasp angle, step), read-only; each call's
+    table is its own (changing one leaves the next alone) and equals, bit for bit, the table of
+    the path built afresh and solved (issue 23 goal 4: the speed comes from not rebuilding)."""
+    from lmee.model.equations import elastic_energy, elastic_energy_and_force, elastic_force
+    from lmee.model.params import load_params
+    from lmee.model.simulation import protocol_path, simulate, simulate_path
+    from lmee.protocol import joint_path, paper_protocol
+
+    params = load_params()
+    a = simulate(4.8, params, 0.5)
+    path, qr, ql = protocol_path(4.8, 0.5)
+    assert protocol_path(4.8, 0.5)[0] is path and not path.theta_r_deg.flags.writeable and not qr.flags.writeable
+    fresh, _ = simulate_path(joint_path(paper_protocol(4.8), 0.5), params)
+    assert a.equals(fresh)
+    a.loc[0, "theta_r_deg"] = 99.0
+    a["x_mm"] += 1.0
+    assert simulate(4.8, params, 0.5).equals(fresh)                  # the shared path is untouched
+    d, th = np.linspace(0, 3, 50), np.linspace(-0.4, 0.4, 50)
+    e, f = elastic_energy_and_force(0.2, d, th)
+    assert np.array_equal(e, elastic_energy(0.2, d, th)) and np.array_equal(f, elastic_force(0.2, d, th))

@@ -59,6 +59,13 @@ def elastic_energy(E_MPa: float, d_mm: float, theta_p: float) -> float:
     return math.pi * E_MPa * d_mm**3 / (3.0 * c * c)
 
 
+def elastic_energy_and_force(E_MPa: float, d_mm, theta_p):
+    """Eqs. (2) and (1) together, with one cos θ_p: (energy [mJ], force [N]), bit for bit
+    what :func:`elastic_energy` and :func:`elastic_force` give (arrays: a table's columns)."""
+    c = np.cos(theta_p)
+    return math.pi * E_MPa * d_mm**3 / (3.0 * c * c), math.pi * E_MPa * d_mm * d_mm / c
+
+
 def fingertip_origins(params: Params, theta_r: float, theta_l: float):
     """Fingertip origins O_r and O_l in Σ_R, eqs. (3) and (4).
 

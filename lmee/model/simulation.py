@@ -11,7 +11,9 @@ import pandas as pd
 from scipy import optimize
 
 from lmee.errors import InputError
-from lmee.model.equations import elastic_energy, elastic_force
+import functools
+
+from lmee.model.equations import elastic_energy_and_force
 from lmee.model.params import Params, load_params
 from lmee.protocol import JointPath, joint_path, paper_protocol
 from lmee.model.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
@@ -43,10 +45,16 @@ def max_grasp_angle_deg(params: Params) -> float:
     d = L sin g − d_fi (1 − cos g) + (2a + W_obj − 2(W_fi − d_fi))/2; the bound is d = a.
     """
     h, o = params.hand, params.object
-    gap = (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
+    return _max_grasp_angle_deg(h.a_mm, h.L_mm, h.W_fi_mm, h.d_fi_mm, o.W_mm)
+
+
+@functools.lru_cache(maxsize=256)
+def _max_grasp_angle_deg(a_mm: float, L_mm: float, W_fi_mm: float, d_fi_mm: float, W_mm: float) -> float:
+    """:func:`max_grasp_angle_deg` of these lengths (a root find, once per geometry)."""
+    gap = (2 * a_mm + W_mm - 2 * (W_fi_mm - d_fi_mm)) / 2
 
     def excess(g):
-        return h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + gap - h.a_mm
+        return L_mm * math.sin(g) - d_fi_mm * (1 - math.cos(g)) + gap - a_mm
 
     hi = math.radians(89.0)
     if excess(0.0) >= 0:
@@ -69,6 +77,21 @@ def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: 
             f"parameters: beyond it the fingertips are squeezed past their radius a = {params.hand.a_mm:g} mm")
 
 
+# the status names as the table's own string array: a row's name is one take by its code
+_STATUS_NAMES = pd.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype="str")
+
+
+@functools.lru_cache(maxsize=64)
+def protocol_path(grasp_angle_deg: float, step_deg: float) -> tuple[JointPath, np.ndarray, np.ndarray]:
+    """The paper's protocol at ``grasp_angle_deg`` cut into ``step_deg`` basic motions, and its
+    joint angles in radians — built once per (grasp angle, step) and shared, so read-only."""
+    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    qr, ql = np.radians(path.theta_r_deg), np.radians(path.theta_l_deg)
+    for a in (path.op, path.cycle, path.theta_r_deg, path.theta_l_deg, qr, ql):
+        a.setflags(write=False)
+    return path, qr, ql
+
+
 def table_from_result(path: JointPath, result: PathResult, params: Params) -> pd.DataFrame:
     """The simulation table of a solved joint path (positions relative to the start)."""
     E = params.hand.E_MPa
@@ -79,15 +102,15 @@ def table_from_result(path: JointPath, result: PathResult, params: Params) -> pd
     contact = result.contact
     # Eqs. (1), (2) and (12) (lmee.model.equations); zero where the object is not held.
     with np.errstate(divide="ignore", invalid="ignore"):
-        energy = np.where(contact, elastic_energy(E, d_r, p_r) + elastic_energy(E, d_l, p_l), 0.0)
-        force_r = np.where(contact, elastic_force(E, d_r, p_r), 0.0)
-        force_l = np.where(contact, elastic_force(E, d_l, p_l), 0.0)
-    names = np.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype=object)
-    return pd.DataFrame({
+        (e_r, f_r), (e_l, f_l) = elastic_energy_and_force(E, d_r, p_r), elastic_energy_and_force(E, d_l, p_l)
+        energy = np.where(contact, e_r + e_l, 0.0)
+        force_r = np.where(contact, f_r, 0.0)
+        force_l = np.where(contact, f_l, 0.0)
+    return pd.DataFrame({                  # every column a new array: copy=False shares nothing
         "op": path.op.astype(np.int64),
         "cycle": path.cycle.astype(np.int64),
-        "theta_r_deg": path.theta_r_deg,
-        "theta_l_deg": path.theta_l_deg,
+        "theta_r_deg": np.array(path.theta_r_deg, dtype=float),
+        "theta_l_deg": np.array(path.theta_l_deg, dtype=float),
         "x_mm": result.x - x0,
         "y_mm": result.y - y0,
         "theta_obj_deg": np.degrees(result.theta_obj),
@@ -99,8 +122,8 @@ def table_from_result(path: JointPath, result: PathResult, params: Params) -> pd
         "force_r_N": force_r,
         "force_l_N": force_l,
         "contact": contact,
-        "status": names[result.status.astype(np.int64)],
-    }, columns=list(COLUMNS))
+        "status": _STATUS_NAMES.take(result.status.astype(np.int64)),
+    }, index=pd.RangeIndex(len(contact)), copy=False)        # the dict is in COLUMNS' order
 
 
 def simulate_path(path: JointPath, params: Params, solver: str = "exact",
@@ -136,6 +159,6 @@ def simulate(grasp_angle_deg: float, params: Params | None = None, step_deg: flo
     if params is None:
         params = load_params()
     _check_inputs(grasp_angle_deg, step_deg, solver, params)
-    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
-    table, _ = simulate_path(path, params, solver=solver, progress=progress)
+    path, qr, ql = protocol_path(float(grasp_angle_deg), float(step_deg))    # once per (angle, step)
+    table = table_from_result(path, solve_path(params, qr, ql, solver=solver, progress=progress), params)
     return table
