@@ -314,7 +314,7 @@ class Hand:
         comes first, so that whoever the fault stops (the runner, on another thread) has it
         recorded before it ends the run."""
         with self._fault_lock:
-            if self._fault is not None or self._fault_seen:
+            if self._fault_seen:              # (set before _fault, which follows the record)
                 return
             self._fault_seen = True
         log.error("hand fault: %s", fault)

@@ -36,6 +36,7 @@ class LiveView:
     calls it from its own thread through a bounded queue (``queue_size``, the oldest dropped
     when full), so measuring and publishing never delay a move."""
 
+    name = "live-view"
     queue_size = 256
     kinds = frozenset({"start", "metadata", "calibration_frame", "joint_command", "joint_state", "frame", "event",
                        "progress", "status", "end"})       # not CAN frames, not settled
@@ -53,8 +54,6 @@ class LiveView:
                                        max_pose_hz=max_pose_hz)
         log.info("live view on ws://%s:%d (open it in Foxglove: Open connection, Foxglove WebSocket)", host,
                  self.port)
-
-    name = "live-view"
 
     @property
     def port(self) -> int:

@@ -99,7 +99,7 @@ class _Delivery:
         self.name = getattr(sub, "name", None) or getattr(sub, "__name__", None) or type(sub).__name__
         self.q: collections.deque = collections.deque(maxlen=int(getattr(sub, "queue_size", QUEUE_SIZE)))
         self.cond = threading.Condition()
-        self.lost = self.delivered = self.given = 0
+        self.lost = self.given = 0
         self.closing = self.failed = self.reported = False
         self.busy = False
         self.thread = threading.Thread(target=self._work, name=f"lmee-subscriber-{self.name}", daemon=True)
@@ -136,7 +136,6 @@ class _Delivery:
                 self.on_error(self.sub, doc, exc)
                 return
             with self.cond:
-                self.delivered += 1
                 self.busy = False
                 self.cond.notify_all()
 
@@ -218,18 +217,6 @@ class Runner:
         self.state = RunState()
         self.recorder = _HandRecorder(self)       # give this to open_rig / open_hand
 
-    @property
-    def hold_poll_s(self) -> float:
-        return self._timings.poll_s
-
-    @property
-    def max_hold_s(self) -> float | None:
-        return self._timings.max_hold_s
-
-    @property
-    def resume_after_s(self) -> float:
-        return self._timings.resume_after_s
-
     # -- documents
     @staticmethod
     def _synchronous(sub) -> bool:
@@ -310,7 +297,7 @@ class Runner:
             self._checks = [*self.checks, *checks]
             self._timings = hold or self.hold
             self._critical_error = None
-            self._deliveries = {id(sub): _Delivery(sub, self._delivery_failed) for sub in self._subs
+            self._deliveries = {id(sub): _Delivery(sub, self._drop) for sub in self._subs
                                 if not self._synchronous(sub)}
         st = self.state = RunState(total=plan.moves, started_ns=self._clock(), rig=rig)
         try:
@@ -353,9 +340,6 @@ class Runner:
         if error is not None:
             data["error"] = error
         self.emit("end", data)
-
-    def _delivery_failed(self, sub, doc: Document, exc: BaseException) -> None:
-        self._drop(sub, doc, exc)
 
     def _run(self, rig, plan: Plan, st: RunState) -> None:
         self.emit("metadata", {"name": "rig", "values": rig.metadata()})
@@ -483,6 +467,7 @@ class Runner:
         """Between steps: the stop request and the checks; hold (no new target) while a check
         says so (or ``tripped``, a frame check's reason), until all have been clear for
         ``resume_after_s``."""
+        timings = self._timings
         held_since = clear_since = None
         while True:
             if self._stop.is_set():
@@ -498,7 +483,7 @@ class Runner:
                 if held_since is None:
                     break
                 clear_since = clear_since if clear_since is not None else now
-                if now - clear_since >= self.resume_after_s:
+                if now - clear_since >= timings.resume_after_s:
                     break
             else:
                 clear_since = None
@@ -508,9 +493,9 @@ class Runner:
                     self.event("suspended", st.suspended, level=LEVEL_WARNING, step=st.step)
                     log.warning("suspended: %s", st.suspended)
                     self.emit("status", {"suspended": st.suspended})
-            if held_since is not None and self.max_hold_s is not None and now - held_since > self.max_hold_s:
-                raise RunAborted(f"suspended for more than {self.max_hold_s:g} s ({st.suspended})")
-            self._sleep(self.hold_poll_s)
+            if held_since is not None and timings.max_hold_s is not None and now - held_since > timings.max_hold_s:
+                raise RunAborted(f"suspended for more than {timings.max_hold_s:g} s ({st.suspended})")
+            self._sleep(timings.poll_s)
         if held_since is not None:
             self.event("resumed", f"after {time.monotonic() - held_since:.2f} s ({st.suspended})", step=st.step)
             st.suspended = None       # the next move is followed by the usual settle before any frame

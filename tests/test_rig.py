@@ -103,11 +103,11 @@ def test_the_channels_named_after_foxglove_schemas_validate_against_the_official
     """/rig/event says foxglove.Log and the frames foxglove.RawImage: every event and frame of a
     recorded run validates against the official JSON Schema (tests/data/foxglove-jsonschema,
     from foxglove-sdk), file and line included."""
-    from jsonschema import Draft202012Validator
     from mcap.reader import make_reader
 
-    official = {n: Draft202012Validator(json.loads((REPO / "tests" / "data" / "foxglove-jsonschema" / f"{n}.json")
-                                                   .read_text())) for n in ("Log", "RawImage")}
+    from runs import official_validators
+
+    official = official_validators("Log", "RawImage")
     checked = {}
     with open(full_run.path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(

@@ -304,7 +304,7 @@ def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
         if r.cost < best.cost * (1 - 1e-9):
             best, best_box = r, (lo1, hi1)
     if best is not res:
-        lo[:], hi[:] = np.minimum(lo, best_box[0]), np.maximum(hi, best_box[1])   # the box it was found in
+        lo[:], hi[:] = best_box                     # the box it was found in (the old one, widened)
     return best, evals
 
 
@@ -405,17 +405,12 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
             for side, bound in ((0, lo), (1, hi)):
                 if not _near_bound(res.x[i], bound[i], lo[i], hi[i]):
                     continue
-                if edge[i, side]:
-                    # a physical edge depends on the other parameters (the set of hands is a band,
-                    # not a box: the gap is W_fi - d_fi): find it again from the estimate
-                    target = start[i] + 2 * (bound[i] - start[i]) if bound[i] != start[i] else bound[i]
-                    new, at_edge = _physical_edge(base, keys, res.x, i, target, angles)
-                    if abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
-                        continue
-                    bound[i], edge[i, side] = new, at_edge
-                else:
-                    target = start[i] + 2 * (bound[i] - start[i])
-                    bound[i], edge[i, side] = _physical_edge(base, keys, res.x, i, target, angles)
+                # a side twice as far from the start; a physical edge is found again from the
+                # estimate (it depends on the others: the set of hands is a band, not a box)
+                new, at_edge = _physical_edge(base, keys, res.x, i, start[i] + 2 * (bound[i] - start[i]), angles)
+                if edge[i, side] and abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
+                    continue                                # the edge has not moved
+                bound[i], edge[i, side] = new, at_edge
                 moved = True
         if not moved:
             better, e = _restart(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, res, angles)
@@ -430,7 +425,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=res.x, diff_step=POLISH_DIFF_STEP)
     evals += int(res.nfev)
     est = res.x
-    goodness = fit_goodness(_residual_fn(keys, base, runs, s_xy_mm, s_theta_deg)(est), n, s_xy_mm, s_theta_deg)
+    goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg)    # res.fun: the residuals at est, before the loss
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
         corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov

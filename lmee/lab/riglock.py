@@ -16,10 +16,9 @@ import os
 from pathlib import Path
 
 from lmee.errors import InputError
+from lmee.lab import OWNER_ENV      # defined once, with the queue's other names
 
 __all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "OWNER_ENV"]
-
-from lmee.lab import OWNER_ENV  # noqa: E402,F401  (defined once, with the queue's other names)
 
 
 class RigBusy(InputError):

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from lmee.errors import InputError
-from lmee.lab import riglock
+from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the runs share, defined once
 from lmee.lab.notify import NotifySettings, notify
 from lmee.lab.queue import Queue
 from lmee.lab.schedule import due, item_name
@@ -32,8 +32,6 @@ from lmee.lab.schedule import due, item_name
 log = logging.getLogger(__name__)
 
 __all__ = ["Worker", "item_processes", "ITEM_ENV", "STATUS_ENV"]
-
-from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV  # noqa: E402  (the names the runs share, defined once)
 
 
 def _is_zombie(pid) -> bool:
