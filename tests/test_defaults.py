@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from lmee.analysis.claims import judge_claims
 from lmee.analysis.endpoints import claim_verdict
 from lmee.analysis.identify import identify, sensitivity
 from lmee.campaign import validate_campaign
@@ -47,7 +48,11 @@ def test_schema_defaults_are_the_dataclass_defaults(section, cls):
 
 def test_schema_defaults_are_the_functions_defaults():
     claim = _schema_defaults("claim")
-    assert claim == _signature_defaults(claim_verdict, claim)
+    verdict_keys = ("end_point_mm", "floor_mm", "k_sigma")
+    assert {k: claim[k] for k in verdict_keys} == _signature_defaults(claim_verdict, verdict_keys)
+    judged = ("floor_mm", "k_sigma", "resolution_mm", "s_shape_min_rel")
+    assert {k: claim[k] for k in judged} == _signature_defaults(judge_claims, judged)
+    assert set(claim) == set(verdict_keys) | set(judged)
     ident = _schema_defaults("identify")
     assert {k: ident[k] for k in ("bootstrap", "determined_within")} == _signature_defaults(
         identify, ("bootstrap", "determined_within"))

@@ -135,6 +135,19 @@ def test_reduced_campaign_outputs(campaign):
     assert claim["holds"] is True
     md = (out / "endpoints.md").read_text()
     assert "SIMULATED" in md and doc["provenance"]["config_hash"] in md
+    # the paper's five claims judged (claims.json), the end points' verdict one row of them
+    claims = json.loads((out / "claims.json").read_text())
+    assert claims["provenance"] == doc["provenance"]
+    rows = {c["number"]: c for c in claims["claims"]}
+    assert sorted(rows) == [1, 2, 3, 4, 5]
+    assert {c["verdict"] for c in rows.values()} <= {"holds", "does not hold", "cannot be judged"}
+    assert rows[4]["verdict"] == "holds" and rows[4]["reason"] == claim["reason"]
+    assert rows[4]["experiment"]["mean_abs_x_mm"] == claim["mean_abs_x_mm"]
+    assert rows[1]["data"]["runs"] == ["g2.4deg_r1", "g7.2deg_r1"]
+    summary = (out / "summary.md").read_text()
+    assert "## The paper's claims, judged from these data" in summary
+    for c in rows.values():
+        assert c["reason"].replace("|", "\\|") in summary
     # path differences: every operation of both runs has frames; one row recomputed here
     comp = pd.read_csv(out / "comparison.csv")
     assert set(comp["run"]) == {"g2.4deg_r1", "g7.2deg_r1"} and len(comp) == 2 * 10
@@ -284,6 +297,11 @@ def test_html_report(campaign):
     assert "fig8.png" in html and "fig9.png" in html and "endpoints" in html
     # the first page states the verdict and its numbers, not only a pointer to the summary
     assert "Verdict: the claim holds" in html and f"{doc['claim']['mean_abs_x_mm']:.2f} mm" in html
+    # ... and the table of the paper's five claims with their verdicts
+    claims = json.loads((out / "claims.json").read_text())["claims"]
+    assert "The paper's claims, judged from these data" in html
+    for c in claims:                                 # (the page's text sits in the HTML as JSON)
+        assert json.dumps(c["source"])[1:-1] in html and f"<strong>{c['verdict']}</strong>" in html
     goodness = json.loads((out / "fit.json").read_text())["fit"]["goodness"]    # and whether the fit explains the runs
     assert f"chi2/nu = {goodness['reduced']:.3g}" in html
     assert f"chi2/nu = {goodness['reduced']:.3g}" in (out / "summary.md").read_text()
@@ -326,7 +344,7 @@ def local_reanalysis(archive, tmp_path_factory):
     return d / "re"
 
 
-REANALYSIS_OUTPUTS = ("endpoints.json", "comparison.csv", "endpoints.md", "summary.md", f"poses/{ARCHIVED}.csv")
+REANALYSIS_OUTPUTS = ("endpoints.json", "claims.json", "comparison.csv", "endpoints.md", "summary.md", f"poses/{ARCHIVED}.csv")
 
 
 def _timeless(d):                                           # fit.json says how long the fit took
@@ -366,6 +384,11 @@ def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanal
     smk(*args, timeout=900)
     doc = json.loads((res / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
+    # an archived run set gets the same table of the paper's claims; from one grasp angle
+    # "whatever the grasp force" cannot be judged
+    claims = {c["number"]: c for c in json.loads((res / "claims.json").read_text())["claims"]}
+    assert sorted(claims) == [1, 2, 3, 4, 5] and claims[4]["verdict"] == "cannot be judged"
+    assert claims[1]["data"]["runs"] == [ARCHIVED] and "claims, judged" in (res / "summary.md").read_text()
     assert not (res / "accuracy.csv").exists()
     _same_outputs(res, local_reanalysis)
 

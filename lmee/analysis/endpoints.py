@@ -16,7 +16,7 @@ import pandas as pd
 from lmee.protocol import PAPER_END_POINT_MM, nearest_motion
 
 __all__ = ["MANIPULATION_ENDS", "end_indices", "op_ends", "end_point_numbers", "simulated_end_points",
-           "endpoint_table", "claim_verdict", "path_differences", "path_difference_table", "contact_frames", "accuracy_against_truth", "ClaimVerdict"]
+           "endpoint_table", "repeatability", "claim_verdict", "path_differences", "path_difference_table", "contact_frames", "accuracy_against_truth", "ClaimVerdict"]
 
 #: (op, cycle) of the manipulation end points: the end of Operation 2 and of every Operation 3
 #: and 4 — the seven points of Fig. 9 (the object at the left or right of the start). The
@@ -118,6 +118,20 @@ class ClaimVerdict:
         return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else v) for k, v in self.__dict__.items()}
 
 
+def repeatability(ends: pd.DataFrame, column: str = "exp_x_mm") -> float:
+    """The pooled SD of one side's manipulation end points within a run (Op 2 and Op 4 ends
+    on the left, Op 3 ends on the right, over the cycles): how well the rig repeats itself,
+    in ``column`` of :func:`endpoint_table`. NaN without repeats."""
+    m = ends[[(int(o), int(c)) in MANIPULATION_ENDS for o, c in zip(ends["op"], ends["cycle"])]]
+    m = m[np.isfinite(m[column]) & np.isfinite(m["exp_x_mm"])]
+    var, dof = 0.0, 0
+    for _, v in m.assign(side=np.sign(m["exp_x_mm"])).groupby(["run", "side"])[column]:
+        if len(v) > 1:
+            var += float(((v - v.mean()) ** 2).sum())
+            dof += len(v) - 1
+    return math.sqrt(var / dof) if dof else math.nan
+
+
 def claim_verdict(ends: pd.DataFrame, end_point_mm: float = PAPER_END_POINT_MM, floor_mm: float = 1.0,
                   k_sigma: float = 4.0) -> ClaimVerdict:
     """The paper's claim (Fig. 9): the manipulation end points agree at about ±end_point_mm
@@ -144,14 +158,7 @@ def claim_verdict(ends: pd.DataFrame, end_point_mm: float = PAPER_END_POINT_MM, 
                             "no usable manipulation end points")
     mean_abs, spread = end_point_numbers(m, "exp_x_mm")
     n_angles = int(m["grasp_angle_deg"].nunique())
-    side = np.sign(m["exp_x_mm"])
-    groups = m.assign(side=side).groupby(["run", "side"])["exp_x_mm"]
-    var, dof = 0.0, 0
-    for _, v in groups:
-        if len(v) > 1:
-            var += float(((v - v.mean()) ** 2).sum())
-            dof += len(v) - 1
-    rep = math.sqrt(var / dof) if dof else math.nan
+    rep = repeatability(m, "exp_x_mm")
     tol = max(floor_mm, k_sigma * rep) if math.isfinite(rep) else floor_mm
     off = abs(mean_abs - end_point_mm)
     ok_value = off <= tol

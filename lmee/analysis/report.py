@@ -9,6 +9,7 @@ import json
 
 import pandas as pd
 
+from lmee.analysis.claims import claims_table_markdown
 from lmee.analysis.endpoints import ClaimVerdict
 from lmee.provenance import SIMULATED_RIG, provenance_line
 
@@ -51,10 +52,11 @@ def endpoints_markdown(ends: pd.DataFrame, verdict: ClaimVerdict, provenance: di
 
 
 def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, provenance: dict,
-                     suspensions: dict | None = None) -> str:
+                     suspensions: dict | None = None, claims: list[dict] | None = None) -> str:
     """``summary.md`` from ``endpoints.json``, ``fit.json``, the claim's survival
-    (:func:`lmee.analysis.identify.claim_survival`), the validated campaign config and each
-    run's suspensions (run → [{t_s, step, seconds, reason}])."""
+    (:func:`lmee.analysis.identify.claim_survival`), the validated campaign config, each
+    run's suspensions (run → [{t_s, step, seconds, reason}]) and ``claims.json``'s claims
+    (a table of the paper's claims and their verdicts after the campaign's lines)."""
     c = endpoints["claim"]
     lines = ["# LMEE campaign summary", "", provenance_line(provenance), ""]
     if provenance.get("simulated"):
@@ -69,6 +71,8 @@ def summary_markdown(endpoints: dict, fit_doc: dict, survival, config: dict, pro
     g = f.get("goodness") or {}
     if g:                                  # beside the verdict: whether the fitted model explains the runs
         lines.append(f"- the hand's fit: {'' if g['fits'] else '**'}{g['line']}{'' if g['fits'] else '**'}")
+    if claims:
+        lines += ["", "## The paper's claims, judged from these data", "", claims_table_markdown(claims).rstrip()]
     undetermined = f.get("not_determined", {})
     lines += ["", "## The hand identified from the runs", "",
               "The 95 % interval includes the model error: each run is also fitted alone, and where the runs "

@@ -53,6 +53,16 @@ def _verdict():
         return json.loads(p.read_text())["claim"]
     except (OSError, ValueError, KeyError):
         return None
+def _claims():
+    """The paper's claims judged (claims.json), for the report's first page (None before compare)."""
+    import json
+    p = Path(config["results"]) / config["campaign"] / "claims.json"
+    try:
+        return json.loads(p.read_text())["claims"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def _fit_goodness():
     """Whether the identified hand explains the runs (fit.json's goodness), for the report's
     first page beside the verdict (None before identify has run, or without it)."""
@@ -67,6 +77,7 @@ def _fit_goodness():
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
 config["_verdict"] = _verdict()
 config["_fit_goodness"] = _fit_goodness()
+config["_claims"] = _claims()
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
 RUN_IDS = [r.run_id for r in RUNS]
@@ -96,7 +107,7 @@ def final_outputs():
     if not config.get("analysis", True):      # a recording campaign: the run files and nothing else
         return expand(f"{R}/runs/{{run}}.mcap", run=RUN_IDS)
     out = [f"{R}/fig8.png", f"{R}/fig8.pdf", f"{R}/fig9.png", f"{R}/endpoints.json", f"{R}/endpoints.md",
-           f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
+           f"{R}/claims.json", f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
     if SIMULATED:
         out.append(f"{R}/accuracy.csv")
     out += expand(f"{R}/frames/{{run}}.png", run=COMPARABLE)

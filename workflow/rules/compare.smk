@@ -5,7 +5,9 @@ rule compare:
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         sims=[sim_file(a) for a in ANGLES],
+        params=config["params"],
     output:
+        claims=report(f"{R}/claims.json", caption="../report/claims.rst", category="0. Summary"),
         endpoints=report(f"{R}/endpoints.json", caption="../report/endpoints.rst", category="2. End points"),
         endpoints_md=report(f"{R}/endpoints.md", caption="../report/endpoints.rst", category="2. End points"),
         comparison=report(f"{R}/comparison.csv", caption="../report/comparison.rst", category="2. End points"),

@@ -4,6 +4,7 @@
 rule summary:
     input:
         endpoints=f"{R}/endpoints.json",
+        claims=f"{R}/claims.json",
         fit=f"{R}/fit.json",
         sensitivity=f"{R}/sensitivity.csv",
         fitted=[fitted_sim_file(a) for a in ANGLES],

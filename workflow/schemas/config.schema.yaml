@@ -99,7 +99,7 @@ properties:
       solver: {description: exact (fast) or nelder-mead (the paper's search)., enum: [exact, nelder-mead], default: exact}
       step_deg: {description: Basic motion of the simulation, deg; null for protocol_step_deg., type: [number, "null"], exclusiveMinimum: 0, default: null}
   claim:
-    description: The paper's end-point claim and how it is tested (lmee.analysis.endpoints.claim_verdict).
+    description: The paper's claims and how they are tested (lmee.analysis.endpoints.claim_verdict for the end points, lmee.analysis.claims for all five).
     type: object
     additionalProperties: false
     default: {}
@@ -107,6 +107,8 @@ properties:
       end_point_mm: {description: The end point the paper reports, mm., type: number, exclusiveMinimum: 0, default: 28.0}
       floor_mm: {description: Smallest tolerance (the paper says "about"), mm., type: number, exclusiveMinimum: 0, default: 1.0}
       k_sigma: {description: Tolerance in units of the measured repeatability., type: number, exclusiveMinimum: 0, default: 4.0}
+      resolution_mm: {description: "Smallest difference a claim of 'more than' is judged on (the sink, claim 1): about half a pixel of a camera like the paper's, mm.", type: number, exclusiveMinimum: 0, default: 0.1}
+      s_shape_min_rel: {description: "Smallest S (claim 3: how much flatter θ(x) is at a sweep's ends than the straight line) that counts as explicit, as a fraction of the sweep's θ half-range (the paper's 'about', 1 of 28).", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.036}
   identify:
     description: Fitting the hand's geometry to the runs (lmee.analysis.identify.identify).
     type: object

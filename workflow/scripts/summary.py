@@ -13,6 +13,7 @@ from lmee.workflow import script_setup
 
 PROV = script_setup(snakemake)
 endpoints = json.load(open(snakemake.input.endpoints))
+claims = json.load(open(snakemake.input.claims))["claims"]
 fit = json.load(open(snakemake.input.fit))
 slopes = read_table(snakemake.input.sensitivity).set_index("key")["d_mean_abs_x_per_unit"].to_dict()
 ends = [op_ends(read_table(f), ok_column=None).assign(grasp_angle_deg=float(a))
@@ -22,4 +23,4 @@ claim = endpoints["claim"]
 survival = claim_survival(fit["fit"], slopes, m_fit, claim["end_point_mm"], claim["tolerance_mm"])
 suspensions = {r: table_info(f).get("suspensions", []) for r, f in zip(snakemake.params.runs, snakemake.input.poses)}
 with open(snakemake.output.summary, "w") as f:
-    f.write(summary_markdown(endpoints, fit, survival, snakemake.params.config, PROV, suspensions))
+    f.write(summary_markdown(endpoints, fit, survival, snakemake.params.config, PROV, suspensions, claims))
