@@ -40,9 +40,10 @@ test-fast: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py
 	$(BIN)/python benchmarks/vision.py
+	$(BIN)/python benchmarks/runfile.py
 	$(BIN)/python benchmarks/can.py
 	$(BIN)/python benchmarks/rig.py
-	$(BIN)/python benchmarks/queue.py
+	$(BIN)/python benchmarks/lab_queue.py
 	$(BIN)/python benchmarks/view.py
 
 lock:

@@ -385,7 +385,7 @@ def _review_reader(reader, items, settings=None) -> None:
     extract``); None at the end, an exception handed over."""
     import json as _json
 
-    from lmee.runfile import image_from_json, stamp_ns
+    from lmee.runfile import stamp_ns
     from lmee.vision.extract import CalibrationChooser, ExtractSettings, measure_frame
 
     settings = settings or ExtractSettings()
@@ -396,7 +396,7 @@ def _review_reader(reader, items, settings=None) -> None:
             md = reader.metadata
             if topic == "/camera/image":
                 try:
-                    head, img = image_from_json(raw)
+                    head, img = reader.image(topic, raw)
                 except (ValueError, KeyError, TypeError):
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
@@ -404,7 +404,7 @@ def _review_reader(reader, items, settings=None) -> None:
                 items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}, md))
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
-                    cal.board = image_from_json(raw)[1].copy()
+                    cal.board = reader.image(topic, raw)[1].copy()
                 except (ValueError, KeyError, TypeError):
                     pass
             elif topic in ("/hand/joint_command", "/hand/joint_state"):

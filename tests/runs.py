@@ -134,6 +134,22 @@ def foxglove_json(msg) -> dict:
     return out
 
 
+def message_json(schema, channel, data: bytes) -> dict:
+    """An MCAP message as the JSON its official Foxglove JSON Schema describes: a JSON channel's
+    text as it is, a protobuf channel's message decoded by the file's own schema record (a
+    FileDescriptorSet) and then :func:`foxglove_json`."""
+    import json
+
+    if channel.message_encoding != "protobuf":
+        return json.loads(data)
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(fd)
+    return foxglove_json(message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString(data))
+
+
 def official_validators(*names):
     """name (e.g. "Log") -> a JSON Schema validator of the official foxglove.<name> schema
     (tests/data/foxglove-jsonschema, from foxglove-sdk)."""

@@ -22,7 +22,7 @@ from lmee.vision.extract import extract_poses
 from lmee.model.params import load_params
 from lmee.protocol import joint_path, paper_protocol
 from lmee.provenance import SIMULATED_RIG
-from lmee.runfile import RunReader
+from lmee.runfile import RunReader, image_from_protobuf
 from lmee.model.simulation import simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,8 +87,7 @@ def test_a_recorded_run_is_in_log_time_order_with_frames_stamped_at_their_exposu
             assert m.log_time >= last, (ch.topic, m.log_time, last)
             last, n = m.log_time, n + 1
             if ch.topic in ("/camera/image", "/sim/truth"):
-                head = json.loads(m.data[:200].split(b',"data"')[0] + b"}") if ch.topic == "/camera/image" \
-                    else json.loads(m.data)
+                head = image_from_protobuf(m.data)[0] if ch.topic == "/camera/image" else json.loads(m.data)
                 t = stamp_ns(head, -1)
                 assert 0 < t <= m.log_time
                 later += t < m.log_time
@@ -96,7 +95,7 @@ def test_a_recorded_run_is_in_log_time_order_with_frames_stamped_at_their_exposu
     assert n > 2_000 and len(frames) == full_run.frames and len(truths) == full_run.frames + full_run.dropped
     assert set(frames) <= set(truths)           # each frame's truth record, stamped alike
     assert later > 0                      # frames whose exposure began before messages written ahead of them
-    assert RunReader(full_run.path).scan().metadata["run"]["format_version"] == 2
+    assert RunReader(full_run.path).scan().metadata["run"]["format_version"] == 3
 
 
 def test_the_channels_named_after_foxglove_schemas_validate_against_the_official_ones(full_run):
@@ -105,7 +104,7 @@ def test_the_channels_named_after_foxglove_schemas_validate_against_the_official
     from foxglove-sdk), file and line included."""
     from mcap.reader import make_reader
 
-    from runs import official_validators
+    from runs import message_json, official_validators
 
     official = official_validators("Log", "RawImage")
     checked = {}
@@ -113,13 +112,34 @@ def test_the_channels_named_after_foxglove_schemas_validate_against_the_official
         for schema, channel, message in make_reader(f).iter_messages(
                 topics=["/rig/event", "/camera/image", "/camera/calibration_image"]):
             name = schema.name.removeprefix("foxglove.")
-            errors = [e.message for e in official[name].iter_errors(json.loads(message.data))]
+            errors = [e.message for e in official[name].iter_errors(message_json(schema, channel, message.data))]
             assert not errors, (channel.topic, errors[:3])
             checked[channel.topic] = checked.get(channel.topic, 0) + 1
     assert checked["/rig/event"] > 10 and checked["/camera/image"] == full_run.frames
     assert checked["/camera/calibration_image"] == 1
     events = [m.data for m in RunReader(full_run.path).messages(["/rig/event"])]
     assert {e["file"] for e in events} >= {"hardware/runner.py"} and all(e["line"] > 0 for e in events)
+
+
+def test_a_v2_archive_still_extracts_to_the_poses_v2_extracted(tmp_path):
+    """tests/data/lmee-run-v2.mcap was recorded by lmee with format v2 (frames as JSON with
+    base64 pixels) and its poses extracted then; the same run recorded now (v3, the same seed
+    and settings) extracts to the same poses."""
+    v2 = REPO / "tests" / "data" / "lmee-run-v2.mcap"
+    assert RunReader(v2).scan().metadata["run"]["format_version"] == 2
+    want = pd.read_csv(REPO / "tests" / "data" / "lmee-run-v2.poses.csv")
+    got = pd.read_csv(io.StringIO(extract_poses(v2).table.to_csv(index=False)))
+    assert len(want) == 27 and want["ok"].sum() == 26
+    pd.testing.assert_frame_equal(got, want, check_dtype=False, rtol=1e-8, atol=1e-8)
+    v3 = tmp_path / "v3.mcap"
+    assert main(["rig", "run", "--rig", "sim", "--grasp-angle", "4.8", "--step", "1", "--set", "camera.frame_every_steps=15",
+                 "--set", "sim.seed=5", "--set", "sim.speed=50", "--set", "sim.scene.noise_sigma=0",
+                 "--set", "can.channel=lmee-v2-again", "-o", str(v3)]) == 0
+    assert RunReader(v3).scan().metadata["run"]["format_version"] == 3
+    again = pd.read_csv(io.StringIO(extract_poses(v3).table.to_csv(index=False)))
+    cols = ["frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "area_px", "ok"]
+    pd.testing.assert_frame_equal(again[cols], want[cols], check_dtype=False, rtol=0, atol=1e-9)
+    assert v3.stat().st_size < v2.stat().st_size
 
 
 def test_a_v1_archive_still_extracts_to_the_poses_v1_extracted():

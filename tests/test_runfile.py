@@ -11,7 +11,8 @@ import pytest
 from lmee.cli import main
 from lmee.errors import InputError
 from lmee.runfile import (PROFILE, TOPICS, RunFileError, RunReader, RunWriter, image_from_json,
-                          image_from_message, recover_run)
+                          image_from_message, image_from_protobuf, image_json, recover_run, stamp_ns)
+from lmee.runfile.schema import raw_image_schema
 
 T = 1_000_000_000
 
@@ -72,35 +73,61 @@ def test_round_trip_returns_every_message_unchanged(sample):
             assert m.data["timestamp"] == {"sec": t // 10**9, "nsec": t % 10**9}
     assert r.metadata["rig"] == {"kind": "sim", "nodes": [1, 2]}
     assert r.metadata["hand"] == {"hand.L_mm": 81.99}
-    assert r.metadata["run"]["format"] == PROFILE and r.metadata["run"]["format_version"] == 2
+    assert r.metadata["run"]["format"] == PROFILE and r.metadata["run"]["format_version"] == 3
     counts = r.expected_counts()
     assert sum(counts.values()) == len(msgs)
 
 
-def test_fast_image_decoder_matches_json(sample):
+def test_v3_frames_are_protobuf_and_every_decoder_agrees(sample):
+    """Format v3: the camera frames are protobuf foxglove.RawImage with the official schema; the
+    reader's decoder, the protobuf runtime with the Foxglove SDK's schema, and the v1–v2 JSON
+    decoder on the same pixels written as JSON all give the same image."""
+    from mcap.reader import make_reader
+
     path, _, imgs = sample
     r = RunReader(path)
-    raws = [raw for topic, _, raw, _ in r.records() if topic == "/camera/image"]
-    for raw, img in zip(raws, imgs):
-        fields, fast = image_from_json(raw)
-        np.testing.assert_array_equal(fast, img)
-        np.testing.assert_array_equal(image_from_message(json.loads(raw)), img)
-        assert fields["width"] == 64 and "data" not in fields
+    raws = [(topic, raw) for topic, _, raw, _ in r.records() if topic == "/camera/image"]
+    assert len(raws) == len(imgs)
+    for (topic, raw), img in zip(raws, imgs):
+        fields, got = r.image(topic, raw)
+        np.testing.assert_array_equal(got, img)
+        np.testing.assert_array_equal(image_from_protobuf(raw)[1], img)      # the SDK's own schema
+        assert fields["width"] == 64 and fields["height"] == 48 and fields["encoding"] == "mono8" and "data" not in fields
+        t = stamp_ns(fields, -1)
+        js = image_json(img, t)                                             # the same frame as v2 wrote it
+        assert image_from_json(js)[0] == fields and np.array_equal(image_from_json(js)[1], img)
+        np.testing.assert_array_equal(image_from_message(json.loads(js)), img)
+    with open(path, "rb") as f:
+        r2 = make_reader(f)
+        channels = {c.topic: c for c in r2.get_summary().channels.values()}
+        schemas = r2.get_summary().schemas
+    cam = channels["/camera/image"]
+    assert cam.message_encoding == "protobuf" and cam.metadata["lmee_format_version"] == "3"
+    assert schemas[cam.schema_id].name == "foxglove.RawImage" and schemas[cam.schema_id].encoding == "protobuf"
+    assert schemas[cam.schema_id].data == raw_image_schema()                  # the official schema, byte for byte
 
 
 def test_messages_validate_against_their_registered_schemas(sample):
+    """JSON channels against the JSON Schema in the file; the protobuf camera channel, decoded
+    by its own schema, against the official foxglove.RawImage JSON Schema (foxglove-sdk)."""
     import jsonschema
     from mcap.reader import make_reader
 
+    from runs import message_json, official_validators
+
+    raw_image = official_validators("RawImage")["RawImage"]
     path, _, _ = sample
     with open(path, "rb") as f:
         seen = set()
         for schema, channel, message in make_reader(f).iter_messages():
-            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
-            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
-            seen.add((channel.topic, schema.name))
-    assert ("/camera/image", "foxglove.RawImage") in seen
-    assert ("/rig/event", "foxglove.Log") in seen
+            if channel.message_encoding == "protobuf":
+                raw_image.validate(message_json(schema, channel, message.data))
+            else:
+                assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            seen.add((channel.topic, schema.name, channel.message_encoding))
+    assert ("/camera/image", "foxglove.RawImage", "protobuf") in seen
+    assert ("/rig/event", "foxglove.Log", "json") in seen
 
 
 def test_writer_names_part_final_and_failed_files(tmp_path):

@@ -1,12 +1,14 @@
 """Run files: one experiment run = one MCAP file (DESIGN.md §6; the format in docs/runfile.md).
 
-Format ``lmee-run`` version 2 (version 1 archives read the same way):
+Format ``lmee-run`` version 3 (version 1 and 2 archives read the same way):
 
-* MCAP header profile ``lmee-run``; zstd-compressed chunks; every channel has
-  ``message_encoding = "json"`` and a JSON Schema (``schema encoding = "jsonschema"``).
-  Where a Foxglove well-known schema fits, its name and fields are used, so a run opens
-  in Foxglove: ``/camera/image`` is ``foxglove.RawImage`` (mono8), ``/rig/event`` is
-  ``foxglove.Log`` with extra fields.
+* MCAP header profile ``lmee-run``; zstd-compressed chunks. The camera channels
+  (``/camera/image``, ``/camera/calibration_image``) are protobuf ``foxglove.RawImage``
+  with the official schema (binary mono8 pixels, v3; JSON with base64 in v1–v2); every
+  other channel has ``message_encoding = "json"`` and a JSON Schema. Where a Foxglove
+  well-known schema fits, its name and fields are used, so a run opens in Foxglove:
+  ``/rig/event`` is ``foxglove.Log`` with extra fields. :meth:`RunReader.image` decodes a
+  frame of any version.
 * Metadata records ``run``, ``rig``, ``hand``, ``calibration``: MCAP metadata are string
   maps, so every value is stored JSON-encoded (``"40"``, ``"\\"sim\\""``, ``"[1, 2]"``)
   and the reader decodes it back.
@@ -26,11 +28,11 @@ Format ``lmee-run`` version 2 (version 1 archives read the same way):
 """
 
 from lmee.runfile.reader import RecoveryReport, RunMessage, RunReader, recover_run, truth_table
-from lmee.runfile.schema import (FORMAT_VERSION, METADATA_NAMES, PROFILE, SCHEMAS, TOPICS, RunFileError,
-                                 failed_path_for, final_path_for, image_from_json, image_from_message, image_json,
-                                 part_path_for, stamp_ns)
+from lmee.runfile.schema import (FORMAT_VERSION, IMAGE_TOPICS, METADATA_NAMES, PROFILE, SCHEMAS, TOPICS,
+                                 RunFileError, failed_path_for, final_path_for, image_from_json, image_from_message,
+                                 image_from_protobuf, image_json, image_protobuf, part_path_for, stamp_ns)
 from lmee.runfile.writer import RunWriter
 
-__all__ = ["FORMAT_VERSION", "PROFILE", "TOPICS", "SCHEMAS", "METADATA_NAMES", "RunFileError", "RunWriter",
+__all__ = ["FORMAT_VERSION", "PROFILE", "TOPICS", "IMAGE_TOPICS", "SCHEMAS", "image_protobuf", "image_from_protobuf", "METADATA_NAMES", "RunFileError", "RunWriter",
            "RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table", "image_json", "image_from_message",
            "image_from_json", "stamp_ns", "final_path_for", "part_path_for", "failed_path_for"]

@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from lmee.errors import InputError
-from lmee.runfile.schema import _READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, stamp_ns
+from lmee.runfile.schema import (_READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, image_from_json,
+                                 image_from_protobuf, stamp_ns)
 
 __all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
 
@@ -51,6 +52,7 @@ def _decode_metadata(values: dict[str, str]) -> dict:
 class _ScanState:
     schemas: dict = field(default_factory=dict)
     channels: dict = field(default_factory=dict)
+    by_topic: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
     header_profile: str | None = None
     complete: bool = False
@@ -182,7 +184,7 @@ class RunReader:
             elif isinstance(rec, Schema):
                 st.schemas[rec.id] = rec
             elif isinstance(rec, Channel):
-                st.channels[rec.id] = rec
+                st.channels[rec.id] = st.by_topic[rec.topic] = rec
             elif isinstance(rec, Metadata):
                 st.metadata[rec.name] = _decode_metadata(rec.metadata)
                 self._check_version(rec)
@@ -197,16 +199,33 @@ class RunReader:
             raise RunFileError(f"{self.path}: run format version {version} is newer than this lmee "
                                f"reads ({FORMAT_VERSION}); update lmee")
 
+    def image(self, topic: str, raw: bytes):
+        """A camera message of :meth:`records` (on ``topic``) as ``(fields without data, uint8
+        image)``, whatever its format: protobuf ``foxglove.RawImage`` (v3, decoded with the
+        file's own schema) or JSON with base64 (v1–v2). A bad message raises ValueError."""
+        ch = self._state.by_topic.get(topic)
+        if ch is not None and ch.message_encoding == "protobuf":
+            schema = self._state.schemas.get(ch.schema_id)
+            return image_from_protobuf(raw, schema.data if schema is not None else None)
+        return image_from_json(raw)
+
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RunMessage]:
-        """Decoded messages (JSON → dict) on ``topics`` (all when None), in file order."""
+        """Decoded messages on ``topics`` (all when None), in file order: JSON → dict; a
+        protobuf camera frame (v3) → the same fields as a dict, ``data`` the raw pixels."""
         wanted = None if topics is None else set(topics)
-        for topic, t, raw, _ in self.records():
+        for topic, t, raw, rec in self.records():
             if wanted is not None and topic not in wanted:
                 continue
+            ch = self._state.channels.get(rec.channel_id)
             try:
-                data = json.loads(raw)
+                if ch.message_encoding == "protobuf":
+                    head, img = self.image(topic, raw)
+                    data = {**head, "data": img.tobytes() if img.size else b""}
+                else:
+                    data = json.loads(raw)
             except ValueError as exc:
-                raise RunFileError(f"{self.path}: message on {topic} at {t} ns is not JSON ({exc})") from None
+                raise RunFileError(f"{self.path}: message on {topic} at {t} ns cannot be decoded as "
+                                   f"{ch.message_encoding} ({exc})") from None
             yield RunMessage(topic, t, data)
 
     def scan(self) -> "RunReader":

@@ -18,11 +18,13 @@ try:  # SIMD base64: ~14x faster than the standard library on a 640x480 frame
 except ImportError:  # pragma: no cover
     from base64 import b64decode as _b64decode, b64encode as _b64encode
 
-__all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "METADATA_NAMES", "RunFileError",
-           "final_path_for", "part_path_for", "failed_path_for", "image_json", "image_from_message",
-           "image_from_json", "stamp_ns", "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
+__all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
+           "RunFileError", "final_path_for", "part_path_for", "failed_path_for", "image_json", "image_protobuf",
+           "raw_image_schema", "image_from_message", "image_from_json", "image_from_protobuf", "stamp_ns",
+           "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
-FORMAT_VERSION = 2
+#: 3: camera frames as protobuf ``foxglove.RawImage`` (binary pixels); 2: JSON with base64
+FORMAT_VERSION = 3
 PROFILE = "lmee-run"
 CHUNK_SIZE = 1 << 20
 
@@ -58,7 +60,8 @@ _IMAGE = _schema("foxglove.RawImage", "A raw image (LMEE: mono8 camera frames)",
     "data": {"type": "string", "contentEncoding": "base64", "description": "raw image data"},
 }, ["width", "height", "encoding", "step", "data"])
 
-#: topic → JSON Schema of its messages (format versions 1 and 2: the same).
+#: topic → JSON Schema of its messages (format versions 1 and 2: the same; in version 3 the
+#: image topics, :data:`IMAGE_TOPICS`, are protobuf ``foxglove.RawImage`` instead).
 SCHEMAS: dict[str, dict] = {
     "/hand/joint_command": _schema("lmee.JointCommand", "Joint target sent to the hand",
                                    {**_JOINTS, **_OP, "step": {"type": "integer", "minimum": 0,
@@ -93,6 +96,8 @@ SCHEMAS: dict[str, dict] = {
     }, ["x_mm", "y_mm", "theta_obj_deg"]),
 }
 TOPICS = tuple(SCHEMAS)
+#: the topics whose messages are protobuf ``foxglove.RawImage`` from format v3 on
+IMAGE_TOPICS = ("/camera/image", "/camera/calibration_image")
 METADATA_NAMES = ("run", "rig", "hand", "calibration")
 LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
 
@@ -172,13 +177,79 @@ def image_json(gray: np.ndarray, t_ns: int, frame_id: str = "camera") -> bytes:
     return head[:-1].encode() + b',"data":"' + _b64encode(gray.data) + b'"}'
 
 
+def raw_image_schema() -> bytes:
+    """The official protobuf schema of ``foxglove.RawImage`` (a FileDescriptorSet, from the
+    Foxglove SDK): the schema record of a v3 file's image channels."""
+    from foxglove.messages import RawImage
+
+    return RawImage.get_schema().data
+
+
+def image_protobuf(gray: np.ndarray | None, t_ns: int, frame_id: str = "camera", **fields) -> bytes:
+    """A ``foxglove.RawImage`` mono8 message in protobuf (format v3) for a uint8 (rows, cols)
+    frame, encoded by the Foxglove SDK. ``gray=None``: a message of ``fields`` only (width,
+    height, step, encoding, data) — what a broken camera may send."""
+    from foxglove.messages import RawImage, Timestamp
+
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    if gray is not None:
+        gray = np.ascontiguousarray(gray, dtype=np.uint8)
+        if gray.ndim != 2:
+            raise ValueError(f"image must be 2-D mono8, got shape {gray.shape}")
+        rows, cols = gray.shape
+        fields = {"width": cols, "height": rows, "encoding": "mono8", "step": cols, "data": gray.tobytes()}
+    data = fields.get("data", b"")
+    return RawImage(timestamp=Timestamp(sec, nsec), frame_id=frame_id, width=int(fields.get("width", 0)),
+                    height=int(fields.get("height", 0)), encoding=str(fields.get("encoding", "")),
+                    step=int(fields.get("step", 0)),
+                    data=data.encode() if isinstance(data, str) else bytes(data)).encode()
+
+
+_PROTO_CLASSES: dict[bytes, type] = {}
+
+
+def _raw_image_class(schema_data: bytes):
+    """The protobuf message class of ``foxglove.RawImage`` from a file's own schema record
+    (a FileDescriptorSet), built once per schema."""
+    cls = _PROTO_CLASSES.get(schema_data)
+    if cls is None:
+        from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+        pool = descriptor_pool.DescriptorPool()
+        for f in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
+            pool.Add(f)
+        cls = _PROTO_CLASSES[schema_data] = message_factory.GetMessageClass(
+            pool.FindMessageTypeByName("foxglove.RawImage"))
+    return cls
+
+
+def image_from_protobuf(raw: bytes, schema_data: bytes | None = None) -> tuple[dict, np.ndarray]:
+    """Decode a protobuf ``foxglove.RawImage`` (format v3) with the protobuf runtime and the
+    file's own schema (default: the SDK's). Returns ``(fields without data, image)`` like
+    :func:`image_from_json`; raises ValueError on a bad message."""
+    from google.protobuf.message import DecodeError
+
+    try:
+        msg = _raw_image_class(schema_data or raw_image_schema()).FromString(raw)
+    except DecodeError as exc:
+        raise ValueError(f"not a protobuf foxglove.RawImage ({exc})") from None
+    head = {"timestamp": {"sec": int(msg.timestamp.seconds), "nsec": int(msg.timestamp.nanos)},
+            "frame_id": msg.frame_id, "width": int(msg.width), "height": int(msg.height),
+            "encoding": msg.encoding, "step": int(msg.step)}
+    return head, image_from_message({**head, "data": msg.data})
+
+
 def image_from_message(msg: dict) -> np.ndarray:
-    """The uint8 frame of a RawImage mono8 message (a bad message raises ValueError)."""
+    """The uint8 frame of a RawImage mono8 message (a bad message raises ValueError): ``data``
+    base64 (JSON, format v1–v2) or the raw pixels (protobuf, v3: bytes of exactly step × height)."""
     if msg.get("encoding") != "mono8":
         raise ValueError(f"image encoding {msg.get('encoding')!r} is not mono8")
     w, h, step = int(msg["width"]), int(msg["height"]), int(msg["step"])
     data = msg["data"]
-    raw = _b64decode(data.encode("ascii") if isinstance(data, str) else data, validate=True)
+    if isinstance(data, (bytes, bytearray, memoryview)) and len(data) == step * h and step * h > 0:
+        raw = data                      # raw pixels (a base64 text is never as long as its bytes)
+    else:
+        raw = _b64decode(data.encode("ascii") if isinstance(data, str) else data, validate=True)
     if step < w or len(raw) < step * h:
         raise ValueError(f"image data has {len(raw)} bytes, expected {step}x{h}")
     return np.frombuffer(raw, np.uint8, count=step * h).reshape(h, step)[:, :w]

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from lmee.errors import InputError
-from lmee.runfile.schema import (CHUNK_SIZE, FORMAT_VERSION, LEVEL_ERROR, LEVEL_INFO, PROFILE, SCHEMAS, TOPICS,
-                                 _stamp, failed_path_for, final_path_for, image_json, part_path_for)
+from lmee.runfile.schema import (CHUNK_SIZE, FORMAT_VERSION, IMAGE_TOPICS, LEVEL_ERROR, LEVEL_INFO, PROFILE,
+                                 SCHEMAS, TOPICS, _stamp, failed_path_for, final_path_for, image_protobuf,
+                                 part_path_for, raw_image_schema, stamp_ns)
 
 log = logging.getLogger(__name__)
 
@@ -171,10 +172,15 @@ class RunWriter:
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema = SCHEMAS[topic]
-            sid = self._writer.register_schema(schema["title"], "jsonschema",
-                                               json.dumps(schema, sort_keys=True).encode())
-            cid = self._writer.register_channel(topic, "json", sid, {"lmee_format_version": str(FORMAT_VERSION)})
+            meta = {"lmee_format_version": str(FORMAT_VERSION)}
+            if topic in IMAGE_TOPICS:         # v3: the official protobuf schema, binary pixels
+                sid = self._writer.register_schema("foxglove.RawImage", "protobuf", raw_image_schema())
+                cid = self._writer.register_channel(topic, "protobuf", sid, meta)
+            else:
+                schema = SCHEMAS[topic]
+                sid = self._writer.register_schema(schema["title"], "jsonschema",
+                                                   json.dumps(schema, sort_keys=True).encode())
+                cid = self._writer.register_channel(topic, "json", sid, meta)
             self._channels[topic] = cid
         return cid
 
@@ -204,15 +210,24 @@ class RunWriter:
         Thread-safe (the hand logs received CAN frames from its bus thread).
         """
         t = self._clock() if t_ns is None else int(t_ns)
+        if topic in IMAGE_TOPICS:           # an image message given as fields (protobuf in v3)
+            fields = {k: v for k, v in message.items() if k not in ("timestamp", "frame_id")}
+            own = stamp_ns(message, t)
+            self._log_bytes(topic, image_protobuf(None, own, message.get("frame_id", "camera"), **fields), t)
+            return
         if "timestamp" not in message:
             message = {"timestamp": _stamp(t), **message}
         self._log_bytes(topic, json.dumps(message, separators=(",", ":")).encode(), t)
 
     def log_image(self, gray: np.ndarray, t_ns: int | None = None, topic: str = "/camera/image",
                   frame_id: str = "camera") -> None:
-        """Record a mono8 frame as ``foxglove.RawImage`` (:func:`image_json`)."""
+        """Record a mono8 frame as ``foxglove.RawImage``, protobuf (:func:`image_protobuf`).
+        The encoding runs in the caller's thread (a copy of the pixels: the caller may reuse
+        its buffer)."""
+        if topic not in IMAGE_TOPICS:
+            raise ValueError(f"{topic!r} is not an image topic ({', '.join(IMAGE_TOPICS)})")
         t = self._clock() if t_ns is None else int(t_ns)
-        self._log_bytes(topic, image_json(gray, t, frame_id), t)
+        self._log_bytes(topic, image_protobuf(gray, t, frame_id), t)
 
     def log_event(self, kind: str, message: str = "", t_ns: int | None = None, level: int = LEVEL_INFO,
                   file: str | None = None, line: int | None = None, **fields) -> None:

@@ -24,7 +24,7 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
                               calibrate_checkerboard, calibrate_from_marker)
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
-from lmee.runfile import RunFileError, RunReader, image_from_json, stamp_ns
+from lmee.runfile import RunFileError, RunReader, stamp_ns
 from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
 
 log = logging.getLogger(__name__)
@@ -179,7 +179,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
             pose = (math.nan, math.nan, math.nan)
             t_frame = t
             try:
-                head, img = image_from_json(raw)
+                head, img = reader.image(topic, raw)
                 t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
 
                 chooser.board, chooser.metadata = board, reader.metadata     # as read so far
@@ -210,7 +210,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
                 held[-1]["seconds"] = (t - held[-1]["t_ns"]) / 1e9
         elif topic == "/camera/calibration_image" and want_board and board is None:
             try:
-                board = image_from_json(raw)[1].copy()
+                board = reader.image(topic, raw)[1].copy()
             except (ValueError, KeyError, TypeError):
                 log.warning("%s: calibration frame is undecodable", path)
     if not reader.complete:

@@ -5,7 +5,7 @@ import _source_tree  # noqa: F401  (first: lmee from this source tree)
 from lmee.analysis.endpoints import contact_frames
 from lmee.plots import plot_contact_sheet
 from lmee.provenance import provenance_line
-from lmee.runfile import RunReader, image_from_json
+from lmee.runfile import RunReader
 from lmee.tables import read_table
 from lmee.vision.blob import VisionSettings, blob_outline, blob_region
 from lmee.workflow import script_setup
@@ -15,10 +15,11 @@ pose, sim = read_table(snakemake.input.poses), read_table(snakemake.input.sim)
 chosen = contact_frames(pose, sim)
 want = {c["frame"] for c in chosen}
 images, k = {}, 0
-for topic, _, raw, _ in RunReader(snakemake.input.run).records():
+reader = RunReader(snakemake.input.run)
+for topic, _, raw, _ in reader.records():
     if topic == "/camera/image":
         if k in want:
-            images[k] = image_from_json(raw)[1].copy()
+            images[k] = reader.image(topic, raw)[1].copy()
         k += 1
 vision = VisionSettings(**dict(snakemake.params.vision))
 frames = []

@@ -1,0 +1,121 @@
+"""Benchmark: run format v3 (camera frames as protobuf foxglove.RawImage) against v2 (JSON
+with base64), at the same content, side by side in one run.
+
+A run recorded now (v3) is rewritten as v2 — every record the same, the camera messages
+re-encoded as v2 wrote them (``lmee.runfile.image_json``, the JSON schema) — and both are
+measured: file size, whole-run extraction (frames/s, decode included; best of 3), and the
+peak memory of ``lmee extract`` in a fresh process. The run: ``--run FILE`` (any v3 run,
+e.g. results/paper/runs/*.mcap once recorded by this lmee), else one recorded here on the
+simulated rig (4.8 deg, 0.5 deg basic motions, a frame per motion, camera noise on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def record(path: Path) -> Path:
+    subprocess.run([sys.executable, "-m", "lmee.cli", "rig", "run", "--rig", "sim", "--grasp-angle", "4.8",
+                    "--step", "0.5", "--set", "sim.speed=50", "--set", "can.channel=lmee-bench-runfile",
+                    "-o", str(path)], check=True, capture_output=True, timeout=600)
+    return path
+
+
+def as_v2(src: Path, dst: Path) -> None:
+    """The same run in format v2: camera frames as JSON RawImage with base64 pixels."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from lmee.runfile import IMAGE_TOPICS, SCHEMAS, image_from_protobuf, image_json
+    from lmee.runfile.schema import CHUNK_SIZE
+
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        r = make_reader(f)
+        header = r.get_header()
+        w = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile=header.profile, library=header.library)
+        chans = {}
+        for schema, ch, m in r.iter_messages(log_time_order=False):
+            if ch.topic not in chans:
+                meta = {**ch.metadata, "lmee_format_version": "2"}
+                if ch.topic in IMAGE_TOPICS:
+                    s = SCHEMAS[ch.topic]
+                    sid = w.register_schema(s["title"], "jsonschema", json.dumps(s, sort_keys=True).encode())
+                    chans[ch.topic] = w.register_channel(ch.topic, "json", sid, meta)
+                else:
+                    sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                    chans[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sid, meta)
+            data = m.data
+            if ch.topic in IMAGE_TOPICS:
+                head, img = image_from_protobuf(m.data, schema.data)
+                t = head["timestamp"]["sec"] * 1_000_000_000 + head["timestamp"]["nsec"]
+                data = image_json(img, t, head["frame_id"])
+            w.add_message(chans[ch.topic], log_time=m.log_time, data=data, publish_time=m.publish_time,
+                          sequence=m.sequence)
+        for md in r.iter_metadata():
+            values = dict(md.metadata)
+            if md.name == "run":
+                values["format_version"] = "2"
+            w.add_metadata(md.name, values)
+        w.finish()
+
+
+def extract_fps(path: Path) -> tuple[float, object]:
+    from lmee.vision.extract import extract_poses
+
+    best, res = 0.0, None
+    for _ in range(3):
+        t0 = time.perf_counter()
+        res = extract_poses(path)
+        best = max(best, res.frames / (time.perf_counter() - t0))
+    return best, res
+
+
+def peak_mb(path: Path) -> float:
+    """Peak resident memory of `lmee extract` on the file, in a fresh process."""
+    with tempfile.TemporaryDirectory() as d:
+        # VmHWM (the process's own peak; ru_maxrss would carry the parent's over the fork)
+        code = ("import sys; from lmee.cli import main; rc = main(['extract', sys.argv[1], '-o', sys.argv[2]]);"
+                "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])")
+        p = subprocess.run([sys.executable, "-c", code, str(path), os.path.join(d, "p.csv")], capture_output=True,
+                           text=True, check=True, timeout=600)
+        return int(p.stdout.strip().splitlines()[-1]) / 1024
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, help="a v3 run file (default: record one on the simulated rig)")
+    a = ap.parse_args(argv)
+    import cv2
+    cv2.setNumThreads(1)
+    with tempfile.TemporaryDirectory() as d:
+        v3 = a.run or record(Path(d) / "v3.mcap")
+        v2 = Path(d) / "v2.mcap"
+        as_v2(v3, v2)
+        s3, s2 = v3.stat().st_size, v2.stat().st_size
+        f3, r3 = extract_fps(v3)
+        f2, r2 = extract_fps(v2)
+        same = r3.table.drop(columns=["reason"]).equals(r2.table.drop(columns=["reason"]))
+        print(f"run: {r3.frames} frames of 640x480 mono8 ({'given' if a.run else 'recorded here'}), load "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        print(f"file size      v2 {s2 / 2**20:7.1f} MiB   v3 {s3 / 2**20:7.1f} MiB   v3/v2 {s3 / s2:5.2f}  "
+              f"({100 * (1 - s3 / s2):.0f} % smaller; goal >= 25 %)")
+        print(f"extraction     v2 {f2:7.0f} fr/s   v3 {f3:7.0f} fr/s   v3/v2 {f3 / f2:5.2f}x  (goal >= 2x); "
+              f"the same pose tables: {same}")
+        m3, m2 = peak_mb(v3), peak_mb(v2)
+        print(f"peak memory of lmee extract   v2 {m2:6.0f} MB   v3 {m3:6.0f} MB  (goal <= 200 MB)")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(REPO))
+    main()
