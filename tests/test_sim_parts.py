@@ -89,3 +89,25 @@ def test_a_workflow_script_logs_to_its_rule_log_and_bad_input_is_one_line(tmp_pa
     assert capsys.readouterr().err == "lmee: error: x.mcap: unreadable MCAP header\n"
     text = log.read_text()
     assert "lmee.test: extracting" in text and "x.mcap: unreadable MCAP header" in text and "Traceback" not in text
+
+
+def test_the_compiled_scene_renders_the_same_bits_as_numpy():
+    """The simulated camera draws the object and its marker with a compiled loop
+    (hardware.sim.camera._shapes); it must equal the NumPy expression it replaced, bit for bit,
+    at any pose (so recorded runs do not change with it)."""
+    import math
+
+    import numpy as np
+
+    from hardware.sim import camera as C
+
+    cam, sc = C.PinholeCamera(), C.Scene()
+    X, Y, fp = cam.plane_points
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        x, y, th = rng.uniform(-30, 30), 82 + rng.uniform(-5, 5), math.radians(rng.uniform(-60, 60))
+        r0, c0 = rng.integers(0, 200), rng.integers(0, 300)
+        args = (X[r0:r0 + 250, c0:c0 + 300], Y[r0:r0 + 250, c0:c0 + 300], x + 1.5, y - 2.0, x, y, math.cos(th),
+                math.sin(th), float(fp), sc.object_mm, 40.0, 20.0, sc.background, sc.object_level - sc.background,
+                sc.marker_level)
+        assert np.array_equal(C._shapes()(*args), C.shapes_numpy(*args))
