@@ -2,6 +2,7 @@
 
 
 rule compare:
+    priority: 5
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         sims=[sim_file(a) for a in ANGLES],
@@ -43,6 +44,7 @@ rule accuracy:
 
 
 rule identify:
+    priority: 10
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         params=config["params"],
@@ -82,7 +84,9 @@ rule sensitivity:
         "../envs/lmee.yaml"
     log:
         f"{R}/logs/sensitivity.log",
-    threads: 2
+    # one core: it needs no run, so it fills the gaps while the hand records (with two it
+    # waited for both cores, which the campaign's end gives first: 9 s on its critical path)
+    threads: 1
     resources:
         mem_mb=2000,
         runtime=20,

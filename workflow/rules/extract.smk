@@ -2,6 +2,7 @@
 
 
 rule extract:
+    priority: 10       # on the campaign's critical path (identify, compare); contact sheets and truth wait
     input:
         run=run_file,
     output:

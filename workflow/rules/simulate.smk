@@ -22,6 +22,7 @@ rule simulate:
 
 
 rule simulate_fitted:
+    priority: 10
     # the same simulation with the hand identified from the runs (fit.json), once for the
     # figures and the summary
     input:
