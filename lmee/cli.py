@@ -79,6 +79,17 @@ def _cmd_appendix(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (a bad one is argparse's one-line usage error)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be at least 1")
+    return n
+
+
 def _cmd_extract(args: argparse.Namespace) -> int:
     from lmee.vision.extract import extract_poses, load_extract_settings
     from lmee.model.params import parse_overrides
@@ -88,7 +99,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     if out.parent and not out.parent.exists():
         raise InputError(f"{out}: output directory {out.parent} does not exist")
     progress = progress_printer(f"extract {Path(args.run).name}")
-    res = extract_poses(args.run, settings, progress=progress)
+    res = extract_poses(args.run, settings, progress=progress, workers=args.workers)
     if progress is not None and sys.stderr.isatty():
         sys.stderr.write("\n")
     from lmee.vision.extract import write_poses
@@ -228,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     ext.add_argument("--config", metavar="FILE", help="YAML with vision/marker/calibration sections")
     ext.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a setting, e.g. --set vision.threshold=120 (repeatable)")
+    ext.add_argument("--workers", type=_positive_int, default=min(os.cpu_count() or 1, 4), metavar="N",
+                     help="processes measuring a finished run's frames (default: the cores, at most 4; the table "
+                          "is the same with 1)")
     ext.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="output table")
     ext.set_defaults(func=_cmd_extract)
 

@@ -24,13 +24,14 @@ def synthetic_poses(n: int = 30):
 
 def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: int = 0,
                         board=(9, 7, 8.0), bad: dict | None = None, chunk_size: int = 1 << 20,
-                        metadata: dict | None = None, next_state_ns: int | None = None):
+                        metadata: dict | None = None, next_state_ns: int | None = None, events: dict | None = None):
     """Write a run file: a checkerboard frame, then per pose a joint command/state and a frame.
 
     ``next_state_ns``: also log the *next* pose's joint state that many ns after each frame
     (nearer in time than the frame's own, as when the next move is quick).
 
-    ``bad`` maps frame index → 'black' | 'white' | 'empty' to spoil a frame.
+    ``bad`` maps frame index → 'black' | 'white' | 'empty' to spoil a frame; ``events`` frame
+    index → [(kind, message, fields)] logged on /rig/event just before it (e.g. a hold).
     Returns the final path.
     """
     cam = camera or PinholeCamera()
@@ -50,6 +51,8 @@ def write_synthetic_run(path, poses, camera: PinholeCamera | None = None, seed: 
             w.log("/hand/joint_command", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i, "op": op,
                                           "cycle": 0, "step": i}, t - 2000)
             w.log("/hand/joint_state", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i}, t - 500)
+            for kind, message, fields in (events or {}).get(i, ()):
+                w.log_event(kind, message, t - 400, **fields)
             img = render_marker(cam, x, y, th, rng=rng)
             kind = bad.get(i)
             if kind == "black":

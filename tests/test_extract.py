@@ -124,6 +124,36 @@ def test_unfinished_run_is_extracted_up_to_its_last_chunk(run_file, tmp_path):
     np.testing.assert_allclose(res.table["x_mm"], full["x_mm"][: res.frames])
 
 
+def test_workers_give_the_same_table_as_one_process(tmp_path, monkeypatch, capsys):
+    """``workers`` > 1 measures a finished file's chunks in forked processes: the table, the
+    bad frames, the suspensions (a hold cut by the parts' boundaries included), the run's keys
+    and the calibration are those of one process; an unfinished file is read in one."""
+    import lmee.vision.extract as ex
+
+    monkeypatch.setattr(ex, "PARALLEL_MIN_FRAMES", 1)
+    holds = {6: [("suspended", "interlock open", {"step": 6})], 19: [("resumed", "", {})],
+             25: [("suspended", "camera dark", {"step": 25})], 26: [("resumed", "", {})]}
+    path = write_synthetic_run(tmp_path / "many-chunks.mcap", synthetic_poses(32), bad={3: "black", 20: "empty"},
+                               chunk_size=64 * 1024, events=holds)
+    one, two = extract_poses(path), extract_poses(path, workers=2)
+    plan = ex.RunReader(path).chunk_plan()
+    assert len(plan[0]) > 16                                    # parts of several chunks each
+    assert one.table.equals(two.table) and one.frames == 32 and one.ok_frames == 30
+    assert one.bad_reasons == two.bad_reasons and one.run == two.run and two.complete
+    assert [h["seconds"] for h in one.suspensions] == pytest.approx([13 * 0.033333333, 0.033333333], rel=1e-6)
+    assert one.suspensions == two.suspensions
+    np.testing.assert_array_equal(one.calibration.homography, two.calibration.homography)
+    cut = tmp_path / "cut.part.mcap"                            # no summary: one process, the same rows
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    part = extract_poses(cut, workers=2)
+    assert not part.complete and part.table.equals(one.table.iloc[: part.frames])
+    out = tmp_path / "p.csv"
+    assert main(["extract", str(path), "--workers", "2", "-o", str(out)]) == 0
+    got = pd.read_csv(out)                                      # the CLI's table, with two processes
+    np.testing.assert_allclose(got["x_mm"], one.table["x_mm"], rtol=1e-8)      # (9 digits in the CSV)
+    assert list(got["ok"]) == list(one.table["ok"])
+
+
 def test_settings_validation_names_the_key():
     with pytest.raises(ConfigError, match="vision.nope"):
         settings_from_mapping({"vision": {"nope": 1}})

@@ -228,11 +228,95 @@ class RunReader:
                                    f"{ch.message_encoding} ({exc})") from None
             yield RunMessage(topic, t, data)
 
+    def chunk_plan(self):
+        """For a finished file with a summary: its chunks in file order (``ChunkIndex``) and
+        its metadata records with their offsets, for reading parts of the file on their own
+        (:meth:`chunk_records`; ``lmee extract --workers``). None when the file has no
+        summary or chunk index (an unfinished file: read it with :meth:`records`). Fills
+        the channels, schemas and metadata from the summary (and refuses a newer format)."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.reader import SeekingReader
+        from mcap.records import Metadata
+
+        try:
+            with open(self.path, "rb") as f:
+                summary = SeekingReader(f, record_size_limit=max(self.size, 1024)).get_summary()
+                if summary is None or not summary.chunk_indexes:
+                    return None
+                metadata = []
+                for idx in summary.metadata_indexes:
+                    f.seek(idx.offset + 1 + 8)                 # the opcode and the record's length
+                    metadata.append((idx.offset, Metadata.read(ReadDataStream(f))))
+        except _READ_ERRORS:
+            return None
+        st = self._state
+        st.channels.update(summary.channels)
+        st.by_topic.update({c.topic: c for c in summary.channels.values()})
+        st.schemas.update(summary.schemas)
+        metadata.sort(key=lambda m: m[0])
+        for _, rec in metadata:                  # what a whole scan would have read
+            st.metadata[rec.name] = _decode_metadata(rec.metadata)
+            self._check_version(rec)
+        st.complete = True
+        return sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset), metadata
+
+    def metadata_before(self, plan, offset: int) -> dict:
+        """The run's metadata records as a linear scan has read them at ``offset``."""
+        return {m.name: _decode_metadata(m.metadata) for off, m in plan[1] if off < offset}
+
+    def chunk_records(self, chunks, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes, object]]:
+        """``(topic, log_time_ns, raw bytes, message record)`` of the given chunks (from
+        :meth:`chunk_plan`), in file order, CRCs checked; only ``topics`` when given (their
+        messages found by the chunks' message indexes, the others not parsed). A damaged
+        chunk raises :class:`RunFileError` naming the file."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+        from mcap.records import Chunk, Message, MessageIndex
+
+        st = self._state
+        wanted = None if topics is None else {cid for cid, c in st.channels.items() if c.topic in set(topics)}
+        with open(self.path, "rb") as f:
+            for ci in chunks:
+                try:
+                    f.seek(ci.chunk_start_offset + 1 + 8)
+                    chunk = Chunk.read(ReadDataStream(f))
+                    if wanted is None:
+                        for rec in breakup_chunk(chunk, validate_crc=True):
+                            if isinstance(rec, Message):
+                                yield st.channels[rec.channel_id].topic, rec.log_time, rec.data, rec
+                        continue
+                    offsets = []
+                    for cid, off in ci.message_index_offsets.items():
+                        if cid in wanted:
+                            f.seek(off + 1 + 8)
+                            offsets += [o for _, o in MessageIndex.read(ReadDataStream(f)).records]
+                    stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
+                    data = stream.read(chunk.uncompressed_size)
+                    for off in sorted(offsets):
+                        rs = ReadDataStream(_View(data, off + 1))
+                        rec = Message.read(rs, rs.read8())
+                        yield st.channels[rec.channel_id].topic, rec.log_time, rec.data, rec
+                except _READ_ERRORS as exc:
+                    raise RunFileError(f"{self.path}: corrupt chunk at offset {ci.chunk_start_offset} "
+                                       f"({_describe(exc)})") from None
+
     def scan(self) -> "RunReader":
         """Read the whole file once (metadata, completeness); returns self."""
         for _ in self.records():
             pass
         return self
+
+
+class _View:
+    """A read-only file-like view of ``data`` from ``start`` (for ReadDataStream)."""
+
+    def __init__(self, data: bytes, start: int):
+        self._m, self._pos = memoryview(data), start
+
+    def read(self, n: int) -> bytes:
+        out = self._m[self._pos:self._pos + n]
+        self._pos += n
+        return bytes(out)
 
 
 def _prefetched(records: Iterator, depth: int = 64) -> Iterator:

@@ -150,9 +150,108 @@ def _bad_frame(reason: str) -> BlobMeasurement:
     return BlobMeasurement(math.nan, math.nan, math.nan, 0, False, reason)
 
 
+class _Frames:
+    """What extraction gathers from a run's records, in file order: each frame's time,
+    measurement and absolute pose, the joint read-backs, the op_start events and the holds.
+    Fed record by record (:meth:`feed`) from a linear scan or from a run of chunks; the
+    parts of a file read apart are joined in file order (:meth:`extend`)."""
+
+    def __init__(self, reader: RunReader, settings: ExtractSettings, chooser: CalibrationChooser):
+        self.reader, self.s, self.chooser = reader, settings, chooser
+        self.want_board = settings.calibration.source in ("auto", "checkerboard")
+        self.times, self.blobs, self.poses = [], [], []
+        self.joint_t, self.joint_r, self.joint_l = [], [], []
+        self.ev_t, self.ev_op, self.ev_cycle = [], [], []
+        self.held: list[dict] = []
+        self.resumed_first = None      # a part's resume of a hold that began in an earlier part
+        self.board = None
+        self.t_first = None
+
+    def feed(self, topic: str, t: int, raw: bytes, metadata: Mapping) -> None:
+        reader = self.reader
+        if self.t_first is None or t < self.t_first:
+            self.t_first = t
+        if topic == "/camera/image":
+            pose = (math.nan, math.nan, math.nan)
+            t_frame = t
+            try:
+                head, img = reader.image(topic, raw)
+                t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
+                self.chooser.board, self.chooser.metadata = self.board, metadata     # as read so far
+                m, pose, _ = measure_frame(img, self.s.vision, self.chooser)
+            except (ValueError, KeyError, TypeError) as exc:
+                m = _bad_frame(f"undecodable frame ({exc})")
+            self.times.append(t_frame)
+            self.blobs.append(m)
+            self.poses.append(pose)
+        elif topic == "/hand/joint_state":
+            d = _json(raw, reader, topic)
+            self.joint_t.append(stamp_ns(d, t))
+            self.joint_r.append(float(d.get("theta_r_deg", math.nan)))
+            self.joint_l.append(float(d.get("theta_l_deg", math.nan)))
+        elif topic == "/rig/event":
+            d = _json(raw, reader, topic)
+            t = stamp_ns(d, t)
+            if d.get("kind") == "op_start":
+                self.ev_t.append(t)
+                self.ev_op.append(int(d.get("op", 0)))
+                self.ev_cycle.append(int(d.get("cycle", 0)))
+            elif d.get("kind") == "suspended":
+                self.held.append({"t_ns": t, "step": d.get("step"), "reason": d.get("message", ""), "seconds": None})
+            elif d.get("kind") == "resumed":
+                if self.held and self.held[-1]["seconds"] is None:
+                    self.held[-1]["seconds"] = (t - self.held[-1]["t_ns"]) / 1e9
+                elif not self.held and self.resumed_first is None:
+                    self.resumed_first = t
+        elif topic == "/camera/calibration_image" and self.want_board and self.board is None:
+            try:
+                self.board = reader.image(topic, raw)[1].copy()
+            except (ValueError, KeyError, TypeError):
+                log.warning("%s: calibration frame is undecodable", reader.path)
+
+    _LISTS = ("times", "blobs", "poses", "joint_t", "joint_r", "joint_l", "ev_t", "ev_op", "ev_cycle")
+
+    def part(self) -> dict:
+        """What this part gathered, to send back from a worker process."""
+        return {**{k: getattr(self, k) for k in self._LISTS}, "held": self.held, "t_first": self.t_first,
+                "resumed_first": self.resumed_first}
+
+    def extend(self, part: dict) -> None:
+        """Append a later part of the file (:meth:`part`)."""
+        for k in self._LISTS:
+            getattr(self, k).extend(part[k])
+        r = part["resumed_first"]                   # a hold that the parts' boundary cut in two
+        if r is not None and self.held and self.held[-1]["seconds"] is None:
+            self.held[-1]["seconds"] = (r - self.held[-1]["t_ns"]) / 1e9
+        self.held.extend(part["held"])
+        if part["t_first"] is not None and (self.t_first is None or part["t_first"] < self.t_first):
+            self.t_first = part["t_first"]
+
+
+#: the topics extraction reads (a part read apart skips the rest: CAN frames, commands, truth)
+_TOPICS = ("/camera/image", "/hand/joint_state", "/rig/event", "/camera/calibration_image")
+#: a file with fewer frames than this is extracted in one process (the workers' start costs more)
+PARALLEL_MIN_FRAMES = 200
+_WORKER: dict = {}
+
+
+def _extract_part(chunks) -> dict:
+    """A worker process's share: its chunks measured with the parent's settings and decided
+    calibration (inherited over fork, not pickled)."""
+    w = _WORKER
+    frames = _Frames(w["reader"], w["settings"], w["chooser"])
+    for topic, t, raw, _ in w["reader"].chunk_records(chunks, topics=_TOPICS):
+        frames.feed(topic, t, raw, w["metadata"])
+    return frames.part()
+
+
 def extract_poses(path, settings: ExtractSettings | None = None,
-                  progress: Callable[[int, int | None], None] | None = None) -> ExtractResult:
+                  progress: Callable[[int, int | None], None] | None = None, workers: int = 1) -> ExtractResult:
     """Extract the object's path from a run file (see the module docstring).
+
+    ``workers`` > 1: a finished file's chunks are measured in that many processes (after
+    the calibration is decided on its first usable frame, in this one); the result is the
+    same table as with one. Unfinished files and short runs are read in one process.
 
     Raises :class:`RunFileError` for foreign or corrupt files and
     :class:`CalibrationError` when no calibration can be made.
@@ -163,56 +262,21 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     reader = RunReader(path)
     expected = reader.expected_counts() or {}
     total = expected.get("/camera/image")
-    want_board = s.calibration.source in ("auto", "checkerboard")
-    times, blobs, poses = [], [], []
-    joint_t, joint_r, joint_l = [], [], []
-    ev_t, ev_op, ev_cycle = [], [], []
-    held: list[dict] = []
-    board = None
-    cal: Calibration | None = None
     chooser = CalibrationChooser(s, where=str(path))
-    t_first = None
-    for topic, t, raw, _ in reader.records():
-        if t_first is None or t < t_first:
-            t_first = t
-        if topic == "/camera/image":
-            pose = (math.nan, math.nan, math.nan)
-            t_frame = t
-            try:
-                head, img = reader.image(topic, raw)
-                t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
-
-                chooser.board, chooser.metadata = board, reader.metadata     # as read so far
-                m, pose, _ = measure_frame(img, s.vision, chooser)
-                cal = chooser.calibration
-            except (ValueError, KeyError, TypeError) as exc:
-                m = _bad_frame(f"undecodable frame ({exc})")
-            times.append(t_frame)
-            blobs.append(m)
-            poses.append(pose)
-            if progress is not None:
-                progress(len(blobs), total)
-        elif topic == "/hand/joint_state":
-            d = _json(raw, reader, topic)
-            joint_t.append(stamp_ns(d, t))
-            joint_r.append(float(d.get("theta_r_deg", math.nan)))
-            joint_l.append(float(d.get("theta_l_deg", math.nan)))
-        elif topic == "/rig/event":
-            d = _json(raw, reader, topic)
-            t = stamp_ns(d, t)
-            if d.get("kind") == "op_start":
-                ev_t.append(t)
-                ev_op.append(int(d.get("op", 0)))
-                ev_cycle.append(int(d.get("cycle", 0)))
-            elif d.get("kind") == "suspended":
-                held.append({"t_ns": t, "step": d.get("step"), "reason": d.get("message", ""), "seconds": None})
-            elif d.get("kind") == "resumed" and held and held[-1]["seconds"] is None:
-                held[-1]["seconds"] = (t - held[-1]["t_ns"]) / 1e9
-        elif topic == "/camera/calibration_image" and want_board and board is None:
-            try:
-                board = reader.image(topic, raw)[1].copy()
-            except (ValueError, KeyError, TypeError):
-                log.warning("%s: calibration frame is undecodable", path)
+    frames = _Frames(reader, s, chooser)
+    plan = reader.chunk_plan() if workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES else None
+    if plan is None:
+        for topic, t, raw, _ in reader.records():
+            n = len(frames.blobs)
+            frames.feed(topic, t, raw, reader.metadata)
+            if progress is not None and len(frames.blobs) > n:
+                progress(len(frames.blobs), total)
+    else:
+        _extract_in_parts(reader, plan, frames, workers, progress, total)
+    times, blobs, poses = frames.times, frames.blobs, frames.poses
+    joint_t, joint_r, joint_l = frames.joint_t, frames.joint_r, frames.joint_l
+    ev_t, ev_op, ev_cycle, held = frames.ev_t, frames.ev_op, frames.ev_cycle, frames.held
+    board, cal, t_first = frames.board, chooser.calibration, frames.t_first
     if not reader.complete:
         log.warning("%s: run file is unfinished (%s); extracted the %d frames of its complete part",
                     path, reader.problem or "no footer", len(blobs))
@@ -252,6 +316,41 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     suspensions = [{"t_s": (h.pop("t_ns") - t0) / 1e9, **h} for h in held]
     return ExtractResult(table, cal, reader.complete, reader.problem, len(blobs), int(ok.sum()), reasons,
                          {k: run[k] for k in RUN_KEYS if k in run}, suspensions)
+
+
+def _extract_in_parts(reader: RunReader, plan, frames: _Frames, workers: int, progress, total) -> None:
+    """:func:`extract_poses` over a finished file's chunks: in this process until the
+    calibration is decided (the first usable frame, with the metadata a linear scan would
+    have read by then), the rest in ``workers`` forked processes, joined in file order."""
+    import multiprocessing
+
+    chunks, _ = plan
+    k = 0
+    while k < len(chunks) and frames.chooser.calibration is None:
+        md = reader.metadata_before(plan, chunks[k].chunk_start_offset)
+        for topic, t, raw, _ in reader.chunk_records([chunks[k]]):
+            frames.feed(topic, t, raw, md)
+        k += 1
+    if progress is not None:
+        progress(len(frames.blobs), total)
+    rest = chunks[k:]
+    if not rest:
+        return
+    # metadata written after the calibration was decided cannot change a frame's pose: the
+    # chooser decides once (CalibrationChooser), so every later frame sees the same as here
+    n_parts = min(len(rest), 4 * workers)
+    bounds = [round(i * len(rest) / n_parts) for i in range(n_parts + 1)]
+    parts = [rest[bounds[i]:bounds[i + 1]] for i in range(n_parts)]
+    _WORKER.update(reader=reader, settings=frames.s, chooser=frames.chooser, metadata=reader.metadata_before(
+        plan, rest[0].chunk_start_offset))
+    try:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            for part in pool.imap(_extract_part, parts):
+                frames.extend(part)
+                if progress is not None:
+                    progress(len(frames.blobs), total)
+    finally:
+        _WORKER.clear()
 
 
 def _json(raw: bytes, reader: RunReader, topic: str) -> dict:

@@ -9,7 +9,7 @@ PROV = script_setup(snakemake)
 p = snakemake.params
 settings = settings_from_mapping({"vision": dict(p.vision), "marker": dict(p.marker),
                                   "calibration": dict(p.calibration)}, where="config")
-res = extract_poses(snakemake.input.run, settings)
+res = extract_poses(snakemake.input.run, settings, workers=snakemake.threads)
 write_poses(res.table, snakemake.output.poses, {**PROV, "source_run": str(snakemake.input.run)}, res.run,
             res.suspensions)
 cal = res.calibration
