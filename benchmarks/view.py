@@ -83,12 +83,15 @@ def main():
         run_protocol(cfg(2), d / "c.mcap", 4.8, step_deg=0.5)
         times["plain 2"] = time.perf_counter() - t0
         plain = (times["plain 1"] + times["plain 2"]) / 2
+        from lmee.runfile import RunReader
+        lost = sum(int(m.data.get("lost", 0)) for m in RunReader(run.path).messages(["/rig/event"])
+                   if m.data.get("kind") == "subscriber_behind")          # the runner's record of a slow view
         print(f"acquisition, {run.steps} moves and {run.frames} frames: plain {times['plain 1']:.1f} / "
               f"{times['plain 2']:.1f} s, with the live view and a client {times['live view']:.1f} s: "
               f"{100 * (times['live view'] / plain - 1):+.1f} % (goal <= 5 %)")
         print(f"live view sent {counter['bytes'] / 1e6:.1f} MB in {times['live view']:.1f} s = "
               f"{counter['bytes'] / times['live view'] / 1e6:.2f} MB/s at 10 images/s "
-              f"({live.publisher.images} images, {live.publisher.poses} poses; dropped {live.dropped} documents)")
+              f"({live.publisher.images} images, {live.publisher.poses} poses; lost {lost} documents)")
         res = review_run(run.path, d / "b.review.mcap")
         print(f"lmee review: {res['frames']} frames (every one with its image) in {res['seconds']:.2f} s = "
               f"{res['frames'] / res['seconds']:.0f} frames/s (goal >= 500)")

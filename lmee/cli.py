@@ -191,7 +191,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
     from lmee.vision.extract import load_extract_settings
     settings = load_extract_settings(args.config, parse_overrides(args.set))   # as `lmee extract` measures
     res = review_run(args.run, out, every=args.every, progress=progress_printer(f"review {Path(args.run).name}"),
-                     settings=settings, workers=args.workers)
+                     settings=settings)
     if sys.stderr.isatty():
         sys.stderr.write("\n")
     log.info("wrote %s: %d frames (%d images, %d poses) in %.1f s (%.0f frames/s)", out, res["frames"], res["images"],
@@ -290,9 +290,6 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "`lmee extract`: the review's poses are extract's)")
     rev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a vision.*, marker.* or calibration.* setting (repeatable)")
-    rev.add_argument("--workers", type=_positive_int, default=min(os.cpu_count() or 1, 4), metavar="N",
-                     help="processes measuring a finished run's frames while this one writes (default: the cores, "
-                          "at most 4; the file is the same with 1)")
     rev.set_defaults(func=_cmd_review)
 
     from lmee.lab.cli import add_parsers

@@ -277,11 +277,9 @@ class ViewPublisher:
                                            points=[Point2(x=m.cx_px - half * c_, y=m.cy_px - half * s_),
                                                    Point2(x=m.cx_px + half * c_, y=m.cy_px + half * s_)],
                                            outline_color=green, thickness=2.0))
-            if region is not None:          # (mask, x0, y0), or the outline's points measured apart
-                outline = region if isinstance(region, np.ndarray) else _outline(*region)
+            if region is not None:
                 points.append(PointsAnnotation(timestamp=_stamp(t_ns), type=PointsAnnotationType.LineLoop,
-                                               points=[Point2(x=float(u), y=float(v)) for u, v in outline],
-                                               outline_color=red, thickness=1.5))
+                                               points=_outline(*region), outline_color=red, thickness=1.5))
             label = ("x {:+.2f} mm  y {:+.2f} mm  θ {:+.2f}°".format(*rel) if rel is not None else "")
             px, py, pt = self.predicted()
             texts.append(TextAnnotation(timestamp=_stamp(t_ns), position=Point2(x=10.0, y=24.0), font_size=18.0,
@@ -295,21 +293,20 @@ class ViewPublisher:
         a.log(ImageAnnotations(circles=circles, points=points, texts=texts), log_time=t_ns)
 
 
-def _outline(mask, x0: int, y0: int) -> np.ndarray:
-    """The blob's outline points in the frame (as many as lmee.vision.extract measures apart)."""
+def _outline(mask, x0: int, y0: int, max_points: int = 200) -> list:
+    """The blob's outline as annotation points (at most ``max_points``)."""
+    from foxglove.messages import Point2
+
     from lmee.vision.blob import blob_outline
-    from lmee.vision.extract import OUTLINE_POINTS
-    return blob_outline(mask, x0, y0, OUTLINE_POINTS)
+    return [Point2(x=float(u), y=float(v)) for u, v in blob_outline(mask, x0, y0, max_points)]
 
 
-def review_run(run_path, out_path, every: int = 1, progress=None, settings=None, workers: int = 1) -> dict[str, Any]:
+def review_run(run_path, out_path, every: int = 1, progress=None, settings=None) -> dict[str, Any]:
     """``lmee review``: a Foxglove-ready file for a recorded run (only read): every
     ``every``-th frame with its annotations, and for every frame the pose, prediction,
     difference and transforms; metadata ``lmee.review``. ``settings``: the extraction's
     (:class:`lmee.vision.extract.ExtractSettings`, default its defaults), so the poses are
-    ``lmee extract``'s with the same settings. ``workers`` > 1: a finished run's frames are
-    measured in that many processes (:func:`lmee.vision.extract.measured_frames`) while this
-    one writes; the file is the same. Returns counts and timing."""
+    ``lmee extract``'s with the same settings. Returns counts and timing."""
     from pathlib import Path
 
     import queue
@@ -328,10 +325,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None,
     if out_path.resolve() == run_path.resolve():
         raise InputError(f"{out_path}: give a new name; the run file is never modified")
     reader = RunReader(run_path)
-    t0 = time.perf_counter()
-    from lmee.vision.extract import measured_frames
-    measured = measured_frames(run_path, settings, workers)     # forks: before any thread
     ctx = foxglove.Context()
+    t0 = time.perf_counter()
     tmp = out_path.with_name(f".{out_path.name}.writing")
     tmp.unlink(missing_ok=True)
     from foxglove.mcap import MCAPWriteOptions
@@ -343,8 +338,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None,
     frames = 0
     # Reading, decoding and measuring frames run in a thread ahead of the publishing (NumPy,
     # OpenCV and zstd release the GIL), in file order.
-    worker = threading.Thread(target=_review_reader, args=(reader, items, settings, measured),
-                              name="lmee-review-reader", daemon=True)
+    worker = threading.Thread(target=_review_reader, args=(reader, items, settings), name="lmee-review-reader",
+                              daemon=True)
     worker.start()
     try:
         while True:
@@ -374,8 +369,6 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None,
     finally:
         writer.close()
         worker.join(timeout=10)
-        if measured is not None:
-            measured.close()
     if not frames:
         tmp.unlink(missing_ok=True)
         from lmee.runfile import RunFileError
@@ -385,12 +378,11 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None,
     return {"frames": frames, "images": pub.images, "poses": pub.poses, "seconds": time.perf_counter() - t0}
 
 
-def _review_reader(reader, items, settings=None, measured=None) -> None:
+def _review_reader(reader, items, settings=None) -> None:
     """The review's reading thread: the run file as the runner's documents, ``(kind, log
     time, data, metadata)`` in file order, frames decoded and measured with ``settings`` and
     the calibration :func:`lmee.vision.extract.choose_calibration` picks (as ``lmee
-    extract``), or taken from ``measured`` (:func:`lmee.vision.extract.measured_frames`, one
-    per frame in file order); None at the end, an exception handed over."""
+    extract``); None at the end, an exception handed over."""
     import json as _json
 
     from lmee.runfile import stamp_ns
@@ -403,16 +395,13 @@ def _review_reader(reader, items, settings=None, measured=None) -> None:
         for topic, t, raw, _ in reader.records():
             md = reader.metadata
             if topic == "/camera/image":
-                done = next(measured) if measured is not None else None    # this frame's, measured apart
                 try:
                     head, img = reader.image(topic, raw)
                 except (ValueError, KeyError, TypeError):
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
-                if done is None:
-                    cal.metadata = md                    # the run's records as read so far
-                    done = measure_frame(img, settings.vision, cal)
-                items.put(("frame", t, {"image": img, "measured": done}, md))
+                cal.metadata = md                        # the run's records as read so far
+                items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}, md))
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
                     cal.board = reader.image(topic, raw)[1].copy()

@@ -152,21 +152,12 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
     assert run.frames > 0
 
 
-def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path, monkeypatch):
+def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path):
     from mcap.reader import make_reader
 
-    import lmee.vision.extract as ex
     from lmee.cli import main
-    from lmee.view import review_run
 
     run = run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=2.0)
-    # measured in two processes while this one writes: the same file, byte for byte
-    monkeypatch.setattr(ex, "PARALLEL_MIN_FRAMES", 1)
-    one, two = tmp_path / "one.mcap", tmp_path / "two.mcap"
-    review_run(run.path, one, workers=1)
-    review_run(run.path, two, workers=2)
-    assert one.read_bytes() == two.read_bytes() and len(ex.RunReader(run.path).chunk_plan()[0]) > 8
-    monkeypatch.undo()
     before = hashlib.sha256(run.path.read_bytes()).hexdigest()
     out = tmp_path / "r.review.mcap"
     assert main(["review", str(run.path), "-o", str(out), "--every", "3"]) == 0

@@ -25,14 +25,13 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
 from lmee.runfile import RunFileError, RunReader, stamp_ns
-from lmee.vision.blob import (BlobMeasurement, VisionSettings, blob_outline, blob_region, darkness_weights,
-                              unwrap_orientation_deg)
+from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
            "choose_calibration", "CalibrationChooser",
-           "load_extract_settings", "measure_frame", "measured_frames", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
+           "load_extract_settings", "measure_frame", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
                 "theta_obj_deg", "area_px", "ok", "reason")
@@ -157,10 +156,8 @@ class _Frames:
     Fed record by record (:meth:`feed`) from a linear scan or from a run of chunks; the
     parts of a file read apart are joined in file order (:meth:`extend`)."""
 
-    def __init__(self, reader: RunReader, settings: ExtractSettings, chooser: CalibrationChooser,
-                 outlines: bool = False):
+    def __init__(self, reader: RunReader, settings: ExtractSettings, chooser: CalibrationChooser):
         self.reader, self.s, self.chooser = reader, settings, chooser
-        self.outlines = [] if outlines else None     # each frame's blob outline (lmee review's annotation)
         self.want_board = settings.calibration.source in ("auto", "checkerboard")
         self.times, self.blobs, self.poses = [], [], []
         self.joint_t, self.joint_r, self.joint_l = [], [], []
@@ -181,11 +178,9 @@ class _Frames:
                 head, img = reader.image(topic, raw)
                 t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
                 self.chooser.board, self.chooser.metadata = self.board, metadata     # as read so far
-                m, pose, region = measure_frame(img, self.s.vision, self.chooser)
+                m, pose, _ = measure_frame(img, self.s.vision, self.chooser)
             except (ValueError, KeyError, TypeError) as exc:
-                m, region = _bad_frame(f"undecodable frame ({exc})"), None
-            if self.outlines is not None:
-                self.outlines.append(None if region is None else blob_outline(*region, max_points=OUTLINE_POINTS))
+                m = _bad_frame(f"undecodable frame ({exc})")
             self.times.append(t_frame)
             self.blobs.append(m)
             self.poses.append(pose)
@@ -219,14 +214,12 @@ class _Frames:
     def part(self) -> dict:
         """What this part gathered, to send back from a worker process."""
         return {**{k: getattr(self, k) for k in self._LISTS}, "held": self.held, "t_first": self.t_first,
-                "resumed_first": self.resumed_first, "outlines": self.outlines}
+                "resumed_first": self.resumed_first}
 
     def extend(self, part: dict) -> None:
         """Append a later part of the file (:meth:`part`)."""
         for k in self._LISTS:
             getattr(self, k).extend(part[k])
-        if self.outlines is not None:
-            self.outlines.extend(part["outlines"])
         r = part["resumed_first"]                   # a hold that the parts' boundary cut in two
         if r is not None and self.held and self.held[-1]["seconds"] is None:
             self.held[-1]["seconds"] = (r - self.held[-1]["t_ns"]) / 1e9
@@ -242,15 +235,11 @@ PARALLEL_MIN_FRAMES = 200
 _WORKER: dict = {}
 
 
-#: points of a blob's outline kept for lmee review's annotation
-OUTLINE_POINTS = 200
-
-
 def _extract_part(chunks) -> dict:
     """A worker process's share: its chunks measured with the parent's settings and decided
     calibration (inherited over fork, not pickled)."""
     w = _WORKER
-    frames = _Frames(w["reader"], w["settings"], w["chooser"], outlines=w["outlines"])
+    frames = _Frames(w["reader"], w["settings"], w["chooser"])
     for topic, t, raw, _ in w["reader"].chunk_records(chunks, topics=_TOPICS):
         frames.feed(topic, t, raw, w["metadata"])
     return frames.part()
@@ -334,7 +323,9 @@ class PartsMeasurer:
     decided (the first usable frame, with the metadata a linear scan would have read by
     then), the rest of its chunks in ``workers`` forked processes. :meth:`parts` yields
     what each part gathered (:meth:`_Frames.part`) in file order, as the workers finish
-    them; create it before any thread is started (it forks)."""
+    them; create it before any thread is started (it forks). (``lmee review`` measuring so
+    while it writes was tried and measured: no faster on two cores, since the Foxglove SDK
+    compresses each chunk inside the log call that fills it.)"""
 
     def __init__(self, reader: RunReader, plan, frames: _Frames, workers: int):
         import multiprocessing
@@ -356,7 +347,6 @@ class PartsMeasurer:
             bounds = [round(i * len(rest) / n_parts) for i in range(n_parts + 1)]
             parts = [rest[bounds[i]:bounds[i + 1]] for i in range(n_parts)]
             _WORKER.update(reader=reader, settings=frames.s, chooser=frames.chooser,
-                           outlines=frames.outlines is not None,
                            metadata=reader.metadata_before(plan, rest[0].chunk_start_offset))
             try:
                 self.pool = multiprocessing.get_context("fork").Pool(workers)
@@ -387,31 +377,6 @@ def _extract_in_parts(reader: RunReader, plan, frames: _Frames, workers: int, pr
         frames.extend(part)
         if progress is not None:
             progress(len(frames.blobs), total)
-
-
-def measured_frames(path, settings: ExtractSettings | None = None, workers: int = 2):
-    """Each frame of a finished run measured as :func:`extract_poses` measures it, in
-    ``workers`` processes: an iterator of ``(measurement, absolute pose, outline)`` in file
-    order (outline: the blob's outline points, or None), the processes started now (call it
-    before starting threads). None when the file cannot be read in parts (unfinished, or
-    too few frames) or ``workers`` is 1: measure frame by frame then."""
-    s = settings or ExtractSettings()
-    reader = RunReader(path)
-    total = (reader.expected_counts() or {}).get("/camera/image") or 0
-    plan = reader.chunk_plan() if workers > 1 and total >= PARALLEL_MIN_FRAMES else None
-    if plan is None:
-        return None
-    frames = _Frames(reader, s, CalibrationChooser(s, where=str(path)), outlines=True)
-    measurer = PartsMeasurer(reader, plan, frames, workers)
-
-    def each():
-        try:
-            yield from zip(frames.blobs, frames.poses, frames.outlines)
-            for part in measurer.results:
-                yield from zip(part["blobs"], part["poses"], part["outlines"])
-        finally:
-            measurer.close()                     # also when the caller stops early (close())
-    return each()
 
 
 def _json(raw: bytes, reader: RunReader, topic: str) -> dict:

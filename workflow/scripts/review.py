@@ -10,5 +10,5 @@ PROV = script_setup(snakemake)
 p = snakemake.params
 settings = settings_from_mapping({"vision": dict(p.vision), "marker": dict(p.marker),
                                   "calibration": dict(p.calibration)}, where="config")
-res = review_run(snakemake.input.run, snakemake.output.review, settings=settings, workers=snakemake.threads)
+res = review_run(snakemake.input.run, snakemake.output.review, settings=settings)
 logging.getLogger("review").info("%d frames, %d images, %.1f s", res["frames"], res["images"], res["seconds"])
