@@ -177,7 +177,10 @@ def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = Fa
     try:
         world = emulator = None
         if config.kind == "sim":
+            from hardware.sim.camera import compile_renderer
             from hardware.sim.rig import SimWorld, open_sim_camera, start_emulated_drives
+            if not hand_only:
+                compile_renderer()      # numba's import and compile hold the GIL ~1 s: before any heartbeat
             emulator = stack.enter_context(start_emulated_drives(config))
             # slcan: the master opens the emulated adapter's pty with python-can's slcan backend
             hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
@@ -207,9 +210,26 @@ class RunSummary:
     timers: dict
 
 
+def catalogue_run(*paths) -> None:
+    """Add run files to the run catalogue when one is configured (``$LMEE_CATALOG``,
+    :mod:`lmee.catalog`); a catalogue that cannot take them is a warning, never a failed run."""
+    from lmee.catalog import CATALOG_ENV, Catalog
+
+    url = os.environ.get(CATALOG_ENV)
+    files = [Path(p) for p in paths if p is not None and Path(p).is_file()]
+    if not url or not files:
+        return
+    try:
+        Catalog(url).index(files)
+    except Exception as exc:                    # the run file is safe; the catalogue can be re-indexed
+        log.warning("run catalogue %s: %s not added (%s); `lmee runs index` adds it later", url,
+                    ", ".join(map(str, files)), exc)
+
+
 def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None = None) -> dict:
-    """The ``run`` and ``hand`` metadata records of one run."""
+    """The ``run`` and ``hand`` metadata records of one run (with the queue item that runs it, if any)."""
     from lmee import __version__
+    from lmee.lab import ITEM_ENV
     from lmee.runfile import final_path_for
 
     return {
@@ -217,7 +237,8 @@ def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None
                 "grasp_angle_deg": plan.grasp_angle_deg, "protocol_step_deg": plan.step_deg, "steps": plan.moves,
                 "start_ns": time.time_ns(), "seed": rig_config.sim.seed if rig_config.sim is not None else None,
                 "rig_kind": rig_config.kind, "lmee_version": __version__,
-                "command": " ".join(sys.argv) if sys.argv else "", "simulated": rig_config.kind == "sim"},
+                "command": " ".join(sys.argv) if sys.argv else "", "simulated": rig_config.kind == "sim",
+                **({"queue_item": os.environ[ITEM_ENV]} if os.environ.get(ITEM_ENV) else {})},
         "hand": {"parameters": params.as_dict(), "provenance": dict(params.provenance)},
     }
 
@@ -295,14 +316,19 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         # deferred: the file is created when the runner starts the run, after its own refusals
         # (drives not homed): a refused run leaves no file
         # the recorder writes every record, metadata included, from the runner's documents
-        with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer:
-            subs = [RunFileRecorder(writer), timers, *([ProgressSubscriber(progress)] if progress is not None else []),
-                    *([StatusSubscriber(status)] if status else []), *([live] if live is not None else []),
-                    *subscribers]
-            with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
-                # this run's subscribers, checks and hold timings (the rig's suspenders section)
-                state = runner.run(rig, plan, meta, subscribers=subs, checks=[*build_checks(s), *checks],
-                                   hold=HoldTimings.from_suspenders(s))
+        writer = RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True)
+        try:
+            with writer:
+                subs = [RunFileRecorder(writer), timers,
+                        *([ProgressSubscriber(progress)] if progress is not None else []),
+                        *([StatusSubscriber(status)] if status else []), *([live] if live is not None else []),
+                        *subscribers]
+                with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
+                    # this run's subscribers, checks and hold timings (the rig's suspenders section)
+                    state = runner.run(rig, plan, meta, subscribers=subs, checks=[*build_checks(s), *checks],
+                                       hold=HoldTimings.from_suspenders(s))
+        finally:                            # finished, failed, or a crashed one set aside: catalogued
+            catalogue_run(writer.path, writer.set_aside)
     return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
                       dict(timers.seconds))
 

@@ -199,6 +199,73 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_runs(args: argparse.Namespace) -> int:
+    import csv
+    import json
+
+    from lmee.catalog import COLUMNS, Catalog, jsonable, parse_filter, run_files
+
+    if args.runs_command == "index":
+        files = run_files(args.paths)
+        cat = Catalog(args.catalog)
+        got = cat.index(files, progress=progress_printer("index"))
+        if sys.stderr.isatty():
+            sys.stderr.write("\n")
+        folders = [Path(p) for p in args.paths if Path(p).is_dir()]
+        missing = cat.mark_missing(folders + files)
+        log.info("%s: %d files: %d added, %d updated, %d unchanged, %d unreadable; %d now missing", cat.url,
+                 len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"], missing)
+        return 0
+    cat = Catalog(args.catalog, create=False)
+    if args.runs_command == "show":
+        rows = cat.show(args.run)
+        if not rows:
+            raise InputError(f"{args.run}: no run with this id or path in {cat.url}")
+        print(json.dumps([jsonable(r) for r in rows], indent=1))
+        return 0
+    filters = [parse_filter(f) for f in args.filters]
+    columns = args.columns.split(",") if args.columns else None
+    for c in columns or ():
+        if c not in COLUMNS:
+            raise InputError(f"--columns {c!r}: unknown; known: {', '.join(COLUMNS)}")
+    rows = cat.query(filters, args.since, args.until, columns)
+    if args.json:
+        print(json.dumps([jsonable(r) for r in rows], indent=1))
+    else:
+        cols = columns or (["run_id", "state", "campaign", "rig", "grasp_angle_deg", "start_utc", "frames",
+                            "suspensions", "faults", "path"] if not args.csv else list(COLUMNS))
+        w = csv.writer(sys.stdout)
+        w.writerow(cols)
+        for r in rows:
+            w.writerow([json.dumps(r[c]) if isinstance(r[c], (dict, list)) else r[c] for c in cols])
+    if not rows:
+        log.info("no run in %s matches", cat.url)
+    return 0
+
+
+def _add_runs_parser(sub) -> None:
+    rp = sub.add_parser("runs", help="the run catalogue: index run files, find them by what they are",
+                        description="A catalogue of run files (one row each, from their summaries and metadata): "
+                                    "index them, then list and show them by what they are.")
+    rp.add_argument("--catalog", metavar="URL", help="catalogue URL or SQLite file (default $LMEE_CATALOG, else "
+                                                     "results/catalog.sqlite)")
+    rs = rp.add_subparsers(dest="runs_command", required=True, metavar="ACTION")
+    ix = rs.add_parser("index", help="add run files (files, folders recursively, globs)")
+    ix.add_argument("paths", nargs="+", metavar="PATH")
+    ls = rs.add_parser("list", help="the runs matching every filter (KEY OP VALUE, OP one of = != > >= < <= ~)")
+    ls.add_argument("filters", nargs="*", metavar="FILTER", help="e.g. rig=lab grasp_angle_deg>=4.8 state=complete "
+                                                                 "suspensions=0 campaign~nightly-* hand.L_mm<82")
+    ls.add_argument("--since", metavar="T", help="started at or after (a date or ISO date-time, UTC)")
+    ls.add_argument("--until", metavar="T", help="started before")
+    fmt = ls.add_mutually_exclusive_group()
+    fmt.add_argument("--json", action="store_true", help="every field, as JSON")
+    fmt.add_argument("--csv", action="store_true", help="every field, as CSV")
+    ls.add_argument("--columns", metavar="A,B,...", help="the columns to print")
+    sh = rs.add_parser("show", help="one run's row (by run id or path)")
+    sh.add_argument("run", metavar="RUN")
+    rp.set_defaults(func=_cmd_runs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from lmee import __version__
 
@@ -294,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from lmee.lab.cli import add_parsers
     add_parsers(sub)
+    _add_runs_parser(sub)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
     # which lmee must not import): entry points in the group "lmee.commands".

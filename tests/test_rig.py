@@ -240,7 +240,10 @@ def test_twin_sinks_during_grasping_like_the_paper_says():
     assert abs(xyz[i1, 0]) < 1e-6 and abs(xyz[i1, 2]) < 1e-6  # symmetric grasp: no sideways motion
 
 
-def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys):
+def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys, monkeypatch):
+    from lmee.catalog import Catalog
+
+    monkeypatch.setenv("LMEE_CATALOG", str(tmp_path / "cat.sqlite"))      # a configured catalogue takes it
     out = tmp_path / "f.mcap"
     # the fault 40 s of emulator time (2 s at sim.speed 20) after the drives start: inside the
     # run (a fault before the run starts is a refusal that records nothing, test_homing)
@@ -250,6 +253,9 @@ def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys):
     assert rc == 1 and "node 2" in err and "EMCY 0x8611" in err
     failed = tmp_path / "f.failed.mcap"
     assert failed.exists() and not out.exists()
+    (row,) = Catalog(str(tmp_path / "cat.sqlite")).query()
+    assert row["path"] == str(failed) and row["state"] == "failed" and row["faults"] >= 1
+    assert any("EMCY 0x8611" in r for r in row["fault_reasons"])
     assert main(["recover", str(failed), "-o", str(tmp_path / "fixed.mcap")]) == 0
     events = [m.data["kind"] for m in RunReader(tmp_path / "fixed.mcap").messages(["/rig/event"])]
     assert "fault" in events and events[-1] == "run_failed"

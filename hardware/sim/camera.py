@@ -162,6 +162,14 @@ def _shapes_loop(X, Y, ox, oy, mx, my, c, s, fp, object_mm, mark_w, mark_h, back
 _SHAPES = None
 
 
+def compile_renderer() -> None:
+    """Compile (or load from numba's cache) the renderer now: numba's import and compilation
+    hold the GIL for ~0.6–1.2 s, which must not fall inside a run whose drives' heartbeats
+    are watched (:func:`hardware.rig.open_rig` calls it before the drives start)."""
+    a = np.zeros((1, 1))
+    _shapes()(a, a, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
+
+
 def _shapes():
     """:func:`_shapes_loop` compiled by numba (cached on disk), :func:`shapes_numpy` without it."""
     global _SHAPES

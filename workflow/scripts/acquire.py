@@ -15,7 +15,8 @@ rig_set = {k: str(v) for k, v in acquire_settings(config, run).items()}
 cfg = load_rig_config(config["rig"], config["rig_config"], rig_set)
 view = settings_from_mapping(config, where="config")   # a live view (queue --live) measures as extract does
 summary = run_protocol(cfg, snakemake.output.run, run.grasp_angle_deg, step_deg=config["protocol_step_deg"],
-                       params=load_params(config["params"]), run_id=run.run_id, extra_metadata={"campaign": PROV},
+                       params=load_params(config["params"]), run_id=run.run_id,
+                       extra_metadata={"campaign": {**PROV, "campaign": config["campaign"]}},
                        view=view)
 logging.getLogger("acquire").info("%s: %d moves, %d frames (%d dropped) in %.1f s, timers %s", summary.path,
                                   summary.steps, summary.frames, summary.dropped, summary.seconds, summary.timers)

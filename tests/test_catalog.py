@@ -1,0 +1,121 @@
+"""The run catalogue (lmee.catalog, ``lmee runs``): rows from the runs' summaries and
+metadata, filters, re-indexing, bad files, on SQLite."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from lmee.catalog import Catalog, parse_filter, run_files, run_row
+from lmee.cli import main
+from lmee.errors import InputError
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory):
+    """v1 and v2 fixtures, a v3 run with a hold, a failed one, a cut part file, corrupt and foreign files."""
+    from runs import synthetic_poses, write_synthetic_run
+
+    d = tmp_path_factory.mktemp("archive")
+    shutil.copy(DATA / "lmee-run-v1.mcap", d / "old-v1.mcap")
+    (d / "2025").mkdir()
+    shutil.copy(DATA / "lmee-run-v2.mcap", d / "2025" / "v2.mcap")
+    holds = {4: [("suspended", "interlock open", {"step": 4})], 6: [("resumed", "", {})]}
+    run = write_synthetic_run(d / "held.mcap", synthetic_poses(12), events=holds,
+                              metadata={"campaign": {"campaign": "nightly-3", "rig": "lab-2", "config_hash": "abc"}})
+    data = run.read_bytes()
+    (d / "cut.part.mcap").write_bytes(data[: len(data) // 2])
+    (d / "corrupt.mcap").write_bytes(data[:64] + os.urandom(4000))
+    (d / "foreign.mcap").write_bytes(b"not an mcap file at all")
+    failed = d / "bad.failed.mcap"
+    shutil.copy(run, failed)
+    return d
+
+
+def test_rows_come_from_the_summary_and_metadata(archive):
+    row = run_row(archive / "held.mcap")
+    assert row["state"] == "complete" and row["format_version"] == 3 and row["frames"] == 12
+    assert row["campaign"] == "nightly-3" and row["rig"] == "lab-2" and row["config_hash"] == "abc"
+    assert row["suspensions"] == 1 and row["suspension_reasons"] == ["interlock open"] and row["faults"] == 0
+    assert row["counts"]["/camera/image"] == 12 and row["duration_s"] > 0
+    v1 = run_row(archive / "old-v1.mcap")
+    assert v1["format_version"] == 1 and v1["run_id"] == "v1-run" and v1["grasp_angle_deg"] == 4.8
+    assert v1["calibration_method"] == "checkerboard" and v1["hand"]["hand.L_mm"] == pytest.approx(81.99)
+    assert run_row(archive / "bad.failed.mcap")["state"] == "failed"
+    cut = run_row(archive / "cut.part.mcap")
+    assert cut["state"] == "partial" and 0 < cut["frames"] < 12
+    for name in ("corrupt.mcap", "foreign.mcap"):
+        bad = run_row(archive / name)
+        assert bad["state"] == "unreadable" and bad["reason"], name
+
+
+def test_index_list_show_and_reindex(archive, tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+    assert main(["runs", "--catalog", url, "index", str(archive)]) == 0
+    cat = Catalog(url)
+    assert cat.count() == 7
+    got = {r["path"].split("/")[-1]: r for r in cat.query()}
+    assert got["foreign.mcap"]["state"] == "unreadable" and got["v2.mcap"]["format_version"] == 2
+    # filters
+    q = [parse_filter(f) for f in ("grasp_angle_deg>=4.8", "state=complete")]
+    assert sorted(r["run_id"] for r in cat.query(q)) == ["v1-run", "v2"]
+    nightly = cat.query([parse_filter("campaign~nightly-*"), parse_filter("suspensions=1")])
+    assert {Path(r["path"]).name for r in nightly} >= {"held.mcap", "bad.failed.mcap"}
+    assert all(r["campaign"] == "nightly-3" and r["suspensions"] == 1 for r in nightly)
+    assert cat.query([parse_filter("campaign~daily-*")]) == []
+    assert {Path(r["path"]).name for r in cat.query([parse_filter("hand.L_mm<82")])} >= {"old-v1.mcap", "v2.mcap"}
+    assert cat.query([parse_filter("hand.L_mm>90")]) == []
+    assert [r["run_id"] for r in cat.query(since="2026-12-16")] == [r["run_id"] for r in cat.query()
+                                                                    if (r["start_utc"] or "") >= "2026-12-16"]
+    capsys.readouterr()
+    assert main(["runs", "--catalog", url, "list", "rig=lab-2", "state=complete", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [Path(r["path"]).name for r in listed] == ["held.mcap"] and set(listed[0]) >= {"hand", "counts", "state"}
+    assert main(["runs", "--catalog", url, "show", "v1-run"]) == 0
+    assert json.loads(capsys.readouterr().out)[0]["format_version"] == 1
+    # re-indexing: unchanged files skipped, a changed one updated, a vanished one missing (kept)
+    (archive / "2025" / "v2.mcap").rename(tmp_path / "moved.mcap")
+    try:
+        os.utime(archive / "held.mcap", ns=(0, 1))
+        again = Catalog(url)
+        assert again.index(run_files([str(archive)])) == {"added": 0, "updated": 1, "unchanged": 5, "unreadable": 0}
+        assert again.mark_missing([archive]) == 1 and again.mark_missing([archive]) == 0
+        rows = {Path(r["path"]).name: r for r in Catalog(url).query()}
+        assert rows["v2.mcap"]["state"] == "missing" and len(rows) == 7
+    finally:
+        (tmp_path / "moved.mcap").rename(archive / "2025" / "v2.mcap")
+
+
+def test_bad_queries_are_one_line(tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'none.sqlite'}"
+    assert main(["runs", "--catalog", url, "list"]) == 2
+    assert "no catalogue here" in capsys.readouterr().err
+    for bad, says in (("colour=red", "unknown key 'colour'"), ("grasp_angle_deg", "expected KEY OP VALUE"),
+                      ("grasp_angle_deg=abc", "takes a number"), ("frames~1*", "needs a text key")):
+        with pytest.raises(InputError, match=says):
+            parse_filter(bad)
+    assert main(["runs", "--catalog", str(tmp_path / "x.sqlite"), "index", str(tmp_path / "nothing-here")]) == 2
+    assert "no such file or folder" in capsys.readouterr().err
+
+
+@pytest.mark.slow          # a rig run (~5 s); the failed-run case is in test_rig's fault test
+def test_a_run_recorded_on_a_rig_named_bench_is_catalogued(tmp_path, monkeypatch):
+    """``lmee rig run`` adds its run to a configured catalogue: the rig's own name (a sim rig
+    called ``bench``, its config file), the queue item that ran it, complete."""
+    repo = Path(__file__).resolve().parents[1]
+    (tmp_path / "bench.yaml").write_text((repo / "hardware" / "rigs" / "sim.yaml").read_text())
+    monkeypatch.setenv("LMEE_CATALOG", str(tmp_path / "cat.sqlite"))
+    monkeypatch.setenv("LMEE_QUEUE_ITEM", "q.sqlite#7")
+    monkeypatch.setenv("LMEE_RIG_LOCK_DIR", str(tmp_path))
+    out = tmp_path / "r.mcap"
+    assert main(["rig", "run", "--rig", "sim", "--config", str(tmp_path / "bench.yaml"), "--grasp-angle", "4.8",
+                 "--step", "2", "--set", f"can.channel=cat-{os.getpid()}", "--set", "sim.speed=50", "-o", str(out)]) == 0
+    (row,) = Catalog(str(tmp_path / "cat.sqlite")).query([parse_filter("rig=bench")])
+    assert row["path"] == str(out) and row["state"] == "complete" and row["rig_kind"] == "sim"
+    assert row["queue_item"] == "q.sqlite#7" and row["grasp_angle_deg"] == 4.8 and row["frames"] > 10
