@@ -17,7 +17,8 @@ from pathlib import Path
 
 from lmee.errors import ConfigError
 
-__all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "run_id_for",
+__all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
+           "run_id_for",
            "read_run_angle", "acquire_settings"]
 
 
@@ -121,18 +122,84 @@ def read_run_angle(path) -> float | None:
         return None
 
 
+#: an archive query's frozen selection, in the campaign's results folder
+MANIFEST = "manifest.json"
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def frozen_selection(config: dict) -> list[dict]:
+    """The runs an archive ``query`` selects from its catalogue, frozen on first use into
+    ``<results>/<campaign>/manifest.json`` (path, size, mtime, run id and the sha256 of each
+    file, computed once), so the reanalysis can be repeated exactly: later plans read the
+    manifest, and a file whose size or mtime changed is hashed again — a different hash is a
+    ConfigError naming it, never silently used. A query changed since is refused too (remove
+    the manifest, or use a new campaign name, to select again)."""
+    from lmee.catalog import Catalog, parse_filter
+    from lmee.errors import InputError
+
+    arch = config["archive"]
+    manifest = Path(config["results"]) / config["campaign"] / MANIFEST
+    query = list(arch["query"])
+    if manifest.exists():
+        doc = json.loads(manifest.read_text())
+        if doc.get("query") != query:
+            raise ConfigError(f"{manifest}: froze the selection of query {doc.get('query')}, not {query}; remove "
+                              "it (or name a new campaign) to select again")
+        for e in doc["runs"]:
+            p = Path(e["path"])
+            if not p.is_file():
+                raise ConfigError(f"{manifest}: {p} is gone since the selection was frozen")
+            st = p.stat()
+            if (st.st_size, st.st_mtime_ns) != (e["size"], e["mtime_ns"]) and _sha256(p) != e["sha256"]:
+                raise ConfigError(f"{manifest}: {p} changed since the selection was frozen (sha256 no longer "
+                                  f"{e['sha256'][:12]}…); it is not used in its place")
+        return doc["runs"]
+    try:
+        cat = Catalog(arch.get("catalog"), create=False)
+        rows = cat.query([parse_filter(f) for f in query])
+    except ConfigError:
+        raise
+    except InputError as exc:                    # a wrong filter or no catalogue: one line naming it
+        raise ConfigError(f"config: archive.query: {exc}") from None
+    if not rows:
+        raise ConfigError(f"config: archive.query {query} matched no runs in {cat.url}")
+    runs = []
+    for r in rows:
+        p = Path(r["path"])
+        if not p.is_file():
+            raise ConfigError(f"config: archive.query selects {p} ({r['state']}), which is not there")
+        st = p.stat()
+        runs.append({"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "run_id": r["run_id"],
+                     "sha256": _sha256(p)})
+    manifest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = manifest.with_name(f".{MANIFEST}.writing")
+    tmp.write_text(json.dumps({"query": query, "catalog": cat.url, "runs": runs}, indent=1))
+    os.replace(tmp, manifest)
+    return runs
+
+
 def plan_runs(config: dict) -> list[PlannedRun]:
-    """The runs of a campaign: grasp angles × repetitions, or the archive's files."""
+    """The runs of a campaign: grasp angles × repetitions, or the archive's files (``runs``
+    patterns and a catalogue ``query``'s frozen selection, :func:`frozen_selection`)."""
     arch = config.get("archive")
     if arch:
         paths: list[str] = []
-        for pattern in arch["runs"]:
+        for pattern in arch.get("runs") or ():
             hits = sorted(glob.glob(pattern))
             if not hits and not any(ch in pattern for ch in "*?["):
                 hits = [pattern]          # a named file that is missing fails its own job
             paths.extend(hits)
-        if not paths:
+        if arch.get("runs") and not paths:
             raise ConfigError(f"config: archive.runs matched no files: {arch['runs']}")
+        if arch.get("query"):
+            paths.extend(e["path"] for e in frozen_selection(config) if e["path"] not in paths)
         out, seen = [], set()
         for p in paths:
             stem = Path(p).name

@@ -14,7 +14,6 @@ apart; the CLI (``lmee runs``) is at the edge.
 
 from __future__ import annotations
 
-import fnmatch
 import hashlib
 import json
 import math
@@ -301,9 +300,11 @@ class Catalog:
             col = t.c.hand[f.key].as_float()
         else:
             col = t.c[f.key]
-        if f.op == "~":
-            return col.op("GLOB")(f.value) if self.engine.dialect.name == "sqlite" else col.like(
-                fnmatch.translate(f.value).replace(".*", "%"))
+        if f.op == "~":                         # a glob: * any text, ? one character, case-sensitive
+            if self.engine.dialect.name == "sqlite":
+                return col.op("GLOB")(f.value)
+            like = f.value.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+            return col.like(like.replace("*", "%").replace("?", "_"), escape="\\")
         ops = {"=": col.__eq__, "!=": col.__ne__, ">": col.__gt__, ">=": col.__ge__, "<": col.__lt__, "<=": col.__le__}
         return ops[f.op](f.value)
 

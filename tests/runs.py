@@ -163,3 +163,60 @@ def official_validators(*names):
 
     base = Path(__file__).resolve().parent / "data" / "foxglove-jsonschema"
     return {n: Draft202012Validator(json.loads((base / f"{n}.json").read_text())) for n in names}
+
+
+def postgres_bin() -> str | None:
+    """The folder of PostgreSQL's server programs (Debian: /usr/lib/postgresql/<v>/bin), or None."""
+    import glob
+    import shutil
+    from pathlib import Path
+
+    found = shutil.which("initdb")
+    if found:
+        return str(Path(found).resolve().parent)
+    hits = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    return str(Path(hits[-1]).parent) if hits else None
+
+
+class PostgresServer:
+    """A PostgreSQL server of the test's own: initdb in a fresh folder of the temporary
+    directory, listening on 127.0.0.1 at a free port (and a socket in the folder), trust
+    auth, stopped and removed by :meth:`stop`. As root it runs as the ``postgres`` user (the
+    server refuses root; pytest's own folders are closed to it). Every wait is bounded."""
+
+    def __init__(self):
+        import os
+        import pwd
+        import socket
+        import subprocess
+        import tempfile
+        from pathlib import Path
+
+        self.bin = Path(postgres_bin())
+        folder = self.folder = tempfile.mkdtemp(prefix="lmee-pg-")
+        self.dir = Path(folder) / "pgdata"
+        self.prefix: list[str] = []
+        if os.geteuid() == 0:
+            self.prefix = ["runuser", "-u", "postgres", "--"]
+            pw = pwd.getpwnam("postgres")
+            os.chown(folder, pw.pw_uid, pw.pw_gid)
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        run = lambda *a: subprocess.run([*self.prefix, *a], capture_output=True, text=True, timeout=60,  # noqa: E731
+                                        stdin=subprocess.DEVNULL)
+        p = run(str(self.bin / "initdb"), "-D", str(self.dir), "-U", "postgres", "--auth=trust", "-E", "UTF8")
+        assert p.returncode == 0, p.stderr[-2000:]
+        p = run(str(self.bin / "pg_ctl"), "-D", str(self.dir), "-l", str(Path(folder) / "pg.log"), "-w", "-t", "30",
+                "-o", f"-h 127.0.0.1 -p {self.port} -k {folder} -c fsync=off", "start")
+        assert p.returncode == 0, p.stderr[-2000:] + (Path(folder) / "pg.log").read_text()[-2000:]
+        self._run = run
+        self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
+
+    def stop(self) -> None:
+        import shutil
+
+        try:
+            self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir), "-m", "fast", "-w", "-t", "30", "stop")
+        finally:
+            shutil.rmtree(self.folder, ignore_errors=True)

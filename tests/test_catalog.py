@@ -17,6 +17,27 @@ from lmee.errors import InputError
 DATA = Path(__file__).resolve().parent / "data"
 
 
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def catalog_url(request, tmp_path_factory):
+    """The catalogue's URL: an SQLite file, and a real PostgreSQL server this test starts on
+    127.0.0.1 (skipped where PostgreSQL is not installed; on CI, LMEE_REQUIRE_POSTGRES, a failure)."""
+    d = tmp_path_factory.mktemp(request.param)
+    if request.param == "sqlite":
+        yield f"sqlite:///{d / 'cat.sqlite'}"
+        return
+    from runs import PostgresServer, postgres_bin
+
+    if postgres_bin() is None:
+        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
+            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
+        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
+    server = PostgresServer()
+    try:
+        yield server.url
+    finally:
+        server.stop()
+
+
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory):
     """v1 and v2 fixtures, a v3 run with a hold, a failed one, a cut part file, corrupt and foreign files."""
@@ -55,8 +76,9 @@ def test_rows_come_from_the_summary_and_metadata(archive):
         assert bad["state"] == "unreadable" and bad["reason"], name
 
 
-def test_index_list_show_and_reindex(archive, tmp_path, capsys):
-    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
+    """The same on SQLite and on a PostgreSQL server (one code, by URL)."""
+    url = catalog_url
     assert main(["runs", "--catalog", url, "index", str(archive)]) == 0
     cat = Catalog(url)
     assert cat.count() == 7
@@ -82,7 +104,8 @@ def test_index_list_show_and_reindex(archive, tmp_path, capsys):
     # re-indexing: unchanged files skipped, a changed one updated, a vanished one missing (kept)
     (archive / "2025" / "v2.mcap").rename(tmp_path / "moved.mcap")
     try:
-        os.utime(archive / "held.mcap", ns=(0, 1))
+        st = (archive / "held.mcap").stat()
+        os.utime(archive / "held.mcap", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))     # touched
         again = Catalog(url)
         assert again.index(run_files([str(archive)])) == {"added": 0, "updated": 1, "unchanged": 5, "unreadable": 0}
         assert again.mark_missing([archive]) == 1 and again.mark_missing([archive]) == 0
@@ -119,3 +142,43 @@ def test_a_run_recorded_on_a_rig_named_bench_is_catalogued(tmp_path, monkeypatch
     (row,) = Catalog(str(tmp_path / "cat.sqlite")).query([parse_filter("rig=bench")])
     assert row["path"] == str(out) and row["state"] == "complete" and row["rig_kind"] == "sim"
     assert row["queue_item"] == "q.sqlite#7" and row["grasp_angle_deg"] == 4.8 and row["frames"] > 10
+
+
+def test_a_query_selection_is_frozen_with_hashes_and_a_changed_file_is_named(archive, tmp_path):
+    import hashlib
+
+    from lmee.campaign import MANIFEST, frozen_selection, plan_runs
+    from lmee.errors import ConfigError
+
+    mine = tmp_path / "runs"
+    mine.mkdir()
+    for name in ("old-v1.mcap", "held.mcap"):
+        shutil.copy(archive / name, mine / name)
+    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+    Catalog(url).index(run_files([str(mine)]))
+    cfg = {"campaign": "re", "results": str(tmp_path / "results"),
+           "archive": {"query": ["state=complete", "grasp_angle_deg>=4.8"], "catalog": url}}
+    runs = plan_runs(cfg)
+    assert [r.run_id for r in runs] == ["old-v1"] and runs[0].grasp_angle_deg == 4.8
+    doc = json.loads((tmp_path / "results" / "re" / MANIFEST).read_text())
+    (e,) = doc["runs"]
+    assert e["sha256"] == hashlib.sha256((mine / "old-v1.mcap").read_bytes()).hexdigest() and e["run_id"] == "v1-run"
+    # a file added to the catalogue later does not join a frozen selection
+    shutil.copy(archive / "2025" / "v2.mcap", mine / "v2.mcap")
+    Catalog(url).index(run_files([str(mine)]))
+    assert [r.run_id for r in plan_runs(cfg)] == ["old-v1"]
+    # touched but the same bytes: still used; changed bytes: named, not used
+    os.utime(mine / "old-v1.mcap", ns=(1, 2))
+    assert frozen_selection(cfg) == doc["runs"]
+    data = bytearray((mine / "old-v1.mcap").read_bytes())
+    data[5000] ^= 0xFF
+    (mine / "old-v1.mcap").write_bytes(bytes(data))
+    with pytest.raises(ConfigError, match=r"old-v1.mcap changed since the selection was frozen"):
+        plan_runs(cfg)
+    with pytest.raises(ConfigError, match="froze the selection of query"):
+        plan_runs({**cfg, "archive": {**cfg["archive"], "query": ["state=complete"]}})
+    fresh = {**cfg, "campaign": "other"}
+    for query, says in ((["colour=red"], "archive.query: filter 'colour=red': unknown key"),
+                        (["grasp_angle_deg>90"], "matched no runs")):
+        with pytest.raises(ConfigError, match=says):
+            plan_runs({**fresh, "archive": {"query": query, "catalog": url}})

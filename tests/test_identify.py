@@ -50,6 +50,7 @@ def test_fit_recovers_known_geometry_with_intervals_that_cover_it(truth_runs):
         assert fit.ci[k][1] - fit.ci[k][0] < 0.1
 
 
+@pytest.mark.slow          # ~4 s; beside the 20-seed coverage below, in make test
 def test_interval_coverage_over_seeded_repetitions():
     """95 % Jacobian intervals on LMEE-generated runs: they contain the truth in >= 9 of 10
     seeded repetitions (self-consistent data: the model is the one that made them), and so

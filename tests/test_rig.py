@@ -121,16 +121,23 @@ def test_the_channels_named_after_foxglove_schemas_validate_against_the_official
     assert {e["file"] for e in events} >= {"hardware/runner.py"} and all(e["line"] > 0 for e in events)
 
 
-def test_a_v2_archive_still_extracts_to_the_poses_v2_extracted(tmp_path):
+def test_a_v2_archive_still_extracts_to_the_poses_v2_extracted():
     """tests/data/lmee-run-v2.mcap was recorded by lmee with format v2 (frames as JSON with
-    base64 pixels) and its poses extracted then; the same run recorded now (v3, the same seed
-    and settings) extracts to the same poses."""
+    base64 pixels) and its poses extracted then."""
     v2 = REPO / "tests" / "data" / "lmee-run-v2.mcap"
     assert RunReader(v2).scan().metadata["run"]["format_version"] == 2
     want = pd.read_csv(REPO / "tests" / "data" / "lmee-run-v2.poses.csv")
     got = pd.read_csv(io.StringIO(extract_poses(v2).table.to_csv(index=False)))
     assert len(want) == 27 and want["ok"].sum() == 26
     pd.testing.assert_frame_equal(got, want, check_dtype=False, rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.slow          # a rig run
+def test_the_v2_run_recorded_again_in_v3_gives_the_same_poses(tmp_path):
+    """The v2 fixture's run recorded now (v3: frames as protobuf), with the same seed and
+    settings: the same poses, a smaller file."""
+    v2 = REPO / "tests" / "data" / "lmee-run-v2.mcap"
+    want = pd.read_csv(REPO / "tests" / "data" / "lmee-run-v2.poses.csv")
     v3 = tmp_path / "v3.mcap"
     assert main(["rig", "run", "--rig", "sim", "--grasp-angle", "4.8", "--step", "1", "--set", "camera.frame_every_steps=15",
                  "--set", "sim.seed=5", "--set", "sim.speed=50", "--set", "sim.scene.noise_sigma=0",

@@ -352,9 +352,13 @@ def _timeless(d):                                           # fit.json says how 
 
 
 def _same_outputs(a: Path, b: Path) -> None:
+    """The same outputs byte for byte; when the two campaigns' configs differ (a query instead
+    of a glob), up to their config hashes."""
+    ha, hb = (json.loads((d / "endpoints.json").read_text())["provenance"]["config_hash"].encode() for d in (a, b))
     for name in REANALYSIS_OUTPUTS:
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
-    assert _timeless(json.loads((a / "fit.json").read_text())) == _timeless(json.loads((b / "fit.json").read_text()))
+        assert (a / name).read_bytes().replace(ha, hb) == (b / name).read_bytes(), name
+    assert _timeless(json.loads((a / "fit.json").read_text().replace(ha.decode(), hb.decode()))) == \
+        _timeless(json.loads((b / "fit.json").read_text()))
 
 
 @pytest.mark.slow
@@ -424,8 +428,13 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
         if os.environ.get("LMEE_REQUIRE_SLURM"):
             pytest.fail(f"LMEE_REQUIRE_SLURM is set but {why}")
         pytest.skip(why)
+    # the runs selected by a query of the run catalogue (lmee runs), frozen into the campaign's manifest
+    from lmee.catalog import Catalog, run_files
+
+    url = f"sqlite:///{tmp_path / 'catalog.sqlite'}"
+    Catalog(url).index(run_files([str(archive)]))
     cfg = write_config(tmp_path / "slurm.yaml", campaign="re", results=str(tmp_path / "slurm"),
-                       archive={"runs": [str(archive / "*.mcap")]})
+                       archive={"query": [f"run_id={ARCHIVED}", "state=complete"], "catalog": url})
     t0 = time.perf_counter()
     # the shipped profile unchanged, but the first status check after 1 s, not 40 (a level of jobs here
     # takes 6-11 s and the plugin adds 10 s to the interval after a check that finds none finished)
@@ -443,6 +452,8 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
     assert set(states) == set(submitted), q.stdout
     for jid, (state, comment) in states.items():
         assert state == "COMPLETED" and comment.startswith(f"rule_{submitted[jid]}"), (jid, state, comment)
+    manifest = json.loads((tmp_path / "slurm" / "re" / "manifest.json").read_text())
+    assert [Path(e["path"]).name for e in manifest["runs"]] == [f"{ARCHIVED}.mcap"] and manifest["runs"][0]["sha256"]
     _same_outputs(tmp_path / "slurm" / "re", local_reanalysis)
     print(f"reanalysis of 1 run through SLURM: {secs:.1f} s ({len(submitted)} SLURM jobs)")
 

@@ -145,7 +145,7 @@ properties:
     type: boolean
     default: false
   archive:
-    description: Reanalysis of recorded runs instead of acquiring; null to acquire.
+    description: Reanalysis of recorded runs instead of acquiring; null to acquire. The runs are files or globs (runs), a run catalogue's query (query, catalog), or both.
     type: [object, "null"]
     default: null
     additionalProperties: false
@@ -155,4 +155,14 @@ properties:
         type: array
         minItems: 1
         items: {type: string}
-    required: [runs]
+      query:
+        description: "Filters of `lmee runs list` (e.g. [rig=lab, grasp_angle_deg>=4.8, state=complete]); the selection is frozen into the campaign folder's manifest.json (paths and sha256) on first use."
+        type: array
+        minItems: 1
+        items: {type: string}
+      catalog:
+        description: The catalogue the query reads (a URL or an SQLite file; default $LMEE_CATALOG, else results/catalog.sqlite).
+        type: string
+    anyOf:
+      - required: [runs]
+      - required: [query]
