@@ -61,6 +61,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "config_hash": ("text", "the campaign config's hash (workflow runs)"),
     "start_utc": ("text", "the run's start, ISO 8601 UTC"),
     "start_ns": ("int", "the run's start, ns since the epoch"),
+    "end_utc": ("text", "its last message, ISO 8601 UTC"),
     "duration_s": ("float", "from its first to its last message"),
     "frames": ("int", "camera frames"),
     "counts": ("json", "messages per topic"),
@@ -138,6 +139,8 @@ def run_row(path) -> dict[str, Any]:
             events, start, end = _events_and_span(p)
     except RunFileError as exc:
         return {**row, "state": "unreadable", "reason": str(exc).removeprefix(f"{p}: ")}
+    except OSError as exc:                        # no permission, an I/O error: a row that says so
+        return {**row, "state": "unreadable", "reason": f"{type(exc).__name__}: {exc.strerror or exc}"}
     md = reader.metadata
     run, rig, hand = md.get("run", {}), md.get("rig", {}), md.get("hand", {})
     cal, camp = md.get("calibration", {}), md.get("campaign", {})
@@ -160,7 +163,7 @@ def run_row(path) -> dict[str, Any]:
         if params else None,
         calibration_method=cal.get("method"), calibration_rms_px=cal.get("rms_px"),
         lmee_version=run.get("lmee_version"), lmee_code=camp.get("lmee_code"), config_hash=camp.get("config_hash"),
-        start_ns=run.get("start_ns"), start_utc=_utc(run.get("start_ns")),
+        start_ns=run.get("start_ns"), start_utc=_utc(run.get("start_ns")), end_utc=_utc(end),
         duration_s=(end - start) / 1e9 if start is not None and end is not None else None,
         frames=counts.get("/camera/image", 0), counts=counts, queue_item=run.get("queue_item"))
     faults = [e.get("message", "") for e in events if e.get("kind") in ("fault", "run_failed")]
@@ -248,6 +251,12 @@ class Catalog:
         self.runs = sa.Table("runs", self.meta, *[
             sa.Column(k, types[t](), primary_key=(k == "path")) for k, (t, _) in COLUMNS.items()])
         self.meta.create_all(self.engine)
+        have = {c["name"] for c in sa.inspect(self.engine).get_columns("runs")}
+        with self.engine.begin() as conn:            # a catalogue of an older lmee: its new columns added
+            for col in self.runs.columns:
+                if col.name not in have:
+                    conn.execute(sa.text(f'ALTER TABLE runs ADD COLUMN {col.name} '
+                                         f'{col.type.compile(dialect=self.engine.dialect)}'))
 
     def index(self, paths: Iterable[Path], progress=None) -> dict[str, int]:
         """Add or update the rows of ``paths``; unchanged files (size and mtime) are skipped.

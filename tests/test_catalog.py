@@ -74,6 +74,7 @@ def test_rows_come_from_the_summary_and_metadata(archive):
     for name in ("corrupt.mcap", "foreign.mcap"):
         bad = run_row(archive / name)
         assert bad["state"] == "unreadable" and bad["reason"], name
+    assert row["end_utc"] > row["start_utc"]
 
 
 def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
