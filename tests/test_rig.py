@@ -276,7 +276,7 @@ def test_refuses_to_overwrite_a_complete_run(full_run, capsys):
 
 
 @pytest.mark.slow
-def test_kill_9_leaves_a_recoverable_part_file_and_a_new_run_starts_clean(tmp_path):
+def test_kill_9_leaves_a_recoverable_part_file_and_a_new_run_starts_clean(tmp_path, monkeypatch):
     out = tmp_path / "k.mcap"
     part = tmp_path / "k.part.mcap"
     cmd = [sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step", "0.1",
@@ -294,10 +294,18 @@ def test_kill_9_leaves_a_recoverable_part_file_and_a_new_run_starts_clean(tmp_pa
     assert rc in (0, 3)
     frames = sum(1 for _ in RunReader(fixed).messages(["/camera/image"]))
     assert frames > 5
-    # the same output again: the crashed part is set aside (kept), the new run completes
+    # the same output again: the crashed part is set aside (kept), the new run completes, and a
+    # configured catalogue takes both (the crashed one as such, read by the linear scan)
+    from lmee.catalog import Catalog
+
+    monkeypatch.setenv("LMEE_CATALOG", str(tmp_path / "cat.sqlite"))
     rc = main(["rig", "run", "--grasp-angle", "4.8", "--step", "2", "--set", "can.channel=kill2", "-o", str(out)])
     assert rc == 0 and out.exists() and not part.exists()
     assert (tmp_path / "k.crashed.mcap").exists()
+    rows = {Path(r["path"]).name: r for r in Catalog(str(tmp_path / "cat.sqlite")).query()}
+    assert rows["k.mcap"]["state"] == "complete" and rows["k.crashed.mcap"]["state"] == "crashed"
+    crashed = rows["k.crashed.mcap"]
+    assert crashed["frames"] > 5 and crashed["reason"]          # what its scan read, and why it stopped
 
 
 def test_lab_rig_config_and_a_missing_camera(tmp_path):
