@@ -243,6 +243,49 @@ def _cmd_runs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_design(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+    import yaml
+
+    from lmee.analysis.design import design_runs
+    from lmee.config import load_yaml
+    from lmee.model.params import load_params
+
+    try:
+        doc = json.loads(Path(args.fit).read_text())
+        doc["fit"]["keys"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{args.fit}: not a fit document of lmee identify ({exc})") from None
+    key, _, rng = args.candidates.partition("=")
+    try:
+        lo, hi, step = (float(v) for v in rng.split(":"))
+        assert key == "grasp_angle_deg" and step > 0 and hi >= lo
+    except (ValueError, AssertionError):
+        raise InputError(f"--candidates {args.candidates!r}: expected grasp_angle_deg=LOW:HIGH:STEP") from None
+    angles = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
+    try:
+        design = design_runs(doc, load_params(args.params), angles, n=args.runs, kind=args.criterion,
+                             step_deg=args.step, frame_every=args.frame_every)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    for line in design.lines():
+        print(line)
+    if args.output:
+        base = load_yaml(args.campaign, "campaign") if args.campaign else {}
+        nxt = {**base, "campaign": f"{base.get('campaign', 'design')}-next",
+               "grasp_angles_deg": sorted(p["grasp_angle_deg"] for p in design.proposed), "repetitions": 1,
+               "protocol_step_deg": args.step, "frame_every_steps": args.frame_every}
+        out = Path(args.output)
+        if out.exists():
+            raise InputError(f"{out}: exists; a design is never written over")
+        out.write_text(f"# lmee design {args.fit}: {design.criterion}-optimal next runs ({design.search} search)\n"
+                       + yaml.safe_dump(nxt, sort_keys=False))
+        log.info("wrote %s: the campaign of the %d proposed runs (lmee queue add %s)", out, len(design.proposed), out)
+    return 0
+
+
 def _add_runs_parser(sub) -> None:
     rp = sub.add_parser("runs", help="the run catalogue: index run files, find them by what they are",
                         description="A catalogue of run files (one row each, from their summaries and metadata): "
@@ -362,6 +405,22 @@ def build_parser() -> argparse.ArgumentParser:
     from lmee.lab.cli import add_parsers
     add_parsers(sub)
     _add_runs_parser(sub)
+    dsg = sub.add_parser("design", help="the next runs that most shrink what is unknown about the hand",
+                         description="Sequential optimal design on a fit (lmee identify's FIT.json): the candidate "
+                                     "runs that maximise log det (D) or minimise the trace of the inverse (A) of the "
+                                     "information after them, with the predicted 95 %% half-width of every fitted "
+                                     "parameter after each; a parameter the model error decides is said so.")
+    dsg.add_argument("fit", metavar="FIT.json")
+    dsg.add_argument("--candidates", default="grasp_angle_deg=1.2:9.6:0.3", metavar="grasp_angle_deg=LOW:HIGH:STEP")
+    dsg.add_argument("--runs", type=_positive_int, default=3, metavar="N", help="runs to propose (default 3)")
+    dsg.add_argument("--criterion", choices=("D", "A"), default="D")
+    dsg.add_argument("--params", metavar="FILE", help="the hand the fit started from (default config/hand.yaml)")
+    dsg.add_argument("--step", type=float, default=0.1, metavar="DEG", help="the runs' basic motion (default 0.1)")
+    dsg.add_argument("--frame-every", type=_positive_int, default=2, metavar="N",
+                     help="a frame every N basic motions (default 2)")
+    dsg.add_argument("--campaign", metavar="BASE.yaml", help="the campaign the next one copies (rig, settings)")
+    dsg.add_argument("-o", "--output", metavar="NEXT.yaml", help="write the proposed runs as a campaign")
+    dsg.set_defaults(func=_cmd_design)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
     # which lmee must not import): entry points in the group "lmee.commands".

@@ -1,0 +1,191 @@
+"""The next runs to record: sequential optimal design on the hand's fit (issue 25, first part).
+
+Given a fit (``fit.json`` of :func:`lmee.analysis.identify.identify`), the information of the
+runs so far is M₀ = Σ⁻¹, Σ the fit's Jacobian covariance (the camera noise, scaled by the
+fit's own χ²/ν as the fit's intervals are). A candidate run ξ (a grasp angle of the paper's
+protocol) adds M_ξ = J_ξᵀ J_ξ / s², J_ξ the LMEE sensitivities of its frames' x, y, θ to the
+fitted parameters at the estimate (central differences), divided by the stated noise. The
+design chooses the N distinct candidates that maximise log det(M₀ + Σ M_ξ) (D) or minimise
+tr (M₀ + Σ M_ξ)⁻¹ (A): an exhaustive search over the candidate subsets while they are few
+(:data:`EXHAUSTIVE_LIMIT`), a greedy one beyond.
+
+A parameter the fit reports *not determined* because the runs disagree more than the camera
+allows (the between-runs spread τ of its random-effects interval) is not helped by the
+camera's information: more runs of this kind shrink its interval only as 1.96·τ/√runs, and
+the design says how many runs that would take, or that no run of this kind determines it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
+           "fit_information", "feasible"]
+
+#: the largest number of candidate subsets searched exhaustively
+EXHAUSTIVE_LIMIT = 20000
+
+
+def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(keys, estimate, M₀) from a fit document's ``fit`` part: M₀ the inverse of the
+    covariance its Jacobian intervals and correlations make."""
+    keys = list(fit["keys"])
+    est = np.array([fit["estimate"][k] for k in keys], float)
+    sd = np.array([(fit["ci_jacobian"][k][1] - fit["ci_jacobian"][k][0]) / (2 * 1.959964) for k in keys])
+    corr = np.array(fit["correlation"], float)
+    cov = corr * np.outer(sd, sd)
+    return keys, est, np.linalg.inv(cov)
+
+
+def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_deg: float, frame_every: int,
+                          s_xy_mm: float, s_theta_deg: float, s2: float = 1.0, rel_step: float = 1e-4) -> np.ndarray:
+    """M_ξ of one run at ``grasp_angle_deg``: JᵀJ / s², J the derivative of every frame's
+    (x / s_xy, y / s_xy, θ / s_θ) with respect to ``keys`` at ``params`` (central differences)."""
+    from lmee.model.params import with_overrides
+    from lmee.model.solvers import solve_path
+    from lmee.model.simulation import protocol_path
+
+    _, qr, ql = protocol_path(float(grasp_angle_deg), float(step_deg))
+    frames = np.arange(frame_every - 1, len(qr), frame_every)
+    scale = np.array([s_xy_mm, s_xy_mm, s_theta_deg])
+
+    def seen(p):
+        res = solve_path(p, qr, ql, "exact")
+        x0, y0, _ = res.start
+        return (np.c_[res.x - x0, res.y - y0, np.degrees(res.theta_obj)][frames] / scale).ravel()
+
+    base = {k: _get(params, k) for k in keys}
+    cols = []
+    for k in keys:
+        h = rel_step * max(abs(base[k]), 1.0)
+        up = seen(with_overrides(params, {**base, k: base[k] + h}))
+        down = seen(with_overrides(params, {**base, k: base[k] - h}))
+        cols.append((up - down) / (2 * h))
+    J = np.column_stack(cols)
+    J = np.where(np.isfinite(J), J, 0.0)
+    return J.T @ J / s2
+
+
+def feasible(params, grasp_angle_deg: float, step_deg: float) -> bool:
+    """Whether the protocol at this grasp angle is one the hand can do: within its reach
+    (:func:`lmee.model.simulation.max_grasp_angle_deg`) and in contact at every basic motion."""
+    from lmee.model.simulation import max_grasp_angle_deg, simulate
+
+    if not (0 < grasp_angle_deg < max_grasp_angle_deg(params)):
+        return False
+    try:
+        return bool(simulate(grasp_angle_deg, params, step_deg)["contact"].all())
+    except Exception:                      # an input the model refuses is not a run to propose
+        return False
+
+
+def _get(params, key: str) -> float:
+    section, name = key.split(".", 1)
+    return float(getattr(getattr(params, section), name))
+
+
+def criterion(M: np.ndarray, kind: str = "D") -> float:
+    """The design's score of an information matrix, larger is better: log det M (D) or
+    −tr M⁻¹ (A); −inf for a singular M."""
+    sign, logdet = np.linalg.slogdet(M)
+    if sign <= 0:
+        return -math.inf
+    return float(logdet) if kind == "D" else -float(np.trace(np.linalg.inv(M)))
+
+
+def choose_runs(M0: np.ndarray, candidates: list[np.ndarray], n: int, kind: str = "D") -> tuple[list[int], str]:
+    """The ``n`` distinct candidates (indices) whose information added to M₀ scores best, and
+    how they were found ('exhaustive' or 'greedy')."""
+    n = min(n, len(candidates))
+    if math.comb(len(candidates), n) <= EXHAUSTIVE_LIMIT:
+        best, pick = -math.inf, []
+        for combo in itertools.combinations(range(len(candidates)), n):
+            score = criterion(M0 + sum(candidates[i] for i in combo), kind)
+            if score > best:
+                best, pick = score, list(combo)
+        ordered, M = [], M0.copy()               # the chosen set, the most informative first
+        while pick:
+            i = max(pick, key=lambda j: criterion(M + candidates[j], kind))
+            ordered.append(i)
+            pick.remove(i)
+            M = M + candidates[i]
+        return ordered, "exhaustive"
+    pick: list[int] = []
+    M = M0.copy()
+    for _ in range(n):
+        scores = [criterion(M + c, kind) if i not in pick else -math.inf for i, c in enumerate(candidates)]
+        i = int(np.argmax(scores))
+        pick.append(i)
+        M = M + candidates[i]
+    return pick, "greedy"
+
+
+@dataclass
+class Design:
+    keys: list
+    estimate: dict
+    criterion: str
+    search: str
+    proposed: list                       # [{grasp_angle_deg, half_width_after: {key: ±}}], in the order chosen
+    half_width_now: dict                 # key -> the Jacobian 95 % half-width of the runs so far
+    model_error: dict = field(default_factory=dict)   # key -> what more runs of this kind do to it
+    candidates: list = field(default_factory=list)   # the grasp angles considered (within the hand's reach)
+
+    def lines(self) -> list[str]:
+        out = [f"design ({self.criterion}-optimal, {self.search} search) on the fitted hand "
+               + ", ".join(f"{k} = {v:.4g}" for k, v in self.estimate.items()),
+               "now (camera noise):   " + ", ".join(f"{k} ±{v:.3g}" for k, v in self.half_width_now.items())]
+        for i, p in enumerate(self.proposed, 1):
+            out.append(f"run {i}: grasp angle {p['grasp_angle_deg']:g} deg -> "
+                       + ", ".join(f"{k} ±{v:.3g}" for k, v in p["half_width_after"].items()))
+        out += [f"{k}: {why}" for k, why in self.model_error.items()]
+        return out
+
+
+def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step_deg: float = 0.1,
+                frame_every: int = 2, determined_within: float = 0.1) -> Design:
+    """Propose ``n`` runs among the candidate grasp ``angles`` for the fit in ``fit_doc`` (a
+    ``fit.json``), with ``params`` the hand the fit started from (the estimate is set in it)."""
+    from lmee.model.params import with_overrides
+
+    if kind not in ("D", "A"):
+        raise ValueError(f"criterion {kind!r}: D or A")
+    fit = fit_doc["fit"]
+    keys, est, M0 = fit_information(fit)
+    good = fit.get("goodness") or {}
+    s2 = max(float(good.get("reduced", 1.0)), 1.0)
+    s_xy, s_th = float(good.get("noise_mm", 0.1)), float(good.get("noise_deg", 0.2))
+    p = with_overrides(params, dict(zip(keys, map(float, est))))
+    usable = [float(g) for g in angles if feasible(p, float(g), step_deg)]
+    if not usable:
+        raise ValueError(f"no candidate grasp angle in {list(angles)} is within the fitted hand's reach")
+    cands = [candidate_information(p, keys, g, step_deg, frame_every, s_xy, s_th, s2) for g in usable]
+    pick, search = choose_runs(M0, cands, n, kind)
+    angles = usable
+
+    def half(M):
+        return {k: float(1.959964 * math.sqrt(max(v, 0.0))) for k, v in zip(keys, np.diag(np.linalg.inv(M)))}
+
+    proposed, M = [], M0.copy()
+    for i in pick:
+        M = M + cands[i]
+        proposed.append({"grasp_angle_deg": float(angles[i]), "half_width_after": half(M)})
+    model_error = {}
+    for k in keys:
+        br = (fit.get("between_runs") or {}).get(k) or {}
+        if k in (fit.get("not_determined") or {}) and br.get("tau") and br.get("k"):
+            runs_now = int(br["k"])
+            now = 0.5 * (fit["ci"][k][1] - fit["ci"][k][0])          # the reported (random-effects) interval
+            target = determined_within * abs(fit["estimate"][k])
+            after = now * math.sqrt(runs_now / (runs_now + len(pick)))
+            need = math.ceil(runs_now * (now / target) ** 2) if target > 0 else math.inf
+            model_error[k] = (f"not determined by the camera but by the model error (the runs disagree by τ = "
+                              f"{br['tau']:.3g} between them, its interval ±{now:.3g} from {runs_now} runs); runs of "
+                              f"this kind shrink that only as 1/√runs: ±{after:.3g} after these {len(pick)} more, "
+                              f"±{target:.3g} (±{100 * determined_within:g} %, 'determined') after about {need} runs"
+                              + (" — no run of this kind will determine it" if need > 100 else ""))
+    return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error, usable)

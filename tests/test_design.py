@@ -1,0 +1,103 @@
+"""Designing the next runs (lmee.analysis.design, ``lmee design``): the D- and A-optimal choice
+against a brute-force search, the information of a candidate run, the model-error verdict."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import yaml
+
+from lmee.analysis import design as D
+from lmee.cli import main
+
+
+def _psd(rng, k=2, scale=1.0):
+    a = rng.normal(size=(k, k + 2)) * scale
+    return a @ a.T
+
+
+@pytest.mark.parametrize("kind", ["D", "A"])
+def test_the_choice_is_the_brute_force_optimum(kind):
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        M0 = _psd(rng, 3, 0.3) + 1e-3 * np.eye(3)
+        cands = [_psd(rng, 3) for _ in range(7)]
+        pick, how = D.choose_runs(M0, cands, 3, kind)
+        assert how == "exhaustive" and len(set(pick)) == 3
+
+        def score(combo):
+            M = M0 + sum(cands[i] for i in combo)
+            return np.linalg.slogdet(M)[1] if kind == "D" else -np.trace(np.linalg.inv(M))
+
+        best = max(itertools.combinations(range(7), 3), key=score)
+        assert score(pick) == pytest.approx(score(best), rel=1e-12, abs=1e-12)
+        first = pick[0]                                      # listed most informative first
+        assert score([first]) == pytest.approx(max(score([i]) for i in pick))
+    # beyond the exhaustive limit: greedy, still n distinct runs
+    cands = [_psd(rng, 2) for _ in range(60)]
+    pick, how = D.choose_runs(np.eye(2) * 1e-2, cands, 5, "D")
+    assert how == "greedy" and len(set(pick)) == 5
+
+
+def test_a_candidate_run_s_information(params):
+    keys = ["hand.L_mm", "hand.d_fi_mm"]
+    M = D.candidate_information(params, keys, 4.8, 1.0, 1, 0.1, 0.2)
+    assert M.shape == (2, 2) and np.all(np.linalg.eigvalsh(M) > 0)              # both parameters seen
+    M4 = D.candidate_information(params, keys, 4.8, 1.0, 1, 0.2, 0.4)             # twice the noise
+    np.testing.assert_allclose(M4, M / 4, rtol=1e-9)
+    assert not D.feasible(params, 40.0, 1.0) and D.feasible(params, 4.8, 1.0)    # beyond the hand's reach
+
+
+def _fit_doc(tau=None):
+    fit = {"keys": ["hand.L_mm", "hand.d_fi_mm"], "estimate": {"hand.L_mm": 82.0, "hand.d_fi_mm": 10.0},
+           "ci_jacobian": {"hand.L_mm": [81.8, 82.2], "hand.d_fi_mm": [9.4, 10.6]},
+           "correlation": [[1.0, -0.2], [-0.2, 1.0]], "goodness": {"reduced": 1.0, "noise_mm": 0.1, "noise_deg": 0.2}}
+    if tau is not None:
+        fit.update(not_determined={"hand.d_fi_mm": "the model error decides it"},
+                   between_runs={"hand.d_fi_mm": {"tau": tau, "k": 5}},
+                   ci={"hand.L_mm": [81.8, 82.2], "hand.d_fi_mm": [10.0 - 1.96 * tau, 10.0 + 1.96 * tau]})
+    return {"fit": fit}
+
+
+def test_the_design_shrinks_what_the_camera_decides_and_says_what_it_cannot(params):
+    d = D.design_runs(_fit_doc(), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
+    assert len(d.proposed) == 2 and not d.model_error
+    widths = [d.half_width_now] + [p["half_width_after"] for p in d.proposed]
+    for k in d.keys:
+        assert all(b < a for a, b in zip([w[k] for w in widths], [w[k] for w in widths][1:]))
+    assert d.half_width_now["hand.L_mm"] == pytest.approx(0.2, rel=1e-6)           # the fit's own interval
+    # a parameter the model error decides: no camera information helps it, and it is said so
+    d = D.design_runs(_fit_doc(tau=3.0), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
+    why = d.model_error["hand.d_fi_mm"]
+    assert "model error" in why and "1/√runs" in why and "no run of this kind will determine it" in why
+    d = D.design_runs(_fit_doc(tau=0.3), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
+    assert "no run of this kind" not in d.model_error["hand.d_fi_mm"]
+
+
+def test_the_cli_writes_a_campaign_the_queue_takes(tmp_path, params, capsys):
+    import json
+    from pathlib import Path
+
+    from lmee.campaign import validate_campaign
+
+    repo = Path(__file__).resolve().parents[1]
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps(_fit_doc()))
+    out = tmp_path / "next.yaml"
+    args = ["design", str(fit), "--candidates", "grasp_angle_deg=2.4:7.2:2.4", "--runs", "2", "--step", "1",
+            "--frame-every", "1", "--campaign", str(repo / "config" / "config.yaml"), "-o", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "run 1: grasp angle" in printed and "run 2: grasp angle" in printed
+    nxt = yaml.safe_load(out.read_text())
+    assert nxt["campaign"] == "paper-next" and len(nxt["grasp_angles_deg"]) == 2
+    assert set(nxt["grasp_angles_deg"]) <= {2.4, 4.8, 7.2}
+    validate_campaign(nxt, repo / "workflow" / "schemas" / "config.schema.yaml")
+    assert main(args) == 2 and "never written over" in capsys.readouterr().err
+    assert main(["design", str(fit), "--candidates", "angle=1:2"]) == 2
+    assert "expected grasp_angle_deg=LOW:HIGH:STEP" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["design", str(tmp_path / "bad.json")]) == 2
+    assert "not a fit document" in capsys.readouterr().err
