@@ -177,13 +177,18 @@ class CanopenHand(Hand):
     def _watch(self) -> None:
         period = self.config.heartbeat_period_ms / 1000.0
         limit = period * self.config.heartbeat_timeout_factor
+        last = time.monotonic()
         while not self._stop_watchdog.wait(period / 2):
             now = time.monotonic()
+            # a watchdog that woke late was not run by this PC (load): the bus's frames of that
+            # time wait unread too, so the stall is not the drive's silence
+            stalled = max(0.0, now - last - period / 2)
+            last = now
             for d in self._drives.values():
-                silent = now - d.last_heartbeat
+                silent = now - d.last_heartbeat - stalled
                 if silent > limit:
-                    self._async_fault(HandFault(d.id, f"heartbeat lost (none for {silent * 1000:.0f} ms, "
-                                                      f"limit {limit * 1000:.0f} ms)", d.finger))
+                    self._async_fault(HandFault(d.id, f"heartbeat lost (none for {(now - d.last_heartbeat) * 1000:.0f}"
+                                                      f" ms, limit {limit * 1000:.0f} ms)", d.finger))
                     return
 
     # -- SDO helpers

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
 log = logging.getLogger("lmee")
@@ -42,6 +43,7 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
         from hardware.rig import view_settings
         live = LiveView(params, host, port, max_image_hz=args.live_max_image_hz, settings=view_settings(cfg))
         print(f"lmee rig run: live view on ws://{host}:{live.port}", file=sys.stderr, flush=True)
+    began = time.time_ns()
     try:
         summary = run_protocol(cfg, out, args.grasp_angle, step_deg=args.step, params=params,
                                progress=progress_printer(f"rig run {args.grasp_angle:g} deg"),
@@ -50,9 +52,9 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
         print(f"lmee rig run: refused: {exc}; nothing was recorded", file=sys.stderr)
         return 1
     except (HandFault, CameraFault, RunAborted) as exc:
-        from lmee.runfile import failed_path_for
-        failed = failed_path_for(out)
-        kept = f"the partial run is kept as {failed}" if failed.exists() else "nothing was recorded"
+        from lmee.runfile import kept_failed_for
+        failed = kept_failed_for(out, since_ns=began)
+        kept = f"the partial run is kept as {failed}" if failed is not None else "nothing was recorded"
         print(f"lmee rig run: fault: {exc}; {kept}", file=sys.stderr)
         return 1
     except JointLimitError as exc:
@@ -100,7 +102,7 @@ def _cmd_rig_home(args: argparse.Namespace) -> int:
     from hardware.rig import home_rig, homing_path, load_rig_config
     from hardware.runner import RunAborted
     from lmee.model.params import parse_overrides
-    from lmee.runfile import failed_path_for
+    from lmee.runfile import kept_failed_for
 
     cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
     h = cfg.hand.homing
@@ -108,11 +110,12 @@ def _cmd_rig_home(args: argparse.Namespace) -> int:
         print(f"lmee rig home: {args.rig}: hand.absolute_encoders is true: nothing to home", file=sys.stderr)
         return 0
     out = Path(args.output) if args.output else homing_path(args.rig)
+    began = time.time_ns()
     try:
         res = home_rig(cfg, out)                # RigBusy: the one-line error of every holder (exit 2)
     except (HandFault, RunAborted) as exc:
-        failed = failed_path_for(out)
-        kept = f"the homing record is kept as {failed}" if failed.exists() else "nothing was recorded"
+        failed = kept_failed_for(out, since_ns=began)
+        kept = f"the homing record is kept as {failed}" if failed is not None else "nothing was recorded"
         print(f"lmee rig home: {'fault' if isinstance(exc, HandFault) else 'stopped'}: {exc}; the drives are "
               f"disabled; {kept}", file=sys.stderr)
         return 1

@@ -259,6 +259,7 @@ def test_fault_mid_run_keeps_the_partial_run_and_it_recovers(tmp_path, capsys, m
     err = capsys.readouterr().err
     assert rc == 1 and "node 2" in err and "EMCY 0x8611" in err
     failed = tmp_path / "f.failed.mcap"
+    assert f"the partial run is kept as {failed}" in err                # where it is, not "nothing was recorded"
     assert failed.exists() and not out.exists()
     (row,) = Catalog(str(tmp_path / "cat.sqlite")).query()
     assert row["path"] == str(failed) and row["state"] == "failed" and row["faults"] >= 1
@@ -316,3 +317,31 @@ def test_lab_rig_config_and_a_missing_camera(tmp_path):
     with pytest.raises(CameraFault, match="cannot open camera"):
         OpenCVCamera(camera_config_from_mapping({"camera": {"backend": "opencv",
                                                             "device": str(tmp_path / "none.mp4")}}))
+
+
+@pytest.mark.slow          # a rig run in a subprocess (~6 s)
+def test_a_stalled_pc_is_not_a_lost_heartbeat(tmp_path):
+    """The whole rig process stopped for 0.6 s (SIGSTOP: as a loaded PC stalls it) — twice the
+    heartbeat limit of 300 ms — and continued: the watchdog, late itself, does not count this
+    PC's stall as the drives' silence, and the run completes. (A drive that does fall silent
+    is still a fault: tests/test_hand.py::test_fault_heartbeat_loss.)"""
+    out = tmp_path / "s.mcap"
+    part = tmp_path / "s.part.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step", "0.5",
+                             "--set", f"can.channel=stall-{os.getpid()}", "--set", "sim.speed=20", "-o", str(out)],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not part.exists() or part.stat().st_size < 1_000_000):
+            time.sleep(0.05)
+        assert part.exists(), proc.stderr.read() if proc.poll() is not None else "no part file"
+        for _ in range(2):
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.6)
+            proc.send_signal(signal.SIGCONT)
+            time.sleep(0.5)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and out.exists(), err[-2000:]

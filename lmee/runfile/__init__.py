@@ -29,10 +29,10 @@ Format ``lmee-run`` version 3 (version 1 and 2 archives read the same way):
 
 from lmee.runfile.reader import RecoveryReport, RunMessage, RunReader, recover_run, truth_table
 from lmee.runfile.schema import (FORMAT_VERSION, IMAGE_TOPICS, METADATA_NAMES, PROFILE, SCHEMAS, TOPICS,
-                                 RunFileError, failed_path_for, final_path_for, image_from_json, image_from_message,
+                                 RunFileError, failed_path_for, final_path_for, kept_failed_for, image_from_json, image_from_message,
                                  image_from_protobuf, image_json, image_protobuf, part_path_for, stamp_ns)
 from lmee.runfile.writer import RunWriter
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "TOPICS", "IMAGE_TOPICS", "SCHEMAS", "image_protobuf", "image_from_protobuf", "METADATA_NAMES", "RunFileError", "RunWriter",
            "RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table", "image_json", "image_from_message",
-           "image_from_json", "stamp_ns", "final_path_for", "part_path_for", "failed_path_for"]
+           "image_from_json", "stamp_ns", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for"]

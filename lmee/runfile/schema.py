@@ -19,7 +19,7 @@ except ImportError:  # pragma: no cover
     from base64 import b64decode as _b64decode, b64encode as _b64encode
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
-           "RunFileError", "final_path_for", "part_path_for", "failed_path_for", "image_json", "image_protobuf",
+           "RunFileError", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
            "raw_image_schema", "image_from_message", "image_from_json", "image_from_protobuf", "stamp_ns",
            "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
@@ -145,6 +145,19 @@ def failed_path_for(path) -> Path:
         candidate = p.with_name(f"{stem}.failed-{n}.mcap")
         n += 1
     return candidate
+
+
+def kept_failed_for(path, since_ns: int = 0) -> Path | None:
+    """The failed run a writer kept for ``path`` most recently (``NAME.failed.mcap`` or
+    ``NAME.failed-N.mcap``, the newest by mtime, written at or after ``since_ns``), or None:
+    :func:`failed_path_for` names the *next* free one, so it cannot say where a failure was
+    just kept."""
+    p = final_path_for(path)
+    stem = p.name[: -len(".mcap")] if p.name.endswith(".mcap") else p.name
+    found = [q for q in p.parent.glob(f"{stem}.failed*.mcap")
+             if (q.name == f"{stem}.failed.mcap" or q.name[len(stem) + len(".failed-"):-len(".mcap")].isdigit())
+             and q.stat().st_mtime_ns >= since_ns]
+    return max(found, key=lambda q: q.stat().st_mtime_ns) if found else None
 
 
 def _stamp(t_ns: int) -> dict:
