@@ -1,4 +1,4 @@
-"""The run catalogue: find archived runs by what they are (issue 24, in progress).
+"""The run catalogue: find archived runs by what they are (`lmee runs`).
 
 One row per run file, read from the file's MCAP summary and metadata records (and its
 ``/rig/event`` messages through the chunks' indexes: faults and suspensions), never a full
