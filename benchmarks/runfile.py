@@ -105,7 +105,8 @@ def main(argv=None):
         s3, s2 = v3.stat().st_size, v2.stat().st_size
         f3, r3 = extract_fps(v3)
         f2, r2 = extract_fps(v2)
-        workers = min(os.cpu_count() or 1, 4)
+        from lmee.cli import usable_cores
+        workers = min(usable_cores(), 4)
         fw, rw = extract_fps(v3, workers)
         same = r3.table.equals(r2.table) and rw.table.equals(r3.table)
         print(f"run: {r3.frames} frames of 640x480 mono8 ({'given' if a.run else 'recorded here'}), load "

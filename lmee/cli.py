@@ -79,6 +79,15 @@ def _cmd_appendix(args: argparse.Namespace) -> int:
     return 0
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a SLURM job's or a container's
+    share, not the host's count)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):          # not Linux
+        return os.cpu_count() or 1
+
+
 def _positive_int(text: str) -> int:
     """argparse type: an integer >= 1 (a bad one is argparse's one-line usage error)."""
     try:
@@ -349,9 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     ext.add_argument("--config", metavar="FILE", help="YAML with vision/marker/calibration sections")
     ext.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a setting, e.g. --set vision.threshold=120 (repeatable)")
-    ext.add_argument("--workers", type=_positive_int, default=min(os.cpu_count() or 1, 4), metavar="N",
-                     help="processes measuring a finished run's frames (default: the cores, at most 4; the table "
-                          "is the same with 1)")
+    ext.add_argument("--workers", type=_positive_int, default=min(usable_cores(), 4), metavar="N",
+                     help="processes measuring a finished run's frames (default: the cores this process may use, "
+                          "at most 4; the table is the same with 1)")
     ext.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="output table")
     ext.set_defaults(func=_cmd_extract)
 

@@ -186,3 +186,20 @@ def test_extract_cli(run_file, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(foreign) in err[0] and "not an MCAP file" in err[0]
     assert not (tmp_path / "y.csv").exists()
+
+
+def test_the_default_workers_are_the_cores_this_process_may_use():
+    """A SLURM job or a container gets a share of the host's cores: the default is its affinity."""
+    import os
+
+    from lmee.cli import build_parser, usable_cores
+
+    assert usable_cores() == len(os.sched_getaffinity(0))
+    args = build_parser().parse_args(["extract", "r.mcap", "-o", "p.csv"])
+    assert args.workers == min(len(os.sched_getaffinity(0)), 4)
+    before = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(before)})
+        assert build_parser().parse_args(["extract", "r.mcap", "-o", "p.csv"]).workers == 1
+    finally:
+        os.sched_setaffinity(0, before)
