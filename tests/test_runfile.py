@@ -302,3 +302,15 @@ def test_a_message_older_than_the_last_is_logged_in_order_with_its_own_timestamp
     assert stamps == [("/can/frames", 2_000), ("/camera/image", 1_000), ("/sim/truth", 1_000),
                       ("/hand/joint_state", 3_000)]
     assert stamp_ns({}, 7) == 7 and stamp_ns({"timestamp": {"sec": 1, "nsec": 5}}, 7) == 1_000_000_005
+
+
+def test_chosen_frames_are_read_from_their_chunks_alone(sample, tmp_path):
+    """RunReader.frames: the k-th frames of a finished file from only the chunks that hold them
+    (found by the message indexes) — the same images as a scan; an unfinished file is scanned."""
+    path, _, imgs = sample
+    got = RunReader(path).frames([0, 3, 7])
+    assert sorted(got) == [0, 3, 7] and all(np.array_equal(got[k], imgs[k]) for k in got)
+    cut = tmp_path / "cut.part.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    part = RunReader(cut).frames([0, 1, 7])
+    assert 0 in part and np.array_equal(part[0], imgs[0]) and 7 not in part

@@ -33,8 +33,13 @@ def truth_table(reader: "RunReader"):
     """The simulated rig's ``/sim/truth`` as a DataFrame: t_ns, x_mm, y_mm, theta_obj_deg."""
     import pandas as pd
 
+    plan = reader.chunk_plan()
+    if plan is not None:                      # a finished file: only the truth's messages are parsed
+        msgs = (RunMessage(t, lt, json.loads(raw)) for t, lt, raw, _ in reader.chunk_records(plan[0], ["/sim/truth"]))
+    else:
+        msgs = reader.messages(["/sim/truth"])
     rows = [{"t_ns": m.t_ns, "x_mm": m.data["x_mm"], "y_mm": m.data["y_mm"],
-             "theta_obj_deg": m.data["theta_obj_deg"]} for m in reader.messages(["/sim/truth"])]
+             "theta_obj_deg": m.data["theta_obj_deg"]} for m in msgs]
     return pd.DataFrame(rows, columns=["t_ns", "x_mm", "y_mm", "theta_obj_deg"])
 
 
@@ -299,6 +304,45 @@ class RunReader:
                 except _READ_ERRORS as exc:
                     raise RunFileError(f"{self.path}: corrupt chunk at offset {ci.chunk_start_offset} "
                                        f"({_describe(exc)})") from None
+
+    def frames(self, wanted, topic: str = "/camera/image") -> dict:
+        """The ``wanted`` frames (indices among the topic's messages, in file order) as
+        ``{index: uint8 image}``. A finished file reads only the chunks that hold them (found
+        by the chunks' message indexes); an unfinished one is scanned."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import MessageIndex
+
+        wanted = set(int(k) for k in wanted)
+        out: dict = {}
+        plan = self.chunk_plan()
+        if plan is None:
+            k = 0
+            for t, _, raw, _ in self.records():
+                if t == topic:
+                    if k in wanted:
+                        out[k] = self.image(topic, raw)[1].copy()
+                    k += 1
+            return out
+        ch = self._state.by_topic.get(topic)
+        if ch is None:
+            return out
+        first, picks = 0, []
+        with open(self.path, "rb") as f:
+            for ci in plan[0]:
+                off = ci.message_index_offsets.get(ch.id)
+                n = 0
+                if off is not None:
+                    f.seek(off + 1 + 8)
+                    n = len(MessageIndex.read(ReadDataStream(f)).records)
+                if any(first <= k < first + n for k in wanted):
+                    picks.append((ci, first))
+                first += n
+        for ci, k in picks:
+            for _, _, raw, _ in self.chunk_records([ci], topics=[topic]):
+                if k in wanted:
+                    out[k] = self.image(topic, raw)[1].copy()
+                k += 1
+        return out
 
     def scan(self) -> "RunReader":
         """Read the whole file once (metadata, completeness); returns self."""

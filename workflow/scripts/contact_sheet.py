@@ -14,13 +14,7 @@ PROV = script_setup(snakemake)
 pose, sim = read_table(snakemake.input.poses), read_table(snakemake.input.sim)
 chosen = contact_frames(pose, sim)
 want = {c["frame"] for c in chosen}
-images, k = {}, 0
-reader = RunReader(snakemake.input.run)
-for topic, _, raw, _ in reader.records():
-    if topic == "/camera/image":
-        if k in want:
-            images[k] = reader.image(topic, raw)[1].copy()
-        k += 1
+images = RunReader(snakemake.input.run).frames(want)     # only the chunks that hold them
 vision = VisionSettings(**dict(snakemake.params.vision))
 frames = []
 for c in chosen:
