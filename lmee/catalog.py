@@ -274,13 +274,18 @@ class Catalog:
                 out["unchanged"] += 1
                 continue
             row = run_row(p)
-            with self.engine.begin() as conn:        # one transaction per file
-                if str(p) in known:
+            try:
+                with self.engine.begin() as conn:    # one transaction per file
+                    if str(p) in known:
+                        conn.execute(t.update().where(t.c.path == str(p)).values(**row))
+                        out["updated"] += 1
+                    else:
+                        conn.execute(t.insert().values(**row))
+                        out["added"] += 1
+            except sa.exc.IntegrityError:            # another process added it meanwhile: ours is newer
+                with self.engine.begin() as conn:
                     conn.execute(t.update().where(t.c.path == str(p)).values(**row))
-                    out["updated"] += 1
-                else:
-                    conn.execute(t.insert().values(**row))
-                    out["added"] += 1
+                out["updated"] += 1
             out["unreadable"] += row["state"] == "unreadable"
             if progress is not None:
                 progress(i + 1, len(paths))

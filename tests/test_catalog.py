@@ -183,3 +183,26 @@ def test_a_query_selection_is_frozen_with_hashes_and_a_changed_file_is_named(arc
                         (["grasp_angle_deg>90"], "matched no runs")):
         with pytest.raises(ConfigError, match=says):
             plan_runs({**fresh, "archive": {"query": query, "catalog": url}})
+
+
+def test_two_indexers_at_once_do_not_fail(archive, tmp_path, monkeypatch):
+    """The rig PC adds a run while someone indexes the same folder: the row another process
+    inserted after this one read the catalogue is updated, not an error."""
+    import lmee.catalog as C
+
+    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+    other = Catalog(url)
+    real = C.run_row
+
+    raced = []
+
+    def racing(path):
+        row = real(path)
+        if not raced:                             # the other process, between our read and our write
+            raced.append(path)
+            other.index([Path(path)])
+        return row
+
+    monkeypatch.setattr(C, "run_row", racing)
+    got = Catalog(url).index([archive / "held.mcap"])
+    assert got["updated"] == 1 and got["added"] == 0 and Catalog(url).count() == 1
