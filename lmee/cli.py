@@ -220,8 +220,8 @@ def _cmd_runs(args: argparse.Namespace) -> int:
         got = cat.index(files, progress=progress_printer("index"))
         if sys.stderr.isatty():
             sys.stderr.write("\n")
-        folders = [Path(p) for p in args.paths if Path(p).is_dir()]
-        missing = cat.mark_missing(folders + files)
+        # files just indexed exist: only the folders named can hold rows whose files vanished
+        missing = cat.mark_missing([Path(p) for p in args.paths if Path(p).is_dir()])
         log.info("%s: %d files: %d added, %d updated, %d unchanged, %d unreadable; %d now missing", cat.url,
                  len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"], missing)
         return 0

@@ -442,7 +442,7 @@ def judge_claims(poses: dict, sims: dict, angles: dict, ends: pd.DataFrame, verd
     sx = repeatability(ends, "exp_x_mm")
     sy = repeatability(ends, "exp_y_mm")
     st = repeatability(ends, "exp_theta_obj_deg")
-    sxy = max(v for v in (sx, sy, 0.0) if math.isfinite(v)) if any(map(math.isfinite, (sx, sy))) else math.nan
+    sxy = max((v for v in (sx, sy) if math.isfinite(v)), default=math.nan)
     return [sink_claim(poses, sims, angles, sy, k_sigma, resolution_mm),
             path_claim(poses, sims, angles, sxy, k_sigma, floor_mm),
             s_shape_claim(poses, sims, angles, st, a_mm, k_sigma, s_shape_min_rel),

@@ -11,8 +11,9 @@ tr (M₀ + Σ M_ξ)⁻¹ (A): an exhaustive search over the candidate subsets wh
 
 A parameter the fit reports *not determined* because the runs disagree more than the camera
 allows (the between-runs spread τ of its random-effects interval) is not helped by the
-camera's information: more runs of this kind shrink its interval only as 1.96·τ/√runs, and
-the design says how many runs that would take, or that no run of this kind determines it.
+camera's information: more runs of this kind shrink its (random-effects) interval only as
+1/√runs, and the design says how many runs that would take, or that no run of this kind
+determines it.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from lmee.analysis.identify import Z95
 
 __all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
            "fit_information", "feasible"]
@@ -35,7 +38,7 @@ def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
     covariance its Jacobian intervals and correlations make."""
     keys = list(fit["keys"])
     est = np.array([fit["estimate"][k] for k in keys], float)
-    sd = np.array([(fit["ci_jacobian"][k][1] - fit["ci_jacobian"][k][0]) / (2 * 1.959964) for k in keys])
+    sd = np.array([(fit["ci_jacobian"][k][1] - fit["ci_jacobian"][k][0]) / (2 * Z95) for k in keys])
     corr = np.array(fit["correlation"], float)
     cov = corr * np.outer(sd, sd)
     return keys, est, np.linalg.inv(cov)
@@ -168,7 +171,7 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
     angles = usable
 
     def half(M):
-        return {k: float(1.959964 * math.sqrt(max(v, 0.0))) for k, v in zip(keys, np.diag(np.linalg.inv(M)))}
+        return {k: float(Z95 * math.sqrt(max(v, 0.0))) for k, v in zip(keys, np.diag(np.linalg.inv(M)))}
 
     proposed, M = [], M0.copy()
     for i in pick:

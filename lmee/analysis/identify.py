@@ -45,11 +45,15 @@ from lmee.protocol import PAPER_END_POINT_MM, PAPER_GRASP_ANGLES_DEG, joint_path
 
 __all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "load_runs", "pose_table_step", "FitResult", "identify", "random_effects",
            "sensitivity", "sensitivity_slopes", "end_point_metrics", "calibrate_finger_length", "ClaimSurvival",
-           "claim_survival"]
+           "claim_survival", "Z95"]
 
 NOT_IDENTIFIABLE = {
     "hand.E_MPa": "E scales both fingertips' energy alike; the energy minimum, hence the path, does not depend on it",
 }
+
+
+#: the normal quantile of the 95 % Jacobian intervals (lmee.analysis.design inverts them with it)
+Z95 = 1.96
 
 
 @dataclass(frozen=True)
@@ -451,7 +455,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                    "the fingertips missing the object or squeezed past their rim)")
             at_edge[k] = (f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
                           f"{why}): the data pull it further, or compensate another parameter; not a determination")
-    ci_j = {k: (float(est[i] - 1.96 * sd[i]), float(est[i] + 1.96 * sd[i])) for i, k in enumerate(keys)}
+    ci_j = {k: (float(est[i] - Z95 * sd[i]), float(est[i] + Z95 * sd[i])) for i, k in enumerate(keys)}
 
     # each run alone: do the runs agree on the hand?
     per_run, per_sd = {}, []
@@ -466,7 +470,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         for i, k in enumerate(keys):
             re_ = random_effects(P[:, i], S[:, i])
             between[k] = {x: re_[x] for x in ("tau", "Q", "I2", "p_value", "k")}
-            half = max(re_["t"] * re_["se"], 1.96 * sd[i])
+            half = max(re_["t"] * re_["se"], Z95 * sd[i])
             ci[k] = (float(est[i] - half), float(est[i] + half))
             bound_runs = [name for name, v in zip(per_run, P) if at_bound(v, i)]
             why = None

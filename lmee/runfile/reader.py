@@ -279,7 +279,8 @@ class RunReader:
         from mcap.records import Chunk, Message, MessageIndex
 
         st = self._state
-        wanted = None if topics is None else {cid for cid, c in st.channels.items() if c.topic in set(topics)}
+        names = None if topics is None else set(topics)
+        wanted = None if names is None else {cid for cid, c in st.channels.items() if c.topic in names}
         with open(self.path, "rb") as f:
             for ci in chunks:
                 try:
