@@ -72,6 +72,19 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
     if cfg.get("analysis") is False and cfg.get("archive") is not None:
         raise ConfigError(f"{where}: key analysis: false records runs only, and an archive reanalysis records "
                           "nothing; leave analysis out (or true) with archive")
+    ad = cfg.get("adaptive")
+    if ad is not None:
+        if cfg.get("archive") is not None or cfg.get("analysis") is False:
+            raise ConfigError(f"{where}: key adaptive: an adaptive campaign records and identifies; not with "
+                              "archive or analysis: false")
+        fitted = cfg["identify"]["params"]
+        for k in ad["targets"]:
+            if k not in fitted:
+                raise ConfigError(f"{where}: key adaptive.targets.{k}: not a fitted parameter (identify.params: "
+                                  f"{', '.join(fitted)})")
+        if len(plan_runs(cfg)) > ad["max_runs"]:
+            raise ConfigError(f"{where}: key adaptive.max_runs: {ad['max_runs']} runs, fewer than the campaign "
+                              f"already plans ({len(plan_runs(cfg))})")
     return cfg
 
 
@@ -186,7 +199,7 @@ def frozen_selection(config: dict) -> list[dict]:
 
 
 def plan_runs(config: dict) -> list[PlannedRun]:
-    """The runs of a campaign: grasp angles × repetitions, or the archive's files (``runs``
+    """The runs of a campaign: grasp angles × repetitions then ``added_runs_deg``, or the archive's files (``runs``
     patterns and a catalogue ``query``'s frozen selection, :func:`frozen_selection`)."""
     arch = config.get("archive")
     if arch:
@@ -211,8 +224,16 @@ def plan_runs(config: dict) -> list[PlannedRun]:
             seen.add(rid)
             out.append(PlannedRun(rid, read_run_angle(p), 1, os.path.abspath(p)))
         return out
-    return [PlannedRun(run_id_for(float(g), r), float(g), r)
-            for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
+    out = [PlannedRun(run_id_for(float(g), r), float(g), r)
+           for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
+    ids = {r.run_id for r in out}
+    for g in config.get("added_runs_deg") or ():          # designed runs: the next free repetition
+        rep = 1
+        while run_id_for(float(g), rep) in ids:
+            rep += 1
+        out.append(PlannedRun(run_id_for(float(g), rep), float(g), rep))
+        ids.add(out[-1].run_id)
+    return out
 
 
 def campaign_rig_config(config: dict, repo=None) -> dict:

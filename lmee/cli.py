@@ -274,18 +274,27 @@ def _cmd_design(args: argparse.Namespace) -> int:
     except (ValueError, AssertionError):
         raise InputError(f"--candidates {args.candidates!r}: expected grasp_angle_deg=LOW:HIGH:STEP") from None
     angles = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
+    base = load_yaml(args.campaign, "campaign") if args.campaign else {}
+    # the runs are the campaign's kind: its step, frame rate and hand, unless given
+    step_deg = args.step or float(base.get("protocol_step_deg", 0.1))
+    frame_every = args.frame_every or int(base.get("frame_every_steps", 2))
     try:
-        design = design_runs(doc, load_params(args.params), angles, n=args.runs, kind=args.criterion,
-                             step_deg=args.step, frame_every=args.frame_every)
+        design = design_runs(doc, load_params(args.params or base.get("params")), angles, n=args.runs,
+                             kind=args.criterion, step_deg=step_deg, frame_every=frame_every)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    for line in design.lines():
-        print(line)
+    if args.json:
+        print(json.dumps(design.as_dict(), indent=1))
+    else:
+        for line in design.lines():
+            print(line)
     if args.output:
-        base = load_yaml(args.campaign, "campaign") if args.campaign else {}
-        nxt = {**base, "campaign": f"{base.get('campaign', 'design')}-next",
-               "grasp_angles_deg": sorted(p["grasp_angle_deg"] for p in design.proposed), "repetitions": 1,
-               "protocol_step_deg": args.step, "frame_every_steps": args.frame_every}
+        proposed = [p["grasp_angle_deg"] for p in design.proposed]
+        if args.campaign:      # the same campaign with the runs added: identify then refits on them all
+            nxt = {**base, "added_runs_deg": list(base.get("added_runs_deg") or []) + proposed}
+        else:
+            nxt = {"campaign": "design-next", "grasp_angles_deg": sorted(proposed), "repetitions": 1,
+                   "protocol_step_deg": step_deg, "frame_every_steps": frame_every}
         out = Path(args.output)
         if out.exists():
             raise InputError(f"{out}: exists; a design is never written over")
@@ -423,12 +432,17 @@ def build_parser() -> argparse.ArgumentParser:
     dsg.add_argument("--candidates", default="grasp_angle_deg=1.2:9.6:0.3", metavar="grasp_angle_deg=LOW:HIGH:STEP")
     dsg.add_argument("--runs", type=_positive_int, default=3, metavar="N", help="runs to propose (default 3)")
     dsg.add_argument("--criterion", choices=("D", "A"), default="D")
-    dsg.add_argument("--params", metavar="FILE", help="the hand the fit started from (default config/hand.yaml)")
-    dsg.add_argument("--step", type=float, default=0.1, metavar="DEG", help="the runs' basic motion (default 0.1)")
-    dsg.add_argument("--frame-every", type=_positive_int, default=2, metavar="N",
-                     help="a frame every N basic motions (default 2)")
-    dsg.add_argument("--campaign", metavar="BASE.yaml", help="the campaign the next one copies (rig, settings)")
-    dsg.add_argument("-o", "--output", metavar="NEXT.yaml", help="write the proposed runs as a campaign")
+    dsg.add_argument("--params", metavar="FILE", help="the hand the fit started from (default: the campaign's, "
+                     "else config/hand.yaml)")
+    dsg.add_argument("--step", type=float, metavar="DEG", help="the runs' basic motion (default: the campaign's, "
+                     "else 0.1)")
+    dsg.add_argument("--frame-every", type=_positive_int, metavar="N",
+                     help="a frame every N basic motions (default: the campaign's, else 2)")
+    dsg.add_argument("--campaign", metavar="CAMPAIGN.yaml", help="the fitted campaign: -o writes it again with the "
+                     "proposed runs added (added_runs_deg; its recorded runs are not recorded again)")
+    dsg.add_argument("-o", "--output", metavar="NEXT.yaml", help="write the proposed runs as a campaign (without "
+                     "--campaign: a new one, design-next, of only these runs)")
+    dsg.add_argument("--json", action="store_true", help="the design as one JSON document")
     dsg.set_defaults(func=_cmd_design)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,

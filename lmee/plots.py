@@ -204,3 +204,43 @@ def plot_contact_sheet(frames, path: str | Path, title: str = "", footer: str | 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_adaptive(history, fit: dict, runs: int, targets: dict, path: str | Path, footer: str | None = None) -> Path:
+    """An adaptive campaign's intervals against runs recorded: for every fitted parameter the
+    estimate with its achieved 95 % interval at each step (``history``: the campaign's
+    ``adaptive.history``, then this step's ``fit`` at ``runs``), and the half-width achieved
+    (solid) beside what each step's proposal predicted (dashed, to the runs it planned), with
+    the target where one is set."""
+    plt = _pyplot()
+    path = Path(path)
+    keys = list(fit["keys"])
+    steps = [*history, {"runs": runs, "estimate": fit["estimate"],
+                        "achieved": {k: 0.5 * (fit["ci"][k][1] - fit["ci"][k][0]) for k in keys}}]
+    fig, axes = plt.subplots(len(keys), 2, figsize=(9, 2.6 * len(keys) + 0.8), squeeze=False,
+                             constrained_layout=True)
+    for row, k in zip(axes, keys):
+        n = [s["runs"] for s in steps]
+        est = [s["estimate"][k] for s in steps]
+        half = [s["achieved"][k] for s in steps]
+        row[0].errorbar(n, est, yerr=half, fmt="o-", color="C0", capsize=3)
+        row[0].set_ylabel(k)
+        row[0].set_title(f"{k}: estimate and 95 % interval", fontsize=9)
+        row[1].plot(n, half, "o-", color="C0", label="achieved")
+        for i, s in enumerate(history):
+            if s.get("predicted") and k in s["predicted"]:
+                row[1].plot([s["runs"], s["predicted_runs"]], [s["achieved"][k], s["predicted"][k]], "s--",
+                            color="C1", mfc="none", label="predicted by the design" if i == 0 else None)
+        if k in targets:
+            row[1].axhline(targets[k], color="C2", ls=":", label=f"target ±{targets[k]:g}")
+        row[1].set_yscale("log")
+        row[1].set_title(f"{k}: 95 % half-width", fontsize=9)
+        row[1].legend(fontsize=7)
+        for ax in row:
+            ax.set_xlabel("runs recorded")
+            ax.xaxis.get_major_locator().set_params(integer=True)
+    fig.suptitle("Adaptive campaign: what each step's runs did to the hand's intervals")
+    _footer(fig, footer)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

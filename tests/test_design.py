@@ -92,10 +92,21 @@ def test_the_cli_writes_a_campaign_the_queue_takes(tmp_path, params, capsys):
     printed = capsys.readouterr().out
     assert "run 1: grasp angle" in printed and "run 2: grasp angle" in printed
     nxt = yaml.safe_load(out.read_text())
-    assert nxt["campaign"] == "paper-next" and len(nxt["grasp_angles_deg"]) == 2
-    assert set(nxt["grasp_angles_deg"]) <= {2.4, 4.8, 7.2}
-    validate_campaign(nxt, repo / "workflow" / "schemas" / "config.schema.yaml")
+    base = yaml.safe_load((repo / "config" / "config.yaml").read_text())
+    # the same campaign, its runs kept, the proposed ones added: identify refits on them all
+    assert nxt["campaign"] == "paper" and nxt["grasp_angles_deg"] == base["grasp_angles_deg"]
+    assert len(nxt["added_runs_deg"]) == 2 and set(nxt["added_runs_deg"]) <= {2.4, 4.8, 7.2}
+    from lmee.campaign import plan_runs
+    planned = plan_runs(validate_campaign(nxt, repo / "workflow" / "schemas" / "config.schema.yaml"))
+    assert len(planned) == 7 and [r.repetition for r in planned[5:]] == [2, 2]
     assert main(args) == 2 and "never written over" in capsys.readouterr().err
+    # without a campaign: a new one of only these runs; --json is the design as one document
+    alone = tmp_path / "alone.yaml"
+    assert main(args[:-4] + ["--json", "-o", str(alone)]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [p["grasp_angle_deg"] for p in doc["proposed"]] == nxt["added_runs_deg"]
+    assert set(doc["half_width_now"]) == {"hand.L_mm", "hand.d_fi_mm"}
+    assert yaml.safe_load(alone.read_text())["grasp_angles_deg"] == sorted(nxt["added_runs_deg"])
     assert main(["design", str(fit), "--candidates", "angle=1:2"]) == 2
     assert "expected grasp_angle_deg=LOW:HIGH:STEP" in capsys.readouterr().err
     (tmp_path / "bad.json").write_text("{}")

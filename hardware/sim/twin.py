@@ -102,12 +102,21 @@ class _SpringTable:
         self.d_max, self.t_max = d_max, tilt_max_rad
 
     def energy(self, d: float, tilt: float) -> float:
+        """P(d, θ_p). Beyond ``d_max`` (a state the minimiser tries on its way, never an
+        equilibrium: :meth:`TwinPhysics.step` refuses one) its second-order Taylor continuation
+        from ``d_max``, so a large basic motion's first guess does not stop the search."""
         if d <= 0.0:
             return 0.0
         tilt = abs(tilt)
-        if d > self.d_max or tilt > self.t_max:
+        if tilt > self.t_max:
             raise ValueError(f"twin: fingertip state outside the tabulated range (d = {d:.2f} mm, "
                              f"θ_p = {math.degrees(tilt):.1f} deg)")
+        if d > self.d_max:
+            m, s = self.d_max, self._s
+            g, g1, g2 = (float(s.ev(m, tilt, dx=k)) for k in (0, 1, 2))
+            p0, p1, p2 = m * m * g, 2 * m * g + m * m * g1, 2 * g + 4 * m * g1 + m * m * g2
+            u = d - m
+            return self.E * (p0 + p1 * u + 0.5 * max(p2, 0.0) * u * u)
         return self.E * d * d * float(self._s.ev(d, tilt))
 
     def force(self, d: float, tilt: float) -> float:
@@ -201,6 +210,9 @@ class TwinPhysics:
                     slip[i] = moved = True
             if not moved:
                 break
+        if max(d_r, d_l) > self.springs.d_max:
+            raise ValueError(f"twin: the fingertips are squeezed past the spring model's range at equilibrium "
+                             f"(d = {max(d_r, d_l):.2f} mm > {self.springs.d_max:.2f} mm)")
         self.q = q
         self.anchor = [ar, al]
         self._prev_fingers = (th_r, th_l)

@@ -137,6 +137,11 @@ class Design:
     half_width_now: dict                 # key -> the Jacobian 95 % half-width of the runs so far
     model_error: dict = field(default_factory=dict)   # key -> what more runs of this kind do to it
     candidates: list = field(default_factory=list)   # the grasp angles considered (within the hand's reach)
+    model_error_after: dict = field(default_factory=dict)   # key -> its reported half-width after these runs
+
+    def as_dict(self) -> dict:
+        from dataclasses import asdict
+        return asdict(self)
 
     def lines(self) -> list[str]:
         out = [f"design ({self.criterion}-optimal, {self.search} search) on the fitted hand "
@@ -177,7 +182,7 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
     for i in pick:
         M = M + cands[i]
         proposed.append({"grasp_angle_deg": float(angles[i]), "half_width_after": half(M)})
-    model_error = {}
+    model_error, model_error_after = {}, {}
     for k in keys:
         br = (fit.get("between_runs") or {}).get(k) or {}
         if k in (fit.get("not_determined") or {}) and br.get("tau") and br.get("k"):
@@ -186,9 +191,11 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
             target = determined_within * abs(fit["estimate"][k])
             after = now * math.sqrt(runs_now / (runs_now + len(pick)))
             need = math.ceil(runs_now * (now / target) ** 2) if target > 0 else math.inf
+            model_error_after[k] = float(after)
             model_error[k] = (f"not determined by the camera but by the model error (the runs disagree by τ = "
                               f"{br['tau']:.3g} between them, its interval ±{now:.3g} from {runs_now} runs); runs of "
                               f"this kind shrink that only as 1/√runs: ±{after:.3g} after these {len(pick)} more, "
                               f"±{target:.3g} (±{100 * determined_within:g} %, 'determined') after about {need} runs"
                               + (" — no run of this kind will determine it" if need > 100 else ""))
-    return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error, usable)
+    return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error, usable,
+                  model_error_after)

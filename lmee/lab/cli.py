@@ -14,9 +14,9 @@ log = logging.getLogger("lmee")
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _campaign(path: str, sets: list[str]) -> tuple[dict, dict]:
-    """A campaign file with --set overrides, validated against the workflow's schema now
-    (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
+def _campaign(path: str, sets: list[str], adaptive: dict | None = None) -> tuple[dict, dict]:
+    """A campaign file with --set overrides (and ``adaptive`` settings), validated against the
+    workflow's schema now (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
     from lmee.campaign import validate_campaign
     from lmee.config import apply_overrides
     from lmee.model.params import parse_overrides
@@ -27,6 +27,8 @@ def _campaign(path: str, sets: list[str]) -> tuple[dict, dict]:
     data = load_yaml(p, "campaign config")
     overrides = parse_overrides(sets)
     merged = apply_overrides(data, overrides)
+    if adaptive:
+        merged["adaptive"] = {**(merged.get("adaptive") or {}), **adaptive}
     # what the workflow will see: config/config.yaml under the item's file (Snakemake merges them)
     base_file = _repo() / "config" / "config.yaml"
     base = load_yaml(base_file, "campaign config", missing_ok=True)
@@ -71,8 +73,31 @@ def _print(doc, as_json: bool, lines) -> None:
             print(line)
 
 
+def _adaptive_args(args) -> dict | None:
+    """``--adaptive --target K=V ... --max-runs N ...`` as the campaign's ``adaptive`` section."""
+    given = {k: v for k, v in (("max_runs", args.max_runs), ("batch", args.batch), ("candidates", args.candidates),
+                               ("criterion", args.criterion), ("min_gain", args.min_gain)) if v is not None}
+    if not args.adaptive:
+        if given or args.target:
+            raise InputError("--target, --max-runs, --batch, --candidates, --criterion and --min-gain go with "
+                             "--adaptive")
+        return None
+    targets = {}
+    for t in args.target:
+        key, _, value = t.partition("=")
+        try:
+            targets[key] = float(value)
+        except ValueError:
+            raise InputError(f"--target {t!r}: expected KEY=HALF_WIDTH, e.g. hand.L_mm=0.05") from None
+    if targets:
+        given["targets"] = targets
+    return given
+
+
 def _cmd_add(args) -> int:
-    config, overrides = _campaign(args.campaign, args.set)
+    config, overrides = _campaign(args.campaign, args.set, _adaptive_args(args))
+    if args.adaptive and not config.get("adaptive", {}).get("targets"):
+        raise InputError(f"{args.campaign}: an adaptive campaign needs at least one --target KEY=HALF_WIDTH")
     with _queue(args) as q:
         iid = q.add(config, str(Path(args.campaign).resolve()), overrides, name=args.name,
                     on_failure=args.on_failure, retries=args.retries)
@@ -85,6 +110,8 @@ def _cmd_list(args) -> int:
         items = [i.as_dict() for i in q.items()]
     _print(items, args.json, [f"{i['id']:>4}  {i['status']:<8} {i['name']:<30} campaign {i['campaign']}  "
                               f"on failure {i['on_failure']}, retries {i['retries']}, attempts {i['attempts']}"
+                              + ("  adaptive" if i["adaptive"] else "")
+                              + (f" (the next step of item {i['parent']})" if i["parent"] else "")
                               for i in items] or ["(the queue is empty)"])
     return 0
 
@@ -138,6 +165,8 @@ def _cmd_history(args) -> int:
     _print(h, args.json, [f"{a['id']:>4}  {a['status']:<11} {a['name']:<30} {a['started']} .. {a['ended']}  exit "
                           f"{a['exit_code']}" + (f"  failed: {', '.join(a['failed_jobs'])}" if a['failed_jobs'] else "")
                           + (f"  report {a['report']}" if a['report'] else "") + f"  log {a['log']}"
+                          + (f"\n      adaptive step {a['adaptive']['step']}: {a['adaptive']['decision']} — "
+                             f"{a['adaptive']['reason']}" if a.get("adaptive") else "")
                           for a in h] or ["(no item has ended)"])
     return 0
 
@@ -254,6 +283,19 @@ def add_parsers(sub) -> None:
     a.add_argument("--on-failure", choices=("stop", "continue"), default="stop",
                    help="stop (default): the item goes back to the front and the worker stops; continue: the next runs")
     a.add_argument("--retries", type=int, default=0, metavar="N", help="retry a failed item N times first")
+    g = a.add_argument_group("adaptive campaigns", "after the campaign the worker identifies the hand, designs the "
+                             "next runs (lmee design) and queues the campaign again with them, at the front, until "
+                             "every target is met, the budget is spent or the gain is negligible")
+    g.add_argument("--adaptive", action="store_true", help="run the campaign as an adaptive one")
+    g.add_argument("--target", action="append", default=[], metavar="KEY=HALF_WIDTH",
+                   help="a fitted parameter's wanted 95 %% half-width, e.g. hand.L_mm=0.05 (repeatable)")
+    g.add_argument("--max-runs", type=int, metavar="N", help="the run budget, the campaign's first runs included")
+    g.add_argument("--batch", type=int, metavar="N", help="runs designed per step (default 1)")
+    g.add_argument("--candidates", metavar="grasp_angle_deg=LOW:HIGH:STEP", help="candidate runs (default "
+                   "grasp_angle_deg=1.2:9.6:0.3)")
+    g.add_argument("--criterion", choices=("D", "A"), help="D (default) or A")
+    g.add_argument("--min-gain", type=float, metavar="FRACTION", help="stop when the best proposal shrinks no unmet "
+                   "target by this fraction (default 0.05)")
     a.set_defaults(func=_cmd_add)
     for name, helptext in (("list", "pending and running items, in order"),
                            ("status", "the worker, the current item, its run, operation, step/total"),

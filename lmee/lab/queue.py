@@ -58,6 +58,14 @@ CREATE TABLE IF NOT EXISTS attempts (
     worker_pid INTEGER,
     workflow_pid INTEGER
 );
+CREATE TABLE IF NOT EXISTS adaptive_steps (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    item_id INTEGER NOT NULL REFERENCES items(id),
+    attempt_id INTEGER NOT NULL REFERENCES attempts(id),
+    time REAL NOT NULL,
+    record TEXT NOT NULL,
+    child_id INTEGER
+);
 CREATE TABLE IF NOT EXISTS control (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS schedules (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -103,12 +111,17 @@ class Item:
     status: str
     submitted: float
     schedule_id: int | None
+    parent_id: int | None = None          # the adaptive step this item is the next step of
+
+    @property
+    def adaptive(self) -> bool:
+        return self.config.get("adaptive") is not None
 
     def as_dict(self) -> dict:
         return {"id": self.id, "name": self.name, "campaign": self.campaign, "source": self.source,
                 "overrides": self.overrides, "on_failure": self.on_failure, "retries": self.retries,
                 "attempts": self.attempts, "status": self.status, "submitted": _iso(self.submitted),
-                "schedule_id": self.schedule_id}
+                "schedule_id": self.schedule_id, "parent": self.parent_id, "adaptive": self.adaptive}
 
 
 def _iso(t: float | None) -> str | None:
@@ -139,6 +152,9 @@ class Queue:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute("PRAGMA foreign_keys=ON")
             self._db.executescript(_SCHEMA)
+            cols = {r["name"] for r in self._db.execute("PRAGMA table_info(items)")}
+            if "parent_id" not in cols:                 # a queue of an lmee before adaptive campaigns
+                self._db.execute("ALTER TABLE items ADD COLUMN parent_id INTEGER")
         except sqlite3.DatabaseError as exc:
             raise InputError(f"{self.path}: not a queue database ({exc})") from None
 
@@ -172,19 +188,23 @@ class Queue:
         if not (isinstance(retries, int) and retries >= 0):
             raise InputError(f"--retries {retries!r}: a whole number >= 0")
         with self.transaction() as c:
-            pos = _end_position(c, front)
-            cur = c.execute(
-                "INSERT INTO items (name, campaign, source, config, overrides, on_failure, retries, position, status, "
-                "submitted, schedule_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?)",
-                (name or config.get("campaign", "campaign"), config.get("campaign", "?"), str(source),
-                 json.dumps(config), json.dumps(overrides or {}), on_failure, retries, pos, self.clock(),
-                 schedule_id))
-            return int(cur.lastrowid)
+            return self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front)
+
+    def _insert(self, c, config, source, overrides, name, on_failure, retries, schedule_id, front,
+                parent_id=None) -> int:
+        pos = _end_position(c, front)
+        cur = c.execute(
+            "INSERT INTO items (name, campaign, source, config, overrides, on_failure, retries, position, status, "
+            "submitted, schedule_id, parent_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?, ?)",
+            (name or config.get("campaign", "campaign"), config.get("campaign", "?"), str(source),
+             json.dumps(config), json.dumps(overrides or {}), on_failure, retries, pos, self.clock(),
+             schedule_id, parent_id))
+        return int(cur.lastrowid)
 
     def _item(self, row) -> Item:
         return Item(row["id"], row["name"], row["campaign"], row["source"], json.loads(row["config"]),
                     json.loads(row["overrides"]), row["on_failure"], row["retries"], row["attempts"],
-                    row["position"], row["status"], row["submitted"], row["schedule_id"])
+                    row["position"], row["status"], row["submitted"], row["schedule_id"], row["parent_id"])
 
     def get(self, item_id: int) -> Item:
         row = self._db.execute("SELECT * FROM items WHERE id=?", (item_id,)).fetchone()
@@ -207,6 +227,7 @@ class Queue:
             if it["status"] != "pending":
                 raise InputError(f"queue item {item_id} is {it['status']}; only a pending item can be removed "
                                  "(lmee queue abort stops a running one)")
+            c.execute("DELETE FROM adaptive_steps WHERE item_id=?", (item_id,))
             c.execute("DELETE FROM attempts WHERE item_id=?", (item_id,))
             c.execute("DELETE FROM items WHERE id=?", (item_id,))
 
@@ -258,18 +279,46 @@ class Queue:
             else:
                 c.execute("UPDATE items SET status=? WHERE id=?", (status, item_id))
 
+    def finish_step(self, item, attempt_id: int, record: dict, message: str, report: str | None,
+                    next_config: dict | None = None, next_name: str | None = None) -> int | None:
+        """End an adaptive item's attempt completed, record its step and, when there is one, queue
+        the next step at the front as its child — in one transaction: a worker killed at any
+        moment leaves either the item running (recovered and re-run) or all three done, never a
+        lost or a doubled step. Returns the child's id."""
+        with self.transaction() as c:
+            c.execute("UPDATE attempts SET ended=?, status='completed', exit_code=0, failed_jobs='[]', message=?, "
+                      "report=? WHERE id=?", (self.clock(), message, report, attempt_id))
+            c.execute("UPDATE items SET status='completed' WHERE id=?", (item.id,))
+            child = None
+            if next_config is not None:
+                child = self._insert(c, next_config, item.source, item.overrides, next_name, item.on_failure,
+                                     item.retries, None, True, parent_id=item.id)
+            c.execute("INSERT INTO adaptive_steps (item_id, attempt_id, time, record, child_id) VALUES (?, ?, ?, ?, ?)",
+                      (item.id, attempt_id, self.clock(), json.dumps(record), child))
+            return child
+
+    def steps(self, item_id: int | None = None) -> list[dict]:
+        """The adaptive steps recorded (of one item, or all), oldest first."""
+        rows = self._db.execute("SELECT * FROM adaptive_steps" + (" WHERE item_id=?" if item_id is not None else "")
+                                + " ORDER BY id", (() if item_id is None else (item_id,))).fetchall()
+        return [{**json.loads(r["record"]), "item": r["item_id"], "attempt": r["attempt_id"], "time": _iso(r["time"]),
+                 "child": r["child_id"]} for r in rows]
+
     def running_attempts(self) -> list[sqlite3.Row]:
         return self._db.execute("SELECT a.*, i.name FROM attempts a JOIN items i ON i.id=a.item_id "
                                 "WHERE a.status='running' ORDER BY a.id").fetchall()
 
     def history(self) -> list[dict]:
         """Every ended attempt, oldest first (the documented ``history --json`` fields)."""
-        rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted FROM attempts a JOIN items i "
-                                "ON i.id=a.item_id WHERE a.status != 'running' ORDER BY a.ended, a.id").fetchall()
+        rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, s.record, s.child_id "
+                                "FROM attempts a JOIN items i ON i.id=a.item_id LEFT JOIN adaptive_steps s ON "
+                                "s.attempt_id=a.id WHERE a.status != 'running' ORDER BY a.ended, a.id").fetchall()
         return [{"id": r["item_id"], "attempt": r["id"], "name": r["name"], "campaign": r["campaign"],
                  "submitted": _iso(r["submitted"]), "started": _iso(r["started"]), "ended": _iso(r["ended"]),
                  "status": r["status"], "exit_code": r["exit_code"], "failed_jobs": json.loads(r["failed_jobs"]),
-                 "log": r["log"], "report": r["report"], "message": r["message"]} for r in rows]
+                 "log": r["log"], "report": r["report"], "message": r["message"], "parent": r["parent_id"],
+                 "adaptive": ({**json.loads(r["record"]), "child": r["child_id"]} if r["record"] else None)}
+                for r in rows]
 
     # -- control flags (pause, stop, abort) and settings
     def set_flag(self, key: str, value: Any) -> None:

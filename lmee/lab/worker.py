@@ -227,19 +227,7 @@ class Worker:
                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True,
                                  preexec_fn=_die_with_parent)
             self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
-            aborted = None
-            told = None
-            while p.poll() is None:
-                told = self._tell_long_suspension(item, told)
-                if self._signal is not None:
-                    aborted = f"the worker got {signal.Signals(self._signal).name}"
-                elif self.queue.flag("abort"):
-                    aborted = "lmee queue abort"
-                if aborted:
-                    self.queue.set_flag("abort", None)
-                    self.stop_item(token, cfg)
-                    break
-                self.sleep(self.poll_s)
+            aborted = self._watch(p, item, token, cfg)
             code = p.wait()
         self.current = None
         results = Path(item.config.get("results", "results"))
@@ -261,12 +249,124 @@ class Worker:
             if r.returncode != 0:
                 msg += "; the HTML report failed (see the log)"
                 report = None
+            if item.adaptive:
+                return self._adaptive_step(item, attempt, campaign_dir, msg, report, logf, env, token)
             self.queue.finish(item.id, attempt, "completed", 0, message=msg, report=str(report) if report else None)
             self._notify(item, "completed", 0, [], msg, report, logf)
             return "completed"
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
         return self._failed(item, attempt, code, failed_jobs, why, logf)
+
+    # -- adaptive campaigns
+    def _adaptive_step(self, item, attempt: int, campaign_dir: Path, msg: str, report, logf: Path, env: dict,
+                       token: str) -> str:
+        """After an adaptive item's campaign: identify's fit → the decision (lmee.analysis.adaptive)
+        → ``lmee design`` in its own process (abort and signals stop it like the workflow) → the
+        next step queued at the front, the step recorded and the attempt ended in one
+        transaction."""
+        import shutil
+
+        from lmee.analysis import adaptive as A
+        from lmee.campaign import plan_runs, validate_campaign
+        from lmee.errors import ConfigError
+
+        try:
+            full = validate_campaign(item.config, self.repo / "workflow" / "schemas" / "config.schema.yaml",
+                                     where=f"queue item {item.id}")
+        except ConfigError as exc:
+            return self._failed(item, attempt, None, [], f"adaptive step: {exc}", logf)
+        spec, runs = full["adaptive"], len(plan_runs(full))
+        k = len(spec["history"]) + 1
+        where = campaign_dir / "adaptive"
+        where.mkdir(parents=True, exist_ok=True)
+        try:
+            doc = json.loads((campaign_dir / "fit.json").read_text())
+            if not A.is_finite_fit(doc):
+                raise ValueError("an interval is not finite")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            return self._failed(item, attempt, None, [], f"adaptive step {k}: no usable fit in {campaign_dir}/fit.json "
+                                f"({exc})", logf)
+        fit_copy = where / f"step{k}-fit.json"        # fit.json is rewritten by the next step; this one stays
+        shutil.copyfile(campaign_dir / "fit.json", fit_copy)
+        step = A.decide(doc, spec, runs)
+        design_path = None
+        if step.decision == "design":
+            design_path = where / f"step{k}-design.json"
+            got = self._design(item, full, spec, runs, fit_copy, design_path, logf, env, token)
+            if isinstance(got, str):               # aborted, or lmee design failed
+                if got.startswith("aborted:"):
+                    why = (f"{got[len('aborted:'):]} between adaptive steps (during step {k}'s design): the runs and "
+                           "the report are kept, no next step was queued (queue the campaign again to go on from them)")
+                    self.queue.finish(item.id, attempt, "aborted", 0, message=why,
+                                      report=str(report) if report else None)
+                    self._notify(item, "aborted", 0, [], why, report, logf)
+                    return "aborted"
+                return self._failed(item, attempt, None, [], f"adaptive step {k}: {got}", logf)
+            step = A.decide(doc, spec, runs, got)
+        est = doc["fit"]["estimate"]
+        record = {"step": k, **step.as_dict(), "targets": spec["targets"], "max_runs": spec["max_runs"],
+                  "estimate": est, "fit": str(fit_copy), "design": str(design_path) if design_path else None}
+        child_cfg = A.next_config(item.config, step, est) if step.decision == "next" else None
+        message = f"{msg}; adaptive step {k}: " + ("" if child_cfg else "the campaign ends: ") + step.reason
+        base = re.sub(r" step \d+$", "", item.name)
+        child = self.queue.finish_step(item, attempt, record, message, str(report) if report else None,
+                                       child_cfg, f"{base} step {k + 1}")
+        if child is not None:
+            log.info("item %d: adaptive step %d: %s; queued item %d at the front", item.id, k, step.reason, child)
+        else:
+            log.info("item %d: adaptive campaign ends (%s): %s", item.id, step.decision, step.reason)
+        self._notify(item, "completed", 0, [], message, report, logf)
+        return "completed"
+
+    def _design(self, item, full: dict, spec: dict, runs: int, fit: Path, out: Path, logf: Path, env: dict,
+                token: str):
+        """``lmee design --json`` on the step's fit, watched like the workflow; the design document,
+        or ``"aborted:<why>"``, or why it failed."""
+        from lmee.analysis.adaptive import runs_left
+
+        params = Path(full["params"])
+        if not params.is_absolute():
+            params = (self.workdir / params) if (self.workdir / params).exists() else self.repo / params
+        cmd = [self.python, "-m", "lmee.cli", "-q", "design", str(fit), "--candidates", spec["candidates"],
+               "--runs", str(runs_left(spec, runs)), "--criterion", spec["criterion"], "--params", str(params),
+               "--step", repr(float(full["protocol_step_deg"])), "--frame-every", str(full["frame_every_steps"]),
+               "--json"]
+        with open(logf, "a") as lf:
+            lf.write(f"$ {' '.join(cmd)}\n")
+        log.info("item %d: designing the next runs", item.id)
+        with open(out, "w") as o, open(logf, "ab") as err:
+            p = subprocess.Popen(cmd, cwd=self.repo, stdout=o, stderr=err, stdin=subprocess.DEVNULL, env=env,
+                                 start_new_session=True, preexec_fn=_die_with_parent)
+            aborted = self._watch(p, item, token, None)
+            code = p.wait()
+        if aborted:
+            return f"aborted:{aborted}"
+        if code != 0:
+            lines = [x for x in logf.read_text(errors="replace").splitlines() if x.startswith("lmee design")]
+            return f"lmee design exited {code}" + (f": {lines[-1]}" if lines else "")
+        try:
+            return json.loads(out.read_text())
+        except ValueError as exc:
+            return f"lmee design wrote no design ({exc})"
+
+    def _watch(self, p, item, token: str, cfg: Path | None) -> str | None:
+        """Wait for an item's process, polling the abort flag and the worker's signals; on
+        either stop the item's processes and say why."""
+        told = None
+        while p.poll() is None:
+            told = self._tell_long_suspension(item, told)
+            aborted = None
+            if self._signal is not None:
+                aborted = f"the worker got {signal.Signals(self._signal).name}"
+            elif self.queue.flag("abort"):
+                aborted = "lmee queue abort"
+            if aborted:
+                self.queue.set_flag("abort", None)
+                self.stop_item(token, cfg)
+                return aborted
+            self.sleep(self.poll_s)
+        return None
 
     def _check_rig(self, item, logf: Path, env: dict) -> list[str]:
         """``lmee rig check --json`` on the item's rig (items that acquire); its FAIL lines."""

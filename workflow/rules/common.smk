@@ -110,6 +110,8 @@ def final_outputs():
            f"{R}/claims.json", f"{R}/comparison.csv", f"{R}/appendix.png", f"{R}/summary.md", f"{R}/fit.json", f"{R}/tornado.png"]
     if SIMULATED:
         out.append(f"{R}/accuracy.csv")
+    if config.get("adaptive"):
+        out.append(f"{R}/adaptive.png")
     out += expand(f"{R}/frames/{{run}}.png", run=COMPARABLE)
     if config["review"]:
         out += expand(f"{R}/review/{{run}}.mcap", run=RUN_IDS)

@@ -22,3 +22,23 @@ rule summary:
         f"{R}/logs/summary.log",
     script:
         "../scripts/summary.py"
+
+
+if config.get("adaptive"):
+
+    rule adaptive:
+        input:
+            fit=f"{R}/fit.json",
+        output:
+            plot=report(f"{R}/adaptive.png", caption="../report/adaptive.rst", category="6. Adaptive campaign"),
+        params:
+            lmee_code=LMEE_CODE,
+            history=config["adaptive"]["history"],
+            targets=config["adaptive"]["targets"],
+            runs=len(COMPARABLE),
+        conda:
+            "../envs/lmee.yaml"
+        log:
+            f"{R}/logs/adaptive.log",
+        script:
+            "../scripts/adaptive.py"

@@ -47,6 +47,10 @@ properties:
     minimum: 1
     maximum: 100
     default: 1
+  added_runs_deg:
+    description: "Runs added after grasp angles x repetitions, one per entry (an adaptive campaign's designed runs, lmee design): an angle already planned gets its next repetition number. The list only grows, so a run id never changes meaning. No default is filled in (a campaign that leaves it out keeps its config hash)."
+    type: array
+    items: {type: number, exclusiveMinimum: 0, maximum: 14}
   protocol_step_deg:
     description: Joint increment of one basic motion, deg.
     type: number
@@ -140,6 +144,28 @@ properties:
   analysis:
     description: "Analyse what is recorded (the default, true); false: record the runs only - acquisition and nothing after it, the runs reanalysed later (archive:, or this set back to true). Not with archive. No default is filled in, so a campaign that leaves it out keeps its config hash."
     type: boolean
+  adaptive:
+    description: "An adaptive campaign (lmee queue add --adaptive): after the campaign the queue's worker identifies the hand, designs the next runs (lmee design) and queues this campaign again with them (added_runs_deg) until every target is met, the run budget is spent or the best proposal's predicted gain is negligible. No default is filled in."
+    type: object
+    additionalProperties: false
+    required: [targets, max_runs]
+    properties:
+      targets:
+        description: "Wanted 95 % half-width of fitted parameters (identify.params), e.g. {hand.L_mm: 0.05}."
+        type: object
+        minProperties: 1
+        propertyNames: {enum: [hand.L_mm, hand.d_fi_mm, hand.W_fi_mm, hand.a_mm, object.W_mm]}
+        additionalProperties: {type: number, exclusiveMinimum: 0}
+      max_runs: {description: The run budget - every run of the campaign counted, its first ones included., type: integer, minimum: 1}
+      batch: {description: Runs designed per step., type: integer, minimum: 1, default: 1}
+      candidates: {description: "Candidate runs (as lmee design --candidates).", type: string, pattern: "^grasp_angle_deg=[0-9.]+:[0-9.]+:[0-9.]+$", default: "grasp_angle_deg=1.2:9.6:0.3"}
+      criterion: {description: D (log det) or A (trace of the inverse)., enum: [D, A], default: D}
+      min_gain: {description: "Stop when the best proposal would shrink no unmet target's half-width by this fraction or more.", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.05}
+      history:
+        description: "The steps so far (written by the worker; read by the report's adaptive plot): runs, achieved and predicted half-widths."
+        type: array
+        default: []
+        items: {type: object}
   review:
     description: Also write a Foxglove review file per run (review/<run>.mcap; lmee review) - off by default, they duplicate the frames.
     type: boolean

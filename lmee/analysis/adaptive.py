@@ -1,0 +1,148 @@
+"""One step of an adaptive campaign (issue 25): is the hand known well enough, and if not,
+which runs next — pure functions; the queue's worker (:mod:`lmee.lab.worker`) does the
+recording, the identification and the design around them.
+
+A step ends one of four ways, checked in this order:
+
+- ``target``: every target parameter's reported 95 % half-width (``fit.json``'s ``ci``: the
+  between-runs spread included) is within its target and the fit determines it. With fewer
+  than three runs the interval is the camera's alone (the model error cannot be measured) and
+  no target counts as met.
+- ``budget``: the campaign has recorded ``max_runs`` runs.
+- ``no-gain``: the best proposal would shrink no unmet target's half-width by ``min_gain`` or
+  more (a parameter the model error decides shrinks only as 1/√runs).
+- ``next``: the proposed runs are queued as the next step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["MIN_RUNS_FOR_TARGET", "achieved_half_widths", "predicted_half_widths", "Step", "decide", "next_config",
+           "history_entry", "runs_left", "is_finite_fit"]
+
+#: fewer runs than this give an interval without the model error: no target is met on it
+MIN_RUNS_FOR_TARGET = 3
+
+
+def achieved_half_widths(fit: dict) -> dict:
+    """key -> the reported 95 % half-width (``fit["ci"]``) of a fit document's ``fit`` part."""
+    return {k: 0.5 * (float(fit["ci"][k][1]) - float(fit["ci"][k][0])) for k in fit["keys"]}
+
+
+def predicted_half_widths(achieved: dict, design: dict, fit: dict | None = None) -> dict:
+    """key -> the half-width expected after the design's proposed runs.
+
+    The camera's part shrinks as the design's information shrinks its Jacobian half-width.
+    Where the runs measured a model error (``fit["between_runs"]``: τ > 0 from three or more
+    runs) the reported interval is the random-effects one, which more runs of this kind shrink
+    only as t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n)); the prediction is the larger of the two (a
+    parameter the fit calls not determined: the design's ``model_error_after``)."""
+    from scipy import stats
+
+    last = design["proposed"][-1]["half_width_after"] if design["proposed"] else design["half_width_now"]
+    n = len(design["proposed"])
+    between = (fit or {}).get("between_runs") or {}
+    out = {}
+    for k, a in achieved.items():
+        if k in (design.get("model_error_after") or {}):
+            out[k] = float(design["model_error_after"][k])
+            continue
+        now = float(design["half_width_now"][k])
+        out[k] = float(a * last[k] / now) if now > 0 else float(a)
+        br = between.get(k) or {}
+        if br.get("tau") and br.get("k", 0) >= 2:
+            r = int(br["k"])
+            shrink = stats.t.ppf(0.975, r + n - 1) / stats.t.ppf(0.975, r - 1) * math.sqrt(r / (r + n))
+            out[k] = max(out[k], float(a * shrink))
+    return out
+
+
+@dataclass
+class Step:
+    decision: str                 # target | budget | no-gain | next
+    reason: str
+    runs: int
+    achieved: dict
+    unmet: list
+    proposed: list = field(default_factory=list)          # grasp angles of the next runs (decision next)
+    predicted: dict = field(default_factory=dict)         # key -> half-width after them
+    gain: float | None = None
+
+    def as_dict(self) -> dict:
+        return {"decision": self.decision, "reason": self.reason, "runs": self.runs, "achieved": self.achieved,
+                "unmet": self.unmet, "proposed": self.proposed, "predicted": self.predicted, "gain": self.gain}
+
+
+def _unmet(fit: dict, achieved: dict, targets: dict, runs: int) -> list:
+    nd = fit.get("not_determined") or {}
+    if runs < MIN_RUNS_FOR_TARGET:
+        return list(targets)
+    return [k for k, t in targets.items() if k in nd or achieved[k] > t]
+
+
+def decide(fit_doc: dict, spec: dict, runs: int, design: dict | None = None) -> Step:
+    """The step after a campaign of ``runs`` runs with this fit document and adaptive ``spec``
+    (the campaign's ``adaptive`` section, defaults filled). Without ``design`` the step is
+    decided as far as it can be without one: ``target``, ``budget`` or ``design`` (a design is
+    needed; call again with it, ``lmee design --json``'s document)."""
+    fit = fit_doc["fit"]
+    targets = spec["targets"]
+    ach = achieved_half_widths(fit)
+    unmet = _unmet(fit, ach, targets, runs)
+    shown = ", ".join(f"{k} ±{ach[k]:.3g} (target ±{t:g})" for k, t in targets.items())
+    if not unmet:
+        return Step("target", f"every target met after {runs} runs: {shown}", runs, ach, [])
+    if runs >= spec["max_runs"]:
+        return Step("budget", f"the run budget is spent ({runs} of {spec['max_runs']} runs): {shown}", runs, ach,
+                    unmet)
+    if design is None:
+        return Step("design", f"{len(unmet)} target(s) not met after {runs} runs: {shown}", runs, ach, unmet)
+    pred = predicted_half_widths(ach, design, fit)
+    gains = {k: 1.0 - pred[k] / ach[k] for k in unmet if ach[k] > 0}
+    gain = max(gains.values(), default=0.0)
+    angles = [float(p["grasp_angle_deg"]) for p in design["proposed"]]
+    if not angles or gain < spec["min_gain"]:
+        limited = [k for k in unmet if k in (design.get("model_error") or {})]
+        why = (f"the best proposal ({', '.join(f'{g:g}' for g in angles) or 'none'} deg) would shrink the unmet "
+               f"targets by at most {100 * gain:.1f} % (less than {100 * spec['min_gain']:g} %)")
+        if limited:
+            why += f"; the model error, not the camera, decides {', '.join(limited)}: no run of this kind determines it"
+        return Step("no-gain", why + f": {shown}", runs, ach, unmet, angles, pred, gain)
+    return Step("next", f"{len(unmet)} target(s) not met after {runs} runs ({shown}); next: "
+                f"{', '.join(f'{g:g}' for g in angles)} deg, predicted "
+                + ", ".join(f"{k} ±{pred[k]:.3g}" for k in targets), runs, ach, unmet, angles, pred, gain)
+
+
+def next_config(config: dict, step: Step, estimate: dict) -> dict:
+    """The campaign of the next step: the same campaign (its recorded runs are not recorded
+    again) with the proposed runs added and this step in the adaptive history."""
+    out = copy.deepcopy(config)
+    out["added_runs_deg"] = list(out.get("added_runs_deg") or []) + list(step.proposed)
+    ad = out["adaptive"]
+    ad["history"] = list(ad.get("history") or []) + [history_entry(step, estimate)]
+    return out
+
+
+def history_entry(step: Step, estimate: dict) -> dict:
+    """What the report's adaptive plot needs of a step: runs, estimate, achieved, and what the
+    proposal predicted at how many runs."""
+    return {"runs": step.runs, "estimate": dict(estimate), "achieved": dict(step.achieved),
+            "proposed": list(step.proposed), "predicted": dict(step.predicted),
+            "predicted_runs": step.runs + len(step.proposed), "decision": step.decision}
+
+
+def runs_left(spec: dict, runs: int) -> int:
+    """How many runs the next step may add."""
+    return max(0, min(int(spec.get("batch", 1)), int(spec["max_runs"]) - runs))
+
+
+def is_finite_fit(fit_doc: dict) -> bool:
+    """Whether a fit document has finite intervals for every fitted key (a step needs them)."""
+    fit = fit_doc.get("fit") or {}
+    try:
+        return all(math.isfinite(float(v)) for k in fit["keys"] for v in fit["ci"][k])
+    except (KeyError, TypeError, ValueError):
+        return False

@@ -1,0 +1,136 @@
+"""Adaptive campaigns run by the queue's worker on the simulated rig (issue 25): the worker
+records, identifies, designs and queues the next step at the front until the budget is spent
+or the target is met; an abort between steps stops the chain with nothing lost, and queuing
+the campaign again goes on from its runs. One campaign on `sim`, one on a lab's own rig file
+(`rig: lab`, a `lab-2.yaml` whose kind is sim)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lmee.lab.queue import Queue
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _campaign(d: Path, name: str, **extra) -> Path:
+    """Two runs at coarse steps on a twin whose hand is not config/hand.yaml's (L 83.5 mm);
+    the analysis trimmed to what a step needs (no bootstrap, a 3-point sensitivity)."""
+    cfg = {"campaign": name, "results": str(d / "results"), "params": str(REPO / "config" / "hand.yaml"),
+           "rig": "sim", "rig_set": {"sim.speed": 50, "can.channel": f"lmee-ad-{name}-{os.getpid()}", "sim.seed": 3,
+                                     "sim.twin_hand": "{L_mm: 83.5}"},
+           "grasp_angles_deg": [2.4, 7.2], "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 2,
+           "identify": {"bootstrap": 0}, "sensitivity": {"points": 3}, **extra}
+    p = d / f"{name}.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+def _env(d: Path) -> dict:
+    return {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
+
+
+def _lmee(d: Path, *args) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=120,
+                       env=_env(d), stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, f"lmee {' '.join(args)}: {p.returncode}\n{p.stdout}\n{p.stderr}"
+    return p
+
+
+def _worker(d: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--until-empty", "--workdir",
+                             str(d / "wd"), *args], env=_env(d), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _run_status(d: Path) -> dict:
+    try:
+        return json.loads((d / "q.sqlite.d" / "status.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _history(d: Path) -> list:
+    return json.loads(_lmee(d, "queue", "history", "--json").stdout)
+
+
+@pytest.mark.slow
+def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
+    c = _campaign(tmp_path, "ad")
+    add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=0.05", "--max-runs", "3"]
+    first = int(_lmee(tmp_path, *add).stdout)
+    w = _worker(tmp_path, "--no-rig-check")        # (the rig check: the lab-2 campaign below)
+    # step 1 (2 runs) ends by queuing step 2 at the front; abort while step 2 records its run
+    deadline = time.monotonic() + 150
+    while not (_run_status(tmp_path).get("run_id") == "g9.6deg_r1" and _run_status(tmp_path).get("step", 0) > 10):
+        assert time.monotonic() < deadline and w.poll() is None, "step 2's run never started"
+        time.sleep(0.1)
+    _lmee(tmp_path, "queue", "abort")
+    out, _ = w.communicate(timeout=120)
+    assert w.returncode == 0, out
+    h = _history(tmp_path)
+    assert [(x["id"], x["status"]) for x in h] == [(first, "completed"), (first + 1, "aborted")], h
+    step1 = h[0]["adaptive"]
+    assert step1["step"] == 1 and step1["decision"] == "next" and step1["child"] == first + 1
+    assert step1["runs"] == 2 and step1["proposed"] == [9.6] and step1["unmet"] == ["hand.L_mm"]
+    assert set(step1["achieved"]) == set(step1["predicted"]) == {"hand.L_mm", "hand.d_fi_mm"}
+    assert Path(step1["fit"]).is_file() and Path(step1["design"]).is_file()       # each step's fit is kept
+    assert h[1]["parent"] == first and h[1]["adaptive"] is None
+    runs = tmp_path / "results" / "ad" / "runs"
+    assert (runs / "g9.6deg_r1.failed.mcap").exists() and not (runs / "g9.6deg_r1.mcap").exists()
+    kept = {p.name: p.stat().st_mtime_ns for p in runs.glob("g*_r1.mcap")}
+    assert set(kept) == {"g2.4deg_r1.mcap", "g7.2deg_r1.mcap"}
+
+    # queued again: its runs are not recorded again; the same design, then the budget ends it
+    again = int(_lmee(tmp_path, *add).stdout)
+    w = _worker(tmp_path, "--no-rig-check")
+    out, _ = w.communicate(timeout=240)
+    assert w.returncode == 0, out
+    h = _history(tmp_path)[2:]
+    assert [(x["id"], x["status"]) for x in h] == [(again, "completed"), (again + 1, "completed")], h
+    assert h[0]["adaptive"]["proposed"] == [9.6] and h[0]["adaptive"]["child"] == again + 1
+    last = h[1]["adaptive"]
+    assert last["decision"] == "budget" and last["runs"] == 3 and last["child"] is None
+    assert "the campaign ends: the run budget is spent (3 of 3 runs)" in h[1]["message"]
+    assert {p.name: p.stat().st_mtime_ns for p in runs.glob("g[27]*_r1.mcap")} == kept
+    assert (runs / "g9.6deg_r1.mcap").exists()
+    fit = json.loads((tmp_path / "results" / "ad" / "fit.json").read_text())
+    assert sorted(fit["fit"]["per_run"]) == ["g2.4deg_r1", "g7.2deg_r1", "g9.6deg_r1"]    # refitted on all three
+    html = Path(h[1]["report"]).read_text()
+    assert "Adaptive campaign" in html and (tmp_path / "results" / "ad" / "adaptive.png").stat().st_size > 10_000
+    with Queue(tmp_path / "q.sqlite") as q:
+        assert q.get(again + 1).config["adaptive"]["history"][0]["runs"] == 2 and q.integrity() == "ok"
+        assert q.items(("pending", "running")) == []
+
+
+@pytest.mark.slow
+def test_an_adaptive_campaign_on_a_lab_s_own_rig_file_stops_on_its_target(tmp_path):
+    """`rig: lab` with `rig_config: lab-2.yaml` (kind sim, its own bus): the worker checks the
+    rig, records, and the chain stops once the target is met on an interval with the model
+    error in it — not on step 1's two runs, whose interval is the camera's alone."""
+    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", "channel: lmee-lab2")
+    assert "channel: lmee-lab2" in text
+    rig = tmp_path / "lab-2.yaml"
+    rig.write_text(text)
+    c = _campaign(tmp_path, "ad2", rig="lab", rig_config=str(rig))
+    first = int(_lmee(tmp_path, "queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=8", "--max-runs",
+                      "6").stdout)
+    w = _worker(tmp_path)
+    out, _ = w.communicate(timeout=240)
+    assert w.returncode == 0, out
+    h = _history(tmp_path)
+    assert [(x["id"], x["status"]) for x in h] == [(first, "completed"), (first + 1, "completed")], (h, out)
+    s1, s2 = h[0]["adaptive"], h[1]["adaptive"]
+    assert s1["decision"] == "next" and s1["achieved"]["hand.L_mm"] < 8          # met, but on two runs: go on
+    assert s2["decision"] == "target" and s2["runs"] == 3 and s2["achieved"]["hand.L_mm"] <= 8
+    assert "every target met after 3 runs" in h[1]["message"]
+    fit = json.loads(Path(s2["fit"]).read_text())
+    assert fit["provenance"]["rig"] == "lab" and fit["provenance"]["simulated"] is True
