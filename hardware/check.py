@@ -235,12 +235,13 @@ def can_lines(hand, eds=None) -> list[CheckLine]:
 
 # ----------------------------------------------------------------------------- limits
 
-def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: float = 0.1) -> CheckLine:
-    """The full protocol at ``grasp_angle_deg`` against the joint limits and the drives'
-    32-bit position range (gearing)."""
+def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: float = 0.1,
+                rotation_deg: float = 20.0) -> CheckLine:
+    """The full protocol at ``grasp_angle_deg`` (Operation 2's rotation ``rotation_deg``)
+    against the joint limits and the drives' 32-bit position range (gearing)."""
     from lmee.protocol import joint_path, paper_protocol
 
-    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    path = joint_path(paper_protocol(grasp_angle_deg, rotation_deg), step_deg)
     problems = []
     for finger, angles in (("right", path.theta_r_deg), ("left", path.theta_l_deg)):
         lo, hi = hand.limits_deg[finger]

@@ -235,6 +235,7 @@ def run_metadata(rig_config: RigConfig, output, plan, params, run_id: str | None
     return {
         "run": {"run_id": run_id or final_path_for(output).name.removesuffix(".mcap"), "plan": plan.kind,
                 "grasp_angle_deg": plan.grasp_angle_deg, "protocol_step_deg": plan.step_deg, "steps": plan.moves,
+                **({"rotation_deg": plan.rotation_deg} if plan.rotation_deg is not None else {}),
                 "start_ns": time.time_ns(), "seed": rig_config.sim.seed if rig_config.sim is not None else None,
                 "rig_kind": rig_config.kind, "lmee_version": __version__,
                 "command": " ".join(sys.argv) if sys.argv else "", "simulated": rig_config.kind == "sim",
@@ -259,8 +260,9 @@ def view_settings(rig_config: RigConfig, settings=None):
 def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
                  params=None, run_id: str | None = None, progress: Callable | None = None,
                  extra_metadata: dict | None = None, subscribers=(), checks=(), runner=None,
-                 view=None) -> RunSummary:
-    """Run the paper's protocol for one grasp angle on the rig and record ``output``.
+                 view=None, rotation_deg: float = 20.0) -> RunSummary:
+    """Run the paper's protocol for one grasp angle on the rig and record ``output``
+    (Operation 2 rotating by ``rotation_deg``: the paper's 20 deg unless a design chose another).
 
     The plan (:func:`lmee.plan.protocol_plan`) is executed by a :class:`hardware.runner.Runner`
     whose subscribers are the run-file recorder, the timers, the progress callback
@@ -282,7 +284,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     from lmee.plan import protocol_plan
 
     params = params or load_params()
-    plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps)
+    plan = protocol_plan(grasp_angle_deg, step_deg, rig_config.camera.frame_every_steps, rotation_deg)
     s = rig_config.suspenders
     runner = runner or Runner()
     from lmee.lab import LIVE_ENV, STATUS_ENV
@@ -301,7 +303,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                 log.warning("live view on %s: %s; the run goes on without it", os.environ[LIVE_ENV], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
         from hardware.check import limits_line          # refused here, before anything is recorded
-        limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg)
+        limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg, rotation_deg)
         if not limits.ok:
             from hardware.hand import JointLimitError
             raise JointLimitError(f"{rig_config.source}: {limits.detail}")

@@ -18,7 +18,7 @@ from pathlib import Path
 from lmee.errors import ConfigError
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
-           "run_id_for",
+           "run_id_for", "added_run", "read_run_protocol",
            "read_run_angle", "acquire_settings"]
 
 
@@ -72,6 +72,9 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
     if cfg.get("analysis") is False and cfg.get("archive") is not None:
         raise ConfigError(f"{where}: key analysis: false records runs only, and an archive reanalysis records "
                           "nothing; leave analysis out (or true) with archive")
+    if cfg.get("archive") is None and not plan_runs(cfg):
+        raise ConfigError(f"{where}: key grasp_angles_deg: the campaign plans no runs (give grasp angles, or "
+                          "added_runs)")
     ad = cfg.get("adaptive")
     if ad is not None:
         if cfg.get("archive") is not None or cfg.get("analysis") is False:
@@ -115,24 +118,49 @@ class PlannedRun:
     grasp_angle_deg: float | None     # None: an archive file whose metadata cannot be read
     repetition: int
     archive_path: str | None = None   # reanalysis: the recorded file, never written to
+    rotation_deg: float = 20.0        # Operation 2's rotation (the paper's 20; a design may choose another)
+
+    @property
+    def paper_protocol(self) -> bool:
+        """Whether the run follows the paper's protocol (its rotation): the runs the paper's
+        figures and claims compare; every run with a known grasp angle is identified."""
+        return abs(self.rotation_deg - 20.0) < 1e-9
 
 
-def run_id_for(angle: float, rep: int) -> str:
-    return f"g{angle:g}deg_r{rep}"
+def run_id_for(angle: float, rep: int, rotation_deg: float = 20.0) -> str:
+    """``g<angle>deg_r<n>``; a run whose Operation 2 rotates otherwise than the paper's 20 deg
+    says so: ``g<angle>deg_rot<rotation>_r<n>``."""
+    rot = "" if abs(float(rotation_deg) - 20.0) < 1e-9 else f"_rot{float(rotation_deg):g}"
+    return f"g{angle:g}deg{rot}_r{rep}"
+
+
+def added_run(entry) -> tuple[float, float]:
+    """(grasp angle, rotation) of an ``added_runs`` entry: a number (the paper's rotation) or
+    ``{grasp_angle_deg, rotation_deg}``."""
+    if isinstance(entry, dict):
+        return float(entry["grasp_angle_deg"]), float(entry.get("rotation_deg", 20.0))
+    return float(entry), 20.0
 
 
 def read_run_angle(path) -> float | None:
     """The grasp angle from a run file's ``run`` metadata (stops reading once found)."""
+    return read_run_protocol(path)[0]
+
+
+def read_run_protocol(path) -> tuple[float | None, float]:
+    """(grasp angle, Operation 2's rotation) from a run file's ``run`` metadata (the rotation
+    20 deg where the file does not say: every run before designed rotations)."""
     try:
         from lmee.runfile import RunReader
         r = RunReader(path)
         for _ in r.records():
             if "run" in r.metadata:
                 break
-        g = r.metadata.get("run", {}).get("grasp_angle_deg")
-        return float(g) if g is not None else None
+        run = r.metadata.get("run", {})
+        g = run.get("grasp_angle_deg")
+        return (float(g) if g is not None else None), float(run.get("rotation_deg") or 20.0)
     except Exception:
-        return None
+        return None, 20.0
 
 
 #: an archive query's frozen selection, in the campaign's results folder
@@ -199,7 +227,7 @@ def frozen_selection(config: dict) -> list[dict]:
 
 
 def plan_runs(config: dict) -> list[PlannedRun]:
-    """The runs of a campaign: grasp angles × repetitions then ``added_runs_deg``, or the archive's files (``runs``
+    """The runs of a campaign: grasp angles × repetitions then ``added_runs``, or the archive's files (``runs``
     patterns and a catalogue ``query``'s frozen selection, :func:`frozen_selection`)."""
     arch = config.get("archive")
     if arch:
@@ -222,16 +250,18 @@ def plan_runs(config: dict) -> list[PlannedRun]:
                 n += 1
                 rid = f"{stem}_{n}"
             seen.add(rid)
-            out.append(PlannedRun(rid, read_run_angle(p), 1, os.path.abspath(p)))
+            g, rot = read_run_protocol(p)
+            out.append(PlannedRun(rid, g, 1, os.path.abspath(p), rot))
         return out
     out = [PlannedRun(run_id_for(float(g), r), float(g), r)
            for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
     ids = {r.run_id for r in out}
-    for g in config.get("added_runs_deg") or ():          # designed runs: the next free repetition
+    for entry in config.get("added_runs") or ():          # designed runs: the next free repetition
+        g, rot = added_run(entry)
         rep = 1
-        while run_id_for(float(g), rep) in ids:
+        while run_id_for(g, rep, rot) in ids:
             rep += 1
-        out.append(PlannedRun(run_id_for(float(g), rep), float(g), rep))
+        out.append(PlannedRun(run_id_for(g, rep, rot), g, rep, None, rot))
         ids.add(out[-1].run_id)
     return out
 

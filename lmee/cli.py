@@ -258,7 +258,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
     import numpy as np
     import yaml
 
-    from lmee.analysis.design import design_runs
+    from lmee.analysis.design import as_added_run, design_runs, parse_candidates
     from lmee.config import load_yaml
     from lmee.model.params import load_params
 
@@ -267,20 +267,24 @@ def _cmd_design(args: argparse.Namespace) -> int:
         doc["fit"]["keys"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{args.fit}: not a fit document of lmee identify ({exc})") from None
-    key, _, rng = args.candidates.partition("=")
     try:
-        lo, hi, step = (float(v) for v in rng.split(":"))
-        assert key == "grasp_angle_deg" and step > 0 and hi >= lo
-    except (ValueError, AssertionError):
-        raise InputError(f"--candidates {args.candidates!r}: expected grasp_angle_deg=LOW:HIGH:STEP") from None
-    angles = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
+        angles = parse_candidates(args.candidates)
+        limits = None
+        if args.joint_limits:
+            lo, hi = (float(v) for v in args.joint_limits.split(":"))
+            limits = (lo, hi)
+    except ValueError as exc:
+        if args.joint_limits and "candidates" not in str(exc):
+            raise InputError(f"--joint-limits {args.joint_limits!r}: expected LOW:HIGH in deg, e.g. -25:35") from None
+        raise InputError(str(exc)) from None
     base = load_yaml(args.campaign, "campaign") if args.campaign else {}
     # the runs are the campaign's kind: its step, frame rate and hand, unless given
     step_deg = args.step or float(base.get("protocol_step_deg", 0.1))
     frame_every = args.frame_every or int(base.get("frame_every_steps", 2))
     try:
         design = design_runs(doc, load_params(args.params or base.get("params")), angles, n=args.runs,
-                             kind=args.criterion, step_deg=step_deg, frame_every=frame_every)
+                             kind=args.criterion, step_deg=step_deg, frame_every=frame_every,
+                             joint_limits_deg=limits)
     except ValueError as exc:
         raise InputError(str(exc)) from None
     if args.json:
@@ -289,11 +293,11 @@ def _cmd_design(args: argparse.Namespace) -> int:
         for line in design.lines():
             print(line)
     if args.output:
-        proposed = [p["grasp_angle_deg"] for p in design.proposed]
+        proposed = [as_added_run(p) for p in design.proposed]
         if args.campaign:      # the same campaign with the runs added: identify then refits on them all
-            nxt = {**base, "added_runs_deg": list(base.get("added_runs_deg") or []) + proposed}
+            nxt = {**base, "added_runs": list(base.get("added_runs") or []) + proposed}
         else:
-            nxt = {"campaign": "design-next", "grasp_angles_deg": sorted(proposed), "repetitions": 1,
+            nxt = {"campaign": "design-next", "grasp_angles_deg": [], "added_runs": proposed, "repetitions": 1,
                    "protocol_step_deg": step_deg, "frame_every_steps": frame_every}
         out = Path(args.output)
         if out.exists():
@@ -429,7 +433,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "information after them, with the predicted 95 %% half-width of every fitted "
                                      "parameter after each; a parameter the model error decides is said so.")
     dsg.add_argument("fit", metavar="FIT.json")
-    dsg.add_argument("--candidates", default="grasp_angle_deg=1.2:9.6:0.3", metavar="grasp_angle_deg=LOW:HIGH:STEP")
+    dsg.add_argument("--candidates", default="grasp_angle_deg=1.2:9.6:0.3",
+                     metavar="'grasp_angle_deg=LOW:HIGH:STEP [rotation_deg=LOW:HIGH:STEP]'",
+                     help="the candidate runs: grasp angles, and Operation 2's rotations (default the paper's 20 deg)")
+    dsg.add_argument("--joint-limits", metavar="LOW:HIGH", help="the joints' range in deg (a rig's hand.limits_deg): "
+                     "a candidate whose protocol leaves it is not one")
     dsg.add_argument("--runs", type=_positive_int, default=3, metavar="N", help="runs to propose (default 3)")
     dsg.add_argument("--criterion", choices=("D", "A"), default="D")
     dsg.add_argument("--params", metavar="FILE", help="the hand the fit started from (default: the campaign's, "
@@ -439,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     dsg.add_argument("--frame-every", type=_positive_int, metavar="N",
                      help="a frame every N basic motions (default: the campaign's, else 2)")
     dsg.add_argument("--campaign", metavar="CAMPAIGN.yaml", help="the fitted campaign: -o writes it again with the "
-                     "proposed runs added (added_runs_deg; its recorded runs are not recorded again)")
+                     "proposed runs added (added_runs; its recorded runs are not recorded again)")
     dsg.add_argument("-o", "--output", metavar="NEXT.yaml", help="write the proposed runs as a campaign (without "
                      "--campaign: a new one, design-next, of only these runs)")
     dsg.add_argument("--json", action="store_true", help="the design as one JSON document")

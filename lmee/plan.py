@@ -13,9 +13,10 @@ The runner (:mod:`hardware.runner`) executes it; the plan itself has no side eff
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from lmee.protocol import joint_path, paper_protocol
+from lmee.protocol import PAPER_ROTATION_DEG, joint_path, paper_protocol
 
 __all__ = ["Boundary", "Move", "Look", "Home", "Plan", "protocol_plan", "homing_plan"]
 
@@ -54,6 +55,7 @@ class Plan:
     frame_every_steps: int
     steps: tuple
     kind: str = "protocol"         # "protocol" (the paper's; the drives must be homed) or "homing"
+    rotation_deg: float | None = None   # Operation 2's rotation (a protocol plan's; the paper's 20)
 
     @property
     def description(self) -> str:
@@ -67,11 +69,15 @@ class Plan:
         return sum(isinstance(s, Move) for s in self.steps)
 
 
-def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_steps: int = 1) -> Plan:
-    """The paper's 7-operation protocol for one grasp angle as a :class:`Plan`."""
+def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_steps: int = 1,
+                  rotation_deg: float = PAPER_ROTATION_DEG) -> Plan:
+    """The paper's 7-operation protocol for one grasp angle as a :class:`Plan` (Operation 2's
+    rotation ``rotation_deg``: the paper's 20 deg unless an adaptive design chose another)."""
     if not (isinstance(frame_every_steps, int) and frame_every_steps >= 1):
         raise ValueError(f"frame_every_steps must be a positive integer, got {frame_every_steps!r}")
-    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+    if not (math.isfinite(rotation_deg) and rotation_deg > 0):
+        raise ValueError(f"rotation_deg must be a positive number, got {rotation_deg!r}")
+    path = joint_path(paper_protocol(grasp_angle_deg, rotation_deg), step_deg)
     n = len(path)
     steps: list = [Look("start")]                   # the start: the graphs' origin
     current = None
@@ -90,7 +96,8 @@ def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_ste
             steps.append(Look("every"))
     if current is not None:
         steps.append(Boundary("op_end", *current))
-    return Plan(float(grasp_angle_deg), float(step_deg), frame_every_steps, tuple(steps))
+    return Plan(float(grasp_angle_deg), float(step_deg), frame_every_steps, tuple(steps),
+                rotation_deg=float(rotation_deg))
 
 
 def homing_plan(method: int) -> Plan:

@@ -21,6 +21,7 @@ __all__ = [
     "PAPER_GRASP_ANGLES_DEG",
     "PAPER_MAX_GRASP_DEG",
     "PAPER_END_POINT_MM",
+    "PAPER_ROTATION_DEG",
     "mirrored",
     "joint_path",
     "nearest_motion",
@@ -30,6 +31,8 @@ __all__ = [
 PAPER_GRASP_ANGLES_DEG = (2.4, 3.6, 4.8, 6.0, 7.2)
 #: The largest of them (the protocol's widest joint range: the preflight's default)
 PAPER_MAX_GRASP_DEG = max(PAPER_GRASP_ANGLES_DEG)
+#: Operation 2's rotation of both fingers in the paper (Operations 3-4 sweep twice it), deg
+PAPER_ROTATION_DEG = 20.0
 #: The manipulation end point the paper reports whatever the grasp force (Fig. 9), mm
 PAPER_END_POINT_MM = 28.0
 

@@ -156,7 +156,8 @@ class ViewPublisher:
         g, step = run.get("grasp_angle_deg"), run.get("protocol_step_deg")
         if g is None or step is None:
             return
-        t, res = simulate_path(joint_path(paper_protocol(float(g)), float(step)), self.params)
+        rot = float(run.get("rotation_deg") or 20.0)
+        t, res = simulate_path(joint_path(paper_protocol(float(g), rot), float(step)), self.params)
         self.prediction = (t["x_mm"].to_numpy(), t["y_mm"].to_numpy(), t["theta_obj_deg"].to_numpy())
         self.start_xy = (float(res.start[0]), float(res.start[1]))
 

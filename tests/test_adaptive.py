@@ -88,7 +88,7 @@ def test_the_next_step_is_the_same_campaign_with_the_runs_added():
     assert after[:2] == before and after[2:] == ["g9.6deg_r2", "g4.8deg_r1"]    # the recorded runs keep their ids
     h = nxt["adaptive"]["history"]
     assert len(h) == 1 and h[0]["runs"] == 2 and h[0]["predicted_runs"] == 4 and h[0]["proposed"] == [9.6, 4.8]
-    assert cfg["adaptive"]["history"] == [] and "added_runs_deg" not in cfg      # the step's own config unchanged
+    assert cfg["adaptive"]["history"] == [] and "added_runs" not in cfg      # the step's own config unchanged
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -115,13 +115,13 @@ def test_a_step_its_record_and_its_child_land_in_one_transaction(tmp_path):
         item, attempt = _item(q, cfg)
         # a step whose record cannot be stored: nothing of it lands, the attempt stays running
         with pytest.raises(TypeError):
-            q.finish_step(item, attempt, {"bad": object()}, "m", None, {**cfg, "added_runs_deg": [9.6]}, "ad step 2")
+            q.finish_step(item, attempt, {"bad": object()}, "m", None, {**cfg, "added_runs": [9.6]}, "ad step 2")
         assert q.get(item.id).status == "running" and [i.id for i in q.items(("pending",))] == [other]
         assert q.steps() == []
         child = q.finish_step(item, attempt, {"step": 1, "decision": "next"}, "completed; adaptive step 1", "r.html",
-                              {**cfg, "added_runs_deg": [9.6]}, "ad step 2")
+                              {**cfg, "added_runs": [9.6]}, "ad step 2")
         assert q.next_pending().id == child and q.get(child).parent_id == item.id     # at the front, linked
-        assert q.get(child).config["added_runs_deg"] == [9.6] and q.get(child).name == "ad step 2"
+        assert q.get(child).config["added_runs"] == [9.6] and q.get(child).name == "ad step 2"
         h = q.history()
         assert h[-1]["adaptive"] == {"step": 1, "decision": "next", "child": child} and h[-1]["report"] == "r.html"
         assert q.steps(item.id)[0]["child"] == child
@@ -204,3 +204,17 @@ def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params
                         {**full["adaptive"], "candidates": "grasp_angle_deg=2.4:7.2:2.4"}, 5, fit,
                         tmp_path / "design2.json", logf, env, token)
         assert isinstance(got, dict) and len(got["proposed"]) == 1 and got["proposed"][0]["grasp_angle_deg"] in (2.4, 4.8, 7.2)
+
+
+def test_runs_that_widen_what_the_design_said_they_would_shrink_end_the_campaign():
+    """The twin's lesson: where the model error grows with the runs chosen, the interval
+    widens as runs are added; the step after such a step ends the campaign saying so."""
+    before = A.Step("next", "", 4, {"hand.L_mm": 0.5, "hand.d_fi_mm": 1.0}, ["hand.L_mm"], [9.6],
+                    {"hand.L_mm": 0.4, "hand.d_fi_mm": 0.9}, 0.2)
+    spec = {**SPEC, "history": [A.history_entry(before, {"hand.L_mm": 82.0})]}
+    step = A.decide(_fit(L=(81.0, 83.0)), spec, runs=5)                  # ±1.0 after ±0.5, predicted ±0.4
+    assert step.decision == "diverging" and "hand.L_mm ±0.5 -> ±1, predicted ±0.4" in step.reason
+    assert A.decide(_fit(L=(81.6, 82.4)), spec, runs=5).decision == "design"      # ±0.4: it shrank
+    # from two runs to three the interval changes kind (the model error enters): not a verdict
+    early = {**SPEC, "history": [{**spec["history"][0], "runs": 2}]}
+    assert A.decide(_fit(L=(81.0, 83.0)), early, runs=3).decision == "design"

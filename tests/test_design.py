@@ -95,7 +95,7 @@ def test_the_cli_writes_a_campaign_the_queue_takes(tmp_path, params, capsys):
     base = yaml.safe_load((repo / "config" / "config.yaml").read_text())
     # the same campaign, its runs kept, the proposed ones added: identify refits on them all
     assert nxt["campaign"] == "paper" and nxt["grasp_angles_deg"] == base["grasp_angles_deg"]
-    assert len(nxt["added_runs_deg"]) == 2 and set(nxt["added_runs_deg"]) <= {2.4, 4.8, 7.2}
+    assert len(nxt["added_runs"]) == 2 and set(nxt["added_runs"]) <= {2.4, 4.8, 7.2}
     from lmee.campaign import plan_runs
     planned = plan_runs(validate_campaign(nxt, repo / "workflow" / "schemas" / "config.schema.yaml"))
     assert len(planned) == 7 and [r.repetition for r in planned[5:]] == [2, 2]
@@ -104,11 +104,42 @@ def test_the_cli_writes_a_campaign_the_queue_takes(tmp_path, params, capsys):
     alone = tmp_path / "alone.yaml"
     assert main(args[:-4] + ["--json", "-o", str(alone)]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert [p["grasp_angle_deg"] for p in doc["proposed"]] == nxt["added_runs_deg"]
+    assert [p["grasp_angle_deg"] for p in doc["proposed"]] == nxt["added_runs"]
     assert set(doc["half_width_now"]) == {"hand.L_mm", "hand.d_fi_mm"}
-    assert yaml.safe_load(alone.read_text())["grasp_angles_deg"] == sorted(nxt["added_runs_deg"])
+    alone_cfg = validate_campaign(yaml.safe_load(alone.read_text()), repo / "workflow" / "schemas" / "config.schema.yaml")
+    assert [r.grasp_angle_deg for r in plan_runs(alone_cfg)] == nxt["added_runs"]
     assert main(["design", str(fit), "--candidates", "angle=1:2"]) == 2
     assert "expected grasp_angle_deg=LOW:HIGH:STEP" in capsys.readouterr().err
     (tmp_path / "bad.json").write_text("{}")
     assert main(["design", str(tmp_path / "bad.json")]) == 2
     assert "not a fit document" in capsys.readouterr().err
+
+
+def test_operation_2_s_rotation_informs_where_the_grasp_angle_barely_does(params):
+    """On the paper's protocol every grasp angle tells about as much of L (within 10 %); a
+    wider rotation sweeps more of the fingertips and tells much more (measured: 3.3x the
+    information at 30 deg, 1.8x at 25). The design takes it where the joint limits allow, and the run it
+    proposes is one the campaign plans (its id names the rotation)."""
+    from lmee.campaign import plan_runs, validate_campaign
+    from pathlib import Path
+
+    keys = ["hand.L_mm", "hand.d_fi_mm"]
+    info = {g: D.candidate_information(params, keys, g, 1.0, 1, 0.1, 0.2)[0, 0] for g in (2.4, 7.2)}
+    assert abs(info[7.2] / info[2.4] - 1) < 0.1
+    wide = D.candidate_information(params, keys, 4.8, 1.0, 1, 0.1, 0.2, rotation_deg=30.0)[0, 0]
+    assert wide > 2.5 * D.candidate_information(params, keys, 4.8, 1.0, 1, 0.1, 0.2)[0, 0]
+    cands = D.parse_candidates("grasp_angle_deg=2.4:7.2:2.4 rotation_deg=20:30:5")
+    assert cands[:3] == [(2.4, 20.0), (2.4, 25.0), (2.4, 30.0)] and len(cands) == 9
+    # the joints span g - rotation .. g + rotation: within -25..35 deg, 30 deg fits no candidate
+    d = D.design_runs(_fit_doc(), params, cands, n=1, step_deg=1.0, frame_every=1, joint_limits_deg=(-25.0, 35.0))
+    assert d.proposed[0]["rotation_deg"] == 25.0
+    assert [4.8, 25.0] in d.candidates and not any(r == 30.0 for _, r in d.candidates)
+    entry = D.as_added_run(d.proposed[0])
+    repo = Path(__file__).resolve().parents[1]
+    cfg = validate_campaign({"campaign": "x", "grasp_angles_deg": [4.8], "added_runs": [entry, 4.8]},
+                            repo / "workflow" / "schemas" / "config.schema.yaml")
+    ids = [r.run_id for r in plan_runs(cfg)]
+    assert ids == ["g4.8deg_r1", f"g{entry['grasp_angle_deg']:g}deg_rot25_r1", "g4.8deg_r2"]
+    assert [r.paper_protocol for r in plan_runs(cfg)] == [True, False, True]
+    with pytest.raises(ValueError, match="rotation_deg=LOW:HIGH:STEP"):
+        D.parse_candidates("grasp_angle_deg=2.4:7.2:2.4 rotation=20:30:10")

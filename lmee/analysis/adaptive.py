@@ -9,6 +9,10 @@ A step ends one of four ways, checked in this order:
   than three runs the interval is the camera's alone (the model error cannot be measured) and
   no target counts as met.
 - ``budget``: the campaign has recorded ``max_runs`` runs.
+- ``diverging``: the last step's runs widened every unmet target's interval (both intervals
+  from three or more runs) where its design predicted they would shrink it: the runs disagree
+  more as they are added — the model error grows with the runs the design chooses, and more
+  of them will not determine the hand.
 - ``no-gain``: the best proposal would shrink no unmet target's half-width by ``min_gain`` or
   more (a parameter the model error decides shrinks only as 1/√runs).
 - ``next``: the proposed runs are queued as the next step.
@@ -21,7 +25,7 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["MIN_RUNS_FOR_TARGET", "achieved_half_widths", "predicted_half_widths", "Step", "decide", "next_config",
-           "history_entry", "runs_left", "is_finite_fit"]
+           "history_entry", "runs_left", "is_finite_fit", "run_label"]
 
 #: fewer runs than this give an interval without the model error: no target is met on it
 MIN_RUNS_FOR_TARGET = 3
@@ -67,7 +71,7 @@ class Step:
     runs: int
     achieved: dict
     unmet: list
-    proposed: list = field(default_factory=list)          # grasp angles of the next runs (decision next)
+    proposed: list = field(default_factory=list)          # the next runs, as added_runs entries (decision next)
     predicted: dict = field(default_factory=dict)         # key -> half-width after them
     gain: float | None = None
 
@@ -98,29 +102,46 @@ def decide(fit_doc: dict, spec: dict, runs: int, design: dict | None = None) -> 
     if runs >= spec["max_runs"]:
         return Step("budget", f"the run budget is spent ({runs} of {spec['max_runs']} runs): {shown}", runs, ach,
                     unmet)
+    last = (spec.get("history") or [None])[-1]
+    if last and last.get("predicted") and last["runs"] >= MIN_RUNS_FOR_TARGET and all(
+            ach[k] > last["achieved"][k] and last["predicted"][k] < last["achieved"][k] for k in unmet):
+        return Step("diverging", "the last runs widened the interval where the design predicted they would shrink "
+                    "it (" + ", ".join(f"{k} ±{last['achieved'][k]:.3g} -> ±{ach[k]:.3g}, predicted "
+                                        f"±{last['predicted'][k]:.3g}" for k in unmet)
+                    + "): the runs disagree more as they are added, the model error grows with the runs chosen; no "
+                    f"run of this kind will determine it: {shown}", runs, ach, unmet)
     if design is None:
         return Step("design", f"{len(unmet)} target(s) not met after {runs} runs: {shown}", runs, ach, unmet)
     pred = predicted_half_widths(ach, design, fit)
     gains = {k: 1.0 - pred[k] / ach[k] for k in unmet if ach[k] > 0}
     gain = max(gains.values(), default=0.0)
-    angles = [float(p["grasp_angle_deg"]) for p in design["proposed"]]
+    from lmee.analysis.design import as_added_run
+
+    angles = [as_added_run(p) for p in design["proposed"]]
     if not angles or gain < spec["min_gain"]:
         limited = [k for k in unmet if k in (design.get("model_error") or {})]
-        why = (f"the best proposal ({', '.join(f'{g:g}' for g in angles) or 'none'} deg) would shrink the unmet "
+        why = (f"the best proposal ({', '.join(map(run_label, angles)) or 'none'}) would shrink the unmet "
                f"targets by at most {100 * gain:.1f} % (less than {100 * spec['min_gain']:g} %)")
         if limited:
             why += f"; the model error, not the camera, decides {', '.join(limited)}: no run of this kind determines it"
         return Step("no-gain", why + f": {shown}", runs, ach, unmet, angles, pred, gain)
     return Step("next", f"{len(unmet)} target(s) not met after {runs} runs ({shown}); next: "
-                f"{', '.join(f'{g:g}' for g in angles)} deg, predicted "
+                f"{', '.join(map(run_label, angles))}, predicted "
                 + ", ".join(f"{k} ±{pred[k]:.3g}" for k in targets), runs, ach, unmet, angles, pred, gain)
+
+
+def run_label(entry) -> str:
+    """An ``added_runs`` entry for people: ``9.6 deg`` or ``4.8 deg (rotation 30 deg)``."""
+    if isinstance(entry, dict):
+        return f"{entry['grasp_angle_deg']:g} deg (rotation {entry.get('rotation_deg', 20.0):g} deg)"
+    return f"{entry:g} deg"
 
 
 def next_config(config: dict, step: Step, estimate: dict) -> dict:
     """The campaign of the next step: the same campaign (its recorded runs are not recorded
     again) with the proposed runs added and this step in the adaptive history."""
     out = copy.deepcopy(config)
-    out["added_runs_deg"] = list(out.get("added_runs_deg") or []) + list(step.proposed)
+    out["added_runs"] = list(out.get("added_runs") or []) + list(step.proposed)
     ad = out["adaptive"]
     ad["history"] = list(ad.get("history") or []) + [history_entry(step, estimate)]
     return out

@@ -27,10 +27,35 @@ import numpy as np
 from lmee.analysis.identify import Z95
 
 __all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
-           "fit_information", "feasible"]
+           "fit_information", "feasible", "parse_candidates", "as_added_run"]
 
 #: the largest number of candidate subsets searched exhaustively
 EXHAUSTIVE_LIMIT = 20000
+
+
+def parse_candidates(spec: str) -> list[tuple[float, float]]:
+    """``grasp_angle_deg=LOW:HIGH:STEP[ rotation_deg=LOW:HIGH:STEP]`` → the (grasp angle,
+    rotation) grid; the rotation the paper's 20 deg when not given. ValueError naming the part."""
+    ranges = {}
+    for part in spec.split():
+        key, _, rng = part.partition("=")
+        try:
+            lo, hi, step = (float(v) for v in rng.split(":"))
+            assert key in ("grasp_angle_deg", "rotation_deg") and key not in ranges and step > 0 and hi >= lo > 0
+        except (ValueError, AssertionError):
+            raise ValueError(f"--candidates {spec!r}: expected grasp_angle_deg=LOW:HIGH:STEP, optionally with "
+                             f"rotation_deg=LOW:HIGH:STEP (part {part!r})") from None
+        ranges[key] = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
+    if "grasp_angle_deg" not in ranges:
+        raise ValueError(f"--candidates {spec!r}: expected grasp_angle_deg=LOW:HIGH:STEP")
+    return [(g, r) for g in ranges["grasp_angle_deg"] for r in ranges.get("rotation_deg", [20.0])]
+
+
+def as_added_run(proposed: dict):
+    """A proposed run as a campaign's ``added_runs`` entry: its grasp angle, or with a rotation
+    other than the paper's, ``{grasp_angle_deg, rotation_deg}``."""
+    g, r = float(proposed["grasp_angle_deg"]), float(proposed.get("rotation_deg", 20.0))
+    return g if abs(r - 20.0) < 1e-9 else {"grasp_angle_deg": g, "rotation_deg": r}
 
 
 def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -45,14 +70,16 @@ def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 
 def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_deg: float, frame_every: int,
-                          s_xy_mm: float, s_theta_deg: float, s2: float = 1.0, rel_step: float = 1e-4) -> np.ndarray:
-    """M_ξ of one run at ``grasp_angle_deg``: JᵀJ / s², J the derivative of every frame's
-    (x / s_xy, y / s_xy, θ / s_θ) with respect to ``keys`` at ``params`` (central differences)."""
+                          s_xy_mm: float, s_theta_deg: float, s2: float = 1.0, rel_step: float = 1e-4,
+                          rotation_deg: float = 20.0) -> np.ndarray:
+    """M_ξ of one run at ``grasp_angle_deg`` (Operation 2 rotating by ``rotation_deg``): JᵀJ / s²,
+    J the derivative of every frame's (x / s_xy, y / s_xy, θ / s_θ) with respect to ``keys`` at
+    ``params`` (central differences)."""
     from lmee.model.params import with_overrides
     from lmee.model.solvers import solve_path
     from lmee.model.simulation import protocol_path
 
-    _, qr, ql = protocol_path(float(grasp_angle_deg), float(step_deg))
+    _, qr, ql = protocol_path(float(grasp_angle_deg), float(step_deg), float(rotation_deg))
     frames = np.arange(frame_every - 1, len(qr), frame_every)
     scale = np.array([s_xy_mm, s_xy_mm, s_theta_deg])
 
@@ -73,15 +100,24 @@ def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_
     return J.T @ J / s2
 
 
-def feasible(params, grasp_angle_deg: float, step_deg: float) -> bool:
-    """Whether the protocol at this grasp angle is one the hand can do: within its reach
-    (:func:`lmee.model.simulation.max_grasp_angle_deg`) and in contact at every basic motion."""
-    from lmee.model.simulation import max_grasp_angle_deg, simulate
+def feasible(params, grasp_angle_deg: float, step_deg: float, rotation_deg: float = 20.0,
+             joint_limits_deg: tuple[float, float] | None = None) -> bool:
+    """Whether the protocol at this grasp angle and rotation is one the hand can do: within its
+    reach (:func:`lmee.model.simulation.max_grasp_angle_deg`), its joints within
+    ``joint_limits_deg`` (g − rotation .. g + rotation), and both fingertips in contact at every
+    basic motion of the manipulation (Operations 2–6; the object may be free before the grasp
+    closes in Operation 1 and after it opens in Operation 7)."""
+    from lmee.model.simulation import max_grasp_angle_deg, protocol_path, simulate_path
 
     if not (0 < grasp_angle_deg < max_grasp_angle_deg(params)):
         return False
+    if joint_limits_deg is not None and not (joint_limits_deg[0] <= grasp_angle_deg - rotation_deg
+                                             and grasp_angle_deg + rotation_deg <= joint_limits_deg[1]):
+        return False
     try:
-        return bool(simulate(grasp_angle_deg, params, step_deg)["contact"].all())
+        path, _, _ = protocol_path(float(grasp_angle_deg), float(step_deg), float(rotation_deg))
+        t = simulate_path(path, params)[0]
+        return bool(t["contact"][t["op"].between(2, 6)].all())
     except Exception:                      # an input the model refuses is not a run to propose
         return False
 
@@ -136,7 +172,7 @@ class Design:
     proposed: list                       # [{grasp_angle_deg, half_width_after: {key: ±}}], in the order chosen
     half_width_now: dict                 # key -> the Jacobian 95 % half-width of the runs so far
     model_error: dict = field(default_factory=dict)   # key -> what more runs of this kind do to it
-    candidates: list = field(default_factory=list)   # the grasp angles considered (within the hand's reach)
+    candidates: list = field(default_factory=list)   # [grasp angle, rotation] considered (within reach, limits)
     model_error_after: dict = field(default_factory=dict)   # key -> its reported half-width after these runs
 
     def as_dict(self) -> dict:
@@ -148,16 +184,27 @@ class Design:
                + ", ".join(f"{k} = {v:.4g}" for k, v in self.estimate.items()),
                "now (camera noise):   " + ", ".join(f"{k} ±{v:.3g}" for k, v in self.half_width_now.items())]
         for i, p in enumerate(self.proposed, 1):
-            out.append(f"run {i}: grasp angle {p['grasp_angle_deg']:g} deg -> "
+            out.append(f"run {i}: grasp angle {_label(p['grasp_angle_deg'], p.get('rotation_deg', 20.0))} -> "
                        + ", ".join(f"{k} ±{v:.3g}" for k, v in p["half_width_after"].items()))
         out += [f"{k}: {why}" for k, why in self.model_error.items()]
         return out
 
 
+def _candidate(c) -> tuple[float, float]:
+    return (float(c[0]), float(c[1])) if isinstance(c, (tuple, list)) else (float(c), 20.0)
+
+
+def _label(g: float, rot: float) -> str:
+    return f"{g:g} deg" + ("" if abs(rot - 20.0) < 1e-9 else f" (rotation {rot:g} deg)")
+
+
 def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step_deg: float = 0.1,
-                frame_every: int = 2, determined_within: float = 0.1) -> Design:
-    """Propose ``n`` runs among the candidate grasp ``angles`` for the fit in ``fit_doc`` (a
-    ``fit.json``), with ``params`` the hand the fit started from (the estimate is set in it)."""
+                frame_every: int = 2, determined_within: float = 0.1,
+                joint_limits_deg: tuple[float, float] | None = None) -> Design:
+    """Propose ``n`` runs among the candidates ``angles`` (grasp angles, or (grasp angle,
+    Operation 2's rotation) pairs) for the fit in ``fit_doc`` (a ``fit.json``), with ``params``
+    the hand the fit started from (the estimate is set in it); a candidate whose joints leave
+    ``joint_limits_deg`` is not one."""
     from lmee.model.params import with_overrides
 
     if kind not in ("D", "A"):
@@ -168,12 +215,16 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
     s2 = max(float(good.get("reduced", 1.0)), 1.0)
     s_xy, s_th = float(good.get("noise_mm", 0.1)), float(good.get("noise_deg", 0.2))
     p = with_overrides(params, dict(zip(keys, map(float, est))))
-    usable = [float(g) for g in angles if feasible(p, float(g), step_deg)]
+    given = [_candidate(c) for c in angles]
+    usable = [(g, r) for g, r in given if feasible(p, g, step_deg, r, joint_limits_deg)]
     if not usable:
-        raise ValueError(f"no candidate grasp angle in {list(angles)} is within the fitted hand's reach")
-    cands = [candidate_information(p, keys, g, step_deg, frame_every, s_xy, s_th, s2) for g in usable]
+        raise ValueError(f"no candidate run ({', '.join(_label(g, r) for g, r in given)}) is within the fitted hand's "
+                         "reach" + (f" and the joint limits {joint_limits_deg[0]:g}..{joint_limits_deg[1]:g} deg"
+                                    if joint_limits_deg else "") + " and in contact at every motion ("
+                         + ", ".join(f"{k} = {v:.4g}" for k, v in zip(keys, est)) + ")")
+    cands = [candidate_information(p, keys, g, step_deg, frame_every, s_xy, s_th, s2, rotation_deg=r)
+             for g, r in usable]
     pick, search = choose_runs(M0, cands, n, kind)
-    angles = usable
 
     def half(M):
         return {k: float(Z95 * math.sqrt(max(v, 0.0))) for k, v in zip(keys, np.diag(np.linalg.inv(M)))}
@@ -181,7 +232,7 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
     proposed, M = [], M0.copy()
     for i in pick:
         M = M + cands[i]
-        proposed.append({"grasp_angle_deg": float(angles[i]), "half_width_after": half(M)})
+        proposed.append({"grasp_angle_deg": usable[i][0], "rotation_deg": usable[i][1], "half_width_after": half(M)})
     model_error, model_error_after = {}, {}
     for k in keys:
         br = (fit.get("between_runs") or {}).get(k) or {}
@@ -197,5 +248,5 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
                               f"this kind shrink that only as 1/√runs: ±{after:.3g} after these {len(pick)} more, "
                               f"±{target:.3g} (±{100 * determined_within:g} %, 'determined') after about {need} runs"
                               + (" — no run of this kind will determine it" if need > 100 else ""))
-    return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error, usable,
-                  model_error_after)
+    return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error,
+                  [list(c) for c in usable], model_error_after)

@@ -80,7 +80,11 @@ def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
     if op1.empty:
         raise InputError(f"{name}: no usable frame in Operation 1; cannot tell the grasp angle")
     g = float(np.round(op1["theta_r_deg"].iloc[-1], 2))
-    path = joint_path(paper_protocol(g), step_deg)
+    # Operation 2's rotation: the right joint's highest angle in Operations 2-4 is g + rotation
+    # (the end of Operation 2 and of every Operation 4); the paper's 20 deg unless designed
+    sweep = table[table["op"].isin((2, 3, 4)) & table["ok"].astype(bool)]
+    rotation = float(np.round(sweep["theta_r_deg"].max() - g, 2)) if len(sweep) else 20.0
+    path = joint_path(paper_protocol(g, rotation), step_deg)
     t = table[ok]
     idx = np.empty(len(t), dtype=np.int64)
     op, cyc = path.op, path.cycle

@@ -328,7 +328,12 @@ class Worker:
         params = Path(full["params"])
         if not params.is_absolute():
             params = (self.workdir / params) if (self.workdir / params).exists() else self.repo / params
-        cmd = [self.python, "-m", "lmee.cli", "-q", "design", str(fit), "--candidates", spec["candidates"],
+        from lmee.campaign import campaign_rig_config
+
+        lims = (campaign_rig_config(full, self.repo).get("hand") or {}).get("limits_deg") or {}
+        joint = [f"--joint-limits={max(v[0] for v in lims.values()):g}:{min(v[1] for v in lims.values()):g}"] \
+            if lims else []
+        cmd = [self.python, "-m", "lmee.cli", "-q", "design", str(fit), "--candidates", spec["candidates"], *joint,
                "--runs", str(runs_left(spec, runs)), "--criterion", spec["criterion"], "--params", str(params),
                "--step", repr(float(full["protocol_step_deg"])), "--frame-every", str(full["frame_every_steps"]),
                "--json"]

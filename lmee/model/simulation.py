@@ -82,10 +82,12 @@ _STATUS_NAMES = pd.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype=
 
 
 @functools.lru_cache(maxsize=64)
-def protocol_path(grasp_angle_deg: float, step_deg: float) -> tuple[JointPath, np.ndarray, np.ndarray]:
-    """The paper's protocol at ``grasp_angle_deg`` cut into ``step_deg`` basic motions, and its
-    joint angles in radians — built once per (grasp angle, step) and shared, so read-only."""
-    path = joint_path(paper_protocol(grasp_angle_deg), step_deg)
+def protocol_path(grasp_angle_deg: float, step_deg: float,
+                  rotation_deg: float = 20.0) -> tuple[JointPath, np.ndarray, np.ndarray]:
+    """The paper's protocol at ``grasp_angle_deg`` (Operation 2 rotating by ``rotation_deg``,
+    the paper's 20) cut into ``step_deg`` basic motions, and its joint angles in radians —
+    built once per (grasp angle, step, rotation) and shared, so read-only."""
+    path = joint_path(paper_protocol(grasp_angle_deg, rotation_deg), step_deg)
     qr, ql = np.radians(path.theta_r_deg), np.radians(path.theta_l_deg)
     for a in (path.op, path.cycle, path.theta_r_deg, path.theta_l_deg, qr, ql):
         a.setflags(write=False)

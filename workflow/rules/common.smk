@@ -81,7 +81,10 @@ config["_claims"] = _claims()
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
 RUN_IDS = [r.run_id for r in RUNS]
-COMPARABLE = [r.run_id for r in RUNS if r.grasp_angle_deg is not None]
+# the paper's figures and claims compare the runs of its protocol; identification fits every
+# run whose grasp angle is known (a designed run may rotate otherwise: added_runs)
+COMPARABLE = [r.run_id for r in RUNS if r.grasp_angle_deg is not None and r.paper_protocol]
+IDENTIFIED = [r.run_id for r in RUNS if r.grasp_angle_deg is not None]
 ANGLES = sorted({r.grasp_angle_deg for r in RUNS if r.grasp_angle_deg is not None})
 SIM_STEP = config["simulation"]["step_deg"] or config["protocol_step_deg"]
 

@@ -46,13 +46,13 @@ rule accuracy:
 rule identify:
     priority: 10
     input:
-        poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
+        poses=expand(f"{R}/poses/{{run}}.csv", run=IDENTIFIED),
         params=config["params"],
     output:
         fit=report(f"{R}/fit.json", caption="../report/identify.rst", category="5. The hand identified"),
     params:
         lmee_code=LMEE_CODE,
-        runs=COMPARABLE,
+        runs=IDENTIFIED,
         fit_keys=config["identify"]["params"],
         bootstrap=config["identify"]["bootstrap"],
         determined_within=config["identify"]["determined_within"],

@@ -35,7 +35,7 @@ if config.get("adaptive"):
             lmee_code=LMEE_CODE,
             history=config["adaptive"]["history"],
             targets=config["adaptive"]["targets"],
-            runs=len(COMPARABLE),
+            runs=len(IDENTIFIED),
         conda:
             "../envs/lmee.yaml"
         log:

@@ -35,9 +35,8 @@ properties:
     type: string
     default: config/hand.yaml
   grasp_angles_deg:
-    description: Joint angle of Operation 1 for each run (the paper, 2.4 to 7.2 deg by 1.2).
+    description: Joint angle of Operation 1 for each run (the paper, 2.4 to 7.2 deg by 1.2); may be empty when added_runs plans the runs.
     type: array
-    minItems: 1
     uniqueItems: true
     items: {type: number, exclusiveMinimum: 0, maximum: 14}
     default: [2.4, 3.6, 4.8, 6.0, 7.2]
@@ -47,10 +46,18 @@ properties:
     minimum: 1
     maximum: 100
     default: 1
-  added_runs_deg:
-    description: "Runs added after grasp angles x repetitions, one per entry (an adaptive campaign's designed runs, lmee design): an angle already planned gets its next repetition number. The list only grows, so a run id never changes meaning. No default is filled in (a campaign that leaves it out keeps its config hash)."
+  added_runs:
+    description: "Runs added after grasp angles x repetitions, one per entry (an adaptive campaign's designed runs, lmee design): a grasp angle (the paper's protocol), or {grasp_angle_deg, rotation_deg} for a run whose Operation 2 rotates by rotation_deg instead of the paper's 20 (its run id says _rot<deg>; the paper's figures and claims compare only the paper's protocol, identification uses every run). A run already planned gets its next repetition number; the list only grows, so a run id never changes meaning. No default is filled in (a campaign that leaves it out keeps its config hash)."
     type: array
-    items: {type: number, exclusiveMinimum: 0, maximum: 14}
+    items:
+      oneOf:
+        - {type: number, exclusiveMinimum: 0, maximum: 14}
+        - type: object
+          additionalProperties: false
+          required: [grasp_angle_deg]
+          properties:
+            grasp_angle_deg: {type: number, exclusiveMinimum: 0, maximum: 14}
+            rotation_deg: {type: number, exclusiveMinimum: 0, maximum: 45, default: 20.0}
   protocol_step_deg:
     description: Joint increment of one basic motion, deg.
     type: number
@@ -145,7 +152,7 @@ properties:
     description: "Analyse what is recorded (the default, true); false: record the runs only - acquisition and nothing after it, the runs reanalysed later (archive:, or this set back to true). Not with archive. No default is filled in, so a campaign that leaves it out keeps its config hash."
     type: boolean
   adaptive:
-    description: "An adaptive campaign (lmee queue add --adaptive): after the campaign the queue's worker identifies the hand, designs the next runs (lmee design) and queues this campaign again with them (added_runs_deg) until every target is met, the run budget is spent or the best proposal's predicted gain is negligible. No default is filled in."
+    description: "An adaptive campaign (lmee queue add --adaptive): after the campaign the queue's worker identifies the hand, designs the next runs (lmee design) and queues this campaign again with them (added_runs) until every target is met, the run budget is spent or the best proposal's predicted gain is negligible. No default is filled in."
     type: object
     additionalProperties: false
     required: [targets, max_runs]
@@ -158,7 +165,7 @@ properties:
         additionalProperties: {type: number, exclusiveMinimum: 0}
       max_runs: {description: The run budget - every run of the campaign counted, its first ones included., type: integer, minimum: 1}
       batch: {description: Runs designed per step., type: integer, minimum: 1, default: 1}
-      candidates: {description: "Candidate runs (as lmee design --candidates).", type: string, pattern: "^grasp_angle_deg=[0-9.]+:[0-9.]+:[0-9.]+$", default: "grasp_angle_deg=1.2:9.6:0.3"}
+      candidates: {description: "Candidate runs (as lmee design --candidates): grasp angles, and Operation 2's rotations to choose from (the paper's 20 deg alone unless given; a run's joints stay within the rig's hand.limits_deg).", type: string, pattern: "^grasp_angle_deg=[0-9.]+:[0-9.]+:[0-9.]+( rotation_deg=[0-9.]+:[0-9.]+:[0-9.]+)?$", default: "grasp_angle_deg=1.2:9.6:0.3"}
       criterion: {description: D (log det) or A (trace of the inverse)., enum: [D, A], default: D}
       min_gain: {description: "Stop when the best proposal would shrink no unmet target's half-width by this fraction or more.", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.05}
       history:

@@ -17,6 +17,6 @@ view = settings_from_mapping(config, where="config")   # a live view (queue --li
 summary = run_protocol(cfg, snakemake.output.run, run.grasp_angle_deg, step_deg=config["protocol_step_deg"],
                        params=load_params(config["params"]), run_id=run.run_id,
                        extra_metadata={"campaign": {**PROV, "campaign": config["campaign"]}},
-                       view=view)
+                       view=view, rotation_deg=run.rotation_deg)
 logging.getLogger("acquire").info("%s: %d moves, %d frames (%d dropped) in %.1f s, timers %s", summary.path,
                                   summary.steps, summary.frames, summary.dropped, summary.seconds, summary.timers)
