@@ -13,11 +13,15 @@ target is met (lmee.analysis.adaptive.decide: the reported 95 % interval, model 
 included, from three or more runs) or the budget is spent:
 
 - **paper**: record the five angles again (one more repetition each) until the targets are met;
-- **adaptive**: the queue's loop (decide → lmee.analysis.design.design_runs → one more run),
-  the same functions the worker calls, without the bus and the camera.
+- **adaptive**: from three runs (2.4, 4.8, 7.2 deg), the queue's loop (decide →
+  lmee.analysis.design.design_runs → one more run), the same functions the worker calls,
+  without the bus and the camera; over the grasp angles alone (the default candidates), and
+  over grasp angles and Operation 2's rotation (20 or 25 deg: the simulated rig's joints reach
+  -25..35 deg).
 
 The protocol is cut into coarse basic motions (``STEP_DEG``) so the benchmark runs in minutes;
-the ratio is what it measures. Goal: the adaptive loop needs ≥ 2× fewer runs on LMEE data.
+the ratio is what it measures, in runs and in basic motions recorded (a wider rotation is a
+longer run). Goal: the adaptive loop needs ≥ 2× fewer runs on LMEE data.
 Usage: python benchmarks/adaptive.py [--quick]
 """
 
@@ -43,7 +47,8 @@ NOISE_MM, NOISE_DEG = 0.1, 0.2
 KEYS = ["hand.L_mm", "hand.d_fi_mm"]
 TARGETS = {"hand.L_mm": 0.02, "hand.d_fi_mm": 0.03}
 START_ANGLES = (2.4, 4.8, 7.2)          # the adaptive campaign's first runs: the fewest a target is met on
-CANDIDATES = "grasp_angle_deg=1.2:9.6:1.2 rotation_deg=20:25:5"
+CANDIDATES = {"adaptive, angles": "grasp_angle_deg=1.2:9.6:1.2",                  # the default's kind
+              "adaptive, rotation": "grasp_angle_deg=1.2:9.6:1.2 rotation_deg=20:25:5"}
 JOINT_LIMITS = (-25.0, 35.0)            # the simulated rig's hand.limits_deg
 
 
@@ -83,60 +88,75 @@ def fit_doc(runs, base):
     return {"fit": identify(runs, KEYS, base, NOISE_MM, NOISE_DEG, bootstrap=0).as_dict()}
 
 
+def motions(entry) -> int:
+    from lmee.campaign import added_run
+    g, rot = added_run(entry)
+    return len(protocol_path(g, STEP_DEG, rot)[1])
+
+
 def campaign(strategy, poses, base, budget, seed):
+    """Runs until the targets (or the budget, or the adaptive loop's own stop); returns
+    (runs, basic motions recorded, the last step)."""
     rng = np.random.default_rng(seed)
-    spec = {"targets": TARGETS, "max_runs": budget, "batch": 1, "min_gain": 0.05, "history": []}
+    spec = {"targets": TARGETS, "max_runs": budget, "batch": 1, "min_gain": 0.01, "history": []}
     start = PAPER_GRASP_ANGLES_DEG if strategy == "paper" else START_ANGLES
+    plan = list(start)
     runs = [record(poses, g, rng, f"g{g}_1") for g in start]
     while True:
         doc = fit_doc(runs, base)
         step = A.decide(doc, spec, len(runs))
         if step.decision != "design":
-            return len(runs), step
+            break
         if strategy == "paper":
-            rep = len(runs) // 5 + 1
-            more = [g for g in PAPER_GRASP_ANGLES_DEG][: budget - len(runs)]
+            more = list(PAPER_GRASP_ANGLES_DEG)[: budget - len(runs)]
         else:
             try:
-                d = design_runs(doc, base, parse_candidates(CANDIDATES), n=1, step_deg=STEP_DEG,
+                d = design_runs(doc, base, parse_candidates(CANDIDATES[strategy]), n=1, step_deg=STEP_DEG,
                                 frame_every=FRAME_EVERY, joint_limits_deg=JOINT_LIMITS).as_dict()
             except ValueError as exc:
-                return len(runs), A.Step("no-design", str(exc), len(runs), step.achieved, step.unmet)
+                step = A.Step("no-design", str(exc), len(runs), step.achieved, step.unmet)
+                break
             step = A.decide(doc, spec, len(runs), d)
             if step.decision != "next":
-                return len(runs), step
+                break
             spec["history"].append(A.history_entry(step, doc["fit"]["estimate"]))
-            rep, more = len(runs) + 1, step.proposed
-        runs += [record(poses, g, rng, f"g{g}_{rep}") for g in more]
+            more = step.proposed
+        runs += [record(poses, g, rng, f"r{len(runs) + i}") for i, g in enumerate(more)]
+        plan += more
+    return len(runs), sum(map(motions, plan)), step
 
 
 def main():
     quick = "--quick" in sys.argv
     base = load_params()
-    seeds = [0] if quick else [0, 1, 2]
     budget = 40
     print(f"targets {TARGETS} (95 % half-widths), budget {budget} runs, noise {NOISE_MM} mm / {NOISE_DEG} deg, "
-          f"steps {STEP_DEG} deg, a frame every {FRAME_EVERY}; candidates {CANDIDATES}, joints {JOINT_LIMITS} deg")
-    for label, src, hidden in (
-            ("LMEE data", lmee_source, with_overrides(base, {"hand.L_mm": 84.0, "hand.d_fi_mm": 11.0})),
-            ("twin", twin_source, with_overrides(base, {"hand.L_mm": 83.5}))):
+          f"steps {STEP_DEG} deg, a frame every {FRAME_EVERY}; adaptive candidates {CANDIDATES}, joints "
+          f"{JOINT_LIMITS} deg; the adaptive campaigns start from {START_ANGLES} deg")
+    sources = [("LMEE data", lmee_source, with_overrides(base, {"hand.L_mm": 84.0, "hand.d_fi_mm": 11.0}),
+                [0] if quick else [0, 1, 2]),
+               ("twin", twin_source, with_overrides(base, {"hand.L_mm": 83.5}), [0])]
+    for label, src, hidden, seeds in sources:
         poses = src(hidden)
-        needed = {"paper": [], "adaptive": []}
+        got = {s: [] for s in ("paper", *CANDIDATES)}
         for seed in seeds:
-            for strategy in ("paper", "adaptive"):
+            for strategy in got:
                 t0 = time.perf_counter()
-                n, step = campaign(strategy, poses, base, budget, seed)
-                needed[strategy].append((n, step.decision))
-                print(f"  {label}, seed {seed}, {strategy:8s}: {n:3d} runs, {step.decision}: {step.reason} "
-                      f"[{time.perf_counter() - t0:.0f} s]", flush=True)
-        met = {s: [n for n, d in v if d == "target"] for s, v in needed.items()}
-        if len(met["paper"]) == len(met["adaptive"]) == len(seeds):
-            ratio = np.mean(met["paper"]) / np.mean(met["adaptive"])
-            print(f"{label}: runs to the targets, paper {np.mean(met['paper']):.1f} vs adaptive "
-                  f"{np.mean(met['adaptive']):.1f}: {ratio:.2f}x fewer (goal >= 2x on LMEE data)")
-        else:
-            print(f"{label}: targets met by paper in {len(met['paper'])}/{len(seeds)}, adaptive in "
-                  f"{len(met['adaptive'])}/{len(seeds)} campaigns within {budget} runs (see the reasons above)")
+                n, m, step = campaign(strategy, poses, base, budget, seed)
+                got[strategy].append((n, m, step.decision))
+                print(f"  {label}, seed {seed}, {strategy:17s}: {n:3d} runs, {m:5d} basic motions, {step.decision}: "
+                      f"{step.reason} [{time.perf_counter() - t0:.0f} s]", flush=True)
+        for strategy in CANDIDATES:
+            pair = [(p, a) for p, a in zip(got["paper"], got[strategy]) if p[2] == a[2] == "target"]
+            if len(pair) == len(seeds):
+                runs = np.mean([p[0] for p, _ in pair]) / np.mean([a[0] for _, a in pair])
+                moves = np.mean([p[1] for p, _ in pair]) / np.mean([a[1] for _, a in pair])
+                print(f"{label}: to the targets, paper {np.mean([p[0] for p, _ in pair]):.1f} runs vs {strategy} "
+                      f"{np.mean([a[0] for _, a in pair]):.1f}: {runs:.2f}x fewer runs, {moves:.2f}x fewer basic "
+                      "motions (goal >= 2x fewer runs on LMEE data)")
+            else:
+                print(f"{label}: {strategy}: the targets were not met by both strategies in every campaign within "
+                      f"{budget} runs (the reasons above)")
 
 
 if __name__ == "__main__":

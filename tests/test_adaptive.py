@@ -21,7 +21,7 @@ from lmee.lab.queue import Queue
 
 REPO = Path(__file__).resolve().parents[1]
 SCHEMA = REPO / "workflow" / "schemas" / "config.schema.yaml"
-SPEC = {"targets": {"hand.L_mm": 0.2}, "max_runs": 8, "batch": 1, "min_gain": 0.05, "history": []}
+SPEC = {"targets": {"hand.L_mm": 0.2}, "max_runs": 8, "batch": 1, "min_gain": 0.01, "history": []}
 
 
 def _fit(L=(81.9, 82.1), dfi=(9.0, 11.0), k=3, tau=None, not_determined=None):
@@ -59,14 +59,20 @@ def test_the_budget_then_the_gain_decide_when_targets_are_not_met():
     step = A.decide(wide, SPEC, runs=8)
     assert step.decision == "budget" and "8 of 8 runs" in step.reason and step.unmet == ["hand.L_mm"]
     # a design that halves the camera's half-width: the achieved one predicted halved, queued next
-    step = A.decide(wide, SPEC, runs=3, design=_design(0.1, 0.05))
+    roomy = {**SPEC, "max_runs": 20}
+    step = A.decide(wide, roomy, runs=3, design=_design(0.1, 0.05))
     assert step.decision == "next" and step.proposed == [9.6]
     assert step.predicted["hand.L_mm"] == pytest.approx(0.5) and step.gain == pytest.approx(0.5)
+    # the same design with 5 runs left: each adds 3x the information so far (±1 -> ±0.5), so
+    # five such steps reach ±1/√16 = ±0.25, not ±0.2: out of reach, said before spending them
+    step = A.decide(wide, SPEC, runs=3, design=_design(0.1, 0.05))
+    assert step.decision == "out-of-reach" and "hand.L_mm at ±0.25 (target ±0.2)" in step.reason
+    assert A.reachable(1.0, 0.5, 5) == pytest.approx(0.25) and A.reachable(1.0, 0.5, 0) == 1.0
     # a design that barely helps: negligible gain, and the model error named where it decides
-    step = A.decide(wide, SPEC, runs=3, design=_design(0.1, 0.099, model_error={"hand.L_mm": "τ = 1"}))
-    assert step.decision == "no-gain" and "at most 1.0 %" in step.reason
+    step = A.decide(wide, roomy, runs=3, design=_design(0.1, 0.0995, model_error={"hand.L_mm": "τ = 1"}))
+    assert step.decision == "no-gain" and "at most 0.5 %" in step.reason
     assert "the model error, not the camera, decides hand.L_mm" in step.reason
-    assert A.decide(wide, SPEC, runs=3, design=_design(angles=())).decision == "no-gain"
+    assert A.decide(wide, roomy, runs=3, design=_design(angles=())).decision == "no-gain"
 
 
 def test_a_measured_model_error_shrinks_only_as_the_random_effects_interval_does():

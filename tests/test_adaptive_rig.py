@@ -13,10 +13,13 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import yaml
 
+from lmee.campaign import plan_runs
 from lmee.lab.queue import Queue
+from lmee.runfile import RunReader
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -65,14 +68,23 @@ def _history(d: Path) -> list:
 @pytest.mark.slow
 def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
     c = _campaign(tmp_path, "ad")
-    add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=0.05", "--max-runs", "3"]
+    add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=1.0", "--max-runs", "3",
+           "--candidates", "grasp_angle_deg=2.4:9.6:2.4 rotation_deg=20:25:5"]
     first = int(_lmee(tmp_path, *add).stdout)
     w = _worker(tmp_path, "--no-rig-check")        # (the rig check: the lab-2 campaign below)
-    # step 1 (2 runs) ends by queuing step 2 at the front; abort while step 2 records its run
+    # step 1 (2 runs) ends by queuing step 2 at the front: the run the design chose, a 25 deg
+    # rotation (within the rig's -25..35 deg joints); abort while step 2 records it
     deadline = time.monotonic() + 150
-    while not (_run_status(tmp_path).get("run_id") == "g9.6deg_r1" and _run_status(tmp_path).get("step", 0) > 10):
+    while True:
         assert time.monotonic() < deadline and w.poll() is None, "step 2's run never started"
+        with Queue(tmp_path / "q.sqlite") as q:
+            child = q.items(("pending", "running"))
+            planned = [r.run_id for r in plan_runs(child[0].config)] if child and child[0].id == first + 1 else []
+        if planned and _run_status(tmp_path).get("run_id") == planned[-1] and _run_status(tmp_path).get("step", 0) > 10:
+            break
         time.sleep(0.1)
+    designed = planned[-1]
+    assert designed.startswith("g") and designed.endswith("deg_rot25_r1"), designed
     _lmee(tmp_path, "queue", "abort")
     out, _ = w.communicate(timeout=120)
     assert w.returncode == 0, out
@@ -80,12 +92,13 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
     assert [(x["id"], x["status"]) for x in h] == [(first, "completed"), (first + 1, "aborted")], h
     step1 = h[0]["adaptive"]
     assert step1["step"] == 1 and step1["decision"] == "next" and step1["child"] == first + 1
-    assert step1["runs"] == 2 and step1["proposed"] == [9.6] and step1["unmet"] == ["hand.L_mm"]
+    assert step1["runs"] == 2 and step1["unmet"] == ["hand.L_mm"]
+    assert step1["proposed"] == [{"grasp_angle_deg": float(designed[1:designed.index("deg")]), "rotation_deg": 25.0}]
     assert set(step1["achieved"]) == set(step1["predicted"]) == {"hand.L_mm", "hand.d_fi_mm"}
     assert Path(step1["fit"]).is_file() and Path(step1["design"]).is_file()       # each step's fit is kept
     assert h[1]["parent"] == first and h[1]["adaptive"] is None
     runs = tmp_path / "results" / "ad" / "runs"
-    assert (runs / "g9.6deg_r1.failed.mcap").exists() and not (runs / "g9.6deg_r1.mcap").exists()
+    assert (runs / f"{designed}.failed.mcap").exists() and not (runs / f"{designed}.mcap").exists()
     kept = {p.name: p.stat().st_mtime_ns for p in runs.glob("g*_r1.mcap")}
     assert set(kept) == {"g2.4deg_r1.mcap", "g7.2deg_r1.mcap"}
 
@@ -96,14 +109,17 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
     assert w.returncode == 0, out
     h = _history(tmp_path)[2:]
     assert [(x["id"], x["status"]) for x in h] == [(again, "completed"), (again + 1, "completed")], h
-    assert h[0]["adaptive"]["proposed"] == [9.6] and h[0]["adaptive"]["child"] == again + 1
+    assert h[0]["adaptive"]["proposed"] == step1["proposed"] and h[0]["adaptive"]["child"] == again + 1
     last = h[1]["adaptive"]
     assert last["decision"] == "budget" and last["runs"] == 3 and last["child"] is None
     assert "the campaign ends: the run budget is spent (3 of 3 runs)" in h[1]["message"]
     assert {p.name: p.stat().st_mtime_ns for p in runs.glob("g[27]*_r1.mcap")} == kept
-    assert (runs / "g9.6deg_r1.mcap").exists()
+    assert RunReader(runs / f"{designed}.mcap").scan().metadata["run"]["rotation_deg"] == 25.0
     fit = json.loads((tmp_path / "results" / "ad" / "fit.json").read_text())
-    assert sorted(fit["fit"]["per_run"]) == ["g2.4deg_r1", "g7.2deg_r1", "g9.6deg_r1"]    # refitted on all three
+    assert sorted(fit["fit"]["per_run"]) == sorted(["g2.4deg_r1", "g7.2deg_r1", designed])    # refitted on all three
+    # the paper's figures and claims compare only the paper's protocol
+    compared = pd.read_csv(tmp_path / "results" / "ad" / "comparison.csv")
+    assert designed not in set(compared["run"]) and {"g2.4deg_r1", "g7.2deg_r1"} <= set(compared["run"])
     html = Path(h[1]["report"]).read_text()
     assert "Adaptive campaign" in html and (tmp_path / "results" / "ad" / "adaptive.png").stat().st_size > 10_000
     with Queue(tmp_path / "q.sqlite") as q:

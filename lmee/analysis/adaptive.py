@@ -15,6 +15,9 @@ A step ends one of four ways, checked in this order:
   of them will not determine the hand.
 - ``no-gain``: the best proposal would shrink no unmet target's half-width by ``min_gain`` or
   more (a parameter the model error decides shrinks only as 1/√runs).
+- ``out-of-reach``: spending the rest of the budget on runs like the best proposal would still
+  leave a target unmet (the half-width extrapolated as 1/√information: each step adding what
+  the proposal adds).
 - ``next``: the proposed runs are queued as the next step.
 """
 
@@ -25,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 
 __all__ = ["MIN_RUNS_FOR_TARGET", "achieved_half_widths", "predicted_half_widths", "Step", "decide", "next_config",
-           "history_entry", "runs_left", "is_finite_fit", "run_label"]
+           "history_entry", "runs_left", "is_finite_fit", "run_label", "reachable", "reachable_half_width"]
 
 #: fewer runs than this give an interval without the model error: no target is met on it
 MIN_RUNS_FOR_TARGET = 3
@@ -36,32 +39,50 @@ def achieved_half_widths(fit: dict) -> dict:
     return {k: 0.5 * (float(fit["ci"][k][1]) - float(fit["ci"][k][0])) for k in fit["keys"]}
 
 
+def _re_ratio(k: int, n: int) -> float:
+    """How a random-effects 95 % half-width from ``k`` runs shrinks with ``n`` more like them:
+    t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n))."""
+    from scipy import stats
+    return float(stats.t.ppf(0.975, k + n - 1) / stats.t.ppf(0.975, k - 1) * math.sqrt(k / (k + n)))
+
+
+def _parts(key: str, achieved: float, design: dict, fit: dict | None):
+    """(camera half-width now, after the proposal, the runs k of a random-effects interval or None)."""
+    last = design["proposed"][-1]["half_width_after"] if design["proposed"] else design["half_width_now"]
+    now, after = float(design["half_width_now"][key]), float(last[key])
+    br = ((fit or {}).get("between_runs") or {}).get(key) or {}
+    k = int(br["k"]) if br.get("k", 0) >= 2 else None
+    if k is None and now > 0:           # the achieved interval is the camera's: scale it as the design does
+        now, after = achieved, achieved * after / now
+    return now, after, k
+
+
 def predicted_half_widths(achieved: dict, design: dict, fit: dict | None = None) -> dict:
     """key -> the half-width expected after the design's proposed runs.
 
-    The camera's part shrinks as the design's information shrinks its Jacobian half-width.
-    Where the runs measured a model error (``fit["between_runs"]``: τ > 0 from three or more
-    runs) the reported interval is the random-effects one, which more runs of this kind shrink
-    only as t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n)); the prediction is the larger of the two (a
-    parameter the fit calls not determined: the design's ``model_error_after``)."""
-    from scipy import stats
-
-    last = design["proposed"][-1]["half_width_after"] if design["proposed"] else design["half_width_now"]
+    The reported interval is the larger of the camera's (the Jacobian's: it shrinks as the
+    design's information predicts) and, from three runs, the random-effects one of the runs'
+    spread, which ``n`` more runs shrink as t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n)) whatever
+    the camera (its t quantile and, where a model error τ was measured, its spread). A
+    parameter the fit calls not determined: the design's ``model_error_after``."""
     n = len(design["proposed"])
-    between = (fit or {}).get("between_runs") or {}
     out = {}
-    for k, a in achieved.items():
-        if k in (design.get("model_error_after") or {}):
-            out[k] = float(design["model_error_after"][k])
+    for key, a in achieved.items():
+        if key in (design.get("model_error_after") or {}):
+            out[key] = float(design["model_error_after"][key])
             continue
-        now = float(design["half_width_now"][k])
-        out[k] = float(a * last[k] / now) if now > 0 else float(a)
-        br = between.get(k) or {}
-        if br.get("tau") and br.get("k", 0) >= 2:
-            r = int(br["k"])
-            shrink = stats.t.ppf(0.975, r + n - 1) / stats.t.ppf(0.975, r - 1) * math.sqrt(r / (r + n))
-            out[k] = max(out[k], float(a * shrink))
+        _, after, k = _parts(key, a, design, fit)
+        out[key] = max(after, a * _re_ratio(k, n)) if k else after
     return out
+
+
+def reachable_half_width(key: str, achieved: float, design: dict, fit: dict | None, steps: int) -> float:
+    """The half-width after ``steps`` more steps like the design's proposal: the camera's
+    extrapolated as 1/√information (each step adding what the proposal adds), the runs'
+    spread as :func:`predicted_half_widths` says, the larger."""
+    now, after, k = _parts(key, achieved, design, fit)
+    cam = reachable(now, after, steps)
+    return max(cam, achieved * _re_ratio(k, steps * len(design["proposed"]))) if k else cam
 
 
 @dataclass
@@ -125,9 +146,26 @@ def decide(fit_doc: dict, spec: dict, runs: int, design: dict | None = None) -> 
         if limited:
             why += f"; the model error, not the camera, decides {', '.join(limited)}: no run of this kind determines it"
         return Step("no-gain", why + f": {shown}", runs, ach, unmet, angles, pred, gain)
+    per = len(angles)
+    steps_left = (spec["max_runs"] - runs) // per
+    reach = {k: reachable_half_width(k, ach[k], design, fit, steps_left) for k in unmet}
+    short = [k for k in unmet if reach[k] > targets[k]]
+    if short:
+        return Step("out-of-reach", f"the rest of the budget ({steps_left * per} runs like the best proposal, "
+                    f"{', '.join(map(run_label, angles))}) would still leave "
+                    + ", ".join(f"{k} at ±{reach[k]:.3g} (target ±{targets[k]:g})" for k in short)
+                    + f": {shown}", runs, ach, unmet, angles, pred, gain)
     return Step("next", f"{len(unmet)} target(s) not met after {runs} runs ({shown}); next: "
                 f"{', '.join(map(run_label, angles))}, predicted "
                 + ", ".join(f"{k} ±{pred[k]:.3g}" for k in targets), runs, ach, unmet, angles, pred, gain)
+
+
+def reachable(achieved: float, predicted: float, steps: int) -> float:
+    """The half-width after ``steps`` more steps that each add the information one step adds
+    when it shrinks ``achieved`` to ``predicted``: ``achieved / √(1 + steps·(a²/p² − 1))``."""
+    if steps <= 0 or predicted >= achieved:
+        return float(achieved)
+    return float(achieved / math.sqrt(1.0 + steps * ((achieved / predicted) ** 2 - 1.0)))
 
 
 def run_label(entry) -> str:

@@ -167,7 +167,7 @@ properties:
       batch: {description: Runs designed per step., type: integer, minimum: 1, default: 1}
       candidates: {description: "Candidate runs (as lmee design --candidates): grasp angles, and Operation 2's rotations to choose from (the paper's 20 deg alone unless given; a run's joints stay within the rig's hand.limits_deg).", type: string, pattern: "^grasp_angle_deg=[0-9.]+:[0-9.]+:[0-9.]+( rotation_deg=[0-9.]+:[0-9.]+:[0-9.]+)?$", default: "grasp_angle_deg=1.2:9.6:0.3"}
       criterion: {description: D (log det) or A (trace of the inverse)., enum: [D, A], default: D}
-      min_gain: {description: "Stop when the best proposal would shrink no unmet target's half-width by this fraction or more.", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.05}
+      min_gain: {description: "Stop when the best proposal would shrink no unmet target's half-width by this fraction or more (and when the rest of the budget spent on runs like it would still leave a target unmet).", type: number, exclusiveMinimum: 0, maximum: 1, default: 0.01}
       history:
         description: "The steps so far (written by the worker; read by the report's adaptive plot): runs, achieved and predicted half-widths."
         type: array
