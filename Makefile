@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/lab_queue.py
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/catalog.py
+	$(BIN)/python benchmarks/adaptive.py
 
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)

@@ -16,8 +16,8 @@ included, from three or more runs) or the budget is spent:
 - **adaptive**: from three runs (2.4, 4.8, 7.2 deg), the queue's loop (decide →
   lmee.analysis.design.design_runs → one more run), the same functions the worker calls,
   without the bus and the camera; over the grasp angles alone (the default candidates), and
-  over grasp angles and Operation 2's rotation (20 or 25 deg: the simulated rig's joints reach
-  -25..35 deg).
+  over grasp angles and Operation 2's rotation (20..30 deg by 2.5, within the simulated rig's
+  joints, -25..35 deg: a run spans g - rotation .. g + rotation).
 
 The protocol is cut into coarse basic motions (``STEP_DEG``) so the benchmark runs in minutes;
 the ratio is what it measures, in runs and in basic motions recorded (a wider rotation is a
@@ -47,8 +47,8 @@ NOISE_MM, NOISE_DEG = 0.1, 0.2
 KEYS = ["hand.L_mm", "hand.d_fi_mm"]
 TARGETS = {"hand.L_mm": 0.02, "hand.d_fi_mm": 0.03}
 START_ANGLES = (2.4, 4.8, 7.2)          # the adaptive campaign's first runs: the fewest a target is met on
-CANDIDATES = {"adaptive, angles": "grasp_angle_deg=1.2:9.6:1.2",                  # the default's kind
-              "adaptive, rotation": "grasp_angle_deg=1.2:9.6:1.2 rotation_deg=20:25:5"}
+CANDIDATES = {"adaptive, angles": "grasp_angle_deg=1.2:9.6:0.6",                  # the default's kind
+              "adaptive, rotation": "grasp_angle_deg=1.2:9.6:0.6 rotation_deg=20:30:2.5"}
 JOINT_LIMITS = (-25.0, 35.0)            # the simulated rig's hand.limits_deg
 
 
