@@ -27,7 +27,8 @@ hand:
   state_timeout_s: 1.0
   sdo_timeout_s: 0.3
   heartbeat_period_ms: 100
-  heartbeat_timeout_factor: 3.0
+  heartbeat_timeout_factor: 5.0   # the emulated drives share this PC's two cores: its load delays their
+                                  # heartbeats (310 ms seen under the full test suite), a real drive's not
 camera:                       # the lab's stream backend on the rendered camera's MJPEG stream
   backend: mjpeg              # opencv (cv2.VideoCapture) reads it too, but without the frames' time stamps
   device: auto                # http://127.0.0.1:PORT/stream of the stream below, chosen when the rig opens

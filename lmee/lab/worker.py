@@ -324,12 +324,12 @@ class Worker:
         """``lmee design --json`` on the step's fit, watched like the workflow; the design document,
         or ``"aborted:<why>"``, or why it failed."""
         from lmee.analysis.adaptive import runs_left
+        from lmee.campaign import campaign_rig_config
 
         params = Path(full["params"])
         if not params.is_absolute():
             params = (self.workdir / params) if (self.workdir / params).exists() else self.repo / params
-        from lmee.campaign import campaign_rig_config
-
+        # the rig's joint range (both fingers'): a designed run's sweep must stay inside it
         lims = (campaign_rig_config(full, self.repo).get("hand") or {}).get("limits_deg") or {}
         joint = [f"--joint-limits={max(v[0] for v in lims.values()):g}:{min(v[1] for v in lims.values()):g}"] \
             if lims else []
