@@ -19,7 +19,7 @@ from lmee.errors import ConfigError
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
            "run_id_for", "added_run", "read_run_protocol",
-           "read_run_angle", "acquire_settings"]
+           "acquire_settings"]
 
 
 def _with_defaults(validator_class):
@@ -72,7 +72,8 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
     if cfg.get("analysis") is False and cfg.get("archive") is not None:
         raise ConfigError(f"{where}: key analysis: false records runs only, and an archive reanalysis records "
                           "nothing; leave analysis out (or true) with archive")
-    if cfg.get("archive") is None and not plan_runs(cfg):
+    planned = plan_runs(cfg) if cfg.get("archive") is None else None
+    if planned == []:
         raise ConfigError(f"{where}: key grasp_angles_deg: the campaign plans no runs (give grasp angles, or "
                           "added_runs)")
     ad = cfg.get("adaptive")
@@ -85,9 +86,9 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
             if k not in fitted:
                 raise ConfigError(f"{where}: key adaptive.targets.{k}: not a fitted parameter (identify.params: "
                                   f"{', '.join(fitted)})")
-        if len(plan_runs(cfg)) > ad["max_runs"]:
+        if len(planned) > ad["max_runs"]:
             raise ConfigError(f"{where}: key adaptive.max_runs: {ad['max_runs']} runs, fewer than the campaign "
-                              f"already plans ({len(plan_runs(cfg))})")
+                              f"already plans ({len(planned)})")
     return cfg
 
 
@@ -140,11 +141,6 @@ def added_run(entry) -> tuple[float, float]:
     if isinstance(entry, dict):
         return float(entry["grasp_angle_deg"]), float(entry.get("rotation_deg", 20.0))
     return float(entry), 20.0
-
-
-def read_run_angle(path) -> float | None:
-    """The grasp angle from a run file's ``run`` metadata (stops reading once found)."""
-    return read_run_protocol(path)[0]
 
 
 def read_run_protocol(path) -> tuple[float | None, float]:
