@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,6 +18,7 @@ import yaml
 from lmee.campaign import plan_runs
 from lmee.lab.queue import Queue
 from lmee.runfile import RunReader
+from queue_helpers import history as _history, lmee as _lmee, run_status as _run_status, worker
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,41 +36,13 @@ def _campaign(d: Path, name: str, **extra) -> Path:
     return p
 
 
-def _env(d: Path) -> dict:
-    return {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
-
-
-def _lmee(d: Path, *args) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=120,
-                       env=_env(d), stdin=subprocess.DEVNULL)
-    assert p.returncode == 0, f"lmee {' '.join(args)}: {p.returncode}\n{p.stdout}\n{p.stderr}"
-    return p
-
-
-def _worker(d: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--until-empty", "--workdir",
-                             str(d / "wd"), *args], env=_env(d), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def _run_status(d: Path) -> dict:
-    try:
-        return json.loads((d / "q.sqlite.d" / "status.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _history(d: Path) -> list:
-    return json.loads(_lmee(d, "queue", "history", "--json").stdout)
-
-
 @pytest.mark.slow
 def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
     c = _campaign(tmp_path, "ad")
     add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=1.0", "--max-runs", "3",
            "--candidates", "grasp_angle_deg=2.4:9.6:2.4 rotation_deg=20:25:5"]
     first = int(_lmee(tmp_path, *add).stdout)
-    w = _worker(tmp_path, "--no-rig-check")        # (the rig check: the lab-2 campaign below)
+    w = worker(tmp_path, "--until-empty", "--no-rig-check")        # (the rig check: the lab-2 campaign below)
     # step 1 (2 runs) ends by queuing step 2 at the front: the run the design chose, a 25 deg
     # rotation (within the rig's -25..35 deg joints); abort while step 2 records it
     deadline = time.monotonic() + 150
@@ -104,7 +75,7 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
 
     # queued again: its runs are not recorded again; the same design, then the budget ends it
     again = int(_lmee(tmp_path, *add).stdout)
-    w = _worker(tmp_path, "--no-rig-check")
+    w = worker(tmp_path, "--until-empty", "--no-rig-check")
     out, _ = w.communicate(timeout=240)
     assert w.returncode == 0, out
     h = _history(tmp_path)[2:]
@@ -139,7 +110,7 @@ def test_an_adaptive_campaign_on_a_lab_s_own_rig_file_stops_on_its_target(tmp_pa
     c = _campaign(tmp_path, "ad2", rig="lab", rig_config=str(rig))
     first = int(_lmee(tmp_path, "queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=8", "--max-runs",
                       "6").stdout)
-    w = _worker(tmp_path)
+    w = worker(tmp_path, "--until-empty")
     out, _ = w.communicate(timeout=240)
     assert w.returncode == 0, out
     h = _history(tmp_path)

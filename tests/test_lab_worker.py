@@ -6,8 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -16,6 +14,7 @@ import yaml
 
 from lmee.lab.queue import Queue
 from lmee.runfile import RunReader
+from queue_helpers import history as _history, lmee as _lmee, run_status as _run_status, worker as _worker
 
 
 
@@ -33,23 +32,6 @@ def _campaign(d: Path, name: str, angles=(2.4, 7.2), file: str | None = None, **
     return p
 
 
-def _lmee(d: Path, *args, check=True, timeout=120):
-    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
-    p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=timeout,
-                       env=env, stdin=subprocess.DEVNULL)
-    if check and p.returncode != 0:
-        raise AssertionError(f"lmee {' '.join(args)}: {p.returncode}\n{p.stdout}\n{p.stderr}")
-    return p
-
-
-def _worker(d: Path, *args):
-    """The worker, its Snakemake working directory in the test's folder (not the checkout)."""
-    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
-    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--workdir", str(d / "wd"), *args],
-                            env=env,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
 def _wait(cond, timeout=120, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -62,18 +44,6 @@ def _wait(cond, timeout=120, what="condition"):
 
 def _status(d: Path) -> dict:
     return json.loads(_lmee(d, "queue", "status", "--json").stdout)
-
-
-def _run_status(d: Path) -> dict:
-    """What the acquisition in progress says (the status file the worker's jobs write)."""
-    try:
-        return json.loads((d / "q.sqlite.d" / "status.json").read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _history(d: Path) -> list:
-    return json.loads(_lmee(d, "queue", "history", "--json").stdout)
 
 
 @pytest.mark.slow
