@@ -92,9 +92,19 @@ def main():
         print(f"live view sent {counter['bytes'] / 1e6:.1f} MB in {times['live view']:.1f} s = "
               f"{counter['bytes'] / times['live view'] / 1e6:.2f} MB/s at 10 images/s "
               f"({live.publisher.images} images, {live.publisher.poses} poses; lost {lost} documents)")
+        import lmee.view as view
+        items = view._review_items
+        view._review_items = lambda p, s=None: items(p, s, fork=False)
+        try:
+            thread = review_run(run.path, d / "b.thread.review.mcap")
+        finally:
+            view._review_items = items
         res = review_run(run.path, d / "b.review.mcap")
+        same = (d / "b.thread.review.mcap").read_bytes() == (d / "b.review.mcap").read_bytes()
         print(f"lmee review: {res['frames']} frames (every one with its image) in {res['seconds']:.2f} s = "
-              f"{res['frames'] / res['seconds']:.0f} frames/s (goal >= 500)")
+              f"{res['frames'] / res['seconds']:.0f} frames/s (goal >= 500); reading and measuring in a "
+              f"thread instead of a forked process: {thread['frames'] / thread['seconds']:.0f} frames/s "
+              f"({thread['seconds'] / res['seconds']:.2f}x the time; the same file: {same})")
         res = review_run(run.path, d / "b.review5.mcap", every=5)
         print(f"lmee review --every 5: {res['frames']} frames ({res['images']} images) in {res['seconds']:.2f} s = "
               f"{res['frames'] / res['seconds']:.0f} frames/s")

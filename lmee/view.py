@@ -310,9 +310,6 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
     ``lmee extract``'s with the same settings. Returns counts and timing."""
     from pathlib import Path
 
-    import queue
-    import threading
-
     import foxglove
 
     from lmee import __version__
@@ -325,31 +322,32 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
         raise InputError(f"{out_path}: exists; a review file is never written over")
     if out_path.resolve() == run_path.resolve():
         raise InputError(f"{out_path}: give a new name; the run file is never modified")
-    reader = RunReader(run_path)
-    ctx = foxglove.Context()
+    RunReader(run_path)                            # refuses what is not a run file, here
     t0 = time.perf_counter()
+    items = _review_items(run_path, settings)      # forks before this process's SDK writer exists
+    ctx = foxglove.Context()
     tmp = out_path.with_name(f".{out_path.name}.writing")
     tmp.unlink(missing_ok=True)
     from foxglove.mcap import MCAPWriteOptions
 
-    # zstd level 1: 2.3x the default's speed on camera frames, and no bigger (measured)
-    writer = foxglove.open_mcap(str(tmp), context=ctx, writer_options=MCAPWriteOptions(compression_level=1))
-    items: queue.Queue = queue.Queue(maxsize=64)
+    try:
+        # zstd level 1: 2.3x the default's speed on camera frames, and no bigger (measured)
+        writer = foxglove.open_mcap(str(tmp), context=ctx, writer_options=MCAPWriteOptions(compression_level=1))
+    except BaseException:
+        getattr(items, "close", lambda: None)()
+        raise
     pub = None
     frames = 0
-    # Reading, decoding and measuring frames run in a thread ahead of the publishing (NumPy,
-    # OpenCV and zstd release the GIL), in file order.
-    worker = threading.Thread(target=_review_reader, args=(reader, items, settings), name="lmee-review-reader",
-                              daemon=True)
-    worker.start()
+    md: dict = {}
+    complete = False
     try:
-        while True:
-            item = items.get()
-            if item is None:
-                break
-            if isinstance(item, BaseException):
-                raise item
-            kind, t, payload, md = item
+        for kind, t, payload in items:
+            if kind == "metadata":
+                md = payload
+                continue
+            if kind == "complete":
+                complete = payload
+                continue
             if pub is None:
                 hand = md.get("hand", {}).get("parameters")
                 params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
@@ -366,10 +364,12 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
             pub.handle(kind, t, payload)
         writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
                                               "every": str(every), "frames": str(frames),
-                                              "run_complete": str(reader.complete).lower()})
-    finally:
+                                              "run_complete": str(complete).lower()})
+    except BaseException:
         writer.close()
-        worker.join(timeout=10)
+        tmp.unlink(missing_ok=True)                # nothing half-written is left beside the run
+        raise
+    writer.close()
     if not frames:
         tmp.unlink(missing_ok=True)
         from lmee.runfile import RunFileError
@@ -377,6 +377,180 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
     os.link(tmp, out_path)
     tmp.unlink()
     return {"frames": frames, "images": pub.images, "poses": pub.poses, "seconds": time.perf_counter() - t0}
+
+
+def _review_items(run_path, settings=None, fork: bool | None = None):
+    """The review's items in file order, ``(kind, log time, data)``, with ``("metadata", 0,
+    the run's records as read so far)`` before an item whenever they changed. Read, decoded
+    and measured in a forked process (the publisher's encoding and compression then run
+    beside it on another core, which a thread cannot do: both need the GIL), or in a thread
+    where fork is not available (``fork``: None = where available)."""
+    import multiprocessing as mp
+
+    from lmee.runfile import RunReader
+
+    if fork is None:
+        fork = "fork" in mp.get_all_start_methods()
+    if not fork:
+        return _threaded_items(RunReader(run_path), settings)
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    ring = _FrameRing(ctx)
+    proc = ctx.Process(target=_review_child, args=(run_path, settings, send, ring), name="lmee-review-reader",
+                       daemon=True)
+    proc.start()
+    send.close()
+    return _Received(run_path, recv, proc, ring)
+
+
+def _threaded_items(reader, settings):
+    import queue
+    import threading
+
+    items: queue.Queue = queue.Queue(maxsize=64)
+    worker = threading.Thread(target=_review_reader, args=(reader, items, settings), name="lmee-review-reader",
+                              daemon=True)
+    worker.start()
+    while True:
+        item = items.get()
+        if item is None:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+class _FrameRing:
+    """Frames from the reading process to the publisher through shared memory: ``SLOTS``
+    slots of ``SLOT_BYTES``, taken in turn; the reader waits for a free slot, the publisher
+    frees one when it has published the frame. (Through the pipe, a 640x480 frame cost
+    0.8 ms of the two processes' time; a frame larger than a slot still goes that way.)"""
+
+    SLOTS, SLOT_BYTES = 8, 1 << 21
+
+    def __init__(self, ctx):
+        import mmap
+        self.buf = mmap.mmap(-1, self.SLOTS * self.SLOT_BYTES)     # anonymous, shared across the fork
+        self.free = ctx.Semaphore(self.SLOTS)
+        self.next = 0
+
+    def put(self, img: np.ndarray):
+        """(reading process) ``img`` into the next slot: ``("slot", k, shape)``, or ``img`` itself
+        when it does not fit; None when the publisher is gone."""
+        if img.nbytes > self.SLOT_BYTES or img.dtype != np.uint8:
+            return img
+        parent = os.getppid()
+        while not self.free.acquire(timeout=1.0):
+            if os.getppid() != parent:
+                return None
+        k = self.next
+        self.next = (k + 1) % self.SLOTS
+        np.frombuffer(self.buf, np.uint8, img.size, k * self.SLOT_BYTES).reshape(img.shape)[...] = img
+        return ("slot", k, img.shape)
+
+    def get(self, ref) -> np.ndarray:
+        """(publisher) the frame a :meth:`put` reference names, a view of its slot."""
+        _, k, shape = ref
+        return np.frombuffer(self.buf, np.uint8, int(np.prod(shape)), k * self.SLOT_BYTES).reshape(shape)
+
+
+class _Received:
+    """The reading process's items, in order (:func:`_review_items`); :meth:`close` (also at
+    the end) stops the process."""
+
+    def __init__(self, run_path, recv, proc, ring):
+        self.run_path, self.recv, self.proc, self.ring = run_path, recv, proc, ring
+
+    def __iter__(self):
+        from lmee.runfile import RunFileError
+
+        try:
+            while True:
+                try:
+                    batch = self.recv.recv()
+                except EOFError:
+                    raise RunFileError(f"{self.run_path}: the review's reading process ended early "
+                                       f"(exit code {self.proc.exitcode})") from None
+                for item in batch:
+                    if item is None:
+                        return
+                    if isinstance(item, BaseException):
+                        raise item
+                    ref = item[2].get("image") if item[0] == "frame" else None
+                    if isinstance(ref, tuple):
+                        item[2]["image"] = self.ring.get(ref)
+                        yield item
+                        self.ring.free.release()          # published: the slot may be written again
+                    else:
+                        yield item
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self.recv.close()
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+
+
+def _review_child(run_path, settings, conn, ring) -> None:
+    """The forked reading process: :func:`_review_reader`'s items to ``conn`` in batches, the
+    frames through ``ring``."""
+    from lmee.runfile import RunReader
+
+    # (not cv2.setNumThreads here: after a fork, reconfiguring OpenCV's pool hangs)
+    batch: list = []
+
+    class _Batches:
+        def put(self, item):
+            if item is not None and not isinstance(item, BaseException) and item[0] == "frame":
+                ref = ring.put(item[2]["image"])
+                if ref is None:
+                    raise SystemExit(0)              # the publisher is gone
+                item[2]["image"] = ref
+            batch.append(item)
+            if item is None or isinstance(item, BaseException) or len(batch) >= 64 or item[0] == "frame":
+                conn.send(batch)
+                batch.clear()
+    try:
+        _review_reader(RunReader(run_path), _Batches(), settings)
+    except BaseException as exc:             # e.g. the file cannot be opened
+        try:
+            conn.send([exc, None])
+        except OSError:
+            pass
+    finally:
+        conn.close()
+        os._exit(0)
+
+
+_REVIEW_READS = ("/camera/image", "/camera/calibration_image", "/hand/joint_command", "/hand/joint_state",
+                 "/rig/event")
+
+
+def _review_records(reader):
+    """``(topic, log time, raw bytes, the run's metadata as read so far)`` of the topics a
+    review uses, in file order. A finished file is read by its chunks' message indexes (the
+    CAN frames and the rest are not parsed), the metadata as a linear scan would have it at
+    each chunk; an unfinished one is scanned."""
+    plan = reader.chunk_plan()
+    if plan is None:
+        for topic, t, raw, _ in reader.records():
+            if topic in _REVIEW_READS:
+                yield topic, t, raw, reader.metadata
+        return
+    from lmee.runfile.reader import _decode_metadata
+
+    chunks, records = plan
+    md: dict = {}
+    k = 0
+    for ci in chunks:
+        while k < len(records) and records[k][0] < ci.chunk_start_offset:
+            md = {**md, records[k][1].name: _decode_metadata(records[k][1].metadata)}
+            k += 1
+        for topic, t, raw, _ in reader.chunk_records([ci], topics=_REVIEW_READS):
+            yield topic, t, raw, md
 
 
 def _review_reader(reader, items, settings=None) -> None:
@@ -392,9 +566,13 @@ def _review_reader(reader, items, settings=None) -> None:
     settings = settings or ExtractSettings()
     cal = CalibrationChooser(settings, where=str(reader.path))
     want_board = settings.calibration.source in ("auto", "checkerboard")
+    seen = None
     try:
-        for topic, t, raw, _ in reader.records():
-            md = reader.metadata
+        for topic, t, raw, md in _review_records(reader):
+            sig = tuple((k, id(v)) for k, v in md.items())     # a record read replaces its entry
+            if sig != seen:
+                seen = sig
+                items.put(("metadata", 0, dict(md)))
             if topic == "/camera/image":
                 try:
                     head, img = reader.image(topic, raw)
@@ -402,7 +580,7 @@ def _review_reader(reader, items, settings=None) -> None:
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
                 cal.metadata = md                        # the run's records as read so far
-                items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}, md))
+                items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}))
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
                     cal.board = reader.image(topic, raw)[1].copy()
@@ -411,17 +589,19 @@ def _review_reader(reader, items, settings=None) -> None:
             elif topic in ("/hand/joint_command", "/hand/joint_state"):
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)
-                items.put((topic.rsplit("/", 1)[-1], t, d, md))
+                items.put((topic.rsplit("/", 1)[-1], t, d))
                 if topic == "/hand/joint_command" and "step" in d:
                     items.put(("progress", t, {"done": int(d["step"]) + 1, "op": int(d.get("op", 0)),
-                                               "cycle": int(d.get("cycle", 0))}, md))
+                                               "cycle": int(d.get("cycle", 0))}))
             elif topic == "/rig/event":
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)
                 items.put(("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
-                                        "fields": {k: d[k] for k in ("op", "cycle") if k in d}}, md))
+                                        "fields": {k: d[k] for k in ("op", "cycle") if k in d}}))
     except BaseException as exc:          # handed to the consumer
         items.put(exc)
+    else:
+        items.put(("complete", 0, reader.complete))
     items.put(None)
 
 

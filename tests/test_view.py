@@ -193,6 +193,41 @@ def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path
     x = np.array([(p.pose.position.x - p0.x) * 1000 for p in poses])
     assert np.abs(x - t["x_mm"].to_numpy()).max() < 1e-6
     assert meta["lmee.review"]["run_file"] == str(run.path.resolve()) and "lmee_version" in meta["lmee.review"]
+    _review_ways_agree(run.path, out, tmp_path)
+
+
+def _review_ways_agree(run_path, review, tmp_path):
+    """The review's frames read, decoded and measured in a forked process and handed over in
+    shared memory, through the pipe (frames larger than a slot), or in a thread: the same
+    file, byte for byte. A reading process that dies is an error naming the run, and leaves
+    no review file, not even a partial one."""
+    import lmee.view as view
+    from lmee.runfile import RunFileError
+
+    want = review.read_bytes()
+    for name, fork, slot in (("ring", True, view._FrameRing.SLOT_BYTES), ("pipe", True, 1024),
+                             ("thread", False, view._FrameRing.SLOT_BYTES)):
+        items, ring_bytes = view._review_items, view._FrameRing.SLOT_BYTES
+        view._review_items = lambda p, s=None: items(p, s, fork=fork)
+        view._FrameRing.SLOT_BYTES = slot
+        try:
+            view.review_run(run_path, tmp_path / f"{name}.mcap", every=3)
+        finally:
+            view._review_items, view._FrameRing.SLOT_BYTES = items, ring_bytes
+        assert (tmp_path / f"{name}.mcap").read_bytes() == want, name
+    reader = view._review_reader
+
+    def dies(rd, out, settings=None):
+        for n, (topic, *_rest) in enumerate(rd.records()):
+            if n == 500:
+                os._exit(3)
+    view._review_reader = dies
+    try:
+        with pytest.raises(RunFileError, match=r"r\.mcap: the review's reading process ended early \(exit code 3\)"):
+            view.review_run(run_path, tmp_path / "dead.mcap")
+    finally:
+        view._review_reader = reader
+    assert not [p.name for p in tmp_path.iterdir() if "dead" in p.name]
 
 
 def test_the_shipped_layout_names_only_topics_that_exist():

@@ -323,9 +323,8 @@ class PartsMeasurer:
     decided (the first usable frame, with the metadata a linear scan would have read by
     then), the rest of its chunks in ``workers`` forked processes. :meth:`parts` yields
     what each part gathered (:meth:`_Frames.part`) in file order, as the workers finish
-    them; create it before any thread is started (it forks). (``lmee review`` measuring so
-    while it writes was tried and measured: no faster on two cores, since the Foxglove SDK
-    compresses each chunk inside the log call that fills it.)"""
+    them; create it before any thread is started (it forks). (``lmee review`` reads and
+    measures in one forked process of its own, :func:`lmee.view._review_items`.)"""
 
     def __init__(self, reader: RunReader, plan, frames: _Frames, workers: int):
         import multiprocessing
