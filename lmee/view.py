@@ -469,6 +469,7 @@ class _Received:
                 try:
                     batch = self.recv.recv()
                 except EOFError:
+                    self.proc.join(timeout=5)
                     raise RunFileError(f"{self.run_path}: the review's reading process ended early "
                                        f"(exit code {self.proc.exitcode})") from None
                 for item in batch:
