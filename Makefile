@@ -24,8 +24,7 @@ $(STAMP): requirements.lock pyproject.toml
 	@touch $@
 
 reproduce: $(STAMP)
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html --report-after-run
 	@echo "outputs in $(OUT)/ (report: $(OUT)/report.html)"
 
 # both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once)

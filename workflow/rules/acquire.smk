@@ -5,6 +5,7 @@
 if not ARCHIVE:
 
     rule acquire:
+        priority: 20   # the rig's runs are the campaign's critical path: the rig never waits for a CPU job
         output:
             run=protected(f"{R}/runs/{{run}}.mcap"),
         conda:
