@@ -118,6 +118,52 @@ def main(argv=None):
               f"{fw / f2:5.2f}x  (goal >= 2x); the same pose tables: {same}")
         m3, m2 = peak_mb(v3), peak_mb(v2)
         print(f"peak memory of lmee extract (one process)   v2 {m2:6.0f} MB   v3 {m3:6.0f} MB  (goal <= 200 MB)")
+        size_bound(v3, s2)
+
+
+def size_bound(v3: Path, v2_bytes: int, every: int = 30) -> None:
+    """How small the run's frames can get: their order-0 entropy (what a byte-wise coder such
+    as zstd on RawImage pixels can reach at best: the sensor noise is independent from pixel
+    to pixel), against lossless PNG and WebP (foxglove.CompressedImage's formats) with their
+    decode time, on every ``every``-th frame; and the whole file if its frames were so coded,
+    the other topics as zstd compresses them."""
+    import cv2
+    import numpy as np
+    import zstandard
+
+    from lmee.runfile import RunReader
+
+    r = RunReader(v3)
+    imgs, other, count = [], bytearray(), 0
+    for topic, _, raw, _ in r.records():
+        if topic == "/camera/image":
+            if count % every == 0:
+                imgs.append(r.image(topic, raw)[1].copy())
+            count += 1
+        else:
+            other += raw
+    other_bytes = sum(len(zstandard.compress(bytes(other[k:k + (1 << 20)])))
+                      for k in range(0, len(other), 1 << 20))
+    bits = []
+    for im in imgs:
+        p = np.bincount(im.ravel(), minlength=256) / im.size
+        p = p[p > 0]
+        bits.append(float(-(p * np.log2(p)).sum()))
+    rows = [("order-0 entropy (byte-wise bound)", np.mean(bits) * imgs[0].size / 8, None)]
+    for name, ext, params in (("PNG (OpenCV's default)", ".png", []),
+                              ("WebP lossless", ".webp", [cv2.IMWRITE_WEBP_QUALITY, 101])):
+        enc = [cv2.imencode(ext, im, params)[1] for im in imgs]
+        t0 = time.perf_counter()
+        for e in enc:
+            cv2.imdecode(e, cv2.IMREAD_GRAYSCALE)
+        rows.append((name, float(np.mean([e.size for e in enc])), (time.perf_counter() - t0) / len(enc)))
+    print(f"how small the frames can be ({len(imgs)} of {count} frames, {np.mean(bits):.2f} bits/pixel of "
+          f"order-0 entropy); the file if every frame were so coded (the other topics {other_bytes / 2**20:.1f} MiB):")
+    for name, per, dec in rows:
+        whole = other_bytes + per * count
+        print(f"  {name:34s} {per / 1024:6.1f} KiB/frame -> {whole / 2**20:6.1f} MiB, "
+              f"{100 * (1 - whole / v2_bytes):4.1f} % smaller than v2"
+              + (f"; decode {dec * 1e3:.2f} ms/frame" if dec is not None else ""))
 
 
 if __name__ == "__main__":
