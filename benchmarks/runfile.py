@@ -81,6 +81,32 @@ def extract_fps(path: Path, workers: int = 1) -> tuple[float, object]:
     return best, res
 
 
+#: the code `lmee extract` ran when issue 23 was filed ("today" in its goals)
+FILING_DAY = "c7f6fd9"
+
+
+def filing_day_fps(v2: Path, rev: str = FILING_DAY) -> float | None:
+    """Frames/s of ``lmee extract`` as it was at ``rev`` (one process, as it then was), on the
+    v2 file, best of 3 in a fresh process: the code taken from git (``git archive``) into a
+    temporary directory. None without the repository's history."""
+    with tempfile.TemporaryDirectory() as d:
+        arch = subprocess.run(["git", "-C", str(REPO), "archive", rev, "lmee"], capture_output=True)
+        if arch.returncode:
+            return None
+        subprocess.run(["tar", "-x", "-C", d], input=arch.stdout, check=True)
+        code = ("import sys, time, cv2; cv2.setNumThreads(1); sys.path.insert(0, sys.argv[1]);"
+                "from lmee.vision.extract import extract_poses; best = 0.0\n"
+                "for _ in range(3):\n t0 = time.perf_counter(); r = extract_poses(sys.argv[2]);"
+                " best = max(best, r.frames / (time.perf_counter() - t0))\n"
+                "import lmee; assert lmee.__file__.startswith(sys.argv[1]), lmee.__file__\nprint(best)")
+        p = subprocess.run([sys.executable, "-c", code, d, str(v2)], capture_output=True, text=True, timeout=600,
+                           cwd=d, env={**os.environ, "PYTHONPATH": d})
+        if p.returncode:
+            print(p.stderr[-2000:], file=sys.stderr)
+            return None
+        return float(p.stdout.strip().splitlines()[-1])
+
+
 def peak_mb(path: Path) -> float:
     """Peak resident memory of `lmee extract` on the file, in a fresh process."""
     with tempfile.TemporaryDirectory() as d:
@@ -116,6 +142,12 @@ def main(argv=None):
         print(f"extraction     v2 {f2:7.0f} fr/s   v3 {f3:7.0f} fr/s   v3/v2 {f3 / f2:5.2f}x  (one process)")
         print(f"               v3 with {workers} workers (lmee extract's default) {fw:7.0f} fr/s   against v2 today "
               f"{fw / f2:5.2f}x  (goal >= 2x); the same pose tables: {same}")
+        fd = filing_day_fps(v2)
+        if fd is None:
+            print(f"               (lmee extract as at {FILING_DAY}, when the issue was filed: not measured, no git history)")
+        else:
+            print(f"               lmee extract as at {FILING_DAY} (when the issue was filed; one process) on the v2 file "
+                  f"{fd:7.0f} fr/s: v3 with {workers} workers {fw / fd:5.2f}x that")
         m3, m2 = peak_mb(v3), peak_mb(v2)
         print(f"peak memory of lmee extract (one process)   v2 {m2:6.0f} MB   v3 {m3:6.0f} MB  (goal <= 200 MB)")
         size_bound(v3, s2)
