@@ -107,6 +107,79 @@ def test_v3_frames_are_protobuf_and_every_decoder_agrees(sample):
     assert schemas[cam.schema_id].data == raw_image_schema()                  # the official schema, byte for byte
 
 
+def test_the_wire_reader_of_raw_images_agrees_with_the_protobuf_runtime():
+    """RawImage read straight from its wire format (no copy of the pixels) gives what the
+    protobuf runtime gives, on messages the runtime writes in every shape a writer may use:
+    fields in any order, written twice (the last counts), unknown fields, defaults left out,
+    negative and large numbers, odd sizes; what it does not take (a bad or cut message, a
+    timestamp written twice, which merges) goes to the runtime, which decides as before."""
+    import random
+
+    from google.protobuf.internal.encoder import _VarintBytes
+
+    from lmee.runfile import RunFileError  # noqa: F401  (the package imports)
+    from lmee.runfile import schema as sc
+
+    cls = sc._raw_image_class(raw_image_schema())
+    rng = random.Random(7)
+
+    def runtime(raw):
+        try:
+            m = cls.FromString(raw)
+        except Exception:
+            return "error"
+        head = {"timestamp": {"sec": m.timestamp.seconds, "nsec": m.timestamp.nanos}, "frame_id": m.frame_id,
+                "width": m.width, "height": m.height, "encoding": m.encoding, "step": m.step}
+        return head, bytes(m.data)
+
+    def field(number, wire, payload):
+        return _VarintBytes(number << 3 | wire) + payload
+
+    fast_used = 0
+    for case in range(400):
+        msg = cls()
+        h, w = rng.randint(0, 5), rng.randint(0, 7)
+        step = w + rng.choice([0, 0, 3])
+        msg.width, msg.height, msg.step = w, h, step
+        msg.encoding = rng.choice(["mono8", "mono8", "rgb8", ""])
+        msg.frame_id = rng.choice(["camera", "", "κάμερα"])
+        msg.timestamp.seconds = rng.choice([0, 1797446107, -5, 2**62])
+        msg.timestamp.nanos = rng.choice([0, 636517359, 999_999_999])
+        msg.data = bytes(rng.randrange(256) for _ in range(step * h + rng.choice([0, 0, 2])))
+        parts = [msg.SerializeToString()]
+        if case % 4 == 1:                                     # fields in another order, one written twice
+            one = cls(width=rng.randint(0, 9))
+            parts = [one.SerializeToString(), parts[0]] if rng.random() < .5 else [parts[0], one.SerializeToString()]
+        if case % 4 == 2:                                     # unknown fields of each wire type
+            parts.append(field(99, 0, _VarintBytes(12345)) + field(98, 2, _VarintBytes(3) + b"abc")
+                         + field(97, 5, b"\x01\x02\x03\x04") + field(96, 1, bytes(8)))
+        raw = b"".join(parts)
+        if case % 4 == 3:                                     # cut, or a byte changed
+            raw = raw[:rng.randrange(len(raw))] if rng.random() < .5 else raw[:3] + b"\xff" + raw[4:]
+        want = runtime(raw)
+        fast = sc._raw_image_wire(raw, cls)
+        if fast is not None:
+            fast_used += 1
+            head, (start, n) = fast
+            assert want != "error", case
+            assert (head, raw[start:start + n]) == want, case
+        try:
+            head, img = image_from_protobuf(raw)
+        except ValueError:
+            # as before: not mono8, or the pixels not exactly step x height (v3 writes them so)
+            assert want == "error" or want[0]["encoding"] != "mono8" or len(want[1]) != want[0]["step"] * want[0]["height"] \
+                or want[0]["step"] * want[0]["height"] == 0 or want[0]["step"] < want[0]["width"]
+        else:
+            assert want != "error" and head == want[0]
+            assert img.tobytes() == b"".join(want[1][r * want[0]["step"]:r * want[0]["step"] + want[0]["width"]]
+                                             for r in range(want[0]["height"]))
+    twice = cls(width=2, height=1, step=2, encoding="mono8", data=b"ab")
+    twice.timestamp.seconds = 1
+    raw = twice.SerializeToString() + field(1, 2, _VarintBytes(2) + b"\x10\x05")      # a second timestamp
+    assert sc._raw_image_wire(raw, cls) is None and image_from_protobuf(raw)[0]["timestamp"] == {"sec": 1, "nsec": 5}
+    assert fast_used > 200
+
+
 def test_messages_validate_against_their_registered_schemas(sample):
     """JSON channels against the JSON Schema in the file; the protobuf camera channel, decoded
     by its own schema, against the official foxglove.RawImage JSON Schema (foxglove-sdk)."""

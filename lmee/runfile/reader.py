@@ -13,7 +13,7 @@ from typing import Iterable, Iterator
 
 from lmee.errors import InputError
 from lmee.runfile.schema import (_READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, image_from_json,
-                                 image_from_protobuf, stamp_ns)
+                                 image_from_protobuf, mcap_writer, stamp_ns)
 
 __all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
 
@@ -442,7 +442,6 @@ def recover_run(src, dst) -> RecoveryReport:
     temporary name and appears only when finished.
     """
     from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
-    from mcap.writer import CompressionType, Writer
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():
@@ -458,6 +457,11 @@ def recover_run(src, dst) -> RecoveryReport:
         raise RunFileError(f"{src}: nothing could be read ({str(exc).removeprefix(f'{src}: ')})") from None
     records = list(reader._scan(prefetch=False))
     problem, complete, good_end = reader._state.problem, reader._state.complete, reader._state.good_end
+    summary = next((k for k, r in enumerate(records) if isinstance(r, DataEnd)), None)
+    if summary is not None:
+        # the summary's copies of schemas and channels are not under a chunk's CRC: a damaged
+        # byte there must not replace the data section's (checked) records
+        records = [r for k, r in enumerate(records) if k < summary or not isinstance(r, (Schema, Channel))]
     header = next((r for r in records if isinstance(r, Header)), None)
     if header is None:
         raise RunFileError(f"{src}: nothing could be read ({problem or 'no MCAP header'})")
@@ -471,7 +475,7 @@ def recover_run(src, dst) -> RecoveryReport:
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as out:
-            w = Writer(out, compression=CompressionType.ZSTD)
+            w = mcap_writer(out)
             w.start(profile=header.profile, library=header.library)
             schema_ids, channel_ids = {}, {}
             schemas = {r.id: r for r in records if isinstance(r, Schema)}

@@ -19,7 +19,7 @@ except ImportError:  # pragma: no cover
     from base64 import b64decode as _b64decode, b64encode as _b64encode
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
-           "RunFileError", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
+           "RunFileError", "mcap_writer", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
            "raw_image_schema", "image_from_message", "image_from_json", "image_from_protobuf", "stamp_ns",
            "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
@@ -27,6 +27,65 @@ __all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAG
 FORMAT_VERSION = 3
 PROFILE = "lmee-run"
 CHUNK_SIZE = 1 << 20
+#: zstd level of a run file's chunks. Camera frames are mostly sensor noise, for which level 1
+#: is both smaller than zstandard's default 3 (2 % on a paper-step run) and cheaper: 3x
+#: less CPU to compress while recording, 1.6x faster to decompress (benchmarks/runfile.py)
+CHUNK_ZSTD_LEVEL = 1
+
+
+def mcap_writer(stream, chunk_size: int = CHUNK_SIZE, level: int = CHUNK_ZSTD_LEVEL):
+    """An ``mcap.writer.Writer`` whose zstd chunks are compressed at ``level`` (mcap 1.6
+    compresses at zstandard's default and has no setting for it)."""
+    from mcap.writer import CompressionType
+
+    global _LEVEL_WRITER
+    if _LEVEL_WRITER is None:
+        _LEVEL_WRITER = _level_writer_class()
+    w = _LEVEL_WRITER(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+    w.zstd_level = level
+    return w
+
+
+_LEVEL_WRITER = None
+
+
+def _level_writer_class():
+    """The writer class of :func:`mcap_writer`. mcap.writer compresses a chunk with
+    ``zstandard.compress`` in its private ``__finalize_chunk``: the class overrides that to
+    set the level for the call (a context variable, so other threads and other writers are
+    untouched), and mcap.writer's ``zstandard`` becomes a stand-in whose ``compress`` reads
+    it (and is zstandard's own when no level is set)."""
+    import contextvars
+
+    import mcap.writer
+    import zstandard
+
+    level = contextvars.ContextVar("lmee_mcap_zstd_level", default=None)
+
+    class _Zstd:
+        def __getattr__(self, name):
+            return getattr(zstandard, name)
+
+        @staticmethod
+        def compress(data, *args):
+            lv = level.get()
+            if lv is None or args:
+                return zstandard.compress(data, *args)
+            return zstandard.ZstdCompressor(level=lv).compress(data)
+
+    mcap.writer.zstandard = _Zstd()
+
+    class _LevelWriter(mcap.writer.Writer):
+        zstd_level: int | None = None
+
+        def _Writer__finalize_chunk(self):
+            token = level.set(self.zstd_level)
+            try:
+                return mcap.writer.Writer._Writer__finalize_chunk(self)
+            finally:
+                level.reset(token)
+
+    return _LevelWriter
 
 _TIME = {
     "type": "object", "title": "time",
@@ -242,14 +301,148 @@ def image_from_protobuf(raw: bytes, schema_data: bytes | None = None) -> tuple[d
     :func:`image_from_json`; raises ValueError on a bad message."""
     from google.protobuf.message import DecodeError
 
+    cls = _raw_image_class(schema_data or raw_image_schema())
+    fast = _raw_image_wire(raw, cls)
+    if fast is not None:
+        head, (start, n) = fast
+        return head, image_from_message({**head, "data": memoryview(raw)[start:start + n]})
     try:
-        msg = _raw_image_class(schema_data or raw_image_schema()).FromString(raw)
+        msg = cls.FromString(raw)
     except DecodeError as exc:
         raise ValueError(f"not a protobuf foxglove.RawImage ({exc})") from None
     head = {"timestamp": {"sec": int(msg.timestamp.seconds), "nsec": int(msg.timestamp.nanos)},
             "frame_id": msg.frame_id, "width": int(msg.width), "height": int(msg.height),
             "encoding": msg.encoding, "step": int(msg.step)}
     return head, image_from_message({**head, "data": msg.data})
+
+
+_WIRE_PLANS: dict = {}
+#: descriptor field type -> the wire type it must arrive in, and how it reads
+_WIRE_TYPES = {7: (5, "fixed32"), 13: (0, "uint"), 3: (0, "int64"), 5: (0, "int32"), 9: (2, "str"),
+               12: (2, "bytes"), 11: (2, "msg")}
+
+
+def _wire_plan(cls):
+    """RawImage's fields as the file's schema numbers them: ``{number: (name, wire type, kind)}``
+    and the same for its timestamp; None when a field is of a type this reader does not take."""
+    plan = _WIRE_PLANS.get(cls)
+    if plan is None:
+        def fields(desc):
+            out = {}
+            for f in desc.fields:
+                if f.type not in _WIRE_TYPES:
+                    return None
+                out[f.number] = (f.name, *_WIRE_TYPES[f.type])
+            return out
+        d = cls.DESCRIPTOR
+        ts = d.fields_by_name.get("timestamp")
+        top = fields(d)
+        stamp = fields(ts.message_type) if ts is not None and ts.message_type is not None else None
+        needed = {"width", "height", "encoding", "step", "data", "frame_id", "timestamp"}
+        ok = (top is not None and stamp is not None and needed <= {v[0] for v in top.values()}
+              and {"seconds", "nanos"} <= {v[0] for v in stamp.values()})
+        plan = _WIRE_PLANS[cls] = (top, stamp) if ok else False
+    return plan or None
+
+
+def _wire_read(buf, pos: int, end: int, fields: dict, out: dict):
+    """Read protobuf fields of ``buf[pos:end]`` into ``out`` by ``fields``; False when anything
+    is not as the plan expects (the caller falls back to the protobuf runtime)."""
+    while pos < end:
+        key, shift = 0, 0
+        while True:                                   # the tag's varint
+            b = buf[pos]
+            pos += 1
+            key |= (b & 0x7F) << shift
+            if b < 0x80:
+                break
+            shift += 7
+            if shift > 63 or pos >= end:
+                return False
+        number, wire = key >> 3, key & 7
+        spec = fields.get(number)
+        if wire == 0:
+            v, shift = 0, 0
+            while True:
+                if pos >= end:
+                    return False
+                b = buf[pos]
+                pos += 1
+                v |= (b & 0x7F) << shift
+                if b < 0x80:
+                    break
+                shift += 7
+                if shift > 63:
+                    return False
+            val = v
+        elif wire == 5:
+            if pos + 4 > end:
+                return False
+            val = int.from_bytes(buf[pos:pos + 4], "little")
+            pos += 4
+        elif wire == 1:
+            if pos + 8 > end:
+                return False
+            val = int.from_bytes(buf[pos:pos + 8], "little")
+            pos += 8
+        elif wire == 2:
+            n, shift = 0, 0
+            while True:
+                if pos >= end:
+                    return False
+                b = buf[pos]
+                pos += 1
+                n |= (b & 0x7F) << shift
+                if b < 0x80:
+                    break
+                shift += 7
+                if shift > 63:
+                    return False
+            if pos + n > end:
+                return False
+            val = (pos, n)
+            pos += n
+        else:
+            return False                              # groups: not in this schema
+        if spec is None:
+            continue                                  # an unknown field, skipped as protobuf does
+        name, want, kind = spec
+        if wire != want:
+            return False
+        if kind == "int64" or kind == "int32":
+            val = val - (1 << 64) if val >= 1 << 63 else val
+            if kind == "int32":
+                val = ((val + (1 << 31)) % (1 << 32)) - (1 << 31)
+        elif kind == "str":
+            try:
+                val = bytes(buf[val[0]:val[0] + val[1]]).decode("utf-8")
+            except UnicodeDecodeError:
+                return False
+        elif kind == "msg" and name in out:
+            return False                              # a repeated sub-message merges: the runtime's job
+        out[name] = val
+    return pos == end
+
+
+def _raw_image_wire(raw, cls):
+    """A protobuf ``foxglove.RawImage`` read straight from its wire format, by the field numbers
+    and types of the file's own schema: ``(fields without data, (offset, length) of data)``, the
+    pixels not copied; None when the message is anything but plain (the caller then uses the
+    protobuf runtime, which gives the same fields: tested)."""
+    plan = _wire_plan(cls)
+    if plan is None:
+        return None
+    top, stamp = plan
+    f: dict = {}
+    if not _wire_read(raw, 0, len(raw), top, f):
+        return None
+    t = {}
+    if "timestamp" in f and not _wire_read(raw, f["timestamp"][0], sum(f["timestamp"]), stamp, t):
+        return None
+    head = {"timestamp": {"sec": int(t.get("seconds", 0)), "nsec": int(t.get("nanos", 0))},
+            "frame_id": f.get("frame_id", ""), "width": int(f.get("width", 0)), "height": int(f.get("height", 0)),
+            "encoding": f.get("encoding", ""), "step": int(f.get("step", 0))}
+    return head, f.get("data", (0, 0))
 
 
 def image_from_message(msg: dict) -> np.ndarray:
@@ -261,6 +454,8 @@ def image_from_message(msg: dict) -> np.ndarray:
     data = msg["data"]
     if isinstance(data, (bytes, bytearray, memoryview)) and len(data) == step * h and step * h > 0:
         raw = data                      # raw pixels (a base64 text is never as long as its bytes)
+    elif not isinstance(data, (str, bytes, bytearray, memoryview)):
+        raise ValueError(f"image data is a {type(data).__name__}, not bytes (a damaged schema?)")
     else:
         raw = _b64decode(data.encode("ascii") if isinstance(data, str) else data, validate=True)
     if step < w or len(raw) < step * h:

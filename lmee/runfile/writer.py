@@ -14,7 +14,7 @@ import numpy as np
 
 from lmee.errors import InputError
 from lmee.runfile.schema import (CHUNK_SIZE, FORMAT_VERSION, IMAGE_TOPICS, LEVEL_ERROR, LEVEL_INFO, PROFILE,
-                                 SCHEMAS, TOPICS, _stamp, failed_path_for, final_path_for, image_protobuf,
+                                 SCHEMAS, TOPICS, _stamp, failed_path_for, final_path_for, image_protobuf, mcap_writer,
                                  part_path_for, raw_image_schema, stamp_ns)
 
 log = logging.getLogger(__name__)
@@ -36,8 +36,6 @@ class RunWriter:
     def __init__(self, path, metadata: dict[str, dict] | None = None, chunk_size: int = CHUNK_SIZE,
                  clock_ns=time.time_ns, on_stale: str = "refuse", background: bool = True,
                  deferred: bool = False):
-        from mcap.writer import CompressionType, Writer
-
         if on_stale not in ("refuse", "keep_aside"):
             raise ValueError(f"on_stale must be 'refuse' or 'keep_aside', got {on_stale!r}")
         self.final_path = final_path_for(path)
@@ -55,7 +53,7 @@ class RunWriter:
         self._on_stale = on_stale
         self._file = _Deferred() if deferred else os.fdopen(self._create_part(on_stale), "wb")
         self._clock = clock_ns
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = mcap_writer(self._file, chunk_size=chunk_size)
         from lmee import __version__
         self._writer.start(profile=PROFILE, library=f"lmee {__version__}")
         self._channels: dict[str, int] = {}
