@@ -275,7 +275,7 @@ class RunReader:
         messages found by the chunks' message indexes, the others not parsed). A damaged
         chunk raises :class:`RunFileError` naming the file."""
         from mcap.data_stream import ReadDataStream
-        from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+        from mcap.stream_reader import breakup_chunk
         from mcap.records import Chunk, Message, MessageIndex
 
         st = self._state
@@ -296,8 +296,7 @@ class RunReader:
                         if cid in wanted:
                             f.seek(off + 1 + 8)
                             offsets += [o for _, o in MessageIndex.read(ReadDataStream(f)).records]
-                    stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
-                    data = stream.read(chunk.uncompressed_size)
+                    data = _chunk_data(chunk)
                     for off in sorted(offsets):
                         rs = ReadDataStream(_View(data, off + 1))
                         rec = Message.read(rs, rs.read8())
@@ -350,6 +349,26 @@ class RunReader:
         for _ in self.records():
             pass
         return self
+
+
+def _chunk_data(chunk) -> bytes:
+    """A chunk's records, decompressed and their CRC checked (as mcap's
+    ``get_chunk_data_stream``, without its copy of the whole chunk)."""
+    import zlib
+
+    from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
+
+    if chunk.compression == "zstd":
+        import zstandard
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
+        return stream.read(chunk.uncompressed_size)
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
+    return data
 
 
 class _View:
