@@ -310,6 +310,64 @@ def test_corrupted_bytes_never_crash_nor_return_wrong_data(sample, tmp_path):
     assert read_whole < 40                     # the damage was seen somewhere
 
 
+def test_a_damaged_summary_or_message_index_never_gives_wrong_data(sample, tmp_path):
+    """The partial readers (``lmee extract --workers``, review, contact sheets) find chunks and
+    messages by the summary and the message indexes, which no chunk CRC covers: a damaged
+    summary (its footer CRC) sends the reader back to the linear scan, a damaged message index
+    is a damaged chunk (RunFileError naming the file); what they give is the original's."""
+    path, _, _ = sample
+    r0 = RunReader(path)
+    original = [(t, lt, r0.image(t, raw)[1].tobytes() if t == "/camera/image" else raw)
+                for t, lt, raw, _ in r0.records()]
+    topics = sorted({t for t, _, _ in original})
+    data = bytearray(path.read_bytes())
+    summary_start = int.from_bytes(data[-8 - 29 + 9:-8 - 29 + 17], "little")
+    rng = np.random.default_rng(5)
+    outcomes = {"scan": 0, "error": 0, "whole": 0, "part": 0}
+    for i in range(60):
+        bad = bytearray(data)
+        # half in the summary, half anywhere before it (chunks, message indexes, metadata)
+        at = int(rng.integers(summary_start, len(bad) - 8 - 4)) if i % 2 else int(rng.integers(8, summary_start))
+        bad[at] ^= int(rng.integers(1, 256))
+        p = tmp_path / f"bad{i}.mcap"
+        p.write_bytes(bytes(bad))
+        try:
+            r = RunReader(p)
+            plan = r.chunk_plan()
+        except RunFileError as exc:
+            assert str(p) in str(exc)
+            outcomes["error"] += 1
+            continue
+        if plan is None:
+            outcomes["scan"] += 1
+            continue
+        got = []
+        try:
+            for t, lt, raw, _ in r.chunk_records(plan[0], topics=topics):
+                got.append((t, lt, r.image(t, raw)[1].tobytes() if t == "/camera/image" else raw))
+        except (RunFileError, ValueError) as exc:
+            assert isinstance(exc, RunFileError) or "image" in str(exc) or "protobuf" in str(exc)
+            outcomes["error"] += 1
+        else:
+            outcomes["whole" if len(got) == len(original) else "part"] += 1
+        assert got == original[:len(got)], (i, at)
+    assert outcomes["scan"] >= 20 and outcomes["error"] >= 1, outcomes     # the damage was seen
+    # a message index pointing elsewhere in its chunk, or at another time: a damaged chunk
+    plan = r0.chunk_plan()
+    ci = next(c for c in plan[0] if len(c.message_index_offsets) > 1)
+    cid, off = sorted(ci.message_index_offsets.items())[-1]
+    pair = off + 1 + 8 + 2 + 4                                     # the first (timestamp, offset)
+    for field, delta in ((8, 1), (0, 1)):
+        bad = bytearray(data)
+        v = int.from_bytes(bad[pair + field:pair + field + 8], "little") + delta
+        bad[pair + field:pair + field + 8] = v.to_bytes(8, "little")
+        p = tmp_path / f"index{field}.mcap"
+        p.write_bytes(bytes(bad))
+        r = RunReader(p)
+        with pytest.raises(RunFileError, match=f"{p.name}: corrupt chunk"):
+            list(r.chunk_records(r.chunk_plan()[0], topics=topics))
+
+
 def test_foreign_and_newer_files_are_rejected_clearly(tmp_path):
     txt = tmp_path / "notes.mcap"
     txt.write_text("hello")

@@ -246,8 +246,8 @@ class RunReader:
         try:
             with open(self.path, "rb") as f:
                 summary = SeekingReader(f, record_size_limit=max(self.size, 1024)).get_summary()
-                if summary is None or not summary.chunk_indexes:
-                    return None
+                if summary is None or not summary.chunk_indexes or not _summary_intact(f, self.size):
+                    return None                        # (a damaged summary: the linear scan decides)
                 metadata = []
                 for idx in summary.metadata_indexes:
                     f.seek(idx.offset + 1 + 8)                 # the opcode and the record's length
@@ -295,11 +295,17 @@ class RunReader:
                     for cid, off in ci.message_index_offsets.items():
                         if cid in wanted:
                             f.seek(off + 1 + 8)
-                            offsets += [o for _, o in MessageIndex.read(ReadDataStream(f)).records]
+                            offsets += [(o, t, cid) for t, o in MessageIndex.read(ReadDataStream(f)).records]
                     data = _chunk_data(chunk)
-                    for off in sorted(offsets):
+                    for off, t, cid in sorted(offsets):
+                        # the message indexes are outside the chunk's CRC: each must name a
+                        # message of its channel at its time, or the chunk is read as damaged
+                        if data[off] != 0x05:
+                            raise ValueError(f"no message record at index offset {off}")
                         rs = ReadDataStream(_View(data, off + 1))
                         rec = Message.read(rs, rs.read8())
+                        if rec.channel_id != cid or rec.log_time != t:
+                            raise ValueError(f"the message index at offset {off} does not match its message")
                         yield st.channels[rec.channel_id].topic, rec.log_time, rec.data, rec
                 except _READ_ERRORS as exc:
                     raise RunFileError(f"{self.path}: corrupt chunk at offset {ci.chunk_start_offset} "
@@ -349,6 +355,27 @@ class RunReader:
         for _ in self.records():
             pass
         return self
+
+
+def _summary_intact(f, size: int) -> bool:
+    """Whether the file's summary section matches its footer's CRC (MCAP: from the summary's
+    start through the footer's summary_offset_start); True when the writer wrote no CRC."""
+    import zlib
+
+    if size < 8 + 29 + 8:
+        return False
+    f.seek(size - 8 - 29)
+    footer = f.read(29)
+    if len(footer) != 29 or footer[0] != 0x02:
+        return False
+    summary_start, _, crc = struct.unpack_from("<QQI", footer, 9)
+    if crc == 0:
+        return True
+    if summary_start == 0 or summary_start > size - 8 - 29:
+        return False
+    f.seek(summary_start)
+    body = f.read(size - 8 - 29 - summary_start)
+    return zlib.crc32(footer[:25], zlib.crc32(body)) == crc
 
 
 def _chunk_data(chunk) -> bytes:
