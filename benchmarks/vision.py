@@ -2,8 +2,9 @@
 
 1. measure_blob on 640x480 mono frames against full-image cv2.moments (one core), side by side.
 2. `lmee extract` of a rendered run file, decode included (frames per second).
-3. Per frame: size and encode/decode time of foxglove.RawImage mono8 (base64 in JSON, zstd
-   chunk) against foxglove.CompressedImage PNG, on the same rendered frames.
+3. Per frame: size and encode/decode time of foxglove.RawImage mono8 as format v2 wrote it
+   (base64 in JSON, zstd chunk) against foxglove.CompressedImage PNG the same way, on the same
+   rendered frames (format v3's protobuf frames: benchmarks/runfile.py).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def bench_encodings(n=40):
     for r in raws:
         image_from_json(r)
     t_dec = (time.perf_counter() - t0) / n
-    out["RawImage mono8"] = (len(blob) / n, t_enc, t_dec)
+    out["RawImage mono8 as v2 wrote it (JSON, base64)"] = (len(blob) / n, t_enc, t_dec)
     import base64
     t0 = time.perf_counter()
     pngs = [json.dumps({"format": "png", "data": base64.b64encode(cv2.imencode(".png", im)[1]).decode()}).encode()
@@ -96,7 +97,7 @@ def bench_encodings(n=40):
     for p in pngs:
         cv2.imdecode(np.frombuffer(base64.b64decode(json.loads(p)["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
     t_dec = (time.perf_counter() - t0) / n
-    out["CompressedImage png"] = (len(blob) / n, t_enc, t_dec)
+    out["CompressedImage png (JSON, base64)"] = (len(blob) / n, t_enc, t_dec)
     del data
     return out
 
@@ -113,7 +114,7 @@ def main():
     print(f"lmee extract (whole run, decode included) {c:8.0f} frames/s  (goal >= 500); "
           f"{per_frame / 1024:.0f} KiB per frame on disk, {ok} usable frames")
     for name, (size, enc, dec) in bench_encodings().items():
-        print(f"{name:20s} {size / 1024:6.0f} KiB/frame after zstd, encode {enc * 1e3:5.2f} ms, "
+        print(f"{name:46s} {size / 1024:6.0f} KiB/frame after zstd, encode {enc * 1e3:5.2f} ms, "
               f"decode {dec * 1e3:5.2f} ms")
 
 
