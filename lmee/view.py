@@ -366,6 +366,7 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
                                               "every": str(every), "frames": str(frames),
                                               "run_complete": str(complete).lower()})
     except BaseException:
+        getattr(items, "close", lambda: None)()    # the reading process stops now
         writer.close()
         tmp.unlink(missing_ok=True)                # nothing half-written is left beside the run
         raise

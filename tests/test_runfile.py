@@ -105,6 +105,17 @@ def test_v3_frames_are_protobuf_and_every_decoder_agrees(sample):
     assert cam.message_encoding == "protobuf" and cam.metadata["lmee_format_version"] == "3"
     assert schemas[cam.schema_id].name == "foxglove.RawImage" and schemas[cam.schema_id].encoding == "protobuf"
     assert schemas[cam.schema_id].data == raw_image_schema()                  # the official schema, byte for byte
+    import zstandard                                                          # chunks at zstd level 1
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+    from lmee.runfile.schema import CHUNK_ZSTD_LEVEL
+    with open(path, "rb") as f:
+        for ci in r.chunk_plan()[0]:
+            f.seek(ci.chunk_start_offset + 1 + 8)
+            chunk = Chunk.read(ReadDataStream(f))
+            assert chunk.compression == "zstd" and CHUNK_ZSTD_LEVEL == 1
+            plain = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+            assert zstandard.ZstdCompressor(level=1).compress(plain) == chunk.data
 
 
 def test_the_wire_reader_of_raw_images_agrees_with_the_protobuf_runtime():

@@ -345,65 +345,45 @@ def _wire_plan(cls):
     return plan or None
 
 
-def _wire_read(buf, pos: int, end: int, fields: dict, out: dict):
+def _varint(buf, pos: int, end: int):
+    """A protobuf varint at ``buf[pos]``: ``(value, next position)``, or None if cut or too long."""
+    v, shift = 0, 0
+    while pos < end and shift <= 63:
+        b = buf[pos]
+        pos += 1
+        v |= (b & 0x7F) << shift
+        if b < 0x80:
+            return v, pos
+        shift += 7
+    return None
+
+
+def _wire_read(buf, pos: int, end: int, fields: dict, out: dict) -> bool:
     """Read protobuf fields of ``buf[pos:end]`` into ``out`` by ``fields``; False when anything
     is not as the plan expects (the caller falls back to the protobuf runtime)."""
     while pos < end:
-        key, shift = 0, 0
-        while True:                                   # the tag's varint
-            b = buf[pos]
-            pos += 1
-            key |= (b & 0x7F) << shift
-            if b < 0x80:
-                break
-            shift += 7
-            if shift > 63 or pos >= end:
-                return False
+        tag = _varint(buf, pos, end)
+        if tag is None:
+            return False
+        key, pos = tag
         number, wire = key >> 3, key & 7
-        spec = fields.get(number)
-        if wire == 0:
-            v, shift = 0, 0
-            while True:
-                if pos >= end:
-                    return False
-                b = buf[pos]
-                pos += 1
-                v |= (b & 0x7F) << shift
-                if b < 0x80:
-                    break
-                shift += 7
-                if shift > 63:
-                    return False
-            val = v
-        elif wire == 5:
-            if pos + 4 > end:
+        if wire == 0 or wire == 2:
+            got = _varint(buf, pos, end)
+            if got is None:
                 return False
-            val = int.from_bytes(buf[pos:pos + 4], "little")
-            pos += 4
-        elif wire == 1:
-            if pos + 8 > end:
-                return False
-            val = int.from_bytes(buf[pos:pos + 8], "little")
-            pos += 8
-        elif wire == 2:
-            n, shift = 0, 0
-            while True:
-                if pos >= end:
+            val, pos = got
+            if wire == 2:
+                if pos + val > end:
                     return False
-                b = buf[pos]
-                pos += 1
-                n |= (b & 0x7F) << shift
-                if b < 0x80:
-                    break
-                shift += 7
-                if shift > 63:
-                    return False
+                val, pos = (pos, val), pos + val
+        elif wire == 5 or wire == 1:
+            n = 4 if wire == 5 else 8
             if pos + n > end:
                 return False
-            val = (pos, n)
-            pos += n
+            val, pos = int.from_bytes(buf[pos:pos + n], "little"), pos + n
         else:
             return False                              # groups: not in this schema
+        spec = fields.get(number)
         if spec is None:
             continue                                  # an unknown field, skipped as protobuf does
         name, want, kind = spec
