@@ -1,5 +1,5 @@
 # One command per job; each sets up the local virtual environment on first use.
-#   make reproduce  the paper reproduction (today: the LMEE half, see README)
+#   make reproduce  the paper reproduction on the simulated rig, its report included (results/paper/)
 #   make test       run the test suite (fast tests and the slow ones)
 #   make test-fast  skip tests marked slow
 #   make bench      print the benchmark ratios
