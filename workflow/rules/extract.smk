@@ -38,6 +38,7 @@ rule review:
         "../envs/lmee.yaml"
     log:
         f"{R}/logs/review/{{run}}.log",
+    threads: 2     # the review reads and measures in one process and writes in another
     resources:
         mem_mb=1000,
         runtime=10,
