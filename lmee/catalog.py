@@ -45,6 +45,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "campaign": ("text", "the campaign that recorded it (its record, else the results folder)"),
     "plan": ("text", "protocol or homing"),
     "grasp_angle_deg": ("float", "Operation 1's joint angle"),
+    "rotation_deg": ("float", "Operation 2's rotation (the paper's 20; a run recorded before it was kept: 20)"),
     "protocol_step_deg": ("float", "basic motion"),
     "frame_every_steps": ("int", "a camera frame every n basic motions"),
     "rig": ("text", "the rig's name (its config file's stem, or the campaign's rig)"),
@@ -153,6 +154,7 @@ def run_row(path) -> dict[str, Any]:
         state=state, reason=reason, format_version=run.get("format_version"), run_id=run.get("run_id"),
         campaign=camp.get("campaign") or (p.parent.parent.name if p.parent.name == "runs" else None),
         plan=run.get("plan", "protocol"), grasp_angle_deg=run.get("grasp_angle_deg"),
+        rotation_deg=run.get("rotation_deg", 20.0) if run.get("plan", "protocol") == "protocol" else None,
         protocol_step_deg=run.get("protocol_step_deg"), frame_every_steps=cam.get("frame_every_steps"),
         rig=camp.get("rig") or (Path(config_file).stem if config_file else rig.get("kind")),
         rig_kind=rig.get("kind") or run.get("rig_kind"), can_interface=(rig.get("can") or {}).get("interface"),
@@ -253,10 +255,12 @@ class Catalog:
         self.meta.create_all(self.engine)
         have = {c["name"] for c in sa.inspect(self.engine).get_columns("runs")}
         with self.engine.begin() as conn:            # a catalogue of an older lmee: its new columns added
-            for col in self.runs.columns:
-                if col.name not in have:
-                    conn.execute(sa.text(f'ALTER TABLE runs ADD COLUMN {col.name} '
-                                         f'{col.type.compile(dialect=self.engine.dialect)}'))
+            added = [col for col in self.runs.columns if col.name not in have]
+            for col in added:
+                conn.execute(sa.text(f'ALTER TABLE runs ADD COLUMN {col.name} '
+                                     f'{col.type.compile(dialect=self.engine.dialect)}'))
+            if added:                                # and every row read again by the next index
+                conn.execute(self.runs.update().values(mtime_ns=None))
 
     def index(self, paths: Iterable[Path], progress=None) -> dict[str, int]:
         """Add or update the rows of ``paths``; unchanged files (size and mtime) are skipped.

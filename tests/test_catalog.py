@@ -75,6 +75,7 @@ def test_rows_come_from_the_summary_and_metadata(archive):
         bad = run_row(archive / name)
         assert bad["state"] == "unreadable" and bad["reason"], name
     assert row["end_utc"] > row["start_utc"]
+    assert row["rotation_deg"] == 20.0 and v1["rotation_deg"] == 20.0      # recorded before it was kept: 20
 
 
 def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
@@ -114,6 +115,26 @@ def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
         assert rows["v2.mcap"]["state"] == "missing" and len(rows) == 7
     finally:
         (tmp_path / "moved.mcap").rename(archive / "2025" / "v2.mcap")
+
+
+def test_a_catalogue_of_an_older_lmee_gains_the_new_columns_and_reads_its_runs_again(archive, tmp_path):
+    """An older lmee's catalogue (no rotation_deg column): opening it adds the column, and the
+    next index reads every file again (their size and mtime unchanged) to fill it."""
+    import sqlite3
+
+    from lmee.catalog import Catalog
+
+    db = tmp_path / "old.sqlite"
+    url = f"sqlite:///{db}"
+    files = [archive / "held.mcap", archive / "old-v1.mcap"]
+    Catalog(url, create=True).index(files)
+    with sqlite3.connect(db) as c:
+        c.execute("ALTER TABLE runs DROP COLUMN rotation_deg")
+    cat = Catalog(url)
+    assert cat.index(files) == {"added": 0, "updated": 2, "unchanged": 0, "unreadable": 0}
+    from lmee.catalog import parse_filter
+    assert [r["rotation_deg"] for r in cat.query([parse_filter("rotation_deg=20")])] == [20.0, 20.0]
+    assert cat.index(files)["unchanged"] == 2
 
 
 def test_bad_queries_are_one_line(tmp_path, capsys):
