@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmee.protocol import PAPER_MAX_GRASP_DEG     # the preflight's default grasp angle
+from lmee.protocol import PAPER_MAX_GRASP_DEG, PAPER_ROTATION_DEG     # the preflight's defaults
 
 __all__ = ["CheckLine", "check_rig", "can_open_hint", "limits_line", "exposure_line", "marker_line", "format_lines"]
 
@@ -236,7 +236,7 @@ def can_lines(hand, eds=None) -> list[CheckLine]:
 # ----------------------------------------------------------------------------- limits
 
 def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: float = 0.1,
-                rotation_deg: float = 20.0) -> CheckLine:
+                rotation_deg: float = PAPER_ROTATION_DEG) -> CheckLine:
     """The full protocol at ``grasp_angle_deg`` (Operation 2's rotation ``rotation_deg``)
     against the joint limits and the drives' 32-bit position range (gearing)."""
     from lmee.protocol import joint_path, paper_protocol

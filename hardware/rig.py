@@ -30,6 +30,7 @@ from hardware.camera import (ASK_NEEDS_A_TERMINAL, Camera, CameraConfig, camera_
                              would_prompt_without_terminal)
 from hardware.hand import Hand, HandConfig, hand_config_from_mapping, open_hand
 from lmee.errors import ConfigError
+from lmee.protocol import PAPER_ROTATION_DEG
 
 log = logging.getLogger(__name__)
 
@@ -260,7 +261,7 @@ def view_settings(rig_config: RigConfig, settings=None):
 def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg: float = 0.1,
                  params=None, run_id: str | None = None, progress: Callable | None = None,
                  extra_metadata: dict | None = None, subscribers=(), checks=(), runner=None,
-                 view=None, rotation_deg: float = 20.0) -> RunSummary:
+                 view=None, rotation_deg: float = PAPER_ROTATION_DEG) -> RunSummary:
     """Run the paper's protocol for one grasp angle on the rig and record ``output``
     (Operation 2 rotating by ``rotation_deg``: the paper's 20 deg unless a design chose another).
 

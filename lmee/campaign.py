@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lmee.errors import ConfigError
+from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
            "run_id_for", "added_run", "read_run_protocol",
@@ -119,19 +120,19 @@ class PlannedRun:
     grasp_angle_deg: float | None     # None: an archive file whose metadata cannot be read
     repetition: int
     archive_path: str | None = None   # reanalysis: the recorded file, never written to
-    rotation_deg: float = 20.0        # Operation 2's rotation (the paper's 20; a design may choose another)
+    rotation_deg: float = PAPER_ROTATION_DEG   # Operation 2's rotation (a design may choose another)
 
     @property
     def paper_protocol(self) -> bool:
         """Whether the run follows the paper's protocol (its rotation): the runs the paper's
         figures and claims compare; every run with a known grasp angle is identified."""
-        return abs(self.rotation_deg - 20.0) < 1e-9
+        return is_paper_rotation(self.rotation_deg)
 
 
-def run_id_for(angle: float, rep: int, rotation_deg: float = 20.0) -> str:
+def run_id_for(angle: float, rep: int, rotation_deg: float = PAPER_ROTATION_DEG) -> str:
     """``g<angle>deg_r<n>``; a run whose Operation 2 rotates otherwise than the paper's 20 deg
     says so: ``g<angle>deg_rot<rotation>_r<n>``."""
-    rot = "" if abs(float(rotation_deg) - 20.0) < 1e-9 else f"_rot{float(rotation_deg):g}"
+    rot = "" if is_paper_rotation(rotation_deg) else f"_rot{float(rotation_deg):g}"
     return f"g{angle:g}deg{rot}_r{rep}"
 
 
@@ -139,8 +140,8 @@ def added_run(entry) -> tuple[float, float]:
     """(grasp angle, rotation) of an ``added_runs`` entry: a number (the paper's rotation) or
     ``{grasp_angle_deg, rotation_deg}``."""
     if isinstance(entry, dict):
-        return float(entry["grasp_angle_deg"]), float(entry.get("rotation_deg", 20.0))
-    return float(entry), 20.0
+        return float(entry["grasp_angle_deg"]), run_rotation_deg(entry)
+    return float(entry), PAPER_ROTATION_DEG
 
 
 def read_run_protocol(path) -> tuple[float | None, float]:
@@ -154,9 +155,9 @@ def read_run_protocol(path) -> tuple[float | None, float]:
                 break
         run = r.metadata.get("run", {})
         g = run.get("grasp_angle_deg")
-        return (float(g) if g is not None else None), float(run.get("rotation_deg") or 20.0)
+        return (float(g) if g is not None else None), run_rotation_deg(run)
     except Exception:
-        return None, 20.0
+        return None, PAPER_ROTATION_DEG
 
 
 #: an archive query's frozen selection, in the campaign's results folder

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from lmee.errors import InputError
+from lmee.protocol import run_rotation_deg
 
 __all__ = ["COLUMNS", "CATALOG_ENV", "DEFAULT_CATALOG", "run_row", "parse_filter", "Filter", "Catalog",
            "catalog_url", "run_files"]
@@ -149,12 +150,13 @@ def run_row(path) -> dict[str, Any]:
     reason = None if plan is not None else (reader.problem or "no summary (unfinished)")
     params = hand.get("parameters") or None
     cam = rig.get("camera") or {}
+    kind = run.get("plan", "protocol")
     config_file = rig.get("config_file")
     row.update(
         state=state, reason=reason, format_version=run.get("format_version"), run_id=run.get("run_id"),
         campaign=camp.get("campaign") or (p.parent.parent.name if p.parent.name == "runs" else None),
-        plan=run.get("plan", "protocol"), grasp_angle_deg=run.get("grasp_angle_deg"),
-        rotation_deg=run.get("rotation_deg", 20.0) if run.get("plan", "protocol") == "protocol" else None,
+        plan=kind, grasp_angle_deg=run.get("grasp_angle_deg"),
+        rotation_deg=run_rotation_deg(run) if kind == "protocol" else None,
         protocol_step_deg=run.get("protocol_step_deg"), frame_every_steps=cam.get("frame_every_steps"),
         rig=camp.get("rig") or (Path(config_file).stem if config_file else rig.get("kind")),
         rig_kind=rig.get("kind") or run.get("rig_kind"), can_interface=(rig.get("can") or {}).get("interface"),

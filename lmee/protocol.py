@@ -22,6 +22,8 @@ __all__ = [
     "PAPER_MAX_GRASP_DEG",
     "PAPER_END_POINT_MM",
     "PAPER_ROTATION_DEG",
+    "is_paper_rotation",
+    "run_rotation_deg",
     "mirrored",
     "joint_path",
     "nearest_motion",
@@ -35,6 +37,18 @@ PAPER_MAX_GRASP_DEG = max(PAPER_GRASP_ANGLES_DEG)
 PAPER_ROTATION_DEG = 20.0
 #: The manipulation end point the paper reports whatever the grasp force (Fig. 9), mm
 PAPER_END_POINT_MM = 28.0
+
+
+def is_paper_rotation(rotation_deg: float) -> bool:
+    """Whether Operation 2 rotates as in the paper (:data:`PAPER_ROTATION_DEG`)."""
+    return abs(float(rotation_deg) - PAPER_ROTATION_DEG) < 1e-9
+
+
+def run_rotation_deg(run) -> float:
+    """Operation 2's rotation of a run's ``run`` record (or an ``added_runs`` entry): the
+    paper's where it does not say (every run recorded before designed rotations)."""
+    r = run.get("rotation_deg")
+    return PAPER_ROTATION_DEG if r is None else float(r)
 
 
 @dataclass(frozen=True)
@@ -70,7 +84,7 @@ class JointPath:
         return int(self.op.shape[0])
 
 
-def paper_protocol(grasp_angle_deg: float, rotation_deg: float = 20.0, cycles: int = 3) -> tuple[Segment, ...]:
+def paper_protocol(grasp_angle_deg: float, rotation_deg: float = PAPER_ROTATION_DEG, cycles: int = 3) -> tuple[Segment, ...]:
     """The 7-operation protocol of §V for one grasp angle.
 
     1. both fingers inward to the grasp angle g;  2. both CCW by 20 deg;

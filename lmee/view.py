@@ -147,7 +147,7 @@ class ViewPublisher:
 
     def _start(self, run: dict) -> None:
         from lmee.model.simulation import simulate_path
-        from lmee.protocol import joint_path, paper_protocol
+        from lmee.protocol import joint_path, paper_protocol, run_rotation_deg
         from lmee.vision.extract import RelativePose
 
         self.run = dict(run)
@@ -156,7 +156,7 @@ class ViewPublisher:
         g, step = run.get("grasp_angle_deg"), run.get("protocol_step_deg")
         if g is None or step is None:
             return
-        rot = float(run.get("rotation_deg") or 20.0)
+        rot = run_rotation_deg(run)
         t, res = simulate_path(joint_path(paper_protocol(float(g), rot), float(step)), self.params)
         self.prediction = (t["x_mm"].to_numpy(), t["y_mm"].to_numpy(), t["theta_obj_deg"].to_numpy())
         self.start_xy = (float(res.start[0]), float(res.start[1]))

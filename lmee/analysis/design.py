@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmee.analysis.identify import Z95
+from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
 
 __all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
            "fit_information", "feasible", "parse_candidates", "as_added_run"]
@@ -48,14 +49,14 @@ def parse_candidates(spec: str) -> list[tuple[float, float]]:
         ranges[key] = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
     if "grasp_angle_deg" not in ranges:
         raise ValueError(f"--candidates {spec!r}: expected grasp_angle_deg=LOW:HIGH:STEP")
-    return [(g, r) for g in ranges["grasp_angle_deg"] for r in ranges.get("rotation_deg", [20.0])]
+    return [(g, r) for g in ranges["grasp_angle_deg"] for r in ranges.get("rotation_deg", [PAPER_ROTATION_DEG])]
 
 
 def as_added_run(proposed: dict):
     """A proposed run as a campaign's ``added_runs`` entry: its grasp angle, or with a rotation
     other than the paper's, ``{grasp_angle_deg, rotation_deg}``."""
-    g, r = float(proposed["grasp_angle_deg"]), float(proposed.get("rotation_deg", 20.0))
-    return g if abs(r - 20.0) < 1e-9 else {"grasp_angle_deg": g, "rotation_deg": r}
+    g, r = float(proposed["grasp_angle_deg"]), run_rotation_deg(proposed)
+    return g if is_paper_rotation(r) else {"grasp_angle_deg": g, "rotation_deg": r}
 
 
 def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -71,7 +72,7 @@ def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_deg: float, frame_every: int,
                           s_xy_mm: float, s_theta_deg: float, s2: float = 1.0, rel_step: float = 1e-4,
-                          rotation_deg: float = 20.0) -> np.ndarray:
+                          rotation_deg: float = PAPER_ROTATION_DEG) -> np.ndarray:
     """M_ξ of one run at ``grasp_angle_deg`` (Operation 2 rotating by ``rotation_deg``): JᵀJ / s²,
     J the derivative of every frame's (x / s_xy, y / s_xy, θ / s_θ) with respect to ``keys`` at
     ``params`` (central differences)."""
@@ -100,7 +101,7 @@ def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_
     return J.T @ J / s2
 
 
-def feasible(params, grasp_angle_deg: float, step_deg: float, rotation_deg: float = 20.0,
+def feasible(params, grasp_angle_deg: float, step_deg: float, rotation_deg: float = PAPER_ROTATION_DEG,
              joint_limits_deg: tuple[float, float] | None = None) -> bool:
     """Whether the protocol at this grasp angle and rotation is one the hand can do: within its
     reach (:func:`lmee.model.simulation.max_grasp_angle_deg`), its joints within
@@ -184,18 +185,18 @@ class Design:
                + ", ".join(f"{k} = {v:.4g}" for k, v in self.estimate.items()),
                "now (camera noise):   " + ", ".join(f"{k} ±{v:.3g}" for k, v in self.half_width_now.items())]
         for i, p in enumerate(self.proposed, 1):
-            out.append(f"run {i}: grasp angle {_label(p['grasp_angle_deg'], p.get('rotation_deg', 20.0))} -> "
+            out.append(f"run {i}: grasp angle {_label(p['grasp_angle_deg'], run_rotation_deg(p))} -> "
                        + ", ".join(f"{k} ±{v:.3g}" for k, v in p["half_width_after"].items()))
         out += [f"{k}: {why}" for k, why in self.model_error.items()]
         return out
 
 
 def _candidate(c) -> tuple[float, float]:
-    return (float(c[0]), float(c[1])) if isinstance(c, (tuple, list)) else (float(c), 20.0)
+    return (float(c[0]), float(c[1])) if isinstance(c, (tuple, list)) else (float(c), PAPER_ROTATION_DEG)
 
 
 def _label(g: float, rot: float) -> str:
-    return f"{g:g} deg" + ("" if abs(rot - 20.0) < 1e-9 else f" (rotation {rot:g} deg)")
+    return f"{g:g} deg" + ("" if is_paper_rotation(rot) else f" (rotation {rot:g} deg)")
 
 
 def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step_deg: float = 0.1,

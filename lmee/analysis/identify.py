@@ -41,7 +41,8 @@ import pandas as pd
 
 from lmee.errors import InputError
 from lmee.model.params import Params, with_overrides
-from lmee.protocol import PAPER_END_POINT_MM, PAPER_GRASP_ANGLES_DEG, joint_path, nearest_motion, paper_protocol
+from lmee.protocol import (PAPER_END_POINT_MM, PAPER_GRASP_ANGLES_DEG, PAPER_ROTATION_DEG, joint_path, nearest_motion,
+                           paper_protocol)
 
 __all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "load_runs", "pose_table_step", "FitResult", "identify", "random_effects",
            "sensitivity", "sensitivity_slopes", "end_point_metrics", "calibrate_finger_length", "ClaimSurvival",
@@ -83,7 +84,7 @@ def run_data_from_poses(table: pd.DataFrame, name: str, step_deg: float = 0.1,
     # Operation 2's rotation: the right joint's highest angle in Operations 2-4 is g + rotation
     # (the end of Operation 2 and of every Operation 4); the paper's 20 deg unless designed
     sweep = table[table["op"].isin((2, 3, 4)) & table["ok"].astype(bool)]
-    rotation = float(np.round(sweep["theta_r_deg"].max() - g, 2)) if len(sweep) else 20.0
+    rotation = float(np.round(sweep["theta_r_deg"].max() - g, 2)) if len(sweep) else PAPER_ROTATION_DEG
     path = joint_path(paper_protocol(g, rotation), step_deg)
     t = table[ok]
     idx = np.empty(len(t), dtype=np.int64)

@@ -15,7 +15,7 @@ import functools
 
 from lmee.model.equations import elastic_energy_and_force
 from lmee.model.params import Params, load_params
-from lmee.protocol import JointPath, joint_path, paper_protocol
+from lmee.protocol import PAPER_ROTATION_DEG, JointPath, joint_path, paper_protocol
 from lmee.model.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
 
 __all__ = [
@@ -83,7 +83,7 @@ _STATUS_NAMES = pd.array([STATUS_NAMES[k] for k in sorted(STATUS_NAMES)], dtype=
 
 @functools.lru_cache(maxsize=64)
 def protocol_path(grasp_angle_deg: float, step_deg: float,
-                  rotation_deg: float = 20.0) -> tuple[JointPath, np.ndarray, np.ndarray]:
+                  rotation_deg: float = PAPER_ROTATION_DEG) -> tuple[JointPath, np.ndarray, np.ndarray]:
     """The paper's protocol at ``grasp_angle_deg`` (Operation 2 rotating by ``rotation_deg``,
     the paper's 20) cut into ``step_deg`` basic motions, and its joint angles in radians —
     built once per (grasp angle, step, rotation) and shared, so read-only."""
