@@ -545,6 +545,8 @@ def _review_records(reader):
     from lmee.runfile.reader import _decode_metadata
 
     chunks, records = plan
+    # RunReader.metadata_before, built up chunk by chunk: an entry keeps its object until a
+    # record replaces it, so the reader sends the metadata on only when it changed
     md: dict = {}
     k = 0
     for ci in chunks:

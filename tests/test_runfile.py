@@ -128,7 +128,6 @@ def test_the_wire_reader_of_raw_images_agrees_with_the_protobuf_runtime():
 
     from google.protobuf.internal.encoder import _VarintBytes
 
-    from lmee.runfile import RunFileError  # noqa: F401  (the package imports)
     from lmee.runfile import schema as sc
 
     cls = sc._raw_image_class(raw_image_schema())
