@@ -91,6 +91,7 @@ class ViewPublisher:
         self.params, self.vision = params, self.settings.vision
         self.max_image_hz, self.max_pose_hz, self.clock, self.replay = max_image_hz, max_pose_hz, clock, replay
         self._last_pose = -math.inf
+        self._near = None                # the last blob's box: measure_frame's hint
         wanted = set(topics or TOPICS)
         make = {"foxglove.RawImage": ch.RawImageChannel, "foxglove.ImageAnnotations": ch.ImageAnnotationsChannel,
                 "foxglove.PoseInFrame": ch.PoseInFrameChannel, "foxglove.FrameTransforms": ch.FrameTransformsChannel,
@@ -198,7 +199,7 @@ class ViewPublisher:
         result is given) and publish its pose, prediction, difference and transforms, and the
         image with its annotations when ``image`` (None: when due at ``max_image_hz``);
         returns the relative pose or None."""
-        from lmee.vision.extract import measure_frame
+        from lmee.vision.extract import measure_frame, next_near
 
         now = self.clock()
         if image is None:
@@ -207,8 +208,10 @@ class ViewPublisher:
                 is not None and now - self._last_pose < 1.0 / self.max_pose_hz):
             return None                     # live: a pose at most max_pose_hz (the run's frames come faster)
         self._last_pose = now
-        m, (xa, ya, ta), region = measured if measured is not None else measure_frame(img, self.vision,
-                                                                                      self.calibration)
+        if measured is None:
+            measured = measure_frame(img, self.vision, self.calibration, self._near)
+            self._near = next_near(measured, self._near)
+        m, (xa, ya, ta), region = measured
         rel = self.relative(xa, ya, ta) if self.relative is not None and m.ok else None
         if image:
             self._last_image = now
@@ -565,12 +568,12 @@ def _review_reader(reader, items, settings=None) -> None:
     import json as _json
 
     from lmee.runfile import stamp_ns
-    from lmee.vision.extract import CalibrationChooser, ExtractSettings, measure_frame
+    from lmee.vision.extract import CalibrationChooser, ExtractSettings, measure_frame, next_near
 
     settings = settings or ExtractSettings()
     cal = CalibrationChooser(settings, where=str(reader.path))
     want_board = settings.calibration.source in ("auto", "checkerboard")
-    seen = None
+    seen = near = None
     try:
         for topic, t, raw, md in _review_records(reader):
             sig = tuple((k, id(v)) for k, v in md.items())     # a record read replaces its entry
@@ -584,7 +587,9 @@ def _review_reader(reader, items, settings=None) -> None:
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
                 cal.metadata = md                        # the run's records as read so far
-                items.put(("frame", t, {"image": img, "measured": measure_frame(img, settings.vision, cal)}))
+                measured = measure_frame(img, settings.vision, cal, near)
+                near = next_near(measured, near)
+                items.put(("frame", t, {"image": img, "measured": measured}))
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
                     cal.board = reader.image(topic, raw)[1].copy()

@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from lmee.errors import InputError
-from lmee.runfile.schema import (_READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, image_from_json,
-                                 image_from_protobuf, mcap_writer, stamp_ns)
+from lmee.runfile.schema import (_READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, crc32,
+                                 fast_mcap_crcs, image_from_json, image_from_protobuf, mcap_writer, stamp_ns)
 
 __all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
 
@@ -90,6 +90,7 @@ class RunReader:
 
     def _stream_reader(self, f):
         from mcap.stream_reader import StreamReader
+        fast_mcap_crcs()
         return StreamReader(f, validate_crcs=True, record_size_limit=max(self.size, 1024))
 
     def _check_header(self) -> None:
@@ -272,15 +273,17 @@ class RunReader:
     def chunk_records(self, chunks, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes, object]]:
         """``(topic, log_time_ns, raw bytes, message record)`` of the given chunks (from
         :meth:`chunk_plan`), in file order, CRCs checked; only ``topics`` when given (their
-        messages found by the chunks' message indexes, the others not parsed). A damaged
-        chunk raises :class:`RunFileError` naming the file."""
+        messages found by the chunks' message indexes, the others not parsed; then a
+        protobuf message's raw bytes are a memoryview into its chunk, not a copy: a camera
+        frame is 300 KB). A damaged chunk raises :class:`RunFileError` naming the file."""
         from mcap.data_stream import ReadDataStream
         from mcap.stream_reader import breakup_chunk
-        from mcap.records import Chunk, Message, MessageIndex
+        from mcap.records import Chunk, Message
 
         st = self._state
         names = None if topics is None else set(topics)
         wanted = None if names is None else {cid for cid, c in st.channels.items() if c.topic in names}
+        binary = {cid for cid, c in st.channels.items() if c.message_encoding == "protobuf"}
         with open(self.path, "rb") as f:
             for ci in chunks:
                 try:
@@ -294,16 +297,13 @@ class RunReader:
                     offsets = []
                     for cid, off in ci.message_index_offsets.items():
                         if cid in wanted:
-                            f.seek(off + 1 + 8)
-                            offsets += [(o, t, cid) for t, o in MessageIndex.read(ReadDataStream(f)).records]
+                            offsets += [(o, t, cid) for t, o in _message_index(f, off, cid)]
                     data = _chunk_data(chunk)
+                    view = memoryview(data)
                     for off, t, cid in sorted(offsets):
                         # the message indexes are outside the chunk's CRC: each must name a
                         # message of its channel at its time, or the chunk is read as damaged
-                        if data[off] != 0x05:
-                            raise ValueError(f"no message record at index offset {off}")
-                        rs = ReadDataStream(_View(data, off + 1))
-                        rec = Message.read(rs, rs.read8())
+                        rec = _message_at(data, off, view if cid in binary else None)
                         if rec.channel_id != cid or rec.log_time != t:
                             raise ValueError(f"the message index at offset {off} does not match its message")
                         yield st.channels[rec.channel_id].topic, rec.log_time, rec.data, rec
@@ -315,9 +315,6 @@ class RunReader:
         """The ``wanted`` frames (indices among the topic's messages, in file order) as
         ``{index: uint8 image}``. A finished file reads only the chunks that hold them (found
         by the chunks' message indexes); an unfinished one is scanned."""
-        from mcap.data_stream import ReadDataStream
-        from mcap.records import MessageIndex
-
         wanted = set(int(k) for k in wanted)
         out: dict = {}
         plan = self.chunk_plan()
@@ -338,8 +335,11 @@ class RunReader:
                 off = ci.message_index_offsets.get(ch.id)
                 n = 0
                 if off is not None:
-                    f.seek(off + 1 + 8)
-                    n = len(MessageIndex.read(ReadDataStream(f)).records)
+                    try:
+                        n = len(_message_index(f, off, ch.id))
+                    except _READ_ERRORS as exc:
+                        raise RunFileError(f"{self.path}: corrupt message index of the chunk at offset "
+                                           f"{ci.chunk_start_offset} ({_describe(exc)})") from None
                 if any(first <= k < first + n for k in wanted):
                     picks.append((ci, first))
                 first += n
@@ -360,8 +360,6 @@ class RunReader:
 def _summary_intact(f, size: int) -> bool:
     """Whether the file's summary section matches its footer's CRC (MCAP: from the summary's
     start through the footer's summary_offset_start); True when the writer wrote no CRC."""
-    import zlib
-
     if size < 8 + 29 + 8:
         return False
     f.seek(size - 8 - 29)
@@ -375,14 +373,12 @@ def _summary_intact(f, size: int) -> bool:
         return False
     f.seek(summary_start)
     body = f.read(size - 8 - 29 - summary_start)
-    return zlib.crc32(footer[:25], zlib.crc32(body)) == crc
+    return crc32(footer[:25], crc32(body)) == crc
 
 
 def _chunk_data(chunk) -> bytes:
     """A chunk's records, decompressed and their CRC checked (as mcap's
     ``get_chunk_data_stream``, without its copy of the whole chunk)."""
-    import zlib
-
     from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
     if chunk.compression == "zstd":
@@ -393,21 +389,45 @@ def _chunk_data(chunk) -> bytes:
     else:
         stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
         return stream.read(chunk.uncompressed_size)
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
+    if chunk.uncompressed_crc != 0 and (actual := crc32(data)) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=actual, record=chunk)
     return data
 
 
-class _View:
-    """A read-only file-like view of ``data`` from ``start`` (for ReadDataStream)."""
+def _message_index(f, offset: int, channel_id: int) -> list[tuple[int, int]]:
+    """The ``(log_time, offset)`` entries of the MessageIndex record at ``offset`` of file ``f``
+    (mcap's ``MessageIndex.read``, parsed in one go); ValueError unless it is a whole one of
+    ``channel_id``."""
+    f.seek(offset)
+    head = f.read(15)
+    if len(head) != 15:
+        raise ValueError(f"message index at offset {offset} runs past the end of the file")
+    op, length, cid, n = struct.unpack("<BQHI", head)
+    if op != 0x07 or cid != channel_id or n % 16 or n != length - 6:
+        raise ValueError(f"no message index of channel {channel_id} at offset {offset}")
+    body = f.read(n)
+    if len(body) != n:
+        raise ValueError(f"message index at offset {offset} runs past the end of the file")
+    return list(struct.iter_unpack("<QQ", body))
 
-    def __init__(self, data: bytes, start: int):
-        self._m, self._pos = memoryview(data), start
 
-    def read(self, n: int) -> bytes:
-        out = self._m[self._pos:self._pos + n]
-        self._pos += n
-        return bytes(out)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")          # opcode, length, channel, sequence, log and publish time
+
+
+def _message_at(data: bytes, offset: int, view: memoryview | None = None):
+    """The Message record at ``offset`` of a chunk's records (mcap's ``Message.read``, parsed
+    in one go); ValueError unless a whole message record starts there. With ``view`` (of
+    ``data``) its data is a slice of that, not a copy."""
+    from mcap.records import Message
+
+    if offset < 0 or offset + _MESSAGE_HEAD.size > len(data):
+        raise ValueError(f"no message record at index offset {offset}")
+    op, length, cid, seq, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, offset)
+    end = offset + 9 + length
+    if op != 0x05 or length < 22 or end > len(data):
+        raise ValueError(f"no message record at index offset {offset}")
+    return Message(channel_id=cid, sequence=seq, log_time=log_time, publish_time=publish_time,
+                   data=(data if view is None else view)[offset + _MESSAGE_HEAD.size:end])
 
 
 def _prefetched(records: Iterator, depth: int = 64) -> Iterator:

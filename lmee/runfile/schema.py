@@ -10,6 +10,9 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+# CRC-32 (zlib's polynomial, as MCAP's CRCs) by zlib-ng's SIMD code: the same value for the
+# same bytes, ~10x zlib's speed (11 against 111 us a 300 KB frame; benchmarks/runfile.py)
+from zlib_ng.zlib_ng import crc32
 
 from lmee.errors import InputError
 
@@ -19,7 +22,7 @@ except ImportError:  # pragma: no cover
     from base64 import b64decode as _b64decode, b64encode as _b64encode
 
 __all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
-           "RunFileError", "mcap_writer", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
+           "RunFileError", "crc32", "fast_mcap_crcs", "mcap_writer", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
            "raw_image_schema", "image_from_message", "image_from_json", "image_from_protobuf", "stamp_ns",
            "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
@@ -33,12 +36,37 @@ CHUNK_SIZE = 1 << 20
 CHUNK_ZSTD_LEVEL = 1
 
 
+class _FastCrcZlib:
+    """zlib as mcap's modules see it, with :func:`crc32` for its ``crc32``."""
+
+    crc32 = staticmethod(crc32)
+
+    def __getattr__(self, name):
+        import zlib
+        return getattr(zlib, name)
+
+
+def fast_mcap_crcs() -> None:
+    """Let mcap's reader and writer compute their CRCs with :func:`crc32` (the same values;
+    a chunk's CRC was 1/3 of reading it). Idempotent; run by :func:`mcap_writer` and
+    :class:`lmee.runfile.RunReader`."""
+    import mcap.data_stream
+    import mcap.records
+    import mcap.stream_reader
+    import mcap.writer
+
+    for mod in (mcap.data_stream, mcap.records, mcap.stream_reader, mcap.writer):
+        if not isinstance(mod.zlib, _FastCrcZlib):
+            mod.zlib = _FastCrcZlib()
+
+
 def mcap_writer(stream, chunk_size: int = CHUNK_SIZE, level: int = CHUNK_ZSTD_LEVEL):
     """An ``mcap.writer.Writer`` whose zstd chunks are compressed at ``level`` (mcap 1.6
-    compresses at zstandard's default and has no setting for it)."""
+    compresses at zstandard's default and has no setting for it), its CRCs by :func:`crc32`."""
     from mcap.writer import CompressionType
 
     global _LEVEL_WRITER
+    fast_mcap_crcs()
     if _LEVEL_WRITER is None:
         _LEVEL_WRITER = _level_writer_class()
     w = _LEVEL_WRITER(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)

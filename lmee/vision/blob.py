@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "exposure_problem", "blob_region", "blob_outline", "axis_angle_deg", "darkness_weights",
+__all__ = ["VisionSettings", "BlobMeasurement", "measure_blob", "exposure_problem", "blob_region", "blob_box", "blob_outline", "axis_angle_deg", "darkness_weights",
            "unwrap_orientation_deg"]
 
 
@@ -90,11 +90,16 @@ def measure_blob(gray, settings: VisionSettings | None = None) -> BlobMeasuremen
     return blob_region(gray, settings)[0]
 
 
-def blob_region(gray, settings: VisionSettings | None = None):
+def blob_region(gray, settings: VisionSettings | None = None, near: tuple[int, int, int, int] | None = None):
     """:func:`measure_blob` plus the blob's pixels: ``(measurement, mask, x0, y0)``.
 
     ``mask`` is a uint8 array (non-zero = blob) over the blob's bounding box, whose
     top-left pixel is (column x0, row y0); None when the frame has no usable blob.
+
+    ``near``: where the blob likely is, (x0, y0, width, height) — the previous frame's
+    :func:`blob_box`. The outlines are then traced in that box grown by
+    :data:`NEAR_MARGIN_PX` when every dark pixel of the frame lies inside it (counted),
+    else in the whole frame: the result is the same with any ``near`` or none.
     """
     import cv2
 
@@ -116,7 +121,8 @@ def blob_region(gray, settings: VisionSettings | None = None):
     else:
         # dark = gray < threshold  ⇔  not (gray > threshold − 1)
         _, binary = cv2.threshold(gray, int(s.threshold) - 1, 255, cv2.THRESH_BINARY_INV)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    part, ox, oy = _dark_part(binary, near)
+    contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(ox, oy))
     if not contours:
         return _bad("no dark pixels"), None, 0, 0
     # The largest component by its outer contour's enclosed area (ties: the first).
@@ -130,8 +136,11 @@ def blob_region(gray, settings: VisionSettings | None = None):
         mask = np.zeros((h, w), np.uint8)
         cv2.drawContours(mask, contours, k, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
         roi = cv2.bitwise_and(roi, mask)
-    m = cv2.moments(roi, binaryImage=True)
-    area = int(round(m["m00"]))
+    # the binary image's moments from its grey ones (0 or 255: 255 times each, exactly for
+    # the raw sums, which are whole numbers): OpenCV's binary path is ~4x slower
+    m = cv2.moments(roi)
+    m00 = m["m00"] / 255.0
+    area = int(round(m00))
     if area == 0:
         return _bad("no dark pixels"), None, 0, 0
     cx = x0 + m["m10"] / m["m00"]
@@ -151,6 +160,41 @@ def blob_region(gray, settings: VisionSettings | None = None):
         return _bad(f"blob is nearly isotropic (axis ratio {ratio:.3f} < {s.min_axis_ratio:g}): "
                     "orientation undefined", area, cx, cy), None, 0, 0
     return BlobMeasurement(cx, cy, theta, area, True, ""), roi, x0, y0
+
+
+#: the margin around :func:`blob_region`'s ``near`` box in which the outlines are traced
+#: (the blob's motion between two frames, with room to spare)
+NEAR_MARGIN_PX = 24
+
+
+def blob_box(mask: np.ndarray | None, x0: int, y0: int) -> tuple[int, int, int, int] | None:
+    """(x0, y0, width, height) of a blob from :func:`blob_region` (None without one): the
+    ``near`` of the next frame's."""
+    if mask is None:
+        return None
+    h, w = mask.shape
+    return x0, y0, w, h
+
+
+def _dark_part(binary: np.ndarray, near) -> tuple[np.ndarray, int, int]:
+    """The part of a binary frame in which to trace the outlines, and its top-left pixel:
+    ``near`` grown by NEAR_MARGIN_PX when every non-zero pixel lies inside it, away from its
+    edges that are not the frame's (there findContours would see an image edge where the
+    frame goes on), else the whole frame."""
+    import cv2
+
+    if near is None:
+        return binary, 0, 0
+    rows, cols = binary.shape
+    x, y, w, h = (int(v) for v in near)
+    g = NEAR_MARGIN_PX
+    c0, r0, c1, r1 = max(x - g, 0), max(y - g, 0), min(x + w + g, cols), min(y + h + g, rows)
+    if c1 - c0 < 3 or r1 - r0 < 3:
+        return binary, 0, 0
+    inner = binary[r0 + (r0 > 0):r1 - (r1 < rows), c0 + (c0 > 0):c1 - (c1 < cols)]
+    if cv2.countNonZero(inner) != cv2.countNonZero(binary):
+        return binary, 0, 0
+    return binary[r0:r1, c0:c1], c0, r0
 
 
 def axis_angle_deg(mu20: float, mu02: float, mu11: float, y_down: bool = False) -> float:
@@ -197,20 +241,28 @@ def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_
     pad = band_px + 4
     r0, c0 = max(y0 - pad, 0), max(x0 - pad, 0)
     r1, c1 = min(y0 + h + pad, rows), min(x0 + w + pad, cols)
-    sub = gray[r0:r1, c0:c1].astype(np.float64)
-    m = np.zeros(sub.shape, np.uint8)
+    grey = gray[r0:r1, c0:c1]
+    m = np.zeros(grey.shape, np.uint8)
     m[y0 - r0:y0 - r0 + h, x0 - c0:x0 - c0 + w] = mask != 0
     near = cv2.dilate(m, _disk(band_px))
-    ring = cv2.dilate(m, _disk(pad - 1)) - cv2.dilate(m, _disk(band_px + 1))   # a ring beyond the band
+    if band_px == 2:
+        # the same pixels as dilating by disk(3) and disk(5), from smaller kernels:
+        # disk(3) = disk(2) ⊕ cross, disk(5) = disk(3) ⊕ disk(2) ∪ four points (tested)
+        grown = cv2.dilate(near, _CROSS)
+        outer = np.maximum(cv2.dilate(grown, _disk(2)), cv2.dilate(m, _DISK5_REST))
+    else:
+        grown, outer = cv2.dilate(m, _disk(band_px + 1)), cv2.dilate(m, _disk(pad - 1))
+    ring = outer - grown                                         # a ring beyond the band
     inner = cv2.erode(m, _disk(band_px))
     if not ring.any() or not inner.any():
         return m.astype(np.float64), c0, r0
     # medians of (at most ~2000) samples: robust to a stray speck, cheap
-    ring_v, inner_v = sub[ring != 0], sub[inner != 0]
-    hi = _median(ring_v[:: max(1, ring_v.size // 2000)])
-    lo = _median(inner_v[:: max(1, inner_v.size // 2000)])
+    ring_v, inner_v = grey[ring != 0], grey[inner != 0]
+    hi = _median(ring_v[:: max(1, ring_v.size // 2000)].astype(np.float64))
+    lo = _median(inner_v[:: max(1, inner_v.size // 2000)].astype(np.float64))
     if hi - lo < 1.0:
         return m.astype(np.float64), c0, r0
+    sub = grey.astype(np.float64)
     np.subtract(hi, sub, out=sub)                      # (hi − sub) · near / (hi − lo), in place
     sub *= near * (1.0 / (hi - lo))
     return sub, c0, r0
@@ -228,6 +280,9 @@ def _median(v: np.ndarray) -> float:
 
 
 _DISKS: dict[int, np.ndarray] = {}
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)     # MORPH_CROSS 3x3: disk(3) = disk(2) ⊕ it
+_DISK5_REST = np.zeros((11, 11), np.uint8)                          # disk(5) = disk(3) ⊕ disk(2) ∪ these
+_DISK5_REST[[1, 1, 9, 9], [2, 8, 2, 8]] = 1
 
 
 def _disk(radius: int) -> np.ndarray:

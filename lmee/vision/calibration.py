@@ -129,25 +129,21 @@ class Calibration:
         q = np.c_[p, np.ones(len(p))] @ H.T
         return q[:, :2] / q[:, 2:3]
 
-    def plane_maps(self, rows: int, cols: int) -> tuple[np.ndarray, ...]:
+    def plane_maps(self, rows: int, cols: int, region: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, ...]:
         """Per pixel of a rows×cols frame: its area on the object plane (mm²) times
         1, X, Y, X², Y², X·Y (Σ_R mm, relative to the frame centre's point), and that point.
 
-        Computed once per frame size, so the plane moments of a blob are six dot products.
+        Kept per frame size, so the plane moments of a blob are six dot products; filled in
+        tiles of :data:`PLANE_TILE_PX` pixels as they are needed: all of them, or those that
+        ``region`` = (row0, row1, col0, col1) covers (the pixels elsewhere are undefined).
+        A tile's values are those of the whole map (its pixels' central differences with the
+        neighbours outside it), so the moments do not depend on which blobs came first.
         """
         key = (int(rows), int(cols))
-        if key not in self._maps:
-            v, u = np.mgrid[0:rows, 0:cols].astype(np.float64)
-            p = self.to_mm(np.c_[u.ravel(), v.ravel()])
-            X = p[:, 0].reshape(rows, cols)
-            Y = p[:, 1].reshape(rows, cols)
-            Xv, Xu = np.gradient(X)
-            Yv, Yu = np.gradient(Y)
-            A = np.abs(Xu * Yv - Xv * Yu)
-            ref = (float(X[rows // 2, cols // 2]), float(Y[rows // 2, cols // 2]))
-            X, Y = X - ref[0], Y - ref[1]
-            self._maps[key] = (A, A * X, A * Y, A * X * X, A * Y * Y, A * X * Y, ref)
-        return self._maps[key]
+        maps = self._maps.get(key)
+        if maps is None:
+            maps = self._maps[key] = _PlaneMaps(self, *key)
+        return maps.filled(*(region or (0, rows, 0, cols)))
 
     def plane_moments(self, weights: np.ndarray, x0: int, y0: int, shape: tuple) -> tuple[float, float, float, float]:
         """Centroid (mm), major-axis angle (deg, CCW in Σ_R, in (−90, 90]) and area (mm²) of
@@ -159,8 +155,8 @@ class Calibration:
         sub-pixel coverage of :func:`lmee.vision.blob.darkness_weights` over a box whose top-left
         pixel is (x0, y0) in a frame of ``shape``.
         """
-        *maps, ref = self.plane_maps(*shape)
         h, w = weights.shape
+        *maps, ref = self.plane_maps(*shape, region=(y0, y0 + h, x0, x0 + w))
         sl = (slice(y0, y0 + h), slice(x0, x0 + w))
         wgt = weights if weights.dtype.kind == "f" else (weights != 0).astype(np.float64)
         m00, m10, m01, m20, m02, m11 = (float(np.einsum("ij,ij->", wgt, m[sl])) for m in maps)
@@ -318,3 +314,61 @@ def _jacobian(H: np.ndarray, p: np.ndarray, h: float = 1.0) -> np.ndarray:
         d[k] = h
         J[:, k] = (_apply(H, (p + d)[None])[0] - _apply(H, (p - d)[None])[0]) / (2 * h)
     return J
+
+
+#: the side of the tiles in which :meth:`Calibration.plane_maps` are filled: a blob's box
+#: needs a few of them, so a run's extraction maps the part of the frame its object crosses
+#: (a paper-step run: ~1/4) instead of all of it (75 ms a frame size, once per process)
+PLANE_TILE_PX = 64
+
+
+class _PlaneMaps:
+    """The six maps of :meth:`Calibration.plane_maps` for one frame size, filled tile by tile."""
+
+    def __init__(self, cal: Calibration, rows: int, cols: int):
+        self.cal, self.rows, self.cols = cal, rows, cols
+        self.maps = tuple(np.empty((rows, cols)) for _ in range(6))
+        t = PLANE_TILE_PX
+        self.done = np.zeros((-(-rows // t), -(-cols // t)), bool)
+        X, Y = self._points(rows // 2, rows // 2 + 1, cols // 2, cols // 2 + 1)
+        self.ref = (float(X[0, 0]), float(Y[0, 0]))
+
+    def _points(self, r0: int, r1: int, c0: int, c1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Σ_R mm of the pixels of rows r0..r1-1, columns c0..c1-1."""
+        v, u = np.mgrid[r0:r1, c0:c1].astype(np.float64)
+        p = self.cal.undistort(np.c_[u.ravel(), v.ravel()])
+        H = np.asarray(self.cal.homography, float)
+        # the homography element by element (the same value for a pixel in any batch)
+        pu, pv = p[:, 0], p[:, 1]
+        w = H[2, 0] * pu + H[2, 1] * pv + H[2, 2]
+        X = (H[0, 0] * pu + H[0, 1] * pv + H[0, 2]) / w
+        Y = (H[1, 0] * pu + H[1, 1] * pv + H[1, 2]) / w
+        return X.reshape(r1 - r0, c1 - c0), Y.reshape(r1 - r0, c1 - c0)
+
+    def filled(self, r0: int, r1: int, c0: int, c1: int) -> tuple:
+        t = PLANE_TILE_PX
+        r0, c0 = max(r0, 0), max(c0, 0)
+        r1, c1 = min(r1, self.rows), min(c1, self.cols)
+        if r1 > r0 and c1 > c0:
+            for i in range(r0 // t, -(-r1 // t)):
+                for j in range(c0 // t, -(-c1 // t)):
+                    if not self.done[i, j]:
+                        self._fill(i, j)
+        return (*self.maps, self.ref)
+
+    def _fill(self, i: int, j: int) -> None:
+        t, rows, cols = PLANE_TILE_PX, self.rows, self.cols
+        r0, r1, c0, c1 = i * t, min((i + 1) * t, rows), j * t, min((j + 1) * t, cols)
+        # one pixel more on each side inside the frame: numpy.gradient's central differences
+        # at the tile's edge, as over the whole frame (one-sided only at the frame's edge)
+        hr0, hr1, hc0, hc1 = max(r0 - 1, 0), min(r1 + 1, rows), max(c0 - 1, 0), min(c1 + 1, cols)
+        X, Y = self._points(hr0, hr1, hc0, hc1)
+        Xv, Xu = np.gradient(X)                 # (a frame is at least 3x3: two pixels or more)
+        Yv, Yu = np.gradient(Y)
+        sl = (slice(r0 - hr0, r1 - hr0), slice(c0 - hc0, c1 - hc0))
+        A = np.abs(Xu * Yv - Xv * Yu)[sl]
+        X, Y = X[sl] - self.ref[0], Y[sl] - self.ref[1]
+        for m, v in zip(self.maps, (A, A * X, A * Y, A * X * X, A * Y * Y, A * X * Y)):
+            m[r0:r1, c0:c1] = v
+        self.done[i, j] = True
+

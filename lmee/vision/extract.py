@@ -25,13 +25,14 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
 from lmee.runfile import RunFileError, RunReader, stamp_ns
-from lmee.vision.blob import BlobMeasurement, VisionSettings, blob_region, darkness_weights, unwrap_orientation_deg
+from lmee.vision.blob import (BlobMeasurement, VisionSettings, blob_box, blob_region, darkness_weights,
+                             unwrap_orientation_deg)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
            "choose_calibration", "CalibrationChooser",
-           "load_extract_settings", "measure_frame", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
+           "load_extract_settings", "measure_frame", "next_near", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
                 "theta_obj_deg", "area_px", "ok", "reason")
@@ -106,16 +107,25 @@ def read_pose_header(path) -> dict:
     return dict(table_info(path).get("run") or {})
 
 
-def measure_frame(img, vision: VisionSettings, calibration) -> tuple[BlobMeasurement, tuple, tuple | None]:
+def measure_frame(img, vision: VisionSettings, calibration, near=None) -> tuple[BlobMeasurement, tuple, tuple | None]:
     """One frame's pose in Σ_R, absolute (before the run's origin and unwrapping):
     (measurement, (x_mm, y_mm, theta_deg) or NaNs, (mask, x0, y0) or None). ``calibration``
-    is a :class:`Calibration` or a function of the first usable measurement returning one.
+    is a :class:`Calibration` or a function of the first usable measurement returning one;
+    ``near``: where the blob likely is (:func:`lmee.vision.blob.blob_region`; the same result
+    without it, found sooner with it: :func:`next_near` of the previous frame's).
     The one per-frame measurement of ``lmee extract``, the live view and review files."""
-    m, mask, x0, y0 = blob_region(img, vision)
+    m, mask, x0, y0 = blob_region(img, vision, near)
     if not m.ok:
         return m, (math.nan, math.nan, math.nan), None
     cal = calibration(m) if callable(calibration) else calibration
     return m, tuple(cal.plane_moments(*darkness_weights(img, mask, x0, y0), img.shape)[:3]), (mask, x0, y0)
+
+
+def next_near(measured: tuple, near=None):
+    """The ``near`` of the frame after one :func:`measure_frame` measured: its blob's box, or
+    ``near`` again when it had none."""
+    region = measured[2]
+    return blob_box(*region) if region is not None else near
 
 
 class RelativePose:
@@ -166,6 +176,7 @@ class _Frames:
         self.resumed_first = None      # a part's resume of a hold that began in an earlier part
         self.board = None
         self.t_first = None
+        self.near = None               # the last blob's box (measure_frame's hint)
 
     def feed(self, topic: str, t: int, raw: bytes, metadata: Mapping) -> None:
         reader = self.reader
@@ -178,7 +189,9 @@ class _Frames:
                 head, img = reader.image(topic, raw)
                 t_frame = stamp_ns(head, t)          # the exposure's start (v2 logs it later)
                 self.chooser.board, self.chooser.metadata = self.board, metadata     # as read so far
-                m, pose, _ = measure_frame(img, self.s.vision, self.chooser)
+                measured = measure_frame(img, self.s.vision, self.chooser, self.near)
+                self.near = next_near(measured, self.near)
+                m, pose, _ = measured
             except (ValueError, KeyError, TypeError) as exc:
                 m = _bad_frame(f"undecodable frame ({exc})")
             self.times.append(t_frame)
@@ -342,7 +355,7 @@ class PartsMeasurer:
         if rest:
             # metadata written after the calibration was decided cannot change a pose: the
             # chooser decides once, so every later frame sees the same as here
-            n_parts = min(len(rest), 4 * workers)
+            n_parts = min(len(rest), 16 * workers)      # small parts: the last one ends soon after the others
             bounds = [round(i * len(rest) / n_parts) for i in range(n_parts + 1)]
             parts = [rest[bounds[i]:bounds[i + 1]] for i in range(n_parts)]
             _WORKER.update(reader=reader, settings=frames.s, chooser=frames.chooser,
