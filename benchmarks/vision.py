@@ -34,6 +34,29 @@ def frames(n=64, seed=0):
     return out
 
 
+def run_frames(n=64, seed=0):
+    """Frames as a run has them: the marker moving a little from one to the next."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        img = np.full((480, 640), 210, np.uint8)
+        box = cv2.boxPoints(((300 + 0.7 * i, 240 - 0.4 * i), (160, 80), 0.5 * i))
+        cv2.fillPoly(img, [np.round(box * 16).astype(np.int32)], 30, lineType=cv2.LINE_AA, shift=4)
+        out.append(np.clip(img + rng.normal(0, 6, img.shape), 0, 255).astype(np.uint8))
+    return out
+
+
+def measure_in_sequence(imgs):
+    """measure_blob frame after frame as extraction, the review and the live view call it: with
+    the previous frame's blob as its ``near`` hint (the same results)."""
+    from lmee.vision.blob import blob_box, blob_region
+
+    near = None
+    for img in imgs:
+        _, mask, x0, y0 = blob_region(img, None, near)
+        near = blob_box(mask, x0, y0) or near
+
+
 def fps(fn, imgs, rounds=15):
     best = 0.0
     for _ in range(rounds):
@@ -109,7 +132,15 @@ def main():
     b = fps(full_image_moments, imgs)
     print(f"measure_blob            {a:8.0f} frames/s  (goal >= 3000)")
     print(f"full-image cv2.moments  {b:8.0f} frames/s")
-    print(f"ratio                   {a / b:8.2f} x")
+    print(f"ratio                   {a / b:8.2f} x  (goal >= 5x)")
+    seq = run_frames()
+    best = 0.0
+    for _ in range(15):
+        t0 = time.perf_counter()
+        measure_in_sequence(seq)
+        best = max(best, len(seq) / (time.perf_counter() - t0))
+    b2 = fps(full_image_moments, seq)
+    print(f"in a run's order (near the last blob) {best:8.0f} frames/s against {b2:8.0f}: {best / b2:5.2f} x")
     c, per_frame, ok = bench_extract()
     print(f"lmee extract (whole run, decode included) {c:8.0f} frames/s  (goal >= 500); "
           f"{per_frame / 1024:.0f} KiB per frame on disk, {ok} usable frames")

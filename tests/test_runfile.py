@@ -455,3 +455,45 @@ def test_chosen_frames_are_read_from_their_chunks_alone(sample, tmp_path):
     cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
     part = RunReader(cut).frames([0, 1, 7])
     assert 0 in part and np.array_equal(part[0], imgs[0]) and 7 not in part
+
+
+def test_crcs_are_zlibs_and_mcap_checks_them_with_ours(sample, tmp_path):
+    """lmee's CRC-32 (zlib-ng) is zlib's, running values too; mcap's reader and writer use it
+    once a run is read, and a flipped byte inside a chunk is still caught."""
+    import zlib
+
+    import mcap.stream_reader
+
+    from lmee.runfile.schema import crc32
+
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 7, 64, 4095, 300_001):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert crc32(data) == zlib.crc32(data) and crc32(data, 12345) == zlib.crc32(data, 12345)
+    path, _, _ = sample
+    list(RunReader(path).records())
+    assert mcap.stream_reader.zlib.crc32 is crc32 and mcap.stream_reader.zlib.compress is zlib.compress
+    r = RunReader(path)
+    ci = r.chunk_plan()[0][0]
+    raw = bytearray(path.read_bytes())
+    raw[ci.chunk_start_offset + ci.chunk_length - 100] ^= 0x40         # inside the compressed records
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(RunFileError, match="bad.mcap"):
+        list(RunReader(bad).records())
+
+
+def test_chunk_records_give_camera_frames_as_views_of_their_chunk(sample):
+    """Read by topic, a protobuf camera frame is a memoryview into its chunk (no 300 KB copy)
+    and decodes to the same image; JSON messages stay bytes."""
+    path, _, imgs = sample
+    r = RunReader(path)
+    kinds, k = set(), 0
+    for topic, _, raw, _ in r.chunk_records(r.chunk_plan()[0], topics=["/camera/image", "/hand/joint_state"]):
+        kinds.add((topic, type(raw)))
+        if topic == "/camera/image":
+            assert np.array_equal(r.image(topic, raw)[1], imgs[k])
+            k += 1
+        else:
+            json.loads(raw)
+    assert kinds == {("/camera/image", memoryview), ("/hand/joint_state", bytes)} and k == len(imgs)

@@ -192,3 +192,139 @@ def test_blob_outline_follows_the_mask_border():
     o = blob_outline(mask, 100, 200)
     assert {tuple(p) for p in o} == {(105, 210), (149, 210), (149, 229), (105, 229)}   # the corners, offset
     assert len(blob_outline(np.zeros((5, 5), np.uint8), 0, 0)) == 0
+
+
+# -- the fast paths give the same results (issue 23)
+
+def _frames_with_specks():
+    """Marker frames as a run has them, and the awkward ones: specks far from the marker, a
+    marker cut by the frame's edge, a speck on the edge, no dark pixel at all."""
+    rng = np.random.default_rng(11)
+    out = [render("rect", 320 + 9 * k, 240 - 5 * k, 160, 80, 7.0 * k, noise=3, seed=k) for k in range(6)]
+    for k in range(6):
+        img = render("rect", rng.uniform(150, 490), rng.uniform(120, 360), 150, 70, rng.uniform(-90, 90), seed=20 + k)
+        for _ in range(k):
+            cv2.circle(img, (int(rng.integers(0, 640)), int(rng.integers(0, 480))), int(rng.integers(1, 8)), 20, -1)
+        out.append(img)
+    out.append(render("rect", 25, 240, 160, 80, 10.0))               # cut by the left edge
+    edge = render("rect", 320, 240, 160, 80, 30.0)
+    edge[0:3, 600:603] = 10                                          # a speck on the top edge
+    out += [edge, np.full((480, 640), 200, np.uint8)]
+    return out
+
+
+def test_the_near_hint_never_changes_the_result():
+    """blob_region with any ``near`` (the previous blob's box, boxes elsewhere, off the frame,
+    empty) gives exactly what it gives without one; and a good hint is used (the outlines are
+    traced in the part of the frame around it)."""
+    from lmee.vision.blob import _dark_part, blob_box
+
+    rng = np.random.default_rng(3)
+    used = 0
+    for s in (VisionSettings(), VisionSettings(threshold=100), VisionSettings(reject_border=False, min_area_px=1)):
+        for img in _frames_with_specks():
+            m, mask, x0, y0 = blob_region(img, s)
+            own = blob_box(mask, x0, y0)
+            hints = [own, (-40, -40, 30, 30), (630, 470, 50, 50), (300, 200, 0, 0), (0, 0, 640, 480)]
+            hints += [tuple(int(v) for v in rng.integers(-60, 600, 4)) for _ in range(4)]
+            for near in filter(None, hints):
+                m2, mask2, x2, y2 = blob_region(img, s, near)
+                assert repr(m2) == repr(m) and (x2, y2) == (x0, y0), (s, near)
+                assert (mask is None and mask2 is None) or np.array_equal(mask, mask2)
+            if own is not None:
+                _, binary = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU) \
+                    if s.threshold == "otsu" else cv2.threshold(img, s.threshold - 1, 255, cv2.THRESH_BINARY_INV)
+                used += _dark_part(binary, own)[0].size < binary.size
+    assert used >= 10                  # the marker alone in view: traced near it
+
+
+def test_darkness_rings_from_smaller_kernels_are_the_same_pixels():
+    """disk(3) = disk(2) ⊕ cross and disk(5) = disk(3) ⊕ disk(2) ∪ four points, on masks of
+    every kind, touching the box's edges too (darkness_weights relies on both)."""
+    from lmee.vision.blob import _CROSS, _DISK5_REST, _disk
+
+    rng = np.random.default_rng(8)
+    for _ in range(400):
+        h, w = (int(v) for v in rng.integers(3, 50, 2))
+        m = (rng.random((h, w)) < rng.uniform(0.01, 0.3)).astype(np.uint8)
+        if rng.random() < 0.5:
+            m[:] = 0
+            box = cv2.boxPoints(((rng.uniform(-5, w + 5), rng.uniform(-5, h + 5)), tuple(rng.uniform(1, 40, 2)),
+                                 rng.uniform(0, 180)))
+            cv2.fillPoly(m, [np.round(box).astype(np.int32)], 1)
+        near = cv2.dilate(m, _disk(2))
+        grown = cv2.dilate(near, _CROSS)
+        assert np.array_equal(grown, cv2.dilate(m, _disk(3)))
+        assert np.array_equal(np.maximum(cv2.dilate(grown, _disk(2)), cv2.dilate(m, _DISK5_REST)), cv2.dilate(m, _disk(5)))
+
+
+def _darkness_weights_plainly(gray, mask, x0, y0, band_px=2):
+    """darkness_weights' definition, written out with the disks themselves, pixel by pixel."""
+    rows, cols = gray.shape
+    h, w = mask.shape
+    pad = band_px + 4
+    r0, c0 = max(y0 - pad, 0), max(x0 - pad, 0)
+    r1, c1 = min(y0 + h + pad, rows), min(x0 + w + pad, cols)
+    sub = gray[r0:r1, c0:c1].astype(np.float64)
+    m = np.zeros(sub.shape, np.uint8)
+    m[y0 - r0:y0 - r0 + h, x0 - c0:x0 - c0 + w] = mask != 0
+    disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))   # noqa: E731
+    near = cv2.dilate(m, disk(band_px))
+    ring = cv2.dilate(m, disk(pad - 1)) - cv2.dilate(m, disk(band_px + 1))
+    inner = cv2.erode(m, disk(band_px))
+    ring_v, inner_v = sub[ring != 0], sub[inner != 0]
+    hi = float(np.median(ring_v[:: max(1, ring_v.size // 2000)]))
+    lo = float(np.median(inner_v[:: max(1, inner_v.size // 2000)]))
+    return (hi - sub) * (near * (1.0 / (hi - lo))), c0, r0
+
+
+def test_darkness_weights_are_their_definition_to_the_bit():
+    for img in _frames_with_specks()[:12]:
+        m, mask, x0, y0 = blob_region(img)
+        if mask is None:
+            continue
+        got, gx, gy = darkness_weights(img, mask, x0, y0)
+        want, wx, wy = _darkness_weights_plainly(img, mask, x0, y0)
+        assert (gx, gy) == (wx, wy) and np.array_equal(got, want)
+
+
+def _distorted_calibration():
+    from lmee.vision.calibration import Calibration
+
+    K = ((400.0, 0.0, 70.0), (0.0, 410.0, 60.0), (0.0, 0.0, 1.0))
+    H = ((0.21, 0.03, -12.0), (0.02, -0.2, 9.0), (1e-5, 2e-5, 1.0))       # a tilted plane: perspective
+    return Calibration(method="test", homography=H, camera_matrix=K, dist_coeffs=(-0.2, 0.05, 0.001, -0.002, 0.0))
+
+
+def test_plane_maps_filled_in_tiles_are_the_whole_frames_maps():
+    """Tiles filled in any order, or only those a region needs, hold the maps computed for the
+    whole frame at once (here, from the definition: undistorted pixels through the homography,
+    areas from numpy.gradient), on a frame whose sides are not multiples of the tile."""
+    from lmee.vision.calibration import PLANE_TILE_PX
+
+    rows, cols = 2 * PLANE_TILE_PX + 3, PLANE_TILE_PX + 69
+    cal = _distorted_calibration()
+    v, u = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    p = cal.undistort(np.c_[u.ravel(), v.ravel()])
+    H = np.asarray(cal.homography)
+    q = np.c_[p, np.ones(len(p))] @ H.T
+    X, Y = (q[:, 0] / q[:, 2]).reshape(rows, cols), (q[:, 1] / q[:, 2]).reshape(rows, cols)
+    Xv, Xu = np.gradient(X)
+    Yv, Yu = np.gradient(Y)
+    A = np.abs(Xu * Yv - Xv * Yu)
+    ref = X[rows // 2, cols // 2], Y[rows // 2, cols // 2]
+    X, Y = X - ref[0], Y - ref[1]
+    want = (A, A * X, A * Y, A * X * X, A * Y * Y, A * X * Y)
+    whole = cal.plane_maps(rows, cols)
+    for got, w in zip(whole, want):
+        assert np.allclose(got, w, rtol=1e-11, atol=1e-12 * np.abs(w).max())
+    assert whole[6] == pytest.approx(ref, abs=1e-12)
+    # tile by tile in a shuffled order, and a region only: the same doubles as all at once
+    cal2, cal3 = _distorted_calibration(), _distorted_calibration()
+    rng = np.random.default_rng(1)
+    for r0, c0 in rng.permutation([(r, c) for r in range(0, rows, 40) for c in range(0, cols, 40)]):
+        cal2.plane_maps(rows, cols, region=(r0, r0 + 40, c0, c0 + 40))
+    part = cal3.plane_maps(rows, cols, region=(70, 100, 10, 60))
+    assert cal3._maps[(rows, cols)].done.sum() < cal3._maps[(rows, cols)].done.size
+    for a, b, c in zip(whole[:6], cal2.plane_maps(rows, cols)[:6], part[:6]):
+        assert np.array_equal(a, b) and np.array_equal(a[70:100, 10:60], c[70:100, 10:60])

@@ -128,16 +128,26 @@ class RunReader:
 
     def expected_counts(self) -> dict[str, int] | None:
         """Messages per topic from the summary of a finished file, else None (cheap)."""
-        from mcap.reader import SeekingReader
         try:
-            with open(self.path, "rb") as f:
-                summary = SeekingReader(f, record_size_limit=max(self.size, 1024)).get_summary()
+            summary = self._summary()
         except _READ_ERRORS:
             return None
         if summary is None or summary.statistics is None:
             return None
         counts = summary.statistics.channel_message_counts
         return {summary.channels[cid].topic: n for cid, n in counts.items() if cid in summary.channels}
+
+    def _summary(self):
+        """The file's summary section (mcap's ``Summary``; None without one), read once for
+        the file as it is now (its size and modification time)."""
+        from mcap.reader import SeekingReader
+
+        st = os.stat(self.path)
+        key = (st.st_size, st.st_mtime_ns)
+        if getattr(self, "_summary_of", (None,))[0] != key:
+            with open(self.path, "rb") as f:
+                self._summary_of = (key, SeekingReader(f, record_size_limit=max(st.st_size, 1024)).get_summary())
+        return self._summary_of[1]
 
     def _scan(self, prefetch: bool = True) -> Iterator[object]:
         """Every complete MCAP record in file order. A cut or damaged tail ends the scan,
@@ -241,12 +251,11 @@ class RunReader:
         summary or chunk index (an unfinished file: read it with :meth:`records`). Fills
         the channels, schemas and metadata from the summary (and refuses a newer format)."""
         from mcap.data_stream import ReadDataStream
-        from mcap.reader import SeekingReader
         from mcap.records import Metadata
 
         try:
+            summary = self._summary()
             with open(self.path, "rb") as f:
-                summary = SeekingReader(f, record_size_limit=max(self.size, 1024)).get_summary()
                 if summary is None or not summary.chunk_indexes or not _summary_intact(f, self.size):
                     return None                        # (a damaged summary: the linear scan decides)
                 metadata = []

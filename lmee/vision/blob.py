@@ -262,9 +262,10 @@ def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_
     lo = _median(inner_v[:: max(1, inner_v.size // 2000)].astype(np.float64))
     if hi - lo < 1.0:
         return m.astype(np.float64), c0, r0
-    sub = grey.astype(np.float64)
-    np.subtract(hi, sub, out=sub)                      # (hi − sub) · near / (hi − lo), in place
-    sub *= near * (1.0 / (hi - lo))
+    # (hi − grey) · near / (hi − lo), by a table of the 256 grey levels' (hi − g) / (hi − lo)
+    # (the same doubles as computed pixel by pixel)
+    sub = cv2.LUT(grey, (hi - np.arange(256, dtype=np.float64)) * (1.0 / (hi - lo)))
+    sub *= near
     return sub, c0, r0
 
 
