@@ -3,7 +3,7 @@ with base64), at the same content, side by side in one run.
 
 A run recorded now (v3) is rewritten as v2 — every record the same, the camera messages
 re-encoded as v2 wrote them (``lmee.runfile.image_json``, the JSON schema) — and both are
-measured: file size, whole-run extraction (frames/s, decode included; best of 3), and the
+measured: file size, whole-run extraction (frames/s, decode included; best of 5), and the
 peak memory of ``lmee extract`` in a fresh process. The run: ``--run FILE`` (any v3 run,
 e.g. results/paper/runs/*.mcap once recorded by this lmee), else one recorded here on the
 simulated rig (4.8 deg, 0.5 deg basic motions, a frame per motion, camera noise on).
@@ -70,11 +70,15 @@ def as_v2(src: Path, dst: Path) -> None:
         w.finish()
 
 
+#: extraction timings: the best of this many (both sides; the machine is noisy)
+ROUNDS = 5
+
+
 def extract_fps(path: Path, workers: int = 1) -> tuple[float, object]:
     from lmee.vision.extract import extract_poses
 
     best, res = 0.0, None
-    for _ in range(3):
+    for _ in range(ROUNDS):
         t0 = time.perf_counter()
         res = extract_poses(path, workers=workers)
         best = max(best, res.frames / (time.perf_counter() - t0))
@@ -87,7 +91,7 @@ FILING_DAY = "c7f6fd9"
 
 def filing_day_fps(v2: Path, rev: str = FILING_DAY) -> float | None:
     """Frames/s of ``lmee extract`` as it was at ``rev`` (one process, as it then was), on the
-    v2 file, best of 3 in a fresh process: the code taken from git (``git archive``) into a
+    v2 file, best of 5 in a fresh process: the code taken from git (``git archive``) into a
     temporary directory. None without the repository's history."""
     with tempfile.TemporaryDirectory() as d:
         arch = subprocess.run(["git", "-C", str(REPO), "archive", rev, "lmee"], capture_output=True)
@@ -96,7 +100,7 @@ def filing_day_fps(v2: Path, rev: str = FILING_DAY) -> float | None:
         subprocess.run(["tar", "-x", "-C", d], input=arch.stdout, check=True)
         code = ("import sys, time, cv2; cv2.setNumThreads(1); sys.path.insert(0, sys.argv[1]);"
                 "from lmee.vision.extract import extract_poses; best = 0.0\n"
-                "for _ in range(3):\n t0 = time.perf_counter(); r = extract_poses(sys.argv[2]);"
+                f"for _ in range({ROUNDS}):\n t0 = time.perf_counter(); r = extract_poses(sys.argv[2]);"
                 " best = max(best, r.frames / (time.perf_counter() - t0))\n"
                 "import lmee; assert lmee.__file__.startswith(sys.argv[1]), lmee.__file__\nprint(best)")
         p = subprocess.run([sys.executable, "-c", code, d, str(v2)], capture_output=True, text=True, timeout=600,
@@ -154,11 +158,12 @@ def main(argv=None):
 
 
 def size_bound(v3: Path, v2_bytes: int, every: int = 30) -> None:
-    """How small the run's frames can get: their order-0 entropy (what a byte-wise coder such
-    as zstd on RawImage pixels can reach at best: the sensor noise is independent from pixel
-    to pixel), against lossless PNG and WebP (foxglove.CompressedImage's formats) with their
-    decode time, on every ``every``-th frame; and the whole file if its frames were so coded,
-    the other topics as zstd compresses them."""
+    """How small the run's frames can get: their order-0 entropy (what a coder of bytes one
+    by one, such as zstd on RawImage pixels, can reach at best), against lossless PNG and WebP
+    (foxglove.CompressedImage's formats), which predict each pixel from its neighbours and so
+    go below it (the background's slow shading is removed; the sensor noise stays), with
+    their decode time, on every ``every``-th frame; and the whole file if its frames were so
+    coded, the other topics as zstd compresses them."""
     import cv2
     import numpy as np
     import zstandard
@@ -183,6 +188,8 @@ def size_bound(v3: Path, v2_bytes: int, every: int = 30) -> None:
         bits.append(float(-(p * np.log2(p)).sum()))
     rows = [("order-0 entropy (byte-wise bound)", np.mean(bits) * imgs[0].size / 8, None)]
     for name, ext, params in (("PNG (OpenCV's default)", ".png", []),
+                              ("PNG, Huffman coding only", ".png", [cv2.IMWRITE_PNG_STRATEGY,
+                                                                    cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]),
                               ("WebP lossless", ".webp", [cv2.IMWRITE_WEBP_QUALITY, 101])):
         enc = [cv2.imencode(ext, im, params)[1] for im in imgs]
         t0 = time.perf_counter()

@@ -275,6 +275,11 @@ class RunReader:
         st.complete = True
         return sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset), metadata
 
+    def channel_id(self, topic: str) -> int | None:
+        """The id of ``topic``'s channel as read so far (None: not seen)."""
+        ch = self._state.by_topic.get(topic)
+        return None if ch is None else ch.id
+
     def metadata_before(self, plan, offset: int) -> dict:
         """The run's metadata records as a linear scan has read them at ``offset``."""
         return {m.name: _decode_metadata(m.metadata) for off, m in plan[1] if off < offset}

@@ -258,8 +258,8 @@ def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_
         return m.astype(np.float64), c0, r0
     # medians of (at most ~2000) samples: robust to a stray speck, cheap
     ring_v, inner_v = grey[ring != 0], grey[inner != 0]
-    hi = _median(ring_v[:: max(1, ring_v.size // 2000)].astype(np.float64))
-    lo = _median(inner_v[:: max(1, inner_v.size // 2000)].astype(np.float64))
+    hi = _median(ring_v[:: max(1, ring_v.size // 2000)])
+    lo = _median(inner_v[:: max(1, inner_v.size // 2000)])
     if hi - lo < 1.0:
         return m.astype(np.float64), c0, r0
     # (hi − grey) · near / (hi − lo), by a table of the 256 grey levels' (hi − g) / (hi − lo)
@@ -270,14 +270,14 @@ def darkness_weights(gray: np.ndarray, mask: np.ndarray, x0: int, y0: int, band_
 
 
 def _median(v: np.ndarray) -> float:
-    """numpy.median of a non-empty 1-D float array without NaN (the same value: the middle
-    element, or the mean of the two middle ones), from one partition."""
+    """numpy.median of a non-empty 1-D array of grey levels (or floats without NaN), as a
+    float: the middle element, or the mean of the two middle ones, from one partition."""
     n = v.size
     k = n // 2
     if n % 2:
         return float(np.partition(v, k)[k])
     p = np.partition(v, (k - 1, k))
-    return float((p[k - 1] + p[k]) / 2.0)
+    return (float(p[k - 1]) + float(p[k])) / 2.0
 
 
 _DISKS: dict[int, np.ndarray] = {}

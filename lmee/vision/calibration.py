@@ -156,10 +156,12 @@ class Calibration:
         pixel is (x0, y0) in a frame of ``shape``.
         """
         h, w = weights.shape
-        *maps, ref = self.plane_maps(*shape, region=(y0, y0 + h, x0, x0 + w))
-        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        self.plane_maps(*shape, region=(y0, y0 + h, x0, x0 + w))
+        maps = self._maps[(int(shape[0]), int(shape[1]))]
         wgt = weights if weights.dtype.kind == "f" else (weights != 0).astype(np.float64)
-        m00, m10, m01, m20, m02, m11 = (float(np.einsum("ij,ij->", wgt, m[sl])) for m in maps)
+        sums = np.einsum("ij,kij->k", wgt, maps.stack[:, y0:y0 + h, x0:x0 + w])   # the six in one pass
+        m00, m10, m01, m20, m02, m11 = (float(v) for v in sums)
+        ref = maps.ref
         if m00 <= 0:
             return math.nan, math.nan, math.nan, 0.0
         xc, yc = m10 / m00, m01 / m00
@@ -327,7 +329,8 @@ class _PlaneMaps:
 
     def __init__(self, cal: Calibration, rows: int, cols: int):
         self.cal, self.rows, self.cols = cal, rows, cols
-        self.maps = tuple(np.empty((rows, cols)) for _ in range(6))
+        self.stack = np.empty((6, rows, cols))                # A, A·X, A·Y, A·X², A·Y², A·X·Y
+        self.maps = tuple(self.stack)
         t = PLANE_TILE_PX
         self.done = np.zeros((-(-rows // t), -(-cols // t)), bool)
         X, Y = self._points(rows // 2, rows // 2 + 1, cols // 2, cols // 2 + 1)
@@ -349,9 +352,10 @@ class _PlaneMaps:
         t = PLANE_TILE_PX
         r0, c0 = max(r0, 0), max(c0, 0)
         r1, c1 = min(r1, self.rows), min(c1, self.cols)
-        if r1 > r0 and c1 > c0:
-            for i in range(r0 // t, -(-r1 // t)):
-                for j in range(c0 // t, -(-c1 // t)):
+        rows, cols = slice(r0 // t, -(-r1 // t)), slice(c0 // t, -(-c1 // t))
+        if r1 > r0 and c1 > c0 and not self.done[rows, cols].all():
+            for i in range(rows.start, rows.stop):
+                for j in range(cols.start, cols.stop):
                     if not self.done[i, j]:
                         self._fill(i, j)
         return (*self.maps, self.ref)

@@ -344,6 +344,8 @@ class PartsMeasurer:
 
         chunks, _ = plan
         k = 0
+        if frames.chooser.calibration is None and chunks:
+            frames.chooser.calibration = decided_by_record(frames.s, reader, plan)
         while k < len(chunks) and frames.chooser.calibration is None:
             md = reader.metadata_before(plan, chunks[k].chunk_start_offset)
             for topic, t, raw, _ in reader.chunk_records([chunks[k]]):
@@ -435,6 +437,27 @@ def choose_calibration(s: ExtractSettings, metadata: Mapping, board, first_ok: B
     log.warning("%s: calibrating from the marker size (%g x %g mm): scale only, no tilt or distortion",
                 path, s.marker.width_mm, s.marker.height_mm)
     return calibrate_from_marker(first.area_px, s.marker)
+
+
+def decided_by_record(s: ExtractSettings, reader: RunReader, plan) -> Calibration | None:
+    """The calibration :func:`choose_calibration` picks at any frame of a finished file, when
+    no frame can change it: the run's one ``calibration`` record, written before the chunk
+    of its first frame, and ``calibration.source`` auto or record (the case of every run a rig records).
+    None otherwise (then the first usable frame decides)."""
+    records = [(off, m) for off, m in plan[1] if m.name == "calibration"]
+    camera = reader.channel_id("/camera/image")
+    first = next((c for c in plan[0] if camera in c.message_index_offsets), None)
+    if s.calibration.source not in ("auto", "record") or len(records) != 1 or first is None:
+        return None
+    if records[0][0] >= first.chunk_start_offset:       # a frame before it is measured without it
+        return None
+    rec = reader.metadata_before(plan, first.chunk_start_offset).get("calibration")
+    if not (rec and "homography" in rec):
+        return None
+    try:
+        return Calibration.from_record(rec)
+    except CalibrationError:
+        return None                               # (choose_calibration warns, or raises, at a frame)
 
 
 class CalibrationChooser:
