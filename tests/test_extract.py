@@ -203,3 +203,34 @@ def test_the_default_workers_are_the_cores_this_process_may_use():
         assert build_parser().parse_args(["extract", "r.mcap", "-o", "p.csv"]).workers == 1
     finally:
         os.sched_setaffinity(0, before)
+
+
+def test_a_calibration_record_before_the_first_frame_decides_before_any_frame(tmp_path, monkeypatch):
+    """decided_by_record: the workers need no frame measured first when the run's one
+    calibration record comes before its first frame (its choice is the one a frame would
+    make: the same table as one process); a record after it, or a second one, is left to
+    the frames, as a linear scan does; so is calibration.source=checkerboard."""
+    import lmee.vision.extract as ex
+
+    monkeypatch.setattr(ex, "PARALLEL_MIN_FRAMES", 1)
+    cal = calibrate_checkerboard(render_checkerboard(PinholeCamera(), 9, 7, 8.0))
+    path = write_synthetic_run(tmp_path / "rec.mcap", synthetic_poses(12), board=None, chunk_size=64 * 1024,
+                               metadata={"calibration": cal.to_record()})
+    r = ex.RunReader(path)
+    plan = r.chunk_plan()
+    got = ex.decided_by_record(ex.ExtractSettings(), r, plan)
+    assert got is not None and got.homography == cal.homography
+    assert ex.decided_by_record(settings_from_mapping({"calibration": {"source": "checkerboard"}}), r, plan) is None
+    measured = []
+    real = ex.measure_frame
+    monkeypatch.setattr(ex, "measure_frame", lambda *a, **k: measured.append(1) or real(*a, **k))
+    two = extract_poses(path, workers=2)
+    assert not measured                          # every frame measured in the workers, none first here
+    monkeypatch.setattr(ex, "measure_frame", real)
+    assert two.table.equals(extract_poses(path).table)
+    first = next(c for c in plan[0] if r.channel_id("/camera/image") in c.message_index_offsets)
+    rec = next(m for _, m in plan[1] if m.name == "calibration")
+    again = plan[1] + [(first.chunk_start_offset + 1, rec)]                 # a second record, later
+    assert ex.decided_by_record(ex.ExtractSettings(), r, (plan[0], again)) is None
+    moved = [(first.chunk_start_offset + 1 if m.name == "calibration" else o, m) for o, m in plan[1]]
+    assert ex.decided_by_record(ex.ExtractSettings(), r, (plan[0], moved)) is None          # after the first frame
