@@ -275,6 +275,36 @@ class RunReader:
         st.complete = True
         return sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset), metadata
 
+    def chunks_ahead(self, chunks, topics: Iterable[str] | None = None, ahead: int = 4):
+        """Per chunk of ``chunks`` (from :meth:`chunk_plan`), in order: ``(ChunkIndex, list of
+        its records as chunk_records gives them)``, read up to ``ahead`` chunks ahead in a thread:
+        decompression and CRCs release the GIL, so on two cores they overlap the caller's work."""
+        def read():
+            for ci in chunks:
+                yield ci, list(self.chunk_records([ci], topics=topics))
+
+        return _prefetched(read(), depth=ahead)
+
+    def metadata_walk(self, plan):
+        """A function of an offset (increasing from call to call) giving the run's metadata
+        records as a linear scan has read them there — :meth:`metadata_before`, each record
+        decoded once, the same dict while nothing new comes."""
+        records = iter(plan[1])
+        pending = next(records, None)
+        seen: dict = {}
+
+        def at(offset: int) -> dict:
+            nonlocal pending, seen
+            changed = False
+            while pending is not None and pending[0] < offset:
+                if not changed:
+                    seen, changed = dict(seen), True
+                seen[pending[1].name] = _decode_metadata(pending[1].metadata)
+                pending = next(records, None)
+            return seen
+
+        return at
+
     def channel_id(self, topic: str) -> int | None:
         """The id of ``topic``'s channel as read so far (None: not seen)."""
         ch = self._state.by_topic.get(topic)

@@ -277,15 +277,23 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     total = expected.get("/camera/image")
     chooser = CalibrationChooser(s, where=str(path))
     frames = _Frames(reader, s, chooser)
-    plan = reader.chunk_plan() if workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES else None
-    if plan is None:
+    plan = reader.chunk_plan()
+    if plan is None:                        # unfinished: the linear scan (every complete chunk)
         for topic, t, raw, _ in reader.records():
             n = len(frames.blobs)
             frames.feed(topic, t, raw, reader.metadata)
             if progress is not None and len(frames.blobs) > n:
                 progress(len(frames.blobs), total)
-    else:
+    elif workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES:
         _extract_in_parts(reader, plan, frames, workers, progress, total)
+    else:                                   # finished: its chunks, extraction's topics only
+        metadata_at = reader.metadata_walk(plan)
+        for ci, records in reader.chunks_ahead(plan[0], topics=_TOPICS):
+            md, n = metadata_at(ci.chunk_start_offset), len(frames.blobs)
+            for topic, t, raw, _ in records:
+                frames.feed(topic, t, raw, md)
+            if progress is not None and len(frames.blobs) > n:
+                progress(len(frames.blobs), total)
     times, blobs, poses = frames.times, frames.blobs, frames.poses
     joint_t, joint_r, joint_l = frames.joint_t, frames.joint_r, frames.joint_l
     ev_t, ev_op, ev_cycle, held = frames.ev_t, frames.ev_op, frames.ev_cycle, frames.held
