@@ -497,3 +497,31 @@ def test_chunk_records_give_camera_frames_as_views_of_their_chunk(sample):
         else:
             json.loads(raw)
     assert kinds == {("/camera/image", memoryview), ("/hand/joint_state", bytes)} and k == len(imgs)
+
+
+def test_chunks_ahead_and_metadata_walk_read_as_chunk_records_and_a_scan_do(sample, tmp_path):
+    """RunReader.chunks_ahead gives each chunk's records as chunk_records does (read in a
+    thread; a damaged chunk raises RunFileError in the caller), metadata_walk the metadata
+    a linear scan has read at each chunk (metadata_before)."""
+    path, _, _ = sample
+    r = RunReader(path)
+    plan = r.chunk_plan()
+    at = r.metadata_walk(plan)
+    topics = ["/camera/image", "/hand/joint_state", "/rig/event"]
+    n = 0
+    for ci, records in r.chunks_ahead(plan[0], topics=topics):
+        assert ci is plan[0][n]
+        want = list(r.chunk_records([ci], topics=topics))
+        assert [(t, lt, bytes(raw)) for t, lt, raw, _ in records] == [(t, lt, bytes(raw)) for t, lt, raw, _ in want]
+        assert at(ci.chunk_start_offset) == r.metadata_before(plan, ci.chunk_start_offset)
+        n += 1
+    assert n == len(plan[0])
+    raw = bytearray(path.read_bytes())
+    last = plan[0][-1]
+    raw[last.chunk_start_offset + last.chunk_length - 50] ^= 0x10
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    rb = RunReader(bad)
+    with pytest.raises(RunFileError, match="bad.mcap: corrupt chunk"):
+        for _ in rb.chunks_ahead(rb.chunk_plan()[0], topics=topics):
+            pass
