@@ -6,7 +6,10 @@ orientation of its major axis come from the zeroth, first and second-order momen
 the binary image: θ = ½·atan2(2μ11, μ20 − μ02).
 
 Speed: the moments are taken over the component's bounding box only (found from its
-outer contour), not over the whole frame.
+outer contour), not over the whole frame; given where the blob was (``near``, the previous
+frame's box), the outlines are traced around it once every dark pixel is counted there —
+Otsu's threshold over the whole frame stays the one full-frame pass. The same results with
+or without (tested).
 
 Image conventions: columns to the right (x), rows down (y); ``theta_deg`` is measured
 counter-clockwise *as seen on screen* from the image's x axis, in (−90, 90].
