@@ -10,9 +10,11 @@ from pathlib import Path
 from typing import Iterable
 
 import numpy as np
-# CRC-32 (zlib's polynomial, as MCAP's CRCs) by zlib-ng's SIMD code: the same value for the
-# same bytes, ~10x zlib's speed (11 against 111 us a 300 KB frame; benchmarks/runfile.py)
-from zlib_ng.zlib_ng import crc32
+try:  # CRC-32 (zlib's polynomial, as MCAP's CRCs) by zlib-ng's SIMD code: the same value for
+    # the same bytes, ~10x zlib's speed (11 against 111 us a 300 KB frame)
+    from zlib_ng.zlib_ng import crc32
+except ImportError:  # pragma: no cover
+    from zlib import crc32
 
 from lmee.errors import InputError
 
