@@ -100,9 +100,10 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from lmee.vision.extract import extract_poses, load_extract_settings
+    from lmee.vision.extract import extract_poses, load_extract_settings, opencv_one_thread
     from lmee.model.params import parse_overrides
 
+    opencv_one_thread()
     settings = load_extract_settings(args.config, parse_overrides(args.set))
     out = Path(args.output)
     if out.parent and not out.parent.exists():

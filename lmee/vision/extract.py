@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
            "choose_calibration", "CalibrationChooser",
-           "load_extract_settings", "measure_frame", "next_near", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
+           "load_extract_settings", "measure_frame", "next_near", "opencv_one_thread", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
                 "theta_obj_deg", "area_px", "ok", "reason")
@@ -256,6 +256,16 @@ def _extract_part(chunks) -> dict:
     for topic, t, raw, _ in w["reader"].chunk_records(chunks, topics=_TOPICS):
         frames.feed(topic, t, raw, w["metadata"])
     return frames.part()
+
+
+def opencv_one_thread() -> None:
+    """OpenCV without its own thread pool, for a process that extracts: its parallelism is
+    the workers (one per core) and the reading thread, and OpenCV's threads beside them only
+    compete (3–5 % slower measured on 2 cores). Call it at the process's start, before any
+    fork (reconfiguring OpenCV's pool in a forked child hangs)."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def extract_poses(path, settings: ExtractSettings | None = None,
