@@ -126,8 +126,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, help="a v3 run file (default: record one on the simulated rig)")
     a = ap.parse_args(argv)
-    import cv2
-    cv2.setNumThreads(1)
+    from lmee.vision.extract import settle_process
+    settle_process()                 # as `lmee extract` sets itself up (one OpenCV thread)
     with tempfile.TemporaryDirectory() as d:
         v3 = a.run or record(Path(d) / "v3.mcap")
         v2 = Path(d) / "v2.mcap"

@@ -100,10 +100,10 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from lmee.vision.extract import extract_poses, load_extract_settings, opencv_one_thread
+    from lmee.vision.extract import extract_poses, load_extract_settings, settle_process
     from lmee.model.params import parse_overrides
 
-    opencv_one_thread()
+    settle_process()
     settings = load_extract_settings(args.config, parse_overrides(args.set))
     out = Path(args.output)
     if out.parent and not out.parent.exists():
@@ -198,7 +198,8 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
     out = Path(args.output) if args.output else Path(args.run).with_suffix(".review.mcap")
     from lmee.model.params import parse_overrides
-    from lmee.vision.extract import load_extract_settings
+    from lmee.vision.extract import load_extract_settings, settle_process
+    settle_process()
     settings = load_extract_settings(args.config, parse_overrides(args.set))   # as `lmee extract` measures
     res = review_run(args.run, out, every=args.every, progress=progress_printer(f"review {Path(args.run).name}"),
                      settings=settings)

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ExtractSettings", "ExtractResult", "POSE_COLUMNS", "extract_poses", "settings_from_mapping",
            "choose_calibration", "CalibrationChooser",
-           "load_extract_settings", "measure_frame", "next_near", "opencv_one_thread", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
+           "load_extract_settings", "measure_frame", "next_near", "settle_process", "PartsMeasurer", "RelativePose", "write_poses", "read_pose_header"]
 
 POSE_COLUMNS = ("t_s", "frame", "op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm",
                 "theta_obj_deg", "area_px", "ok", "reason")
@@ -258,11 +258,12 @@ def _extract_part(chunks) -> dict:
     return frames.part()
 
 
-def opencv_one_thread() -> None:
-    """OpenCV without its own thread pool, for a process that extracts: its parallelism is
-    the workers (one per core) and the reading thread, and OpenCV's threads beside them only
-    compete (3–5 % slower measured on 2 cores). Call it at the process's start, before any
-    fork (reconfiguring OpenCV's pool in a forked child hangs)."""
+def settle_process() -> None:
+    """Set up a process that extracts or reviews runs, at its start and before any fork
+    (``lmee extract``, ``lmee review``, the workflow's extract jobs): OpenCV without its own
+    thread pool. The parallelism is the workers (one per core) and the reading thread;
+    OpenCV's threads beside them only compete (2–5 % slower measured on two cores).
+    Reconfiguring OpenCV's pool in a forked child hangs: hence before any fork."""
     import cv2
 
     cv2.setNumThreads(1)

@@ -2,11 +2,11 @@
 import _source_tree  # noqa: F401  (first: lmee from this source tree)
 import logging
 
-from lmee.vision.extract import extract_poses, opencv_one_thread, settings_from_mapping, write_poses
+from lmee.vision.extract import extract_poses, settle_process, settings_from_mapping, write_poses
 from lmee.workflow import script_setup
 
 PROV = script_setup(snakemake)
-opencv_one_thread()
+settle_process()
 p = snakemake.params
 settings = settings_from_mapping({"vision": dict(p.vision), "marker": dict(p.marker),
                                   "calibration": dict(p.calibration)}, where="config")
