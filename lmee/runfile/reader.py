@@ -449,6 +449,8 @@ def _message_index(f, offset: int, channel_id: int) -> list[tuple[int, int]]:
     op, length, cid, n = struct.unpack("<BQHI", head)
     if op != 0x07 or cid != channel_id or n % 16 or n != length - 6:
         raise ValueError(f"no message index of channel {channel_id} at offset {offset}")
+    if offset + 15 + n > os.fstat(f.fileno()).st_size:          # (a damaged length: read no more)
+        raise ValueError(f"message index at offset {offset} runs past the end of the file")
     body = f.read(n)
     if len(body) != n:
         raise ValueError(f"message index at offset {offset} runs past the end of the file")
