@@ -293,7 +293,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
     lock = riglock.rig_lock_path(riglock.rig_identity(rig_config.raw))
     with contextlib.ExitStack() as stack:
         stack.enter_context(riglock.hold(lock, f"lmee rig run {Path(output).name}"))
-        stack.enter_context(_sigterm_aborts())
+        stack.enter_context(_sigterm_aborts(runner))
         live = None
         if os.environ.get(LIVE_ENV):        # the queue worker's --live: each run serves the view in turn
             from hardware.live import LiveView, parse_address
@@ -378,7 +378,7 @@ def home_rig(rig_config: RigConfig, output, runner=None, checks=()) -> HomingSum
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         stack.enter_context(riglock.hold(lock, f"lmee rig home {Path(output).name}"))
-        stack.enter_context(_sigterm_aborts())
+        stack.enter_context(_sigterm_aborts(runner))
         with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer:
             with open_rig(rig_config, recorder=runner.recorder, hand_only=True) as rig:
                 state = runner.run(rig, plan, meta, subscribers=[RunFileRecorder(writer)],
@@ -391,9 +391,13 @@ def home_rig(rig_config: RigConfig, output, runner=None, checks=()) -> HomingSum
 
 
 @contextlib.contextmanager
-def _sigterm_aborts():
+def _sigterm_aborts(runner):
     """SIGTERM (the queue's abort, a service stop) raises RunAborted in the main thread, so the
-    runner stops and disables the hand and the partial run is kept."""
+    runner stops and disables the hand and the partial run is kept. It also tells ``runner``
+    (:meth:`~hardware.runner.Runner.stop_from_signal`): the exception may land inside code that
+    catches every Exception (a subscriber the runner drops when it fails, a recorder call on
+    the bus), and then the run ends at its next step all the same — before, the abort was lost
+    and the run went on to its end (seen under load: the queue's abort test)."""
     import signal
     import threading
 
@@ -405,6 +409,7 @@ def _sigterm_aborts():
 
     def handler(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)      # once: the cleanup is not interrupted again
+        runner.stop_from_signal("terminated (SIGTERM)")
         raise RunAborted("terminated (SIGTERM)")
 
     old = signal.signal(signal.SIGTERM, handler)

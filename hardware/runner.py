@@ -208,6 +208,7 @@ class Runner:
         self._calling: dict[int, threading.RLock] = {}      # id(subscriber) -> its call lock
         self._stop = threading.Event()
         self._stop_reason = ""
+        self._signalled = ""            # stop_from_signal's reason (a plain attribute: no lock)
         self._critical_error: BaseException | None = None
         self._running = False
         self._subs: list = []                               # this run's subscribers (runner's + run's)
@@ -279,6 +280,18 @@ class Runner:
         request made between runs ends the next one at its first step."""
         self._stop_reason = reason
         self._stop.set()
+
+    def stop_from_signal(self, reason: str) -> None:
+        """:meth:`request_stop` for a signal handler: it sets one attribute and takes no lock
+        (the handler runs in the main thread between two bytecodes, maybe inside a lock the
+        runner holds); the process ends, so it is not cleared between runs."""
+        self._signalled = reason
+
+    def _stop_requested(self) -> str | None:
+        """Why the run must end at this step (a stop request or a signal), or None."""
+        if self._signalled:
+            return self._signalled
+        return self._stop_reason if self._stop.is_set() else None
 
     # -- execution
     def run(self, rig, plan: Plan, metadata: dict | None = None, subscribers: Iterable[Callable] = (),
@@ -397,8 +410,8 @@ class Runner:
                    homed_before=",".join(f for f, ok in before.items() if ok) or "none")
 
         def stopped():
-            if self._stop.is_set():
-                raise RunAborted(self._stop_reason)
+            if (why := self._stop_requested()) is not None:
+                raise RunAborted(why)
             return False
 
         a = time.perf_counter()
@@ -470,8 +483,8 @@ class Runner:
         timings = self._timings
         held_since = clear_since = None
         while True:
-            if self._stop.is_set():
-                raise RunAborted(self._stop_reason)
+            if (why := self._stop_requested()) is not None:
+                raise RunAborted(why)
             reasons = [tripped] if tripped else []
             tripped = None
             for check in self._checks:

@@ -130,6 +130,32 @@ def test_stop_request_ends_the_run_between_moves(tmp_path):
     assert len(commands) == 20                         # no command after the request
 
 
+def test_a_sigterm_caught_by_a_subscriber_still_ends_the_run_at_the_next_step(tmp_path):
+    """SIGTERM raises RunAborted wherever the main thread is; code there that catches every
+    Exception (here a subscriber, as the live view's publishing does) cannot lose the abort:
+    the run ends at the next step, the hand disabled, the partial run kept as failed."""
+    import signal
+
+    caught = []
+
+    def swallows(doc):
+        if doc.kind == "progress" and doc.data["done"] == 20:
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)        # the queue's abort, delivered here
+                for _ in range(1000):                       # the handler runs between bytecodes
+                    pass
+            except Exception as exc:                        # noqa: BLE001 — what broad handlers do
+                caught.append(exc)
+
+    swallows.synchronous = True
+    with pytest.raises(RunAborted, match="SIGTERM"):
+        run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, subscribers=[swallows])
+    assert caught and isinstance(caught[0], RunAborted)
+    assert not (tmp_path / "r.mcap").exists()
+    commands = list(RunReader(tmp_path / "r.failed.mcap").messages(["/hand/joint_command"]))
+    assert 20 <= len(commands) <= 21                     # the step after the signal, no further
+
+
 def test_hold_keeps_the_hand_still_and_the_run_is_the_same(tmp_path):
     plain = run_protocol(_cfg(), tmp_path / "plain.mcap", 4.8, step_deg=STEP)
     held = {"polls": 0, "positions": []}
