@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lmee.vision.blob import measure_blob
+from lmee.vision.blob import VisionSettings, measure_blob
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -46,15 +46,21 @@ def run_frames(n=64, seed=0):
     return out
 
 
-def measure_in_sequence(imgs):
+def measure_in_sequence(imgs, settings=None):
     """measure_blob frame after frame as extraction, the review and the live view call it: with
     the previous frame's blob as its ``near`` hint (the same results)."""
     from lmee.vision.blob import blob_box, blob_region
 
     near = None
     for img in imgs:
-        _, mask, x0, y0 = blob_region(img, None, near)
+        _, mask, x0, y0 = blob_region(img, settings, near)
         near = blob_box(mask, x0, y0) or near
+
+
+def full_image_moments_fixed(img, threshold=120):
+    _, b = cv2.threshold(img, threshold - 1, 255, cv2.THRESH_BINARY_INV)
+    m = cv2.moments(b, binaryImage=True)
+    return m["m10"] / m["m00"], 0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"])
 
 
 def fps(fn, imgs, rounds=15):
@@ -134,13 +140,20 @@ def main():
     print(f"full-image cv2.moments  {b:8.0f} frames/s")
     print(f"ratio                   {a / b:8.2f} x  (goal >= 5x)")
     seq = run_frames()
-    best = 0.0
-    for _ in range(15):
-        t0 = time.perf_counter()
-        measure_in_sequence(seq)
-        best = max(best, len(seq) / (time.perf_counter() - t0))
-    b2 = fps(full_image_moments, seq)
-    print(f"in a run's order (near the last blob) {best:8.0f} frames/s against {b2:8.0f}: {best / b2:5.2f} x")
+    fixed = VisionSettings(threshold=120)
+    for label, settings, base in (("Otsu", None, full_image_moments), ("fixed threshold 120", fixed,
+                                                                       full_image_moments_fixed)):
+        best = 0.0
+        for _ in range(15):
+            t0 = time.perf_counter()
+            measure_in_sequence(seq, settings)
+            best = max(best, len(seq) / (time.perf_counter() - t0))
+        b2 = fps(base, seq)
+        if settings is not None:
+            a1, b1 = fps(lambda im: measure_blob(im, fixed), imgs), fps(base, imgs)
+            print(f"{label}: measure_blob {a1:8.0f} frames/s against {b1:8.0f} (the same full-image moments "
+                  f"with that threshold): {a1 / b1:5.2f} x")
+        print(f"{label}, in a run's order (near the last blob) {best:8.0f} frames/s against {b2:8.0f}: {best / b2:5.2f} x")
     c, per_frame, ok = bench_extract()
     print(f"lmee extract (whole run, decode included) {c:8.0f} frames/s  (goal >= 500); "
           f"{per_frame / 1024:.0f} KiB per frame on disk, {ok} usable frames")
