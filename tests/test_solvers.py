@@ -114,6 +114,32 @@ def test_numba_kernel_equals_the_python_loop(params, paper_runs):
     assert np.abs(out[:, _kernel.TH] - res.theta_obj).max() < 1e-14
 
 
+def test_the_python_loop_and_numba_give_the_same_doubles_and_small_work_skips_numba(params, monkeypatch):
+    """exact_path_for runs small work as the Python loop (no numba import for a protocol or
+    two) and numba beyond PYTHON_UP_TO_STEPS or once it is loaded: the results may not depend
+    on which ran, so they must be the same bit for bit — on rotated, deep and shallow grasps
+    of a changed hand, NaN where out of contact included."""
+    from lmee.model.solvers import _geometry
+
+    compiled = _kernel.compiled_exact_path()
+    for over in ({}, {"hand.L_mm": 83.5, "object.h_mm": 3.0}):
+        p = with_overrides(params, over) if over else params
+        for g, rot in ((1.2, 20.0), (4.8, 30.0), (9.6, 25.0)):
+            path = joint_path(paper_protocol(g, rot), 0.5)
+            qr, ql = np.radians(np.asarray(path.theta_r_deg, float)), np.radians(np.asarray(path.theta_l_deg, float))
+            a, sa = _kernel.empty_outputs(len(qr))
+            b, sb = _kernel.empty_outputs(len(qr))
+            _kernel.exact_path(qr, ql, *_geometry(p), a, sa)
+            compiled(qr, ql, *_geometry(p), b, sb)
+            assert np.array_equal(sa, sb) and np.array_equal(a, b, equal_nan=True), (over, g, rot)
+    monkeypatch.setattr(_kernel, "_compiled", None)
+    monkeypatch.setattr(_kernel, "_python_steps", 0)
+    monkeypatch.setattr(_kernel, "PYTHON_UP_TO_STEPS", 5000)
+    assert _kernel.exact_path_for(3000) is _kernel.exact_path               # one protocol: Python
+    assert _kernel.exact_path_for(3000) is not _kernel.exact_path           # the process's 6000th: numba
+    assert _kernel.exact_path_for(10) is not _kernel.exact_path             # and numba from then on
+
+
 @pytest.mark.parametrize("g", [2.4, 7.2])
 def test_mirrored_protocol_gives_the_mirrored_path(params, g):
     p = with_overrides(params, {"object.h_mm": 3.0})   # symmetric about the y axis needs w = 0 only

@@ -161,6 +161,23 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
 
 
 _compiled = None
+#: up to this many basic motions in a process, :func:`exact_path_for` runs the Python loop:
+#: 2.5 µs a motion, the same doubles as numba's (tested), so a process that simulates a
+#: protocol or two (``lmee review``, a workflow's simulate job: 2896 motions in 7 ms) does
+#: not import numba and load its cache (~0.33 s); beyond it, numba (0.1 µs a motion)
+PYTHON_UP_TO_STEPS = 100_000
+_python_steps = 0
+
+
+def exact_path_for(n: int):
+    """The exact path's implementation for a call of ``n`` basic motions: numba's once it is
+    loaded in this process or once this process's calls add up past :data:`PYTHON_UP_TO_STEPS`,
+    else the Python loop (the same results either way, bit for bit)."""
+    global _python_steps
+    if _compiled is None and _python_steps + n <= PYTHON_UP_TO_STEPS:
+        _python_steps += n
+        return exact_path
+    return compiled_exact_path()
 
 
 def compiled_exact_path():

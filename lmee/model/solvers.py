@@ -124,7 +124,7 @@ def solve_path(params: Params, theta_r, theta_l, solver: str = "exact",
         raise ValueError(f"theta_r and theta_l must be 1-D of equal length, got {qr.shape} and {ql.shape}")
     out, status = K.empty_outputs(qr.shape[0])
     if solver == "exact":
-        K.compiled_exact_path()(qr, ql, *_geometry(params), out, status)
+        K.exact_path_for(qr.shape[0])(qr, ql, *_geometry(params), out, status)
     elif solver == "nelder-mead":
         _nelder_mead_path(params, qr, ql, out, status, progress)
     else:
