@@ -1,4 +1,5 @@
-"""The `exact` LMEE solver as one plain-Python loop, compiled with numba when present.
+"""The `exact` LMEE solver as one plain-Python loop, compiled with numba when present (and run
+as Python for small work: :func:`exact_path_for`).
 
 This is the reduced form of DESIGN.md §5, re-derived here:
 
