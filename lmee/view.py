@@ -545,17 +545,11 @@ def _review_records(reader):
             if topic in _REVIEW_READS:
                 yield topic, t, raw, reader.metadata
         return
-    from lmee.runfile.reader import _decode_metadata
-
-    chunks, records = plan
-    # RunReader.metadata_before, built up chunk by chunk: an entry keeps its object until a
-    # record replaces it, so the reader sends the metadata on only when it changed
-    md: dict = {}
-    k = 0
-    for ci in chunks:
-        while k < len(records) and records[k][0] < ci.chunk_start_offset:
-            md = {**md, records[k][1].name: _decode_metadata(records[k][1].metadata)}
-            k += 1
+    # an entry keeps its object until a record replaces it, so the reader sends the metadata
+    # on only when it changed
+    metadata_at = reader.metadata_walk(plan)
+    for ci in plan[0]:
+        md = metadata_at(ci.chunk_start_offset)
         for topic, t, raw, _ in reader.chunk_records([ci], topics=_REVIEW_READS):
             yield topic, t, raw, md
 

@@ -341,7 +341,7 @@ class RunReader:
                     offsets = []
                     for cid, off in ci.message_index_offsets.items():
                         if cid in wanted:
-                            offsets += [(o, t, cid) for t, o in _message_index(f, off, cid)]
+                            offsets += [(o, t, cid) for t, o in _message_index(f, off, cid, self.size)]
                     data = _chunk_data(chunk)
                     view = memoryview(data)
                     for off, t, cid in sorted(offsets):
@@ -380,7 +380,7 @@ class RunReader:
                 n = 0
                 if off is not None:
                     try:
-                        n = len(_message_index(f, off, ch.id))
+                        n = len(_message_index(f, off, ch.id, self.size))
                     except _READ_ERRORS as exc:
                         raise RunFileError(f"{self.path}: corrupt message index of the chunk at offset "
                                            f"{ci.chunk_start_offset} ({_describe(exc)})") from None
@@ -438,10 +438,10 @@ def _chunk_data(chunk) -> bytes:
     return data
 
 
-def _message_index(f, offset: int, channel_id: int) -> list[tuple[int, int]]:
+def _message_index(f, offset: int, channel_id: int, size: int) -> list[tuple[int, int]]:
     """The ``(log_time, offset)`` entries of the MessageIndex record at ``offset`` of file ``f``
-    (mcap's ``MessageIndex.read``, parsed in one go); ValueError unless it is a whole one of
-    ``channel_id``."""
+    (``size`` bytes; mcap's ``MessageIndex.read``, parsed in one go); ValueError unless it is a
+    whole one of ``channel_id``."""
     f.seek(offset)
     head = f.read(15)
     if len(head) != 15:
@@ -449,7 +449,7 @@ def _message_index(f, offset: int, channel_id: int) -> list[tuple[int, int]]:
     op, length, cid, n = struct.unpack("<BQHI", head)
     if op != 0x07 or cid != channel_id or n % 16 or n != length - 6:
         raise ValueError(f"no message index of channel {channel_id} at offset {offset}")
-    if offset + 15 + n > os.fstat(f.fileno()).st_size:          # (a damaged length: read no more)
+    if offset + 15 + n > size:                                  # (a damaged length: read no more)
         raise ValueError(f"message index at offset {offset} runs past the end of the file")
     body = f.read(n)
     if len(body) != n:

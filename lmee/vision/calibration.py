@@ -139,11 +139,14 @@ class Calibration:
         A tile's values are those of the whole map (its pixels' central differences with the
         neighbours outside it), so the moments do not depend on which blobs came first.
         """
+        return self._plane(rows, cols).filled(*(region or (0, rows, 0, cols)))
+
+    def _plane(self, rows: int, cols: int) -> "_PlaneMaps":
         key = (int(rows), int(cols))
         maps = self._maps.get(key)
         if maps is None:
             maps = self._maps[key] = _PlaneMaps(self, *key)
-        return maps.filled(*(region or (0, rows, 0, cols)))
+        return maps
 
     def plane_moments(self, weights: np.ndarray, x0: int, y0: int, shape: tuple) -> tuple[float, float, float, float]:
         """Centroid (mm), major-axis angle (deg, CCW in Σ_R, in (−90, 90]) and area (mm²) of
@@ -156,8 +159,8 @@ class Calibration:
         pixel is (x0, y0) in a frame of ``shape``.
         """
         h, w = weights.shape
-        self.plane_maps(*shape, region=(y0, y0 + h, x0, x0 + w))
-        maps = self._maps[(int(shape[0]), int(shape[1]))]
+        maps = self._plane(*shape)
+        maps.filled(y0, y0 + h, x0, x0 + w)
         wgt = weights if weights.dtype.kind == "f" else (weights != 0).astype(np.float64)
         sums = np.einsum("ij,kij->k", wgt, maps.stack[:, y0:y0 + h, x0:x0 + w])   # the six in one pass
         m00, m10, m01, m20, m02, m11 = (float(v) for v in sums)
