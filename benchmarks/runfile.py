@@ -4,7 +4,8 @@ with base64), at the same content, side by side in one run.
 A run recorded now (v3) is rewritten as v2 — every record the same, the camera messages
 re-encoded as v2 wrote them (``lmee.runfile.image_json``, the JSON schema) — and both are
 measured: file size, whole-run extraction (frames/s, decode included; best of 5), and the
-peak memory of ``lmee extract`` in a fresh process. The run: ``--run FILE`` (any v3 run,
+peak memory of ``lmee extract`` in a fresh process; and the same run archived (``lmee archive``:
+format v4, the frames as lossless WebP): its size, the time to archive it, its extraction. The run: ``--run FILE`` (any v3 run,
 e.g. results/paper/runs/*.mcap once recorded by this lmee), else one recorded here on the
 simulated rig (4.8 deg, 0.5 deg basic motions, a frame per motion, camera noise on).
 """
@@ -142,7 +143,7 @@ def main(argv=None):
         print(f"run: {r3.frames} frames of 640x480 mono8 ({'given' if a.run else 'recorded here'}), load "
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         print(f"file size      v2 {s2 / 2**20:7.1f} MiB   v3 {s3 / 2**20:7.1f} MiB   v3/v2 {s3 / s2:5.2f}  "
-              f"({100 * (1 - s3 / s2):.0f} % smaller; goal >= 25 %)")
+              f"({100 * (1 - s3 / s2):.0f} % smaller: a recording)")
         print(f"extraction     v2 {f2:7.0f} fr/s   v3 {f3:7.0f} fr/s   v3/v2 {f3 / f2:5.2f}x  (one process)")
         print(f"               v3 with {workers} workers (lmee extract's default) {fw:7.0f} fr/s   against v2 today "
               f"{fw / f2:5.2f}x  (goal >= 2x); the same pose tables: {same}")
@@ -152,8 +153,18 @@ def main(argv=None):
         else:
             print(f"               lmee extract as at {FILING_DAY} (when the issue was filed; one process) on the v2 file "
                   f"{fd:7.0f} fr/s: v3 with {workers} workers {fw / fd:5.2f}x that")
-        m3, m2 = peak_mb(v3), peak_mb(v2)
-        print(f"peak memory of lmee extract (one process)   v2 {m2:6.0f} MB   v3 {m3:6.0f} MB  (goal <= 200 MB)")
+        from lmee.runfile.archive import archive_run
+        rep = archive_run(v3, Path(d) / "v4.mcap", threads=workers)
+        s4 = rep.archive_bytes
+        f4, r4 = extract_fps(rep.path, workers)
+        print(f"archived       v4 {s4 / 2**20:7.1f} MiB   (lmee archive: lossless WebP frames)   v4/v2 {s4 / s2:5.2f}  "
+              f"({100 * (1 - s4 / s2):.0f} % smaller; goal >= 25 %), v4/v3 {s4 / s3:5.2f}; archiving "
+              f"{1e3 * rep.seconds / max(rep.frames, 1):.1f} ms/frame with {workers} threads")
+        print(f"               v4 extraction with {workers} workers {f4:7.0f} fr/s ({f4 / f2:5.2f}x v2 in one process); "
+              f"the same pose tables: {r4.table.equals(r3.table)}")
+        m3, m2, m4 = peak_mb(v3), peak_mb(v2), peak_mb(rep.path)
+        print(f"peak memory of lmee extract (one process)   v2 {m2:6.0f} MB   v3 {m3:6.0f} MB   v4 {m4:6.0f} MB  "
+              "(goal <= 200 MB)")
         size_bound(v3, s2)
 
 

@@ -139,6 +139,41 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 3 if rep.lost_something else 0
 
 
+def _cmd_archive(args: argparse.Namespace) -> int:
+    from lmee.runfile import RunFileError
+    from lmee.runfile.archive import archive_run
+
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"-o {out}: not a directory (an archive keeps each run's file name)")
+    runs = [Path(r) for r in args.runs]
+    names: dict[str, Path] = {}
+    for r in runs:
+        if r.name in names and names[r.name].resolve() != r.resolve():
+            raise InputError(f"{r}: the same file name as {names[r.name]}; archive them to different folders")
+        names[r.name] = r
+        if not r.is_file():
+            raise InputError(f"{r}: no such run file")
+    out.mkdir(parents=True, exist_ok=True)
+    failed = 0
+    for r in names.values():
+        dst = out / r.name
+        if dst.exists():
+            print(f"{dst}: exists; skipped (an archive never overwrites a file)")
+            continue
+        progress = progress_printer(f"archive {r.name}")
+        try:
+            rep = archive_run(r, dst, threads=args.threads, progress=progress)
+        except RunFileError as exc:
+            print(f"lmee archive: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print(f"{dst}: {rep.frames} frames as lossless WebP, {rep.source_bytes / 1e6:.1f} -> "
+              f"{rep.archive_bytes / 1e6:.1f} MB ({-100 * rep.saved:+.1f} %), every message read back; "
+              f"{rep.seconds:.1f} s")
+    return 1 if failed else 0
+
+
 def _parse_bounds(items, keys) -> dict:
     """``--bounds KEY=LO:HI`` → {key: (lo, hi)}; the key must be one being fitted."""
     out = {}
@@ -386,6 +421,20 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("broken", metavar="BROKEN.mcap")
     rec.add_argument("-o", "--output", required=True, metavar="FIXED.mcap", help="new file (never overwritten)")
     rec.set_defaults(func=_cmd_recover)
+
+    arc = sub.add_parser("archive", help="smaller copies of finished runs, for keeping (lossless WebP frames)",
+                         description="Write each finished run again into DIR under its own name (format v4): "
+                                     "its camera frames as lossless WebP (foxglove.CompressedImage), every other "
+                                     "record as it was. ~15 %% smaller than a recording (format v3), ~30 %% than "
+                                     "format v2; extraction reads it ~2.5x slower. Each frame is checked to decode "
+                                     "to the same pixels and the written file to read back the same messages; "
+                                     "the runs themselves are only read, and a file in DIR is never overwritten. "
+                                     "Exit 1 when a run could not be archived.")
+    arc.add_argument("runs", nargs="+", metavar="RUN.mcap", help="finished run files (format v2 or v3)")
+    arc.add_argument("-o", "--output", required=True, metavar="DIR", help="the archive's folder (made if missing)")
+    arc.add_argument("--threads", type=_positive_int, default=min(usable_cores(), 4), metavar="N",
+                     help="frames encoded side by side (default: the cores this process may use, at most 4)")
+    arc.set_defaults(func=_cmd_archive)
 
     idf = sub.add_parser("identify", help="fit the hand's geometry to recorded runs",
                          description="Fit geometry parameters so that the LMEE simulation of each run's protocol "

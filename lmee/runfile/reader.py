@@ -12,8 +12,9 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 from lmee.errors import InputError
-from lmee.runfile.schema import (_READ_ERRORS, FORMAT_VERSION, PROFILE, RunFileError, _describe, crc32,
-                                 fast_mcap_crcs, image_from_json, image_from_protobuf, mcap_writer, stamp_ns)
+from lmee.runfile.schema import (_READ_ERRORS, NEWEST_FORMAT_VERSION, PROFILE, RunFileError, _describe, crc32,
+                                 fast_mcap_crcs, image_from_compressed, image_from_json, image_from_protobuf,
+                                 mcap_writer, stamp_ns)
 
 __all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
 
@@ -211,17 +212,20 @@ class RunReader:
         if rec.name != "run":
             return
         version = self._state.metadata["run"].get("format_version")
-        if isinstance(version, int) and version > FORMAT_VERSION:
+        if isinstance(version, int) and version > NEWEST_FORMAT_VERSION:
             raise RunFileError(f"{self.path}: run format version {version} is newer than this lmee "
-                               f"reads ({FORMAT_VERSION}); update lmee")
+                               f"reads ({NEWEST_FORMAT_VERSION}); update lmee")
 
     def image(self, topic: str, raw: bytes):
         """A camera message of :meth:`records` (on ``topic``) as ``(fields without data, uint8
         image)``, whatever its format: protobuf ``foxglove.RawImage`` (v3, decoded with the
-        file's own schema) or JSON with base64 (v1–v2). A bad message raises ValueError."""
+        file's own schema), protobuf ``foxglove.CompressedImage`` (v4, lossless WebP: an
+        archived run) or JSON with base64 (v1–v2). A bad message raises ValueError."""
         ch = self._state.by_topic.get(topic)
         if ch is not None and ch.message_encoding == "protobuf":
             schema = self._state.schemas.get(ch.schema_id)
+            if schema is not None and schema.name == "foxglove.CompressedImage":
+                return image_from_compressed(raw, schema.data)
             return image_from_protobuf(raw, schema.data if schema is not None else None)
         return image_from_json(raw)
 

@@ -23,13 +23,23 @@ try:  # SIMD base64: ~14x faster than the standard library on a 640x480 frame
 except ImportError:  # pragma: no cover
     from base64 import b64decode as _b64decode, b64encode as _b64encode
 
-__all__ = ["FORMAT_VERSION", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
+__all__ = ["FORMAT_VERSION", "ARCHIVE_FORMAT_VERSION", "NEWEST_FORMAT_VERSION", "LOSSLESS_IMAGE_FORMATS",
+           "compressed_image_schema", "compressed_image_protobuf", "image_from_compressed", "PROFILE", "CHUNK_SIZE", "SCHEMAS", "TOPICS", "IMAGE_TOPICS", "METADATA_NAMES",
            "RunFileError", "crc32", "fast_mcap_crcs", "mcap_writer", "final_path_for", "part_path_for", "failed_path_for", "kept_failed_for", "image_json", "image_protobuf",
            "raw_image_schema", "image_from_message", "image_from_json", "image_from_protobuf", "stamp_ns",
            "LEVEL_INFO", "LEVEL_WARNING", "LEVEL_ERROR"]
 
-#: 3: camera frames as protobuf ``foxglove.RawImage`` (binary pixels); 2: JSON with base64
+#: the version a recording writes. 3: camera frames as protobuf ``foxglove.RawImage`` (binary
+#: pixels); 2: JSON with base64
 FORMAT_VERSION = 3
+#: the version ``lmee archive`` writes: a v2 or v3 run whose camera frames are protobuf
+#: ``foxglove.CompressedImage``, lossless WebP (every other record as recorded)
+ARCHIVE_FORMAT_VERSION = 4
+#: the newest version this lmee reads
+NEWEST_FORMAT_VERSION = ARCHIVE_FORMAT_VERSION
+#: the ``format`` values of a ``foxglove.CompressedImage`` frame this lmee decodes: lossless only
+#: (a JPEG frame would not have the pixels the camera gave)
+LOSSLESS_IMAGE_FORMATS = ("webp", "png")
 PROFILE = "lmee-run"
 CHUNK_SIZE = 1 << 20
 #: zstd level of a run file's chunks. Camera frames are mostly sensor noise, for which level 1
@@ -307,22 +317,70 @@ def image_protobuf(gray: np.ndarray | None, t_ns: int, frame_id: str = "camera",
                     data=data.encode() if isinstance(data, str) else bytes(data)).encode()
 
 
-_PROTO_CLASSES: dict[bytes, type] = {}
+_PROTO_CLASSES: dict[tuple[bytes, str], type] = {}
 
 
-def _raw_image_class(schema_data: bytes):
-    """The protobuf message class of ``foxglove.RawImage`` from a file's own schema record
-    (a FileDescriptorSet), built once per schema."""
-    cls = _PROTO_CLASSES.get(schema_data)
+def _message_class(schema_data: bytes, name: str):
+    """The protobuf message class of ``name`` (e.g. ``foxglove.RawImage``) from a file's own
+    schema record (a FileDescriptorSet), built once per schema."""
+    cls = _PROTO_CLASSES.get((schema_data, name))
     if cls is None:
         from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
         pool = descriptor_pool.DescriptorPool()
         for f in descriptor_pb2.FileDescriptorSet.FromString(schema_data).file:
             pool.Add(f)
-        cls = _PROTO_CLASSES[schema_data] = message_factory.GetMessageClass(
-            pool.FindMessageTypeByName("foxglove.RawImage"))
+        cls = _PROTO_CLASSES[(schema_data, name)] = message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
     return cls
+
+
+def _raw_image_class(schema_data: bytes):
+    """The protobuf message class of ``foxglove.RawImage`` from a file's own schema record."""
+    return _message_class(schema_data, "foxglove.RawImage")
+
+
+def compressed_image_schema() -> bytes:
+    """The official protobuf schema of ``foxglove.CompressedImage`` (a FileDescriptorSet, from
+    the Foxglove SDK): the schema record of an archived run's (v4) image channels."""
+    from foxglove.messages import CompressedImage
+
+    return CompressedImage.get_schema().data
+
+
+def compressed_image_protobuf(data: bytes, fmt: str, t_ns: int, frame_id: str = "camera") -> bytes:
+    """A ``foxglove.CompressedImage`` message in protobuf (format v4), encoded by the Foxglove
+    SDK: ``data`` the image file's bytes, ``fmt`` its format (``webp``)."""
+    from foxglove.messages import CompressedImage, Timestamp
+
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return CompressedImage(timestamp=Timestamp(sec, nsec), frame_id=frame_id, data=bytes(data), format=fmt).encode()
+
+
+def image_from_compressed(raw, schema_data: bytes | None = None) -> tuple[dict, np.ndarray]:
+    """Decode a protobuf ``foxglove.CompressedImage`` frame (format v4, lossless WebP or PNG)
+    with the file's own schema (default: the SDK's) and OpenCV. Returns ``(fields, image)`` as
+    :func:`image_from_protobuf` does (``width``, ``height``, ``encoding`` = mono8 and ``step``
+    from the decoded image, ``format`` besides); raises ValueError on a bad message, a format
+    that is not lossless, or data that does not decode."""
+    import cv2
+    from google.protobuf.message import DecodeError
+
+    cls = _message_class(schema_data or compressed_image_schema(), "foxglove.CompressedImage")
+    try:
+        msg = cls.FromString(bytes(raw))
+    except DecodeError as exc:
+        raise ValueError(f"not a protobuf foxglove.CompressedImage ({exc})") from None
+    if msg.format not in LOSSLESS_IMAGE_FORMATS:
+        raise ValueError(f"image format {msg.format!r} is not one lmee reads ({', '.join(LOSSLESS_IMAGE_FORMATS)}: "
+                         "lossless)")
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE) if msg.data else None
+    if img is None:
+        raise ValueError(f"{msg.format} image data ({len(msg.data)} bytes) does not decode")
+    rows, cols = img.shape
+    head = {"timestamp": {"sec": int(msg.timestamp.seconds), "nsec": int(msg.timestamp.nanos)},
+            "frame_id": msg.frame_id, "width": cols, "height": rows, "encoding": "mono8", "step": cols,
+            "format": msg.format}
+    return head, img
 
 
 def image_from_protobuf(raw: bytes, schema_data: bytes | None = None) -> tuple[dict, np.ndarray]:
