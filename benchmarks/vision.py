@@ -139,6 +139,10 @@ def main():
     print(f"measure_blob            {a:8.0f} frames/s  (goal >= 3000)")
     print(f"full-image cv2.moments  {b:8.0f} frames/s")
     print(f"ratio                   {a / b:8.2f} x  (goal >= 5x)")
+    # the same results need Otsu's threshold of the whole frame: its histogram alone bounds the ratio
+    o = fps(lambda im: cv2.threshold(im, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU), imgs)
+    print(f"Otsu's threshold alone  {o:8.0f} frames/s: no measurement with the same threshold can pass "
+          f"{o / b:5.2f} x")
     seq = run_frames()
     fixed = VisionSettings(threshold=120)
     for label, settings, base in (("Otsu", None, full_image_moments), ("fixed threshold 120", fixed,
