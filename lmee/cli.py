@@ -425,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     arc = sub.add_parser("archive", help="smaller copies of finished runs, for keeping (lossless WebP frames)",
                          description="Write each finished run again into DIR under its own name (format v4): "
                                      "its camera frames as lossless WebP (foxglove.CompressedImage), every other "
-                                     "record as it was. ~15 %% smaller than a recording (format v3), ~30 %% than "
+                                     "record as it was. ~15 %% smaller than a recording (format v3), ~29 %% than "
                                      "format v2; extraction reads it ~2.5x slower. Each frame is checked to decode "
                                      "to the same pixels and the written file to read back the same messages; "
                                      "the runs themselves are only read, and a file in DIR is never overwritten. "

@@ -131,6 +131,8 @@ def test_archive_refuses_and_leaves_nothing_behind(recorded, archived, tmp_path,
     with pytest.raises(InputError, match="exists; an archive never overwrites"):
         archive_run(src, archived.path)
     assert archived.path.read_bytes() == kept
+    with pytest.raises(InputError, match="does not exist"):
+        archive_run(src, tmp_path / "no-such-folder" / "run.mcap")
     with pytest.raises(RunFileError, match="already archived"):
         archive_run(archived.path, tmp_path / "again.mcap")
     with pytest.raises(RunFileError, match="format version 1 cannot be archived"):

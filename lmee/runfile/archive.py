@@ -3,7 +3,7 @@
 A run's frames are mostly sensor noise. zstd on raw pixels (format v3) reaches their order-0
 entropy at best; a coder that predicts each pixel from its neighbours goes below it, and
 lossless WebP is the one Foxglove shows (``foxglove.CompressedImage``) that compresses these
-frames most: ~127 against ~150 KiB a 640×480 frame, 30 % smaller than format v2 at the same
+frames most: ~127 against ~150 KiB a 640×480 frame, 29 % smaller than format v2 at the same
 content. It costs ~40 ms a frame to encode and ~2.5 ms to decode (against ~0.3 ms for v3), so
 it is for runs kept, not for runs being analysed: ``lmee archive`` writes it, every reader of
 lmee reads it (:meth:`RunReader.image`).
@@ -98,6 +98,8 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
     t0 = time.perf_counter()
     if dst.exists():
         raise InputError(f"{dst}: exists; an archive never overwrites a file")
+    if not dst.parent.is_dir():
+        raise InputError(f"{dst}: the folder {dst.parent} does not exist")
     reader = RunReader(src)
     plan = reader.chunk_plan()
     if plan is None:
@@ -155,7 +157,7 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
                         "webp_method": int(method), "lmee_version": __version__, "created_utc": utc_iso()}, sort_keys=True)
                 w.add_metadata(rec.name, values)
 
-            def encode(topic: str, t: int, raw) -> tuple[bytes, int]:
+            def encode(topic: str, t: int, raw) -> bytes:
                 try:
                     head, img = reader.image(topic, raw)
                 except (ValueError, KeyError, TypeError) as exc:
@@ -165,14 +167,14 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
                 if data is None:
                     raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns does not decode from WebP to "
                                        "the same pixels; nothing archived")
-                return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", ""))), 1
+                return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
 
             def write(batch) -> None:
                 nonlocal frames
                 for rec, topic, item in batch:
-                    if hasattr(item, "result"):
-                        item, n = item.result()
-                        frames += n
+                    if hasattr(item, "result"):                   # a frame being encoded
+                        item = item.result()
+                        frames += 1
                         if progress is not None:
                             progress(frames, total or None)
                     w.add_message(channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
@@ -231,6 +233,9 @@ def _read_back(path: Path, written: list, name: Path) -> None:
     for k, (a, b) in enumerate(zip(got, written)):
         if a != b:
             raise RunFileError(f"{name}: message {k} reads back as {a[:3]}, written as {b[:3]}; nothing archived")
-    if len(got) != len(written) or reader.metadata.get("run", {}).get("format_version") != ARCHIVE_FORMAT_VERSION:
+    if len(got) != len(written):
         raise RunFileError(f"{name}: the archive written reads back {len(got)} of {len(written)} messages; "
                            "nothing archived")
+    if reader.metadata.get("run", {}).get("format_version") != ARCHIVE_FORMAT_VERSION:
+        raise RunFileError(f"{name}: the archive written has no run record of format version "
+                           f"{ARCHIVE_FORMAT_VERSION}; nothing archived")
