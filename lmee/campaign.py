@@ -19,7 +19,7 @@ from lmee.errors import ConfigError
 from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
-           "run_id_for", "added_run", "read_run_protocol",
+           "run_id_for", "added_run", "read_run_protocol", "archive_rig_kinds",
            "acquire_settings"]
 
 
@@ -158,6 +158,29 @@ def read_run_protocol(path) -> tuple[float | None, float]:
         return (float(g) if g is not None else None), run_rotation_deg(run)
     except Exception:
         return None, PAPER_ROTATION_DEG
+
+
+def archive_rig_kinds(runs) -> dict[str, int]:
+    """How many of an archive campaign's runs (:func:`plan_runs`) each kind of rig recorded, by
+    each file's ``rig`` metadata (``sim``, ``lab``; ``?`` where a file does not say): what the
+    reanalysis's outputs say about where their data came from. A file that cannot be read is
+    not counted: it fails its own job, and no output uses it."""
+    from lmee.runfile import RunReader
+
+    kinds: dict[str, int] = {}
+    for run in runs:
+        try:
+            r = RunReader(run.archive_path)
+            if r.chunk_plan() is None:             # unfinished: the metadata as a scan reads them
+                for _ in r.records():
+                    if "rig" in r.metadata:
+                        break
+        except Exception:
+            continue
+        rig = r.metadata.get("rig")
+        kind = str(rig.get("kind") or "?") if isinstance(rig, dict) else "?"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    return dict(sorted(kinds.items()))
 
 
 #: an archive query's frozen selection, in the campaign's results folder

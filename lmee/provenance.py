@@ -22,6 +22,19 @@ SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a py
 SIMULATED_RIG_SHORT = "SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a physical hand)"
 
 
+def _archive_rigs(kinds: dict) -> str:
+    """What recorded an archive reanalysis's runs, from their count per rig kind."""
+    names = {"sim": SIMULATED_RIG_SHORT, "lab": "lab rig (physical hand)"}
+    if len(kinds) == 1:
+        kind = next(iter(kinds))
+        if kind in names:
+            return f"archived runs of a {names[kind]}"
+    if not kinds:
+        return "archived runs (see each run's rig metadata)"
+    parts = ", ".join(f"{n} of a {names.get(k, 'rig not said in the file')}" for k, n in kinds.items())
+    return f"archived runs: {parts}"
+
+
 def provenance_line(prov: dict) -> str:
     """One line saying where data came from, for every output."""
     rig = prov.get("rig", "?")
@@ -30,7 +43,7 @@ def provenance_line(prov: dict) -> str:
     elif rig == "lab":
         rig = "lab rig (physical hand)"
     elif rig == "archive":
-        rig = "archived runs (see each run's rig metadata)"
+        rig = _archive_rigs(prov.get("archive_rigs") or {})
     code = f" (code {prov['lmee_code']})" if prov.get("lmee_code") else ""
     config = f" | config {prov['config_hash']}" if prov.get("config_hash") else ""
     return f"data: {rig}{config} | lmee {prov.get('lmee_version', '?')}{code}"

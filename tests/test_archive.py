@@ -181,3 +181,30 @@ def test_archive_cli(recorded, tmp_path, capsys):
     assert "the same file name as" in capsys.readouterr().err and not (tmp_path / "k2").exists()
     assert json.loads(json.dumps(RunReader(out / "run.mcap").scan().metadata["run"]["archived"]))["frames"].startswith(
         "foxglove.CompressedImage webp")
+
+
+def test_an_archive_reanalysis_says_which_rigs_recorded_its_runs(recorded, archived, tmp_path):
+    """Every output of a reanalysis of archived runs says plainly where the data came from: a
+    SIMULATED rig when each file says so (a v3 recording and its v4 archive alike), and the count
+    of each kind when the runs are mixed or a file cannot be read."""
+    from lmee.campaign import PlannedRun, archive_rig_kinds
+    from lmee.provenance import SIMULATED_RIG_SHORT, provenance_line
+
+    lab = tmp_path / "lab-2.mcap"
+    with RunWriter(lab, metadata={"rig": {"kind": "lab", "name": "lab-2"}}) as w:
+        w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, T)
+    junk = tmp_path / "junk.mcap"                        # cannot be read: fails its own job, uses no output
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    unsaid = tmp_path / "unsaid.mcap"                    # an lmee run whose file does not say its rig
+    with RunWriter(unsaid) as w:
+        w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, T)
+
+    def line(*paths):
+        runs = [PlannedRun(f"r{k}", 4.8, 1, str(p)) for k, p in enumerate(paths)]
+        return provenance_line({"rig": "archive", "archive_rigs": archive_rig_kinds(runs), "lmee_version": "x"})
+
+    assert line(recorded[0], archived.path) == f"data: archived runs of a {SIMULATED_RIG_SHORT} | lmee x"
+    assert line(lab) == "data: archived runs of a lab rig (physical hand) | lmee x"
+    assert line(archived.path, junk) == line(archived.path)
+    assert line(archived.path, lab, unsaid, junk) == ("data: archived runs: 1 of a rig not said in the file, 1 of a lab "
+                                                      f"rig (physical hand), 1 of a {SIMULATED_RIG_SHORT} | lmee x")

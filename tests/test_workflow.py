@@ -388,6 +388,9 @@ def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanal
     smk(*args, timeout=900)
     doc = json.loads((res / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
+    # a simulated rig's runs, reanalysed: every output says so plainly (the run files' rig kind)
+    assert doc["provenance"]["archive_rigs"] == {"sim": 1}
+    assert "data: archived runs of a SIMULATED rig" in (res / "endpoints.md").read_text()
     # an archived run set gets the same table of the paper's claims; from one grasp angle
     # "whatever the grasp force" cannot be judged
     claims = {c["number"]: c for c in json.loads((res / "claims.json").read_text())["claims"]}

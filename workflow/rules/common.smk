@@ -3,7 +3,8 @@ import sys
 from pathlib import Path
 
 from lmee import __version__ as LMEE_VERSION
-from lmee.campaign import campaign_is_simulated, code_fingerprint, config_hash, plan_runs, validate_campaign
+from lmee.campaign import (archive_rig_kinds, campaign_is_simulated, code_fingerprint, config_hash, plan_runs,
+                           validate_campaign)
 from lmee.errors import ConfigError
 from lmee.provenance import SIMULATED_RIG
 
@@ -36,11 +37,13 @@ LMEE_CODE = code_fingerprint(Path(workflow.basedir) / "lmee")
 PROVENANCE = {
     "rig": "archive" if ARCHIVE else config["rig"],
     "simulated": SIMULATED,
+    # an archive reanalysis: which rigs recorded its runs, so every output says so plainly
+    **({"archive_rigs": archive_rig_kinds(RUNS)} if ARCHIVE else {}),
     "config_hash": CONFIG_HASH,
     "lmee_version": LMEE_VERSION,
     "lmee_code": LMEE_CODE,
 }
-if SIMULATED:
+if SIMULATED or (ARCHIVE and "sim" in PROVENANCE["archive_rigs"]):
     PROVENANCE["note"] = SIMULATED_RIG
 
 
