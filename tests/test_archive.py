@@ -75,7 +75,7 @@ def test_an_archive_keeps_every_record_and_the_frames_pixels(recorded, archived)
 
     src, frames = recorded
     rep = archived
-    assert rep.frames == 31 and rep.messages == sum(RunReader(src).expected_counts().values())
+    assert rep.frames == 30 and rep.messages == sum(RunReader(src).expected_counts().values())
     a, s = RunReader(rep.path), RunReader(src)
     got, want = list(a.messages()), list(s.messages())
     assert len(got) == len(want)
@@ -169,7 +169,7 @@ def test_archive_cli(recorded, tmp_path, capsys):
     out = tmp_path / "kept"
     assert main(["archive", str(src), "-o", str(out), "--threads", "1"]) == 0
     line = capsys.readouterr().out
-    assert f"{out / 'run.mcap'}: 31 frames as lossless WebP" in line and "every message read back" in line
+    assert f"{out / 'run.mcap'}: 30 frames as lossless WebP" in line and "every message read back" in line
     assert main(["archive", str(src), "-o", str(out)]) == 0                          # again: skipped, kept
     assert "exists; skipped" in capsys.readouterr().out
     assert main(["archive", os.path.join(HERE, "data", "lmee-run-v1.mcap"), "-o", str(out)]) == 1

@@ -70,7 +70,7 @@ def _lossless_frame(gray: np.ndarray, method: int) -> bytes | None:
 @dataclass(frozen=True)
 class ArchiveReport:
     path: Path
-    frames: int
+    frames: int                  # on /camera/image (the calibration frame besides)
     messages: int
     source_bytes: int
     archive_bytes: int
@@ -118,7 +118,7 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
     tmp = dst.with_name(f".{dst.name}.archiving")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     written: list[tuple[str, int, int, int]] = []          # topic, log time, sequence, CRC-32 of the data
-    frames = 0
+    frames = images = 0                     # frames: /camera/image's; images: with the calibration frame
     try:
         with os.fdopen(fd, "wb") as out, ThreadPoolExecutor(max(int(threads), 1),
                                                             thread_name_prefix="lmee-archive") as pool:
@@ -170,13 +170,14 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
                 return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
 
             def write(batch) -> None:
-                nonlocal frames
+                nonlocal frames, images
                 for rec, topic, item in batch:
                     if hasattr(item, "result"):                   # a frame being encoded
                         item = item.result()
-                        frames += 1
+                        images += 1
+                        frames += topic == "/camera/image"
                         if progress is not None:
-                            progress(frames, total or None)
+                            progress(images, total or None)
                     w.add_message(channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
                     written.append((topic, rec.log_time, rec.sequence, crc32(item)))
                 w.flush()                                   # the source's chunk ends here: so does the archive's
