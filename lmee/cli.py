@@ -425,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     arc = sub.add_parser("archive", help="smaller copies of finished runs, for keeping (lossless WebP frames)",
                          description="Write each finished run again into DIR under its own name (format v4): "
                                      "its camera frames as lossless WebP (foxglove.CompressedImage), every other "
-                                     "record as it was. ~15 %% smaller than a recording (format v3), ~29 %% than "
+                                     "record as it was. ~15 % smaller than a recording (format v3), ~29 % than "
                                      "format v2; extraction reads it ~2.5x slower. Each frame is checked to decode "
                                      "to the same pixels and the written file to read back the same messages; "
                                      "the runs themselves are only read, and a file in DIR is never overwritten. "
@@ -481,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     dsg = sub.add_parser("design", help="the next runs that most shrink what is unknown about the hand",
                          description="Sequential optimal design on a fit (lmee identify's FIT.json): the candidate "
                                      "runs that maximise log det (D) or minimise the trace of the inverse (A) of the "
-                                     "information after them, with the predicted 95 %% half-width of every fitted "
+                                     "information after them, with the predicted 95 % half-width of every fitted "
                                      "parameter after each; a parameter the model error decides is said so.")
     dsg.add_argument("fit", metavar="FIT.json")
     dsg.add_argument("--candidates", default="grasp_angle_deg=1.2:9.6:0.3",

@@ -84,3 +84,25 @@ def test_api_defaults_and_errors(params):
         lmee.simulate("4.8")
     # NumPy scalars are numbers too.
     assert len(lmee.simulate(np.float32(4.8), step_deg=np.int64(1))) == len(lmee.simulate(4.8, step_deg=1.0))
+
+
+def test_every_commands_help_reads_as_written():
+    """Each command's --help, nested ones included: argparse %-formats help strings but not
+    descriptions, so a literal "%%" or an unformatted "%(" shows where one was escaped wrongly."""
+    import argparse
+
+    from lmee.cli import build_parser
+
+    def parsers(p):
+        yield p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for sub in a.choices.values():
+                    yield from parsers(sub)
+
+    seen = 0
+    for p in parsers(build_parser()):
+        text = p.format_help()
+        assert "%%" not in text and "%(" not in text, p.prog
+        seen += 1
+    assert seen > 20
