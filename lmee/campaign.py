@@ -171,10 +171,8 @@ def archive_rig_kinds(runs) -> dict[str, int]:
     for run in runs:
         try:
             r = RunReader(run.archive_path)
-            if r.chunk_plan() is None:             # unfinished: the metadata as a scan reads them
-                for _ in r.records():
-                    if "rig" in r.metadata:
-                        break
+            for _ in r.records():     # up to the first message: a rig writes its metadata before it
+                break
         except Exception:
             continue
         rig = r.metadata.get("rig")
