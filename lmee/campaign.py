@@ -121,6 +121,7 @@ class PlannedRun:
     repetition: int
     archive_path: str | None = None   # reanalysis: the recorded file, never written to
     rotation_deg: float = PAPER_ROTATION_DEG   # Operation 2's rotation (a design may choose another)
+    rig_kind: str | None = None       # an archive file's rig (``?``: the file does not say; None: unreadable)
 
     @property
     def paper_protocol(self) -> bool:
@@ -147,6 +148,12 @@ def added_run(entry) -> tuple[float, float]:
 def read_run_protocol(path) -> tuple[float | None, float]:
     """(grasp angle, Operation 2's rotation) from a run file's ``run`` metadata (the rotation
     20 deg where the file does not say: every run before designed rotations)."""
+    return _read_archived(path)[:2]
+
+
+def _read_archived(path) -> tuple[float | None, float, str | None]:
+    """:func:`read_run_protocol` and the file's rig kind (its ``rig`` metadata, read by then: a
+    rig writes it first; ``?`` when the file does not say, None when it cannot be read)."""
     try:
         from lmee.runfile import RunReader
         r = RunReader(path)
@@ -155,9 +162,11 @@ def read_run_protocol(path) -> tuple[float | None, float]:
                 break
         run = r.metadata.get("run", {})
         g = run.get("grasp_angle_deg")
-        return (float(g) if g is not None else None), run_rotation_deg(run)
+        rig = r.metadata.get("rig")
+        kind = str(rig.get("kind") or "?") if isinstance(rig, dict) else "?"
+        return (float(g) if g is not None else None), run_rotation_deg(run), kind
     except Exception:
-        return None, PAPER_ROTATION_DEG
+        return None, PAPER_ROTATION_DEG, None
 
 
 def archive_rig_kinds(runs) -> dict[str, int]:
@@ -165,19 +174,10 @@ def archive_rig_kinds(runs) -> dict[str, int]:
     each file's ``rig`` metadata (``sim``, ``lab``; ``?`` where a file does not say): what the
     reanalysis's outputs say about where their data came from. A file that cannot be read is
     not counted: it fails its own job, and no output uses it."""
-    from lmee.runfile import RunReader
-
     kinds: dict[str, int] = {}
     for run in runs:
-        try:
-            r = RunReader(run.archive_path)
-            for _ in r.records():     # up to the first message: a rig writes its metadata before it
-                break
-        except Exception:
-            continue
-        rig = r.metadata.get("rig")
-        kind = str(rig.get("kind") or "?") if isinstance(rig, dict) else "?"
-        kinds[kind] = kinds.get(kind, 0) + 1
+        if run.rig_kind is not None:
+            kinds[run.rig_kind] = kinds.get(run.rig_kind, 0) + 1
     return dict(sorted(kinds.items()))
 
 
@@ -268,8 +268,8 @@ def plan_runs(config: dict) -> list[PlannedRun]:
                 n += 1
                 rid = f"{stem}_{n}"
             seen.add(rid)
-            g, rot = read_run_protocol(p)
-            out.append(PlannedRun(rid, g, 1, os.path.abspath(p), rot))
+            g, rot, kind = _read_archived(p)
+            out.append(PlannedRun(rid, g, 1, os.path.abspath(p), rot, kind))
         return out
     out = [PlannedRun(run_id_for(float(g), r), float(g), r)
            for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]

@@ -187,7 +187,7 @@ def test_an_archive_reanalysis_says_which_rigs_recorded_its_runs(recorded, archi
     """Every output of a reanalysis of archived runs says plainly where the data came from: a
     SIMULATED rig when each file says so (a v3 recording and its v4 archive alike), and the count
     of each kind when the runs are mixed or a file cannot be read."""
-    from lmee.campaign import PlannedRun, archive_rig_kinds
+    from lmee.campaign import archive_rig_kinds, plan_runs
     from lmee.provenance import SIMULATED_RIG_SHORT, provenance_line
 
     lab = tmp_path / "lab-2.mcap"
@@ -200,7 +200,7 @@ def test_an_archive_reanalysis_says_which_rigs_recorded_its_runs(recorded, archi
         w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, T)
 
     def line(*paths):
-        runs = [PlannedRun(f"r{k}", 4.8, 1, str(p)) for k, p in enumerate(paths)]
+        runs = plan_runs({"archive": {"runs": [str(p) for p in paths]}})
         return provenance_line({"rig": "archive", "archive_rigs": archive_rig_kinds(runs), "lmee_version": "x"})
 
     assert line(recorded[0], archived.path) == f"data: archived runs of a {SIMULATED_RIG_SHORT} | lmee x"
