@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from lmee.errors import InputError
-from lmee.runfile.reader import RunReader
+from lmee.runfile.reader import RunReader, copy_channel
 from lmee.runfile.schema import (ARCHIVE_FORMAT_VERSION, CHUNK_SIZE, IMAGE_TOPICS, RunFileError, compressed_image_protobuf,
                                  compressed_image_schema, crc32, mcap_writer, stamp_ns)
 
@@ -126,26 +126,25 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
             w.start(profile=reader._state.header_profile, library=f"{header_library}; archived by lmee {__version__}")
             state = reader._state
             channel_ids: dict[int, int] = {}
-            schema_ids: dict[object, int] = {}
+            schema_ids: dict[int, int] = {}
+            image_sid = None                        # the CompressedImage schema's id, once registered
 
             def channel(cid: int) -> int:
+                nonlocal image_sid
                 if cid not in channel_ids:
                     ch = state.channels[cid]
                     if ch.topic in IMAGE_TOPICS:
-                        key = "archive-image"
-                        if key not in schema_ids:
-                            schema_ids[key] = w.register_schema("foxglove.CompressedImage", "protobuf",
-                                                                compressed_image_schema())
+                        if image_sid is None:
+                            image_sid = w.register_schema("foxglove.CompressedImage", "protobuf",
+                                                          compressed_image_schema())
                         meta = {**ch.metadata, "lmee_format_version": str(ARCHIVE_FORMAT_VERSION)}
-                        channel_ids[cid] = w.register_channel(ch.topic, "protobuf", schema_ids[key], meta)
+                        channel_ids[cid] = w.register_channel(ch.topic, "protobuf", image_sid, meta)
                     else:
-                        sid = 0
-                        if ch.schema_id:
-                            s = state.schemas[ch.schema_id]
-                            if s.id not in schema_ids:
-                                schema_ids[s.id] = w.register_schema(s.name, s.encoding, s.data)
-                            sid = schema_ids[s.id]
-                        channel_ids[cid] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+                        new = copy_channel(w, ch, state.schemas, schema_ids)
+                        if new is None:
+                            raise RunFileError(f"{src}: channel {ch.topic} names schema {ch.schema_id}, which the "
+                                               "file does not have; nothing archived")
+                        channel_ids[cid] = new
                 return channel_ids[cid]
 
             def add_metadata(rec) -> None:
@@ -182,33 +181,32 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
                     written.append((topic, rec.log_time, rec.sequence, crc32(item)))
                 w.flush()                                   # the source's chunk ends here: so does the archive's
 
-            pending: deque = deque()
+            pending: deque = deque()                        # (a chunk's batch, its frames being encoded)
             in_flight = 0
+
+            def write_oldest() -> None:
+                nonlocal in_flight
+                batch, n = pending.popleft()
+                write(batch)
+                in_flight -= n
             meta_iter = iter(metadata)
             next_meta = next(meta_iter, None)
             for ci, recs in reader.chunks_ahead(chunks, topics=None):
-                batch = []
-                for topic, t, raw, rec in recs:
-                    if topic in IMAGE_TOPICS:
-                        batch.append((rec, topic, pool.submit(encode, topic, t, bytes(raw))))
-                        in_flight += 1
-                    else:
-                        batch.append((rec, topic, bytes(raw)))
+                batch = [(rec, topic, pool.submit(encode, topic, t, bytes(raw)) if topic in IMAGE_TOPICS
+                          else bytes(raw)) for topic, t, raw, rec in recs]
                 while next_meta is not None and next_meta[0] < ci.chunk_start_offset:
                     # a metadata record of the source before this chunk: after every chunk before it
                     while pending:
-                        done = pending.popleft()
-                        write(done)
-                        in_flight -= sum(1 for b in done if b[1] in IMAGE_TOPICS)
+                        write_oldest()
                     add_metadata(next_meta[1])
                     next_meta = next(meta_iter, None)
-                pending.append(batch)
+                n = sum(1 for _, topic, _ in batch if topic in IMAGE_TOPICS)
+                pending.append((batch, n))
+                in_flight += n
                 while pending and in_flight > 4 * max(int(threads), 1):
-                    done = pending.popleft()
-                    write(done)
-                    in_flight -= sum(1 for b in done if b[1] in IMAGE_TOPICS)
+                    write_oldest()
             while pending:
-                write(pending.popleft())
+                write_oldest()
             while next_meta is not None:
                 add_metadata(next_meta[1])
                 next_meta = next(meta_iter, None)

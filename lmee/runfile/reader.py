@@ -550,6 +550,21 @@ class RecoveryReport:
         return self.expected_messages is not None and self.kept_messages < self.expected_messages
 
 
+def copy_channel(w, channel, schemas: dict, schema_ids: dict) -> int | None:
+    """Register an MCAP ``channel`` record of one file with writer ``w`` of another, and its
+    schema (from ``schemas``, by id) once (``schema_ids``: the source's schema id -> the
+    writer's, kept by the caller): the writer's channel id, None when the schema is missing."""
+    sid = 0
+    if channel.schema_id:
+        s = schemas.get(channel.schema_id)
+        if s is None:
+            return None
+        if s.id not in schema_ids:
+            schema_ids[s.id] = w.register_schema(s.name, s.encoding, s.data)
+        sid = schema_ids[s.id]
+    return w.register_channel(channel.topic, channel.message_encoding, sid, channel.metadata)
+
+
 def recover_run(src, dst) -> RecoveryReport:
     """Rewrite every complete message and metadata record of ``src`` into a new file ``dst``.
 
@@ -597,15 +612,9 @@ def recover_run(src, dst) -> RecoveryReport:
             schemas = {r.id: r for r in records if isinstance(r, Schema)}
             for rec in records:
                 if isinstance(rec, Channel):
-                    sid = 0
-                    if rec.schema_id:
-                        s = schemas.get(rec.schema_id)
-                        if s is None:
-                            continue
-                        if s.id not in schema_ids:
-                            schema_ids[s.id] = w.register_schema(s.name, s.encoding, s.data)
-                        sid = schema_ids[s.id]
-                    channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sid, rec.metadata)
+                    cid = copy_channel(w, rec, schemas, schema_ids)
+                    if cid is not None:
+                        channel_ids[rec.id] = cid
                 elif isinstance(rec, Message) and rec.channel_id in channel_ids:
                     w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                 elif isinstance(rec, Metadata):
