@@ -321,9 +321,10 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         # the recorder writes every record, metadata included, from the runner's documents
         writer = RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True)
         try:
-            with writer:
-                subs = [RunFileRecorder(writer), timers,
-                        *([ProgressSubscriber(progress)] if progress is not None else []),
+            # the recorder is attached from before the hand opens to after it closes: the CAN frames
+            # of its bring-up and of its shutdown (after `end`) are in the file
+            with writer, runner.attached(RunFileRecorder(writer)):
+                subs = [timers, *([ProgressSubscriber(progress)] if progress is not None else []),
                         *([StatusSubscriber(status)] if status else []), *([live] if live is not None else []),
                         *subscribers]
                 with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
@@ -379,9 +380,10 @@ def home_rig(rig_config: RigConfig, output, runner=None, checks=()) -> HomingSum
     with contextlib.ExitStack() as stack:
         stack.enter_context(riglock.hold(lock, f"lmee rig home {Path(output).name}"))
         stack.enter_context(_sigterm_aborts(runner))
-        with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer:
+        with RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True) as writer, \
+                runner.attached(RunFileRecorder(writer)):      # every CAN frame to the hand's close
             with open_rig(rig_config, recorder=runner.recorder, hand_only=True) as rig:
-                state = runner.run(rig, plan, meta, subscribers=[RunFileRecorder(writer)],
+                state = runner.run(rig, plan, meta,
                                    checks=[*(c for c in build_checks(s) if not getattr(c, "needs_camera", False)),
                                            *checks],
                                    hold=HoldTimings.from_suspenders(s))

@@ -293,6 +293,21 @@ class Runner:
             return self._signalled
         return self._stop_reason if self._stop.is_set() else None
 
+    @contextlib.contextmanager
+    def attached(self, *subscribers: Callable):
+        """For the span of the ``with``: ``subscribers`` take what is emitted between runs as well
+        as every run's documents — the CAN frames of the hand's bring-up before ``start`` and of
+        its shutdown after ``end``, until the rig is closed (the run-file recorder, DESIGN.md §6:
+        every CAN frame from the hand's open to its close). Between runs they are called in the
+        emitting thread."""
+        with self._lock:
+            self.subscribers.extend(subscribers)
+        try:
+            yield self
+        finally:
+            with self._lock:
+                self.subscribers[:] = [s for s in self.subscribers if all(s is not o for o in subscribers)]
+
     # -- execution
     def run(self, rig, plan: Plan, metadata: dict | None = None, subscribers: Iterable[Callable] = (),
             checks: Iterable[Callable] = (), hold: HoldTimings | None = None) -> RunState:
@@ -306,7 +321,8 @@ class Runner:
             if self._running:
                 raise RuntimeError("this runner is running a plan already")
             self._running = True
-            self._subs = [*self.subscribers, *subscribers]
+            subs = [*self.subscribers, *subscribers]       # once each (an attached one may be given again)
+            self._subs = [sub for i, sub in enumerate(subs) if all(sub is not o for o in subs[:i])]
             self._checks = [*self.checks, *checks]
             self._timings = hold or self.hold
             self._critical_error = None
@@ -319,8 +335,12 @@ class Runner:
             self.emit("start", records.get("run", {}))     # recorder begins its file there)
             for name, values in records.items():
                 self.emit("metadata", {"name": name, "values": values})
+            # the outcome is decided once, here: the plan done and no critical error (one the CAN
+            # thread set after the last step included) is a success; anything else a failure,
+            # the hand stopped and disabled first. Then exactly one `end`.
             try:
                 self._run(rig, plan, st)
+                self._raise_critical()
             except BaseException as exc:
                 rig.hand.stop_and_disable()
                 try:             # the hand is stopped and disabled; tell the subscribers how it ended
@@ -328,6 +348,7 @@ class Runner:
                 except Exception:
                     log.debug("a subscriber failed on the end of a failed run", exc_info=True)
                 raise
+            self._end(st)
         finally:
             for d in self._deliveries.values():      # after `end`: the rest of what they were given
                 d.close(self.drain_s)
@@ -398,8 +419,6 @@ class Runner:
                    if plan.kind == "protocol" else "homing done")
         for name, values in rig.end_records().items():     # what the rig says of the run (sim: its bad frames)
             self.emit("metadata", {"name": name, "values": values})
-        self._end(st)
-        self._raise_critical()
 
     def _home(self, rig, step: Home) -> None:
         """Homing: the checks first (the hand holds, unmoving, while one holds), then the drives'

@@ -36,6 +36,9 @@ Injectable faults (keyword settings of :func:`emulated_drives`):
   from the joint's zero; ``home_switch={id: [edge, "below"|"above"]}`` puts a home switch
   (digital input 0x60FD bit 2) active below or above that physical position, for homing
   methods 21 and 19;
+* ``sdo_abort={id: [index, code]}`` — the drive answers every SDO write of object ``index``
+  with an SDO abort of ``code`` (e.g. ``[0x6083, 0x06090031]``: value too high), as a drive
+  whose limits are tighter than the configuration does;
 * ``error_register={id: code}`` — the drive boots with an error recorded: error register
   0x1001 = 0x01 (generic) and ``code`` in its pre-defined error field 0x1003 (a drive
   that faulted before this power cycle and kept its error history).
@@ -68,6 +71,11 @@ __all__ = ["EDS_PATH", "EmulatedDrive", "DriveEmulator", "emulated_drives"]
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_TEMPERATURE = 0x4210          # "temperature device": sent as a warning (error register 0)
 _DT = 2e-4          # emulator integration step, s of emulator time
+
+
+def _int(v) -> int:
+    """An int from an int or a string such as "0x6083" (YAML and --set give either)."""
+    return int(v, 0) if isinstance(v, str) else int(v)
 
 
 class SimClock:
@@ -134,6 +142,7 @@ class EmulatedDrive:
         self._tpdo_last: dict[int, tuple[bytes, float]] = {}
         self._tpdo_sent = 0
         self.on_change = lambda: None          # set by the emulator: wake its thread
+        self.sdo_abort: tuple[int, int] | None = None     # (index, abort code) its SDO server refuses
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
 
@@ -207,6 +216,9 @@ class EmulatedDrive:
     def _on_write(self, index, subindex, od, data):
         if self.dead:
             return
+        if self.sdo_abort is not None and index == self.sdo_abort[0]:
+            from canopen.sdo.exceptions import SdoAbortedError
+            raise SdoAbortedError(self.sdo_abort[1])        # canopen's SDO server sends the abort
         with self.lock:
             if index == 0x6040:
                 (cw,) = struct.unpack("<H", data)
@@ -538,7 +550,7 @@ class DriveEmulator:
 
     def __init__(self, channel: str, node_ids: list[int], speed: float = 1.0,
                  silent_nodes=(), heartbeat_loss_at_s=None, following_error_at_s=None,
-                 refuse_transition=None, warning_at_s=None, error_register=None, no_heartbeat=(), homed=True,
+                 refuse_transition=None, warning_at_s=None, error_register=None, no_heartbeat=(), sdo_abort=None, homed=True,
                  power_up_counts=None, home_switch=None, tick_s: float = 0.0005, eds: str | Path = EDS_PATH):
         ids = [int(n) for n in node_ids]
         if not ids or len(set(ids)) != len(ids) or not all(1 <= n <= 127 for n in ids):
@@ -547,6 +559,7 @@ class DriveEmulator:
                               ("following_error_at_s", following_error_at_s),
                               ("refuse_transition", refuse_transition), ("warning_at_s", warning_at_s),
                               ("error_register", error_register), ("power_up_counts", power_up_counts),
+                              ("sdo_abort", sdo_abort),
                               ("home_switch", home_switch)):
             for n in (mapping or {}):
                 if int(n) not in ids:
@@ -578,6 +591,11 @@ class DriveEmulator:
                 d.home_switch = (int(sw[0]), sw[1])
             if n in {int(k) for k in no_heartbeat}:
                 d.node.nmt.start_heartbeat = lambda *_: None
+            refused = of(sdo_abort, n)
+            if refused is not None:
+                if not (isinstance(refused, (list, tuple)) and len(refused) == 2):
+                    raise ValueError(f"sdo_abort: node {n}: [object index, abort code], got {refused!r}")
+                d.sdo_abort = (_int(refused[0]), _int(refused[1]))
             code = of(error_register, n)
             if code is not None:
                 d._store(0x1001, 0, 0x01)

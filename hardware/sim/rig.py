@@ -60,7 +60,7 @@ class SimSettings:
 
     def __post_init__(self):
         allowed = {"silent_nodes", "heartbeat_loss_at_s", "following_error_at_s", "refuse_transition",
-                   "warning_at_s", "error_register", "no_heartbeat"}
+                   "warning_at_s", "error_register", "no_heartbeat", "sdo_abort"}
         if not isinstance(self.faults, dict) or not set(self.faults) <= allowed:
             raise ValueError(f"sim.faults may set {', '.join(sorted(allowed))}")
         if isinstance(self.speed, bool) or not (isinstance(self.speed, (int, float)) and self.speed > 0):

@@ -1,0 +1,131 @@
+"""Nothing lost, nothing swallowed (issue 35): every CAN frame to the hand's close, one `end`
+per run, crash leftovers, the lock proven by the lock. On `sim` and on a lab-like rig: the
+sim-lab config under a name that is not its kind (`bench-3`), drives behind the emulated slcan
+adapter in a process of their own; the lab-like runs are marked slow (`make test` runs them)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import shutil
+import threading
+
+import pytest
+
+from hardware.cia402 import state_of
+from hardware.rig import default_rig_file, home_rig, load_rig_config, run_protocol
+from hardware.runner import Runner
+from lmee.runfile import RunReader
+
+_ids = itertools.count()
+STEP = 2.0
+NODES = (1, 2)
+
+
+@pytest.fixture(params=["sim", pytest.param("bench-3", marks=pytest.mark.slow)])
+def rig_config(request, tmp_path_factory):
+    """The rig config of a test: ``sim`` (in-process virtual bus), or sim-lab's file copied to
+    ``bench-3.yaml`` (slcan, drives in their own process, a rig name that is not its kind)."""
+    base = {"sim.speed": 500, "sim.seed": 3, "sim.bad_frame_rate": 0.0, "camera.frame_every_steps": 50}
+
+    def make(**over):
+        if request.param == "sim":
+            return load_rig_config("sim", overrides={"can.channel": f"lost-{os.getpid()}-{next(_ids)}", **base,
+                                                     **over})
+        path = tmp_path_factory.mktemp("rigs") / "bench-3.yaml"
+        shutil.copy(default_rig_file("sim-lab"), path)
+        return load_rig_config(path=path, overrides={**base, **over})
+
+    return make
+
+
+def _frames(path):
+    """(log time, frame) of every /can/frames message, and the log time of the last event."""
+    r = RunReader(path)
+    frames = [(m.log_time_ns, m.data) for m in r.messages(["/can/frames"])]
+    events = [(m.log_time_ns, m.data) for m in r.messages(["/rig/event"])]
+    return frames, events
+
+
+def assert_shutdown_recorded(path):
+    """The run file holds the hand's shutdown, after the run's last event: NMT pre-operational
+    (COB-ID 0, command 0x80) to every node is the last frame the master sent."""
+    frames, events = _frames(path)
+    last_event = events[-1][0]
+    tx = [(t, d) for t, d in frames if d["direction"] == "tx"]
+    assert [(d["arbitration_id"], d["data"]) for _, d in tx[-len(NODES):]] == [(0, f"80{n:02x}") for n in NODES]
+    assert all(t >= last_event for t, _ in tx[-len(NODES):])
+
+
+def last_states(path) -> dict[int, str]:
+    """node -> the CiA 402 state of its last TPDO1 (statusword) in the file."""
+    frames, _ = _frames(path)
+    out = {}
+    for _, d in frames:
+        if d["direction"] == "rx" and d["arbitration_id"] - 0x180 in NODES and len(d["data"]) >= 4:
+            out[d["arbitration_id"] - 0x180] = state_of(int.from_bytes(bytes.fromhex(d["data"])[:2], "little"))
+    return out
+
+
+def test_a_homing_file_ends_with_the_hands_shutdown(rig_config, tmp_path):
+    h = home_rig(rig_config(), tmp_path / "home.mcap")
+    assert h.path.name == "home.mcap" and all(h.homed.values())
+    assert_shutdown_recorded(h.path)
+
+
+def test_a_failed_bring_up_keeps_the_sdo_abort_and_names_its_code(rig_config, tmp_path):
+    """Node 2 answers the write of its profile acceleration (0x6083) with SDO abort 0x06090031:
+    the error names the code, and the .failed.mcap holds the exchange — the request and the
+    abort frame (command 0x80, the index, the code) — then the shutdown."""
+    from hardware.hand import HandFault
+
+    cfg = rig_config(**{"sim.faults": "{sdo_abort: {2: [0x6083, 0x06090031]}}"})
+    with pytest.raises(HandFault, match=r"node 2 .*0x6083.*0x06090031"):
+        run_protocol(cfg, tmp_path / "r.mcap", 4.8, step_deg=STEP)
+    failed = tmp_path / "r.failed.mcap"
+    assert failed.exists() and not (tmp_path / "r.mcap").exists()
+    frames, events = _frames(failed)
+    sdo = [(d["direction"], d["data"]) for _, d in frames if d["arbitration_id"] in (0x602, 0x582)]
+    request = next(i for i, (way, data) in enumerate(sdo) if way == "tx" and data[2:6] == "8360")
+    assert sdo[request + 1] == ("rx", "8083600031000906")          # abort, 0x6083:0, code 0x06090031 (LE)
+    assert events[-1][1]["kind"] == "run_failed" and "0x06090031" in events[-1][1]["message"]
+    assert_shutdown_recorded(failed)
+
+
+class _LateFault:
+    """A critical subscriber (as the recorder is) that fails on the CAN receive thread after the
+    plan's last step, before the runner decides how the run ended: at ``run_end`` it waits
+    (bounded) until the bus thread's next frame has made it fail."""
+
+    critical = True
+    thread_safe = True          # called by the main thread and the bus thread at once
+
+    def __init__(self):
+        self.armed, self.failed = threading.Event(), threading.Event()
+
+    def __call__(self, doc):
+        if doc.kind == "event" and doc.data["kind"] == "run_end":
+            self.armed.set()
+            assert self.failed.wait(10), "no CAN frame arrived after the last step"
+        elif (doc.kind == "message" and self.armed.is_set() and not self.failed.is_set()
+              and threading.current_thread() is not threading.main_thread()):
+            self.failed.set()
+            raise OSError(5, "Input/output error (injected after the last step)")
+
+
+def test_a_fault_between_the_last_step_and_the_end_gives_one_failed_end(rig_config, tmp_path):
+    docs = []
+    runner = Runner(subscribers=[docs.append])
+    late = _LateFault()
+    with pytest.raises(OSError, match="injected after the last step"):
+        run_protocol(rig_config(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner, subscribers=[late])
+    assert late.failed.is_set()
+    ends = [d for d in docs if d.kind == "end"]
+    assert len(ends) == 1 and "injected after the last step" in ends[0].data["error"]
+    failed = tmp_path / "r.failed.mcap"
+    assert failed.exists() and not (tmp_path / "r.mcap").exists()
+    _, events = _frames(failed)
+    kinds = [e["kind"] for _, e in events]
+    assert kinds.count("run_failed") == 1 and kinds[-1] == "run_failed"
+    assert last_states(failed) == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED"}
+    assert_shutdown_recorded(failed)          # and the file runs on to the hand's close
