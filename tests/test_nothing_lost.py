@@ -129,3 +129,70 @@ def test_a_fault_between_the_last_step_and_the_end_gives_one_failed_end(rig_conf
     assert kinds.count("run_failed") == 1 and kinds[-1] == "run_failed"
     assert last_states(failed) == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED"}
     assert_shutdown_recorded(failed)          # and the file runs on to the hand's close
+
+
+# ----------------------------------------------------------------------------- the rig lock
+
+_HOLD = """
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
+fcntl.flock(fd, fcntl.LOCK_EX)
+print("held", flush=True)
+time.sleep(60)
+"""
+
+
+def _third_holder(path):
+    """A process of its own holding the flock (without writing its name into the file: another
+    tool, or a holder between its flock and its write)."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", _HOLD, str(path)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test_the_rig_lock_is_inherited_only_from_a_process_that_holds_it_now(rig_config, tmp_path, monkeypatch):
+    """A job whose LMEE_RIG_LOCK_OWNER names a live process that does not hold the lock (its
+    pid still in the lock file's text, as after a kill -9) goes ahead only by taking the lock;
+    while a third process holds it, the job is refused naming that holder. The owner holding
+    it: the job (a child of it) goes ahead."""
+    import subprocess
+    import sys
+
+    from lmee.lab import riglock
+
+    lock = riglock.rig_lock_path(riglock.rig_identity(rig_config().raw))
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])     # alive, holds nothing
+    third = None
+    try:
+        lock.write_text(f"pid {owner.pid} (lmee queue worker of q, item 1)\n")     # its stale text
+        monkeypatch.setenv(riglock.OWNER_ENV, str(owner.pid))
+        third = _third_holder(lock)
+        with pytest.raises(riglock.RigBusy, match=rf"held by pid {third.pid} \(") as e:
+            with riglock.hold(lock, "lmee rig run r.mcap"):
+                pass
+        assert "\n" not in str(e.value)
+        # the holder named, but no ancestor of this process: refused all the same
+        monkeypatch.setenv(riglock.OWNER_ENV, str(third.pid))
+        with pytest.raises(riglock.RigBusy, match=rf"held by pid {third.pid} \("):
+            with riglock.hold(lock, "lmee rig run r.mcap"):
+                pass
+        third.kill()
+        third.wait(10)
+        with riglock.hold(lock, "lmee rig run r.mcap") as fd:        # nobody holds it: the job takes it
+            assert fd is not None and riglock.flock_holders(lock) == {os.getpid()}
+    finally:
+        for p in (owner, third):
+            if p is not None:
+                p.kill()
+                p.wait(10)
+    # the owner (this process) holds it: its child goes ahead without taking it
+    code = ("import sys; from lmee.lab import riglock\n"
+            "with riglock.hold(sys.argv[1], 'a job') as fd: print('ahead' if fd is None else 'took it')")
+    with riglock.hold(lock, "lmee queue worker of q, item 2", inherit=False):
+        monkeypatch.setenv(riglock.OWNER_ENV, str(os.getpid()))
+        child = subprocess.run([sys.executable, "-c", code, str(lock)], capture_output=True, text=True, timeout=60)
+        assert child.returncode == 0 and child.stdout.strip() == "ahead", child.stderr

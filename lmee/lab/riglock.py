@@ -1,7 +1,7 @@
 """One process drives a rig at a time: a lock file per rig (``fcntl.flock``) held by the
 queue worker while it runs an item on that rig and by every acquisition alike. A second one
 is refused with one line naming the holder. The worker's own acquisition jobs inherit its
-hold (``LMEE_RIG_LOCK_OWNER``).
+hold (``LMEE_RIG_LOCK_OWNER``) while the kernel's lock table shows the worker holding it.
 
 A rig is its kind and its CAN bus (``lab-socketcan-can0``; a simulated rig is its virtual
 channel, so simulated rigs on different channels run side by side). The lock files live in
@@ -18,7 +18,8 @@ from pathlib import Path
 from lmee.errors import InputError
 from lmee.lab import OWNER_ENV      # defined once, with the queue's other names
 
-__all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "OWNER_ENV"]
+__all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "inherited", "flock_holders",
+           "OWNER_ENV"]
 
 
 class RigBusy(InputError):
@@ -52,11 +53,78 @@ def rig_lock_path(identity: str) -> Path:
     return Path(folder) / f"lmee-rig-{safe}-{os.getuid()}.lock"
 
 
-def _holder(path: Path) -> str:
+def flock_holders(path: str | os.PathLike) -> set[int]:
+    """The pids that hold an ``flock`` on ``path``'s file now, read from Linux's
+    ``/proc/locks`` (empty where it cannot be read: not Linux, or no such file).
+
+    Why ``/proc/locks``: the lock is an ``flock``, which POSIX ``F_GETLK`` does not see on
+    Linux, and the worker's descriptor does not reach its jobs (Snakemake starts each job
+    with ``close_fds``); the kernel's own table of locks names the holder's pid directly."""
     try:
-        return path.read_text().strip() or "an unknown process"
+        st = os.stat(path)
+        with open("/proc/locks") as f:
+            lines = f.read().splitlines()
     except OSError:
-        return "an unknown process"
+        return set()
+    key = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    out = set()
+    for line in lines:      # "1: FLOCK  ADVISORY  WRITE 2749 fe:00:9978861 0 EOF"; a waiter's: "1: -> FLOCK ..."
+        parts = line.split()
+        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5] == key:
+            try:
+                out.add(int(parts[4]))
+            except ValueError:
+                pass
+    return out
+
+
+def _ancestry() -> set[int]:
+    """This process's pid and its ancestors' (``/proc/<pid>/status``'s PPid, up to init)."""
+    pids, pid = set(), os.getpid()
+    while pid > 1 and pid not in pids:
+        pids.add(pid)
+        try:
+            with open(f"/proc/{pid}/status") as f:
+                pid = next(int(line.split()[1]) for line in f if line.startswith("PPid:"))
+        except (OSError, StopIteration, ValueError):
+            break
+    return pids
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            words = f.read().replace(b"\0", b" ").decode(errors="replace").split()
+    except OSError:
+        return ""
+    line = " ".join(words)              # one line (a `python -c` script has newlines)
+    return line if len(line) <= 100 else line[:99] + "…"
+
+
+def _holder(path: Path) -> str:
+    """Who holds the lock: its file's text (written by the holder when it took it) when the
+    kernel's lock table agrees, else the pid the table names and its command line."""
+    try:
+        text = path.read_text().strip()
+    except OSError:
+        text = ""
+    pids = flock_holders(path)
+    if not pids or any(text.startswith(f"pid {p} ") for p in pids):
+        return text or "an unknown process"
+    pid = min(pids)
+    return f"pid {pid} ({_cmdline(pid) or 'no command line'})"
+
+
+def inherited(path: str | os.PathLike, owner: str | None) -> bool:
+    """Whether this process may drive the rig under the hold of ``owner`` (a pid, from
+    ``LMEE_RIG_LOCK_OWNER``): only when that process holds the lock *now* (the kernel says so)
+    and is this process or one of its ancestors — not when the lock file's text merely names
+    it (after a ``kill -9`` the text stays, and pids are reused)."""
+    try:
+        pid = int(owner or "")
+    except ValueError:
+        return False
+    return pid in flock_holders(path) and pid in _ancestry()
 
 
 @contextlib.contextmanager
@@ -64,11 +132,11 @@ def hold(path: str | os.PathLike, what: str, inherit: bool = True):
     """Hold the lock at ``path`` for ``what`` (e.g. "lmee queue worker"); RigBusy if taken.
 
     ``inherit``: a process started by the holder (``LMEE_RIG_LOCK_OWNER`` = the holder's
-    pid, as the worker sets for its jobs) goes ahead without taking it again.
+    pid, as the worker sets for its jobs) goes ahead without taking it again, when that
+    holder holds it now (:func:`inherited`); otherwise it takes the lock as any process does.
     """
     path = Path(path)
-    owner = os.environ.get(OWNER_ENV)
-    if inherit and owner and _holder(path).startswith(f"pid {owner} "):
+    if inherit and inherited(path, os.environ.get(OWNER_ENV)):
         yield None
         return
     path.parent.mkdir(parents=True, exist_ok=True)       # $LMEE_RIG_LOCK_DIR may name a new folder
