@@ -140,6 +140,7 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_archive(args: argparse.Namespace) -> int:
+    from lmee.files import FileBusy
     from lmee.runfile import RunFileError
     from lmee.runfile.archive import archive_run
 
@@ -164,7 +165,7 @@ def _cmd_archive(args: argparse.Namespace) -> int:
         progress = progress_printer(f"archive {r.name}")
         try:
             rep = archive_run(r, dst, threads=args.threads, progress=progress)
-        except RunFileError as exc:
+        except (RunFileError, FileBusy) as exc:          # this run stays as it is; the others go on
             print(f"lmee archive: error: {exc}", file=sys.stderr)
             failed += 1
             continue
@@ -533,6 +534,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"lmee {args.command}: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:      # a file that cannot be read or written: its name and why, no traceback
+        print(f"lmee {args.command}: error: {os_error_line(exc)}", file=sys.stderr)
+        return 1
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for an OSError: the file(s) it names and the system's reason."""
+    names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    return f"{' -> '.join(names)}: {reason}" if names else reason
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -196,3 +196,92 @@ def test_the_rig_lock_is_inherited_only_from_a_process_that_holds_it_now(rig_con
         monkeypatch.setenv(riglock.OWNER_ENV, str(os.getpid()))
         child = subprocess.run([sys.executable, "-c", code, str(lock)], capture_output=True, text=True, timeout=60)
         assert child.returncode == 0 and child.stdout.strip() == "ahead", child.stderr
+
+
+# ----------------------------------------------------------------------------- crash leftovers
+
+
+@pytest.fixture(scope="module")
+def big_run(tmp_path_factory):
+    """A finished run whose archive takes long enough to be killed mid-way (80 noisy VGA frames)."""
+    import numpy as np
+
+    from lmee.runfile import RunWriter
+
+    rng = np.random.default_rng(7)
+    path = tmp_path_factory.mktemp("big") / "run.mcap"
+    with RunWriter(path, metadata={"rig": {"kind": "sim"}, "run": {"run_id": "big"}}) as w:
+        for i in range(80):
+            t = 1_000_000_000 + i * 10_000_000
+            w.log("/hand/joint_state", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i}, t)
+            w.log_image(rng.integers(0, 255, (480, 640), dtype=np.uint8), t + 1)
+    return path
+
+
+def _contents(path):
+    """Every message (topic, log time, data) and every metadata record, the archive's own time left out."""
+    import json
+
+    r = RunReader(path)
+    messages = [(m.topic, m.log_time_ns, json.dumps(m.data, sort_keys=True, default=str)) for m in r.messages()]
+    meta = {k: dict(v) for k, v in r.metadata.items()}       # read by the scan
+    meta["run"]["archived"] = {k: v for k, v in meta["run"]["archived"].items() if k != "created_utc"}
+    return messages, meta
+
+
+def test_a_killed_archive_leaves_nothing_that_blocks_the_next(big_run, tmp_path, capsys, caplog):
+    """kill -9 during `lmee archive` leaves its .NAME.archiving; archiving again takes it over,
+    says so, and writes the same archive as an uninterrupted one. A temporary file that a live
+    process holds is refused in one line naming the file and the holder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from lmee.cli import main
+    from lmee.runfile.archive import archive_run
+
+    out = tmp_path / "out"
+    out.mkdir()
+    leftover = out / ".run.mcap.archiving"
+    proc = subprocess.Popen([sys.executable, "-m", "lmee.cli", "-q", "archive", str(big_run), "-o", str(out),
+                             "--threads", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None and not (leftover.exists()
+                                                                     and leftover.stat().st_size > 0):
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL and leftover.exists() and not (out / "run.mcap").exists()
+    capsys.readouterr()
+    assert main(["archive", str(big_run), "-o", str(out)]) == 0
+    assert f"{leftover}: left by a command that was killed; taken over" in caplog.text
+    assert not leftover.exists()
+    reference = archive_run(big_run, tmp_path / "ref.mcap").path
+    assert _contents(out / "run.mcap") == _contents(reference)
+    # a live process writing it: refused, naming the file and the holder; nothing touched
+    (out / "run.mcap").unlink()
+    holder = _third_holder(leftover)
+    try:
+        assert main(["archive", str(big_run), "-o", str(out)]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(leftover) in err[0] and f"pid {holder.pid} (" in err[0], err
+        assert leftover.exists() and not (out / "run.mcap").exists()
+    finally:
+        holder.kill()
+        holder.wait(10)
+
+
+def test_a_killed_recovery_leaves_nothing_that_blocks_the_next_and_no_traceback(big_run, tmp_path, capsys,
+                                                                                 caplog):
+    from lmee.cli import main
+
+    (tmp_path / ".fixed.mcap.recovering").write_bytes(b"\x89MCAP0\r\n half")      # a killed recover's leftover
+    assert main(["recover", str(big_run), "-o", str(tmp_path / "fixed.mcap")]) == 0
+    assert "taken over" in caplog.text and (tmp_path / "fixed.mcap").exists()
+    capsys.readouterr()
+    assert not (tmp_path / ".fixed.mcap.recovering").exists()
+    # an OSError (a folder that cannot hold files) is one line naming the file, exit 1
+    assert main(["recover", str(big_run), "-o", "/proc/fixed.mcap"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "/proc/.fixed.mcap.recovering" in err[0] and "Traceback" not in err[0], err

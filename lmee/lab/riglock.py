@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 from lmee.errors import InputError
+from lmee.files import describe_pid, flock_holders
 from lmee.lab import OWNER_ENV      # defined once, with the queue's other names
 
 __all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "inherited", "flock_holders",
@@ -53,31 +54,6 @@ def rig_lock_path(identity: str) -> Path:
     return Path(folder) / f"lmee-rig-{safe}-{os.getuid()}.lock"
 
 
-def flock_holders(path: str | os.PathLike) -> set[int]:
-    """The pids that hold an ``flock`` on ``path``'s file now, read from Linux's
-    ``/proc/locks`` (empty where it cannot be read: not Linux, or no such file).
-
-    Why ``/proc/locks``: the lock is an ``flock``, which POSIX ``F_GETLK`` does not see on
-    Linux, and the worker's descriptor does not reach its jobs (Snakemake starts each job
-    with ``close_fds``); the kernel's own table of locks names the holder's pid directly."""
-    try:
-        st = os.stat(path)
-        with open("/proc/locks") as f:
-            lines = f.read().splitlines()
-    except OSError:
-        return set()
-    key = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
-    out = set()
-    for line in lines:      # "1: FLOCK  ADVISORY  WRITE 2749 fe:00:9978861 0 EOF"; a waiter's: "1: -> FLOCK ..."
-        parts = line.split()
-        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5] == key:
-            try:
-                out.add(int(parts[4]))
-            except ValueError:
-                pass
-    return out
-
-
 def _ancestry() -> set[int]:
     """This process's pid and its ancestors' (``/proc/<pid>/status``'s PPid, up to init)."""
     pids, pid = set(), os.getpid()
@@ -91,16 +67,6 @@ def _ancestry() -> set[int]:
     return pids
 
 
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            words = f.read().replace(b"\0", b" ").decode(errors="replace").split()
-    except OSError:
-        return ""
-    line = " ".join(words)              # one line (a `python -c` script has newlines)
-    return line if len(line) <= 100 else line[:99] + "…"
-
-
 def _holder(path: Path) -> str:
     """Who holds the lock: its file's text (written by the holder when it took it) when the
     kernel's lock table agrees, else the pid the table names and its command line."""
@@ -111,8 +77,7 @@ def _holder(path: Path) -> str:
     pids = flock_holders(path)
     if not pids or any(text.startswith(f"pid {p} ") for p in pids):
         return text or "an unknown process"
-    pid = min(pids)
-    return f"pid {pid} ({_cmdline(pid) or 'no command line'})"
+    return describe_pid(min(pids))
 
 
 def inherited(path: str | os.PathLike, owner: str | None) -> bool:

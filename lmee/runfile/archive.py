@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from lmee.errors import InputError
+from lmee.files import new_file
 from lmee.runfile.reader import RunReader, copy_channel
 from lmee.runfile.schema import (ARCHIVE_FORMAT_VERSION, CHUNK_SIZE, IMAGE_TOPICS, RunFileError, compressed_image_protobuf,
                                  compressed_image_schema, crc32, mcap_writer, stamp_ns)
@@ -115,109 +116,102 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
     total = sum(n for t, n in counts.items() if t in IMAGE_TOPICS)
     chunks, metadata = plan
     header_library = reader.library
-    tmp = dst.with_name(f".{dst.name}.archiving")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     written: list[tuple[str, int, int, int]] = []          # topic, log time, sequence, CRC-32 of the data
     frames = images = 0                     # frames: /camera/image's; images: with the calibration frame
-    try:
-        with os.fdopen(fd, "wb") as out, ThreadPoolExecutor(max(int(threads), 1),
-                                                            thread_name_prefix="lmee-archive") as pool:
-            w = mcap_writer(out, chunk_size=CHUNK_SIZE)
-            w.start(profile=reader._state.header_profile, library=f"{header_library}; archived by lmee {__version__}")
-            state = reader._state
-            channel_ids: dict[int, int] = {}
-            schema_ids: dict[int, int] = {}
-            image_sid = None                        # the CompressedImage schema's id, once registered
+    # written as .NAME.archiving (a killed archive's leftover is taken over), read back as every
+    # reader reads it, then linked to its name
+    with new_file(dst, "archiving", check=lambda tmp: _read_back(tmp, written, dst),
+                  mode=stat.S_IMODE(src.stat().st_mode)) as out, \
+            ThreadPoolExecutor(max(int(threads), 1), thread_name_prefix="lmee-archive") as pool:
+        w = mcap_writer(out, chunk_size=CHUNK_SIZE)
+        w.start(profile=reader._state.header_profile, library=f"{header_library}; archived by lmee {__version__}")
+        state = reader._state
+        channel_ids: dict[int, int] = {}
+        schema_ids: dict[int, int] = {}
+        image_sid = None                        # the CompressedImage schema's id, once registered
 
-            def channel(cid: int) -> int:
-                nonlocal image_sid
-                if cid not in channel_ids:
-                    ch = state.channels[cid]
-                    if ch.topic in IMAGE_TOPICS:
-                        if image_sid is None:
-                            image_sid = w.register_schema("foxglove.CompressedImage", "protobuf",
-                                                          compressed_image_schema())
-                        meta = {**ch.metadata, "lmee_format_version": str(ARCHIVE_FORMAT_VERSION)}
-                        channel_ids[cid] = w.register_channel(ch.topic, "protobuf", image_sid, meta)
-                    else:
-                        new = copy_channel(w, ch, state.schemas, schema_ids)
-                        if new is None:
-                            raise RunFileError(f"{src}: channel {ch.topic} names schema {ch.schema_id}, which the "
-                                               "file does not have; nothing archived")
-                        channel_ids[cid] = new
-                return channel_ids[cid]
+        def channel(cid: int) -> int:
+            nonlocal image_sid
+            if cid not in channel_ids:
+                ch = state.channels[cid]
+                if ch.topic in IMAGE_TOPICS:
+                    if image_sid is None:
+                        image_sid = w.register_schema("foxglove.CompressedImage", "protobuf",
+                                                      compressed_image_schema())
+                    meta = {**ch.metadata, "lmee_format_version": str(ARCHIVE_FORMAT_VERSION)}
+                    channel_ids[cid] = w.register_channel(ch.topic, "protobuf", image_sid, meta)
+                else:
+                    new = copy_channel(w, ch, state.schemas, schema_ids)
+                    if new is None:
+                        raise RunFileError(f"{src}: channel {ch.topic} names schema {ch.schema_id}, which the "
+                                           "file does not have; nothing archived")
+                    channel_ids[cid] = new
+            return channel_ids[cid]
 
-            def add_metadata(rec) -> None:
-                values = dict(rec.metadata)
-                if rec.name == "run":
-                    values["format_version"] = json.dumps(ARCHIVE_FORMAT_VERSION)
-                    values["archived"] = json.dumps({
-                        "source": src.name, "source_format_version": version, "frames": "foxglove.CompressedImage webp, lossless",
-                        "webp_method": int(method), "lmee_version": __version__, "created_utc": utc_iso()}, sort_keys=True)
-                w.add_metadata(rec.name, values)
+        def add_metadata(rec) -> None:
+            values = dict(rec.metadata)
+            if rec.name == "run":
+                values["format_version"] = json.dumps(ARCHIVE_FORMAT_VERSION)
+                values["archived"] = json.dumps({
+                    "source": src.name, "source_format_version": version, "frames": "foxglove.CompressedImage webp, lossless",
+                    "webp_method": int(method), "lmee_version": __version__, "created_utc": utc_iso()}, sort_keys=True)
+            w.add_metadata(rec.name, values)
 
-            def encode(topic: str, t: int, raw) -> bytes:
-                try:
-                    head, img = reader.image(topic, raw)
-                except (ValueError, KeyError, TypeError) as exc:
-                    raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns cannot be decoded ({exc}); an "
-                                       "archive keeps every frame's pixels, so this run stays as it is") from None
-                data = _lossless_frame(img, method)
-                if data is None:
-                    raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns does not decode from WebP to "
-                                       "the same pixels; nothing archived")
-                return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
+        def encode(topic: str, t: int, raw) -> bytes:
+            try:
+                head, img = reader.image(topic, raw)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns cannot be decoded ({exc}); an "
+                                   "archive keeps every frame's pixels, so this run stays as it is") from None
+            data = _lossless_frame(img, method)
+            if data is None:
+                raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns does not decode from WebP to "
+                                   "the same pixels; nothing archived")
+            return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
 
-            def write(batch) -> None:
-                nonlocal frames, images
-                for rec, topic, item in batch:
-                    if hasattr(item, "result"):                   # a frame being encoded
-                        item = item.result()
-                        images += 1
-                        frames += topic == "/camera/image"
-                        if progress is not None:
-                            progress(images, total or None)
-                    w.add_message(channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
-                    written.append((topic, rec.log_time, rec.sequence, crc32(item)))
-                w.flush()                                   # the source's chunk ends here: so does the archive's
+        def write(batch) -> None:
+            nonlocal frames, images
+            for rec, topic, item in batch:
+                if hasattr(item, "result"):                   # a frame being encoded
+                    item = item.result()
+                    images += 1
+                    frames += topic == "/camera/image"
+                    if progress is not None:
+                        progress(images, total or None)
+                w.add_message(channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
+                written.append((topic, rec.log_time, rec.sequence, crc32(item)))
+            w.flush()                                   # the source's chunk ends here: so does the archive's
 
-            pending: deque = deque()                        # (a chunk's batch, its frames being encoded)
-            in_flight = 0
+        pending: deque = deque()                        # (a chunk's batch, its frames being encoded)
+        in_flight = 0
 
-            def write_oldest() -> None:
-                nonlocal in_flight
-                batch, n = pending.popleft()
-                write(batch)
-                in_flight -= n
-            meta_iter = iter(metadata)
-            next_meta = next(meta_iter, None)
-            for ci, recs in reader.chunks_ahead(chunks, topics=None):
-                batch = [(rec, topic, pool.submit(encode, topic, t, bytes(raw)) if topic in IMAGE_TOPICS
-                          else bytes(raw)) for topic, t, raw, rec in recs]
-                while next_meta is not None and next_meta[0] < ci.chunk_start_offset:
-                    # a metadata record of the source before this chunk: after every chunk before it
-                    while pending:
-                        write_oldest()
-                    add_metadata(next_meta[1])
-                    next_meta = next(meta_iter, None)
-                n = sum(1 for _, topic, _ in batch if topic in IMAGE_TOPICS)
-                pending.append((batch, n))
-                in_flight += n
-                while pending and in_flight > 4 * max(int(threads), 1):
+        def write_oldest() -> None:
+            nonlocal in_flight
+            batch, n = pending.popleft()
+            write(batch)
+            in_flight -= n
+        meta_iter = iter(metadata)
+        next_meta = next(meta_iter, None)
+        for ci, recs in reader.chunks_ahead(chunks, topics=None):
+            batch = [(rec, topic, pool.submit(encode, topic, t, bytes(raw)) if topic in IMAGE_TOPICS
+                      else bytes(raw)) for topic, t, raw, rec in recs]
+            while next_meta is not None and next_meta[0] < ci.chunk_start_offset:
+                # a metadata record of the source before this chunk: after every chunk before it
+                while pending:
                     write_oldest()
-            while pending:
-                write_oldest()
-            while next_meta is not None:
                 add_metadata(next_meta[1])
                 next_meta = next(meta_iter, None)
-            w.finish()
-            out.flush()
-            os.fsync(out.fileno())
-        _read_back(tmp, written, dst)
-        os.chmod(tmp, stat.S_IMODE(src.stat().st_mode))
-        os.link(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+            n = sum(1 for _, topic, _ in batch if topic in IMAGE_TOPICS)
+            pending.append((batch, n))
+            in_flight += n
+            while pending and in_flight > 4 * max(int(threads), 1):
+                write_oldest()
+        while pending:
+            write_oldest()
+        while next_meta is not None:
+            add_metadata(next_meta[1])
+            next_meta = next(meta_iter, None)
+        w.finish()
     return ArchiveReport(dst, frames, len(written), src.stat().st_size, dst.stat().st_size, time.perf_counter() - t0)
 
 

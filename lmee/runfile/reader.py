@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from lmee.files import new_file
 from lmee.errors import InputError
 from lmee.runfile.schema import (_READ_ERRORS, NEWEST_FORMAT_VERSION, PROFILE, RunFileError, _describe, crc32,
                                  fast_mcap_crcs, image_from_compressed, image_from_json, image_from_protobuf,
@@ -602,31 +603,23 @@ def recover_run(src, dst) -> RecoveryReport:
     if not messages and not metadata:
         raise RunFileError(f"{src}: nothing could be read ({problem or 'no messages'})")
 
-    tmp = dst.with_name(f".{dst.name}.recovering")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as out:
-            w = mcap_writer(out)
-            w.start(profile=header.profile, library=header.library)
-            schema_ids, channel_ids = {}, {}
-            schemas = {r.id: r for r in records if isinstance(r, Schema)}
-            for rec in records:
-                if isinstance(rec, Channel):
-                    cid = copy_channel(w, rec, schemas, schema_ids)
-                    if cid is not None:
-                        channel_ids[rec.id] = cid
-                elif isinstance(rec, Message) and rec.channel_id in channel_ids:
-                    w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
-                elif isinstance(rec, Metadata):
-                    w.add_metadata(rec.name, rec.metadata)
-                elif isinstance(rec, (DataEnd, Footer)):
-                    pass
-            w.finish()
-            out.flush()
-            os.fsync(out.fileno())
-        os.link(tmp, dst)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with new_file(dst, "recovering") as out:      # whole or not at all; a killed one's leftover taken over
+        w = mcap_writer(out)
+        w.start(profile=header.profile, library=header.library)
+        schema_ids, channel_ids = {}, {}
+        schemas = {r.id: r for r in records if isinstance(r, Schema)}
+        for rec in records:
+            if isinstance(rec, Channel):
+                cid = copy_channel(w, rec, schemas, schema_ids)
+                if cid is not None:
+                    channel_ids[rec.id] = cid
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+            elif isinstance(rec, (DataEnd, Footer)):
+                pass
+        w.finish()
     kept = sum(1 for r in messages if r.channel_id in channel_ids)
     return RecoveryReport(kept, len(metadata), stats.message_count if stats else None, complete,
                           0 if complete else max(size - good_end, 0), problem)
