@@ -425,6 +425,6 @@ class CanopenHand(Hand):
         try:
             for d in self._drives.values():
                 d.node.nmt.state = "PRE-OPERATIONAL"
-        except Exception:
-            pass
+        except (can.CanError, OSError, ValueError) as exc:     # the bus is going away: said, not hidden
+            log.warning("closing the hand: NMT pre-operational not sent (%s)", exc)
         self.network.disconnect()

@@ -154,19 +154,24 @@ def read_run_protocol(path) -> tuple[float | None, float]:
 def _read_archived(path) -> tuple[float | None, float, str | None]:
     """:func:`read_run_protocol` and the file's rig kind (its ``rig`` metadata, read by then: a
     rig writes it first; ``?`` when the file does not say, None when it cannot be read)."""
+    from lmee.runfile import RunFileError, RunReader
+
     try:
-        from lmee.runfile import RunReader
         r = RunReader(path)
         for _ in r.records():
             if "run" in r.metadata:
                 break
-        run = r.metadata.get("run", {})
-        g = run.get("grasp_angle_deg")
-        rig = r.metadata.get("rig")
-        kind = str(rig.get("kind") or "?") if isinstance(rig, dict) else "?"
-        return (float(g) if g is not None else None), run_rotation_deg(run), kind
-    except Exception:
+    except (RunFileError, OSError):       # cannot be read: its own job fails, naming why
         return None, PAPER_ROTATION_DEG, None
+    run = r.metadata.get("run", {})
+    g = run.get("grasp_angle_deg")
+    rig = r.metadata.get("rig")
+    kind = str(rig.get("kind") or "?") if isinstance(rig, dict) else "?"
+    try:
+        return (float(g) if g is not None else None), run_rotation_deg(run), kind
+    except (TypeError, ValueError):
+        raise RunFileError(f"{path}: its run record's grasp_angle_deg {g!r} or rotation_deg "
+                           f"{run.get('rotation_deg')!r} is not a number") from None
 
 
 def archive_rig_kinds(runs) -> dict[str, int]:

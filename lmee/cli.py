@@ -243,6 +243,9 @@ def _cmd_review(args: argparse.Namespace) -> int:
         sys.stderr.write("\n")
     log.info("wrote %s: %d frames (%d images, %d poses) in %.1f s (%.0f frames/s)", out, res["frames"], res["images"],
              res["poses"], res["seconds"], res["frames"] / max(res["seconds"], 1e-9))
+    if res["undecodable"]:
+        log.warning("%s: %d recorded frame(s) could not be decoded and are not in the review (first: %s)",
+                    args.run, res["undecodable"], res["first_undecodable"])
     return 0
 
 

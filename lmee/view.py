@@ -135,6 +135,8 @@ class ViewPublisher:
             elif data["kind"] == "op_start":
                 self.status.update({k: data["fields"][k] for k in ("op", "cycle") if k in data.get("fields", {})})
                 self._status(t_ns)
+            elif data["kind"] == "frame_undecodable":
+                self._status(t_ns, level=3, text=data["message"])
             elif data["kind"] in ("run_end", "fault", "run_failed"):
                 self._status(t_ns, level=4 if data["kind"] in ("fault", "run_failed") else 2, text=data["message"])
         elif kind == "progress":
@@ -340,7 +342,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
         getattr(items, "close", lambda: None)()
         raise
     pub = None
-    frames = 0
+    frames = undecodable = 0
+    first_undecodable = None
     md: dict = {}
     complete = False
     try:
@@ -364,9 +367,13 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
                     progress(frames, None)
             elif kind == "progress":
                 payload["total"] = pub.status["total"]
+            elif kind == "event" and payload["kind"] == "frame_undecodable":
+                undecodable += 1
+                first_undecodable = first_undecodable or payload["message"]
             pub.handle(kind, t, payload)
         writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
                                               "every": str(every), "frames": str(frames),
+                                              "undecodable_frames": str(undecodable),
                                               "run_complete": str(complete).lower()})
     except BaseException:
         getattr(items, "close", lambda: None)()    # the reading process stops now
@@ -380,7 +387,8 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
         raise RunFileError(f"{run_path}: no camera frames to review")
     os.link(tmp, out_path)
     tmp.unlink()
-    return {"frames": frames, "images": pub.images, "poses": pub.poses, "seconds": time.perf_counter() - t0}
+    return {"frames": frames, "images": pub.images, "poses": pub.poses, "undecodable": undecodable,
+            "first_undecodable": first_undecodable, "seconds": time.perf_counter() - t0}
 
 
 def _review_items(run_path, settings=None, fork: bool | None = None):
@@ -577,7 +585,8 @@ def _review_reader(reader, items, settings=None) -> None:
             if topic == "/camera/image":
                 try:
                     head, img = reader.image(topic, raw)
-                except (ValueError, KeyError, TypeError):
+                except (ValueError, KeyError, TypeError) as exc:     # counted and said, not dropped silently
+                    items.put(("event", t, _undecodable_event(t, exc)))
                     continue
                 t = stamp_ns(head, t)                    # the exposure's start
                 cal.metadata = md                        # the run's records as read so far
@@ -587,8 +596,8 @@ def _review_reader(reader, items, settings=None) -> None:
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
                     cal.board = reader.image(topic, raw)[1].copy()
-                except (ValueError, KeyError, TypeError):
-                    pass
+                except (ValueError, KeyError, TypeError) as exc:
+                    items.put(("event", t, _undecodable_event(t, exc, topic)))
             elif topic in ("/hand/joint_command", "/hand/joint_state"):
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)
@@ -600,12 +609,20 @@ def _review_reader(reader, items, settings=None) -> None:
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)
                 items.put(("event", t, {"kind": d.get("kind", ""), "message": d.get("message", ""),
+                                        "level": int(d.get("level", 2)), "file": str(d.get("file", "")),
+                                        "line": int(d.get("line", 0)),
                                         "fields": {k: d[k] for k in ("op", "cycle") if k in d}}))
     except BaseException as exc:          # handed to the consumer
         items.put(exc)
     else:
         items.put(("complete", 0, reader.complete))
     items.put(None)
+
+
+def _undecodable_event(t_ns: int, exc: BaseException, topic: str = "/camera/image") -> dict:
+    """The review's event for a recorded frame it cannot decode (counted, shown, in the file)."""
+    return {"kind": "frame_undecodable", "message": f"{topic} frame logged at {t_ns} ns cannot be decoded ({exc})",
+            "level": 3, "file": "lmee/view.py", "line": 0, "fields": {"topic": topic}}
 
 
 def _params_from_flat(flat: dict, params_from_mapping):

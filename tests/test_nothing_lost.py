@@ -285,3 +285,86 @@ def test_a_killed_recovery_leaves_nothing_that_blocks_the_next_and_no_traceback(
     assert main(["recover", str(big_run), "-o", "/proc/fixed.mcap"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "/proc/.fixed.mcap.recovering" in err[0] and "Traceback" not in err[0], err
+
+
+# ----------------------------------------------------------------------------- no error swallowed
+
+
+def test_feasible_says_no_for_what_the_model_refuses_and_lets_a_bug_through(monkeypatch):
+    import lmee.model.simulation as sim
+    from lmee.analysis.design import feasible
+    from lmee.model.params import load_params
+
+    p = load_params()
+    assert feasible(p, 4.8, 0.5) and not feasible(p, 4.8, 0.0)        # a step the model refuses: not a run
+
+    def broken(*a, **k):
+        raise ZeroDivisionError("a bug in the model")
+
+    monkeypatch.setattr(sim, "simulate_path", broken)
+    with pytest.raises(ZeroDivisionError, match="a bug in the model"):   # not "no candidate within reach"
+        feasible(p, 4.8, 0.5)
+
+
+def test_an_archived_run_that_cannot_be_read_is_none_and_a_wrong_record_names_the_file(tmp_path, monkeypatch):
+    import lmee.campaign as campaign
+    from lmee.runfile import RunFileError, RunWriter
+
+    (tmp_path / "garbage.mcap").write_text("garbage\n")
+    assert campaign._read_archived(tmp_path / "garbage.mcap") == (None, 20.0, None)
+    bad = tmp_path / "bad.mcap"
+    with RunWriter(bad, metadata={"run": {"grasp_angle_deg": "four"}, "rig": {"kind": "sim"}}) as w:
+        w.log("/hand/joint_state", {"theta_r_deg": 0.0, "theta_l_deg": 0.0}, 1)
+    with pytest.raises(RunFileError, match=rf"{bad}: its run record's grasp_angle_deg 'four'"):
+        campaign._read_archived(bad)
+
+    class Broken:
+        def __init__(self, path):
+            raise MemoryError("not a reading problem")
+
+    import lmee.runfile as runfile
+    monkeypatch.setattr(runfile, "RunReader", Broken)
+    with pytest.raises(MemoryError):
+        campaign._read_archived(bad)
+
+
+def test_parse_candidates_refuses_without_assert_under_python_O():
+    import subprocess
+    import sys
+
+    code = ("from lmee.analysis.design import parse_candidates\n"
+            "for spec in ('grasp_angle_deg=5:1:1', 'grasp_angle_deg=1:5:0', 'hand.L_mm=1:2:1',\n"
+            "             'grasp_angle_deg=1:2:1 grasp_angle_deg=1:2:1'):\n"
+            "    try:\n        print(parse_candidates(spec))\n    except ValueError as e:\n        print('refused')\n")
+    out = subprocess.run([sys.executable, "-O", "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.split() == ["refused"] * 4, out.stdout + out.stderr
+
+
+def test_the_review_counts_and_says_the_frames_it_cannot_decode(tmp_path, caplog):
+    from mcap.reader import make_reader
+
+    from hardware.sim.camera import PinholeCamera, render_marker
+    from lmee.cli import main
+    from lmee.runfile import RunWriter, image_protobuf
+
+    run = tmp_path / "r.mcap"
+    cam = PinholeCamera()
+    with RunWriter(run, metadata={"run": {"run_id": "r"}, "rig": {"kind": "sim"}}) as w:
+        for i in range(6):
+            t = 1_000_000_000 + i * 10_000_000
+            w.log("/hand/joint_state", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i}, t)
+            if i == 3:           # a frame without its pixels
+                w._log_bytes("/camera/image", image_protobuf(None, t + 1, width=8, height=8, step=8,
+                                                              encoding="mono8", data=b""), t + 1)
+            else:
+                w.log_image(render_marker(cam, 0.0, 82.0, 2.0 * i), t + 1)
+    out = tmp_path / "r.review.mcap"
+    assert main(["review", str(run), "-o", str(out)]) == 0
+    assert f"{run}: 1 recorded frame(s) could not be decoded" in caplog.text
+    with open(out, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        f.seek(0)
+        said = [m.data for _, ch, m in make_reader(f).iter_messages(topics=["/rig/status"])
+                if b"cannot be decoded" in m.data]
+    assert meta["lmee.review"]["frames"] == "5" and meta["lmee.review"]["undecodable_frames"] == "1"
+    assert len(said) == 1

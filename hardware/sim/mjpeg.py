@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import http.server
 import logging
+import queue
 import socketserver
 import threading
 import time
@@ -52,7 +53,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             while not owner._stop.is_set():
                 try:
                     seq, t_exp, jpeg = box.get(timeout=1.0)
-                except Exception:     # queue.Empty: nothing new yet
+                except queue.Empty:   # nothing new yet
                     continue
                 head = (f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n"
                         f"X-Timestamp: {t_exp:.6f}\r\nX-Sequence: {seq}\r\n\r\n").encode()
@@ -137,7 +138,7 @@ class MjpegServer:
                     if box.full():                              # a slow client loses its oldest frame
                         try:
                             box.get_nowait()
-                        except Exception:
+                        except queue.Empty:                     # its reader took it meanwhile
                             pass
                     box.put_nowait((s, t, data))
                 self.sent += 1

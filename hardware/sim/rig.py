@@ -118,7 +118,7 @@ class SimWorld:
             from lmee.model.params import with_overrides
             try:
                 twin_params = with_overrides(params, {f"hand.{k}": v for k, v in settings.twin_hand.items()})
-            except Exception as exc:
+            except ValueError as exc:
                 raise ConfigError(f"sim.twin_hand: {exc}") from None
         self.params = twin_params
         self.twin = TwinPhysics(twin_params, settings.twin)

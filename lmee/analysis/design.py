@@ -42,10 +42,12 @@ def parse_candidates(spec: str) -> list[tuple[float, float]]:
         key, _, rng = part.partition("=")
         try:
             lo, hi, step = (float(v) for v in rng.split(":"))
-            assert key in ("grasp_angle_deg", "rotation_deg") and key not in ranges and step > 0 and hi >= lo > 0
-        except (ValueError, AssertionError):
+        except ValueError:
+            lo = hi = step = None
+        if (lo is None or key not in ("grasp_angle_deg", "rotation_deg") or key in ranges
+                or not (step > 0 and hi >= lo > 0)):
             raise ValueError(f"--candidates {spec!r}: expected grasp_angle_deg=LOW:HIGH:STEP, optionally with "
-                             f"rotation_deg=LOW:HIGH:STEP (part {part!r})") from None
+                             f"rotation_deg=LOW:HIGH:STEP (part {part!r})")
         ranges[key] = [round(float(v), 6) for v in np.arange(lo, hi + step / 2, step)]
     if "grasp_angle_deg" not in ranges:
         raise ValueError(f"--candidates {spec!r}: expected grasp_angle_deg=LOW:HIGH:STEP")
@@ -119,7 +121,7 @@ def feasible(params, grasp_angle_deg: float, step_deg: float, rotation_deg: floa
         path, _, _ = protocol_path(float(grasp_angle_deg), float(step_deg), float(rotation_deg))
         t = simulate_path(path, params)[0]
         return bool(t["contact"][t["op"].between(2, 6)].all())
-    except Exception:                      # an input the model refuses is not a run to propose
+    except ValueError:                     # an input the model refuses (InputError too) is not a run to propose
         return False
 
 

@@ -185,7 +185,7 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     def fun(v):
         try:
             p = with_overrides(base, dict(zip(keys, map(float, v))))
-        except Exception:
+        except ValueError:          # not a hand (a ConfigError of with_overrides): far off, not a crash
             return np.full(sum(len(r.index) for r in runs) * 3, 1e3)
         parts = [((_simulate(p, r) - r.measured) / scale).ravel() for r in runs]
         out = np.concatenate(parts)
