@@ -44,6 +44,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
+from lmee.documents import check_document, checking
 from lmee.plan import Boundary, Home, Look, Move, Plan
 
 log = logging.getLogger(__name__)
@@ -217,6 +218,7 @@ class Runner:
         self._timings = self.hold
         self.state = RunState()
         self.recorder = _HandRecorder(self)       # give this to open_rig / open_hand
+        self._check_documents = checking()
 
     # -- documents
     @staticmethod
@@ -225,6 +227,8 @@ class Runner:
 
     def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
         doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
+        if self._check_documents:            # the test suite: every document held to its declaration
+            check_document(kind, data, doc.t_ns)
         with self._lock:
             subs = list(self._subs) if self._running else list(self.subscribers)
             deliveries = dict(self._deliveries)

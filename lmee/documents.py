@@ -5,7 +5,9 @@ Every document the runner (:class:`hardware.runner.Runner`) emits has a ``kind``
 its exposure) and ``data`` with the fields declared here: name → (type, unit, required).
 Subscribers (the run-file recorder, the live view, progress, status, timers) read these and
 nothing else; ``kinds`` on a subscriber names the kinds it takes (the runner gives it only
-those). :func:`check_document` is the schema's test.
+those). :func:`check_document` is the schema's test; with ``LMEE_CHECK_DOCUMENTS=1`` (the
+test suite sets it; off in production) the runner and the view check every document they
+emit or take, the review's replayed ones too.
 """
 
 from __future__ import annotations
@@ -13,7 +15,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-__all__ = ["Field", "KINDS", "check_document", "DocumentError"]
+__all__ = ["Field", "KINDS", "check_document", "DocumentError", "CHECK_ENV", "checking"]
+
+CHECK_ENV = "LMEE_CHECK_DOCUMENTS"
+
+
+def checking() -> bool:
+    """Whether documents are checked as they are emitted (``LMEE_CHECK_DOCUMENTS=1``)."""
+    import os
+    return os.environ.get(CHECK_ENV) == "1"
 
 
 @dataclass(frozen=True)
@@ -48,7 +58,11 @@ KINDS: dict[str, dict[str, Field]] = {
     "joint_state": dict(_joints),
     "frame": {"image": Field(object, "mono8 array", nullable=True, doc="None: dropped or not usable"),
               "truth": Field(dict, "mm, deg", nullable=True, doc="the simulated rig's object pose"),
-              "reason": Field(str, required=False, doc="why there is no image")},
+              "reason": Field(str, required=False, doc="why there is no image"),
+              # a replayed frame (lmee review): measured as it was read, and whether its image is shown
+              "measured": Field(object, required=False, nullable=True,
+                                doc="a review's measurement of it (lmee.vision.extract.measure_frame)"),
+              "with_image": Field(bool, required=False, doc="a review shows its image (every --every-th)")},
     "event": {"kind": Field(str), "message": Field(str), "level": Field(int, "foxglove.Log level 1..5"),
               "file": Field(str), "line": Field(int), "fields": Field(dict)},
     "message": {"topic": Field(str, doc="e.g. /can/frames"), "message": Field(dict)},

@@ -30,9 +30,12 @@ from __future__ import annotations
 import math
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from lmee.documents import check_document
 
 __all__ = ["TOPICS", "ViewPublisher"]
 
@@ -109,9 +112,13 @@ class ViewPublisher:
         self._last_image = self._last_status = -math.inf
         self.poses = 0
         self.images = 0
+        from lmee.documents import checking
+        self._check_documents = checking()
 
     # -- documents
     def handle(self, kind: str, t_ns: int, data: dict) -> None:
+        if self._check_documents:            # the test suite: live and replayed documents alike
+            check_document(kind, data, t_ns)
         if kind == "start":
             self._start(data)
         elif kind == "metadata":
@@ -359,7 +366,7 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
                 params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
                 pub = ViewPublisher(ctx, params, settings=settings, max_image_hz=None, topics=REVIEW_TOPICS,
                                     replay=True)
-                pub.handle("start", t, md.get("run", {}))
+                pub.handle("start", t, _replayed_start(md.get("run", {}), run_path, t))
             if kind == "frame":
                 payload["with_image"] = every <= 1 or frames % every == 0
                 frames += 1
@@ -569,6 +576,7 @@ def _review_reader(reader, items, settings=None) -> None:
     extract``); None at the end, an exception handed over."""
     import json as _json
 
+    from lmee.documents import KINDS
     from lmee.runfile import stamp_ns
     from lmee.vision.extract import CalibrationChooser, ExtractSettings, measure_frame, next_near
 
@@ -592,7 +600,7 @@ def _review_reader(reader, items, settings=None) -> None:
                 cal.metadata = md                        # the run's records as read so far
                 measured = measure_frame(img, settings.vision, cal, near)
                 near = next_near(measured, near)
-                items.put(("frame", t, {"image": img, "measured": measured}))
+                items.put(("frame", t, {"image": img, "truth": None, "measured": measured}))
             elif topic == "/camera/calibration_image" and want_board and cal.board is None:
                 try:
                     cal.board = reader.image(topic, raw)[1].copy()
@@ -601,7 +609,10 @@ def _review_reader(reader, items, settings=None) -> None:
             elif topic in ("/hand/joint_command", "/hand/joint_state"):
                 d = _json.loads(raw)
                 t = stamp_ns(d, t)
-                items.put((topic.rsplit("/", 1)[-1], t, d))
+                kind = topic.rsplit("/", 1)[-1]
+                # the document the runner emitted: its declared fields (op and cycle 0 where an
+                # older file has none), not the message's timestamp
+                items.put((kind, t, {"op": 0, "cycle": 0, **{k: d[k] for k in KINDS[kind] if k in d}}))
                 if topic == "/hand/joint_command" and "step" in d:
                     items.put(("progress", t, {"done": int(d["step"]) + 1, "op": int(d.get("op", 0)),
                                                "cycle": int(d.get("cycle", 0))}))
@@ -617,6 +628,20 @@ def _review_reader(reader, items, settings=None) -> None:
     else:
         items.put(("complete", 0, reader.complete))
     items.put(None)
+
+
+def _replayed_start(run: dict, run_path, t_ns: int) -> dict:
+    """A recorded run's ``run`` record as the ``start`` document the runner emitted: its
+    declared fields (not the file's own keys: format, created_utc, archived), with what an older
+    or a synthetic file lacks filled in from the file (its name, its first time)."""
+    from lmee.documents import KINDS
+
+    doc = {k: v for k, v in run.items() if k in KINDS["start"]}
+    doc.setdefault("run_id", str(run.get("run_id") or Path(run_path).name.removesuffix(".mcap")))
+    doc.setdefault("plan", "protocol")
+    doc.setdefault("steps", 0)
+    doc.setdefault("start_ns", int(t_ns))
+    return doc
 
 
 def _undecodable_event(t_ns: int, exc: BaseException, topic: str = "/camera/image") -> dict:

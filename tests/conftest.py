@@ -18,6 +18,9 @@ for _name, _sub in (("LMEE_RIG_LOCK_DIR", "locks"), ("LMEE_CALIBRATION_DIR", "ca
     os.environ[_name] = str(SESSION_DIR / _sub)
     (SESSION_DIR / _sub).mkdir()
 os.environ["LMEE_QUEUE"] = str(SESSION_DIR / "queue.sqlite")
+# every document the runner emits and the view takes (the review's replayed ones too) is held to
+# lmee.documents.KINDS in the suite, in its subprocesses too (off in production)
+os.environ.setdefault("LMEE_CHECK_DOCUMENTS", "1")
 for _name in ("LMEE_LIVE", "LMEE_STATUS_FILE", "LMEE_QUEUE_ITEM", "LMEE_RIG_LOCK_OWNER"):
     os.environ.pop(_name, None)
 

@@ -203,7 +203,7 @@ def test_the_rig_lock_is_inherited_only_from_a_process_that_holds_it_now(rig_con
 
 @pytest.fixture(scope="module")
 def big_run(tmp_path_factory):
-    """A finished run whose archive takes long enough to be killed mid-way (80 noisy VGA frames)."""
+    """A finished run whose archive takes long enough to be killed mid-way (30 noisy VGA frames)."""
     import numpy as np
 
     from lmee.runfile import RunWriter
@@ -211,7 +211,7 @@ def big_run(tmp_path_factory):
     rng = np.random.default_rng(7)
     path = tmp_path_factory.mktemp("big") / "run.mcap"
     with RunWriter(path, metadata={"rig": {"kind": "sim"}, "run": {"run_id": "big"}}) as w:
-        for i in range(80):
+        for i in range(30):
             t = 1_000_000_000 + i * 10_000_000
             w.log("/hand/joint_state", {"theta_r_deg": 0.1 * i, "theta_l_deg": -0.1 * i}, t)
             w.log_image(rng.integers(0, 255, (480, 640), dtype=np.uint8), t + 1)
@@ -328,16 +328,22 @@ def test_an_archived_run_that_cannot_be_read_is_none_and_a_wrong_record_names_th
         campaign._read_archived(bad)
 
 
-def test_parse_candidates_refuses_without_assert_under_python_O():
-    import subprocess
-    import sys
+def test_no_input_is_validated_by_assert():
+    """`python -O` removes asserts: the library (lmee/, hardware/, workflow/) has none, and
+    parse_candidates refuses what it refused with them."""
+    import ast
+    from pathlib import Path
 
-    code = ("from lmee.analysis.design import parse_candidates\n"
-            "for spec in ('grasp_angle_deg=5:1:1', 'grasp_angle_deg=1:5:0', 'hand.L_mm=1:2:1',\n"
-            "             'grasp_angle_deg=1:2:1 grasp_angle_deg=1:2:1'):\n"
-            "    try:\n        print(parse_candidates(spec))\n    except ValueError as e:\n        print('refused')\n")
-    out = subprocess.run([sys.executable, "-O", "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.split() == ["refused"] * 4, out.stdout + out.stderr
+    from lmee.analysis.design import parse_candidates
+
+    root = Path(__file__).resolve().parents[1]
+    found = [f"{p.relative_to(root)}:{n.lineno}" for d in ("lmee", "hardware", "workflow") for p in (root / d).rglob("*.py")
+             for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.Assert)]
+    assert not found, found
+    for spec in ("grasp_angle_deg=5:1:1", "grasp_angle_deg=1:5:0", "hand.L_mm=1:2:1",
+                 "grasp_angle_deg=1:2:1 grasp_angle_deg=1:2:1", "grasp_angle_deg=1:x:1"):
+        with pytest.raises(ValueError, match="--candidates"):
+            parse_candidates(spec)
 
 
 def test_the_review_counts_and_says_the_frames_it_cannot_decode(tmp_path, caplog):
@@ -368,3 +374,38 @@ def test_the_review_counts_and_says_the_frames_it_cannot_decode(tmp_path, caplog
                 if b"cannot be decoded" in m.data]
     assert meta["lmee.review"]["frames"] == "5" and meta["lmee.review"]["undecodable_frames"] == "1"
     assert len(said) == 1
+
+
+# ----------------------------------------------------------------------------- documents declared once
+
+
+def test_documents_are_checked_as_they_are_emitted_in_the_suite():
+    from lmee.documents import CHECK_ENV, DocumentError
+
+    assert os.environ.get(CHECK_ENV) == "1"           # conftest: the whole suite, its subprocesses too
+    r = Runner()
+    with pytest.raises(DocumentError, match="progress: missing field 'total'"):
+        r.emit("progress", {"done": 1, "op": 1, "cycle": 0})
+    with pytest.raises(DocumentError, match="event: missing field 'level'"):
+        r.emit("event", {"kind": "x", "message": "", "file": "f", "line": 1, "fields": {}})
+
+
+def test_the_run_file_schemas_agree_with_the_documents_declaration():
+    """/hand/* and /rig/event are declared in lmee.documents; the run file's JSON Schemas of
+    them (lmee.runfile.schema) name the same fields with the same types, and require no field
+    the declaration leaves optional."""
+    from lmee.documents import KINDS
+    from lmee.runfile.schema import SCHEMAS
+
+    json_type = {int: "integer", float: "number", (int, float): "number", str: "string", bool: "boolean"}
+    for topic, kind in (("/hand/joint_command", "joint_command"), ("/hand/joint_state", "joint_state")):
+        props = {k: v for k, v in SCHEMAS[topic]["properties"].items() if k != "timestamp"}
+        assert set(props) == set(KINDS[kind]), topic
+        for name, f in KINDS[kind].items():
+            assert props[name]["type"] == json_type[f.type], (topic, name)
+        required = {n for n, f in KINDS[kind].items() if f.required}
+        assert set(SCHEMAS[topic]["required"]) - {"timestamp"} <= required, topic
+    event = SCHEMAS["/rig/event"]
+    for name in ("kind", "message", "level", "file", "line"):
+        assert event["properties"][name]["type"] == json_type[KINDS["event"][name].type], name
+    assert set(event["required"]) - {"timestamp"} <= {n for n, f in KINDS["event"].items() if f.required}
