@@ -69,9 +69,16 @@ def test_the_design_shrinks_what_the_camera_decides_and_says_what_it_cannot(para
         assert all(b < a for a, b in zip([w[k] for w in widths], [w[k] for w in widths][1:]))
     assert d.half_width_now["hand.L_mm"] == pytest.approx(0.2, rel=1e-6)           # the fit's own interval
     # a parameter the model error decides: no camera information helps it, and it is said so
-    d = D.design_runs(_fit_doc(tau=3.0), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
+    d = D.design_runs(_fit_doc(tau=4.0), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
     why = d.model_error["hand.d_fi_mm"]
-    assert "model error" in why and "1/√runs" in why and "no run of this kind will determine it" in why
+    assert "model error" in why and "t/√runs" in why and "no run of this kind will determine it" in why
+    # the one prediction of how more runs shrink a random-effects interval (identify's t·se)
+    from lmee.analysis import adaptive as A
+    from lmee.analysis.identify import re_shrink
+    now = 1.96 * 4.0
+    assert d.model_error_after["hand.d_fi_mm"] == pytest.approx(now * re_shrink(5, 2), rel=1e-12)
+    pred = A.predicted_half_widths({"hand.L_mm": 0.2, "hand.d_fi_mm": now}, d.as_dict(), _fit_doc(tau=4.0)["fit"])
+    assert pred["hand.d_fi_mm"] == pytest.approx(now * re_shrink(5, 2), rel=1e-12)
     d = D.design_runs(_fit_doc(tau=0.3), params, [2.4, 4.8, 7.2], n=2, step_deg=1.0, frame_every=1)
     assert "no run of this kind" not in d.model_error["hand.d_fi_mm"]
 
@@ -143,3 +150,28 @@ def test_operation_2_s_rotation_informs_where_the_grasp_angle_barely_does(params
     assert [r.paper_protocol for r in plan_runs(cfg)] == [True, False, True]
     with pytest.raises(ValueError, match="rotation_deg=LOW:HIGH:STEP"):
         D.parse_candidates("grasp_angle_deg=2.4:7.2:2.4 rotation=20:30:10")
+
+
+def test_the_shrink_of_a_random_effects_interval_is_what_a_simulation_of_the_model_gives():
+    """Per-run estimates drawn from the random-effects model (offsets u ~ N(0, τ²), camera
+    errors e ~ N(0, s²)), pooled by identify's random_effects from k runs and from k + n: the
+    mean reported half-width (t·se) shrinks as re_shrink(k, n) predicts, within 8 % over 800
+    seeds; the prediction without the t quantile (√(k/(k+n)) alone, the design's before) is
+    off by more than 20 % at k = 3."""
+    import math
+
+    from lmee.analysis.identify import random_effects, re_shrink
+
+    rng = np.random.default_rng(11)
+    for tau, s, k, n in ((1.0, 0.2, 3, 1), (1.0, 1.0, 3, 3), (0.3, 1.0, 4, 2)):
+        now, after = [], []
+        for _ in range(800):
+            sd = s * rng.uniform(0.8, 1.2, k + n)
+            est = rng.normal(0.0, tau, k + n) + rng.normal(0.0, sd)
+            a, b = random_effects(est[:k], sd[:k]), random_effects(est, sd)
+            now.append(a["t"] * a["se"])
+            after.append(b["t"] * b["se"])
+        achieved = np.mean(after) / np.mean(now)
+        assert abs(re_shrink(k, n) / achieved - 1) < 0.08, (tau, s, k, n, achieved, re_shrink(k, n))
+        if k == 3:
+            assert math.sqrt(k / (k + n)) / achieved - 1 > 0.2

@@ -27,6 +27,7 @@ import copy
 import math
 from dataclasses import dataclass, field
 
+from lmee.analysis.identify import re_shrink
 from lmee.protocol import run_rotation_deg
 
 __all__ = ["MIN_RUNS_FOR_TARGET", "achieved_half_widths", "predicted_half_widths", "Step", "decide", "next_config",
@@ -39,13 +40,6 @@ MIN_RUNS_FOR_TARGET = 3
 def achieved_half_widths(fit: dict) -> dict:
     """key -> the reported 95 % half-width (``fit["ci"]``) of a fit document's ``fit`` part."""
     return {k: 0.5 * (float(fit["ci"][k][1]) - float(fit["ci"][k][0])) for k in fit["keys"]}
-
-
-def _re_ratio(k: int, n: int) -> float:
-    """How a random-effects 95 % half-width from ``k`` runs shrinks with ``n`` more like them:
-    t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n))."""
-    from scipy import stats
-    return float(stats.t.ppf(0.975, k + n - 1) / stats.t.ppf(0.975, k - 1) * math.sqrt(k / (k + n)))
 
 
 def _parts(key: str, achieved: float, design: dict, fit: dict | None):
@@ -74,7 +68,7 @@ def predicted_half_widths(achieved: dict, design: dict, fit: dict | None = None)
             out[key] = float(design["model_error_after"][key])
             continue
         _, after, k = _parts(key, a, design, fit)
-        out[key] = max(after, a * _re_ratio(k, n)) if k else after
+        out[key] = max(after, a * re_shrink(k, n)) if k else after
     return out
 
 
@@ -84,7 +78,7 @@ def reachable_half_width(key: str, achieved: float, design: dict, fit: dict | No
     spread as :func:`predicted_half_widths` says, the larger."""
     now, after, k = _parts(key, achieved, design, fit)
     cam = reachable(now, after, steps)
-    return max(cam, achieved * _re_ratio(k, steps * len(design["proposed"]))) if k else cam
+    return max(cam, achieved * re_shrink(k, steps * len(design["proposed"]))) if k else cam
 
 
 @dataclass

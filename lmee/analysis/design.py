@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lmee.analysis.identify import Z95
+from lmee.analysis.identify import Z95, re_shrink, runs_for
 from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
 
 __all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
@@ -243,13 +243,14 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
             runs_now = int(br["k"])
             now = 0.5 * (fit["ci"][k][1] - fit["ci"][k][0])          # the reported (random-effects) interval
             target = determined_within * abs(fit["estimate"][k])
-            after = now * math.sqrt(runs_now / (runs_now + len(pick)))
-            need = math.ceil(runs_now * (now / target) ** 2) if target > 0 else math.inf
+            after = now * re_shrink(runs_now, len(pick))      # the one prediction (identify's interval)
+            need = runs_for(now, runs_now, target)
             model_error_after[k] = float(after)
             model_error[k] = (f"not determined by the camera but by the model error (the runs disagree by τ = "
                               f"{br['tau']:.3g} between them, its interval ±{now:.3g} from {runs_now} runs); runs of "
-                              f"this kind shrink that only as 1/√runs: ±{after:.3g} after these {len(pick)} more, "
-                              f"±{target:.3g} (±{100 * determined_within:g} %, 'determined') after about {need} runs"
+                              f"this kind shrink that only as t/√runs: ±{after:.3g} after these {len(pick)} more, "
+                              f"±{target:.3g} (±{100 * determined_within:g} %, 'determined') after "
+                              + (f"about {need} runs" if math.isfinite(need) else "more than 10 000 runs")
                               + (" — no run of this kind will determine it" if need > 100 else ""))
     return Design(keys, dict(zip(keys, map(float, est))), kind, search, proposed, half(M0), model_error,
                   [list(c) for c in usable], model_error_after)

@@ -46,7 +46,7 @@ from lmee.protocol import (PAPER_END_POINT_MM, PAPER_GRASP_ANGLES_DEG, PAPER_ROT
 
 __all__ = ["NOT_IDENTIFIABLE", "RunData", "run_data_from_poses", "load_runs", "pose_table_step", "FitResult", "identify", "random_effects",
            "sensitivity", "sensitivity_slopes", "end_point_metrics", "calibrate_finger_length", "ClaimSurvival",
-           "claim_survival", "Z95"]
+           "claim_survival", "Z95", "re_shrink", "runs_for"]
 
 NOT_IDENTIFIABLE = {
     "hand.E_MPa": "E scales both fingertips' energy alike; the energy minimum, hence the path, does not depend on it",
@@ -373,6 +373,37 @@ def random_effects(est: np.ndarray, sd: np.ndarray) -> dict:
     return {"mean": mu, "se": se, "t": float(stats.t.ppf(0.975, k - 1)), "tau": math.sqrt(tau2), "Q": q,
             "I2": max(0.0, (q - (k - 1)) / q) if q > 0 else 0.0, "p_value": float(stats.chi2.sf(q, k - 1)),
             "k": k}
+
+
+def re_shrink(k: int, n: int) -> float:
+    """How :func:`random_effects`' reported 95 % half-width t₀.₉₇₅(k−1)·se from ``k`` runs
+    shrinks with ``n`` more runs like them: t₀.₉₇₅(k+n−1)/t₀.₉₇₅(k−1)·√(k/(k+n)) (se² is the
+    runs' spread over their number; the t quantile's degrees of freedom grow with them). The
+    one prediction of it — the adaptive loop's gain and reach, the design's model error. Checked
+    against a simulation of the random-effects model (tests/test_nothing_lost.py)."""
+    from scipy import stats
+
+    if k < 2 or n < 0:
+        raise ValueError(f"re_shrink: k = {k} runs (at least 2), n = {n} more (at least 0)")
+    return float(stats.t.ppf(0.975, k + n - 1) / stats.t.ppf(0.975, k - 1) * math.sqrt(k / (k + n)))
+
+
+def runs_for(half_now: float, k: int, target: float, most: int = 10_000) -> float:
+    """The number of runs (k included) whose random-effects half-width :func:`re_shrink`
+    predicts within ``target``; inf if more than ``most``."""
+    if half_now <= target:
+        return k
+    if target <= 0:
+        return math.inf
+    lo, hi = k, k + 1
+    while half_now * re_shrink(k, hi - k) > target:     # doubling, then bisection (re_shrink decreases in n)
+        lo, hi = hi, 2 * hi
+        if hi > most:
+            return math.inf
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if half_now * re_shrink(k, mid - k) > target else (lo, mid)
+    return hi
 
 
 def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
