@@ -18,35 +18,71 @@ def _psd(rng, k=2, scale=1.0):
     return a @ a.T
 
 
+def _scores(M0, cands, combos, kind):
+    """An independent exhaustive search: every combination's information at once (numpy's
+    batched det and inverse, not the design's criterion): det M (D) or 1/tr M⁻¹ (A), larger better."""
+    Ms = M0 + np.asarray(cands)[np.asarray(combos)].sum(axis=1)
+    return np.linalg.det(Ms) if kind == "D" else 1.0 / np.trace(np.linalg.inv(Ms), axis1=1, axis2=2)
+
+
 @pytest.mark.parametrize("kind", ["D", "A"])
-def test_the_choice_is_the_brute_force_optimum(kind):
+def test_the_choice_is_the_optimum_of_an_independent_exhaustive_search(kind):
+    """Within the exhaustive limit the choice is the optimum (to rounding), listed most
+    informative first; beyond it (greedy), at least 0.9 of the optimum of all 91 390
+    combinations (det M for D, 1/tr M⁻¹ for A; measured over 30 draws: median 1.0, worst 0.915
+    D, 0.959 A), where the median random pick is below 0.7 (measured at most 0.38 D, 0.62 A)."""
     rng = np.random.default_rng(4)
-    for _ in range(20):
+    for _ in range(10):
         M0 = _psd(rng, 3, 0.3) + 1e-3 * np.eye(3)
         cands = [_psd(rng, 3) for _ in range(7)]
         pick, how = D.choose_runs(M0, cands, 3, kind)
         assert how == "exhaustive" and len(set(pick)) == 3
+        best = _scores(M0, cands, list(itertools.combinations(range(7), 3)), kind).max()
+        assert _scores(M0, cands, [pick], kind)[0] == pytest.approx(best, rel=1e-9)
+        singles = _scores(M0, cands, [[i] for i in pick], kind)
+        assert singles[0] == pytest.approx(singles.max())
+    combos = list(itertools.combinations(range(40), 4))
+    assert len(combos) > D.EXHAUSTIVE_LIMIT
+    for _ in range(3):
+        cands = [_psd(rng, 2) for _ in range(40)]
+        M0 = np.eye(2) * 1e-2
+        pick, how = D.choose_runs(M0, cands, 4, kind)
+        assert how == "greedy" and len(set(pick)) == 4
+        best = _scores(M0, cands, combos, kind).max()
+        assert _scores(M0, cands, [pick], kind)[0] >= 0.9 * best
+        randomly = _scores(M0, cands, [rng.choice(40, 4, replace=False) for _ in range(20)], kind)
+        assert np.median(randomly) < 0.7 * best                       # the bound tells a picker from chance
 
-        def score(combo):
-            M = M0 + sum(cands[i] for i in combo)
-            return np.linalg.slogdet(M)[1] if kind == "D" else -np.trace(np.linalg.inv(M))
 
-        best = max(itertools.combinations(range(7), 3), key=score)
-        assert score(pick) == pytest.approx(score(best), rel=1e-12, abs=1e-12)
-        first = pick[0]                                      # listed most informative first
-        assert score([first]) == pytest.approx(max(score([i]) for i in pick))
-    # beyond the exhaustive limit: greedy, still n distinct runs
-    cands = [_psd(rng, 2) for _ in range(60)]
-    pick, how = D.choose_runs(np.eye(2) * 1e-2, cands, 5, "D")
-    assert how == "greedy" and len(set(pick)) == 5
+def test_a_candidate_run_s_information_is_the_jacobian_of_lmee_simulate(params):
+    """M = JᵀJ with J checked against central differences of the public lmee.simulate (another
+    step, another path through the code), at three grasp angles: equal to 1e-6. A frame whose
+    contact changes within the step (the fingertips just touching as Operation 7 ends) has no
+    derivative and is left out by both (it made the design's d_fi information 1000x too large)."""
+    import lmee
+    from lmee.model.params import with_overrides
 
-
-def test_a_candidate_run_s_information(params):
     keys = ["hand.L_mm", "hand.d_fi_mm"]
-    M = D.candidate_information(params, keys, 4.8, 1.0, 1, 0.1, 0.2)
-    assert M.shape == (2, 2) and np.all(np.linalg.eigvalsh(M) > 0)              # both parameters seen
-    M4 = D.candidate_information(params, keys, 4.8, 1.0, 1, 0.2, 0.4)             # twice the noise
-    np.testing.assert_allclose(M4, M / 4, rtol=1e-9)
+    base = {"hand.L_mm": params.hand.L_mm, "hand.d_fi_mm": params.hand.d_fi_mm}
+    every, s_xy, s_th = 2, 0.1, 0.2
+    for g in (2.4, 4.8, 7.2):
+        M = D.candidate_information(params, keys, g, 1.0, every, s_xy, s_th)
+
+        def seen(p):
+            t = lmee.simulate(g, p, 1.0).iloc[every - 1::every]
+            return t[["x_mm", "y_mm", "theta_obj_deg"]].to_numpy() / [s_xy, s_xy, s_th], t["contact"].to_numpy()
+
+        _, held = seen(params)
+        cols = []
+        for k in keys:
+            h = 1e-3 * abs(base[k])
+            (up, held_up), (down, held_down) = (seen(with_overrides(params, {**base, k: base[k] + d}))
+                                                for d in (h, -h))
+            same = (held_up == held) & (held_down == held)
+            cols.append(np.where(same[:, None], (up - down) / (2 * h), 0.0).ravel())
+        J = np.column_stack(cols)
+        np.testing.assert_allclose(J.T @ J, M, rtol=0, atol=1e-6 * np.abs(M).max())
+        assert np.all(np.linalg.eigvalsh(M) > 0)                           # both parameters seen
     assert not D.feasible(params, 40.0, 1.0) and D.feasible(params, 4.8, 1.0)    # beyond the hand's reach
 
 

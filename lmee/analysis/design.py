@@ -77,7 +77,10 @@ def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_
                           rotation_deg: float = PAPER_ROTATION_DEG) -> np.ndarray:
     """M_ξ of one run at ``grasp_angle_deg`` (Operation 2 rotating by ``rotation_deg``): JᵀJ / s²,
     J the derivative of every frame's (x / s_xy, y / s_xy, θ / s_θ) with respect to ``keys`` at
-    ``params`` (central differences)."""
+    ``params`` (central differences). A frame whose contact changes within the difference step
+    (the fingertips just touching as the grasp opens at the end of Operation 7) has no
+    derivative there: it adds no information (its difference quotient grows as 1/step — found
+    by checking J against finite differences of :func:`lmee.simulate`)."""
     from lmee.model.params import with_overrides
     from lmee.model.solvers import solve_path
     from lmee.model.simulation import protocol_path
@@ -89,15 +92,17 @@ def candidate_information(params, keys: list[str], grasp_angle_deg: float, step_
     def seen(p):
         res = solve_path(p, qr, ql, "exact")
         x0, y0, _ = res.start
-        return (np.c_[res.x - x0, res.y - y0, np.degrees(res.theta_obj)][frames] / scale).ravel()
+        return ((np.c_[res.x - x0, res.y - y0, np.degrees(res.theta_obj)][frames] / scale).ravel(),
+                np.repeat(res.contact[frames], 3))
 
     base = {k: _get(params, k) for k in keys}
+    _, held = seen(params)
     cols = []
     for k in keys:
         h = rel_step * max(abs(base[k]), 1.0)
-        up = seen(with_overrides(params, {**base, k: base[k] + h}))
-        down = seen(with_overrides(params, {**base, k: base[k] - h}))
-        cols.append((up - down) / (2 * h))
+        up, held_up = seen(with_overrides(params, {**base, k: base[k] + h}))
+        down, held_down = seen(with_overrides(params, {**base, k: base[k] - h}))
+        cols.append(np.where((held == held_up) & (held == held_down), (up - down) / (2 * h), 0.0))
     J = np.column_stack(cols)
     J = np.where(np.isfinite(J), J, 0.0)
     return J.T @ J / s2
