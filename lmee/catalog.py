@@ -266,20 +266,32 @@ class Catalog:
 
     def index(self, paths: Iterable[Path], progress=None) -> dict[str, int]:
         """Add or update the rows of ``paths``; unchanged files (size and mtime) are skipped.
-        Returns counts: added, updated, unchanged, unreadable."""
+        Paths are compared as the rows hold them (resolved), so a run given by a relative path
+        is the same row. A file that vanished before it was read is ``missing`` (its row kept;
+        none made for a file never catalogued). Returns counts: added, updated, unchanged,
+        unreadable, missing."""
         import sqlalchemy as sa
 
-        paths = list(paths)
+        paths = [Path(p).resolve() for p in paths]
         t = self.runs
         with self.engine.connect() as conn:
             known = {r.path: (r.size, r.mtime_ns) for r in conn.execute(sa.select(t.c.path, t.c.size, t.c.mtime_ns))}
-        out = {"added": 0, "updated": 0, "unchanged": 0, "unreadable": 0}
+        out = {"added": 0, "updated": 0, "unchanged": 0, "unreadable": 0, "missing": 0}
         for i, p in enumerate(paths):
-            st = p.stat()
-            if known.get(str(p)) == (st.st_size, st.st_mtime_ns):
-                out["unchanged"] += 1
+            try:
+                st = p.stat()
+                if known.get(str(p)) == (st.st_size, st.st_mtime_ns):
+                    out["unchanged"] += 1
+                    continue
+                row = run_row(p)
+                if row["state"] == "unreadable" and not p.exists():
+                    raise FileNotFoundError(str(p))
+            except FileNotFoundError:                # vanished while the index ran
+                if str(p) in known:
+                    with self.engine.begin() as conn:
+                        conn.execute(t.update().where(t.c.path == str(p)).values(state="missing"))
+                out["missing"] += 1
                 continue
-            row = run_row(p)
             try:
                 with self.engine.begin() as conn:    # one transaction per file
                     if str(p) in known:

@@ -264,7 +264,7 @@ def _cmd_runs(args: argparse.Namespace) -> int:
         # files just indexed exist: only the folders named can hold rows whose files vanished
         missing = cat.mark_missing([Path(p) for p in args.paths if Path(p).is_dir()])
         log.info("%s: %d files: %d added, %d updated, %d unchanged, %d unreadable; %d now missing", cat.url,
-                 len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"], missing)
+                 len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"], missing + got["missing"])
         return 0
     cat = Catalog(args.catalog, create=False)
     if args.runs_command == "show":

@@ -9,6 +9,7 @@ import math
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -183,9 +184,16 @@ def test_queue_add_adaptive_stores_the_settings_and_refuses_a_bad_one(tmp_path):
         assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, (args, p.stderr)
 
 
-def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params):
+def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params, monkeypatch):
     """The worker's design runs in its own process, watched like the workflow: an abort
-    request stops it (the real ``lmee design``), and the step queues no next item."""
+    requested from another thread while that process works (the real ``lmee design``, 85
+    candidates at 0.1 deg: many seconds) stops it — the process ends by the signal, before it
+    wrote its design — and the flag is used up."""
+    import signal
+    import subprocess
+    import threading
+
+    import lmee.lab.worker as worker_module
     from lmee.lab.worker import Worker
 
     fit = tmp_path / "fit.json"
@@ -200,10 +208,31 @@ def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params
         logf.write_text("")
         token = w._token(item.id)
         env = {**__import__("os").environ, "LMEE_QUEUE_ITEM": token}
-        q.set_flag("abort", True)
+        started, procs = threading.Event(), []
+        real_popen = subprocess.Popen
+
+        def popen(*a, **k):                     # the design's process, seen by the test
+            procs.append(real_popen(*a, **k))
+            started.set()
+            return procs[-1]
+
+        monkeypatch.setattr(worker_module.subprocess, "Popen", popen)
+
+        def abort_while_it_runs():
+            assert started.wait(30)
+            time.sleep(1.0)                     # the design is under way (its imports done, designing)
+            with Queue(tmp_path / "q.sqlite") as q2:
+                q2.set_flag("abort", True)
+
+        t = threading.Thread(target=abort_while_it_runs)
+        t.start()
         got = w._design(item, full, full["adaptive"], 5, fit, tmp_path / "design.json", logf, env, token)
+        t.join(30)
         assert got == "aborted:lmee queue abort" and q.flag("abort") is None
-        assert q.items(("pending",)) == []
+        (p,) = procs
+        assert p.returncode in (-signal.SIGTERM, -signal.SIGKILL)          # stopped, not finished
+        assert (tmp_path / "design.json").read_text() == ""                 # no design was written
+        monkeypatch.undo()
         # and without the request it designs: the same process, to the end
         got = w._design(item, {**full, "adaptive": {**full["adaptive"], "candidates": "grasp_angle_deg=2.4:7.2:2.4"},
                                "protocol_step_deg": 1.0},

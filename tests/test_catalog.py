@@ -95,8 +95,16 @@ def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
     assert cat.query([parse_filter("campaign~daily-*")]) == []
     assert {Path(r["path"]).name for r in cat.query([parse_filter("hand.L_mm<82")])} >= {"old-v1.mcap", "v2.mcap"}
     assert cat.query([parse_filter("hand.L_mm>90")]) == []
-    assert [r["run_id"] for r in cat.query(since="2026-12-16")] == [r["run_id"] for r in cat.query()
-                                                                    if (r["start_utc"] or "") >= "2026-12-16"]
+    # start times: v1 2026-12-15T17:50:40.864Z, v2 2026-12-16T14:21:08.671Z, the synthetic runs
+    # (held, its failed copy and its cut part) 2023-11-14T22:13:20Z; a file that does not say
+    # (corrupt, foreign) is in no time window
+    def names(**window):
+        return sorted(Path(r["path"]).name for r in cat.query(**window))
+
+    assert names(since="2026-12-16") == ["v2.mcap"]
+    assert names(since="2026-12-15", until="2026-12-16") == ["old-v1.mcap"]
+    assert names(since="2026-12-15T17:50:40.865Z") == ["v2.mcap"]             # to the millisecond
+    assert names(until="2026-01-01") == ["bad.failed.mcap", "cut.part.mcap", "held.mcap"]
     capsys.readouterr()
     assert main(["runs", "--catalog", url, "list", "rig=lab-2", "state=complete", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
@@ -109,7 +117,8 @@ def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
         st = (archive / "held.mcap").stat()
         os.utime(archive / "held.mcap", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))     # touched
         again = Catalog(url)
-        assert again.index(run_files([str(archive)])) == {"added": 0, "updated": 1, "unchanged": 5, "unreadable": 0}
+        assert again.index(run_files([str(archive)])) == {"added": 0, "updated": 1, "unchanged": 5,
+                                                           "unreadable": 0, "missing": 0}
         assert again.mark_missing([archive]) == 1 and again.mark_missing([archive]) == 0
         rows = {Path(r["path"]).name: r for r in Catalog(url).query()}
         assert rows["v2.mcap"]["state"] == "missing" and len(rows) == 7
@@ -131,7 +140,7 @@ def test_a_catalogue_of_an_older_lmee_gains_the_new_columns_and_reads_its_runs_a
     with sqlite3.connect(db) as c:
         c.execute("ALTER TABLE runs DROP COLUMN rotation_deg")
     cat = Catalog(url)
-    assert cat.index(files) == {"added": 0, "updated": 2, "unchanged": 0, "unreadable": 0}
+    assert cat.index(files) == {"added": 0, "updated": 2, "unchanged": 0, "unreadable": 0, "missing": 0}
     from lmee.catalog import parse_filter
     assert [r["rotation_deg"] for r in cat.query([parse_filter("rotation_deg=20")])] == [20.0, 20.0]
     assert cat.index(files)["unchanged"] == 2

@@ -154,7 +154,8 @@ def test_one_grasp_angle_and_missing_frames(sims, params):
     assert got["sink"].verdict == C.UNJUDGED and "Operation 1" in got["sink"].reason
     assert got["manipulation_paths"].verdict == C.UNJUDGED
     assert got["end_points"].verdict == C.UNJUDGED and "one grasp angle" in got["end_points"].reason
-    assert got["s_shape"].verdict in (C.HOLDS, C.FAILS)         # the sweeps are still there
+    # the sweeps are still there: judged, on one run that is LMEE's own straight sweep
+    assert got["s_shape"].verdict == C.FAILS and "explicit in 0 of 1 runs, straight in 1" in got["s_shape"].reason
 
 
 def test_the_appendix_claim_and_the_document(sims, params):
@@ -174,7 +175,11 @@ def test_the_appendix_claim_and_the_document(sims, params):
     text = json.dumps(doc, allow_nan=False)          # strict JSON: a number not known (one run per angle) is null
     back = json.loads(text)["claims"]
     assert [c["number"] for c in back] == [1, 2, 3, 4, 5]
-    assert {c["verdict"] for c in back} <= {C.HOLDS, C.FAILS, C.UNJUDGED}
+    # the runs are LMEE's own poses: no sink (the paper's object sinks, LMEE's does not), LMEE's
+    # sweeps straighter than the S threshold, its paths and end points its own
+    assert {c["key"]: c["verdict"] for c in back} == {"sink": C.FAILS, "manipulation_paths": C.HOLDS,
+                                                      "s_shape": C.FAILS, "end_points": C.HOLDS,
+                                                      "appendix": C.HOLDS}
     md = C.claims_table_markdown(back)
     assert md.count("\n") == 2 + 5 and "Fig. 9" in md
     cells = [re.split(r"(?<!\\)\|", line) for line in md.splitlines()[2:]]

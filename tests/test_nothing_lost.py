@@ -6,6 +6,7 @@ adapter in a process of their own; the lab-like runs are marked slow (`make test
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 import os
 import shutil
 import threading
@@ -409,3 +410,35 @@ def test_the_run_file_schemas_agree_with_the_documents_declaration():
     for name in ("kind", "message", "level", "file", "line"):
         assert event["properties"][name]["type"] == json_type[KINDS["event"][name].type], name
     assert set(event["required"]) - {"timestamp"} <= {n for n, f in KINDS["event"].items() if f.required}
+
+
+# ----------------------------------------------------------------------------- the catalogue compares what it stores
+
+
+def test_the_catalogue_knows_a_run_given_by_a_relative_path_and_a_vanished_file_is_missing(tmp_path, monkeypatch):
+    from runs import synthetic_poses, write_synthetic_run
+
+    from lmee.catalog import Catalog
+
+    run = write_synthetic_run(tmp_path / "r.mcap", synthetic_poses(4))
+    other = write_synthetic_run(tmp_path / "o.mcap", synthetic_poses(4), seed=1)
+    cat = Catalog(f"sqlite:///{tmp_path / 'cat.sqlite'}")
+    monkeypatch.chdir(tmp_path)
+    assert cat.index([Path("r.mcap"), Path("o.mcap")])["added"] == 2
+    again = cat.index([Path("r.mcap")])                   # relative again: the same row, not re-read
+    assert again["unchanged"] == 1 and again["added"] == again["updated"] == 0
+    assert [r["path"] for r in cat.query()] == sorted([str(run), str(other)])
+    import lmee.catalog as catalog
+    real = catalog.run_row
+
+    def vanishing(p):                                     # the file goes while the index reads it
+        os.unlink(p)
+        return real(p)
+
+    st = other.stat()
+    os.utime(other, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))      # changed: it will be read again
+    monkeypatch.setattr(catalog, "run_row", vanishing)
+    got = cat.index([Path("o.mcap"), tmp_path / "never.mcap"])         # and one never there at all
+    assert got["missing"] == 2 and got["added"] == got["updated"] == 0
+    rows = {Path(r["path"]).name: r["state"] for r in cat.query()}
+    assert rows == {"r.mcap": "complete", "o.mcap": "missing"}
