@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import errno
 import time
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,6 +235,56 @@ def can_lines(hand, eds=None) -> list[CheckLine]:
 
 
 # ----------------------------------------------------------------------------- limits
+
+def protocol_problem(rig_config, params, grasp_angle_deg: float, step_deg: float = 0.1,
+                     rotation_deg: float = PAPER_ROTATION_DEG) -> str | None:
+    """Why the protocol at this grasp angle cannot run on this rig (None: it can): first the
+    hand's reach from its geometry (:func:`lmee.model.simulation.grasp_angle_problem`: on a real
+    hand nothing else would stop the fingers short of the object or past the fingertips'
+    radius), then the joint limits and gearing (:func:`limits_line`). One line naming the
+    grasp angle — the run's refusal, and the queue's at ``add``."""
+    from lmee.model.simulation import grasp_angle_problem
+
+    problem = grasp_angle_problem(params, grasp_angle_deg)
+    if problem:
+        return problem
+    limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg, rotation_deg)
+    if not limits.ok:
+        return f"grasp angle {grasp_angle_deg:g} deg: {limits.detail} ({rig_config.source})"
+    return None
+
+
+def check_campaign_rig(config: dict, runs, params, repo, where: str) -> None:
+    """What the worker will check of a campaign's rig, at ``lmee queue add``: its rig config
+    file exists and is valid, every ``rig_set`` key and value is one the rig config takes, and
+    every planned run's grasp angle is one the hand can do (:func:`protocol_problem`). A
+    ConfigError naming the campaign file (``where``) and the key otherwise. ``runs``:
+    (grasp angle, Operation 2's rotation) of each run it records."""
+    from lmee.config import load_yaml
+    from lmee.errors import ConfigError
+
+    from hardware.rig import rig_config_from_mapping
+
+    repo = Path(repo)
+    name = str(config.get("rig", "sim"))
+    path = Path(config.get("rig_config") or repo / "config" / "rigs" / f"{name}.yaml")
+    if not path.is_file():
+        known = sorted(f.stem for f in (repo / "config" / "rigs").glob("*.yaml"))
+        what = f"rig_config: {path}" if config.get("rig_config") else f"rig: {name!r}: no {path}"
+        raise ConfigError(f"{where}: {what}: no such rig config; known rigs: {', '.join(known)}")
+    data = load_yaml(path, "rig config", mapping=False)
+    rig_config_from_mapping(data, None, where=str(path))       # the file itself (its own errors name it)
+    rig_set = config.get("rig_set") or {}
+    try:
+        rig = rig_config_from_mapping(data, rig_set, where=str(path))
+    except (ConfigError, ValueError) as exc:
+        detail = str(exc).removeprefix(f"{path}: ")
+        raise ConfigError(f"{where}: rig_set (on {path.name}): {detail}") from None
+    step = float(config.get("protocol_step_deg", 0.1))
+    for g, rotation in runs:
+        problem = protocol_problem(rig, params, float(g), step, float(rotation))
+        if problem:
+            raise ConfigError(f"{where}: {problem}")
 
 def limits_line(hand, grasp_angle_deg: float = PAPER_MAX_GRASP_DEG, step_deg: float = 0.1,
                 rotation_deg: float = PAPER_ROTATION_DEG) -> CheckLine:

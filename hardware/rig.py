@@ -303,11 +303,11 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
             except Exception as exc:           # a view that cannot start never stops the run
                 log.warning("live view on %s: %s; the run goes on without it", os.environ[LIVE_ENV], exc)
         meta = {**run_metadata(rig_config, output, plan, params, run_id), **(extra_metadata or {})}
-        from hardware.check import limits_line          # refused here, before anything is recorded
-        limits = limits_line(rig_config.hand, grasp_angle_deg, step_deg, rotation_deg)
-        if not limits.ok:
+        from hardware.check import protocol_problem      # refused here, before anything moves or is recorded
+        problem = protocol_problem(rig_config, params, grasp_angle_deg, step_deg, rotation_deg)
+        if problem:
             from hardware.hand import JointLimitError
-            raise JointLimitError(f"{rig_config.source}: {limits.detail}")
+            raise JointLimitError(problem)
         if rig_config.camera.calibration_frame == "file":
             from hardware.calibfile import calibration_for_run
             meta["calibration"] = calibration_for_run(rig_config)

@@ -65,7 +65,9 @@ def validate_campaign(config: dict, schema_path: str | os.PathLike, where: str =
             known = ", ".join(sorted(e.schema.get("properties", {})))
             prefix = _key(e.absolute_path)
             key = ".".join(([prefix] if e.absolute_path else []) + extra[:1])
-            raise ConfigError(f"{where}: unknown key {key!r} (known here: {known})")
+            hint = (f"; a rig setting goes in rig_set: --set rig_set.{key}.KEY=VALUE" if not e.absolute_path and extra
+                    and extra[0] in ("can", "hand", "camera", "sim", "calibration", "marker", "suspenders") else "")
+            raise ConfigError(f"{where}: unknown key {key!r} (known here: {known}){hint}")
         raise ConfigError(f"{where}: key {_key(e.absolute_path)}: {e.message}")
     # a second pass fills defaults inside objects created by the first
     for _ in validator.iter_errors(cfg):

@@ -50,8 +50,8 @@ def test_nelder_mead_from_the_cli(tmp_path):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--grasp-angle", "20"], "grasp angle 20.0 deg is out of range"),
-    (["--grasp-angle", "-1"], "grasp angle -1.0 deg is out of range"),
+    (["--grasp-angle", "20"], "grasp angle 20 deg is out of range"),
+    (["--grasp-angle", "-1"], "grasp angle -1 deg is out of range"),
     (["--grasp-angle", "3", "--step", "0"], "step 0.0 deg is out of range"),
     (["--grasp-angle", "3", "--set", "hand.Q=1"], "unknown parameter key 'hand.Q'"),
     (["--grasp-angle", "3", "--set", "hand.E_MPa=soft"], "hand.E_MPa: expected a number, got 'soft'"),

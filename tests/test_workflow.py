@@ -109,7 +109,10 @@ CAMPAIGN = dict(params=str(REPO / "config" / "hand.yaml"), rig="sim", grasp_angl
 def campaign(tmp_path_factory):
     d = tmp_path_factory.mktemp("wf")
     cfg = write_config(d / "ci.yaml", campaign="ci", results=str(d / "results"), **CAMPAIGN)
-    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
+    # from an empty results folder, the report made in the same invocation (as `make reproduce`):
+    # the first report a lab sees (test_html_report reads it)
+    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), "--report",
+        str(d / "results" / "ci" / "report.html"), "--report-after-run")
     return cfg, d / "results" / "ci"
 
 
@@ -287,9 +290,11 @@ def test_interrupted_campaign_resumes_with_only_the_missing_run(campaign, tmp_pa
 
 @pytest.mark.slow
 def test_html_report(campaign):
+    """The report made with the campaign's first run (--report-after-run): its first page has
+    the verdict and the claims, computed by that run (they were read when the Snakefile was
+    parsed, before the run: only a second report had them)."""
     cfg, out = campaign
     report = out / "report.html"
-    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg), "--report", str(report))
     html = report.read_text()
     doc = json.loads((out / "endpoints.json").read_text())
     assert html.lstrip().lower().startswith("<!doctype html") and html.rstrip().endswith("</html>")

@@ -23,10 +23,17 @@ def _campaign(path: str, sets: list[str], adaptive: dict | None = None) -> tuple
 
     from lmee.config import load_yaml
 
+    from lmee.config import yaml_scalar
+
     p = Path(path)
     data = load_yaml(p, "campaign config")
     overrides = parse_overrides(sets)
-    merged = apply_overrides(data, overrides)
+    # --set rig_set.KEY=VALUE: one rig setting (its key is dotted itself: rig_set.can.channel=x)
+    rig_sets = {k.removeprefix("rig_set."): v for k, v in overrides.items() if k.startswith("rig_set.")}
+    merged = apply_overrides(data, {k: v for k, v in overrides.items() if not k.startswith("rig_set.")})
+    if rig_sets:
+        merged["rig_set"] = {**(merged.get("rig_set") or {}),
+                             **{k: yaml_scalar(v, f"rig_set.{k}") for k, v in rig_sets.items()}}
     if adaptive:
         merged["adaptive"] = {**(merged.get("adaptive") or {}), **adaptive}
     # what the workflow will see: config/config.yaml under the item's file (Snakemake merges them)
@@ -34,7 +41,29 @@ def _campaign(path: str, sets: list[str], adaptive: dict | None = None) -> tuple
     base = load_yaml(base_file, "campaign config", missing_ok=True)
     full = _merge(base, merged)
     validate_campaign(full, _repo() / "workflow" / "schemas" / "config.schema.yaml", where=str(p))
+    check_campaign_rig(full, str(p))
     return full, overrides
+
+
+def check_campaign_rig(full: dict, where: str) -> None:
+    """What the worker checks before it runs an item, checked at ``add``: the rig config, every
+    ``rig_set`` key, each run's grasp angle against the hand's reach and the joint limits
+    (the rig's check, by the entry points ``lmee.campaign_checks``: lmee does not import the
+    rig's package). A reanalysis of recorded runs drives no rig: nothing to check."""
+    from importlib.metadata import entry_points
+
+    from lmee.campaign import plan_runs
+    from lmee.model.params import load_params
+
+    if full.get("archive") is not None:
+        return
+    params = Path(full.get("params") or "config/hand.yaml")
+    if not params.is_absolute():
+        params = params if params.exists() else _repo() / params
+    hand = load_params(params)
+    runs = [(r.grasp_angle_deg, r.rotation_deg) for r in plan_runs(full)]
+    for ep in entry_points(group="lmee.campaign_checks"):
+        ep.load()(full, runs, hand, _repo(), where)
 
 
 def _merge(a: dict, b: dict) -> dict:

@@ -22,6 +22,7 @@ __all__ = [
     "COLUMNS",
     "MAX_STEP_DEG",
     "max_grasp_angle_deg",
+    "grasp_angle_problem",
     "simulate",
     "simulate_path",
     "table_from_result",
@@ -69,12 +70,23 @@ def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: 
         raise InputError(f"solver {solver!r} is unknown; choose one of {', '.join(SOLVERS)}")
     if not (isinstance(step_deg, numbers.Real) and math.isfinite(step_deg) and 0 < step_deg <= MAX_STEP_DEG):
         raise InputError(f"step {step_deg!r} deg is out of range (0, {MAX_STEP_DEG:g}] deg")
+    problem = grasp_angle_problem(params, grasp_angle_deg)
+    if problem:
+        raise InputError(problem)
+
+
+def grasp_angle_problem(params: Params, grasp_angle_deg) -> str | None:
+    """Why the hand of ``params`` cannot grasp at ``grasp_angle_deg`` (None: it can): the one
+    range, from the hand's geometry — ``lmee simulate``'s, and the run's, the queue's and the
+    design's refusal before anything moves."""
     g_max = max_grasp_angle_deg(params)
-    if not (isinstance(grasp_angle_deg, numbers.Real) and math.isfinite(grasp_angle_deg)
-            and 0 < grasp_angle_deg < g_max):
-        raise InputError(
-            f"grasp angle {grasp_angle_deg!r} deg is out of range (0, {g_max:.2f}) deg for these "
-            f"parameters: beyond it the fingertips are squeezed past their radius a = {params.hand.a_mm:g} mm")
+    if (isinstance(grasp_angle_deg, numbers.Real) and not isinstance(grasp_angle_deg, bool)
+            and math.isfinite(grasp_angle_deg) and 0 < grasp_angle_deg < g_max):
+        return None
+    shown = f"{grasp_angle_deg:g}" if isinstance(grasp_angle_deg, numbers.Real) else repr(grasp_angle_deg)
+    return (f"grasp angle {shown} deg is out of range (0, {g_max:.2f}) deg for this hand (L = {params.hand.L_mm:g}, "
+            f"W_fi = {params.hand.W_fi_mm:g}, d_fi = {params.hand.d_fi_mm:g} mm): at 0 or less the fingertips do not "
+            f"squeeze the object, beyond the end they are squeezed past their radius a = {params.hand.a_mm:g} mm")
 
 
 # the status names as the table's own string array: a row's name is one take by its code

@@ -6,6 +6,7 @@ from lmee import __version__ as LMEE_VERSION
 from lmee.campaign import (archive_rig_kinds, campaign_is_simulated, code_fingerprint, config_hash, plan_runs,
                            validate_campaign)
 from lmee.errors import ConfigError
+from lmee.workflow import ReadWhenUsed
 from lmee.provenance import SIMULATED_RIG
 
 _SCHEMA = Path(workflow.basedir) / "workflow" / "schemas" / "config.schema.yaml"
@@ -47,40 +48,14 @@ if SIMULATED or (ARCHIVE and "sim" in PROVENANCE["archive_rigs"]):
     PROVENANCE["note"] = SIMULATED_RIG
 
 
-def _verdict():
-    """The claim's verdict for the report's first page (read when the report is made, after
-    compare has run; nothing before)."""
-    import json
-    p = Path(config["results"]) / config["campaign"] / "endpoints.json"
-    try:
-        return json.loads(p.read_text())["claim"]
-    except (OSError, ValueError, KeyError):
-        return None
-def _claims():
-    """The paper's claims judged (claims.json), for the report's first page (None before compare)."""
-    import json
-    p = Path(config["results"]) / config["campaign"] / "claims.json"
-    try:
-        return json.loads(p.read_text())["claims"]
-    except (OSError, ValueError, KeyError):
-        return None
-
-
-def _fit_goodness():
-    """Whether the identified hand explains the runs (fit.json's goodness), for the report's
-    first page beside the verdict (None before identify has run, or without it)."""
-    import json
-    p = Path(config["results"]) / config["campaign"] / "fit.json"
-    try:
-        return json.loads(p.read_text())["fit"].get("goodness") or None
-    except (OSError, ValueError, KeyError):
-        return None
-
-
 config["_provenance"] = PROVENANCE        # for the report's captions (Jinja: snakemake.config)
-config["_verdict"] = _verdict()
-config["_fit_goodness"] = _fit_goodness()
-config["_claims"] = _claims()
+# the report's first page: the verdict, the claims and the fit of the results as they are when
+# the report is made (read then, not at parse time: with --report-after-run the first run's
+# report has them too); falsy before compare or identify has run
+_CAMPAIGN_DIR = Path(config["results"]) / config["campaign"]
+config["_verdict"] = ReadWhenUsed(_CAMPAIGN_DIR / "endpoints.json", "claim")
+config["_fit_goodness"] = ReadWhenUsed(_CAMPAIGN_DIR / "fit.json", "fit", "goodness")
+config["_claims"] = ReadWhenUsed(_CAMPAIGN_DIR / "claims.json", "claims")
 
 RUN_BY_ID = {r.run_id: r for r in RUNS}
 RUN_IDS = [r.run_id for r in RUNS]

@@ -1,0 +1,99 @@
+"""Refused before, not failed after (issue 36): what a new lab user meets first. Each bad input
+is one line naming the file and key, before anything is queued, moved or recorded; on `sim` and
+on a lab-like rig (sim-lab's config under a name that is not its kind)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hardware.rig import default_rig_file
+from lmee.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _campaign(tmp_path, name="c", **keys) -> Path:
+    p = tmp_path / f"{name}.yaml"
+    p.write_text(yaml.safe_dump({"campaign": name, "grasp_angles_deg": [4.8], **keys}))
+    return p
+
+
+def _long_fingered_hand(tmp_path) -> Path:
+    """config/hand.yaml with L = 120 mm: its fingertips reach past their radius beyond 9.66 deg."""
+    doc = yaml.safe_load((REPO / "config" / "hand.yaml").read_text())
+    doc["hand"]["L_mm"]["value"] = 120.0
+    p = tmp_path / "long-hand.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+def _bench(tmp_path) -> Path:
+    p = tmp_path / "bench-3.yaml"
+    shutil.copy(default_rig_file("sim-lab"), p)
+    return p
+
+
+def _one_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def _queued(tmp_path) -> int:
+    from lmee.lab.queue import Queue
+
+    with Queue(tmp_path / "q.sqlite") as q:
+        return len(q.items())
+
+
+@pytest.mark.parametrize("rig", ["sim", "bench-3"])
+def test_queue_add_checks_what_the_worker_will_check(tmp_path, capsys, rig):
+    queue = ["--queue", str(tmp_path / "q.sqlite")]
+    where = {"rig": "sim"} if rig == "sim" else {"rig_config": str(_bench(tmp_path))}
+    rig_file = "sim.yaml" if rig == "sim" else "bench-3.yaml"
+    typo = _campaign(tmp_path, "typo", rig_set={"sim.sped": 50}, **where)
+    assert main(["queue", *queue, "add", str(typo)]) == 2
+    line = _one_error(capsys)
+    assert line.startswith(f"lmee queue: error: {typo}: rig_set (on {rig_file}): unknown key sim.sped"), line
+    # a grasp angle the configured hand cannot do (L = 120 mm: its range ends at 9.66 deg)
+    far = _campaign(tmp_path, "far", grasp_angles_deg=[4.8, 12.0], params=str(_long_fingered_hand(tmp_path)), **where)
+    assert main(["queue", *queue, "add", str(far)]) == 2
+    line = _one_error(capsys)
+    assert f"{far}: grasp angle 12 deg is out of range (0, 9.66) deg" in line, line
+    # the joints' limits, narrowed by the campaign's rig_set
+    narrow = _campaign(tmp_path, "narrow", rig_set={"hand.limits_deg.right": "[-5, 10]"}, **where)
+    assert main(["queue", *queue, "add", str(narrow)]) == 2
+    line = _one_error(capsys)
+    assert f"{narrow}: grasp angle 4.8 deg: right needs" in line and "limits [-5, 10]" in line, line
+    # a rig that is not there
+    nowhere = _campaign(tmp_path, "nowhere", rig_config=str(tmp_path / "lab-9.yaml"))
+    assert main(["queue", *queue, "add", str(nowhere)]) == 2
+    assert f"rig_config: {tmp_path / 'lab-9.yaml'}: no such rig config" in _one_error(capsys)
+    assert _queued(tmp_path) == 0                                     # nothing was queued
+    # --set rig_set.KEY=VALUE on the command line: one rig setting, checked the same way
+    ok = _campaign(tmp_path, "ok", **where)
+    assert main(["queue", *queue, "add", str(ok), "--set", "rig_set.sim.speedy=3"]) == 2
+    assert "rig_set (on" in _one_error(capsys)
+    assert main(["queue", *queue, "add", str(ok), "--set", "can.channel=x"]) == 2
+    assert "a rig setting goes in rig_set: --set rig_set.can.KEY=VALUE" in _one_error(capsys)
+    assert main(["queue", *queue, "add", str(ok), "--set", "rig_set.sim.speed=50"]) == 0
+    from lmee.lab.queue import Queue
+    with Queue(tmp_path / "q.sqlite") as q:
+        (item,) = q.items()
+    assert item.config["rig_set"]["sim.speed"] == 50
+
+
+@pytest.mark.parametrize("angle", ["-5", "14.9", "50"])
+@pytest.mark.parametrize("rig", ["sim", "bench-3"])
+def test_a_grasp_angle_the_hand_cannot_do_is_refused_before_anything_moves(tmp_path, capsys, angle, rig):
+    where = ["--rig", "sim"] if rig == "sim" else ["--config", str(_bench(tmp_path))]
+    out = tmp_path / "r.mcap"
+    assert main(["rig", "run", *where, "--grasp-angle", angle, "--step", "2", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    line = err[-1]
+    assert f"grasp angle {float(angle):g} deg is out of range (0, 14.34) deg" in line, err
+    assert [p.name for p in tmp_path.iterdir() if p.name != "bench-3.yaml"] == []     # nothing recorded
