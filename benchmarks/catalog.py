@@ -64,7 +64,9 @@ def main(argv=None):
         cat = Catalog(url)
         got = cat.index(run_files([str(root)]))
         first = time.perf_counter() - t
-        print(f"index          {first:7.1f} s  ({a.n / first:6.0f} files/s; goal <= 60 s for 10 000)   {got}")
+        counts = {k: v for k, v in got.items() if k != "problems"}
+        print(f"index          {first:7.1f} s  ({a.n / first:6.0f} files/s; goal <= 60 s for 10 000; chunk CRCs "
+              f"checked)   {counts}")
         filters = [parse_filter(f) for f in ("rig=lab-2", "grasp_angle_deg>=4.8", "state=complete", "suspensions=0",
                                              "campaign~nightly-1*", "hand.L_mm<82")]
         best = 1e9
@@ -75,7 +77,8 @@ def main(argv=None):
         print(f"filtered list  {best * 1e3:7.1f} ms ({len(rows)} of {a.n} runs; goal <= 100 ms)")
         t = time.perf_counter()
         again = Catalog(url).index(run_files([str(root)]))
-        print(f"re-index       {time.perf_counter() - t:7.2f} s  (nothing changed; goal <= 5 s)   {again}")
+        print(f"re-index       {time.perf_counter() - t:7.2f} s  (nothing changed; goal <= 5 s)   "
+              f"{ {k: v for k, v in again.items() if k != 'problems'} }")
 
 
 if __name__ == "__main__":

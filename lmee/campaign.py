@@ -11,12 +11,15 @@ import copy
 import glob
 import hashlib
 import json
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from lmee.errors import ConfigError
 from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
+
+log = logging.getLogger(__name__)
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
            "run_id_for", "added_run", "read_run_protocol", "archive_rig_kinds",
@@ -236,14 +239,25 @@ def frozen_selection(config: dict) -> list[dict]:
         raise ConfigError(f"config: archive.query: {exc}") from None
     if not rows:
         raise ConfigError(f"config: archive.query {query} matched no runs in {cat.url}")
+    from lmee.catalog import verified_state
+
     runs = []
     for r in rows:
         p = Path(r["path"])
         if not p.is_file():
             raise ConfigError(f"config: archive.query selects {p} ({r['state']}), which is not there")
         st = p.stat()
+        sha = _sha256(p)
+        bad = verified_state(p)           # the file is read for its hash anyway: its chunks' CRCs too
+        if bad is not None:
+            cat.set_state(p, *bad)        # the catalogue learns it; the selection leaves it out
+            log.warning("archive.query: %s is %s (%s): marked so in %s and left out of the selection", p, bad[0],
+                        bad[1], cat.url)
+            continue
         runs.append({"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns, "run_id": r["run_id"],
-                     "sha256": _sha256(p)})
+                     "sha256": sha})
+    if not runs:
+        raise ConfigError(f"config: archive.query {query}: every run it matched in {cat.url} is damaged")
     manifest.parent.mkdir(parents=True, exist_ok=True)
     tmp = manifest.with_name(f".{MANIFEST}.writing")
     tmp.write_text(json.dumps({"query": query, "catalog": cat.url, "runs": runs}, indent=1))

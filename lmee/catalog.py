@@ -39,8 +39,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "path": ("text", "the run file's absolute path"),
     "size": ("int", "bytes"),
     "mtime_ns": ("int", "modification time, ns since the epoch"),
-    "state": ("text", "complete, failed, crashed, partial, unreadable or missing"),
-    "reason": ("text", "why unreadable, or what a partial file lacks"),
+    "state": ("text", "complete, failed, crashed, partial, corrupt (a chunk fails its CRC), unreadable or missing"),
+    "reason": ("text", "why unreadable or corrupt, or what a partial file lacks"),
     "format_version": ("int", "lmee-run format version"),
     "run_id": ("text", "the run's id"),
     "campaign": ("text", "the campaign that recorded it (its record, else the results folder)"),
@@ -78,9 +78,13 @@ COLUMNS: dict[str, tuple[str, str]] = {
 
 def catalog_url(given: str | None = None) -> str:
     """``--catalog``, else ``$LMEE_CATALOG``, else ``results/catalog.sqlite``; a plain path
-    is an SQLite file."""
+    is an SQLite file; a ``postgresql://`` (or ``postgres://``) URL as every PostgreSQL user
+    writes it uses psycopg 3, the installed driver (SQLAlchemy's default for it is psycopg2)."""
     url = given or os.environ.get(CATALOG_ENV) or DEFAULT_CATALOG
-    return url if "://" in url else f"sqlite:///{Path(url).resolve()}"
+    if "://" not in url:
+        return f"sqlite:///{Path(url).resolve()}"
+    scheme, rest = url.split("://", 1)
+    return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
 
 
 def run_files(paths: Iterable[str]) -> list[Path]:
@@ -117,10 +121,13 @@ def _utc(ns: int | None) -> str | None:
     return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ns / 1e9)) + f".{int(ns % 1_000_000_000) // 1_000_000:03d}Z"
 
 
-def run_row(path) -> dict[str, Any]:
+def run_row(path, verify: bool = True) -> dict[str, Any]:
     """The catalogue's row of one run file (:data:`COLUMNS`); an unreadable file is a row with
-    ``state = unreadable`` and the reason, never an exception."""
+    ``state = unreadable`` and the reason, never an exception. ``verify``: every chunk's CRC
+    checked too (:meth:`lmee.runfile.RunReader.verify`, ~3 s/GB): a damaged one makes the row
+    ``corrupt`` with the reason, so ``complete`` means intact."""
     from lmee.runfile import RunFileError, RunReader
+    from lmee.runfile.schema import _READ_ERRORS, _describe
 
     p = Path(path).resolve()
     st = p.stat()
@@ -141,6 +148,8 @@ def run_row(path) -> dict[str, Any]:
             events, start, end = _events_and_span(p)
     except RunFileError as exc:
         return {**row, "state": "unreadable", "reason": str(exc).removeprefix(f"{p}: ")}
+    except _READ_ERRORS as exc:                   # a damaged chunk met while reading its events
+        return {**row, "state": "corrupt", "reason": f"a chunk cannot be read ({_describe(exc)})"}
     except OSError as exc:                        # no permission, an I/O error: a row that says so
         return {**row, "state": "unreadable", "reason": f"{type(exc).__name__}: {exc.strerror or exc}"}
     md = reader.metadata
@@ -173,7 +182,22 @@ def run_row(path) -> dict[str, Any]:
     faults = [e.get("message", "") for e in events if e.get("kind") in ("fault", "run_failed")]
     held = [e.get("message", "") for e in events if e.get("kind") == "suspended"]
     row.update(faults=len(faults), fault_reasons=faults, suspensions=len(held), suspension_reasons=held)
+    if verify and plan is not None:
+        damage = reader.verify()
+        if damage:
+            row.update(state="corrupt", reason=damage)
     return row
+
+
+def verified_state(path) -> tuple[str, str | None] | None:
+    """(``corrupt``, why) when a finished run file fails its chunks' CRCs, else None."""
+    from lmee.runfile import RunFileError, RunReader
+
+    try:
+        damage = RunReader(path).verify()
+    except RunFileError as exc:
+        return "unreadable", str(exc).removeprefix(f"{Path(path).resolve()}: ").removeprefix(f"{path}: ")
+    return ("corrupt", damage) if damage else None
 
 
 def _events_and_span(path: Path):
@@ -264,26 +288,37 @@ class Catalog:
             if added:                                # and every row read again by the next index
                 conn.execute(self.runs.update().values(mtime_ns=None))
 
-    def index(self, paths: Iterable[Path], progress=None) -> dict[str, int]:
+    def index(self, paths: Iterable[Path], progress=None, verify: str = "new") -> dict[str, int]:
         """Add or update the rows of ``paths``; unchanged files (size and mtime) are skipped.
         Paths are compared as the rows hold them (resolved), so a run given by a relative path
         is the same row. A file that vanished before it was read is ``missing`` (its row kept;
-        none made for a file never catalogued). Returns counts: added, updated, unchanged,
-        unreadable, missing."""
+        none made for a file never catalogued). ``verify``: ``new`` (default) checks the chunk
+        CRCs of every file read (new or changed), ``all`` those of unchanged files too (a disk
+        that rots), ``none`` none. Returns counts: added, updated, unchanged, unreadable (and
+        corrupt), missing; ``problems`` lists (path, state, reason) of the files that could
+        not be read or are damaged."""
         import sqlalchemy as sa
 
         paths = [Path(p).resolve() for p in paths]
         t = self.runs
         with self.engine.connect() as conn:
             known = {r.path: (r.size, r.mtime_ns) for r in conn.execute(sa.select(t.c.path, t.c.size, t.c.mtime_ns))}
-        out = {"added": 0, "updated": 0, "unchanged": 0, "unreadable": 0, "missing": 0}
+        if verify not in ("new", "all", "none"):
+            raise ValueError(f"verify must be new, all or none, got {verify!r}")
+        out: dict = {"added": 0, "updated": 0, "unchanged": 0, "unreadable": 0, "missing": 0, "problems": []}
         for i, p in enumerate(paths):
             try:
                 st = p.stat()
                 if known.get(str(p)) == (st.st_size, st.st_mtime_ns):
                     out["unchanged"] += 1
+                    bad = verified_state(p) if verify == "all" else None
+                    if bad is not None:
+                        with self.engine.begin() as conn:
+                            conn.execute(t.update().where(t.c.path == str(p)).values(state=bad[0], reason=bad[1]))
+                        out["unreadable"] += 1
+                        out["problems"].append((str(p), *bad))
                     continue
-                row = run_row(p)
+                row = run_row(p, verify=verify != "none")
                 if row["state"] == "unreadable" and not p.exists():
                     raise FileNotFoundError(str(p))
             except FileNotFoundError:                # vanished while the index ran
@@ -304,10 +339,18 @@ class Catalog:
                 with self.engine.begin() as conn:
                     conn.execute(t.update().where(t.c.path == str(p)).values(**row))
                 out["updated"] += 1
-            out["unreadable"] += row["state"] == "unreadable"
+            if row["state"] in ("unreadable", "corrupt"):
+                out["unreadable"] += 1
+                out["problems"].append((str(p), row["state"], row["reason"]))
             if progress is not None:
                 progress(i + 1, len(paths))
         return out
+
+    def set_state(self, path, state: str, reason: str | None) -> None:
+        """A row's state and reason (a file found damaged where it was read: ``corrupt``)."""
+        t = self.runs
+        with self.engine.begin() as conn:
+            conn.execute(t.update().where(t.c.path == str(path)).values(state=state, reason=reason))
 
     def mark_missing(self, under: Iterable[Path]) -> int:
         """Rows of files under these folders (or these files) that are gone: ``missing``, kept."""

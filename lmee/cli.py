@@ -258,14 +258,17 @@ def _cmd_runs(args: argparse.Namespace) -> int:
     if args.runs_command == "index":
         files = run_files(args.paths)
         cat = Catalog(args.catalog)
-        got = cat.index(files, progress=progress_printer("index"))
+        got = cat.index(files, progress=progress_printer("index"), verify=args.verify)
         if sys.stderr.isatty():
             sys.stderr.write("\n")
         # files just indexed exist: only the folders named can hold rows whose files vanished
         missing = cat.mark_missing([Path(p) for p in args.paths if Path(p).is_dir()])
-        log.info("%s: %d files: %d added, %d updated, %d unchanged, %d unreadable; %d now missing", cat.url,
-                 len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"], missing + got["missing"])
-        return 0
+        log.info("%s: %d files: %d added, %d updated, %d unchanged, %d unreadable or damaged; %d now missing",
+                 cat.url, len(files), got["added"], got["updated"], got["unchanged"], got["unreadable"],
+                 missing + got["missing"])
+        for path, state, reason in got["problems"]:
+            print(f"lmee runs index: {path}: {state}: {reason}", file=sys.stderr)
+        return 1 if got["problems"] else 0
     cat = Catalog(args.catalog, create=False)
     if args.runs_command == "show":
         rows = cat.show(args.run)
@@ -356,8 +359,17 @@ def _add_runs_parser(sub) -> None:
     rp.add_argument("--catalog", metavar="URL", help="catalogue URL or SQLite file (default $LMEE_CATALOG, else "
                                                      "results/catalog.sqlite)")
     rs = rp.add_subparsers(dest="runs_command", required=True, metavar="ACTION")
-    ix = rs.add_parser("index", help="add run files (files, folders recursively, globs)")
+    ix = rs.add_parser("index", help="add run files (files, folders recursively, globs)",
+                       description="Add run files to the catalogue (a row each; unchanged files skipped). Every "
+                                   "file read has its chunks' CRCs checked (about 3 s per GB): a damaged one is "
+                                   "'corrupt', not 'complete'. Exit 1 when any file could not be read or is "
+                                   "damaged; each is named.")
     ix.add_argument("paths", nargs="+", metavar="PATH")
+    vx = ix.add_mutually_exclusive_group()
+    vx.add_argument("--verify", dest="verify", action="store_const", const="all", default="new",
+                    help="check the CRCs of unchanged files too (a disk that rots)")
+    vx.add_argument("--no-verify", dest="verify", action="store_const", const="none",
+                    help="read summaries and metadata only")
     ls = rs.add_parser("list", help="the runs matching every filter (KEY OP VALUE, OP one of = != > >= < <= ~)")
     ls.add_argument("filters", nargs="*", metavar="FILTER", help="e.g. rig=lab grasp_angle_deg>=4.8 state=complete "
                                                                  "suspensions=0 campaign~nightly-* hand.L_mm<82")
@@ -369,7 +381,16 @@ def _add_runs_parser(sub) -> None:
     ls.add_argument("--columns", metavar="A,B,...", help="the columns to print")
     sh = rs.add_parser("show", help="one run's row (by run id or path)")
     sh.add_argument("run", metavar="RUN")
+    group_option_after_actions(rs, "--catalog", metavar="URL", help="as before the action")
     rp.set_defaults(func=_cmd_runs)
+
+
+def group_option_after_actions(actions, *flags, **kw) -> None:
+    """A command group's option (``lmee runs --catalog URL index``) accepted after its action
+    too (``lmee runs index DIR --catalog URL``), where people type it; given in both places,
+    the one after the action wins."""
+    for parser in actions.choices.values():
+        parser.add_argument(*flags, default=argparse.SUPPRESS, **kw)
 
 
 def build_parser() -> argparse.ArgumentParser:

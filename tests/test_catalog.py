@@ -81,7 +81,13 @@ def test_rows_come_from_the_summary_and_metadata(archive):
 def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
     """The same on SQLite and on a PostgreSQL server (one code, by URL)."""
     url = catalog_url
-    assert main(["runs", "--catalog", url, "index", str(archive)]) == 0
+    capsys.readouterr()
+    # the corrupt and the foreign file: each named, and the exit says that some could not be read;
+    # a plain postgresql:// URL (as PostgreSQL users write it) uses psycopg 3, the installed driver
+    plain = url.replace("postgresql+psycopg://", "postgresql://")
+    assert main(["runs", "--catalog", plain, "index", str(archive)]) == 1
+    named = capsys.readouterr().err
+    assert f"{archive / 'corrupt.mcap'}: unreadable" in named and f"{archive / 'foreign.mcap'}: unreadable" in named
     cat = Catalog(url)
     assert cat.count() == 7
     got = {r["path"].split("/")[-1]: r for r in cat.query()}
@@ -118,7 +124,7 @@ def test_index_list_show_and_reindex(archive, catalog_url, tmp_path, capsys):
         os.utime(archive / "held.mcap", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))     # touched
         again = Catalog(url)
         assert again.index(run_files([str(archive)])) == {"added": 0, "updated": 1, "unchanged": 5,
-                                                           "unreadable": 0, "missing": 0}
+                                                           "unreadable": 0, "missing": 0, "problems": []}
         assert again.mark_missing([archive]) == 1 and again.mark_missing([archive]) == 0
         rows = {Path(r["path"]).name: r for r in Catalog(url).query()}
         assert rows["v2.mcap"]["state"] == "missing" and len(rows) == 7
@@ -140,7 +146,8 @@ def test_a_catalogue_of_an_older_lmee_gains_the_new_columns_and_reads_its_runs_a
     with sqlite3.connect(db) as c:
         c.execute("ALTER TABLE runs DROP COLUMN rotation_deg")
     cat = Catalog(url)
-    assert cat.index(files) == {"added": 0, "updated": 2, "unchanged": 0, "unreadable": 0, "missing": 0}
+    assert cat.index(files) == {"added": 0, "updated": 2, "unchanged": 0, "unreadable": 0, "missing": 0,
+                                "problems": []}
     from lmee.catalog import parse_filter
     assert [r["rotation_deg"] for r in cat.query([parse_filter("rotation_deg=20")])] == [20.0, 20.0]
     assert cat.index(files)["unchanged"] == 2
@@ -226,8 +233,8 @@ def test_two_indexers_at_once_do_not_fail(archive, tmp_path, monkeypatch):
 
     raced = []
 
-    def racing(path):
-        row = real(path)
+    def racing(path, **kw):
+        row = real(path, **kw)
         if not raced:                             # the other process, between our read and our write
             raced.append(path)
             other.index([Path(path)])

@@ -97,3 +97,69 @@ def test_a_grasp_angle_the_hand_cannot_do_is_refused_before_anything_moves(tmp_p
     line = err[-1]
     assert f"grasp angle {float(angle):g} deg is out of range (0, 14.34) deg" in line, err
     assert [p.name for p in tmp_path.iterdir() if p.name != "bench-3.yaml"] == []     # nothing recorded
+
+
+def _damaged_copy(run: Path, dst: Path, keep_mtime: bool = False) -> Path:
+    """``run`` copied with 100 zeroed bytes in the middle of its largest chunk (the summary
+    intact: only the chunk's CRC tells)."""
+    import os
+
+    from lmee.runfile import RunReader
+
+    if dst != run:
+        shutil.copy(run, dst)
+    chunks, _ = RunReader(dst).chunk_plan()
+    big = max(chunks, key=lambda c: c.chunk_length)
+    st = dst.stat()
+    with open(dst, "r+b") as f:
+        f.seek(big.chunk_start_offset + big.chunk_length // 2)
+        f.write(bytes(100))
+    if keep_mtime:
+        os.utime(dst, ns=(st.st_atime_ns, st.st_mtime_ns))
+    return dst
+
+
+def test_complete_means_intact(tmp_path, capsys):
+    """A run with 100 zeroed bytes in a chunk is `corrupt` with its reason, not `complete`: by
+    default (the CRCs of every file read are checked), by `--verify` for a file damaged in place
+    (size and mtime kept), and when an archive query's selection is frozen; `--no-verify`
+    catalogues it complete (the check is what tells). The command names the file, exit 1."""
+    from runs import synthetic_poses, write_synthetic_run
+
+    from lmee.campaign import frozen_selection
+    from lmee.catalog import Catalog
+
+    good = write_synthetic_run(tmp_path / "good.mcap", synthetic_poses(12), chunk_size=200_000)
+    bad = _damaged_copy(good, tmp_path / "bad.mcap")
+    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+    assert main(["runs", "index", str(good), str(bad), "--catalog", url]) == 1     # the option after the action
+    err = capsys.readouterr().err
+    assert f"lmee runs index: {bad}: corrupt: corrupt chunk at offset" in err and str(good) + ":" not in err
+    states = {Path(r["path"]).name: (r["state"], r["reason"]) for r in Catalog(url).query()}
+    assert states["good.mcap"] == ("complete", None) and states["bad.mcap"][0] == "corrupt"
+    assert "corrupt chunk at offset" in states["bad.mcap"][1]
+    # indexed without the check: complete; then damaged in place (same size, same mtime)
+    url2 = f"sqlite:///{tmp_path / 'cat2.sqlite'}"
+    assert main(["runs", "--catalog", url2, "index", "--no-verify", str(good), str(bad)]) == 0
+    assert {r["state"] for r in Catalog(url2).query()} == {"complete"}
+    # a frozen selection reads each file for its hash: its CRCs too; the damaged one is left out
+    cfg = {"results": str(tmp_path / "results"), "campaign": "again",
+           "archive": {"query": ["state=complete"], "catalog": url2}}
+    picked = frozen_selection(cfg)
+    assert [Path(e["path"]).name for e in picked] == ["good.mcap"]
+    assert {Path(r["path"]).name: r["state"] for r in Catalog(url2).query()}["bad.mcap"] == "corrupt"
+    capsys.readouterr()
+    rotting = tmp_path / "rotting.mcap"
+    shutil.copy(good, rotting)
+    assert main(["runs", "--catalog", url2, "index", str(rotting)]) == 0          # intact when indexed
+    _damaged_copy(rotting, rotting, keep_mtime=True)                               # then the disk rots
+    assert main(["runs", "index", str(rotting), "--catalog", url2]) == 0           # unchanged: not read again
+    assert main(["runs", "index", "--verify", str(rotting), "--catalog", url2]) == 1
+    assert {Path(r["path"]).name: r["state"] for r in Catalog(url2).query()}["rotting.mcap"] == "corrupt"
+
+
+def test_group_options_after_the_action(tmp_path, capsys):
+    q = str(tmp_path / "q.sqlite")
+    assert main(["queue", "list", "--queue", q]) == 0
+    assert "(the queue is empty)" in capsys.readouterr().out
+    assert main(["schedule", "list", "--queue", q]) == 0

@@ -431,9 +431,9 @@ def test_the_catalogue_knows_a_run_given_by_a_relative_path_and_a_vanished_file_
     import lmee.catalog as catalog
     real = catalog.run_row
 
-    def vanishing(p):                                     # the file goes while the index reads it
+    def vanishing(p, **kw):                               # the file goes while the index reads it
         os.unlink(p)
-        return real(p)
+        return real(p, **kw)
 
     st = other.stat()
     os.utime(other, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))      # changed: it will be read again

@@ -392,3 +392,7 @@ def add_parsers(sub) -> None:
         p = ss.add_parser(name)
         p.add_argument("id", type=int)
         p.set_defaults(func=_cmd_schedule_set(field, value))
+    # the group's --queue after the action too (lmee queue list --queue URL), where people type it
+    from lmee.cli import group_option_after_actions
+    for actions in (qs, ss):
+        group_option_after_actions(actions, "--queue", metavar="PATH", help="as before the action")

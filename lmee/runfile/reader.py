@@ -399,6 +399,30 @@ class RunReader:
                 k += 1
         return out
 
+    def verify(self) -> str | None:
+        """Why the file is not intact (None: it is): every chunk read and decompressed and its
+        CRC checked, without parsing its messages — what ``lmee runs index --verify`` and a
+        frozen archive selection ask. An unfinished file is read by the linear scan (which
+        checks the CRCs it reads)."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk
+
+        plan = self.chunk_plan()
+        try:
+            if plan is None:
+                self.scan()
+                return None
+            with open(self.path, "rb") as f:
+                for ci in plan[0]:
+                    try:
+                        f.seek(ci.chunk_start_offset + 1 + 8)
+                        _chunk_data(Chunk.read(ReadDataStream(f)))
+                    except _READ_ERRORS as exc:
+                        return f"corrupt chunk at offset {ci.chunk_start_offset} ({_describe(exc)})"
+        except RunFileError as exc:
+            return str(exc).removeprefix(f"{self.path}: ")
+        return None
+
     def scan(self) -> "RunReader":
         """Read the whole file once (metadata, completeness); returns self."""
         for _ in self.records():
