@@ -226,13 +226,31 @@ class Filter:
     value: Any
 
 
+def _shell_took_it(text: str, within_s: float = 10.0) -> str:
+    """A hint when a filter without its operator looks like the shell's doing: an unquoted
+    ``grasp_angle_deg>=4.8`` reaches us as ``grasp_angle_deg`` and the shell makes a file
+    ``=4.8`` in the working folder (``>`` redirects), just now."""
+    if not re.fullmatch(r"\s*[A-Za-z_][\w.]*\s*", text):
+        return ""
+    now = time.time()
+    try:
+        fresh = sorted(e.name for e in os.scandir(".") if e.is_file() and now - e.stat().st_mtime < within_s
+                       and (e.name.startswith("=") or re.fullmatch(r"[-+\d.eE]+", e.name)))
+    except OSError:
+        return ""
+    if not fresh:
+        return ""
+    return (f"; the shell took an unquoted > or < (a file {fresh[0]!r} just appeared here; remove it): "
+            f"quote the filter, e.g. '{text.strip()}>={fresh[0].lstrip('=')}'")
+
+
 def parse_filter(text: str) -> Filter:
     """``key OP value`` with OP one of = != > >= < <= ~ (a glob); keys are :data:`COLUMNS` or
     ``hand.<parameter>``. A wrong key or operator is an InputError naming it and the known keys."""
     m = re.match(r"^\s*([A-Za-z_][\w.]*)\s*(!=|>=|<=|=|>|<|~)\s*(.*?)\s*$", text)
     if not m:
         raise InputError(f"filter {text!r}: expected KEY OP VALUE with OP one of {' '.join(_OPS)} "
-                         f"(e.g. grasp_angle_deg>=4.8)")
+                         f"(e.g. 'grasp_angle_deg>=4.8', quoted)" + _shell_took_it(text))
     key, op, raw = m.groups()
     if key.startswith("hand."):
         kind = "float"

@@ -269,6 +269,8 @@ def _cmd_runs(args: argparse.Namespace) -> int:
         for path, state, reason in got["problems"]:
             print(f"lmee runs index: {path}: {state}: {reason}", file=sys.stderr)
         return 1 if got["problems"] else 0
+    # the command line's own errors first (a filter the shell cut), then the catalogue's
+    filters = [parse_filter(f) for f in args.filters] if args.runs_command == "list" else []
     cat = Catalog(args.catalog, create=False)
     if args.runs_command == "show":
         rows = cat.show(args.run)
@@ -276,7 +278,6 @@ def _cmd_runs(args: argparse.Namespace) -> int:
             raise InputError(f"{args.run}: no run with this id or path in {cat.url}")
         print(json.dumps([jsonable(r) for r in rows], indent=1))
         return 0
-    filters = [parse_filter(f) for f in args.filters]
     columns = args.columns.split(",") if args.columns else None
     for c in columns or ():
         if c not in COLUMNS:
@@ -371,8 +372,9 @@ def _add_runs_parser(sub) -> None:
     vx.add_argument("--no-verify", dest="verify", action="store_const", const="none",
                     help="read summaries and metadata only")
     ls = rs.add_parser("list", help="the runs matching every filter (KEY OP VALUE, OP one of = != > >= < <= ~)")
-    ls.add_argument("filters", nargs="*", metavar="FILTER", help="e.g. rig=lab grasp_angle_deg>=4.8 state=complete "
-                                                                 "suspensions=0 campaign~nightly-* hand.L_mm<82")
+    ls.add_argument("filters", nargs="*", metavar="FILTER", help="e.g. rig=lab 'grasp_angle_deg>=4.8' state=complete "
+                                                                 "suspensions=0 'campaign~nightly-*' 'hand.L_mm<82' "
+                                                                 "(quote > < * : the shell's otherwise)")
     ls.add_argument("--since", metavar="T", help="started at or after (a date or ISO date-time, UTC)")
     ls.add_argument("--until", metavar="T", help="started before")
     fmt = ls.add_mutually_exclusive_group()

@@ -163,3 +163,17 @@ def test_group_options_after_the_action(tmp_path, capsys):
     assert main(["queue", "list", "--queue", q]) == 0
     assert "(the queue is empty)" in capsys.readouterr().out
     assert main(["schedule", "list", "--queue", q]) == 0
+
+
+def test_an_unquoted_filter_is_told_the_shell_took_it(tmp_path):
+    """Typed at a real shell: `lmee runs list grasp_angle_deg>=4.8` makes a file `=4.8` and
+    reaches lmee as the filter `grasp_angle_deg`; the refusal says to quote it."""
+    import subprocess
+    import sys
+
+    url = f"sqlite:///{tmp_path / 'cat.sqlite'}"
+    cmd = f"{sys.executable} -m lmee.cli runs list grasp_angle_deg>=4.8 --catalog {url}"
+    p = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and (tmp_path / "=4.8").exists()
+    line = p.stderr.strip().splitlines()[-1]
+    assert "the shell took an unquoted > or <" in line and "quote the filter, e.g. 'grasp_angle_deg>=4.8'" in line

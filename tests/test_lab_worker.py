@@ -61,6 +61,12 @@ def test_failure_policies_and_retries(tmp_path):
     assert w.returncode == 1, out
     h = _history(tmp_path)
     assert [(x["id"], x["status"]) for x in h] == [(ia, "failed"), (ia, "failed"), (ib, "failed")]
+    # attempts are counted per item; each end is one line of the worker's, with the time taken
+    assert [x["attempt"] for x in h] == [1, 2, 1]
+    for item, n in ((ia, 1), (ia, 2), (ib, 1)):
+        assert f"item {item} (fail-{'a' if item == ia else 'b'}), attempt {n}: failed in " in out, out
+    text = _lmee(tmp_path, "queue", "history").stdout
+    assert f"item {ia}, attempt 2" in text and "exit None" not in text
     assert all(x["failed_jobs"] == [] and "rig check failed: node 2 (left) answers: no answer" in x["message"]
                for x in h)
     assert "retrying" in h[0]["message"] and "policy stop" in h[2]["message"]
@@ -99,6 +105,10 @@ def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     h = _history(tmp_path)
     assert [(x["id"], x["status"]) for x in h] == [(i1, "interrupted"), (i1, "completed"), (i2, "completed")], h
     assert "worker (pid" in h[0]["message"]
+    # each end one line: interrupted (attempt 1) after its time; completed (attempt 2) with the report
+    assert f"item {i1} (c1), attempt 1: interrupted after " in out, out
+    assert f"item {i1} (c1), attempt 2: completed in " in out and f"; report {h[1]['report']}" in out, out
+    assert f"item {i2} (c2), attempt 1: completed in " in out, out
     assert (first.stat().st_ino, first.stat().st_mtime_ns) == before          # not re-recorded
     assert (runs1 / f"{second}.mcap").exists()
     for x, name in zip(h[1:], ("c1", "c2")):
@@ -122,6 +132,7 @@ def test_items_in_order_kill_9_resumes_abort_stops_the_hand(tmp_path):
     assert w3.returncode == 0, out
     h = _history(tmp_path)[-2:]
     assert [(x["id"], x["status"]) for x in h] == [(i3, "aborted"), (i4, "completed")], h
+    assert f"item {i3} (c3), attempt 1: aborted in " in out, out
     runs3 = tmp_path / "results" / "c3" / "runs"
     failed = runs3 / "g4.8deg_r1.failed.mcap"
     assert failed.exists() and (runs3 / "g4.8deg_r1.mcap").exists()

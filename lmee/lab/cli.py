@@ -191,8 +191,9 @@ def _cmd_status(args) -> int:
 def _cmd_history(args) -> int:
     with _queue(args) as q:
         h = q.history()
-    _print(h, args.json, [f"{a['id']:>4}  {a['status']:<11} {a['name']:<30} {a['started']} .. {a['ended']}  exit "
-                          f"{a['exit_code']}" + (f"  failed: {', '.join(a['failed_jobs'])}" if a['failed_jobs'] else "")
+    _print(h, args.json, [f"item {a['id']}, attempt {a['attempt']}  {a['status']:<11} {a['name']:<30} {a['started']} .. "
+                          f"{a['ended']}" + (f"  exit {a['exit_code']}" if a["exit_code"] is not None else "")
+                          + (f"  failed: {', '.join(a['failed_jobs'])}" if a['failed_jobs'] else "")
                           + (f"  report {a['report']}" if a['report'] else "") + f"  log {a['log']}"
                           + (f"\n      adaptive step {a['adaptive']['step']}: {a['adaptive']['decision']} — "
                              f"{a['adaptive']['reason']}" if a.get("adaptive") else "")

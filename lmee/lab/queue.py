@@ -305,15 +305,23 @@ class Queue:
                  "child": r["child_id"]} for r in rows]
 
     def running_attempts(self) -> list[sqlite3.Row]:
-        return self._db.execute("SELECT a.*, i.name FROM attempts a JOIN items i ON i.id=a.item_id "
+        return self._db.execute("SELECT a.*, i.name, (SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id "
+                                "AND b.id<=a.id) AS n FROM attempts a JOIN items i ON i.id=a.item_id "
                                 "WHERE a.status='running' ORDER BY a.id").fetchall()
 
-    def history(self) -> list[dict]:
-        """Every ended attempt, oldest first (the documented ``history --json`` fields)."""
-        rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, s.record, s.child_id "
+    def history(self, item_id: int | None = None) -> list[dict]:
+        """Every ended attempt (of one item, when given), oldest first (the documented
+        ``history --json`` fields): ``attempt`` counts the item's attempts (1, 2, …),
+        ``attempt_id`` is the attempt's row."""
+        where = "" if item_id is None else " AND a.item_id=?"
+        rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, s.record, s.child_id, "
+                                "(SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id AND b.id<=a.id) AS n "
                                 "FROM attempts a JOIN items i ON i.id=a.item_id LEFT JOIN adaptive_steps s ON "
-                                "s.attempt_id=a.id WHERE a.status != 'running' ORDER BY a.ended, a.id").fetchall()
-        return [{"id": r["item_id"], "attempt": r["id"], "name": r["name"], "campaign": r["campaign"],
+                                "s.attempt_id=a.id WHERE a.status != 'running'" + where + " ORDER BY a.ended, a.id",
+                                () if item_id is None else (item_id,)).fetchall()
+        return [{"id": r["item_id"], "attempt": r["n"], "attempt_id": r["id"], "name": r["name"],
+                 "campaign": r["campaign"], "seconds": (r["ended"] - r["started"]) if r["ended"] and r["started"]
+                 else None,
                  "submitted": _iso(r["submitted"]), "started": _iso(r["started"]), "ended": _iso(r["ended"]),
                  "status": r["status"], "exit_code": r["exit_code"], "failed_jobs": json.loads(r["failed_jobs"]),
                  "log": r["log"], "report": r["report"], "message": r["message"], "parent": r["parent_id"],

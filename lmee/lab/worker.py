@@ -195,7 +195,26 @@ class Worker:
         return [self.python, "-m", "snakemake", "--profile", self.profile, *where, "--configfile", str(cfg), *extra]
 
     def run_item(self, item) -> str:
-        """Run one item, holding its rig's lock; returns completed, failed, failed-stop, aborted or retry."""
+        """Run one item, holding its rig's lock; returns completed, failed, failed-stop, aborted or
+        retry. Its end is one line: how it ended, the time taken, the report (or why, and the log)."""
+        outcome = self._run_item_locked(item)
+        self._say_end(item)
+        return outcome
+
+    def _say_end(self, item) -> None:
+        ended = self.queue.history(item.id)
+        if not ended:
+            return
+        a = ended[-1]
+        took = f" in {a['seconds']:.1f} s" if a["seconds"] is not None else ""
+        if a["status"] == "completed":
+            log.info("item %d (%s), attempt %d: completed%s; report %s", item.id, item.name, a["attempt"], took,
+                     a["report"] or "none (see the log)")
+        else:
+            log.warning("item %d (%s), attempt %d: %s%s: %s; log %s", item.id, item.name, a["attempt"], a["status"],
+                        took, a["message"], a["log"])
+
+    def _run_item_locked(self, item) -> str:
         try:
             lock = riglock.rig_lock_path(riglock.rig_identity_of_campaign(item.config, self.repo))
             with riglock.hold(lock, f"lmee queue worker of {self.queue.path}, item {item.id}", inherit=False):
@@ -454,8 +473,10 @@ class Worker:
             self.queue.finish(a["item_id"], a["id"], "interrupted",
                               message=f"the worker (pid {a['worker_pid']}) died while it ran; re-queued at the front",
                               requeue="front")
-            log.warning("item %d (%s) was interrupted (its worker died); re-queued at the front", a["item_id"],
-                        a["name"])
+            took = self.clock() - a["started"] if a["started"] else None
+            log.warning("item %d (%s), attempt %d: interrupted%s (its worker died); re-queued at the front",
+                        a["item_id"], a["name"], int(a["n"]),
+                        f" after {took:.1f} s" if took is not None else "")
             out.append(a["item_id"])
         return out
 
