@@ -297,6 +297,31 @@ def _cmd_runs(args: argparse.Namespace) -> int:
     return 0
 
 
+def _design_protocol(args, base: dict, doc: dict) -> tuple[float, int, str]:
+    """The basic motion and frame spacing of the runs to design, and where they come from:
+    the command line, the campaign (--campaign), the fit's runs (fit.json's ``runs``), or —
+    said as an assumption — the paper's 0.1 deg and a frame every 2."""
+    runs = list((doc.get("fit", {}).get("runs") or {}).values())
+
+    def common(key):
+        values = {r.get(key) for r in runs if r.get(key) is not None}
+        return values.pop() if len(values) == 1 else None
+
+    def pick(given, key, default):
+        if given:
+            return given, "given"
+        if key in base:
+            return base[key], f"campaign {args.campaign}"
+        if common(key) is not None:
+            return common(key), f"the fit's {len(runs)} runs"
+        return default, "ASSUMED: the fit does not record its runs'; give --step/--frame-every"
+
+    step, s_from = pick(args.step, "protocol_step_deg", 0.1)
+    every, e_from = pick(args.frame_every, "frame_every_steps", 2)
+    said = s_from if s_from == e_from else f"step: {s_from}; frames: {e_from}"
+    return float(step), int(every), said
+
+
 def _cmd_design(args: argparse.Namespace) -> int:
     import json
 
@@ -323,9 +348,11 @@ def _cmd_design(args: argparse.Namespace) -> int:
             raise InputError(f"--joint-limits {args.joint_limits!r}: expected LOW:HIGH in deg, e.g. -25:35") from None
         raise InputError(str(exc)) from None
     base = load_yaml(args.campaign, "campaign") if args.campaign else {}
-    # the runs are the campaign's kind: its step, frame rate and hand, unless given
-    step_deg = args.step or float(base.get("protocol_step_deg", 0.1))
-    frame_every = args.frame_every or int(base.get("frame_every_steps", 2))
+    # the runs are of the kind of the fit's runs (fit.json records each one's step and frame
+    # spacing), else the campaign's, unless given; what was assumed is said
+    step_deg, frame_every, said = _design_protocol(args, base, doc)
+    (log.warning if "ASSUMED" in said else log.info)("designing runs at %g deg basic motions, a frame every %d (%s)",
+                                                     step_deg, frame_every, said)
     try:
         design = design_runs(doc, load_params(args.params or base.get("params")), angles, n=args.runs,
                              kind=args.criterion, step_deg=step_deg, frame_every=frame_every,
@@ -521,9 +548,9 @@ def build_parser() -> argparse.ArgumentParser:
     dsg.add_argument("--params", metavar="FILE", help="the hand the fit started from (default: the campaign's, "
                      "else config/hand.yaml)")
     dsg.add_argument("--step", type=float, metavar="DEG", help="the runs' basic motion (default: the campaign's, "
-                     "else 0.1)")
+                     "else the fit's runs' as fit.json records them; said either way)")
     dsg.add_argument("--frame-every", type=_positive_int, metavar="N",
-                     help="a frame every N basic motions (default: the campaign's, else 2)")
+                     help="a frame every N basic motions (default: the campaign's, else the fit's runs')")
     dsg.add_argument("--campaign", metavar="CAMPAIGN.yaml", help="the fitted campaign: -o writes it again with the "
                      "proposed runs added (added_runs; its recorded runs are not recorded again)")
     dsg.add_argument("-o", "--output", metavar="NEXT.yaml", help="write the proposed runs as a campaign (without "

@@ -177,3 +177,45 @@ def test_an_unquoted_filter_is_told_the_shell_took_it(tmp_path):
     assert p.returncode == 2 and (tmp_path / "=4.8").exists()
     line = p.stderr.strip().splitlines()[-1]
     assert "the shell took an unquoted > or <" in line and "quote the filter, e.g. 'grasp_angle_deg>=4.8'" in line
+
+
+def test_design_designs_for_the_runs_it_was_given(tmp_path, capsys, caplog):
+    """fit.json records each fitted run's step and frame spacing; `lmee design` without a
+    campaign designs runs like them (the same half-widths as told --step 1 --frame-every 1, not
+    the paper's 0.1 deg), and says so; a fit that does not record them is an assumption said."""
+    import json
+
+    import numpy as np
+
+    from lmee.analysis.identify import run_data_from_poses, run_protocol_record
+    from lmee.model.params import load_params
+    from lmee.model.simulation import simulate
+
+    t = simulate(4.8, load_params(), 1.0)
+    last = t.groupby(["op", "cycle"]).tail(1).index           # a frame every 2 basic motions, and at each op's end
+    t = t[(np.arange(len(t)) % 2 == 1) | t.index.isin(last)].copy()
+    t["ok"] = True
+    rec = run_protocol_record(run_data_from_poses(t, "g4.8", step_deg=1.0))
+    assert rec == {"grasp_angle_deg": 4.8, "protocol_step_deg": 1.0, "frame_every_steps": 2, "frames": len(t)}
+
+    fit = {"keys": ["hand.L_mm", "hand.d_fi_mm"], "estimate": {"hand.L_mm": 82.0, "hand.d_fi_mm": 10.0},
+           "ci_jacobian": {"hand.L_mm": [81.8, 82.2], "hand.d_fi_mm": [9.4, 10.6]},
+           "correlation": [[1.0, -0.2], [-0.2, 1.0]], "goodness": {"reduced": 1.0, "noise_mm": 0.1, "noise_deg": 0.2},
+           "runs": {f"g{g}": {"grasp_angle_deg": g, "protocol_step_deg": 1.0, "frame_every_steps": 1, "frames": 290}
+                    for g in (2.4, 4.8, 7.2)}}
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps({"fit": fit}))
+    args = ["design", str(path), "--candidates", "grasp_angle_deg=2.4:7.2:2.4", "--runs", "1", "--json"]
+    caplog.set_level("INFO", logger="lmee")
+
+    def designed(*more):
+        capsys.readouterr()
+        assert main([*args, *more]) == 0
+        return json.loads(capsys.readouterr().out)["proposed"][0]["half_width_after"]
+
+    assert designed() == designed("--step", "1", "--frame-every", "1") != designed("--step", "0.1", "--frame-every", "2")
+    assert "designing runs at 1 deg basic motions, a frame every 1 (the fit's 3 runs)" in caplog.text
+    del fit["runs"]
+    path.write_text(json.dumps({"fit": fit}))
+    designed()
+    assert "a frame every 2 (ASSUMED: the fit does not record its runs'" in caplog.text

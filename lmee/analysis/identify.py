@@ -174,6 +174,7 @@ class FitResult:
     seconds: float
     extra: dict = field(default_factory=dict)
     goodness: dict = field(default_factory=dict)   # {chi2, dof, reduced, p_value, noise_mm, noise_deg, fits, line}
+    runs: dict = field(default_factory=dict)       # run -> {grasp_angle_deg, protocol_step_deg, frame_every_steps, frames}
 
     def as_dict(self) -> dict:
         return {k: v for k, v in self.__dict__.items()}
@@ -567,7 +568,17 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
                      time.perf_counter() - t0, {"bound_expansions": expansions, "restarts_improved": restarts},
-                     goodness)
+                     goodness, runs={r.name: run_protocol_record(r) for r in runs})
+
+
+def run_protocol_record(run: RunData) -> dict:
+    """What a fitted run was: its grasp angle, basic motion and frame spacing (the median gap
+    between its usable frames, in basic motions) and frame count — what ``lmee design`` designs
+    more runs like."""
+    gaps = np.diff(np.asarray(run.index))
+    gaps = gaps[gaps > 0]
+    return {"grasp_angle_deg": float(run.grasp_angle_deg), "protocol_step_deg": float(run.step_deg),
+            "frame_every_steps": int(np.median(gaps)) if gaps.size else None, "frames": int(len(run.index))}
 
 
 # ----------------------------------------------------------------------------- sensitivity
