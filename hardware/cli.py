@@ -12,6 +12,17 @@ from pathlib import Path
 log = logging.getLogger("lmee")
 
 
+def say_simulated(cfg) -> None:
+    """The SIMULATED banner, once per command, on standard error (the log): one line naming the
+    transports of the rig actually used. A lab rig says nothing."""
+    if cfg.kind != "sim":
+        return
+    from lmee.provenance import simulated_rig_line
+
+    name = Path(cfg.source).stem if cfg.source else "sim"
+    log.info("%s", simulated_rig_line(name, cfg.hand.interface, cfg.camera.backend))
+
+
 def _cmd_rig_run(args: argparse.Namespace) -> int:
     from hardware.camera import CameraFault
     from hardware.hand import HandFault, JointLimitError, NotHomed
@@ -27,15 +38,13 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     hand_keys = {k: v for k, v in overrides.items() if k in PARAMETER_KEYS}
     rig_keys = {k: v for k, v in overrides.items() if k not in hand_keys}
     cfg = load_rig_config(args.rig, args.config, rig_keys)
+    say_simulated(cfg)
     params = load_params(args.params, hand_keys)
     out = Path(args.output)
     if not out.name.endswith(".mcap"):
         raise InputError(f"{out}: a run file's name must end in .mcap")
     if final_path_for(out).exists():
         raise InputError(f"{final_path_for(out)}: a complete run with this name exists; it is never overwritten")
-    if cfg.kind == "sim":
-        from lmee.provenance import SIMULATED_RIG
-        log.info("%s", SIMULATED_RIG)
     live = None
     if args.live:
         from hardware.live import LiveView, parse_address
@@ -80,6 +89,7 @@ def _cmd_rig_check(args: argparse.Namespace) -> int:
     overrides = parse_overrides(args.set)
     hand_keys = {k: v for k, v in overrides.items() if k in PARAMETER_KEYS}
     cfg = load_rig_config(args.rig, args.config, {k: v for k, v in overrides.items() if k not in hand_keys})
+    say_simulated(cfg)
     from lmee.lab.riglock import RigBusy
     try:
         lines = check_rig(cfg, load_params(args.params, hand_keys))
@@ -105,6 +115,7 @@ def _cmd_rig_home(args: argparse.Namespace) -> int:
     from lmee.runfile import kept_failed_for
 
     cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
+    say_simulated(cfg)
     h = cfg.hand.homing
     if cfg.hand.absolute_encoders:
         print(f"lmee rig home: {args.rig}: hand.absolute_encoders is true: nothing to home", file=sys.stderr)
@@ -141,6 +152,7 @@ def _cmd_rig_calibrate(args: argparse.Namespace) -> int:
     from lmee.vision.calibration import CalibrationError, calibrate_checkerboard
 
     cfg = load_rig_config(args.rig, args.config, parse_overrides(args.set))
+    say_simulated(cfg)
     out = Path(args.output) if args.output else calibration_path(cfg)
     # the board frame: rendered (sim), shown by the stream (sim-lab), laid by the operator (lab)
     how = "auto" if cfg.kind == "sim" else "ask"

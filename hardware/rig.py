@@ -134,9 +134,10 @@ class Rig:
         raw.setdefault("can", {})["channel"] = self.hand.config.channel     # slcan: the pty it opened
         if self.camera is not None:               # how the run's frames were shown fresh (after the move)
             raw.setdefault("camera", {})["freshness"] = getattr(self.camera, "frame_time", "grabbed on request")
-        if self.simulated:
-            from lmee.provenance import SIMULATED_RIG
-            raw["note"] = SIMULATED_RIG
+        if self.simulated:                        # what this simulated rig is, by the transports it used
+            from lmee.provenance import simulated_rig_line
+            raw["note"] = simulated_rig_line(Path(self.config.source).stem if self.config.source else "sim",
+                                             self.config.hand.interface, self.config.camera.backend)
         return raw
 
     def calibration_record(self, board) -> dict:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line", "utc_iso"]
+__all__ = ["SIMULATED_RIG", "SIMULATED_RIG_SHORT", "provenance_line", "utc_iso", "simulated_rig_line"]
 
 
 def utc_iso(t: float | None = None) -> str:
@@ -17,6 +17,23 @@ SIMULATED_RIG = ("SIMULATED rig: CANopen CiA 402 stepper drives emulated on a py
                  "physics (virtual-spring fingertips, sticking contact patches, gear backlash; not the LMEE solver "
                  "it is compared with) and a rendered camera (sim-lab: served as an MJPEG stream read through OpenCV); not a physical hand. Everything downstream of the "
                  "bus and the camera is the code a lab runs on its own hand.")
+
+_DRIVES = {"virtual": "CiA 402 drives emulated on a python-can virtual bus in this process",
+           "slcan": "CiA 402 drives emulated in a process of their own behind an emulated slcan USB-CAN adapter "
+                    "(a pty), read by python-can's slcan backend"}
+_CAMERA = {"sim": "a rendered camera handed over in process",
+           "mjpeg": "a rendered camera served as an MJPEG stream on 127.0.0.1, read by lmee's mjpeg backend",
+           "opencv": "a rendered camera served as an MJPEG stream on 127.0.0.1, read through OpenCV"}
+
+
+def simulated_rig_line(name: str, can_interface: str, camera_backend: str) -> str:
+    """The SIMULATED banner of one rig, in one line: the transports it actually uses (``sim``
+    is no stream read through OpenCV; ``sim-lab`` reads MJPEG with lmee's own backend)."""
+    drives = _DRIVES.get(can_interface, f"CiA 402 drives emulated behind can.interface {can_interface}")
+    camera = _CAMERA.get(camera_backend, f"a rendered camera read by the {camera_backend} backend")
+    return (f"SIMULATED rig {name}: {drives}; twin physics, not the LMEE solver it is compared with; {camera}. Not a "
+            "physical hand; everything downstream of the bus and the camera is the code a lab runs.")
+
 
 #: the same, in one line for footers and tables
 SIMULATED_RIG_SHORT = "SIMULATED rig (emulated CiA 402 drives, twin physics, rendered camera; not a physical hand)"

@@ -219,3 +219,35 @@ def test_design_designs_for_the_runs_it_was_given(tmp_path, capsys, caplog):
     path.write_text(json.dumps({"fit": fit}))
     designed()
     assert "a frame every 2 (ASSUMED: the fit does not record its runs'" in caplog.text
+
+
+def test_the_fit_s_words_agree_with_its_numbers():
+    """A fit that does not explain its runs says what its intervals are: with three runs or more
+    they carry the model error; with two they are the Jacobian's and do not."""
+    import numpy as np
+
+    from lmee.analysis.identify import fit_goodness
+
+    bad = np.full(400, 3.0)                                   # residuals 3x the stated noise
+    assert "carry the model error (the between-runs spread)" in fit_goodness(bad, 2, 0.1, 0.2, n_runs=3)["line"]
+    two = fit_goodness(bad, 2, 0.1, 0.2, n_runs=2)["line"]
+    assert "does NOT explain" in two and "with only 2 run(s) the intervals are the Jacobian's" in two
+    assert "carry the model error (the" not in two
+
+
+@pytest.mark.parametrize("rig", ["sim", "sim-lab"])
+def test_the_simulated_banner_names_the_rig_s_own_transports_once(tmp_path, caplog, rig):
+    caplog.set_level("INFO", logger="lmee")
+    out = tmp_path / "r.mcap"
+    args = ["rig", "run", "--rig", rig, "--step", "2", "--set", "sim.speed=500", "-o", str(out)]
+    if rig == "sim":                                           # a whole (short) run
+        args += ["--set", f"can.channel=banner-{id(caplog)}", "--grasp-angle", "4.8"]
+    else:                                                      # a refusal: the banner too, once
+        args += ["--grasp-angle", "50"]
+    assert main(args) == (0 if rig == "sim" else 2)
+    said = [r.getMessage() for r in caplog.records if "SIMULATED" in r.getMessage()]
+    assert len(said) == 1, said
+    if rig == "sim":
+        assert "python-can virtual bus in this process" in said[0] and "OpenCV" not in said[0]
+    else:
+        assert "slcan USB-CAN adapter" in said[0] and "lmee's mjpeg backend" in said[0] and "OpenCV" not in said[0]

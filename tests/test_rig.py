@@ -21,7 +21,7 @@ from lmee.cli import main
 from lmee.vision.extract import extract_poses
 from lmee.model.params import load_params
 from lmee.protocol import joint_path, paper_protocol
-from lmee.provenance import SIMULATED_RIG
+from lmee.provenance import simulated_rig_line
 from lmee.runfile import RunReader, image_from_protobuf
 from lmee.model.simulation import simulate
 
@@ -172,7 +172,8 @@ def test_run_file_contents(full_run):
         topics[m.topic] = topics.get(m.topic, 0) + 1
     md = r.metadata
     assert md["run"]["grasp_angle_deg"] == 4.8 and md["run"]["seed"] == 7 and md["run"]["simulated"] is True
-    assert md["rig"]["kind"] == "sim" and md["rig"]["note"] == SIMULATED_RIG
+    assert md["rig"]["kind"] == "sim" and md["rig"]["note"] == simulated_rig_line("sim", "virtual", "sim")
+    assert "virtual bus in this process" in md["rig"]["note"] and "OpenCV" not in md["rig"]["note"]
     assert md["calibration"]["method"] == "checkerboard" and md["calibration"]["rms_px"] < 0.2
     assert md["hand"]["parameters"]["hand.L_mm"] == pytest.approx(81.99)
     assert topics["/hand/joint_command"] == full_run.steps

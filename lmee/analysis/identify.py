@@ -329,13 +329,15 @@ def _jacobian_sd(res, n_params: int) -> tuple[np.ndarray, np.ndarray]:
     return np.sqrt(np.clip(np.diag(cov), 0, None)), cov
 
 
-def fit_goodness(scaled: np.ndarray, n_params: int, s_xy_mm: float, s_theta_deg: float) -> dict:
+def fit_goodness(scaled: np.ndarray, n_params: int, s_xy_mm: float, s_theta_deg: float, n_runs: int = 3) -> dict:
     """Whether the model explains the runs: χ² of the residuals ``scaled`` by the stated noise
     (σ_xy, σ_θ: the camera's repeatability) on ν = residuals − parameters degrees of freedom.
     Noise alone gives χ²/ν ≈ 1 ± √(2/ν); the fit is said not to explain the runs when χ²/ν
     exceeds 1 by more than five of those standard deviations and by more than 0.15 (noise
     understated by ~7 %): the model, or a parameter left out of the fit, not the camera.
-    ``line`` says so in one sentence."""
+    ``line`` says so in one sentence, and what the intervals then are: from three runs
+    (``n_runs``) they carry the model error (the between-runs spread), with fewer they are the
+    Jacobian's and do not."""
     from scipy import stats
 
     chi2 = float(np.sum(np.square(scaled)))
@@ -345,8 +347,10 @@ def fit_goodness(scaled: np.ndarray, n_params: int, s_xy_mm: float, s_theta_deg:
     noise = f"the stated noise {s_xy_mm:g} mm, {s_theta_deg:g} deg"
     line = (f"the fit explains the runs: chi2/nu = {red:.3g} with {noise}" if fits else
             f"the fit does NOT explain the runs: chi2/nu = {red:.3g} with {noise} (nu = {dof}): the model or the "
-            "parameter set does not explain them (or the noise is understated); the intervals then carry the "
-            "model error (the between-runs spread), not the camera's")
+            "parameter set does not explain them (or the noise is understated); " +
+            ("the intervals then carry the model error (the between-runs spread), not the camera's" if n_runs >= 3
+             else f"with only {n_runs} run(s) the intervals are the Jacobian's (camera noise only) and do not carry "
+                  "that model error: fit three or more runs"))
     return {"chi2": chi2, "dof": dof, "reduced": red, "p_value": float(stats.chi2.sf(chi2, dof)),
             "noise_mm": float(s_xy_mm), "noise_deg": float(s_theta_deg), "fits": bool(fits), "line": line}
 
@@ -466,7 +470,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=res.x, diff_step=POLISH_DIFF_STEP)
     evals += int(res.nfev)
     est = res.x
-    goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg)    # res.fun: the residuals at est, before the loss
+    goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))    # res.fun: the residuals at est, before the loss
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
         corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
