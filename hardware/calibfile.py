@@ -16,12 +16,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import time
 from pathlib import Path
 
 from lmee.errors import InputError
 from lmee.provenance import utc_iso
+
+log = logging.getLogger(__name__)
 
 __all__ = ["CalibrationFileError", "camera_identity", "calibration_path", "write_calibration",
            "read_calibration", "check_calibration", "calibration_for_run", "FORMAT"]
@@ -46,8 +49,9 @@ def camera_identity(rig_config) -> str:
 
 def calibration_path(rig_config) -> Path:
     """``camera.calibration_file``, else ``$LMEE_CALIBRATION_DIR`` (or
-    ``$XDG_STATE_HOME/lmee/calibration``, ``~/.local/state/lmee/calibration``) / ``<rig>.json``."""
-    from lmee.lab.riglock import rig_identity
+    ``$XDG_STATE_HOME/lmee/calibration``, ``~/.local/state/lmee/calibration``) / ``<rig>.json``,
+    the rig by its name (:func:`hardware.rig.rig_name`: ``sim-lab.json``)."""
+    from hardware.rig import rig_name
 
     if rig_config.camera.calibration_file:
         return Path(rig_config.camera.calibration_file).expanduser()
@@ -55,7 +59,7 @@ def calibration_path(rig_config) -> Path:
     if not base:
         state = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
         base = os.path.join(state, "lmee", "calibration")
-    return Path(base) / f"{rig_identity(rig_config.raw)}.json"
+    return Path(base) / f"{rig_name(rig_config)}.json"
 
 
 def write_calibration(path: Path, rig_config, calibration, board_frame, now: float | None = None) -> Path:
@@ -121,4 +125,6 @@ def calibration_for_run(rig_config, now: float | None = None) -> dict:
                             rig_config.camera.calibration_max_age_h)
     if why:
         raise CalibrationFileError(f"{path}: the calibration {why}")
+    log.info("calibration: %s (made %s, RMS %.3f px, %.4f mm/px)", path, doc["created_utc"], float(doc["rms_px"]),
+             float(doc["record"].get("mm_per_px", float("nan"))))
     return {**doc["record"], "file": str(path), "file_created_utc": doc["created_utc"], "camera": doc["camera"]}

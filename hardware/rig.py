@@ -64,10 +64,12 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping")
     raw = apply_overrides(data, overrides)
-    known = {"kind", "can", "hand", "camera", "sim", "calibration", "marker", "suspenders"}
+    known = {"name", "kind", "can", "hand", "camera", "sim", "calibration", "marker", "suspenders"}
     for k in raw:
         if k not in known:
             raise ConfigError(f"{where}: unknown section {k!r}; known: {', '.join(sorted(known))}")
+    if "name" in raw and not (isinstance(raw["name"], str) and raw["name"].strip()):
+        raise ConfigError(f"{where}: name must be a rig's name (text), got {raw['name']!r}")
     kind = raw.get("kind")
     if kind not in ("sim", "lab"):
         raise ConfigError(f"{where}: kind must be sim or lab, got {kind!r}")
@@ -91,6 +93,15 @@ def rig_config_from_mapping(data: dict, overrides: dict | None = None, where: st
     from hardware.suspenders import SuspenderSettings
     suspenders = dataclass_from_section(SuspenderSettings, raw.get("suspenders"), "suspenders", where)
     return RigConfig(kind, hand, camera, sim, calibration, marker, suspenders, raw, where)
+
+
+def rig_name(rig_config: "RigConfig") -> str:
+    """A rig's name: its config's ``name:``, else its file's stem (``sim``, ``sim-lab``, a lab's
+    ``lab-2.yaml`` → ``lab-2``). Its physical identity is the rig lock's (kind and bus)."""
+    name = rig_config.raw.get("name")
+    if name:
+        return str(name)
+    return Path(rig_config.source).stem if rig_config.source and rig_config.source != "rig config" else rig_config.kind
 
 
 def load_rig_config(rig: str = "sim", path: str | os.PathLike | None = None,

@@ -251,3 +251,23 @@ def test_the_simulated_banner_names_the_rig_s_own_transports_once(tmp_path, capl
         assert "python-can virtual bus in this process" in said[0] and "OpenCV" not in said[0]
     else:
         assert "slcan USB-CAN adapter" in said[0] and "lmee's mjpeg backend" in said[0] and "OpenCV" not in said[0]
+
+
+def test_calibrate_writes_the_file_its_help_names_and_a_run_says_which_it_used(tmp_path, monkeypatch, caplog):
+    """`lmee rig calibrate` writes <rig>.json, the rig by its name (a copy of sim.yaml named
+    bench-3: bench-3.json, not its bus's identity); a run with calibration_frame: file names the
+    file it used in its log and in its calibration record."""
+    monkeypatch.setenv("LMEE_CALIBRATION_DIR", str(tmp_path / "cal"))
+    caplog.set_level("INFO", logger="hardware")
+    rig = tmp_path / "bench-3.yaml"
+    shutil.copy(default_rig_file("sim"), rig)
+    sets = ["--set", f"can.channel=bench-3-{id(rig)}", "--set", "sim.speed=500"]
+    assert main(["rig", "calibrate", "--config", str(rig), *sets]) == 0
+    made = tmp_path / "cal" / "bench-3.json"
+    assert made.exists() and [p.name for p in (tmp_path / "cal").glob("*.json")] == ["bench-3.json"]
+    run = tmp_path / "r.mcap"
+    assert main(["rig", "run", "--config", str(rig), *sets, "--set", "camera.calibration_frame=file",
+                 "--grasp-angle", "4.8", "--step", "2", "-o", str(run)]) == 0
+    assert f"calibration: {made} (made " in caplog.text
+    from lmee.runfile import RunReader
+    assert RunReader(run).scan().metadata["calibration"]["file"] == str(made)
