@@ -6,7 +6,7 @@ table is and where it came from lives beside it, in the folder's ``datapackage.j
 (Frictionless Data Package, https://datapackage.org): one resource per table with its
 fields (name, type, unit, description) and an ``lmee`` property holding the provenance —
 rig, simulated or not, lmee version and code, config hash, and for a pose table the source
-run, its grasp angle and basic motion. The descriptor is updated under a file lock, so
+run, its grasp angle and basic motion. The descriptor is updated under a lock on its folder, so
 parallel workflow jobs writing tables into one folder do not lose each other's entries.
 
     write_table(df, "results/c/poses/r1.csv", provenance={...}, run={...})
@@ -63,9 +63,11 @@ def describe_fields(table) -> list[dict]:
 
 @contextlib.contextmanager
 def _locked(folder: Path):
+    """The folder's descriptor updated by one process at a time: an flock on the folder itself
+    (no lock file is left beside the tables)."""
     import fcntl
 
-    fd = os.open(folder / f".{DESCRIPTOR}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield

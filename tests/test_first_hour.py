@@ -271,3 +271,13 @@ def test_calibrate_writes_the_file_its_help_names_and_a_run_says_which_it_used(t
     assert f"calibration: {made} (made " in caplog.text
     from lmee.runfile import RunReader
     assert RunReader(run).scan().metadata["calibration"]["file"] == str(made)
+
+
+def test_extract_leaves_only_its_table_and_the_descriptor(tmp_path):
+    from runs import synthetic_poses, write_synthetic_run
+
+    run = write_synthetic_run(tmp_path / "r.mcap", synthetic_poses(6))
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(["extract", str(run), "-o", str(out / "x.csv")]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["datapackage.json", "x.csv"]       # no .lock, no temporary
