@@ -59,6 +59,8 @@ def test_queue_add_checks_what_the_worker_will_check(tmp_path, capsys, rig):
     assert main(["queue", *queue, "add", str(typo)]) == 2
     line = _one_error(capsys)
     assert line.startswith(f"lmee queue: error: {typo}: rig_set (on {rig_file}): unknown key sim.sped"), line
+    assert main(["schedule", *queue, "add", "--cron", "0 2 * * *", str(typo)]) == 2       # a schedule's add too
+    assert f"{typo}: rig_set (on {rig_file}): unknown key sim.sped" in _one_error(capsys)
     # a grasp angle the configured hand cannot do (L = 120 mm: its range ends at 9.66 deg)
     far = _campaign(tmp_path, "far", grasp_angles_deg=[4.8, 12.0], params=str(_long_fingered_hand(tmp_path)), **where)
     assert main(["queue", *queue, "add", str(far)]) == 2
