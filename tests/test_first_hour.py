@@ -50,7 +50,7 @@ def _queued(tmp_path) -> int:
         return len(q.items())
 
 
-@pytest.mark.parametrize("rig", ["sim", "bench-3"])
+@pytest.mark.parametrize("rig", ["sim", pytest.param("bench-3", marks=pytest.mark.slow)])
 def test_queue_add_checks_what_the_worker_will_check(tmp_path, capsys, rig):
     queue = ["--queue", str(tmp_path / "q.sqlite")]
     where = {"rig": "sim"} if rig == "sim" else {"rig_config": str(_bench(tmp_path))}
@@ -237,17 +237,18 @@ def test_the_fit_s_words_agree_with_its_numbers():
     assert "carry the model error (the" not in two
 
 
+def _banners(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if "SIMULATED" in r.getMessage()]
+
+
 @pytest.mark.parametrize("rig", ["sim", "sim-lab"])
 def test_the_simulated_banner_names_the_rig_s_own_transports_once(tmp_path, caplog, rig):
+    """One line, once (a whole run says it once too: the calibration test below), naming what
+    the rig is made of; a refusal gets the same one line before it."""
     caplog.set_level("INFO", logger="lmee")
     out = tmp_path / "r.mcap"
-    args = ["rig", "run", "--rig", rig, "--step", "2", "--set", "sim.speed=500", "-o", str(out)]
-    if rig == "sim":                                           # a whole (short) run
-        args += ["--set", f"can.channel=banner-{id(caplog)}", "--grasp-angle", "4.8"]
-    else:                                                      # a refusal: the banner too, once
-        args += ["--grasp-angle", "50"]
-    assert main(args) == (0 if rig == "sim" else 2)
-    said = [r.getMessage() for r in caplog.records if "SIMULATED" in r.getMessage()]
+    assert main(["rig", "run", "--rig", rig, "--step", "2", "--grasp-angle", "50", "-o", str(out)]) == 2
+    said = _banners(caplog)
     assert len(said) == 1, said
     if rig == "sim":
         assert "python-can virtual bus in this process" in said[0] and "OpenCV" not in said[0]
@@ -268,9 +269,13 @@ def test_calibrate_writes_the_file_its_help_names_and_a_run_says_which_it_used(t
     made = tmp_path / "cal" / "bench-3.json"
     assert made.exists() and [p.name for p in (tmp_path / "cal").glob("*.json")] == ["bench-3.json"]
     run = tmp_path / "r.mcap"
+    caplog.set_level("INFO", logger="lmee")
+    caplog.clear()
     assert main(["rig", "run", "--config", str(rig), *sets, "--set", "camera.calibration_frame=file",
                  "--grasp-angle", "4.8", "--step", "2", "-o", str(run)]) == 0
     assert f"calibration: {made} (made " in caplog.text
+    (banner,) = _banners(caplog)                               # a whole run: the banner once
+    assert banner.startswith("SIMULATED rig bench-3: ") and "virtual bus in this process" in banner
     from lmee.runfile import RunReader
     assert RunReader(run).scan().metadata["calibration"]["file"] == str(made)
 
