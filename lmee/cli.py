@@ -215,7 +215,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     for why in excluded.values():
         log.warning("%s", why)
     fit = identify(runs, keys, base, s_xy_mm=s_xy, s_theta_deg=s_th, bootstrap=args.bootstrap, excluded=excluded,
-                   determined_within=args.determined_within, bounds=_parse_bounds(args.bounds, keys))
+                   determined_within=args.determined_within, bounds=_parse_bounds(args.bounds, keys),
+                   profile=not args.no_profile)
     doc = {"fit": fit.as_dict(), "parameters_file": args.config or "config/hand.yaml"}
     (log.info if fit.goodness["fits"] else log.warning)("%s", fit.goodness["line"])
     write_atomically(Path(args.output), lambda p: p.write_text(json.dumps(doc, indent=1)))
@@ -512,6 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--noise", default="0.1,0.2", metavar="MM,DEG",
                      help="the camera's repeatability, x/y in mm and θ in deg (default 0.1,0.2): the residuals' scale "
                           "and the chi2/nu that says whether the fit explains the runs")
+    idf.add_argument("--no-profile", action="store_true",
+                     help="do not refit the determined parameters with a not-determined one fixed at its "
+                          "interval's ends (their intervals then do not carry its uncertainty)")
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
 

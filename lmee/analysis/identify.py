@@ -33,6 +33,7 @@ rather than fitted.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -318,6 +319,138 @@ def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
     return best, evals
 
 
+def _search(keys, base, runs, start, x0, lo, hi, edge, fixed, angles, s_xy, s_th, max_expansions, restart=True):
+    """The fit from ``x0`` in the box [lo, hi] (changed in place, with ``edge``: which sides are
+    the physical edge): a parameter that stops at a side that is not the physical edge is
+    refitted with that side moved twice as far from the start, up to ``max_expansions`` times;
+    then (``restart``) restarts along the band. Returns (result, evaluations, expansions,
+    restarts that improved it)."""
+    n = len(keys)
+    res = _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=np.clip(x0, lo, hi))
+    evals, expansions, restarts = int(res.nfev), 0, 0
+    while expansions < max_expansions:
+        moved = False
+        for i in range(n):
+            if fixed[i]:
+                continue
+            for side, bound in ((0, lo), (1, hi)):
+                if not _near_bound(res.x[i], bound[i], lo[i], hi[i]):
+                    continue
+                # a side twice as far from the start; a physical edge is found again from the
+                # estimate (it depends on the others: the set of hands is a band, not a box)
+                new, at_edge = _physical_edge(base, keys, res.x, i, start[i] + 2 * (bound[i] - start[i]), angles)
+                if edge[i, side] and abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
+                    continue                                # the edge has not moved
+                bound[i], edge[i, side] = new, at_edge
+                moved = True
+        if not moved:
+            if not restart:
+                break
+            better, e = _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles)
+            evals += e
+            if better is res or restarts >= 4:
+                break
+            res, restarts = better, restarts + 1       # a better fit elsewhere: its bounds looked at again
+            continue
+        expansions += 1
+        res = _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=np.clip(res.x, lo, hi))
+        evals += int(res.nfev)
+    return res, evals, expansions, restarts
+
+
+def _fit_alone(keys, base, run, start, est, fixed, lo, hi, s_xy, s_th, max_expansions, user_bounds):
+    """One run fitted alone from the pooled estimate ``est``, in that run's own physical region
+    (:func:`search_bounds` for its grasp angle around ``est``; ``--bounds`` kept). Returns
+    (result, evaluations, stopped by the search's box, stopped by the physical edge): per
+    parameter, whether the estimate ends at a side that is not a hand's edge (the data pull it
+    further: a run that does not determine it) or at the physical edge (said, not a failure)."""
+    angles = [run.grasp_angle_deg]
+    est_base = with_overrides(base, dict(zip(keys, map(float, est))))
+    user = {k: (lo[i], hi[i]) for i, k in enumerate(keys) if fixed[i]} or user_bounds
+    lo1, hi1, edge1, fixed1 = search_bounds(est_base, keys, np.asarray(est, float), angles, user)
+    res, evals, _, _ = _search(keys, base, [run], start, est, lo1, hi1, edge1, fixed1, angles, s_xy, s_th,
+                               max_expansions, restart=False)
+    stopped, physical = [], []
+    for i in range(len(keys)):
+        sides = [(side, b) for side, b in ((0, lo1[i]), (1, hi1[i])) if _near_bound(res.x[i], b, lo1[i], hi1[i])]
+        physical.append(any(edge1[i, side] for side, _ in sides))
+        stopped.append(any(not edge1[i, side] for side, _ in sides))
+    return res, evals, stopped, physical
+
+
+#: a start whose fingertips reach the object at the smallest grasp angle by less than this is
+#: near the edge of the band of hands: the fit is started again from points spread over it
+REACH_MARGIN_MM = 3.0
+#: the band a hand is searched in from several starts (issue 22's promise): L, d_fi, and the
+#: gap W_fi − d_fi within ±2 mm of a + W_obj/2 (the fingertips touching the object at θ = 0)
+BAND = {"hand.L_mm": (60.0, 110.0), "hand.d_fi_mm": (5.0, 18.0)}
+BAND_GAP_MM = 2.0
+BAND_STARTS, BAND_KEPT = 16, 2
+
+
+def reach_margin_mm(params: Params, grasp_angle_deg: float) -> float:
+    """How far the fingertips squeeze the object at a symmetric grasp of ``grasp_angle_deg``
+    (negative: they do not reach it)."""
+    h, o = params.hand, params.object
+    g = math.radians(grasp_angle_deg)
+    return h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
+
+
+def band_starts(base: Params, keys, angles, n: int = BAND_STARTS, seed: int = 0) -> list[np.ndarray]:
+    """Up to ``n`` starts spread over the band of hands (a scrambled Sobol design over L, d_fi
+    and W_fi − d_fi, :data:`BAND`; ±30 % of the configured value for another key), those that
+    are hands for the runs' grasp angles."""
+    from scipy.stats import qmc
+
+    h, o = base.hand, base.object
+    centre_gap = h.a_mm + o.W_mm / 2
+    u = qmc.Sobol(d=len(keys), scramble=True, seed=seed).random(n)
+    out = []
+    for row in u:
+        vals = {}
+        for k, q in zip(keys, row):
+            if k in BAND:
+                a, b = BAND[k]
+                vals[k] = a + q * (b - a)
+            elif k == "hand.W_fi_mm":
+                vals[k] = None, q                       # from the gap, once d_fi is known
+            else:
+                c = float(base.get(k))
+                vals[k] = c * (0.7 + 0.6 * q)
+        if "hand.W_fi_mm" in vals:
+            d_fi = vals.get("hand.d_fi_mm", h.d_fi_mm)
+            vals["hand.W_fi_mm"] = d_fi + centre_gap + BAND_GAP_MM * (2 * vals["hand.W_fi_mm"][1] - 1)
+        x = np.array([vals[k] for k in keys], float)
+        if _physical(base, keys, x, angles):
+            out.append(x)
+    return out
+
+
+def _coarse(run: RunData, every: int = 4) -> RunData:
+    """A run with every ``every``-th of its frames: the cost of a start at a quarter of the work."""
+    return dataclasses.replace(run, index=run.index[::every], measured=run.measured[::every])
+
+
+def _from_band(keys, base, runs, angles, res, s_xy, s_th, max_expansions):
+    """The fit from the best :data:`BAND_KEPT` of :func:`band_starts` (ranked on every 4th
+    frame), each searched in its own box; the best of them when it beats ``res``, else None.
+    Returns (None or (result, lo, hi, edge), evaluations, starts searched)."""
+    coarse = [_coarse(r) for r in runs]
+    fun = _residual_fn(keys, base, coarse, s_xy, s_th)
+    ranked = sorted(band_starts(base, keys, angles), key=lambda x: float(np.sum(np.square(fun(x)))))
+    best, evals, tried = None, len(ranked), 0
+    for x in ranked[:BAND_KEPT]:
+        p = with_overrides(base, dict(zip(keys, map(float, x))))
+        lo, hi, edge, fixed = search_bounds(p, keys, x, angles)
+        r, e, _, _ = _search(keys, base, runs, x, x, lo, hi, edge, fixed, angles, s_xy, s_th, max_expansions)
+        r = _fit(keys, base, runs, s_xy, s_th, x, lo, hi, x0=r.x, diff_step=POLISH_DIFF_STEP)
+        evals += e + int(r.nfev)
+        tried += 1
+        if r.cost < (best[0].cost if best else res.cost) * (1 - 1e-6):
+            best = (r, lo, hi, edge)
+    return best, evals, tried
+
+
 def _jacobian_sd(res, n_params: int) -> tuple[np.ndarray, np.ndarray]:
     """Standard deviations and covariance from the (loss-weighted) Jacobian, s² from the residuals."""
     J, r = res.jac, res.fun
@@ -414,7 +547,7 @@ def runs_for(half_now: float, k: int, target: float, most: int = 10_000) -> floa
 def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float = 0.1, s_theta_deg: float = 0.2,
              bootstrap: int = 30, seed: int = 0, excluded: dict | None = None,
              determined_within: float = 0.1, profile: bool = True, bounds: dict | None = None,
-             max_expansions: int = 12) -> FitResult:
+             max_expansions: int = 12, band: bool = True) -> FitResult:
     """Fit ``keys`` (dotted parameter names) to the runs; see the module docstring.
 
     ``determined_within``: a parameter whose between-run 95 % half-width exceeds this
@@ -425,6 +558,10 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     that physical edge is refitted with that side moved twice as far from the start, up to
     ``max_expansions`` times, so a hand far from the configured one is found, not the box's
     edge. ``bounds`` (key → (lo, hi), the CLI's ``--bounds``) fixes a parameter's box.
+    ``band``: where the start is near the reach edge of the smallest grasp angle
+    (:data:`REACH_MARGIN_MM`) or the fit stops with χ² far above ν, start again from points
+    spread over the band of hands (:func:`band_starts`) and keep the best; ``extra["starts"]``
+    says how many were searched. Each run fitted alone searches its own physical region.
     """
     import time
 
@@ -438,37 +575,20 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     angles = sorted({r.grasp_angle_deg for r in runs})
     lo, hi, edge, fixed = search_bounds(base, keys, start, angles, bounds)
     n = len(keys)
-    res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi)
-    evals = int(res.nfev)
-    expansions = 0
-    restarts = 0
-    while expansions < max_expansions:
-        moved = False
-        for i in range(n):
-            if fixed[i]:
-                continue
-            for side, bound in ((0, lo), (1, hi)):
-                if not _near_bound(res.x[i], bound[i], lo[i], hi[i]):
-                    continue
-                # a side twice as far from the start; a physical edge is found again from the
-                # estimate (it depends on the others: the set of hands is a band, not a box)
-                new, at_edge = _physical_edge(base, keys, res.x, i, start[i] + 2 * (bound[i] - start[i]), angles)
-                if edge[i, side] and abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
-                    continue                                # the edge has not moved
-                bound[i], edge[i, side] = new, at_edge
-                moved = True
-        if not moved:
-            better, e = _restart(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, res, angles)
-            evals += e
-            if better is res or restarts >= 4:
-                break
-            res, restarts = better, restarts + 1       # a better fit elsewhere: its bounds looked at again
-            continue
-        expansions += 1
-        res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=np.clip(res.x, lo, hi))
-        evals += int(res.nfev)
+    res, evals, expansions, restarts = _search(keys, base, runs, start, start, lo, hi, edge, fixed, angles, s_xy_mm,
+                                               s_theta_deg, max_expansions)
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=res.x, diff_step=POLISH_DIFF_STEP)
     evals += int(res.nfev)
+    starts = 1
+    # the start moves into the band: near the reach edge of the smallest grasp angle, or a fit
+    # that stops with chi2 far above nu, is started again from points spread over the band of hands
+    near_edge = reach_margin_mm(base, angles[0]) < REACH_MARGIN_MM
+    if band and not fixed.any() and (near_edge or not fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, len(runs))["fits"]):
+        better, e, tried = _from_band(keys, base, runs, angles, res, s_xy_mm, s_theta_deg, max_expansions)
+        evals += e
+        starts += tried
+        if better is not None:
+            res, lo, hi, edge = better
     est = res.x
     goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))    # res.fun: the residuals at est, before the loss
     sd, cov = _jacobian_sd(res, n)
@@ -498,13 +618,17 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                           f"{why}): the data pull it further, or compensate another parameter; not a determination")
     ci_j = {k: (float(est[i] - Z95 * sd[i]), float(est[i] + Z95 * sd[i])) for i, k in enumerate(keys)}
 
-    # each run alone: do the runs agree on the hand?
-    per_run, per_sd = {}, []
+    # each run alone: do the runs agree on the hand? Each searches its own physical region
+    # (the band where its geometry is a hand, found again from the pooled estimate), not the
+    # pooled fit's box, whose edge would stop it where its data do not
+    per_run, per_sd, data_edge, physical_edge = {}, [], {}, {}
     for run in runs:
-        r1 = _fit(keys, base, [run], s_xy_mm, s_theta_deg, start, lo, hi, x0=est)
-        evals += int(r1.nfev)
+        r1, e, stopped, physical = _fit_alone(keys, base, run, start, est, fixed, lo, hi, s_xy_mm, s_theta_deg,
+                                              max_expansions, bounds)
+        evals += e
         per_run[run.name] = {k: float(v) for k, v in zip(keys, r1.x)}
         per_sd.append(_jacobian_sd(r1, n)[0])
+        data_edge[run.name], physical_edge[run.name] = stopped, physical
     P, S = np.array([[v[k] for k in keys] for v in per_run.values()]), np.array(per_sd)
     ci, between, not_determined = dict(ci_j), {}, {}
     if len(runs) >= 3:
@@ -513,11 +637,11 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
             between[k] = {x: re_[x] for x in ("tau", "Q", "I2", "p_value", "k")}
             half = max(re_["t"] * re_["se"], Z95 * sd[i])
             ci[k] = (float(est[i] - half), float(est[i] + half))
-            bound_runs = [name for name, v in zip(per_run, P) if at_bound(v, i)]
+            bound_runs = [name for name in per_run if data_edge[name][i]]
             why = None
             if bound_runs:
                 why = (f"fitted alone, {', '.join(bound_runs)} stop{'s' if len(bound_runs) == 1 else ''} at the "
-                       f"search bound")
+                       f"search bound (the data pull it further than the search went)")
             elif half > determined_within * abs(est[i]):
                 why = f"the 95 % interval (±{half:.3g}) is wider than {determined_within:.0%} of the value"
             if why:
@@ -535,18 +659,9 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     profiled = {}
     free = [k for k in keys if k not in not_determined]
     if profile and free and not_determined:
-        fixed_est = {k: float(est[keys.index(k)]) for k in not_determined}
-        for j in not_determined:
-            i = keys.index(j)
-            ends = (float(max(ci[j][0], lo[i])), float(min(ci[j][1], hi[i])))
-            profiled[j] = {"fixed_at": list(ends), "estimates": []}
-            for v in ends:
-                sub = identify(runs, free, with_overrides(base, {**fixed_est, j: v}), s_xy_mm, s_theta_deg,
-                               bootstrap=0, determined_within=determined_within, profile=False)
-                evals += sub.evaluations
-                profiled[j]["estimates"].append(sub.estimate)
-                for k in free:
-                    ci[k] = (min(ci[k][0], sub.ci[k][0]), max(ci[k][1], sub.ci[k][1]))
+        profiled, e = _profiles(runs, keys, free, list(not_determined), base, est, ci, lo, hi, angles, s_xy_mm,
+                                s_theta_deg, determined_within)
+        evals += e
 
     ci_b = None
     if bootstrap and len(runs) >= 3:
@@ -571,8 +686,44 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                      not_determined, per_run, between, profiled,
                      {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
                      dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
-                     time.perf_counter() - t0, {"bound_expansions": expansions, "restarts_improved": restarts},
+                     time.perf_counter() - t0, {"bound_expansions": expansions, "restarts_improved": restarts,
+                                                "starts": starts,
+                                                # a run fitted alone that ends at the edge of what is a hand
+                                                # for it: said, not a failure of the fit
+                                                "alone_at_physical_edge": {
+                                                    name: {k: per_run[name][k] for k, at in zip(keys, flags_)
+                                                           if at} for name, flags_ in physical_edge.items()
+                                                    if any(flags_)}},
                      goodness, runs={r.name: run_protocol_record(r) for r in runs})
+
+
+def _profiles(runs, keys, free, loose, base, est, ci, lo, hi, angles, s_xy_mm, s_theta_deg, determined_within):
+    """Refit the ``free`` parameters with each not-determined one fixed at each end of its
+    interval (within the search range), widening ``ci`` of the free ones in place. A profile
+    starts from the estimate (the free parameters at theirs) and ends at the physical edge: an
+    end that is not a hand for the runs (with the others at the estimate) is moved back to the
+    farthest value that is, and ``edge`` says so. Returns (profiled, evaluations)."""
+    at = {k: float(est[keys.index(k)]) for k in keys}
+    est_base = with_overrides(base, at)
+    profiled, evals = {}, 0
+    for j in loose:
+        i = keys.index(j)
+        ends, edges, estimates = [], [], []
+        for v in (float(max(ci[j][0], lo[i])), float(min(ci[j][1], hi[i]))):
+            v_hand, stopped = _physical_edge(base, keys, np.array([at[k] for k in keys]), i, v, angles)
+            ends.append(v_hand)
+            edges.append(bool(stopped))
+            sub = identify(runs, free, with_overrides(est_base, {j: v_hand}), s_xy_mm, s_theta_deg, bootstrap=0,
+                           determined_within=determined_within, profile=False, band=False)
+            evals += sub.evaluations
+            estimates.append(sub.estimate)
+            for k in free:
+                ci[k] = (min(ci[k][0], sub.ci[k][0]), max(ci[k][1], sub.ci[k][1]))
+        profiled[j] = {"fixed_at": ends, "estimates": estimates, "edge": edges}
+        if any(edges):
+            profiled[j]["note"] = (f"the profile of {j} stops at the edge of what is a hand for these runs "
+                                   f"({', '.join(f'{v:.4g}' for v, e in zip(ends, edges) if e)}), inside its interval")
+    return profiled, evals
 
 
 def run_protocol_record(run: RunData) -> dict:
