@@ -72,14 +72,19 @@ def _found(true, fit, runs):
         assert abs(fit.estimate[k] - t) <= 3 * half, (k, fit.estimate[k], t, half)
 
 
-EDGE_HANDS = [(60.0, 5.0, 0.5),     # tips reach the object by ~2.0 mm at 2.4 deg (the fit that stopped short)
-              (60.0, 10.0, 0.8),    # ~1.7 mm (found, but flagged by the pooled box's edge)
-              (62.0, 6.0, 1.5)]     # ~1.1 mm
+#: tips reaching the object by ~1.7 and ~1.1 mm at 2.4 deg; the hand by ~2.0 mm that the fit
+#: from the configured start stopped short of (d_fi 0.97 mm and W_fi 1.09 mm off, chi2/nu 26)
+#: is tests/test_identify_band.py's (its own file: it runs beside these on the other core)
+EDGE_HANDS = [(60.0, 10.0, 0.8), (62.0, 6.0, 1.5)]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("hand", EDGE_HANDS, ids=[f"L{h[0]:g}-dfi{h[1]:g}-gap{h[2]:+g}" for h in EDGE_HANDS])
 def test_a_hand_at_the_edge_of_reach_is_found_from_the_configured_start(hand):
+    check_found_from_the_configured_start(hand)
+
+
+def check_found_from_the_configured_start(hand):
     true = _hand(*hand)
     assert 0.5 < I.reach_margin_mm(true, 2.4) < 3.0
     runs = _runs(true, 0.2)
