@@ -341,6 +341,8 @@ def _search(keys, base, runs, start, x0, lo, hi, edge, fixed, angles, s_xy, s_th
                 new, at_edge = _physical_edge(base, keys, res.x, i, start[i] + 2 * (bound[i] - start[i]), angles)
                 if edge[i, side] and abs(new - bound[i]) <= _resolution(lo[i], hi[i]):
                     continue                                # the edge has not moved
+                if (side == 0 and new >= bound[i]) or (side == 1 and new <= bound[i]):
+                    continue                                # (only ever outwards)
                 bound[i], edge[i, side] = new, at_edge
                 moved = True
         if not moved:
@@ -368,8 +370,9 @@ def _fit_alone(keys, base, run, start, est, fixed, lo, hi, s_xy, s_th, max_expan
     est_base = with_overrides(base, dict(zip(keys, map(float, est))))
     user = {k: (lo[i], hi[i]) for i, k in enumerate(keys) if fixed[i]} or user_bounds
     lo1, hi1, edge1, fixed1 = search_bounds(est_base, keys, np.asarray(est, float), angles, user)
-    res, evals, _, _ = _search(keys, base, [run], start, est, lo1, hi1, edge1, fixed1, angles, s_xy, s_th,
-                               max_expansions, restart=False)
+    # the box's centre is the pooled estimate: its sides move twice as far from there
+    res, evals, _, _ = _search(keys, base, [run], np.asarray(est, float), est, lo1, hi1, edge1, fixed1, angles, s_xy,
+                               s_th, max_expansions, restart=False)
     stopped, physical = [], []
     for i in range(len(keys)):
         sides = [(side, b) for side, b in ((0, lo1[i]), (1, hi1[i])) if _near_bound(res.x[i], b, lo1[i], hi1[i])]
@@ -681,20 +684,19 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         e = _simulate(p_est, run) - run.measured
         rms[run.name] = {c: float(np.sqrt(np.mean(e[:, j] ** 2)))
                          for j, c in enumerate(("x_mm", "y_mm", "theta_obj_deg"))}
-    return FitResult(list(keys), {k: float(v) for k, v in zip(keys, start)},
-                     {k: float(v) for k, v in zip(keys, est)}, ci, ci_j, ci_b, corr.tolist(), sv.tolist(), flags,
-                     not_determined, per_run, between, profiled,
-                     {k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, rms,
-                     dict(excluded or {}), dict(NOT_IDENTIFIABLE), float(res.cost), evals,
-                     time.perf_counter() - t0, {"bound_expansions": expansions, "restarts_improved": restarts,
-                                                "starts": starts,
-                                                # a run fitted alone that ends at the edge of what is a hand
-                                                # for it: said, not a failure of the fit
-                                                "alone_at_physical_edge": {
-                                                    name: {k: per_run[name][k] for k, at in zip(keys, flags_)
-                                                           if at} for name, flags_ in physical_edge.items()
-                                                    if any(flags_)}},
-                     goodness, runs={r.name: run_protocol_record(r) for r in runs})
+    return FitResult(
+        keys=list(keys), start={k: float(v) for k, v in zip(keys, start)},
+        estimate={k: float(v) for k, v in zip(keys, est)}, ci=ci, ci_jacobian=ci_j, ci_bootstrap=ci_b,
+        correlation=corr.tolist(), singular_values=sv.tolist(), not_separable=flags, not_determined=not_determined,
+        per_run=per_run, between_runs=between, profiled=profiled,
+        bounds={k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, residual_rms=rms,
+        excluded=dict(excluded or {}), not_identifiable=dict(NOT_IDENTIFIABLE), cost=float(res.cost),
+        evaluations=evals, seconds=time.perf_counter() - t0,
+        extra={"bound_expansions": expansions, "restarts_improved": restarts, "starts": starts,
+               # a run fitted alone that ends at the edge of what is a hand for it: said, not a failure
+               "alone_at_physical_edge": {name: {k: per_run[name][k] for k, at in zip(keys, flags_) if at}
+                                          for name, flags_ in physical_edge.items() if any(flags_)}},
+        goodness=goodness, runs={r.name: run_protocol_record(r) for r in runs})
 
 
 def _profiles(runs, keys, free, loose, base, est, ci, lo, hi, angles, s_xy_mm, s_theta_deg, determined_within):
