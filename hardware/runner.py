@@ -46,13 +46,13 @@ from typing import Any, Callable, Iterable
 
 from lmee.documents import check_document, checking
 from lmee.plan import Boundary, Home, Look, Move, Plan
+from lmee.runfile.schema import LEVEL_ERROR, LEVEL_INFO, LEVEL_WARNING     # foxglove.Log's levels, declared once
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Document", "HoldTimings", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber",
            "StatusSubscriber", "Timers"]
 
-LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
 QUEUE_SIZE = 256          # a queued subscriber's documents in waiting
 DRAIN_S = 2.0             # at a run's end, the longest wait for a queued subscriber to catch up
 
@@ -613,9 +613,9 @@ class StatusSubscriber:
 
     kinds = frozenset({"start", "progress", "status", "end"})
 
-    def __init__(self, path, every_s: float = 0.25, runner: "Runner | None" = None):
+    def __init__(self, path, every_s: float = 0.25):
         from pathlib import Path
-        self.path, self.every_s, self.runner = Path(path), every_s, runner
+        self.path, self.every_s = Path(path), every_s
         self._last = 0.0
         self._doc: dict = {}
 

@@ -22,7 +22,7 @@ from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_de
 log = logging.getLogger(__name__)
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
-           "run_id_for", "added_run", "read_run_protocol", "archive_rig_kinds",
+           "run_id_for", "added_run", "archive_rig_kinds",
            "acquire_settings"]
 
 
@@ -150,14 +150,9 @@ def added_run(entry) -> tuple[float, float]:
     return float(entry), PAPER_ROTATION_DEG
 
 
-def read_run_protocol(path) -> tuple[float | None, float]:
-    """(grasp angle, Operation 2's rotation) from a run file's ``run`` metadata (the rotation
-    20 deg where the file does not say: every run before designed rotations)."""
-    return _read_archived(path)[:2]
-
-
 def _read_archived(path) -> tuple[float | None, float, str | None]:
-    """:func:`read_run_protocol` and the file's rig kind (its ``rig`` metadata, read by then: a
+    """(grasp angle, Operation 2's rotation: 20 deg where the file does not say) from a run
+    file's ``run`` metadata, and the file's rig kind (its ``rig`` metadata, read by then: a
     rig writes it first; ``?`` when the file does not say, None when it cannot be read)."""
     from lmee.runfile import RunFileError, RunReader
 

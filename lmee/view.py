@@ -338,62 +338,58 @@ def review_run(run_path, out_path, every: int = 1, progress=None, settings=None)
     t0 = time.perf_counter()
     items = _review_items(run_path, settings)      # forks before this process's SDK writer exists
     ctx = foxglove.Context()
-    tmp = out_path.with_name(f".{out_path.name}.writing")
-    tmp.unlink(missing_ok=True)
     from foxglove.mcap import MCAPWriteOptions
 
-    try:
-        # zstd level 1: 2.3x the default's speed on camera frames, and no bigger (measured)
-        writer = foxglove.open_mcap(str(tmp), context=ctx, writer_options=MCAPWriteOptions(compression_level=1))
-    except BaseException:
-        getattr(items, "close", lambda: None)()
-        raise
+    from lmee.files import new_file
+    from lmee.runfile import RunFileError
+
     pub = None
     frames = undecodable = 0
     first_undecodable = None
     md: dict = {}
     complete = False
     try:
-        for kind, t, payload in items:
-            if kind == "metadata":
-                md = payload
-                continue
-            if kind == "complete":
-                complete = payload
-                continue
-            if pub is None:
-                hand = md.get("hand", {}).get("parameters")
-                params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
-                pub = ViewPublisher(ctx, params, settings=settings, max_image_hz=None, topics=REVIEW_TOPICS,
-                                    replay=True)
-                pub.handle("start", t, _replayed_start(md.get("run", {}), run_path, t))
-            if kind == "frame":
-                payload["with_image"] = every <= 1 or frames % every == 0
-                frames += 1
-                if progress is not None:
-                    progress(frames, None)
-            elif kind == "progress":
-                payload["total"] = pub.status["total"]
-            elif kind == "event" and payload["kind"] == "frame_undecodable":
-                undecodable += 1
-                first_undecodable = first_undecodable or payload["message"]
-            pub.handle(kind, t, payload)
-        writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
-                                              "every": str(every), "frames": str(frames),
-                                              "undecodable_frames": str(undecodable),
-                                              "run_complete": str(complete).lower()})
+        # .NAME.writing under a lock (a killed review's leftover taken over, a live one's refused),
+        # linked to its name only when complete: nothing half-written is left beside the run
+        with new_file(out_path, "writing") as f:
+            # zstd level 1: 2.3x the default's speed on camera frames, and no bigger (measured)
+            writer = foxglove.open_mcap(f, context=ctx, writer_options=MCAPWriteOptions(compression_level=1))
+            try:
+                for kind, t, payload in items:
+                    if kind == "metadata":
+                        md = payload
+                        continue
+                    if kind == "complete":
+                        complete = payload
+                        continue
+                    if pub is None:
+                        hand = md.get("hand", {}).get("parameters")
+                        params = _params_from_flat(hand, params_from_mapping) if hand else load_params()
+                        pub = ViewPublisher(ctx, params, settings=settings, max_image_hz=None, topics=REVIEW_TOPICS,
+                                            replay=True)
+                        pub.handle("start", t, _replayed_start(md.get("run", {}), run_path, t))
+                    if kind == "frame":
+                        payload["with_image"] = every <= 1 or frames % every == 0
+                        frames += 1
+                        if progress is not None:
+                            progress(frames, None)
+                    elif kind == "progress":
+                        payload["total"] = pub.status["total"]
+                    elif kind == "event" and payload["kind"] == "frame_undecodable":
+                        undecodable += 1
+                        first_undecodable = first_undecodable or payload["message"]
+                    pub.handle(kind, t, payload)
+                writer.write_metadata("lmee.review", {"run_file": str(run_path.resolve()), "lmee_version": __version__,
+                                                      "every": str(every), "frames": str(frames),
+                                                      "undecodable_frames": str(undecodable),
+                                                      "run_complete": str(complete).lower()})
+            finally:
+                writer.close()
+            if not frames:
+                raise RunFileError(f"{run_path}: no camera frames to review")
     except BaseException:
         getattr(items, "close", lambda: None)()    # the reading process stops now
-        writer.close()
-        tmp.unlink(missing_ok=True)                # nothing half-written is left beside the run
         raise
-    writer.close()
-    if not frames:
-        tmp.unlink(missing_ok=True)
-        from lmee.runfile import RunFileError
-        raise RunFileError(f"{run_path}: no camera frames to review")
-    os.link(tmp, out_path)
-    tmp.unlink()
     return {"frames": frames, "images": pub.images, "poses": pub.poses, "undecodable": undecodable,
             "first_undecodable": first_undecodable, "seconds": time.perf_counter() - t0}
 

@@ -2,7 +2,8 @@
 which runs next — pure functions; the queue's worker (:mod:`lmee.lab.worker`) does the
 recording, the identification and the design around them.
 
-A step ends one of four ways, checked in this order:
+A step ends one of six ways, checked in this order (``design``, between them, asks for a design
+and is decided again with it):
 
 - ``target``: every target parameter's reported 95 % half-width (``fit.json``'s ``ci``: the
   between-runs spread included) is within its target and the fit determines it. With fewer
@@ -14,7 +15,7 @@ A step ends one of four ways, checked in this order:
   more as they are added — the model error grows with the runs the design chooses, and more
   of them will not determine the hand.
 - ``no-gain``: the best proposal would shrink no unmet target's half-width by ``min_gain`` or
-  more (a parameter the model error decides shrinks only as 1/√runs).
+  more (a parameter the model error decides shrinks only as t/√runs: :func:`re_shrink`).
 - ``out-of-reach``: spending the rest of the budget on runs like the best proposal would still
   leave a target unmet (the half-width extrapolated as 1/√information: each step adding what
   the proposal adds).
@@ -83,7 +84,7 @@ def reachable_half_width(key: str, achieved: float, design: dict, fit: dict | No
 
 @dataclass
 class Step:
-    decision: str                 # target | budget | no-gain | next
+    decision: str                 # target | budget | diverging | design | no-gain | out-of-reach | next
     reason: str
     runs: int
     achieved: dict

@@ -597,7 +597,7 @@ def recover_run(src, dst) -> RecoveryReport:
     header) and :class:`InputError` when ``dst`` exists. ``dst`` is written to a
     temporary name and appears only when finished.
     """
-    from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema, Statistics
+    from mcap.records import Channel, DataEnd, Header, Message, Metadata, Schema, Statistics
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():
@@ -641,8 +641,6 @@ def recover_run(src, dst) -> RecoveryReport:
                 w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, rec.metadata)
-            elif isinstance(rec, (DataEnd, Footer)):
-                pass
         w.finish()
     kept = sum(1 for r in messages if r.channel_id in channel_ids)
     return RecoveryReport(kept, len(metadata), stats.message_count if stats else None, complete,

@@ -195,7 +195,8 @@ SCHEMAS: dict[str, dict] = {
     }, ["x_mm", "y_mm", "theta_obj_deg"]),
 }
 TOPICS = tuple(SCHEMAS)
-#: the topics whose messages are protobuf ``foxglove.RawImage`` from format v3 on
+#: the image topics: protobuf ``foxglove.RawImage`` in format v3, ``foxglove.CompressedImage`` (lossless WebP)
+#: in an archive (v4); JSON RawImage before v3
 IMAGE_TOPICS = ("/camera/image", "/camera/calibration_image")
 METADATA_NAMES = ("run", "rig", "hand", "calibration")
 LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4
