@@ -388,7 +388,7 @@ REACH_MARGIN_MM = 3.0
 #: gap W_fi − d_fi within ±2 mm of a + W_obj/2 (the fingertips touching the object at θ = 0)
 BAND = {"hand.L_mm": (60.0, 110.0), "hand.d_fi_mm": (5.0, 18.0)}
 BAND_GAP_MM = 2.0
-BAND_STARTS, BAND_KEPT = 16, 2
+BAND_STARTS, BAND_KEPT = 16, 1
 
 
 def reach_margin_mm(params: Params, grasp_angle_deg: float) -> float:
@@ -435,7 +435,7 @@ def _coarse(run: RunData, every: int = 4) -> RunData:
 
 
 def _from_band(keys, base, runs, angles, res, s_xy, s_th, max_expansions):
-    """The fit from the best :data:`BAND_KEPT` of :func:`band_starts` (ranked on every 4th
+    """The fit from the best :data:`BAND_KEPT` (one) of :func:`band_starts` (ranked on every 4th
     frame), each searched in its own box; the best of them when it beats ``res``, else None.
     Returns (None or (result, lo, hi, edge), evaluations, starts searched)."""
     coarse = [_coarse(r) for r in runs]
