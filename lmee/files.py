@@ -21,7 +21,7 @@ from lmee.errors import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["new_file", "new_path", "flock_holders", "describe_pid", "FileBusy"]
+__all__ = ["new_file", "flock_holders", "describe_pid", "FileBusy"]
 
 
 class FileBusy(InputError):
@@ -96,31 +96,6 @@ def _take(tmp: Path) -> int:
         finally:
             os.close(probe)
     raise FileBusy(f"{tmp}: could not be created (other processes keep creating it)")
-
-
-@contextlib.contextmanager
-def new_path(dst: str | os.PathLike, purpose: str, check: Callable[[Path], None] | None = None) -> Iterator[Path]:
-    """:func:`new_file` for a writer that opens its file by name (an SDK's MCAP writer): yields
-    the temporary path, held under the lock while the writer writes it; on a clean exit it is
-    flushed to disk, ``check``ed and linked to ``dst``. Any error leaves neither file."""
-    dst = Path(dst)
-    if dst.exists():
-        raise InputError(f"{dst}: exists; it is never overwritten")
-    tmp = dst.with_name(f".{dst.name}.{purpose}")
-    fd = _take(tmp)                       # held (and locked) until the end: a second one is refused
-    try:
-        yield tmp
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        if check is not None:
-            check(tmp)
-        try:
-            os.link(tmp, dst)
-        except FileExistsError:
-            raise InputError(f"{dst}: appeared while it was written; it is never overwritten") from None
-    finally:
-        tmp.unlink(missing_ok=True)
-        os.close(fd)
 
 
 @contextlib.contextmanager
