@@ -241,7 +241,7 @@ def _shell_took_it(text: str, within_s: float = 10.0) -> str:
     if not fresh:
         return ""
     return (f"; the shell took an unquoted > or < (a file {fresh[0]!r} just appeared here; remove it): "
-            f"quote the filter, e.g. '{text.strip()}>={fresh[0].lstrip('=')}'")
+            f"quote the filter, e.g. '{text.strip()}{'>=' if fresh[0].startswith('=') else '>'}{fresh[0].lstrip('=')}'")
 
 
 def parse_filter(text: str) -> Filter:
