@@ -260,6 +260,7 @@ def check_campaign_rig(config: dict, runs, params, repo, where: str) -> None:
     every planned run's grasp angle is one the hand can do (:func:`protocol_problem`). A
     ConfigError naming the campaign file (``where``) and the key otherwise. ``runs``:
     (grasp angle, Operation 2's rotation) of each run it records."""
+    from lmee.campaign import campaign_rig_file
     from lmee.config import load_yaml
     from lmee.errors import ConfigError
 
@@ -267,7 +268,7 @@ def check_campaign_rig(config: dict, runs, params, repo, where: str) -> None:
 
     repo = Path(repo)
     name = str(config.get("rig", "sim"))
-    path = Path(config.get("rig_config") or repo / "config" / "rigs" / f"{name}.yaml")
+    path = campaign_rig_file(config, repo)
     if not path.is_file():
         known = sorted(f.stem for f in (repo / "config" / "rigs").glob("*.yaml"))
         what = f"rig_config: {path}" if config.get("rig_config") else f"rig: {name!r}: no {path}"

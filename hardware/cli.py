@@ -17,10 +17,10 @@ def say_simulated(cfg) -> None:
     transports of the rig actually used. A lab rig says nothing."""
     if cfg.kind != "sim":
         return
+    from hardware.rig import rig_name
     from lmee.provenance import simulated_rig_line
 
-    name = Path(cfg.source).stem if cfg.source else "sim"
-    log.info("%s", simulated_rig_line(name, cfg.hand.interface, cfg.camera.backend))
+    log.info("%s", simulated_rig_line(rig_name(cfg), cfg.hand.interface, cfg.camera.backend))
 
 
 def _cmd_rig_run(args: argparse.Namespace) -> int:

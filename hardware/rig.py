@@ -147,8 +147,8 @@ class Rig:
             raw.setdefault("camera", {})["freshness"] = getattr(self.camera, "frame_time", "grabbed on request")
         if self.simulated:                        # what this simulated rig is, by the transports it used
             from lmee.provenance import simulated_rig_line
-            raw["note"] = simulated_rig_line(Path(self.config.source).stem if self.config.source else "sim",
-                                             self.config.hand.interface, self.config.camera.backend)
+            raw["note"] = simulated_rig_line(rig_name(self.config), self.config.hand.interface,
+                                             self.config.camera.backend)
         return raw
 
     def calibration_record(self, board) -> dict:

@@ -22,7 +22,7 @@ from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_de
 log = logging.getLogger(__name__)
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
-           "run_id_for", "added_run", "archive_rig_kinds",
+           "run_id_for", "added_run", "archive_rig_kinds", "campaign_rig_config", "campaign_rig_file",
            "acquire_settings"]
 
 
@@ -243,7 +243,7 @@ def frozen_selection(config: dict) -> list[dict]:
             raise ConfigError(f"config: archive.query selects {p} ({r['state']}), which is not there")
         st = p.stat()
         sha = _sha256(p)
-        bad = verified_state(p)           # the file is read for its hash anyway: its chunks' CRCs too
+        bad = verified_state(p)           # its chunks' CRCs too (a second read, from the page cache)
         if bad is not None:
             cat.set_state(p, *bad)        # the catalogue learns it; the selection leaves it out
             log.warning("archive.query: %s is %s (%s): marked so in %s and left out of the selection", p, bad[0],
@@ -306,9 +306,15 @@ def campaign_rig_config(config: dict, repo=None) -> dict:
     ``rig_set`` overrides."""
     from lmee.config import apply_overrides, load_yaml
 
+    return apply_overrides(load_yaml(campaign_rig_file(config, repo), "the campaign's rig config"),
+                           config.get("rig_set") or {})
+
+
+def campaign_rig_file(config: dict, repo=None) -> Path:
+    """A campaign's rig config file: its ``rig_config``, else ``config/rigs/<rig>.yaml`` of
+    ``repo`` (default: this checkout)."""
     repo = Path(repo) if repo is not None else Path(__file__).resolve().parents[1]
-    path = Path(config.get("rig_config") or repo / "config" / "rigs" / f"{config.get('rig', 'sim')}.yaml")
-    return apply_overrides(load_yaml(path, "the campaign's rig config"), config.get("rig_set") or {})
+    return Path(config.get("rig_config") or repo / "config" / "rigs" / f"{config.get('rig', 'sim')}.yaml")
 
 
 def campaign_is_simulated(config: dict, repo=None) -> bool:

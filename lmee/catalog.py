@@ -183,7 +183,7 @@ def run_row(path, verify: bool = True) -> dict[str, Any]:
     held = [e.get("message", "") for e in events if e.get("kind") == "suspended"]
     row.update(faults=len(faults), fault_reasons=faults, suspensions=len(held), suspension_reasons=held)
     if verify and plan is not None:
-        damage = reader.verify()
+        damage = reader.verify(plan)
         if damage:
             row.update(state="corrupt", reason=damage)
     return row

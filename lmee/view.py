@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from lmee.documents import check_document
+from lmee.documents import check_document, checking
 
 __all__ = ["TOPICS", "ViewPublisher"]
 
@@ -112,7 +112,6 @@ class ViewPublisher:
         self._last_image = self._last_status = -math.inf
         self.poses = 0
         self.images = 0
-        from lmee.documents import checking
         self._check_documents = checking()
 
     # -- documents

@@ -196,6 +196,14 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     return fun
 
 
+def reach_margin_mm(params: Params, grasp_angle_deg: float) -> float:
+    """How far the fingertips squeeze the object at a symmetric grasp of ``grasp_angle_deg``
+    (negative: they do not reach it)."""
+    h, o = params.hand, params.object
+    g = math.radians(grasp_angle_deg)
+    return h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
+
+
 def hand_problem(params: Params, grasp_angles_deg) -> str | None:
     """Why ``params`` is not a hand that can do these runs (None when it is): every length
     positive and d_fi > 0, and at every grasp angle a symmetric grasp that touches the object
@@ -205,9 +213,7 @@ def hand_problem(params: Params, grasp_angles_deg) -> str | None:
     h, o = params.hand, params.object
     if min(h.a_mm, h.L_mm, h.W_fi_mm, h.E_MPa, o.W_mm) <= 0 or h.d_fi_mm <= 0:
         return "a length is not positive"
-    gap = (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
-    g = math.radians(min(grasp_angles_deg))
-    if h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + gap <= 0:
+    if reach_margin_mm(params, min(grasp_angles_deg)) <= 0:
         return f"the fingertips do not reach the object at {min(grasp_angles_deg):g} deg"
     if max_grasp_angle_deg(params) <= max(grasp_angles_deg):
         return f"the fingertips are squeezed past their rim at {max(grasp_angles_deg):g} deg"
@@ -360,7 +366,7 @@ def _search(keys, base, runs, start, x0, lo, hi, edge, fixed, angles, s_xy, s_th
     return res, evals, expansions, restarts
 
 
-def _fit_alone(keys, base, run, start, est, fixed, lo, hi, s_xy, s_th, max_expansions, user_bounds):
+def _fit_alone(keys, base, run, est, fixed, lo, hi, s_xy, s_th, max_expansions, user_bounds):
     """One run fitted alone from the pooled estimate ``est``, in that run's own physical region
     (:func:`search_bounds` for its grasp angle around ``est``; ``--bounds`` kept). Returns
     (result, evaluations, stopped by the search's box, stopped by the physical edge): per
@@ -391,14 +397,6 @@ BAND_GAP_MM = 2.0
 BAND_STARTS, BAND_KEPT = 16, 1
 
 
-def reach_margin_mm(params: Params, grasp_angle_deg: float) -> float:
-    """How far the fingertips squeeze the object at a symmetric grasp of ``grasp_angle_deg``
-    (negative: they do not reach it)."""
-    h, o = params.hand, params.object
-    g = math.radians(grasp_angle_deg)
-    return h.L_mm * math.sin(g) - h.d_fi_mm * (1 - math.cos(g)) + (2 * h.a_mm + o.W_mm - 2 * (h.W_fi_mm - h.d_fi_mm)) / 2
-
-
 def band_starts(base: Params, keys, angles, n: int = BAND_STARTS, seed: int = 0) -> list[np.ndarray]:
     """Up to ``n`` starts spread over the band of hands (a scrambled Sobol design over L, d_fi
     and W_fi − d_fi, :data:`BAND`; ±30 % of the configured value for another key), those that
@@ -410,19 +408,12 @@ def band_starts(base: Params, keys, angles, n: int = BAND_STARTS, seed: int = 0)
     u = qmc.Sobol(d=len(keys), scramble=True, seed=seed).random(n)
     out = []
     for row in u:
-        vals = {}
-        for k, q in zip(keys, row):
-            if k in BAND:
-                a, b = BAND[k]
-                vals[k] = a + q * (b - a)
-            elif k == "hand.W_fi_mm":
-                vals[k] = None, q                       # from the gap, once d_fi is known
-            else:
-                c = float(base.get(k))
-                vals[k] = c * (0.7 + 0.6 * q)
-        if "hand.W_fi_mm" in vals:
-            d_fi = vals.get("hand.d_fi_mm", h.d_fi_mm)
-            vals["hand.W_fi_mm"] = d_fi + centre_gap + BAND_GAP_MM * (2 * vals["hand.W_fi_mm"][1] - 1)
+        q = dict(zip(keys, row))
+        vals = {k: BAND[k][0] + q[k] * (BAND[k][1] - BAND[k][0]) if k in BAND else float(base.get(k)) * (0.7 + 0.6 * q[k])
+                for k in keys if k != "hand.W_fi_mm"}
+        if "hand.W_fi_mm" in q:                         # from the gap W_fi − d_fi, once d_fi is known
+            vals["hand.W_fi_mm"] = (vals.get("hand.d_fi_mm", h.d_fi_mm) + centre_gap
+                                    + BAND_GAP_MM * (2 * q["hand.W_fi_mm"] - 1))
         x = np.array([vals[k] for k in keys], float)
         if _physical(base, keys, x, angles):
             out.append(x)
@@ -585,15 +576,16 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     starts = 1
     # the start moves into the band: near the reach edge of the smallest grasp angle, or a fit
     # that stops with chi2 far above nu, is started again from points spread over the band of hands
+    goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))    # res.fun: the residuals at est, before the loss
     near_edge = reach_margin_mm(base, angles[0]) < REACH_MARGIN_MM
-    if band and not fixed.any() and (near_edge or not fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, len(runs))["fits"]):
+    if band and not fixed.any() and (near_edge or not goodness["fits"]):
         better, e, tried = _from_band(keys, base, runs, angles, res, s_xy_mm, s_theta_deg, max_expansions)
         evals += e
         starts += tried
         if better is not None:
             res, lo, hi, edge = better
+            goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))
     est = res.x
-    goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))    # res.fun: the residuals at est, before the loss
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
         corr = cov / np.outer(sd, sd) if np.isfinite(sd).all() else cov
@@ -626,7 +618,7 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     # pooled fit's box, whose edge would stop it where its data do not
     per_run, per_sd, data_edge, physical_edge = {}, [], {}, {}
     for run in runs:
-        r1, e, stopped, physical = _fit_alone(keys, base, run, start, est, fixed, lo, hi, s_xy_mm, s_theta_deg,
+        r1, e, stopped, physical = _fit_alone(keys, base, run, est, fixed, lo, hi, s_xy_mm, s_theta_deg,
                                               max_expansions, bounds)
         evals += e
         per_run[run.name] = {k: float(v) for k, v in zip(keys, r1.x)}

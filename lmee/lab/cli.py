@@ -18,12 +18,8 @@ def _campaign(path: str, sets: list[str], adaptive: dict | None = None) -> tuple
     """A campaign file with --set overrides (and ``adaptive`` settings), validated against the
     workflow's schema now (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
     from lmee.campaign import validate_campaign
-    from lmee.config import apply_overrides
+    from lmee.config import apply_overrides, load_yaml, yaml_scalar
     from lmee.model.params import parse_overrides
-
-    from lmee.config import load_yaml
-
-    from lmee.config import yaml_scalar
 
     p = Path(path)
     data = load_yaml(p, "campaign config")

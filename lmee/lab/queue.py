@@ -137,6 +137,10 @@ def _end_position(c: sqlite3.Connection, front: bool) -> float:
     return ((lo if lo is not None else 1.0) - 1.0) if front else ((hi if hi is not None else 0.0) + 1.0)
 
 
+#: an attempt's number among its item's attempts (1, 2, …), as SQL over the row ``a``
+_ATTEMPT_NUMBER = "(SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id AND b.id<=a.id)"
+
+
 class Queue:
     """The queue database. Methods are short transactions; safe from several processes."""
 
@@ -305,9 +309,8 @@ class Queue:
                  "child": r["child_id"]} for r in rows]
 
     def running_attempts(self) -> list[sqlite3.Row]:
-        return self._db.execute("SELECT a.*, i.name, (SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id "
-                                "AND b.id<=a.id) AS n FROM attempts a JOIN items i ON i.id=a.item_id "
-                                "WHERE a.status='running' ORDER BY a.id").fetchall()
+        return self._db.execute(f"SELECT a.*, i.name, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON "
+                                "i.id=a.item_id WHERE a.status='running' ORDER BY a.id").fetchall()
 
     def history(self, item_id: int | None = None) -> list[dict]:
         """Every ended attempt (of one item, when given), oldest first (the documented
@@ -315,8 +318,7 @@ class Queue:
         ``attempt_id`` is the attempt's row."""
         where = "" if item_id is None else " AND a.item_id=?"
         rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, s.record, s.child_id, "
-                                "(SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id AND b.id<=a.id) AS n "
-                                "FROM attempts a JOIN items i ON i.id=a.item_id LEFT JOIN adaptive_steps s ON "
+                                f"{_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON i.id=a.item_id LEFT JOIN adaptive_steps s ON "
                                 "s.attempt_id=a.id WHERE a.status != 'running'" + where + " ORDER BY a.ended, a.id",
                                 () if item_id is None else (item_id,)).fetchall()
         return [{"id": r["item_id"], "attempt": r["n"], "attempt_id": r["id"], "name": r["name"],

@@ -399,15 +399,15 @@ class RunReader:
                 k += 1
         return out
 
-    def verify(self) -> str | None:
+    def verify(self, plan=None) -> str | None:
         """Why the file is not intact (None: it is): every chunk read and decompressed and its
         CRC checked, without parsing its messages — what ``lmee runs index --verify`` and a
-        frozen archive selection ask. An unfinished file is read by the linear scan (which
-        checks the CRCs it reads)."""
+        frozen archive selection ask. ``plan``: the :meth:`chunk_plan` the caller has read
+        already. An unfinished file is read by the linear scan (which checks the CRCs it reads)."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Chunk
 
-        plan = self.chunk_plan()
+        plan = plan if plan is not None else self.chunk_plan()
         try:
             if plan is None:
                 self.scan()
