@@ -1,8 +1,10 @@
 """Adaptive campaigns run by the queue's worker on the simulated rig (issue 25): the worker
 records, identifies, designs and queues the next step at the front until the budget is spent
 or the target is met; an abort between steps stops the chain with nothing lost, and queuing
-the campaign again goes on from its runs. One campaign on `sim`, one on a lab's own rig file
-(`rig: lab`, a `lab-2.yaml` whose kind is sim)."""
+the campaign again goes on from its runs. The campaign drives a lab's own rig file (`rig: lab`,
+a `lab-2.yaml` whose kind is sim, its own bus), checked by the worker before each item. The
+target's decision (met only on an interval with the model error in it) is tested on its own in
+test_adaptive.py; here the chain ends on the budget, through the same decision path."""
 
 from __future__ import annotations
 
@@ -38,11 +40,15 @@ def _campaign(d: Path, name: str, **extra) -> Path:
 
 @pytest.mark.slow
 def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
-    c = _campaign(tmp_path, "ad")
+    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", "channel: lmee-lab2")
+    assert "channel: lmee-lab2" in text
+    rig = tmp_path / "lab-2.yaml"
+    rig.write_text(text)
+    c = _campaign(tmp_path, "ad", rig="lab", rig_config=str(rig))
     add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=1.0", "--max-runs", "3",
            "--candidates", "grasp_angle_deg=2.4:9.6:2.4 rotation_deg=20:25:5"]
     first = int(_lmee(tmp_path, *add).stdout)
-    w = worker(tmp_path, "--until-empty", "--no-rig-check")        # (the rig check: the lab-2 campaign below)
+    w = worker(tmp_path, "--until-empty")
     # step 1 (2 runs) ends by queuing step 2 at the front: the run the design chose, a 25 deg
     # rotation (within the rig's -25..35 deg joints); abort while step 2 records it
     deadline = time.monotonic() + 150
@@ -88,6 +94,7 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
     assert RunReader(runs / f"{designed}.mcap").scan().metadata["run"]["rotation_deg"] == 25.0
     fit = json.loads((tmp_path / "results" / "ad" / "fit.json").read_text())
     assert sorted(fit["fit"]["per_run"]) == sorted(["g2.4deg_r1", "g7.2deg_r1", designed])    # refitted on all three
+    assert fit["provenance"]["rig"] == "lab" and fit["provenance"]["simulated"] is True
     # the paper's figures and claims compare only the paper's protocol
     compared = pd.read_csv(tmp_path / "results" / "ad" / "comparison.csv")
     assert designed not in set(compared["run"]) and {"g2.4deg_r1", "g7.2deg_r1"} <= set(compared["run"])
@@ -96,28 +103,3 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
     with Queue(tmp_path / "q.sqlite") as q:
         assert q.get(again + 1).config["adaptive"]["history"][0]["runs"] == 2 and q.integrity() == "ok"
         assert q.items(("pending", "running")) == []
-
-
-@pytest.mark.slow
-def test_an_adaptive_campaign_on_a_lab_s_own_rig_file_stops_on_its_target(tmp_path):
-    """`rig: lab` with `rig_config: lab-2.yaml` (kind sim, its own bus): the worker checks the
-    rig, records, and the chain stops once the target is met on an interval with the model
-    error in it — not on step 1's two runs, whose interval is the camera's alone."""
-    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", "channel: lmee-lab2")
-    assert "channel: lmee-lab2" in text
-    rig = tmp_path / "lab-2.yaml"
-    rig.write_text(text)
-    c = _campaign(tmp_path, "ad2", rig="lab", rig_config=str(rig))
-    first = int(_lmee(tmp_path, "queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=8", "--max-runs",
-                      "6").stdout)
-    w = worker(tmp_path, "--until-empty")
-    out, _ = w.communicate(timeout=240)
-    assert w.returncode == 0, out
-    h = _history(tmp_path)
-    assert [(x["id"], x["status"]) for x in h] == [(first, "completed"), (first + 1, "completed")], (h, out)
-    s1, s2 = h[0]["adaptive"], h[1]["adaptive"]
-    assert s1["decision"] == "next" and s1["achieved"]["hand.L_mm"] < 8          # met, but on two runs: go on
-    assert s2["decision"] == "target" and s2["runs"] == 3 and s2["achieved"]["hand.L_mm"] <= 8
-    assert "every target met after 3 runs" in h[1]["message"]
-    fit = json.loads(Path(s2["fit"]).read_text())
-    assert fit["provenance"]["rig"] == "lab" and fit["provenance"]["simulated"] is True

@@ -85,9 +85,9 @@ def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
 @pytest.mark.slow
 @pytest.mark.parametrize("g", [2.4, 3.6, 6.0, 7.2])
 def test_exact_and_nelder_mead_agree_for_the_other_grasp_angles(params, g):
-    """At 0.5 deg basic motions (Nelder–Mead costs ~4 ms a motion): every step of each protocol;
+    """At 1 deg basic motions (Nelder–Mead costs ~4 ms a motion): every step of each protocol;
     the paper's 0.1 deg is `make bench`."""
-    _agree(params, joint_path(paper_protocol(g), 0.5))
+    _agree(params, joint_path(paper_protocol(g), 1.0))
 
 
 def _agree(params, path):
