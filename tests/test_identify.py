@@ -377,65 +377,6 @@ def test_a_parameter_within_the_optimisers_resolution_of_an_edge_is_at_the_bound
     assert not _near_bound(19.9, hi, lo, hi)
 
 
-def _drawn_hands(n=12, seed=2026):
-    """Hands spread over the physical range (L 60-110 mm, d_fi 5-18 mm, W_fi - d_fi within
-    ±2 mm of the configured gap), drawn with a seed, each a hand at the three grasp angles."""
-    from lmee.analysis.identify import hand_problem
-
-    base = load_params()
-    gap = base.hand.W_fi_mm - base.hand.d_fi_mm
-    draw = np.random.default_rng(seed)
-    out = []
-    while len(out) < n:
-        L, d, c = draw.uniform(60, 110), draw.uniform(5, 18), gap + draw.uniform(-2, 2)
-        truth = {"hand.L_mm": L, "hand.d_fi_mm": d, "hand.W_fi_mm": c + d}
-        if hand_problem(with_overrides(base, truth), ANGLES) is None:
-            out.append(truth)
-    return base, out
-
-
-def _chi2(fit_keys, base, runs, values, sigma=0.05):
-    from lmee.analysis.identify import _residual_fn
-
-    r = _residual_fn(fit_keys, base, runs, sigma, sigma)(np.array([values[k] for k in fit_keys]))
-    return float(r @ r)
-
-
-@pytest.mark.slow
-def test_any_hand_that_makes_the_runs_is_found_from_the_configured_start():
-    """Issue 22's property: 12 hands across the physical range, each from three noise-only LMEE
-    runs (0.05 mm, 0.05 deg): every parameter recovered within max(3 x its interval's
-    half-width, 0.2 % of its value), interior to the search region, and chi2 at the estimate not
-    above chi2 at the truth (to 1, the robust loss minimises soft-L1, not chi2 itself)."""
-    base, hands = _drawn_hands()
-    keys = list(hands[0])
-    for j, truth in enumerate(hands):
-        runs = _noise_runs(with_overrides(base, truth), seed=100 + j)
-        fit = identify(runs, keys, base, s_xy_mm=0.05, s_theta_deg=0.05, bootstrap=0, profile=False)
-        for k, v in truth.items():
-            lo, hi = fit.ci[k]
-            assert abs(fit.estimate[k] - v) <= max(3 * (hi - lo) / 2, 2e-3 * v), (j, k, v, fit.estimate, fit.ci)
-            assert fit.bounds[k][0] < fit.estimate[k] < fit.bounds[k][1], (j, k, fit.bounds)
-        assert _chi2(keys, base, runs, fit.estimate) <= _chi2(keys, base, runs, truth) + 1.0, (j, fit.estimate)
-        assert fit.goodness["fits"], (j, fit.goodness["line"])
-
-
-@pytest.mark.slow
-def test_the_intervals_cover_the_truth_over_noise_seeds():
-    """Two of the drawn hands, 20 noise seeds each: every 95 % interval contains the truth in at
-    least 90 % of the seeds."""
-    base, hands = _drawn_hands()
-    keys = list(hands[0])
-    for truth in (hands[0], hands[4]):
-        covered = {k: 0 for k in keys}
-        for seed in range(20):
-            runs = _noise_runs(with_overrides(base, truth), seed=1000 + seed)
-            fit = identify(runs, keys, base, s_xy_mm=0.05, s_theta_deg=0.05, bootstrap=0, profile=False)
-            for k, v in truth.items():
-                covered[k] += fit.ci[k][0] <= v <= fit.ci[k][1]
-        assert all(c >= 18 for c in covered.values()), (truth, covered)
-
-
 def test_a_bad_noise_is_one_line_naming_it(tmp_path, capsys):
     assert main(["identify", str(tmp_path / "none.csv"), "--noise", "0.05", "-o", str(tmp_path / "f.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

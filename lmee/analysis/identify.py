@@ -181,17 +181,29 @@ class FitResult:
         return {k: v for k, v in self.__dict__.items()}
 
 
+#: the scaled residual of every frame at a point that is not a hand for the runs: the search
+#: treats the edge of the set of hands as a wall (its trust region steps back from it)
+OFF_HAND_RESIDUAL = 1e3
+
+
 def _residual_fn(keys, base: Params, runs, s_xy, s_th):
+    """The scaled residuals of ``runs`` as a function of ``keys``' values; a point that is not a
+    hand for the runs' grasp angles (:func:`hand_problem`: the solver would still return a motion
+    there, from fingertips squeezed past their rim) is :data:`OFF_HAND_RESIDUAL` everywhere."""
     scale = np.array([s_xy, s_xy, s_th])
+    angles = sorted({r.grasp_angle_deg for r in runs})
+    off = np.full(sum(len(r.index) for r in runs) * 3, OFF_HAND_RESIDUAL)
 
     def fun(v):
         try:
             p = with_overrides(base, dict(zip(keys, map(float, v))))
         except ValueError:          # not a hand (a ConfigError of with_overrides): far off, not a crash
-            return np.full(sum(len(r.index) for r in runs) * 3, 1e3)
+            return off.copy()
+        if hand_problem(p, angles) is not None:
+            return off.copy()
         parts = [((_simulate(p, r) - r.measured) / scale).ravel() for r in runs]
         out = np.concatenate(parts)
-        return np.where(np.isfinite(out), out, 1e3)
+        return np.where(np.isfinite(out), out, OFF_HAND_RESIDUAL)
 
     return fun
 
@@ -297,7 +309,8 @@ def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None, diff_step=SEARCH_
 RESTART_SHIFTS = tuple(((k, s),) for k, s in (("hand.W_fi_mm", -2.0), ("hand.W_fi_mm", -1.0), ("hand.W_fi_mm", 1.0),
                                                ("hand.W_fi_mm", 2.0), ("hand.L_mm", -3.0), ("hand.L_mm", -1.0),
                                                ("hand.L_mm", 1.0), ("hand.L_mm", 3.0))) + (
-    (("hand.L_mm", 2.0), ("hand.W_fi_mm", 0.5)), (("hand.L_mm", -2.0), ("hand.W_fi_mm", -0.5)))   # along the band
+    (("hand.L_mm", 2.0), ("hand.W_fi_mm", 0.5)), (("hand.L_mm", -2.0), ("hand.W_fi_mm", -0.5)),   # along the band
+    (("hand.d_fi_mm", 1.0), ("hand.W_fi_mm", 1.0)), (("hand.d_fi_mm", -1.0), ("hand.W_fi_mm", -1.0)))  # (the gap kept)
 
 
 def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
@@ -421,25 +434,37 @@ def band_starts(base: Params, keys, angles, n: int = BAND_STARTS, seed: int = 0)
 
 
 def _coarse(run: RunData, every: int = 4) -> RunData:
-    """A run with every ``every``-th of its frames: the cost of a start at a quarter of the work."""
+    """A run with every ``every``-th of its frames: a start's search at a fraction of the work."""
     return dataclasses.replace(run, index=run.index[::every], measured=run.measured[::every])
 
 
+#: the starts' first look: a short descent (this many evaluations) on every 8th frame; the
+#: objective has ridges where contact begins, so a start's own cost ranks it poorly, the cost
+#: a few steps down from it well
+BAND_COARSE_EVERY, BAND_COARSE_EVALS = 8, 30
+
+
 def _from_band(keys, base, runs, angles, res, s_xy, s_th, max_expansions):
-    """The fit from the best :data:`BAND_KEPT` (one) of :func:`band_starts` (ranked on every 4th
-    frame), each searched in its own box; the best of them when it beats ``res``, else None.
-    Returns (None or (result, lo, hi, edge), evaluations, starts searched)."""
-    coarse = [_coarse(r) for r in runs]
-    fun = _residual_fn(keys, base, coarse, s_xy, s_th)
-    ranked = sorted(band_starts(base, keys, angles), key=lambda x: float(np.sum(np.square(fun(x)))))
-    best, evals, tried = None, len(ranked), 0
-    for x in ranked[:BAND_KEPT]:
+    """The fit from the best :data:`BAND_KEPT` (one) of :func:`band_starts`, ranked by a short
+    descent from each on a coarse copy of the runs, then searched on every frame in its own
+    box; the best of them when it beats ``res``, else None. Returns (None or (result, lo, hi,
+    edge), evaluations, starts tried)."""
+    from scipy.optimize import least_squares
+
+    fun = _residual_fn(keys, base, [_coarse(r, BAND_COARSE_EVERY) for r in runs], s_xy, s_th)
+    looked, evals = [], 0
+    for x in band_starts(base, keys, angles):
+        r = least_squares(fun, x, bounds=(0.5 * x, 1.5 * x), loss="soft_l1", f_scale=1.0, x_scale=x * 0.01,
+                          diff_step=SEARCH_DIFF_STEP, max_nfev=BAND_COARSE_EVALS)
+        looked.append((float(r.cost), r.x))
+        evals += int(r.nfev)
+    best, tried = None, len(looked)
+    for _, x in sorted(looked, key=lambda c: c[0])[:BAND_KEPT]:
         p = with_overrides(base, dict(zip(keys, map(float, x))))
         lo, hi, edge, fixed = search_bounds(p, keys, x, angles)
         r, e, _, _ = _search(keys, base, runs, x, x, lo, hi, edge, fixed, angles, s_xy, s_th, max_expansions)
         r = _fit(keys, base, runs, s_xy, s_th, x, lo, hi, x0=r.x, diff_step=POLISH_DIFF_STEP)
         evals += e + int(r.nfev)
-        tried += 1
         if r.cost < (best[0].cost if best else res.cost) * (1 - 1e-6):
             best = (r, lo, hi, edge)
     return best, evals, tried
