@@ -27,14 +27,18 @@ reproduce: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/snakemake --profile workflow/profiles/default --report $(OUT)/report.html --report-after-run
 	@echo "outputs in $(OUT)/ (report: $(OUT)/report.html)"
 
+# Bytecode cached under .venv/pycache (not beside the sources), also where the environment says
+# PYTHONDONTWRITEBYTECODE: the suite starts hundreds of lmee and Snakemake processes, each of
+# which would otherwise compile lmee from source (and pytest rewrite every test file) again
+PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache $(BIN)/python -m pytest
 # both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once)
 PYTEST_PAR := -n 2 --dist loadfile
 
 test: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_PAR)
+	$(PYTEST) $(PYTEST_PAR)
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_PAR) -m "not slow"
+	$(PYTEST) $(PYTEST_PAR) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py

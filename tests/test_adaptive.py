@@ -162,6 +162,7 @@ def _lmee(tmp_path, *args):
                           stdin=subprocess.DEVNULL, timeout=60, cwd=REPO)
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_queue_add_adaptive_stores_the_settings_and_refuses_a_bad_one(tmp_path):
     c = tmp_path / "c.yaml"
     c.write_text(yaml.safe_dump({"campaign": "ad", "grasp_angles_deg": [2.4, 7.2]}))

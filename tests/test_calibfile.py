@@ -5,6 +5,8 @@ another camera, or none; `ask` never waits on a run without a terminal."""
 from __future__ import annotations
 
 import json
+
+import pytest
 import os
 import subprocess
 import sys
@@ -27,6 +29,7 @@ def _sets(tmp_path, *more):
     return out
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_calibrate_then_runs_embed_the_file_and_refuse_stale_or_foreign_ones(tmp_path, capsys):
     from lmee.vision.extract import extract_poses
 

@@ -40,6 +40,7 @@ def test_set_overrides_a_parameter(tmp_path):
     assert end(longer) < end(default) - 2.0    # longer fingers carry the object further
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_nelder_mead_from_the_cli(tmp_path):
     out = tmp_path / "nm.csv"
     r = lmee_cli("simulate", "--grasp-angle", "2.4", "--step", "1", "--solver", "nelder-mead", "-o", str(out))
@@ -57,12 +58,21 @@ def test_nelder_mead_from_the_cli(tmp_path):
     (["--grasp-angle", "3", "--set", "hand.E_MPa=soft"], "hand.E_MPa: expected a number, got 'soft'"),
     (["--grasp-angle", "3", "--config", "missing.yaml"], "missing.yaml: cannot read parameter file"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tmp_path, args, words):
+def test_bad_input_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, args, words):
+    """Through the CLI's entry point in this process (the first case also as its own process:
+    what a user's shell sees)."""
+    from lmee.cli import main
+
     out = tmp_path / "sim.csv"
     out.write_text("recorded before\n")
-    r = lmee_cli("simulate", *args, "-o", str(out), cwd=tmp_path)
-    assert r.returncode == 2
-    assert words in r.stderr and r.stderr.count("\n") == 1
+    monkeypatch.chdir(tmp_path)
+    if args == ["--grasp-angle", "20"]:
+        r = lmee_cli("simulate", *args, "-o", str(out), cwd=tmp_path)
+        code, err = r.returncode, r.stderr
+    else:
+        code, err = main(["simulate", *args, "-o", str(out)]), capsys.readouterr().err
+    assert code == 2
+    assert words in err and err.count("\n") == 1, err
     assert out.read_text() == "recorded before\n"     # nothing already there is lost
 
 

@@ -47,6 +47,9 @@ TRANSPORTS = ("virtual", "slcan")
 # python-can's slcan backend sleeps 2 s after opening the port by default (for adapters that
 # reset on open); the emulated adapter does not
 _OPTIONS = {"virtual": {}, "slcan": {"sleep_after_open": 0}}
+#: the faults over slcan in make test; test-fast sees them on the virtual bus and slcan's own
+#: moves, stops and independent master below
+FAULT_TRANSPORTS = ("virtual", pytest.param("slcan", marks=pytest.mark.slow))
 
 
 def _channel():
@@ -171,29 +174,29 @@ def _enable_and_move(hand, n=2000):
         hand.move_to(5.0 * (i % 2), -5.0 * (i % 2))
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("transport", FAULT_TRANSPORTS)
 def test_fault_drive_never_answers(transport):
     _fault_case({"silent_nodes": [2]}, lambda h: h.enable(), 2, "no answer", transport)
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("transport", FAULT_TRANSPORTS)
 def test_fault_heartbeat_loss(transport):
     _, states = _fault_case({"heartbeat_loss_at_s": {1: 12.0}}, _enable_and_move, 1, "heartbeat lost", transport)
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("transport", FAULT_TRANSPORTS)
 def test_fault_following_error_emcy(transport):
     _, states = _fault_case({"following_error_at_s": {2: 12.0}}, _enable_and_move, 2, "EMCY 0x8611", transport)
     assert states[2] == "FAULT"
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("transport", FAULT_TRANSPORTS)
 def test_fault_refused_state_transition(transport):
     _fault_case({"refuse_transition": {1: "OPERATION ENABLED"}}, lambda h: h.enable(), 1,
                 "refused transition to OPERATION ENABLED", transport)
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("transport", FAULT_TRANSPORTS)
 def test_fault_target_not_reached_in_time(transport):
     def act(h):
         h.enable()

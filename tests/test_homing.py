@@ -80,6 +80,7 @@ def test_the_independent_canopen_master_homes_the_emulated_drive():
             net.disconnect()
 
 
+@pytest.mark.slow          # in make test; test-fast keeps test_rig_home_and_rig_check_on_unhomed_drives
 def test_a_run_on_unhomed_drives_is_refused_unless_the_encoders_are_absolute(tmp_path, capsys):
     base = ["rig", "run", "--grasp-angle", "4.8", "--step", "2", "--set", f"can.channel={_ch()}",
             "--set", "sim.drives_homed=false", "--set", "sim.speed=50"]

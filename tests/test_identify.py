@@ -255,7 +255,8 @@ def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
 
 
 @pytest.mark.parametrize("true_values", [{"hand.L_mm": 84.0, "hand.d_fi_mm": 16.0},     # d_fi +60 %
-                                         {"hand.L_mm": 110.0, "hand.d_fi_mm": 6.0}])   # L +34 %, d_fi -40 %
+                                         pytest.param({"hand.L_mm": 110.0, "hand.d_fi_mm": 6.0},    # L +34 %, d_fi -40 %
+                                                      marks=pytest.mark.slow)])
 def test_a_hand_far_outside_the_old_box_is_found(true_values):
     """The old search was ±30 % of the start: these hands lie outside it. On noise-only LMEE
     data the fit widens the box until the estimate is interior and recovers the truth."""

@@ -313,7 +313,8 @@ def plain_poses(tmp_path_factory):
 COLS = ["op", "cycle", "theta_r_deg", "theta_l_deg", "x_mm", "y_mm", "theta_obj_deg", "ok"]
 
 
-@pytest.mark.parametrize("kind", ["interlock_file", "camera_dark", "drive_warning"])
+@pytest.mark.parametrize("kind", [pytest.param("interlock_file", marks=pytest.mark.slow),     # test-fast: one of the three
+                                  pytest.param("camera_dark", marks=pytest.mark.slow), "drive_warning"])
 def test_each_suspender_holds_the_hand_and_the_run_is_unchanged(tmp_path, plain_poses, kind):
     from lmee.vision.extract import extract_poses
 

@@ -218,6 +218,7 @@ def _twin_path(params, g, step=0.2, counts_per_deg=200 * 16 * 50 / 360):
     return jp, xyz
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_twin_reproduces_the_end_points_and_differs_from_lmee():
     """At 0.4 deg basic motions (the twin steps in Python, ~0.7 ms each), compared with LMEE at
     the same ones."""
@@ -239,6 +240,7 @@ def test_twin_reproduces_the_end_points_and_differs_from_lmee():
     assert (diffs[:, 0] < 2.0).all() and (diffs[:, 1] < 3.0).all() and (diffs[:, 2] < 8.0).all()
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_twin_sinks_during_grasping_like_the_paper_says():
     p = load_params()
     jp, xyz = _twin_path(p, 7.2)

@@ -156,6 +156,7 @@ def test_a_sigterm_caught_by_a_subscriber_still_ends_the_run_at_the_next_step(tm
     assert 20 <= len(commands) <= 21                     # the step after the signal, no further
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it (tests/test_lab.py's drive_warning hold)
 def test_hold_keeps_the_hand_still_and_the_run_is_the_same(tmp_path):
     plain = run_protocol(_cfg(), tmp_path / "plain.mcap", 4.8, step_deg=STEP)
     held = {"polls": 0, "positions": []}
@@ -248,6 +249,7 @@ def test_a_slow_subscriber_falls_behind_and_says_so_and_the_recorder_loses_nothi
     assert "fell behind and lost" in behind[0]["message"]
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_one_runner_runs_plans_again_and_again(tmp_path):
     """A runner passed to two runs: each its own recorder and file (the second never writes to
     the first's closed writer); the runner's own subscriber sees both runs."""

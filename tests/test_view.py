@@ -152,6 +152,7 @@ def test_live_view_channels_poses_and_a_stalled_client(tmp_path):
     assert run.frames > 0
 
 
+@pytest.mark.slow          # in make test; test-fast keeps a sibling of it
 def test_review_file_opens_with_mcap_validates_and_leaves_the_run_alone(tmp_path):
     from mcap.reader import make_reader
 
