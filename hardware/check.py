@@ -90,106 +90,130 @@ def _od_default(od, index: int, sub: int = 0) -> int:
     return int(entry.default)
 
 
+def _sdo_errors() -> tuple:
+    from canopen.sdo import SdoAbortedError, SdoCommunicationError
+    return SdoAbortedError, SdoCommunicationError, OSError
+
+
 def _node_lines(net, finger: str, node_id: int, hand, eds):
     """A generator of one node's check lines, in two halves: up to the heartbeat's producer time
     (it yields ``None`` there while the caller listens, for every node at once), then the rest;
     its return value (StopIteration) is the node's lines."""
     import canopen
-    from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-    from hardware.cia402 import state_of
-
-    _SDO_ERRORS = (SdoAbortedError, SdoCommunicationError, OSError)
-
+    errors = _sdo_errors()
     who = f"node {node_id} ({finger})"
     node = canopen.RemoteNode(node_id, str(eds))
     node.sdo.RESPONSE_TIMEOUT = hand.sdo_timeout_s
     net.add_node(node)
-    od = node.object_dictionary
     wiring = (f"check the node id (hand.nodes.{finger} = {node_id}), the drive's power and its CAN wiring, "
               f"termination (120 Ω at both ends) and bit rate (can.bitrate = {hand.bitrate})")
-    out = []
 
     def upload(index, sub=0) -> int:
         return int.from_bytes(node.sdo.upload(index, sub), "little")
 
     try:
         dt = upload(0x1000)
-    except _SDO_ERRORS as exc:
+    except errors as exc:
         return [CheckLine(f"{who} answers", False, f"no answer to SDO 0x1000 within {hand.sdo_timeout_s:g} s "
                                                   f"({type(exc).__name__})", wiring)]
-    want = _od_default(od, 0x1000)
-    out.append(CheckLine(f"{who} answers", dt == want, f"device type 0x{dt:08X}" +
-                         ("" if dt == want else f", the object dictionary says 0x{want:08X}"),
-                         "" if dt == want else "a different device answers at this node id: check hand.nodes"))
-    try:
-        ident = {name: upload(0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
-    except _SDO_ERRORS as exc:
-        out.append(CheckLine(f"{who} identity 0x1018", False, f"cannot read ({exc})", wiring))
-    else:
-        want = {name: _od_default(od, 0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
-        same = ident == want
-        out.append(CheckLine(f"{who} identity 0x1018", same,
-                             " ".join(f"{k} 0x{v:X}" for k, v in ident.items()) +
-                             ("" if same else "; the EDS says " + " ".join(f"{k} 0x{v:X}" for k, v in want.items())),
-                             "" if same else "the drive is not the one the object dictionary describes: use its "
-                                             "own EDS (hardware/cia402_stepper.eds is the emulated drive's)"))
+    out = _identity_lines(who, dt, upload, node.object_dictionary, wiring)
     # heartbeat: set the producer time as the driver does, then time what arrives
     seen: list[float] = []
     net.subscribe(0x700 + node_id, lambda *_: seen.append(time.monotonic()))
-    period = hand.heartbeat_period_ms / 1000.0
     try:
         node.sdo.download(0x1017, 0, int(hand.heartbeat_period_ms).to_bytes(2, "little"))
-    except _SDO_ERRORS:
+    except errors:
         pass                                 # a read-only producer time: what arrives is what counts
     seen.clear()
     yield None                               # the caller listens to every node's heartbeat at once
+    out.append(_heartbeat_line(who, seen, hand))
+    out += _error_lines(who, upload, wiring)
+    out.append(_state_line(who, upload, wiring))
+    if not hand.absolute_encoders:
+        out.append(_homed_line(who, node, upload, wiring))
+    return out
+
+
+def _identity_lines(who, dt, upload, od, wiring) -> list[CheckLine]:
+    """The device type (0x1000, already read: ``dt``) and identity (0x1018) against the EDS's."""
+    want = _od_default(od, 0x1000)
+    out = [CheckLine(f"{who} answers", dt == want, f"device type 0x{dt:08X}" +
+                     ("" if dt == want else f", the object dictionary says 0x{want:08X}"),
+                     "" if dt == want else "a different device answers at this node id: check hand.nodes")]
+    try:
+        ident = {name: upload(0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
+    except _sdo_errors() as exc:
+        out.append(CheckLine(f"{who} identity 0x1018", False, f"cannot read ({exc})", wiring))
+        return out
+    want = {name: _od_default(od, 0x1018, sub) for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"))}
+    same = ident == want
+    out.append(CheckLine(f"{who} identity 0x1018", same,
+                         " ".join(f"{k} 0x{v:X}" for k, v in ident.items()) +
+                         ("" if same else "; the EDS says " + " ".join(f"{k} 0x{v:X}" for k, v in want.items())),
+                         "" if same else "the drive is not the one the object dictionary describes: use its "
+                                         "own EDS (hardware/cia402_stepper.eds is the emulated drive's)"))
+    return out
+
+
+def _heartbeat_line(who, seen: list, hand) -> CheckLine:
+    """The heartbeats ``seen`` (monotonic times) against the configured producer time."""
+    period = hand.heartbeat_period_ms / 1000.0
     if len(seen) < 2:
-        out.append(CheckLine(f"{who} heartbeat", False, f"{len(seen)} heartbeat(s) in {period * 5.5:.2f} s, "
-                                                        f"expected one every {hand.heartbeat_period_ms} ms",
-                             "the drive answers SDO but sends no heartbeat: set its producer time 0x1017 "
-                             "(hand.heartbeat_period_ms) or replace the drive's firmware/settings"))
-    else:
-        got = float(np.median(np.diff(seen)))
-        fine = 0.5 * period <= got <= 1.5 * period
-        out.append(CheckLine(f"{who} heartbeat", fine, f"every {got * 1000:.0f} ms (configured "
-                                                       f"{hand.heartbeat_period_ms} ms)",
-                             "" if fine else "the producer time 0x1017 does not stick: check the drive's settings"))
+        return CheckLine(f"{who} heartbeat", False, f"{len(seen)} heartbeat(s) in {period * 5.5:.2f} s, "
+                                                    f"expected one every {hand.heartbeat_period_ms} ms",
+                         "the drive answers SDO but sends no heartbeat: set its producer time 0x1017 "
+                         "(hand.heartbeat_period_ms) or replace the drive's firmware/settings")
+    got = float(np.median(np.diff(seen)))
+    fine = 0.5 * period <= got <= 1.5 * period
+    return CheckLine(f"{who} heartbeat", fine, f"every {got * 1000:.0f} ms (configured "
+                                               f"{hand.heartbeat_period_ms} ms)",
+                     "" if fine else "the producer time 0x1017 does not stick: check the drive's settings")
+
+
+def _error_lines(who, upload, wiring) -> list[CheckLine]:
+    """The error register (0x1001) and the first entries of the error field (0x1003)."""
     try:
         er = upload(0x1001)
         n_err = upload(0x1003, 0)
         errors = [upload(0x1003, k) for k in range(1, min(n_err, 4) + 1)]
-    except _SDO_ERRORS as exc:
-        out.append(CheckLine(f"{who} error register", False, f"cannot read 0x1001/0x1003 ({exc})", wiring))
-    else:
-        out.append(CheckLine(f"{who} error register 0x1001", er == 0, f"0x{er:02X}",
-                             "" if er == 0 else "the drive reports an error: find its cause (0x1003 below), "
-                                                "then fault-reset or power-cycle the drive"))
-        out.append(CheckLine(f"{who} error field 0x1003", n_err == 0,
-                             "empty" if n_err == 0 else f"{n_err} error(s): " + ", ".join(f"0x{e:08X}" for e in errors),
-                             "" if n_err == 0 else "read the codes in the drive's manual; clear the history by "
-                                                   "writing 0 to 0x1003 sub 0 once the cause is fixed"))
+    except _sdo_errors() as exc:
+        return [CheckLine(f"{who} error register", False, f"cannot read 0x1001/0x1003 ({exc})", wiring)]
+    return [CheckLine(f"{who} error register 0x1001", er == 0, f"0x{er:02X}",
+                      "" if er == 0 else "the drive reports an error: find its cause (0x1003 below), "
+                                         "then fault-reset or power-cycle the drive"),
+            CheckLine(f"{who} error field 0x1003", n_err == 0,
+                      "empty" if n_err == 0 else f"{n_err} error(s): " + ", ".join(f"0x{e:08X}" for e in errors),
+                      "" if n_err == 0 else "read the codes in the drive's manual; clear the history by "
+                                            "writing 0 to 0x1003 sub 0 once the cause is fixed")]
+
+
+def _state_line(who, upload, wiring) -> CheckLine:
+    """The CiA 402 state from the statusword (0x6041): FAULT fails."""
+    from hardware.cia402 import state_of
+
     try:
         sw = upload(0x6041)
-    except _SDO_ERRORS as exc:
-        out.append(CheckLine(f"{who} state", False, f"cannot read the statusword ({exc})", wiring))
-    else:
-        state = state_of(sw)
-        bad = state in ("FAULT", "FAULT REACTION ACTIVE")
-        out.append(CheckLine(f"{who} state", not bad, f"{state} (statusword 0x{sw:04X})",
-                             "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else ""))
-    if not hand.absolute_encoders:
-        from hardware.cia402 import OD_MODE, OD_STATUSWORD, read_homed
-        try:                                 # the driver's reading of "homed", through this master
-            homed = read_homed(lambda m: node.sdo.download(OD_MODE, 0, m.to_bytes(1, "little", signed=True)),
-                               lambda: upload(OD_STATUSWORD))
-        except _SDO_ERRORS as exc:
-            out.append(CheckLine(f"{who} homed", False, f"cannot ask ({exc})", wiring))
-        else:
-            out.append(CheckLine(f"{who} homed", homed, "homing attained" if homed else "not homed since power-up",
-                                 "" if homed else "lmee rig home (hand.homing), or hand.absolute_encoders: true if "
-                                                  "the encoders keep their zero"))
-    return out
+    except _sdo_errors() as exc:
+        return CheckLine(f"{who} state", False, f"cannot read the statusword ({exc})", wiring)
+    state = state_of(sw)
+    bad = state in ("FAULT", "FAULT REACTION ACTIVE")
+    return CheckLine(f"{who} state", not bad, f"{state} (statusword 0x{sw:04X})",
+                     "in FAULT: fix the cause, then a run's enable resets it (controlword 0x80)" if bad else "")
+
+
+def _homed_line(who, node, upload, wiring) -> CheckLine:
+    """Whether the drive has homed since power-up: the driver's own reading, through this master."""
+    from hardware.cia402 import OD_MODE, OD_STATUSWORD, read_homed
+
+    try:
+        homed = read_homed(lambda m: node.sdo.download(OD_MODE, 0, m.to_bytes(1, "little", signed=True)),
+                           lambda: upload(OD_STATUSWORD))
+    except _sdo_errors() as exc:
+        return CheckLine(f"{who} homed", False, f"cannot ask ({exc})", wiring)
+    return CheckLine(f"{who} homed", homed, "homing attained" if homed else "not homed since power-up",
+                     "" if homed else "lmee rig home (hand.homing), or hand.absolute_encoders: true if "
+                                      "the encoders keep their zero")
 
 
 def can_lines(hand, eds=None) -> list[CheckLine]:

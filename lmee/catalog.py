@@ -135,13 +135,13 @@ def run_row(path, verify: bool = True) -> dict[str, Any]:
     row.update(path=str(p), size=st.st_size, mtime_ns=st.st_mtime_ns, indexed_utc=_utc(time.time_ns()))
     try:
         reader = RunReader(p)
-        plan = reader.chunk_plan()
-        if plan is None:                          # no summary: the linear scan (as lmee recover)
-            reader.scan()
-            counts = {}
-            for topic, *_ in reader.records():
+        table = reader.chunk_table()
+        if table is None:                         # no summary: one linear scan (as lmee recover)
+            counts, events = {}, []
+            for topic, _, raw, _, _ in reader.walk():
                 counts[topic] = counts.get(topic, 0) + 1
-            events = [m.data for m in reader.messages(["/rig/event"])]
+                if topic == "/rig/event":
+                    events.append(json.loads(raw))
             start = end = None
         else:
             counts = reader.expected_counts() or {}
@@ -155,8 +155,8 @@ def run_row(path, verify: bool = True) -> dict[str, Any]:
     md = reader.metadata
     run, rig, hand = md.get("run", {}), md.get("rig", {}), md.get("hand", {})
     cal, camp = md.get("calibration", {}), md.get("campaign", {})
-    state = _state_of_name(p.name) or ("complete" if plan is not None else "partial")
-    reason = None if plan is not None else (reader.problem or "no summary (unfinished)")
+    state = _state_of_name(p.name) or ("complete" if table is not None else "partial")
+    reason = None if table is not None else (reader.problem or "no summary (unfinished)")
     params = hand.get("parameters") or None
     cam = rig.get("camera") or {}
     kind = run.get("plan", "protocol")
@@ -182,8 +182,8 @@ def run_row(path, verify: bool = True) -> dict[str, Any]:
     faults = [e.get("message", "") for e in events if e.get("kind") in ("fault", "run_failed")]
     held = [e.get("message", "") for e in events if e.get("kind") == "suspended"]
     row.update(faults=len(faults), fault_reasons=faults, suspensions=len(held), suspension_reasons=held)
-    if verify and plan is not None:
-        damage = reader.verify(plan)
+    if verify and table is not None:
+        damage = reader.verify(table)
         if damage:
             row.update(state="corrupt", reason=damage)
     return row

@@ -423,14 +423,8 @@ def group_option_after_actions(actions, *flags, **kw) -> None:
         parser.add_argument(*flags, default=argparse.SUPPRESS, **kw)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from lmee import __version__
-
-    parser = argparse.ArgumentParser(prog="lmee", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"lmee {__version__}")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_simulate_parser(sub) -> None:
+    """`lmee simulate`."""
     sim = sub.add_parser("simulate", help="simulate the paper's protocol with the LMEE model",
                          description="Simulate the 7-operation protocol of the paper (§V) for one "
                                      "grasp angle; one CSV row per basic motion.")
@@ -446,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("-o", "--output", required=True, metavar="FILE.csv", help="output table")
     sim.set_defaults(func=_cmd_simulate)
 
+
+def _add_appendix_parser(sub) -> None:
+    """`lmee appendix`."""
     app = sub.add_parser("appendix", help="the Appendix check: eq. (2) against the virtual-spring integral",
                          description="Integrate the virtual-spring energy (13)-(14) over the hemisphere for a "
                                      "range of d and theta_p, compare it with eq. (2) and Fig. 11's claim; "
@@ -455,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     app.add_argument("-o", "--output", required=True, metavar="FIG.png", help="figure (PNG or PDF)")
     app.set_defaults(func=_cmd_appendix)
 
+
+def _add_extract_parser(sub) -> None:
+    """`lmee extract`."""
     ext = sub.add_parser("extract", help="object poses from a run file's camera frames",
                          description="One CSV row per camera frame of RUN.mcap: time, protocol operation, "
                                      "joint angles, the marker's centre (mm, relative to the first frame) and "
@@ -469,6 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
     ext.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="output table")
     ext.set_defaults(func=_cmd_extract)
 
+
+def _add_recover_parser(sub) -> None:
+    """`lmee recover`."""
     rec = sub.add_parser("recover", help="rewrite the complete part of a broken run file",
                          description="Copy every complete message and metadata record of a truncated or "
                                      "unfinished run into a new valid file. Exit 0: nothing lost; 3: some "
@@ -477,6 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("-o", "--output", required=True, metavar="FIXED.mcap", help="new file (never overwritten)")
     rec.set_defaults(func=_cmd_recover)
 
+
+def _add_archive_parser(sub) -> None:
+    """`lmee archive`."""
     arc = sub.add_parser("archive", help="smaller copies of finished runs, for keeping (lossless WebP frames)",
                          description="Write each finished run again into DIR under its own name (format v4): "
                                      "its camera frames as lossless WebP (foxglove.CompressedImage), every other "
@@ -491,6 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="frames encoded side by side (default: the cores this process may use, at most 4)")
     arc.set_defaults(func=_cmd_archive)
 
+
+def _add_identify_parser(sub) -> None:
+    """`lmee identify`."""
     idf = sub.add_parser("identify", help="fit the hand's geometry to recorded runs",
                          description="Fit geometry parameters so that the LMEE simulation of each run's protocol "
                                      "matches its extracted path (robust least squares). The reported 95 % interval "
@@ -519,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("-o", "--output", required=True, metavar="FIT.json")
     idf.set_defaults(func=_cmd_identify)
 
+
+def _add_review_parser(sub) -> None:
+    """`lmee review`."""
     rev = sub.add_parser("review", help="a Foxglove-ready review file for a recorded run",
                          description="Write REVIEW.mcap for a recorded or archived run: its frames (every n-th), "
                                      "the measured pose, the LMEE prediction, their difference, transforms and "
@@ -533,9 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a vision.*, marker.* or calibration.* setting (repeatable)")
     rev.set_defaults(func=_cmd_review)
 
-    from lmee.lab.cli import add_parsers
-    add_parsers(sub)
-    _add_runs_parser(sub)
+
+def _add_design_parser(sub) -> None:
+    """`lmee design`."""
     dsg = sub.add_parser("design", help="the next runs that most shrink what is unknown about the hand",
                          description="Sequential optimal design on a fit (lmee identify's FIT.json): the candidate "
                                      "runs that maximise log det (D) or minimise the trace of the inverse (A) of the "
@@ -561,6 +573,26 @@ def build_parser() -> argparse.ArgumentParser:
                      "--campaign: a new one, design-next, of only these runs)")
     dsg.add_argument("--json", action="store_true", help="the design as one JSON document")
     dsg.set_defaults(func=_cmd_design)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lmee import __version__
+
+    parser = argparse.ArgumentParser(prog="lmee", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"lmee {__version__}")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_simulate_parser(sub)
+    _add_appendix_parser(sub)
+    _add_extract_parser(sub)
+    _add_recover_parser(sub)
+    _add_archive_parser(sub)
+    _add_identify_parser(sub)
+    _add_review_parser(sub)
+    from lmee.lab.cli import add_parsers
+    add_parsers(sub)
+    _add_runs_parser(sub)
+    _add_design_parser(sub)
 
     # Commands of other installed packages (the rig's `lmee rig run` lives in `hardware`,
     # which lmee must not import): entry points in the group "lmee.commands".

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from lmee.errors import InputError
+from lmee.files import replace_file
 
 __all__ = ["DESCRIPTOR", "write_table", "read_table", "table_info", "describe_fields", "UNITS"]
 
@@ -94,12 +95,8 @@ def write_table(table, path, provenance: Mapping[str, Any] | None = None, title:
     folder = path.parent
     if not folder.is_dir():
         raise InputError(f"{path}: output directory {folder} does not exist")
-    tmp = folder / f".{path.name}.writing-{os.getpid()}"
-    try:
-        table.to_csv(tmp, index=False, float_format=float_format)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with replace_file(path) as out:
+        table.to_csv(out, index=False, float_format=float_format)
     resource = {
         "name": _resource_name(path.name),
         "path": path.name,
@@ -124,9 +121,8 @@ def write_table(table, path, provenance: Mapping[str, Any] | None = None, title:
                "title": "LMEE tables",
                "description": "Tables written by lmee; each resource's 'lmee' property says where it came from.",
                "resources": resources}
-        tmp_d = folder / f".{DESCRIPTOR}.writing-{os.getpid()}"
-        tmp_d.write_text(json.dumps(doc, indent=1, sort_keys=False, allow_nan=False, default=str) + "\n")
-        os.replace(tmp_d, descriptor)
+        with replace_file(descriptor) as out:
+            out.write(json.dumps(doc, indent=1, sort_keys=False, allow_nan=False, default=str) + "\n")
 
 
 def _resource_name(filename: str) -> str:

@@ -546,22 +546,11 @@ _REVIEW_READS = ("/camera/image", "/camera/calibration_image", "/hand/joint_comm
 
 def _review_records(reader):
     """``(topic, log time, raw bytes, the run's metadata as read so far)`` of the topics a
-    review uses, in file order. A finished file is read by its chunks' message indexes (the
-    CAN frames and the rest are not parsed), the metadata as a linear scan would have it at
-    each chunk; an unfinished one is scanned."""
-    plan = reader.chunk_plan()
-    if plan is None:
-        for topic, t, raw, _ in reader.records():
-            if topic in _REVIEW_READS:
-                yield topic, t, raw, reader.metadata
-        return
-    # an entry keeps its object until a record replaces it, so the reader sends the metadata
-    # on only when it changed
-    metadata_at = reader.metadata_walk(plan)
-    for ci in plan[0]:
-        md = metadata_at(ci.chunk_start_offset)
-        for topic, t, raw, _ in reader.chunk_records([ci], topics=_REVIEW_READS):
-            yield topic, t, raw, md
+    review uses, in file order (:meth:`RunReader.walk`: a finished file by its chunks' message
+    indexes, the CAN frames and the rest not parsed). An entry of the metadata keeps its
+    object until a record replaces it, so the reader sends the metadata on only when it changed."""
+    for topic, t, raw, _, md in reader.walk(_REVIEW_READS):
+        yield topic, t, raw, md
 
 
 def _review_reader(reader, items, settings=None) -> None:

@@ -62,7 +62,8 @@ def _layout(path):
     """Per chunk its messages (topic, log time, sequence), and each metadata record's name with
     the number of chunks before it."""
     r = RunReader(path)
-    chunks, metadata = r.chunk_plan()
+    table = r.chunk_table()
+    chunks, metadata = table.chunks, table.metadata_records
     per_chunk = [[(t, lt, rec.sequence) for t, lt, _, rec in r.chunk_records([ci])] for ci in chunks]
     where = [(m.name, sum(ci.chunk_start_offset < off for ci in chunks)) for off, m in metadata]
     return per_chunk, where

@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from lmee.runfile.reader import ChunkTable
+
 from hardware.sim.camera import PinholeCamera, render_checkerboard
 from lmee.vision.calibration import Calibration, CalibrationSettings, calibrate_checkerboard
 from lmee.cli import main
@@ -136,8 +138,8 @@ def test_workers_give_the_same_table_as_one_process(tmp_path, monkeypatch, capsy
     path = write_synthetic_run(tmp_path / "many-chunks.mcap", synthetic_poses(32), bad={3: "black", 20: "empty"},
                                chunk_size=64 * 1024, events=holds)
     one, two = extract_poses(path), extract_poses(path, workers=2)
-    plan = ex.RunReader(path).chunk_plan()
-    assert len(plan[0]) > 16                                    # parts of several chunks each
+    plan = ex.RunReader(path).chunk_table()
+    assert len(plan.chunks) > 16                                    # parts of several chunks each
     assert one.table.equals(two.table) and one.frames == 32 and one.ok_frames == 30
     assert one.bad_reasons == two.bad_reasons and one.run == two.run and two.complete
     assert [h["seconds"] for h in one.suspensions] == pytest.approx([13 * 0.033333333, 0.033333333], rel=1e-6)
@@ -217,7 +219,7 @@ def test_a_calibration_record_before_the_first_frame_decides_before_any_frame(tm
     path = write_synthetic_run(tmp_path / "rec.mcap", synthetic_poses(12), board=None, chunk_size=64 * 1024,
                                metadata={"calibration": cal.to_record()})
     r = ex.RunReader(path)
-    plan = r.chunk_plan()
+    plan = r.chunk_table()
     got = ex.decided_by_record(ex.ExtractSettings(), r, plan)
     assert got is not None and got.homography == cal.homography
     assert ex.decided_by_record(settings_from_mapping({"calibration": {"source": "checkerboard"}}), r, plan) is None
@@ -228,9 +230,9 @@ def test_a_calibration_record_before_the_first_frame_decides_before_any_frame(tm
     assert not measured                          # every frame measured in the workers, none first here
     monkeypatch.setattr(ex, "measure_frame", real)
     assert two.table.equals(extract_poses(path).table)
-    first = next(c for c in plan[0] if r.channel_id("/camera/image") in c.message_index_offsets)
-    rec = next(m for _, m in plan[1] if m.name == "calibration")
-    again = plan[1] + [(first.chunk_start_offset + 1, rec)]                 # a second record, later
-    assert ex.decided_by_record(ex.ExtractSettings(), r, (plan[0], again)) is None
-    moved = [(first.chunk_start_offset + 1 if m.name == "calibration" else o, m) for o, m in plan[1]]
-    assert ex.decided_by_record(ex.ExtractSettings(), r, (plan[0], moved)) is None          # after the first frame
+    first = next(c for c in plan.chunks if r.channel_id("/camera/image") in c.message_index_offsets)
+    rec = next(m for _, m in plan.metadata_records if m.name == "calibration")
+    again = plan.metadata_records + [(first.chunk_start_offset + 1, rec)]                 # a second record, later
+    assert ex.decided_by_record(ex.ExtractSettings(), r, ChunkTable(plan.chunks, again)) is None
+    moved = [(first.chunk_start_offset + 1 if m.name == "calibration" else o, m) for o, m in plan.metadata_records]
+    assert ex.decided_by_record(ex.ExtractSettings(), r, ChunkTable(plan.chunks, moved)) is None          # after the first frame

@@ -110,7 +110,7 @@ def _damaged_copy(run: Path, dst: Path, keep_mtime: bool = False) -> Path:
 
     if dst != run:
         shutil.copy(run, dst)
-    chunks, _ = RunReader(dst).chunk_plan()
+    chunks = RunReader(dst).chunk_table().chunks
     big = max(chunks, key=lambda c: c.chunk_length)
     st = dst.stat()
     with open(dst, "r+b") as f:

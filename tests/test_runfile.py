@@ -110,7 +110,7 @@ def test_v3_frames_are_protobuf_and_every_decoder_agrees(sample):
     from mcap.records import Chunk
     from lmee.runfile.schema import CHUNK_ZSTD_LEVEL
     with open(path, "rb") as f:
-        for ci in r.chunk_plan()[0]:
+        for ci in r.chunk_table().chunks:
             f.seek(ci.chunk_start_offset + 1 + 8)
             chunk = Chunk.read(ReadDataStream(f))
             assert chunk.compression == "zstd" and CHUNK_ZSTD_LEVEL == 1
@@ -343,7 +343,7 @@ def test_a_damaged_summary_or_message_index_never_gives_wrong_data(sample, tmp_p
         p.write_bytes(bytes(bad))
         try:
             r = RunReader(p)
-            plan = r.chunk_plan()
+            plan = r.chunk_table()
         except RunFileError as exc:
             assert str(p) in str(exc)
             outcomes["error"] += 1
@@ -353,7 +353,7 @@ def test_a_damaged_summary_or_message_index_never_gives_wrong_data(sample, tmp_p
             continue
         got = []
         try:
-            for t, lt, raw, _ in r.chunk_records(plan[0], topics=topics):
+            for t, lt, raw, _ in r.chunk_records(plan.chunks, topics=topics):
                 got.append((t, lt, r.image(t, raw)[1].tobytes() if t == "/camera/image" else raw))
         except (RunFileError, ValueError) as exc:
             assert isinstance(exc, RunFileError) or "image" in str(exc) or "protobuf" in str(exc)
@@ -363,8 +363,8 @@ def test_a_damaged_summary_or_message_index_never_gives_wrong_data(sample, tmp_p
         assert got == original[:len(got)], (i, at)
     assert outcomes["scan"] >= 20 and outcomes["error"] >= 1, outcomes     # the damage was seen
     # a message index pointing elsewhere in its chunk, or at another time: a damaged chunk
-    plan = r0.chunk_plan()
-    ci = next(c for c in plan[0] if len(c.message_index_offsets) > 1)
+    plan = r0.chunk_table()
+    ci = next(c for c in plan.chunks if len(c.message_index_offsets) > 1)
     cid, off = sorted(ci.message_index_offsets.items())[-1]
     pair = off + 1 + 8 + 2 + 4                                     # the first (timestamp, offset)
     for field, delta in ((8, 1), (0, 1)):
@@ -375,7 +375,7 @@ def test_a_damaged_summary_or_message_index_never_gives_wrong_data(sample, tmp_p
         p.write_bytes(bytes(bad))
         r = RunReader(p)
         with pytest.raises(RunFileError, match=f"{p.name}: corrupt chunk"):
-            list(r.chunk_records(r.chunk_plan()[0], topics=topics))
+            list(r.chunk_records(r.chunk_table().chunks, topics=topics))
 
 
 def test_foreign_and_newer_files_are_rejected_clearly(tmp_path):
@@ -474,7 +474,7 @@ def test_crcs_are_zlibs_and_mcap_checks_them_with_ours(sample, tmp_path):
     list(RunReader(path).records())
     assert mcap.stream_reader.zlib.crc32 is crc32 and mcap.stream_reader.zlib.compress is zlib.compress
     r = RunReader(path)
-    ci = r.chunk_plan()[0][0]
+    ci = r.chunk_table().chunks[0]
     raw = bytearray(path.read_bytes())
     raw[ci.chunk_start_offset + ci.chunk_length - 100] ^= 0x40         # inside the compressed records
     bad = tmp_path / "bad.mcap"
@@ -489,7 +489,7 @@ def test_chunk_records_give_camera_frames_as_views_of_their_chunk(sample):
     path, _, imgs = sample
     r = RunReader(path)
     kinds, k = set(), 0
-    for topic, _, raw, _ in r.chunk_records(r.chunk_plan()[0], topics=["/camera/image", "/hand/joint_state"]):
+    for topic, _, raw, _ in r.chunk_records(r.chunk_table().chunks, topics=["/camera/image", "/hand/joint_state"]):
         kinds.add((topic, type(raw)))
         if topic == "/camera/image":
             assert np.array_equal(r.image(topic, raw)[1], imgs[k])
@@ -499,29 +499,45 @@ def test_chunk_records_give_camera_frames_as_views_of_their_chunk(sample):
     assert kinds == {("/camera/image", memoryview), ("/hand/joint_state", bytes)} and k == len(imgs)
 
 
-def test_chunks_ahead_and_metadata_walk_read_as_chunk_records_and_a_scan_do(sample, tmp_path):
+def test_chunks_ahead_and_metadata_at_read_as_chunk_records_and_a_scan_do(sample, tmp_path):
     """RunReader.chunks_ahead gives each chunk's records as chunk_records does (read in a
-    thread; a damaged chunk raises RunFileError in the caller), metadata_walk the metadata
-    a linear scan has read at each chunk (metadata_before)."""
+    thread; a damaged chunk raises RunFileError in the caller), ChunkTable.metadata_at the
+    metadata a linear scan has read at each chunk (the records before it), the same dict
+    while no record comes between; walk the same messages and metadata, finished or not."""
+    from lmee.runfile.reader import _decode_metadata
+
     path, _, _ = sample
     r = RunReader(path)
-    plan = r.chunk_plan()
-    at = r.metadata_walk(plan)
+    plan = r.chunk_table()
     topics = ["/camera/image", "/hand/joint_state", "/rig/event"]
     n = 0
-    for ci, records in r.chunks_ahead(plan[0], topics=topics):
-        assert ci is plan[0][n]
+    for ci, records in r.chunks_ahead(plan.chunks, topics=topics):
+        assert ci is plan.chunks[n]
         want = list(r.chunk_records([ci], topics=topics))
         assert [(t, lt, bytes(raw)) for t, lt, raw, _ in records] == [(t, lt, bytes(raw)) for t, lt, raw, _ in want]
-        assert at(ci.chunk_start_offset) == r.metadata_before(plan, ci.chunk_start_offset)
+        before = {m.name: _decode_metadata(m.metadata) for off, m in plan.metadata_records if off < ci.chunk_start_offset}
+        assert plan.metadata_at(ci.chunk_start_offset) == before
         n += 1
-    assert n == len(plan[0])
+    assert n == len(plan.chunks)
+    ends = [ci.chunk_start_offset for ci in plan.chunks]
+    assert plan.metadata_at(ends[-1] + 1) == RunReader(path).scan().metadata
+    same = [a for a, b in zip(ends, ends[1:]) if not any(a < off < b for off, _ in plan.metadata_records)]
+    assert same and all(plan.metadata_at(a) is plan.metadata_at(a + 1) for a in same)
+    # walk: the finished file by its chunks, the same file without its summary by the scan
+    finished = [(t, lt, bytes(raw)) for t, lt, raw, _, _ in RunReader(path).walk(topics)]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:ends[-1]])             # up to its last chunk: no summary
+    rc = RunReader(cut)
+    assert rc.chunk_table() is None
+    walked = list(rc.walk(topics))
+    assert [(t, lt, bytes(raw)) for t, lt, raw, _, _ in walked] == finished[:len(walked)] and walked
+    assert walked[-1][4] == plan.metadata_at(ends[-1])
     raw = bytearray(path.read_bytes())
-    last = plan[0][-1]
+    last = plan.chunks[-1]
     raw[last.chunk_start_offset + last.chunk_length - 50] ^= 0x10
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(raw))
     rb = RunReader(bad)
     with pytest.raises(RunFileError, match="bad.mcap: corrupt chunk"):
-        for _ in rb.chunks_ahead(rb.chunk_plan()[0], topics=topics):
+        for _ in rb.chunks_ahead(rb.chunk_table().chunks, topics=topics):
             pass

@@ -581,6 +581,11 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     (:data:`REACH_MARGIN_MM`) or the fit stops with χ² far above ν, start again from points
     spread over the band of hands (:func:`band_starts`) and keep the best; ``extra["starts"]``
     says how many were searched. Each run fitted alone searches its own physical region.
+
+    The stages: the pooled fit (:func:`_pooled_fit`), what its Jacobian says
+    (:func:`_diagnostics`), the runs fitted alone and compared (:func:`_between_runs`), the
+    profiles of what is not determined (:func:`_profiles`), the bootstrap over runs
+    (:func:`_bootstrap`) and the residual per run.
     """
     import time
 
@@ -590,6 +595,66 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     if not runs:
         raise InputError("no run left to fit")
     t0 = time.perf_counter()
+    fit = _pooled_fit(runs, keys, base, s_xy_mm, s_theta_deg, bounds, max_expansions, band)
+    est = fit.res.x
+    sd, corr, sv, flags = _diagnostics(fit.res, keys, fit.goodness)
+    at_edge = _at_edge(keys, est, fit.lo, fit.hi, fit.fixed)
+    ci_j = {k: (float(est[i] - Z95 * sd[i]), float(est[i] + Z95 * sd[i])) for i, k in enumerate(keys)}
+    runs_alone = _between_runs(runs, keys, base, est, sd, fit, s_xy_mm, s_theta_deg, max_expansions, bounds,
+                               determined_within)
+    ci, not_determined = runs_alone.ci, runs_alone.not_determined
+    if len(runs) < 3:
+        flags.append(f"only {len(runs)} run(s): the interval is the Jacobian's (camera noise only) and does not "
+                     "include the model error; fit three or more runs to measure it")
+    not_determined.update(at_edge)
+    flags.extend(not_determined.values())
+    evals = fit.evaluations + runs_alone.evaluations
+
+    # a parameter left free by the data makes the others uncertain too: refit them with it
+    # fixed at each end of its interval (within the search range) and widen their intervals
+    profiled = {}
+    free = [k for k in keys if k not in not_determined]
+    if profile and free and not_determined:
+        profiled, e = _profiles(runs, keys, free, list(not_determined), base, est, ci, fit.lo, fit.hi, fit.angles,
+                                s_xy_mm, s_theta_deg, determined_within)
+        evals += e
+    ci_b, e = _bootstrap(runs, keys, base, s_xy_mm, s_theta_deg, fit, bootstrap, seed)
+    evals += e
+    return FitResult(
+        keys=list(keys), start={k: float(v) for k, v in zip(keys, fit.start)},
+        estimate={k: float(v) for k, v in zip(keys, est)}, ci=ci, ci_jacobian=ci_j, ci_bootstrap=ci_b,
+        correlation=corr.tolist(), singular_values=sv.tolist(), not_separable=flags, not_determined=not_determined,
+        per_run=runs_alone.per_run, between_runs=runs_alone.between, profiled=profiled,
+        bounds={k: (float(a), float(b)) for k, a, b in zip(keys, fit.lo, fit.hi)},
+        residual_rms=_residual_rms(runs, keys, base, est),
+        excluded=dict(excluded or {}), not_identifiable=dict(NOT_IDENTIFIABLE), cost=float(fit.res.cost),
+        evaluations=evals, seconds=time.perf_counter() - t0,
+        extra={"bound_expansions": fit.expansions, "restarts_improved": fit.restarts, "starts": fit.starts,
+               # a run fitted alone that ends at the edge of what is a hand for it: said, not a failure
+               "alone_at_physical_edge": runs_alone.at_physical_edge},
+        goodness=fit.goodness, runs={r.name: run_protocol_record(r) for r in runs})
+
+
+@dataclass
+class _Pooled:
+    """The pooled fit and the box it was found in."""
+    res: object                  # scipy's OptimizeResult at the estimate (polished)
+    start: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    edge: np.ndarray             # (n, 2): which sides of the box are the physical edge
+    fixed: np.ndarray            # which parameters have a user's --bounds
+    angles: list
+    goodness: dict
+    evaluations: int
+    expansions: int
+    restarts: int
+    starts: int
+
+
+def _pooled_fit(runs, keys, base, s_xy_mm, s_theta_deg, bounds, max_expansions, band) -> _Pooled:
+    """The fit of every run together from the configured start, polished; started again from
+    the band of hands when the start is near the reach edge or the fit does not explain the runs."""
     start = np.array([base.get(k) for k in keys], float)
     angles = sorted({r.grasp_angle_deg for r in runs})
     lo, hi, edge, fixed = search_bounds(base, keys, start, angles, bounds)
@@ -599,8 +664,6 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
     res = _fit(keys, base, runs, s_xy_mm, s_theta_deg, start, lo, hi, x0=res.x, diff_step=POLISH_DIFF_STEP)
     evals += int(res.nfev)
     starts = 1
-    # the start moves into the band: near the reach edge of the smallest grasp angle, or a fit
-    # that stops with chi2 far above nu, is started again from points spread over the band of hands
     goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))    # res.fun: the residuals at est, before the loss
     near_edge = reach_margin_mm(base, angles[0]) < REACH_MARGIN_MM
     if band and not fixed.any() and (near_edge or not goodness["fits"]):
@@ -610,6 +673,14 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
         if better is not None:
             res, lo, hi, edge = better
             goodness = fit_goodness(res.fun, n, s_xy_mm, s_theta_deg, n_runs=len(runs))
+    return _Pooled(res, start, lo, hi, edge, fixed, angles, goodness, evals, expansions, restarts, starts)
+
+
+def _diagnostics(res, keys, goodness) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """What the Jacobian at the estimate says: standard deviations, correlations, singular values
+    of the relative sensitivities, and the flags (the fit not explaining the runs first, a rank
+    deficiency, pairs correlated beyond 0.95)."""
+    n = len(keys)
     est = res.x
     sd, cov = _jacobian_sd(res, n)
     with np.errstate(invalid="ignore", divide="ignore"):     # a perfect fit: sd = 0, correlation undefined
@@ -625,33 +696,52 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
             if np.isfinite(corr[i, j]) and abs(corr[i, j]) > 0.95:
                 flags.append(f"{keys[i]} and {keys[j]} are correlated {corr[i, j]:+.3f}: only a combination "
                              "of them is determined; their intervals are not to be read separately")
+    return sd, corr, sv, flags
 
-    def at_bound(x, i):              # within the optimiser's resolution of a side it did not choose
-        return _near_bound(x[i], lo[i], lo[i], hi[i]) or _near_bound(x[i], hi[i], lo[i], hi[i])
 
-    at_edge = {}                     # an estimate at an edge it did not choose is not a determination
+def _at_edge(keys, est, lo, hi, fixed) -> dict:
+    """Each parameter within the optimiser's resolution of a side of its box it did not choose:
+    not a determination (key → reason)."""
+    out = {}
     for i, k in enumerate(keys):
-        if at_bound(est, i):
+        if _near_bound(est[i], lo[i], lo[i], hi[i]) or _near_bound(est[i], hi[i], lo[i], hi[i]):
             why = ("the --bounds given" if fixed[i] else "the edge of what makes a hand (a length reaching zero, "
                    "the fingertips missing the object or squeezed past their rim)")
-            at_edge[k] = (f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
-                          f"{why}): the data pull it further, or compensate another parameter; not a determination")
-    ci_j = {k: (float(est[i] - Z95 * sd[i]), float(est[i] + Z95 * sd[i])) for i, k in enumerate(keys)}
+            out[k] = (f"{k} stopped at the search bound ({est[i]:.4g}; range {lo[i]:.4g} .. {hi[i]:.4g}, "
+                      f"{why}): the data pull it further, or compensate another parameter; not a determination")
+    return out
 
-    # each run alone: do the runs agree on the hand? Each searches its own physical region
-    # (the band where its geometry is a hand, found again from the pooled estimate), not the
-    # pooled fit's box, whose edge would stop it where its data do not
-    per_run, per_sd, data_edge, physical_edge = {}, [], {}, {}
+
+@dataclass
+class _RunsAlone:
+    per_run: dict                # run -> {key: estimate when fitted alone}
+    ci: dict                     # the interval to report: the Jacobian's, widened by the runs' spread
+    between: dict                # key -> random-effects summary
+    not_determined: dict         # key -> reason
+    at_physical_edge: dict       # run -> {key: value} where its fit ends at the edge of a hand for it
+    evaluations: int
+
+
+def _between_runs(runs, keys, base, est, sd, fit: _Pooled, s_xy_mm, s_theta_deg, max_expansions, bounds,
+                  determined_within) -> _RunsAlone:
+    """Each run fitted alone, in its own physical region (the band where its geometry is a hand,
+    found again from the pooled estimate, not the pooled fit's box, whose edge would stop it
+    where its data do not), and the runs compared by random effects: the interval widened to
+    their spread, a parameter not determined where they disagree beyond ``determined_within``
+    or a run's fit is stopped by the data (with three runs or more)."""
+    n = len(keys)
+    per_run, per_sd, data_edge, physical_edge, evals = {}, [], {}, {}, 0
     for run in runs:
-        r1, e, stopped, physical = _fit_alone(keys, base, run, est, fixed, lo, hi, s_xy_mm, s_theta_deg,
+        r1, e, stopped, physical = _fit_alone(keys, base, run, est, fit.fixed, fit.lo, fit.hi, s_xy_mm, s_theta_deg,
                                               max_expansions, bounds)
         evals += e
         per_run[run.name] = {k: float(v) for k, v in zip(keys, r1.x)}
         per_sd.append(_jacobian_sd(r1, n)[0])
         data_edge[run.name], physical_edge[run.name] = stopped, physical
-    P, S = np.array([[v[k] for k in keys] for v in per_run.values()]), np.array(per_sd)
-    ci, between, not_determined = dict(ci_j), {}, {}
+    ci = {k: (float(est[i] - Z95 * sd[i]), float(est[i] + Z95 * sd[i])) for i, k in enumerate(keys)}
+    between, not_determined = {}, {}
     if len(runs) >= 3:
+        P, S = np.array([[v[k] for k in keys] for v in per_run.values()]), np.array(per_sd)
         for i, k in enumerate(keys):
             re_ = random_effects(P[:, i], S[:, i])
             between[k] = {x: re_[x] for x in ("tau", "Q", "I2", "p_value", "k")}
@@ -668,52 +758,37 @@ def identify(runs: list[RunData], keys: list[str], base: Params, s_xy_mm: float 
                 not_determined[k] = (f"{k} is not determined by these runs: {why}; the runs alone give "
                                      f"{P[:, i].min():.4g} .. {P[:, i].max():.4g} (I² = {re_['I2']:.0%}), so the "
                                      "model error, not the camera, decides it")
-    else:
-        flags.append(f"only {len(runs)} run(s): the interval is the Jacobian's (camera noise only) and does not "
-                     "include the model error; fit three or more runs to measure it")
-    not_determined.update(at_edge)
-    flags.extend(not_determined.values())
+    at_physical = {name: {k: per_run[name][k] for k, at in zip(keys, flags_) if at}
+                   for name, flags_ in physical_edge.items() if any(flags_)}
+    return _RunsAlone(per_run, ci, between, not_determined, at_physical, evals)
 
-    # a parameter left free by the data makes the others uncertain too: refit them with it
-    # fixed at each end of its interval (within the search range) and widen their intervals
-    profiled = {}
-    free = [k for k in keys if k not in not_determined]
-    if profile and free and not_determined:
-        profiled, e = _profiles(runs, keys, free, list(not_determined), base, est, ci, lo, hi, angles, s_xy_mm,
-                                s_theta_deg, determined_within)
-        evals += e
 
-    ci_b = None
-    if bootstrap and len(runs) >= 3:
-        rng = np.random.default_rng(seed)
-        draws = []
-        for _ in range(bootstrap):
-            pick = [runs[i] for i in rng.integers(0, len(runs), len(runs))]
-            rb = _fit(keys, base, pick, s_xy_mm, s_theta_deg, start, lo, hi, x0=est)
-            draws.append(rb.x)
-            evals += int(rb.nfev)
-        d = np.array(draws)
-        ci_b = {k: (float(np.percentile(d[:, i], 2.5)), float(np.percentile(d[:, i], 97.5)))
-                for i, k in enumerate(keys)}
+def _bootstrap(runs, keys, base, s_xy_mm, s_theta_deg, fit: _Pooled, draws: int, seed: int):
+    """The 95 % percentile interval of the fits to ``draws`` resamplings of the runs (None with
+    fewer than three runs or none asked). Returns (key → (lo, hi) or None, evaluations)."""
+    if not draws or len(runs) < 3:
+        return None, 0
+    rng = np.random.default_rng(seed)
+    out, evals = [], 0
+    for _ in range(draws):
+        pick = [runs[i] for i in rng.integers(0, len(runs), len(runs))]
+        rb = _fit(keys, base, pick, s_xy_mm, s_theta_deg, fit.start, fit.lo, fit.hi, x0=fit.res.x)
+        out.append(rb.x)
+        evals += int(rb.nfev)
+    d = np.array(out)
+    return {k: (float(np.percentile(d[:, i], 2.5)), float(np.percentile(d[:, i], 97.5)))
+            for i, k in enumerate(keys)}, evals
+
+
+def _residual_rms(runs, keys, base, est) -> dict:
+    """The RMS of each run's residual at the estimate (mm, mm, deg)."""
     p_est = with_overrides(base, dict(zip(keys, map(float, est))))
     rms = {}
     for run in runs:
         e = _simulate(p_est, run) - run.measured
         rms[run.name] = {c: float(np.sqrt(np.mean(e[:, j] ** 2)))
                          for j, c in enumerate(("x_mm", "y_mm", "theta_obj_deg"))}
-    return FitResult(
-        keys=list(keys), start={k: float(v) for k, v in zip(keys, start)},
-        estimate={k: float(v) for k, v in zip(keys, est)}, ci=ci, ci_jacobian=ci_j, ci_bootstrap=ci_b,
-        correlation=corr.tolist(), singular_values=sv.tolist(), not_separable=flags, not_determined=not_determined,
-        per_run=per_run, between_runs=between, profiled=profiled,
-        bounds={k: (float(a), float(b)) for k, a, b in zip(keys, lo, hi)}, residual_rms=rms,
-        excluded=dict(excluded or {}), not_identifiable=dict(NOT_IDENTIFIABLE), cost=float(res.cost),
-        evaluations=evals, seconds=time.perf_counter() - t0,
-        extra={"bound_expansions": expansions, "restarts_improved": restarts, "starts": starts,
-               # a run fitted alone that ends at the edge of what is a hand for it: said, not a failure
-               "alone_at_physical_edge": {name: {k: per_run[name][k] for k, at in zip(keys, flags_) if at}
-                                          for name, flags_ in physical_edge.items() if any(flags_)}},
-        goodness=goodness, runs={r.name: run_protocol_record(r) for r in runs})
+    return rms
 
 
 def _profiles(runs, keys, free, loose, base, est, ci, lo, hi, angles, s_xy_mm, s_theta_deg, determined_within):

@@ -297,11 +297,48 @@ def _cmd_schedule_set(field, value):
 
 
 def add_parsers(sub) -> None:
+    """`lmee queue` and `lmee schedule`."""
+    qs, ss = _add_queue_parser(sub), _add_schedule_parser(sub)
+    # the group's --queue after the action too (lmee queue list --queue URL), where people type it
+    from lmee.cli import group_option_after_actions
+    for actions in (qs, ss):
+        group_option_after_actions(actions, "--queue", metavar="PATH", help="as before the action")
+
+
+def _add_queue_parser(sub):
+    """`lmee queue ACTION`; returns its actions."""
     qp = sub.add_parser("queue", help="the campaign queue and its worker",
                         description="A persistent queue of campaigns that one worker runs on the rig, one at a time.")
     qp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
     qs = qp.add_subparsers(dest="queue_command", required=True, metavar="ACTION")
+    _add_queue_add_parser(qs)
+    for name, helptext in (("list", "pending and running items, in order"),
+                           ("status", "the worker, the current item, its run, operation, step/total"),
+                           ("history", "every ended item (attempt) and how it ended")):
+        p = qs.add_parser(name, help=helptext)
+        p.add_argument("--json", action="store_true", help="one JSON document (fields in README)")
+        p.set_defaults(func={"list": _cmd_list, "status": _cmd_status, "history": _cmd_history}[name])
+    r = qs.add_parser("remove", help="remove a pending item")
+    r.add_argument("id", type=int)
+    r.set_defaults(func=_cmd_remove)
+    m = qs.add_parser("move", help="move a pending item")
+    m.add_argument("id", type=int)
+    m.add_argument("--to", type=int, required=True, metavar="POSITION", help="1 = next")
+    m.set_defaults(func=_cmd_move)
+    _add_queue_run_parser(qs)
+    for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
+                                       ("resume", "paused", None, "start items again"),
+                                       ("stop", "stop", True, "finish the current item, then the worker exits 0"),
+                                       ("abort", "abort", True, "stop now: the hand stopped and disabled, the item "
+                                                                "aborted")):
+        p = qs.add_parser(name, help=helptext)
+        p.set_defaults(func=_cmd_flag(key, value))
+    _add_queue_notify_parser(qs)
+    return qs
 
+
+def _add_queue_add_parser(qs) -> None:
+    """`lmee queue add`, adaptive campaigns included."""
     a = qs.add_parser("add", help="queue a campaign; prints its id")
     a.add_argument("campaign", metavar="CAMPAIGN.yaml")
     a.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a campaign key")
@@ -323,19 +360,10 @@ def add_parsers(sub) -> None:
     g.add_argument("--min-gain", type=float, metavar="FRACTION", help="stop when the best proposal shrinks no unmet "
                    "target by this fraction (default 0.05)")
     a.set_defaults(func=_cmd_add)
-    for name, helptext in (("list", "pending and running items, in order"),
-                           ("status", "the worker, the current item, its run, operation, step/total"),
-                           ("history", "every ended item (attempt) and how it ended")):
-        p = qs.add_parser(name, help=helptext)
-        p.add_argument("--json", action="store_true", help="one JSON document (fields in README)")
-        p.set_defaults(func={"list": _cmd_list, "status": _cmd_status, "history": _cmd_history}[name])
-    r = qs.add_parser("remove", help="remove a pending item")
-    r.add_argument("id", type=int)
-    r.set_defaults(func=_cmd_remove)
-    m = qs.add_parser("move", help="move a pending item")
-    m.add_argument("id", type=int)
-    m.add_argument("--to", type=int, required=True, metavar="POSITION", help="1 = next")
-    m.set_defaults(func=_cmd_move)
+
+
+def _add_queue_run_parser(qs) -> None:
+    """`lmee queue run`: the worker."""
     w = qs.add_parser("run", help="the worker (foreground)")
     w.add_argument("--until-empty", action="store_true", help="exit 0 when the queue is empty")
     w.add_argument("--lab-config", metavar="FILE", help="lab settings (default config/lab.yaml): notify")
@@ -346,13 +374,10 @@ def add_parsers(sub) -> None:
     w.add_argument("--workdir", metavar="DIR", help="Snakemake's working directory: its .snakemake/ metadata and "
                    "locks, and relative `results` paths (default: the workflow's folder)")
     w.set_defaults(func=_cmd_run)
-    for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
-                                       ("resume", "paused", None, "start items again"),
-                                       ("stop", "stop", True, "finish the current item, then the worker exits 0"),
-                                       ("abort", "abort", True, "stop now: the hand stopped and disabled, the item "
-                                                                "aborted")):
-        p = qs.add_parser(name, help=helptext)
-        p.set_defaults(func=_cmd_flag(key, value))
+
+
+def _add_queue_notify_parser(qs) -> None:
+    """`lmee queue notify`."""
     n = qs.add_parser("notify", help="where to send a message when an item ends")
     n.add_argument("--email-to", metavar="A,B", help="recipients")
     n.add_argument("--email-from", metavar="ADDR")
@@ -369,6 +394,9 @@ def add_parsers(sub) -> None:
     n.add_argument("--test", action="store_true", help="send a test message now")
     n.set_defaults(func=_cmd_notify)
 
+
+def _add_schedule_parser(sub):
+    """`lmee schedule ACTION`; returns its actions."""
     sp = sub.add_parser("schedule", help="add campaigns to the queue at set times (cron)")
     sp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
     ss = sp.add_subparsers(dest="schedule_command", required=True, metavar="ACTION")
@@ -389,7 +417,4 @@ def add_parsers(sub) -> None:
         p = ss.add_parser(name)
         p.add_argument("id", type=int)
         p.set_defaults(func=_cmd_schedule_set(field, value))
-    # the group's --queue after the action too (lmee queue list --queue URL), where people type it
-    from lmee.cli import group_option_after_actions
-    for actions in (qs, ss):
-        group_option_after_actions(actions, "--queue", metavar="PATH", help="as before the action")
+    return ss

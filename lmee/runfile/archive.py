@@ -92,9 +92,6 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
     does not survive the encoding, or the written file does not read back the same; then
     nothing is left at ``dst``.
     """
-    from lmee import __version__
-    from lmee.provenance import utc_iso
-
     src, dst = Path(src), Path(dst)
     t0 = time.perf_counter()
     if dst.exists():
@@ -102,127 +99,143 @@ def archive_run(src, dst, threads: int = 2, method: int = WEBP_METHOD, progress=
     if not dst.parent.is_dir():
         raise InputError(f"{dst}: the folder {dst.parent} does not exist")
     reader = RunReader(src)
-    plan = reader.chunk_plan()
-    if plan is None:
+    table = reader.chunk_table()
+    if table is None:
         raise RunFileError(f"{src}: not a finished run file (no summary): finish or `lmee recover` it first")
-    run = reader.metadata.get("run", {})
-    version = run.get("format_version")
+    version = reader.metadata.get("run", {}).get("format_version")
     if version == ARCHIVE_FORMAT_VERSION:
         raise RunFileError(f"{src}: already archived (format version {version})")
     if version not in SOURCE_VERSIONS:
         raise RunFileError(f"{src}: format version {version!r} cannot be archived (only "
                            f"{', '.join(map(str, SOURCE_VERSIONS))}: in v1, log times may decrease)")
-    counts = reader.expected_counts() or {}
-    total = sum(n for t, n in counts.items() if t in IMAGE_TOPICS)
-    chunks, metadata = plan
-    header_library = reader.library
+    total = sum(n for t, n in (reader.expected_counts() or {}).items() if t in IMAGE_TOPICS)
+    threads = max(int(threads), 1)
     written: list[tuple[str, int, int, int]] = []          # topic, log time, sequence, CRC-32 of the data
-    frames = images = 0                     # frames: /camera/image's; images: with the calibration frame
     # written as .NAME.archiving (a killed archive's leftover is taken over), read back as every
     # reader reads it, then linked to its name
     with new_file(dst, "archiving", check=lambda tmp: _read_back(tmp, written, dst),
                   mode=stat.S_IMODE(src.stat().st_mode)) as out, \
-            ThreadPoolExecutor(max(int(threads), 1), thread_name_prefix="lmee-archive") as pool:
-        w = mcap_writer(out, chunk_size=CHUNK_SIZE)
-        w.start(profile=reader._state.header_profile, library=f"{header_library}; archived by lmee {__version__}")
-        state = reader._state
-        channel_ids: dict[int, int] = {}
-        schema_ids: dict[int, int] = {}
-        image_sid = None                        # the CompressedImage schema's id, once registered
-
-        def channel(cid: int) -> int:
-            nonlocal image_sid
-            if cid not in channel_ids:
-                ch = state.channels[cid]
-                if ch.topic in IMAGE_TOPICS:
-                    if image_sid is None:
-                        image_sid = w.register_schema("foxglove.CompressedImage", "protobuf",
-                                                      compressed_image_schema())
-                    meta = {**ch.metadata, "lmee_format_version": str(ARCHIVE_FORMAT_VERSION)}
-                    channel_ids[cid] = w.register_channel(ch.topic, "protobuf", image_sid, meta)
-                else:
-                    new = copy_channel(w, ch, state.schemas, schema_ids)
-                    if new is None:
-                        raise RunFileError(f"{src}: channel {ch.topic} names schema {ch.schema_id}, which the "
-                                           "file does not have; nothing archived")
-                    channel_ids[cid] = new
-            return channel_ids[cid]
-
-        def add_metadata(rec) -> None:
-            values = dict(rec.metadata)
-            if rec.name == "run":
-                values["format_version"] = json.dumps(ARCHIVE_FORMAT_VERSION)
-                values["archived"] = json.dumps({
-                    "source": src.name, "source_format_version": version, "frames": "foxglove.CompressedImage webp, lossless",
-                    "webp_method": int(method), "lmee_version": __version__, "created_utc": utc_iso()}, sort_keys=True)
-            w.add_metadata(rec.name, values)
-
-        def encode(topic: str, t: int, raw) -> bytes:
-            try:
-                head, img = reader.image(topic, raw)
-            except (ValueError, KeyError, TypeError) as exc:
-                raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns cannot be decoded ({exc}); an "
-                                   "archive keeps every frame's pixels, so this run stays as it is") from None
-            data = _lossless_frame(img, method)
-            if data is None:
-                raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns does not decode from WebP to "
-                                   "the same pixels; nothing archived")
-            return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
-
-        def write(batch) -> None:
-            nonlocal frames, images
-            for rec, topic, item in batch:
-                if hasattr(item, "result"):                   # a frame being encoded
-                    item = item.result()
-                    images += 1
-                    frames += topic == "/camera/image"
-                    if progress is not None:
-                        progress(images, total or None)
-                w.add_message(channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
-                written.append((topic, rec.log_time, rec.sequence, crc32(item)))
-            w.flush()                                   # the source's chunk ends here: so does the archive's
-
+            ThreadPoolExecutor(threads, thread_name_prefix="lmee-archive") as pool:
+        arch = _ArchiveWriter(reader, out, version, method, written, progress, total)
         pending: deque = deque()                        # (a chunk's batch, its frames being encoded)
         in_flight = 0
-
-        def write_oldest() -> None:
-            nonlocal in_flight
-            batch, n = pending.popleft()
-            write(batch)
-            in_flight -= n
-        meta_iter = iter(metadata)
-        next_meta = next(meta_iter, None)
-        for ci, recs in reader.chunks_ahead(chunks, topics=None):
-            batch = [(rec, topic, pool.submit(encode, topic, t, bytes(raw)) if topic in IMAGE_TOPICS
+        metadata = iter(table.metadata_records)
+        next_meta = next(metadata, None)
+        for ci, recs in reader.chunks_ahead(table.chunks, topics=None):
+            batch = [(rec, topic, pool.submit(arch.encode, topic, t, bytes(raw)) if topic in IMAGE_TOPICS
                       else bytes(raw)) for topic, t, raw, rec in recs]
             while next_meta is not None and next_meta[0] < ci.chunk_start_offset:
                 # a metadata record of the source before this chunk: after every chunk before it
                 while pending:
-                    write_oldest()
-                add_metadata(next_meta[1])
-                next_meta = next(meta_iter, None)
+                    in_flight -= arch.write(*pending.popleft())
+                arch.add_metadata(next_meta[1])
+                next_meta = next(metadata, None)
             n = sum(1 for _, topic, _ in batch if topic in IMAGE_TOPICS)
             pending.append((batch, n))
             in_flight += n
-            while pending and in_flight > 4 * max(int(threads), 1):
-                write_oldest()
+            while pending and in_flight > 4 * threads:
+                in_flight -= arch.write(*pending.popleft())
         while pending:
-            write_oldest()
+            arch.write(*pending.popleft())
         while next_meta is not None:
-            add_metadata(next_meta[1])
-            next_meta = next(meta_iter, None)
-        w.finish()
-    return ArchiveReport(dst, frames, len(written), src.stat().st_size, dst.stat().st_size, time.perf_counter() - t0)
+            arch.add_metadata(next_meta[1])
+            next_meta = next(metadata, None)
+        arch.finish()
+    return ArchiveReport(dst, arch.frames, len(written), src.stat().st_size, dst.stat().st_size,
+                         time.perf_counter() - t0)
+
+
+class _ArchiveWriter:
+    """The archive's MCAP writer: the source's channels and schemas registered as first used
+    (camera topics as ``foxglove.CompressedImage``), its metadata records copied (the ``run``
+    record marked archived), frames encoded and checked, a source chunk's messages written
+    as one chunk; ``written`` collects each message's (topic, log time, sequence, CRC-32)."""
+
+    def __init__(self, reader: RunReader, out, version, method: int, written: list, progress, total: int):
+        from lmee import __version__
+
+        self.reader, self.version, self.method = reader, version, int(method)
+        self.written, self.progress, self.total = written, progress, total
+        self.w = mcap_writer(out, chunk_size=CHUNK_SIZE)
+        self.w.start(profile=reader.profile, library=f"{reader.library}; archived by lmee {__version__}")
+        self.channel_ids: dict[int, int] = {}
+        self.schema_ids: dict[int, int] = {}
+        self.image_sid = None                   # the CompressedImage schema's id, once registered
+        self.frames = self.images = 0           # frames: /camera/image's; images: with the calibration frame
+
+    def channel(self, cid: int) -> int:
+        """The archive's channel id for the source's ``cid``, registered on first use."""
+        if cid not in self.channel_ids:
+            ch = self.reader.channels[cid]
+            if ch.topic in IMAGE_TOPICS:
+                if self.image_sid is None:
+                    self.image_sid = self.w.register_schema("foxglove.CompressedImage", "protobuf",
+                                                            compressed_image_schema())
+                meta = {**ch.metadata, "lmee_format_version": str(ARCHIVE_FORMAT_VERSION)}
+                self.channel_ids[cid] = self.w.register_channel(ch.topic, "protobuf", self.image_sid, meta)
+            else:
+                new = copy_channel(self.w, ch, self.reader.schemas, self.schema_ids)
+                if new is None:
+                    raise RunFileError(f"{self.reader.path}: channel {ch.topic} names schema {ch.schema_id}, "
+                                       "which the file does not have; nothing archived")
+                self.channel_ids[cid] = new
+        return self.channel_ids[cid]
+
+    def add_metadata(self, rec) -> None:
+        from lmee import __version__
+        from lmee.provenance import utc_iso
+
+        values = dict(rec.metadata)
+        if rec.name == "run":
+            values["format_version"] = json.dumps(ARCHIVE_FORMAT_VERSION)
+            values["archived"] = json.dumps({
+                "source": self.reader.path.name, "source_format_version": self.version,
+                "frames": "foxglove.CompressedImage webp, lossless", "webp_method": self.method,
+                "lmee_version": __version__, "created_utc": utc_iso()}, sort_keys=True)
+        self.w.add_metadata(rec.name, values)
+
+    def encode(self, topic: str, t: int, raw) -> bytes:
+        """A camera message as a CompressedImage with its frame as lossless WebP, checked to
+        decode to the same pixels (runs in the encoding threads)."""
+        src = self.reader.path
+        try:
+            head, img = self.reader.image(topic, raw)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns cannot be decoded ({exc}); an "
+                               "archive keeps every frame's pixels, so this run stays as it is") from None
+        data = _lossless_frame(img, self.method)
+        if data is None:
+            raise RunFileError(f"{src}: the frame on {topic} logged at {t} ns does not decode from WebP to "
+                               "the same pixels; nothing archived")
+        return compressed_image_protobuf(data, "webp", stamp_ns(head, t), str(head.get("frame_id", "")))
+
+    def write(self, batch, n_frames: int) -> int:
+        """One source chunk's messages (frames waited for), ended as one chunk; returns
+        ``n_frames``, the frames it held."""
+        for rec, topic, item in batch:
+            if hasattr(item, "result"):                   # a frame being encoded
+                item = item.result()
+                self.images += 1
+                self.frames += topic == "/camera/image"
+                if self.progress is not None:
+                    self.progress(self.images, self.total or None)
+            self.w.add_message(self.channel(rec.channel_id), rec.log_time, item, rec.publish_time, rec.sequence)
+            self.written.append((topic, rec.log_time, rec.sequence, crc32(item)))
+        self.w.flush()                                  # the source's chunk ends here: so does the archive's
+        return n_frames
+
+    def finish(self) -> None:
+        self.w.finish()
 
 
 def _read_back(path: Path, written: list, name: Path) -> None:
     """Read the written file as every reader does (summary, chunks, CRCs) and check it holds
     exactly the messages written, in order; RunFileError naming ``name`` otherwise."""
     reader = RunReader(path)
-    plan = reader.chunk_plan()
-    if plan is None:
+    table = reader.chunk_table()
+    if table is None:
         raise RunFileError(f"{name}: the archive written has no summary; nothing archived")
-    got = [(topic, t, rec.sequence, crc32(raw)) for topic, t, raw, rec in reader.chunk_records(plan[0])]
+    got = [(topic, t, rec.sequence, crc32(raw)) for topic, t, raw, rec in reader.chunk_records(table.chunks)]
     for k, (a, b) in enumerate(zip(got, written)):
         if a != b:
             raise RunFileError(f"{name}: message {k} reads back as {a[:3]}, written as {b[:3]}; nothing archived")

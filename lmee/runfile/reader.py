@@ -3,6 +3,7 @@ from the same scan."""
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import json
 import os
@@ -17,7 +18,7 @@ from lmee.runfile.schema import (_READ_ERRORS, NEWEST_FORMAT_VERSION, PROFILE, R
                                  fast_mcap_crcs, image_from_compressed, image_from_json, image_from_protobuf,
                                  mcap_writer, stamp_ns)
 
-__all__ = ["RunReader", "RunMessage", "RecoveryReport", "recover_run", "truth_table"]
+__all__ = ["RunReader", "RunMessage", "ChunkTable", "RecoveryReport", "recover_run", "truth_table"]
 
 @dataclass(frozen=True)
 class RunMessage:
@@ -35,14 +36,29 @@ def truth_table(reader: "RunReader"):
     """The simulated rig's ``/sim/truth`` as a DataFrame: t_ns, x_mm, y_mm, theta_obj_deg."""
     import pandas as pd
 
-    plan = reader.chunk_plan()
-    if plan is not None:                      # a finished file: only the truth's messages are parsed
-        msgs = (RunMessage(t, lt, json.loads(raw)) for t, lt, raw, _ in reader.chunk_records(plan[0], ["/sim/truth"]))
-    else:
-        msgs = reader.messages(["/sim/truth"])
+    msgs = (RunMessage(t, lt, json.loads(raw)) for t, lt, raw, _, _ in reader.walk(["/sim/truth"]))
     rows = [{"t_ns": m.t_ns, "x_mm": m.data["x_mm"], "y_mm": m.data["y_mm"],
              "theta_obj_deg": m.data["theta_obj_deg"]} for m in msgs]
     return pd.DataFrame(rows, columns=["t_ns", "x_mm", "y_mm", "theta_obj_deg"])
+
+
+@dataclass(frozen=True)
+class ChunkTable:
+    """Where a finished run's parts are, from its summary (:meth:`RunReader.chunk_table`): its
+    chunks in file order (mcap ``ChunkIndex`` records) and its metadata records with their
+    offsets, in file order, for reading parts of the file on their own."""
+    chunks: list
+    metadata_records: list                   # (offset, mcap Metadata record)
+    _known: list = field(default_factory=lambda: [{}], repr=False, compare=False)
+
+    def metadata_at(self, offset: int) -> dict:
+        """The run's metadata as a linear scan has read it at ``offset`` (the records before it),
+        each record decoded once; the same dict for offsets with no record between them."""
+        k = bisect.bisect_left([o for o, _ in self.metadata_records], offset)
+        while len(self._known) <= k:
+            rec = self.metadata_records[len(self._known) - 1][1]
+            self._known.append({**self._known[-1], rec.name: _decode_metadata(rec.metadata)})
+        return self._known[k]
 
 
 def _decode_metadata(values: dict[str, str]) -> dict:
@@ -127,6 +143,22 @@ class RunReader:
     @property
     def message_count(self) -> int:
         return self._state.messages
+
+    @property
+    def profile(self) -> str | None:
+        """The MCAP header's profile (``lmee``)."""
+        return self._state.header_profile
+
+    @property
+    def channels(self) -> dict:
+        """The channels read so far (id → mcap ``Channel``): all of them after
+        :meth:`chunk_table` of a finished file or a whole scan."""
+        return self._state.channels
+
+    @property
+    def schemas(self) -> dict:
+        """The schemas read so far (id → mcap ``Schema``), as :attr:`channels`."""
+        return self._state.schemas
 
     def expected_counts(self) -> dict[str, int] | None:
         """Messages per topic from the summary of a finished file, else None (cheap)."""
@@ -249,12 +281,12 @@ class RunReader:
                                    f"{ch.message_encoding} ({exc})") from None
             yield RunMessage(topic, t, data)
 
-    def chunk_plan(self):
-        """For a finished file with a summary: its chunks in file order (``ChunkIndex``) and
-        its metadata records with their offsets, for reading parts of the file on their own
-        (:meth:`chunk_records`; ``lmee extract --workers``). None when the file has no
-        summary or chunk index (an unfinished file: read it with :meth:`records`). Fills
-        the channels, schemas and metadata from the summary (and refuses a newer format)."""
+    def chunk_table(self) -> ChunkTable | None:
+        """For a finished file with a summary: its :class:`ChunkTable`, for reading parts of the
+        file on their own (:meth:`chunk_records`; ``lmee extract --workers``). None when the
+        file has no summary or chunk index (an unfinished file: :meth:`walk` and
+        :meth:`records` read it). Fills the channels, schemas and metadata from the summary
+        (and refuses a newer format)."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Metadata
 
@@ -278,10 +310,10 @@ class RunReader:
             st.metadata[rec.name] = _decode_metadata(rec.metadata)
             self._check_version(rec)
         st.complete = True
-        return sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset), metadata
+        return ChunkTable(sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset), metadata)
 
     def chunks_ahead(self, chunks, topics: Iterable[str] | None = None, ahead: int = 4):
-        """Per chunk of ``chunks`` (from :meth:`chunk_plan`), in order: ``(ChunkIndex, list of
+        """Per chunk of ``chunks`` (a :class:`ChunkTable`'s), in order: ``(ChunkIndex, list of
         its records as chunk_records gives them)``, read up to ``ahead`` chunks ahead in a thread:
         decompression and CRCs release the GIL, so on two cores they overlap the caller's work."""
         def read():
@@ -290,38 +322,33 @@ class RunReader:
 
         return _prefetched(read(), depth=ahead)
 
-    def metadata_walk(self, plan):
-        """A function of an offset (increasing from call to call) giving the run's metadata
-        records as a linear scan has read them there — :meth:`metadata_before`, each record
-        decoded once, the same dict while nothing new comes."""
-        records = iter(plan[1])
-        pending = next(records, None)
-        seen: dict = {}
-
-        def at(offset: int) -> dict:
-            nonlocal pending, seen
-            changed = False
-            while pending is not None and pending[0] < offset:
-                if not changed:
-                    seen, changed = dict(seen), True
-                seen[pending[1].name] = _decode_metadata(pending[1].metadata)
-                pending = next(records, None)
-            return seen
-
-        return at
+    def walk(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes, object, dict]]:
+        """Every message on ``topics`` (all when None) in file order, finished file or not, as
+        ``(topic, log_time_ns, raw bytes, message record, the run's metadata known there)``.
+        A finished file is read chunk by chunk (a thread reading ahead; with ``topics``, by the
+        chunks' message indexes: the other messages are not parsed) and the metadata is
+        :meth:`ChunkTable.metadata_at` each chunk; an unfinished one is scanned, the metadata
+        the scan's own (one dict, filled as the scan reads records)."""
+        table = self.chunk_table()
+        if table is None:
+            wanted = None if topics is None else set(topics)
+            for topic, t, raw, rec in self.records():
+                if wanted is None or topic in wanted:
+                    yield topic, t, raw, rec, self._state.metadata
+            return
+        for ci, records in self.chunks_ahead(table.chunks, topics=topics):
+            md = table.metadata_at(ci.chunk_start_offset)
+            for topic, t, raw, rec in records:
+                yield topic, t, raw, rec, md
 
     def channel_id(self, topic: str) -> int | None:
         """The id of ``topic``'s channel as read so far (None: not seen)."""
         ch = self._state.by_topic.get(topic)
         return None if ch is None else ch.id
 
-    def metadata_before(self, plan, offset: int) -> dict:
-        """The run's metadata records as a linear scan has read them at ``offset``."""
-        return {m.name: _decode_metadata(m.metadata) for off, m in plan[1] if off < offset}
-
     def chunk_records(self, chunks, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes, object]]:
-        """``(topic, log_time_ns, raw bytes, message record)`` of the given chunks (from
-        :meth:`chunk_plan`), in file order, CRCs checked; only ``topics`` when given (their
+        """``(topic, log_time_ns, raw bytes, message record)`` of the given chunks (a
+        :class:`ChunkTable`'s), in file order, CRCs checked; only ``topics`` when given (their
         messages found by the chunks' message indexes, the others not parsed; then a
         protobuf message's raw bytes are a memoryview into its chunk, not a copy: a camera
         frame is 300 KB). A damaged chunk raises :class:`RunFileError` naming the file."""
@@ -366,21 +393,18 @@ class RunReader:
         by the chunks' message indexes); an unfinished one is scanned."""
         wanted = set(int(k) for k in wanted)
         out: dict = {}
-        plan = self.chunk_plan()
-        if plan is None:
-            k = 0
-            for t, _, raw, _ in self.records():
-                if t == topic:
-                    if k in wanted:
-                        out[k] = self.image(topic, raw)[1].copy()
-                    k += 1
+        table = self.chunk_table()
+        if table is None:
+            for k, (_, _, raw, _, _) in enumerate(self.walk([topic])):
+                if k in wanted:
+                    out[k] = self.image(topic, raw)[1].copy()
             return out
         ch = self._state.by_topic.get(topic)
         if ch is None:
             return out
         first, picks = 0, []
         with open(self.path, "rb") as f:
-            for ci in plan[0]:
+            for ci in table.chunks:
                 off = ci.message_index_offsets.get(ch.id)
                 n = 0
                 if off is not None:
@@ -399,21 +423,21 @@ class RunReader:
                 k += 1
         return out
 
-    def verify(self, plan=None) -> str | None:
+    def verify(self, table: ChunkTable | None = None) -> str | None:
         """Why the file is not intact (None: it is): every chunk read and decompressed and its
         CRC checked, without parsing its messages — what ``lmee runs index --verify`` and a
-        frozen archive selection ask. ``plan``: the :meth:`chunk_plan` the caller has read
+        frozen archive selection ask. ``table``: the :meth:`chunk_table` the caller has read
         already. An unfinished file is read by the linear scan (which checks the CRCs it reads)."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Chunk
 
-        plan = plan if plan is not None else self.chunk_plan()
+        table = table if table is not None else self.chunk_table()
         try:
-            if plan is None:
+            if table is None:
                 self.scan()
                 return None
             with open(self.path, "rb") as f:
-                for ci in plan[0]:
+                for ci in table.chunks:
                     try:
                         f.seek(ci.chunk_start_offset + 1 + 8)
                         _chunk_data(Chunk.read(ReadDataStream(f)))

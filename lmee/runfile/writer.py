@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lmee.errors import InputError
+from lmee.files import FileBusy, create_locked, link_new
 from lmee.runfile.schema import (CHUNK_SIZE, FORMAT_VERSION, IMAGE_TOPICS, LEVEL_ERROR, LEVEL_INFO, PROFILE,
                                  SCHEMAS, TOPICS, _stamp, failed_path_for, final_path_for, image_protobuf, mcap_writer,
                                  part_path_for, raw_image_schema, stamp_ns)
@@ -82,30 +83,15 @@ class RunWriter:
             self.add_metadata(name, values)
 
     def _create_part(self, on_stale: str) -> int:
-        """Create NAME.part.mcap exclusively and lock it; deal with a stale one."""
-        import fcntl
+        """Create NAME.part.mcap exclusively and lock it (:func:`lmee.files.create_locked`); a
+        stale one (a crashed run's: no live process holds it) is data, never deleted: set aside
+        as NAME.crashed.mcap, or refused (``on_stale="refuse"``)."""
+        def busy(path):
+            return InputError(f"{path}: another run is recording to this name right now")
 
-        for _ in range(2):
-            try:
-                fd = os.open(self.part_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            except FileExistsError:
-                pass
-            else:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                return fd
-            # it exists: a run in progress holds its lock; a crashed one does not
-            probe = os.open(self.part_path, os.O_RDONLY)
-            try:
-                fcntl.flock(probe, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                stale = True
-            except OSError:
-                stale = False
-            finally:
-                os.close(probe)
-            if not stale:
-                raise InputError(f"{self.part_path}: another run is recording to this name right now")
+        def stale(path):
             if on_stale == "refuse":
-                raise InputError(f"{self.part_path}: an unfinished run with this name exists (a crash); "
+                raise InputError(f"{path}: an unfinished run with this name exists (a crash); "
                                  "recover it with `lmee recover` or move it")
             stem = self.final_path.name[: -len(".mcap")]
             aside = self.final_path.with_name(f"{stem}.crashed.mcap")
@@ -113,11 +99,15 @@ class RunWriter:
             while aside.exists():
                 aside = self.final_path.with_name(f"{stem}.crashed-{n}.mcap")
                 n += 1
-            os.rename(self.part_path, aside)
+            os.rename(path, aside)
             self.set_aside = aside
             log.warning("%s: an earlier run crashed while recording; its data is kept as %s "
-                        "(`lmee recover %s -o FIXED.mcap`)", self.part_path, aside, aside)
-        raise InputError(f"{self.part_path}: could not create the run file")
+                        "(`lmee recover %s -o FIXED.mcap`)", path, aside, aside)
+
+        try:
+            return create_locked(self.part_path, on_stale=stale, busy=busy)
+        except FileBusy:
+            raise InputError(f"{self.part_path}: could not create the run file") from None
 
     @property
     def begun(self) -> bool:
@@ -285,15 +275,11 @@ class RunWriter:
 
     def _move(self, target: Path) -> Path:
         try:
-            os.link(self.part_path, target)      # fails rather than overwrite
-            os.unlink(self.part_path)
+            link_new(self.part_path, target)
         except FileExistsError:
             raise InputError(f"{target}: appeared while the run was recorded; "
                              f"the run stays in {self.part_path}") from None
-        except OSError:                          # no hard links on this file system
-            if target.exists():
-                raise InputError(f"{target} exists; the run stays in {self.part_path}") from None
-            os.rename(self.part_path, target)
+        self.part_path.unlink(missing_ok=True)   # (renamed already where there are no hard links)
         self.path = target
         return target
 

@@ -25,6 +25,7 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
 from lmee.runfile import RunFileError, RunReader, stamp_ns
+from lmee.runfile.reader import ChunkTable
 from lmee.vision.blob import (BlobMeasurement, VisionSettings, blob_box, blob_region, darkness_weights,
                              unwrap_orientation_deg)
 
@@ -288,21 +289,13 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     total = expected.get("/camera/image")
     chooser = CalibrationChooser(s, where=str(path))
     frames = _Frames(reader, s, chooser)
-    plan = reader.chunk_plan()
-    if plan is None:                        # unfinished: the linear scan (every complete chunk)
-        for topic, t, raw, _ in reader.records():
+    table = reader.chunk_table()
+    if table is not None and workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES:
+        _extract_in_parts(reader, table, frames, workers, progress, total)
+    else:                                   # extraction's topics, finished file or not
+        for topic, t, raw, _, md in reader.walk(_TOPICS):
             n = len(frames.blobs)
-            frames.feed(topic, t, raw, reader.metadata)
-            if progress is not None and len(frames.blobs) > n:
-                progress(len(frames.blobs), total)
-    elif workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES:
-        _extract_in_parts(reader, plan, frames, workers, progress, total)
-    else:                                   # finished: its chunks, extraction's topics only
-        metadata_at = reader.metadata_walk(plan)
-        for ci, records in reader.chunks_ahead(plan[0], topics=_TOPICS):
-            md, n = metadata_at(ci.chunk_start_offset), len(frames.blobs)
-            for topic, t, raw, _ in records:
-                frames.feed(topic, t, raw, md)
+            frames.feed(topic, t, raw, md)
             if progress is not None and len(frames.blobs) > n:
                 progress(len(frames.blobs), total)
     times, blobs, poses = frames.times, frames.blobs, frames.poses
@@ -358,15 +351,15 @@ class PartsMeasurer:
     them; create it before any thread is started (it forks). (``lmee review`` reads and
     measures in one forked process of its own, :func:`lmee.view._review_items`.)"""
 
-    def __init__(self, reader: RunReader, plan, frames: _Frames, workers: int):
+    def __init__(self, reader: RunReader, table: ChunkTable, frames: _Frames, workers: int):
         import multiprocessing
 
-        chunks, _ = plan
+        chunks = table.chunks
         k = 0
         if frames.chooser.calibration is None and chunks:
-            frames.chooser.calibration = decided_by_record(frames.s, reader, plan)
+            frames.chooser.calibration = decided_by_record(frames.s, reader, table)
         while k < len(chunks) and frames.chooser.calibration is None:
-            md = reader.metadata_before(plan, chunks[k].chunk_start_offset)
+            md = table.metadata_at(chunks[k].chunk_start_offset)
             for topic, t, raw, _ in reader.chunk_records([chunks[k]]):
                 frames.feed(topic, t, raw, md)
             k += 1
@@ -380,7 +373,7 @@ class PartsMeasurer:
             bounds = [round(i * len(rest) / n_parts) for i in range(n_parts + 1)]
             parts = [rest[bounds[i]:bounds[i + 1]] for i in range(n_parts)]
             _WORKER.update(reader=reader, settings=frames.s, chooser=frames.chooser,
-                           metadata=reader.metadata_before(plan, rest[0].chunk_start_offset))
+                           metadata=table.metadata_at(rest[0].chunk_start_offset))
             try:
                 self.pool = multiprocessing.get_context("fork").Pool(workers)
             finally:
@@ -401,9 +394,9 @@ class PartsMeasurer:
             self.pool = None
 
 
-def _extract_in_parts(reader: RunReader, plan, frames: _Frames, workers: int, progress, total) -> None:
+def _extract_in_parts(reader: RunReader, table: ChunkTable, frames: _Frames, workers: int, progress, total) -> None:
     """:func:`extract_poses` over a finished file's chunks in ``workers`` processes (:class:`PartsMeasurer`)."""
-    measurer = PartsMeasurer(reader, plan, frames, workers)
+    measurer = PartsMeasurer(reader, table, frames, workers)
     if progress is not None:
         progress(len(frames.blobs), total)
     for part in measurer.parts():
@@ -458,19 +451,19 @@ def choose_calibration(s: ExtractSettings, metadata: Mapping, board, first_ok: B
     return calibrate_from_marker(first.area_px, s.marker)
 
 
-def decided_by_record(s: ExtractSettings, reader: RunReader, plan) -> Calibration | None:
+def decided_by_record(s: ExtractSettings, reader: RunReader, table: ChunkTable) -> Calibration | None:
     """The calibration :func:`choose_calibration` picks at any frame of a finished file, when
     no frame can change it: the run's one ``calibration`` record, written before the chunk
     of its first frame, and ``calibration.source`` auto or record (the case of every run a rig records).
     None otherwise (then the first usable frame decides)."""
-    records = [(off, m) for off, m in plan[1] if m.name == "calibration"]
+    records = [(off, m) for off, m in table.metadata_records if m.name == "calibration"]
     camera = reader.channel_id("/camera/image")
-    first = next((c for c in plan[0] if camera in c.message_index_offsets), None)
+    first = next((c for c in table.chunks if camera in c.message_index_offsets), None)
     if s.calibration.source not in ("auto", "record") or len(records) != 1 or first is None:
         return None
     if records[0][0] >= first.chunk_start_offset:       # a frame before it is measured without it
         return None
-    rec = reader.metadata_before(plan, first.chunk_start_offset).get("calibration")
+    rec = table.metadata_at(first.chunk_start_offset).get("calibration")
     if not (rec and "homography" in rec):
         return None
     try:
