@@ -25,7 +25,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CameraFault", "CameraConfig", "Camera", "StreamCamera", "OpenCVCamera", "MjpegCamera", "CAMERA_BACKENDS",
+__all__ = ["CameraFault", "CameraConfig", "Camera", "StreamCamera", "OpenCVCamera", "MjpegCamera", "CAMERA_BACKENDS", "open_camera",
            "camera_config_from_mapping"]
 
 
@@ -122,7 +122,18 @@ def camera_config_from_mapping(rig: dict | None, where: str = "rig config") -> C
 
 
 class Camera:
-    """Base: context manager and idempotent close; backends implement ``_grab``."""
+    """The camera interface the runner uses (a context manager; :meth:`close` idempotent).
+    A backend implements :meth:`grab` and, where it has them, :meth:`calibration_frame` and
+    ``_close``; after each grab the runner reads :attr:`drop_reason` (why it gave None) and
+    :attr:`last_exposure_ns` (the frame's own exposure time stamp, None: the grab's time
+    stands), and the run's metadata says :attr:`frame_time` (how a frame is shown fresh)."""
+
+    #: why the last grab gave no frame (None: it gave one, or says nothing)
+    drop_reason: str | None = None
+    #: the last frame's own exposure time (ns, the runner's clock), None when it has none
+    last_exposure_ns: int | None = None
+    #: how a grab shows that its frame was exposed after it was asked for (the run's metadata)
+    frame_time: str = "grabbed on request"
 
     def __init__(self, config: CameraConfig):
         self.config = config
@@ -428,5 +439,13 @@ CAMERA_BACKENDS = {"opencv": "hardware.camera:OpenCVCamera", "mjpeg": "hardware.
 
 
 def camera_class(name: str):
+    """The backend class of ``camera.backend`` ``name`` (imported on first use). Each is built
+    by :func:`open_camera`; the simulated one needs its world (``world``, ``settings``)."""
     module, _, cls = CAMERA_BACKENDS[name].partition(":")
     return getattr(importlib.import_module(module), cls)
+
+
+def open_camera(config: CameraConfig, **context) -> Camera:
+    """The camera of ``config.backend``: ``context`` is what a backend needs besides its
+    config (the simulated camera: ``world``, ``settings``, ``board``, ``marker``)."""
+    return camera_class(config.backend)(config, **context)

@@ -416,7 +416,7 @@ def camera_lines(camera, config, n_frames: int = 10) -> list[CheckLine]:
 def check_rig(config, params=None) -> list[CheckLine]:
     """All the checks of one rig config (see the module docstring); never raises for a
     faulty rig: every problem is a FAIL line."""
-    from hardware.camera import camera_class
+    from hardware.camera import open_camera
     from lmee.lab import riglock
 
     lines: list[CheckLine] = []
@@ -439,7 +439,7 @@ def check_rig(config, params=None) -> list[CheckLine]:
                 world = SimWorld(params or load_params(), config.sim, config.hand, emulator)
                 camera = stack.enter_context(open_sim_camera(config, world))
             else:
-                camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
+                camera = stack.enter_context(open_camera(config.camera))
         except Exception as exc:      # noqa: BLE001
             lines.append(CheckLine("camera opens", False, str(exc),
                                    f"check camera.device ({config.camera.device!r}) and that no other program "

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import logging
 
+from hardware.runner import Subscriber
+
 log = logging.getLogger(__name__)
 
 __all__ = ["LiveView", "parse_address"]
@@ -31,7 +33,7 @@ def parse_address(text: str) -> tuple[str, int]:
     return (host if sep and host else "127.0.0.1"), p
 
 
-class LiveView:
+class LiveView(Subscriber):
     """A runner subscriber serving the live view (``view.port`` is the bound port). The runner
     calls it from its own thread through a bounded queue (``queue_size``, the oldest dropped
     when full), so measuring and publishing never delay a move."""

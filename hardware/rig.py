@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from hardware.camera import (ASK_NEEDS_A_TERMINAL, Camera, CameraConfig, camera_class, camera_config_from_mapping,
+from hardware.camera import (ASK_NEEDS_A_TERMINAL, Camera, CameraConfig, camera_config_from_mapping, open_camera,
                              would_prompt_without_terminal)
 from hardware.hand import Hand, HandConfig, hand_config_from_mapping, open_hand
 from lmee.errors import ConfigError
@@ -144,7 +144,7 @@ class Rig:
         raw["config_file"] = self.config.source
         raw.setdefault("can", {})["channel"] = self.hand.config.channel     # slcan: the pty it opened
         if self.camera is not None:               # how the run's frames were shown fresh (after the move)
-            raw.setdefault("camera", {})["freshness"] = getattr(self.camera, "frame_time", "grabbed on request")
+            raw.setdefault("camera", {})["freshness"] = self.camera.frame_time
         if self.simulated:                        # what this simulated rig is, by the transports it used
             from lmee.provenance import simulated_rig_line
             raw["note"] = simulated_rig_line(rig_name(self.config), self.config.hand.interface,
@@ -206,7 +206,7 @@ def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = Fa
             hand = stack.enter_context(open_hand(config.hand, recorder=recorder))
             if hand_only:
                 return Rig(config, hand, None, None, None, stack)
-            camera = stack.enter_context(camera_class(config.camera.backend)(config.camera))
+            camera = stack.enter_context(open_camera(config.camera))
         return Rig(config, hand, camera, world, emulator, stack)
     except BaseException:
         stack.close()
@@ -396,7 +396,7 @@ def home_rig(rig_config: RigConfig, output, runner=None, checks=()) -> HomingSum
                 runner.attached(RunFileRecorder(writer)):      # every CAN frame to the hand's close
             with open_rig(rig_config, recorder=runner.recorder, hand_only=True) as rig:
                 state = runner.run(rig, plan, meta,
-                                   checks=[*(c for c in build_checks(s) if not getattr(c, "needs_camera", False)),
+                                   checks=[*(c for c in build_checks(s) if not c.needs_camera),
                                            *checks],
                                    hold=HoldTimings.from_suspenders(s))
                 joints = rig.hand.read_joints()

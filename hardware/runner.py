@@ -50,8 +50,8 @@ from lmee.runfile.schema import LEVEL_ERROR, LEVEL_INFO, LEVEL_WARNING     # fox
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Document", "HoldTimings", "Runner", "RunAborted", "RunState", "RunFileRecorder", "ProgressSubscriber",
-           "StatusSubscriber", "Timers"]
+__all__ = ["Document", "HoldTimings", "Runner", "RunAborted", "RunState", "Subscriber", "SubscriberTraits", "traits",
+           "Check", "RunFileRecorder", "ProgressSubscriber", "StatusSubscriber", "Timers"]
 
 QUEUE_SIZE = 256          # a queued subscriber's documents in waiting
 DRAIN_S = 2.0             # at a run's end, the longest wait for a queued subscriber to catch up
@@ -90,6 +90,67 @@ class HoldTimings:
         return cls(min(0.05, s.poll_s), s.max_suspend_s, s.resume_after_s)
 
 
+class Check:
+    """The check interface: ``check(state) -> str | None`` before every move (None: go on; a
+    reason: hold). :meth:`refresh` (optional) is called while holding, before asking again
+    (a check that keeps its answer for a while forgets it); :meth:`frame` (optional, None
+    here) judges each recorded frame; :attr:`needs_camera`: only on a rig with a camera."""
+
+    needs_camera: bool = False
+
+    def __call__(self, state: "RunState") -> str | None:
+        raise NotImplementedError
+
+    def refresh(self) -> None:
+        pass
+
+    frame = None            # or a method frame(img) -> str | None: the checks that judge frames
+
+
+class Subscriber:
+    """The subscriber interface: ``subscriber(doc)``, and how the runner calls it, declared
+    as class attributes (a plain function subscriber has the defaults). :func:`traits` reads
+    them, once per subscriber."""
+
+    #: the name in logs and events (default: the class's or function's name)
+    name: str | None = None
+    #: the document kinds it takes (None: every kind)
+    kinds: frozenset | None = None
+    #: a queued subscriber's queue (documents; the oldest lost when full)
+    queue_size: int = QUEUE_SIZE
+    #: it raising is a fault of the run (the recorder); implies synchronous
+    critical: bool = False
+    #: called in the emitting thread instead of its own (cheap bookkeeping)
+    synchronous: bool = False
+    #: a synchronous one that may be called from two threads at once (the recorder)
+    thread_safe: bool = False
+
+    def __call__(self, doc: "Document") -> None:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class SubscriberTraits:
+    name: str
+    kinds: frozenset | None
+    queue_size: int
+    critical: bool
+    synchronous: bool
+    thread_safe: bool
+
+
+def traits(sub) -> SubscriberTraits:
+    """How the runner calls ``sub``: its :class:`Subscriber` attributes, the defaults where a
+    callable does not declare them (a function, a bound method)."""
+    d = Subscriber
+    name = getattr(sub, "name", None) or getattr(sub, "__name__", None) or type(sub).__name__
+    critical = bool(getattr(sub, "critical", d.critical))
+    return SubscriberTraits(name=str(name), kinds=getattr(sub, "kinds", d.kinds),
+                            queue_size=int(getattr(sub, "queue_size", d.queue_size)), critical=critical,
+                            synchronous=critical or bool(getattr(sub, "synchronous", d.synchronous)),
+                            thread_safe=bool(getattr(sub, "thread_safe", d.thread_safe)))
+
+
 class _Delivery:
     """A queued subscriber's thread and bounded queue (the oldest document lost when full)."""
 
@@ -97,8 +158,9 @@ class _Delivery:
         import collections
 
         self.sub, self.on_error = sub, on_error
-        self.name = getattr(sub, "name", None) or getattr(sub, "__name__", None) or type(sub).__name__
-        self.q: collections.deque = collections.deque(maxlen=int(getattr(sub, "queue_size", QUEUE_SIZE)))
+        t = traits(sub)
+        self.name = t.name
+        self.q: collections.deque = collections.deque(maxlen=t.queue_size)
         self.cond = threading.Condition()
         self.lost = self.given = 0
         self.closing = self.failed = self.reported = False
@@ -207,6 +269,7 @@ class Runner:
         self._clock, self._sleep = clock_ns, sleep
         self._lock = threading.RLock()
         self._calling: dict[int, threading.RLock] = {}      # id(subscriber) -> its call lock
+        self._traits_of: dict[int, tuple] = {}               # id(subscriber) -> (it, its traits)
         self._stop = threading.Event()
         self._stop_reason = ""
         self._signalled = ""            # stop_from_signal's reason (a plain attribute: no lock)
@@ -221,9 +284,14 @@ class Runner:
         self._check_documents = checking()
 
     # -- documents
-    @staticmethod
-    def _synchronous(sub) -> bool:
-        return bool(getattr(sub, "critical", False) or getattr(sub, "synchronous", False))
+    def _traits(self, sub) -> SubscriberTraits:
+        t = self._traits_of.get(id(sub))
+        if t is None or t[0] is not sub:
+            t = self._traits_of[id(sub)] = (sub, traits(sub))
+        return t[1]
+
+    def _synchronous(self, sub) -> bool:
+        return self._traits(sub).synchronous
 
     def emit(self, kind: str, data: dict, t_ns: int | None = None, seconds: float = 0.0) -> None:
         doc = Document(kind, self._clock() if t_ns is None else int(t_ns), data, seconds)
@@ -233,8 +301,8 @@ class Runner:
             subs = list(self._subs) if self._running else list(self.subscribers)
             deliveries = dict(self._deliveries)
         for sub in subs:
-            kinds = getattr(sub, "kinds", None)
-            if kinds is not None and kind not in kinds:
+            tr = self._traits(sub)
+            if tr.kinds is not None and kind not in tr.kinds:
                 continue                   # it takes other kinds only (a live view: no CAN frames)
             d = deliveries.get(id(sub))
             if d is not None:              # queued: its own thread takes it from here
@@ -242,7 +310,7 @@ class Runner:
                 continue
             # synchronous: one call at a time per subscriber (the main and the CAN receive thread
             # both emit), unless it says it is thread-safe (the recorder: its writer locks)
-            calling = None if getattr(sub, "thread_safe", False) else self._calling.setdefault(id(sub),
+            calling = None if tr.thread_safe else self._calling.setdefault(id(sub),
                                                                                             threading.RLock())
             with calling or contextlib.nullcontext():
                 with self._lock:
@@ -254,7 +322,7 @@ class Runner:
         try:
             sub(doc)
         except Exception as exc:
-            if getattr(sub, "critical", False):
+            if self._traits(sub).critical:
                 with self._lock:
                     if self._critical_error is None:
                         self._critical_error = exc
@@ -469,13 +537,14 @@ class Runner:
         a = time.perf_counter()
         img = rig.camera.grab()
         grabbed = time.perf_counter() - a
-        frame_checks = [c for c in self._checks if hasattr(c, "frame")]
+        # the checks that judge frames (Check.frame; a plain callable check does not)
+        frame_checks = [c for c in self._checks if getattr(c, "frame", None) is not None]
         while img is not None and frame_checks:         # a frame a check refuses is not recorded
             why = next((w for w in (c.frame(img) for c in frame_checks) if w), None)
             if not why:
                 break
             for c in frame_checks:
-                if hasattr(c, "refresh"):
+                if getattr(c, "refresh", None) is not None:
                     c.refresh()                         # ask the camera afresh while holding
             self._hold(st, why)
             t = self._clock()
@@ -485,11 +554,11 @@ class Runner:
         data = {"image": img, "truth": rig.truth()}
         if img is None:
             st.dropped += 1
-            data["reason"] = getattr(rig.camera, "drop_reason", None) or "camera delivered no frame"
+            data["reason"] = rig.camera.drop_reason or "camera delivered no frame"
         else:
             st.frames += 1
             st.last_frame = img
-            exposed = getattr(rig.camera, "last_exposure_ns", None)
+            exposed = rig.camera.last_exposure_ns
             if exposed is not None:
                 t = exposed                             # the frame's own exposure time stamp
         self.emit("frame", data, t, seconds=grabbed)
@@ -544,7 +613,7 @@ class Runner:
 # ----------------------------------------------------------------------------- subscribers
 
 
-class RunFileRecorder:
+class RunFileRecorder(Subscriber):
     """The run-file subscriber: every document into records of a
     :class:`lmee.runfile.RunWriter` (DESIGN.md §6) — ``start`` begins a deferred writer's
     file, ``metadata`` documents are its metadata records, ``end`` finishes it (with a
@@ -591,7 +660,7 @@ class RunFileRecorder:
             w.failure_recorded = True
 
 
-class ProgressSubscriber:
+class ProgressSubscriber(Subscriber):
     """Feeds ``progress(done, total, note)`` (e.g. :func:`lmee.progress.progress_printer`)."""
 
     kinds = frozenset({"progress"})
@@ -606,7 +675,7 @@ class ProgressSubscriber:
             self.progress(d["done"], d["total"], note)
 
 
-class StatusSubscriber:
+class StatusSubscriber(Subscriber):
     """Writes what the run is doing to a JSON file (atomically, at most every ``every_s``):
     pid, run id, grasp angle, op, cycle, step/total, suspended and why, since when. The
     queue worker's ``lmee queue status`` reads it."""
@@ -649,7 +718,7 @@ class StatusSubscriber:
 
 
 @dataclass
-class Timers:
+class Timers(Subscriber):
     """Where the run's time went: CAN (moves), camera (grabs), physics (settling, sim only)."""
 
     synchronous = True          # a sum: cheap, and complete when the run returns

@@ -22,6 +22,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from hardware.runner import Check
+
 
 __all__ = ["SuspenderSettings", "build_checks"]
 
@@ -53,7 +55,7 @@ class SuspenderSettings:
                     or self.camera_saturated_above is not None or self.drive_warnings)
 
 
-class _Polled:
+class _Polled(Check):
     """A check whose answer is kept for ``poll_s`` (a command is not run before every move)."""
 
     def __init__(self, poll_s: float, clock=time.monotonic):
@@ -125,7 +127,7 @@ class CameraLight(_Polled):
         return self.frame(cam.probe())         # a look that is not recorded
 
 
-class DriveWarnings:
+class DriveWarnings(Check):
     def __call__(self, state):
         hand = getattr(state.rig, "hand", None) if state.rig is not None else None
         warnings = hand.warnings() if hand is not None and hasattr(hand, "warnings") else {}

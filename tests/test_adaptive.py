@@ -229,7 +229,7 @@ def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params
         t.start()
         got = w._design(item, full, full["adaptive"], 5, fit, tmp_path / "design.json", logf, env, token)
         t.join(30)
-        assert got == "aborted:lmee queue abort" and q.flag("abort") is None
+        assert got.aborted == "lmee queue abort" and got.design is None and q.flag("abort") is None
         (p,) = procs
         assert p.returncode in (-signal.SIGTERM, -signal.SIGKILL)          # stopped, not finished
         assert (tmp_path / "design.json").read_text() == ""                 # no design was written
@@ -239,7 +239,8 @@ def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params
                                "protocol_step_deg": 1.0},
                         {**full["adaptive"], "candidates": "grasp_angle_deg=2.4:7.2:2.4"}, 5, fit,
                         tmp_path / "design2.json", logf, env, token)
-        assert isinstance(got, dict) and len(got["proposed"]) == 1 and got["proposed"][0]["grasp_angle_deg"] in (2.4, 4.8, 7.2)
+        assert got.aborted is None and got.error is None
+        assert len(got.design["proposed"]) == 1 and got.design["proposed"][0]["grasp_angle_deg"] in (2.4, 4.8, 7.2)
 
 
 def test_runs_that_widen_what_the_design_said_they_would_shrink_end_the_campaign():

@@ -240,20 +240,25 @@ class SimStreamCamera(Camera):
     checkerboard (an operator laying the board), grabs a fresh frame of it, and takes it away."""
 
     def __init__(self, config: CameraConfig, source: SimCamera, stream: StreamSettings):
-        from hardware.camera import camera_class
+        from hardware.camera import open_camera
         from hardware.sim.mjpeg import MjpegServer
 
         self.source = source
         self.server = MjpegServer(source.grab, truth=source.world.truth, fps=stream.fps, latency_s=stream.latency_s,
                                   quality=stream.quality, board=source.calibration_frame).start()
         try:
-            self.inner = camera_class(config.backend)(dataclasses.replace(config, device=self.server.url))
+            self.inner = open_camera(dataclasses.replace(config, device=self.server.url))
         except BaseException:
             self.server.stop()
             raise
         super().__init__(self.inner.config)
 
-    def __getattr__(self, name):              # drop_reason, last_exposure_ns, frame_time, ...: the lab backend's
+    # what the runner reads after a grab, and the run's metadata: the lab backend's
+    drop_reason = property(lambda self: self.inner.drop_reason)
+    last_exposure_ns = property(lambda self: self.inner.last_exposure_ns)
+    frame_time = property(lambda self: self.inner.frame_time)
+
+    def __getattr__(self, name):              # anything else a test asks of the lab backend
         if name in ("inner", "source", "server"):
             raise AttributeError(name)
         return getattr(self.inner, name)

@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from lmee.errors import InputError
@@ -80,6 +81,15 @@ def _die_with_parent():
 
 
 _FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
+
+
+@dataclass(frozen=True)
+class DesignOutcome:
+    """What an adaptive step's ``lmee design`` gave: its document, or why it was stopped
+    (an abort, a signal), or why it failed; exactly one is set."""
+    design: dict | None = None
+    aborted: str | None = None
+    error: str | None = None
 
 
 class Worker:
@@ -313,16 +323,16 @@ class Worker:
         if step.decision == "design":
             design_path = where / f"step{k}-design.json"
             got = self._design(item, full, spec, runs, fit_copy, design_path, logf, env, token)
-            if isinstance(got, str):               # aborted, or lmee design failed
-                if got.startswith("aborted:"):
-                    why = (f"{got[len('aborted:'):]} between adaptive steps (during step {k}'s design): the runs and "
-                           "the report are kept, no next step was queued (queue the campaign again to go on from them)")
-                    self.queue.finish(item.id, attempt, "aborted", 0, message=why,
-                                      report=str(report) if report else None)
-                    self._notify(item, "aborted", 0, [], why, report, logf)
-                    return "aborted"
-                return self._failed(item, attempt, None, [], f"adaptive step {k}: {got}", logf)
-            step = A.decide(doc, spec, runs, got)
+            if got.aborted:
+                why = (f"{got.aborted} between adaptive steps (during step {k}'s design): the runs and "
+                       "the report are kept, no next step was queued (queue the campaign again to go on from them)")
+                self.queue.finish(item.id, attempt, "aborted", 0, message=why,
+                                  report=str(report) if report else None)
+                self._notify(item, "aborted", 0, [], why, report, logf)
+                return "aborted"
+            if got.error:
+                return self._failed(item, attempt, None, [], f"adaptive step {k}: {got.error}", logf)
+            step = A.decide(doc, spec, runs, got.design)
         est = doc["fit"]["estimate"]
         record = {"step": k, **step.as_dict(), "targets": spec["targets"], "max_runs": spec["max_runs"],
                   "estimate": est, "fit": str(fit_copy), "design": str(design_path) if design_path else None}
@@ -339,9 +349,8 @@ class Worker:
         return "completed"
 
     def _design(self, item, full: dict, spec: dict, runs: int, fit: Path, out: Path, logf: Path, env: dict,
-                token: str):
-        """``lmee design --json`` on the step's fit, watched like the workflow; the design document,
-        or ``"aborted:<why>"``, or why it failed."""
+                token: str) -> "DesignOutcome":
+        """``lmee design --json`` on the step's fit, watched like the workflow."""
         from lmee.analysis.adaptive import runs_left
         from lmee.campaign import campaign_rig_config
 
@@ -365,14 +374,14 @@ class Worker:
             aborted = self._watch(p, item, token, None)
             code = p.wait()
         if aborted:
-            return f"aborted:{aborted}"
+            return DesignOutcome(aborted=aborted)
         if code != 0:
             lines = [x for x in logf.read_text(errors="replace").splitlines() if x.startswith("lmee design")]
-            return f"lmee design exited {code}" + (f": {lines[-1]}" if lines else "")
+            return DesignOutcome(error=f"lmee design exited {code}" + (f": {lines[-1]}" if lines else ""))
         try:
-            return json.loads(out.read_text())
+            return DesignOutcome(design=json.loads(out.read_text()))
         except ValueError as exc:
-            return f"lmee design wrote no design ({exc})"
+            return DesignOutcome(error=f"lmee design wrote no design ({exc})")
 
     def _watch(self, p, item, token: str, cfg: Path | None) -> str | None:
         """Wait for an item's process, polling the abort flag and the worker's signals; on
