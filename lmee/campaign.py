@@ -17,12 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lmee.errors import ConfigError
-from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
+from lmee.protocol import PAPER_ROTATION_DEG, RunSpec, is_paper_rotation, run_rotation_deg
 
 log = logging.getLogger(__name__)
 
 __all__ = ["validate_campaign", "config_hash", "code_fingerprint", "PlannedRun", "plan_runs", "frozen_selection",
-           "run_id_for", "added_run", "archive_rig_kinds", "campaign_rig_config", "campaign_rig_file",
+           "run_id_for", "archive_rig_kinds", "campaign_rig_config", "campaign_rig_file",
            "acquire_settings"]
 
 
@@ -129,6 +129,11 @@ class PlannedRun:
     rig_kind: str | None = None       # an archive file's rig (``?``: the file does not say; None: unreadable)
 
     @property
+    def spec(self) -> RunSpec:
+        """What is recorded: its grasp angle and Operation 2's rotation."""
+        return RunSpec(self.grasp_angle_deg, self.rotation_deg)
+
+    @property
     def paper_protocol(self) -> bool:
         """Whether the run follows the paper's protocol (its rotation): the runs the paper's
         figures and claims compare; every run with a known grasp angle is identified."""
@@ -136,18 +141,8 @@ class PlannedRun:
 
 
 def run_id_for(angle: float, rep: int, rotation_deg: float = PAPER_ROTATION_DEG) -> str:
-    """``g<angle>deg_r<n>``; a run whose Operation 2 rotates otherwise than the paper's 20 deg
-    says so: ``g<angle>deg_rot<rotation>_r<n>``."""
-    rot = "" if is_paper_rotation(rotation_deg) else f"_rot{float(rotation_deg):g}"
-    return f"g{angle:g}deg{rot}_r{rep}"
-
-
-def added_run(entry) -> tuple[float, float]:
-    """(grasp angle, rotation) of an ``added_runs`` entry: a number (the paper's rotation) or
-    ``{grasp_angle_deg, rotation_deg}``."""
-    if isinstance(entry, dict):
-        return float(entry["grasp_angle_deg"]), run_rotation_deg(entry)
-    return float(entry), PAPER_ROTATION_DEG
+    """``g<angle>deg_r<n>`` (:meth:`lmee.protocol.RunSpec.run_id`)."""
+    return RunSpec(float(angle), float(rotation_deg)).run_id(rep)
 
 
 def _read_archived(path) -> tuple[float | None, float, str | None]:
@@ -291,11 +286,11 @@ def plan_runs(config: dict) -> list[PlannedRun]:
            for g in config["grasp_angles_deg"] for r in range(1, int(config["repetitions"]) + 1)]
     ids = {r.run_id for r in out}
     for entry in config.get("added_runs") or ():          # designed runs: the next free repetition
-        g, rot = added_run(entry)
+        spec = RunSpec.parse(entry)
         rep = 1
-        while run_id_for(g, rep, rot) in ids:
+        while spec.run_id(rep) in ids:
             rep += 1
-        out.append(PlannedRun(run_id_for(g, rep, rot), g, rep, None, rot))
+        out.append(PlannedRun(spec.run_id(rep), spec.grasp_angle_deg, rep, None, spec.rotation_deg))
         ids.add(out[-1].run_id)
     return out
 

@@ -386,8 +386,6 @@ class Catalog:
         return n
 
     def _where(self, f: Filter):
-        import sqlalchemy as sa
-
         t = self.runs
         if f.key.startswith("hand."):
             col = t.c.hand[f.key].as_float()

@@ -326,7 +326,6 @@ def _design_protocol(args, base: dict, doc: dict) -> tuple[float, int, str]:
 def _cmd_design(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
     import yaml
 
     from lmee.analysis.design import as_added_run, design_runs, parse_candidates

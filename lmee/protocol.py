@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "RunSpec",
     "PAPER_GRASP_ANGLES_DEG",
     "Segment",
     "JointPath",
@@ -49,6 +50,51 @@ def run_rotation_deg(run) -> float:
     paper's where it does not say (every run recorded before designed rotations)."""
     r = run.get("rotation_deg")
     return PAPER_ROTATION_DEG if r is None else float(r)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A run to record, as a campaign adds it and a design proposes it: its grasp angle and
+    Operation 2's rotation (the paper's by default). :meth:`parse` is the one reader of the
+    forms it is written in (a campaign's ``added_runs`` entry: a number or ``{grasp_angle_deg,
+    rotation_deg}``; a design's candidate: a number or a (grasp angle, rotation) pair; a
+    proposed run's dict); :attr:`label` the one way it is shown, :attr:`entry` the one way it
+    is written into a campaign."""
+    grasp_angle_deg: float
+    rotation_deg: float = PAPER_ROTATION_DEG
+
+    @classmethod
+    def parse(cls, value) -> "RunSpec":
+        if isinstance(value, RunSpec):
+            return value
+        if isinstance(value, dict):
+            return cls(float(value["grasp_angle_deg"]), run_rotation_deg(value))
+        if isinstance(value, (tuple, list)):
+            return cls(float(value[0]), float(value[1]))
+        return cls(float(value))
+
+    @property
+    def paper_rotation(self) -> bool:
+        return is_paper_rotation(self.rotation_deg)
+
+    @property
+    def label(self) -> str:
+        """For people: ``9.6 deg``, or ``4.8 deg (rotation 30 deg)``."""
+        return f"{self.grasp_angle_deg:g} deg" + ("" if self.paper_rotation else f" (rotation {self.rotation_deg:g} deg)")
+
+    @property
+    def entry(self):
+        """As a campaign's ``added_runs`` entry: the grasp angle, or with a rotation other than
+        the paper's, ``{grasp_angle_deg, rotation_deg}``."""
+        if self.paper_rotation:
+            return self.grasp_angle_deg
+        return {"grasp_angle_deg": self.grasp_angle_deg, "rotation_deg": self.rotation_deg}
+
+    def run_id(self, repetition: int) -> str:
+        """``g<angle>deg_r<n>``; with another rotation than the paper's 20 deg,
+        ``g<angle>deg_rot<rotation>_r<n>``."""
+        rot = "" if self.paper_rotation else f"_rot{float(self.rotation_deg):g}"
+        return f"g{self.grasp_angle_deg:g}deg{rot}_r{repetition}"
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 
 from lmee.analysis.identify import re_shrink
-from lmee.protocol import run_rotation_deg
+from lmee.protocol import RunSpec
 
 __all__ = ["MIN_RUNS_FOR_TARGET", "achieved_half_widths", "predicted_half_widths", "Step", "decide", "next_config",
            "history_entry", "runs_left", "is_finite_fit", "run_label", "reachable", "reachable_half_width"]
@@ -166,10 +166,8 @@ def reachable(achieved: float, predicted: float, steps: int) -> float:
 
 
 def run_label(entry) -> str:
-    """An ``added_runs`` entry for people: ``9.6 deg`` or ``4.8 deg (rotation 30 deg)``."""
-    if isinstance(entry, dict):
-        return f"{entry['grasp_angle_deg']:g} deg (rotation {run_rotation_deg(entry):g} deg)"
-    return f"{entry:g} deg"
+    """An ``added_runs`` entry for people (:attr:`lmee.protocol.RunSpec.label`)."""
+    return RunSpec.parse(entry).label
 
 
 def next_config(config: dict, step: Step, estimate: dict) -> dict:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmee.analysis.identify import Z95, re_shrink, runs_for
-from lmee.protocol import PAPER_ROTATION_DEG, is_paper_rotation, run_rotation_deg
+from lmee.protocol import PAPER_ROTATION_DEG, RunSpec
 
 __all__ = ["EXHAUSTIVE_LIMIT", "candidate_information", "criterion", "choose_runs", "Design", "design_runs",
            "fit_information", "feasible", "parse_candidates", "as_added_run"]
@@ -55,10 +55,8 @@ def parse_candidates(spec: str) -> list[tuple[float, float]]:
 
 
 def as_added_run(proposed: dict):
-    """A proposed run as a campaign's ``added_runs`` entry: its grasp angle, or with a rotation
-    other than the paper's, ``{grasp_angle_deg, rotation_deg}``."""
-    g, r = float(proposed["grasp_angle_deg"]), run_rotation_deg(proposed)
-    return g if is_paper_rotation(r) else {"grasp_angle_deg": g, "rotation_deg": r}
+    """A proposed run as a campaign's ``added_runs`` entry (:attr:`lmee.protocol.RunSpec.entry`)."""
+    return RunSpec.parse(proposed).entry
 
 
 def fit_information(fit: dict) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -192,18 +190,10 @@ class Design:
                + ", ".join(f"{k} = {v:.4g}" for k, v in self.estimate.items()),
                "now (camera noise):   " + ", ".join(f"{k} ±{v:.3g}" for k, v in self.half_width_now.items())]
         for i, p in enumerate(self.proposed, 1):
-            out.append(f"run {i}: grasp angle {_label(p['grasp_angle_deg'], run_rotation_deg(p))} -> "
+            out.append(f"run {i}: grasp angle {RunSpec.parse(p).label} -> "
                        + ", ".join(f"{k} ±{v:.3g}" for k, v in p["half_width_after"].items()))
         out += [f"{k}: {why}" for k, why in self.model_error.items()]
         return out
-
-
-def _candidate(c) -> tuple[float, float]:
-    return (float(c[0]), float(c[1])) if isinstance(c, (tuple, list)) else (float(c), PAPER_ROTATION_DEG)
-
-
-def _label(g: float, rot: float) -> str:
-    return f"{g:g} deg" + ("" if is_paper_rotation(rot) else f" (rotation {rot:g} deg)")
 
 
 def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step_deg: float = 0.1,
@@ -223,10 +213,10 @@ def design_runs(fit_doc: dict, params, angles, n: int = 3, kind: str = "D", step
     s2 = max(float(good.get("reduced", 1.0)), 1.0)
     s_xy, s_th = float(good.get("noise_mm", 0.1)), float(good.get("noise_deg", 0.2))
     p = with_overrides(params, dict(zip(keys, map(float, est))))
-    given = [_candidate(c) for c in angles]
+    given = [(r.grasp_angle_deg, r.rotation_deg) for r in map(RunSpec.parse, angles)]
     usable = [(g, r) for g, r in given if feasible(p, g, step_deg, r, joint_limits_deg)]
     if not usable:
-        raise ValueError(f"no candidate run ({', '.join(_label(g, r) for g, r in given)}) is within the fitted hand's "
+        raise ValueError(f"no candidate run ({', '.join(RunSpec(g, r).label for g, r in given)}) is within the fitted hand's "
                          "reach" + (f" and the joint limits {joint_limits_deg[0]:g}..{joint_limits_deg[1]:g} deg"
                                     if joint_limits_deg else "") + " and in contact at every motion ("
                          + ", ".join(f"{k} = {v:.4g}" for k, v in zip(keys, est)) + ")")
