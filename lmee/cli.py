@@ -422,6 +422,14 @@ def group_option_after_actions(actions, *flags, **kw) -> None:
         parser.add_argument(*flags, default=argparse.SUPPRESS, **kw)
 
 
+def _parameter_arguments(p) -> None:
+    """``--config FILE`` and ``--set KEY=VALUE``: the hand's parameters, as every command that
+    simulates takes them."""
+    p.add_argument("--config", metavar="FILE", help="parameter file (default config/hand.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a parameter, e.g. --set hand.L_mm=85 (repeatable)")
+
+
 def _add_simulate_parser(sub) -> None:
     """`lmee simulate`."""
     sim = sub.add_parser("simulate", help="simulate the paper's protocol with the LMEE model",
@@ -433,9 +441,7 @@ def _add_simulate_parser(sub) -> None:
                      help="joint increment of one basic motion in degrees (default 0.1)")
     sim.add_argument("--solver", choices=("exact", "nelder-mead"), default="exact",
                      help="exact: reduced form, fast (default); nelder-mead: the paper's search")
-    sim.add_argument("--config", metavar="FILE", help="parameter file (default config/hand.yaml)")
-    sim.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a parameter, e.g. --set hand.L_mm=85 (repeatable)")
+    _parameter_arguments(sim)
     sim.add_argument("-o", "--output", required=True, metavar="FILE.csv", help="output table")
     sim.set_defaults(func=_cmd_simulate)
 
@@ -446,8 +452,7 @@ def _add_appendix_parser(sub) -> None:
                          description="Integrate the virtual-spring energy (13)-(14) over the hemisphere for a "
                                      "range of d and theta_p, compare it with eq. (2) and Fig. 11's claim; "
                                      "writes the figure and a CSV table beside it.")
-    app.add_argument("--config", metavar="FILE", help="parameter file (default config/hand.yaml)")
-    app.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    _parameter_arguments(app)
     app.add_argument("-o", "--output", required=True, metavar="FIG.png", help="figure (PNG or PDF)")
     app.set_defaults(func=_cmd_appendix)
 

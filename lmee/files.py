@@ -27,51 +27,15 @@ from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
 
 from lmee.errors import InputError
+from lmee.processes import describe_pid, flock_holders
 
 log = logging.getLogger(__name__)
 
-__all__ = ["new_file", "replace_file", "create_locked", "link_new", "flock_holders", "describe_pid", "FileBusy"]
+__all__ = ["new_file", "replace_file", "create_locked", "link_new", "FileBusy"]
 
 
 class FileBusy(InputError):
     """Another live process is writing the file."""
-
-
-def flock_holders(path: str | os.PathLike) -> set[int]:
-    """The pids that hold an ``flock`` on ``path``'s file now, read from Linux's
-    ``/proc/locks`` (empty where it cannot be read: not Linux, or no such file).
-
-    Why ``/proc/locks``: these locks are ``flock`` locks, which POSIX ``F_GETLK`` does not see
-    on Linux, and a holder's descriptor does not reach the processes that need to know
-    (Snakemake starts each job with ``close_fds``); the kernel's own table of locks names the
-    holder's pid directly."""
-    try:
-        st = os.stat(path)
-        with open("/proc/locks") as f:
-            lines = f.read().splitlines()
-    except OSError:
-        return set()
-    key = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
-    out = set()
-    for line in lines:      # "1: FLOCK  ADVISORY  WRITE 2749 fe:00:9978861 0 EOF"; a waiter's: "1: -> FLOCK ..."
-        parts = line.split()
-        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5] == key:
-            try:
-                out.add(int(parts[4]))
-            except ValueError:
-                pass
-    return out
-
-
-def describe_pid(pid: int) -> str:
-    """``pid N (its command line)`` on one line (a ``python -c`` script has newlines)."""
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            words = f.read().replace(b"\0", b" ").decode(errors="replace").split()
-    except OSError:
-        words = []
-    line = " ".join(words) or "no command line"
-    return f"pid {pid} ({line if len(line) <= 100 else line[:99] + '…'})"
 
 
 def _busy(path: Path) -> FileBusy:

@@ -399,15 +399,12 @@ def _review_items(run_path, settings=None, fork: bool | None = None):
     and measured in a forked process (the publisher's encoding and compression then run
     beside it on another core, which a thread cannot do: both need the GIL), or in a thread
     where fork is not available (``fork``: None = where available)."""
-    import multiprocessing as mp
-
+    from lmee.processes import fork_context
     from lmee.runfile import RunReader
 
-    if fork is None:
-        fork = "fork" in mp.get_all_start_methods()
-    if not fork:
+    ctx = fork_context() if fork is not False else None
+    if ctx is None:
         return _threaded_items(RunReader(run_path), settings)
-    ctx = mp.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     ring = _FrameRing(ctx)
     proc = ctx.Process(target=_review_child, args=(run_path, settings, send, ring), name="lmee-review-reader",

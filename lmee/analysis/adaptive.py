@@ -1,4 +1,4 @@
-"""One step of an adaptive campaign (issue 25): is the hand known well enough, and if not,
+"""One step of an adaptive campaign: is the hand known well enough, and if not,
 which runs next — pure functions; the queue's worker (:mod:`lmee.lab.worker`) does the
 recording, the identification and the design around them.
 

@@ -1,4 +1,4 @@
-"""The next runs to record: sequential optimal design on the hand's fit (issue 25, first part).
+"""The next runs to record: sequential optimal design on the hand's fit.
 
 Given a fit (``fit.json`` of :func:`lmee.analysis.identify.identify`), the information of the
 runs so far is M₀ = Σ⁻¹, Σ the fit's Jacobian covariance (the camera noise, scaled by the

@@ -403,7 +403,7 @@ def _fit_alone(keys, base, run, est, fixed, lo, hi, s_xy, s_th, max_expansions, 
 #: a start whose fingertips reach the object at the smallest grasp angle by less than this is
 #: near the edge of the band of hands: the fit is started again from points spread over it
 REACH_MARGIN_MM = 3.0
-#: the band a hand is searched in from several starts (issue 22's promise): L, d_fi, and the
+#: the band a hand is searched in from several starts (the range a fit promises): L, d_fi, and the
 #: gap W_fi − d_fi within ±2 mm of a + W_obj/2 (the fingertips touching the object at θ = 0)
 BAND = {"hand.L_mm": (60.0, 110.0), "hand.d_fi_mm": (5.0, 18.0)}
 BAND_GAP_MM = 2.0

@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 
 from lmee.errors import InputError
-from lmee.files import describe_pid, flock_holders
+from lmee.processes import ancestry, describe_pid, flock_holders
 from lmee.lab import OWNER_ENV      # defined once, with the queue's other names
 
 __all__ = ["RigBusy", "rig_identity", "rig_identity_of_campaign", "rig_lock_path", "hold", "inherited", "flock_holders",
@@ -54,19 +54,6 @@ def rig_lock_path(identity: str) -> Path:
     return Path(folder) / f"lmee-rig-{safe}-{os.getuid()}.lock"
 
 
-def _ancestry() -> set[int]:
-    """This process's pid and its ancestors' (``/proc/<pid>/status``'s PPid, up to init)."""
-    pids, pid = set(), os.getpid()
-    while pid > 1 and pid not in pids:
-        pids.add(pid)
-        try:
-            with open(f"/proc/{pid}/status") as f:
-                pid = next(int(line.split()[1]) for line in f if line.startswith("PPid:"))
-        except (OSError, StopIteration, ValueError):
-            break
-    return pids
-
-
 def _holder(path: Path) -> str:
     """Who holds the lock: its file's text (written by the holder when it took it) when the
     kernel's lock table agrees, else the pid the table names and its command line."""
@@ -89,7 +76,7 @@ def inherited(path: str | os.PathLike, owner: str | None) -> bool:
         pid = int(owner or "")
     except ValueError:
         return False
-    return pid in flock_holders(path) and pid in _ancestry()
+    return pid in flock_holders(path) and pid in ancestry()
 
 
 @contextlib.contextmanager

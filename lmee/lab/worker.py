@@ -29,55 +29,16 @@ from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the r
 from lmee.lab.notify import NotifySettings, notify
 from lmee.lab.queue import Queue
 from lmee.lab.schedule import due, item_name
+from lmee.processes import die_with_parent, pid_alive, processes_with_env
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Worker", "item_processes", "ITEM_ENV", "STATUS_ENV"]
 
 
-def _is_zombie(pid) -> bool:
-    """True for a process that has exited but not been reaped (or is gone): it holds nothing."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] == "Z"
-    except OSError:
-        return True
-
-
 def item_processes(token: str) -> list[int]:
     """Pids of live processes whose environment has ``LMEE_QUEUE_ITEM=token``."""
-    want = f"{ITEM_ENV}={token}".encode()
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            env = (d / "environ").read_bytes()
-        except OSError:
-            continue
-        if want in env.split(b"\0") and not _is_zombie(d.name):
-            out.append(int(d.name))
-    return out
-
-
-def _pid_alive(pid: int | None) -> bool:
-    if not pid:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return not _is_zombie(pid)
-
-
-def _die_with_parent():
-    """preexec: the workflow gets SIGTERM if the worker dies (kill -9), and stops its jobs."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+    return processes_with_env(ITEM_ENV, token)
 
 
 _FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
@@ -254,7 +215,7 @@ class Worker:
         with open(logf, "ab") as out:
             p = subprocess.Popen(self._snakemake(cfg), cwd=self.repo, stdout=out, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                                 preexec_fn=_die_with_parent)
+                                 preexec_fn=die_with_parent)
             self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
             aborted = self._watch(p, item, token, cfg)
             code = p.wait()
@@ -370,7 +331,7 @@ class Worker:
         log.info("item %d: designing the next runs", item.id)
         with open(out, "w") as o, open(logf, "ab") as err:
             p = subprocess.Popen(cmd, cwd=self.repo, stdout=o, stderr=err, stdin=subprocess.DEVNULL, env=env,
-                                 start_new_session=True, preexec_fn=_die_with_parent)
+                                 start_new_session=True, preexec_fn=die_with_parent)
             aborted = self._watch(p, item, token, None)
             code = p.wait()
         if aborted:
@@ -449,7 +410,7 @@ class Worker:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGTERM)
         deadline = time.monotonic() + self.stop_timeout_s
-        while time.monotonic() < deadline and any(_pid_alive(p) for p in item_processes(token)):
+        while time.monotonic() < deadline and any(pid_alive(p) for p in item_processes(token)):
             time.sleep(0.1)
         for pid in item_processes(token):
             log.error("process %d of %s did not stop; killed", pid, token)
@@ -530,7 +491,7 @@ class Worker:
 def status_of(queue: Queue, status_file: Path | None = None) -> dict:
     status_file = status_file or queue.path.with_name(queue.path.name + ".d") / "status.json"
     worker = queue.flag("worker")
-    if worker and not _pid_alive(worker.get("pid")):
+    if worker and not pid_alive(worker.get("pid")):
         worker = None
     running = queue.running_attempts()
     current = None
@@ -539,7 +500,7 @@ def status_of(queue: Queue, status_file: Path | None = None) -> dict:
         current = {"item": a["item_id"], "name": a["name"], "attempt": a["id"], "since": a["started"]}
         try:
             run = json.loads(status_file.read_text())
-            if run.get("pid") and _pid_alive(run["pid"]):
+            if run.get("pid") and pid_alive(run["pid"]):
                 current["run"] = run
         except (OSError, ValueError):
             pass

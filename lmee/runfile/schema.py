@@ -159,8 +159,9 @@ _IMAGE = _schema("foxglove.RawImage", "A raw image (LMEE: mono8 camera frames)",
     "data": {"type": "string", "contentEncoding": "base64", "description": "raw image data"},
 }, ["width", "height", "encoding", "step", "data"])
 
-#: topic → JSON Schema of its messages (format versions 1 and 2: the same; in version 3 the
-#: image topics, :data:`IMAGE_TOPICS`, are protobuf ``foxglove.RawImage`` instead).
+#: topic → JSON Schema of its messages (format versions 1 and 2: the same; the image topics,
+#: :data:`IMAGE_TOPICS`, are protobuf ``foxglove.RawImage`` in version 3 and
+#: ``foxglove.CompressedImage`` in an archive, version 4).
 SCHEMAS: dict[str, dict] = {
     "/hand/joint_command": _schema("lmee.JointCommand", "Joint target sent to the hand",
                                    {**_JOINTS, **_OP, "step": {"type": "integer", "minimum": 0,

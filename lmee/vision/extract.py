@@ -25,6 +25,7 @@ from lmee.vision.calibration import (Calibration, CalibrationError, CalibrationS
 from lmee.errors import ConfigError
 from lmee.config import apply_overrides, dataclass_from_section
 from lmee.runfile import RunFileError, RunReader, stamp_ns
+from lmee.processes import fork_context
 from lmee.runfile.reader import ChunkTable
 from lmee.vision.blob import (BlobMeasurement, VisionSettings, blob_box, blob_region, darkness_weights,
                              unwrap_orientation_deg)
@@ -290,7 +291,7 @@ def extract_poses(path, settings: ExtractSettings | None = None,
     chooser = CalibrationChooser(s, where=str(path))
     frames = _Frames(reader, s, chooser)
     table = reader.chunk_table()
-    if table is not None and workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES:
+    if table is not None and workers > 1 and (total or 0) >= PARALLEL_MIN_FRAMES and fork_context() is not None:
         _extract_in_parts(reader, table, frames, workers, progress, total)
     else:                                   # extraction's topics, finished file or not
         for topic, t, raw, _, md in reader.walk(_TOPICS):
@@ -352,8 +353,6 @@ class PartsMeasurer:
     measures in one forked process of its own, :func:`lmee.view._review_items`.)"""
 
     def __init__(self, reader: RunReader, table: ChunkTable, frames: _Frames, workers: int):
-        import multiprocessing
-
         chunks = table.chunks
         k = 0
         if frames.chooser.calibration is None and chunks:
@@ -375,7 +374,7 @@ class PartsMeasurer:
             _WORKER.update(reader=reader, settings=frames.s, chooser=frames.chooser,
                            metadata=table.metadata_at(rest[0].chunk_start_offset))
             try:
-                self.pool = multiprocessing.get_context("fork").Pool(workers)
+                self.pool = fork_context().Pool(workers)
             finally:
                 _WORKER.clear()                 # the workers have their copy
             self.results = self.pool.imap(_extract_part, parts)
@@ -425,24 +424,22 @@ def choose_calibration(s: ExtractSettings, metadata: Mapping, board, first_ok: B
     path = where
     src = s.calibration.source
     record = metadata.get("calibration")
-    if src in ("auto", "record") and record and "homography" in record:
-        try:
-            return Calibration.from_record(record)
-        except CalibrationError as exc:
-            if src == "record":
-                raise CalibrationError(f"{path}: {exc}") from None
-            log.warning("%s: %s; calibrating again", path, exc)
-    if src == "record":
-        raise CalibrationError(f"{path}: the run has no calibration record (calibration.source=record)")
-    if src in ("auto", "checkerboard") and board is not None:
-        try:
-            return calibrate_checkerboard(board, s.calibration)
-        except CalibrationError as exc:
-            if src == "checkerboard":
-                raise CalibrationError(f"{path}: {exc}") from None
-            log.warning("%s: %s; falling back to the marker size", path, exc)
-    if src == "checkerboard":
-        raise CalibrationError(f"{path}: the run has no /camera/calibration_image frame")
+    # the run's calibration record, then its checkerboard frame: each the only source when
+    # asked for by name (its failure an error), else tried in turn (its failure a warning)
+    for kind, there, make, missing, next_step in (
+            ("record", bool(record and "homography" in record), lambda: Calibration.from_record(record),
+             "the run has no calibration record (calibration.source=record)", "calibrating again"),
+            ("checkerboard", board is not None, lambda: calibrate_checkerboard(board, s.calibration),
+             "the run has no /camera/calibration_image frame", "falling back to the marker size")):
+        if src in ("auto", kind) and there:
+            try:
+                return make()
+            except CalibrationError as exc:
+                if src == kind:
+                    raise CalibrationError(f"{path}: {exc}") from None
+                log.warning("%s: %s; %s", path, exc, next_step)
+        if src == kind:
+            raise CalibrationError(f"{path}: {missing}")
     first = first_ok
     if first is None:
         raise CalibrationError(f"{path}: no usable marker in any frame: cannot calibrate from the marker size")
