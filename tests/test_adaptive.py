@@ -229,7 +229,7 @@ def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params
         t.start()
         got = w._design(item, full, full["adaptive"], 5, fit, tmp_path / "design.json", logf, env, token)
         t.join(30)
-        assert got.aborted == "lmee queue abort" and got.design is None and q.flag("abort") is None
+        assert got.aborted.startswith("lmee queue abort (asked by ") and got.design is None and q.flag("abort") is None
         (p,) = procs
         assert p.returncode in (-signal.SIGTERM, -signal.SIGKILL)          # stopped, not finished
         assert (tmp_path / "design.json").read_text() == ""                 # no design was written

@@ -56,7 +56,9 @@ def test_queue_add_validates_orders_and_lists(tmp_path, capsys):
     assert items[1]["overrides"] == {"repetitions": "2"} and items[1]["on_failure"] == "continue"
     with Queue(q) as qq:
         assert qq.get(second).config["repetitions"] == 2                     # merged and validated
-        assert qq._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        with qq.engine.connect() as c:
+            assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert qq.get(second).rig == "sim"                                   # the rig its campaign drives
     assert main(["queue", "--queue", q, "move", str(second), "--to", "1"]) == 0
     assert main(["queue", "--queue", q, "list", "--json"]) == 0
     assert [i["id"] for i in json.loads(capsys.readouterr().out)] == [second, first]

@@ -76,7 +76,7 @@ def _repo() -> Path:
 
 def _queue(args):
     from lmee.lab.queue import Queue
-    return Queue(args.queue)
+    return Queue(args.queue, repo=_repo())
 
 
 def _iso(t, timezone: str | None = None):
@@ -132,8 +132,8 @@ def _cmd_add(args) -> int:
 
 def _cmd_list(args) -> int:
     with _queue(args) as q:
-        items = [i.as_dict() for i in q.items()]
-    _print(items, args.json, [f"{i['id']:>4}  {i['status']:<8} {i['name']:<30} campaign {i['campaign']}  "
+        items = [i.as_dict() for i in q.items(rigs=getattr(args, "rig", None) or None)]
+    _print(items, args.json, [f"{i['id']:>4}  {i['status']:<8} {i['name']:<30} rig {i['rig']}  campaign {i['campaign']}  "
                               f"on failure {i['on_failure']}, retries {i['retries']}, attempts {i['attempts']}"
                               + ("  adaptive" if i["adaptive"] else "")
                               + (f" (the next step of item {i['parent']})" if i["parent"] else "")
@@ -154,11 +154,21 @@ def _cmd_move(args) -> int:
 
 
 def _cmd_flag(key, value):
+    """pause, resume, stop (``--rig NAME``: that rig's worker; default every rig) and abort
+    (``ITEM``: the worker that runs it, on whatever PC; default the running item): a row in
+    the queue, with who asked and when, that the workers act on."""
     def cmd(args) -> int:
+        item = getattr(args, "item", None)
+        keys = [f"{key}:{item}"] if item is not None else (
+            [f"{key}:{r}" for r in args.rig] if getattr(args, "rig", None) else [key])
         with _queue(args) as q:
-            q.set_flag(key, value)
-            w = q.flag("worker")
-        if not w and key in ("stop", "abort"):
+            if item is not None and q.get(item).status != "running":
+                raise InputError(f"queue item {item} is {q.get(item).status}, not running: nothing to abort "
+                                 "(lmee queue remove takes a pending one out)")
+            for k in keys:
+                q.set_flag(k, value)
+            alive = [w for w in q.workers() if w["alive"]]
+        if not alive and key in ("stop", "abort"):
             log.warning("no worker is running this queue; the request waits for the next one")
         return 0
     return cmd
@@ -187,7 +197,8 @@ def _cmd_status(args) -> int:
 def _cmd_history(args) -> int:
     with _queue(args) as q:
         h = q.history()
-    _print(h, args.json, [f"item {a['id']}, attempt {a['attempt']}  {a['status']:<11} {a['name']:<30} {a['started']} .. "
+    _print(h, args.json, [f"item {a['id']}, attempt {a['attempt']}  {a['status']:<11} {a['name']:<30} rig {a['rig']}  "
+                          f"{a['started']} .. "
                           f"{a['ended']}" + (f"  exit {a['exit_code']}" if a["exit_code"] is not None else "")
                           + (f"  failed: {', '.join(a['failed_jobs'])}" if a['failed_jobs'] else "")
                           + (f"  report {a['report']}" if a['report'] else "") + f"  log {a['log']}"
@@ -201,10 +212,10 @@ def _cmd_run(args) -> int:
     from lmee.lab.queue import Queue
     from lmee.lab.worker import Worker
 
-    q = Queue(args.queue)
+    q = Queue(args.queue, repo=_repo())
     try:
         w = Worker(q, _repo(), notify_settings=_notify_settings(q, args.lab_config), live=args.live,
-                   rig_check=not args.no_rig_check, workdir=args.workdir)
+                   rig_check=not args.no_rig_check, workdir=args.workdir, rigs=args.rig)
         code = w.run(until_empty=args.until_empty)
     finally:
         q.close()
@@ -317,6 +328,8 @@ def _add_queue_parser(sub):
                            ("history", "every ended item (attempt) and how it ended")):
         p = qs.add_parser(name, help=helptext)
         p.add_argument("--json", action="store_true", help="one JSON document (fields in README)")
+        if name == "list":
+            p.add_argument("--rig", action="append", metavar="NAME", help="only this rig's items (repeatable)")
         p.set_defaults(func={"list": _cmd_list, "status": _cmd_status, "history": _cmd_history}[name])
     r = qs.add_parser("remove", help="remove a pending item")
     r.add_argument("id", type=int)
@@ -332,6 +345,12 @@ def _add_queue_parser(sub):
                                        ("abort", "abort", True, "stop now: the hand stopped and disabled, the item "
                                                                 "aborted")):
         p = qs.add_parser(name, help=helptext)
+        if name == "abort":
+            p.add_argument("item", type=int, nargs="?", metavar="ITEM", help="the running item to abort (default: "
+                           "the item the worker of this PC runs)")
+        else:
+            p.add_argument("--rig", action="append", metavar="NAME", help="only this rig's worker (repeatable; "
+                           "default: every rig)")
         p.set_defaults(func=_cmd_flag(key, value))
     _add_queue_notify_parser(qs)
     return qs
@@ -373,6 +392,8 @@ def _add_queue_run_parser(qs) -> None:
                    "acquires (default: an item whose rig fails the check fails with the check's lines)")
     w.add_argument("--workdir", metavar="DIR", help="Snakemake's working directory: its .snakemake/ metadata and "
                    "locks, and relative `results` paths (default: the workflow's folder)")
+    w.add_argument("--rig", action="append", metavar="NAME", help="serve only this rig's items (repeatable; "
+                   "default: every rig the queue names); one worker per rig")
     w.set_defaults(func=_cmd_run)
 
 

@@ -1,20 +1,29 @@
-"""The campaign queue: one SQLite database (WAL, every change in a transaction).
+"""The campaign queue: a database of SQLite (one PC, the default) or PostgreSQL (a lab's),
+through SQLAlchemy Core as the run catalogue is; the same tables on both, every change in
+a transaction.
 
 Items are campaigns: a campaign config (validated against the workflow's schema when
 added; stored in the database, so the file may change later without changing the item),
-``--set`` overrides, a name, a failure policy and a retry count. Every time the worker runs
+``--set`` overrides, a name, a failure policy, a retry count and the rig it drives (the
+rig config's name: its ``name:`` key, else its file's stem). Every time a worker runs
 an item it records an *attempt* (started, ended, status, exit code, failed jobs, log,
-report); the history is the attempts. Pending items are ordered by ``position``.
+report); the history is the attempts. Pending items are ordered by ``position``; a worker
+takes the first pending item of its rigs atomically (:meth:`Queue.take`: PostgreSQL's
+``SELECT … FOR UPDATE SKIP LOCKED``, SQLite's ``BEGIN IMMEDIATE``).
 
-Default location: ``--queue PATH``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``.
+Where: ``--queue PATH|URL``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``; a path is
+an SQLite file, ``postgresql://…`` a PostgreSQL database (psycopg 3). A queue written by an
+lmee before these columns is migrated in place on first open (every row kept; an item's
+rig read from its stored campaign).
 """
 
 from __future__ import annotations
 
 import contextlib
+import getpass
 import json
 import os
-import sqlite3
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,78 +31,112 @@ from typing import Any, Iterator
 
 from lmee.errors import InputError
 
-__all__ = ["Queue", "Item", "queue_path", "STATUSES", "ENDED"]
+__all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig"]
 
 STATUSES = ("pending", "running", "completed", "failed", "aborted", "interrupted")
 ENDED = ("completed", "failed", "aborted", "interrupted")
 POLICIES = ("stop", "continue")
+QUEUE_ENV = "LMEE_QUEUE"
+#: a worker renews its registration and its running item's lease every RENEW_S seconds; an
+#: attempt whose lease is older than LEASE_S (its worker killed, its PC off or cut off) ends
+#: interrupted. 30 s: six renewals missed, far beyond a loaded PC's pauses (the worker's loop
+#: polls every 0.2 s), and short against a run (minutes)
+RENEW_S, LEASE_S = 5.0, 30.0
+DEFAULT_QUEUE = "results/queue.sqlite"
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS items (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    name TEXT NOT NULL,
-    campaign TEXT NOT NULL,
-    source TEXT NOT NULL,
-    config TEXT NOT NULL,
-    overrides TEXT NOT NULL,
-    on_failure TEXT NOT NULL,
-    retries INTEGER NOT NULL,
-    attempts INTEGER NOT NULL DEFAULT 0,
-    position REAL NOT NULL,
-    status TEXT NOT NULL,
-    submitted REAL NOT NULL,
-    schedule_id INTEGER
-);
-CREATE TABLE IF NOT EXISTS attempts (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    item_id INTEGER NOT NULL REFERENCES items(id),
-    started REAL NOT NULL,
-    ended REAL,
-    status TEXT NOT NULL,
-    exit_code INTEGER,
-    failed_jobs TEXT NOT NULL DEFAULT '[]',
-    log TEXT,
-    report TEXT,
-    message TEXT NOT NULL DEFAULT '',
-    worker_pid INTEGER,
-    workflow_pid INTEGER
-);
-CREATE TABLE IF NOT EXISTS adaptive_steps (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    item_id INTEGER NOT NULL REFERENCES items(id),
-    attempt_id INTEGER NOT NULL REFERENCES attempts(id),
-    time REAL NOT NULL,
-    record TEXT NOT NULL,
-    child_id INTEGER
-);
-CREATE TABLE IF NOT EXISTS control (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS schedules (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    cron TEXT NOT NULL,
-    timezone TEXT NOT NULL,
-    source TEXT NOT NULL,
-    config TEXT NOT NULL,
-    overrides TEXT NOT NULL,
-    name TEXT NOT NULL,
-    catchup TEXT NOT NULL,
-    enabled INTEGER NOT NULL DEFAULT 1,
-    created REAL NOT NULL,
-    last_fired REAL
-);
-CREATE TABLE IF NOT EXISTS notifications (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    time REAL NOT NULL,
-    item_id INTEGER,
-    channel TEXT NOT NULL,
-    ok INTEGER NOT NULL,
-    detail TEXT NOT NULL
-);
-"""
+
+def _tables(sa):
+    """The queue's tables (the same on SQLite and PostgreSQL; JSON kept as text)."""
+    meta = sa.MetaData()
+    T, I, F = sa.Text, sa.Integer, sa.Float
+    auto = {"sqlite_autoincrement": True}             # ids never reused, as the first queues had them
+    sa.Table("items", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("name", T, nullable=False), sa.Column("campaign", T, nullable=False),
+             sa.Column("source", T, nullable=False), sa.Column("config", T, nullable=False),
+             sa.Column("overrides", T, nullable=False), sa.Column("on_failure", T, nullable=False),
+             sa.Column("retries", I, nullable=False), sa.Column("attempts", I, nullable=False, server_default="0"),
+             sa.Column("position", F, nullable=False), sa.Column("status", T, nullable=False),
+             sa.Column("submitted", F, nullable=False), sa.Column("schedule_id", I),
+             sa.Column("parent_id", I), sa.Column("rig", T), sa.Column("asked_by", T), **auto)
+    sa.Table("attempts", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("item_id", I, sa.ForeignKey("items.id"), nullable=False),
+             sa.Column("started", F, nullable=False), sa.Column("ended", F), sa.Column("status", T, nullable=False),
+             sa.Column("exit_code", I), sa.Column("failed_jobs", T, nullable=False, server_default="[]"),
+             sa.Column("log", T), sa.Column("report", T), sa.Column("message", T, nullable=False, server_default=""),
+             sa.Column("worker_pid", I), sa.Column("workflow_pid", I), sa.Column("host", T),
+             sa.Column("worker_id", I), sa.Column("lease_until", F), **auto)
+    sa.Table("workers", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("host", T, nullable=False), sa.Column("pid", I, nullable=False),
+             sa.Column("rigs", T, nullable=False), sa.Column("version", T, nullable=False),
+             sa.Column("started", F, nullable=False), sa.Column("renewed", F, nullable=False),
+             sa.Column("status_file", T), sa.Column("ended", F), **auto)
+    sa.Table("adaptive_steps", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("item_id", I, sa.ForeignKey("items.id"), nullable=False),
+             sa.Column("attempt_id", I, sa.ForeignKey("attempts.id"), nullable=False),
+             sa.Column("time", F, nullable=False), sa.Column("record", T, nullable=False), sa.Column("child_id", I),
+             **auto)
+    sa.Table("control", meta, sa.Column("key", T, primary_key=True), sa.Column("value", T, nullable=False),
+             sa.Column("asked_by", T), sa.Column("asked_at", F))
+    sa.Table("schedules", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("cron", T, nullable=False), sa.Column("timezone", T, nullable=False),
+             sa.Column("source", T, nullable=False), sa.Column("config", T, nullable=False),
+             sa.Column("overrides", T, nullable=False), sa.Column("name", T, nullable=False),
+             sa.Column("catchup", T, nullable=False), sa.Column("enabled", I, nullable=False, server_default="1"),
+             sa.Column("created", F, nullable=False), sa.Column("last_fired", F), **auto)
+    sa.Table("notifications", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("time", F, nullable=False), sa.Column("item_id", I), sa.Column("channel", T, nullable=False),
+             sa.Column("ok", I, nullable=False), sa.Column("detail", T, nullable=False), **auto)
+    return meta
+
+
+def queue_url(given: str | os.PathLike | None = None) -> str:
+    """The queue's database URL: ``given``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``; a
+    path (or ``sqlite:///PATH``) is an SQLite file, ``postgresql://`` (or ``postgres://``) uses
+    psycopg 3, the installed driver."""
+    url = str(given or os.environ.get(QUEUE_ENV) or DEFAULT_QUEUE)
+    if "://" not in url:
+        return f"sqlite:///{Path(url).resolve()}"
+    scheme, rest = url.split("://", 1)
+    return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
+
+
+def item_rig(config: dict, repo=None) -> str:
+    """The rig an item's campaign drives, by name: its rig config's ``name:``, else the rig
+    config file's stem (``sim``, ``sim-lab``, a lab's ``lab-2.yaml`` → ``lab-2``); an archive
+    reanalysis drives none (``-``)."""
+    from lmee.campaign import campaign_rig_file
+
+    if config.get("archive"):
+        return "-"
+    path = campaign_rig_file(config, repo)
+    try:
+        import yaml
+        name = (yaml.safe_load(path.read_text()) or {}).get("name")
+    except (OSError, ValueError, AttributeError):
+        name = None
+    return str(name) if name else path.stem
+
+
+def _who() -> str:
+    """Who asks, for the queue's records: the OS user."""
+    try:
+        return getpass.getuser()
+    except (OSError, KeyError):
+        return f"uid {os.getuid()}"
 
 
 def queue_path(given: str | os.PathLike | None = None) -> Path:
-    """``given``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``."""
-    return Path(given or os.environ.get("LMEE_QUEUE") or "results/queue.sqlite")
+    """Where this PC keeps the queue's local files (the worker's status file and lock beside
+    it): the SQLite file itself; for a PostgreSQL queue, ``results/queue-HOST-PORT-DB`` (a name,
+    not a file)."""
+    url = queue_url(given)
+    if url.startswith("sqlite:///"):
+        return Path(url.removeprefix("sqlite:///"))
+    import sqlalchemy as sa
+
+    u = sa.engine.make_url(url)
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{u.host or 'local'}-{u.port or 5432}-{u.database or ''}")
+    return Path("results") / f"queue-{safe}"
 
 
 @dataclass(frozen=True)
@@ -112,6 +155,8 @@ class Item:
     submitted: float
     schedule_id: int | None
     parent_id: int | None = None          # the adaptive step this item is the next step of
+    rig: str | None = None                # the rig its campaign drives (by name)
+    asked_by: str | None = None           # who queued it
 
     @property
     def adaptive(self) -> bool:
@@ -121,7 +166,8 @@ class Item:
         return {"id": self.id, "name": self.name, "campaign": self.campaign, "source": self.source,
                 "overrides": self.overrides, "on_failure": self.on_failure, "retries": self.retries,
                 "attempts": self.attempts, "status": self.status, "submitted": _iso(self.submitted),
-                "schedule_id": self.schedule_id, "parent": self.parent_id, "adaptive": self.adaptive}
+                "schedule_id": self.schedule_id, "parent": self.parent_id, "adaptive": self.adaptive,
+                "rig": self.rig, "asked_by": self.asked_by}
 
 
 def _iso(t: float | None) -> str | None:
@@ -131,10 +177,15 @@ def _iso(t: float | None) -> str | None:
                                                                                                    time.localtime(t))
 
 
-def _end_position(c: sqlite3.Connection, front: bool) -> float:
+def _end_position(c, front: bool) -> float:
     """A position before the first pending item (``front``) or after the last."""
-    lo, hi = c.execute("SELECT MIN(position), MAX(position) FROM items WHERE status='pending'").fetchone()
+    lo, hi = c.execute(_sql("SELECT MIN(position), MAX(position) FROM items WHERE status='pending'")).one()
     return ((lo if lo is not None else 1.0) - 1.0) if front else ((hi if hi is not None else 0.0) + 1.0)
+
+
+def _sql(text: str):
+    import sqlalchemy as sa
+    return sa.text(text)
 
 
 #: an attempt's number among its item's attempts (1, 2, …), as SQL over the row ``a``
@@ -142,28 +193,57 @@ _ATTEMPT_NUMBER = "(SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id AN
 
 
 class Queue:
-    """The queue database. Methods are short transactions; safe from several processes."""
+    """The queue database. Methods are short transactions; safe from several processes and PCs."""
 
-    def __init__(self, path: str | os.PathLike | None = None, clock=time.time):
+    def __init__(self, path: str | os.PathLike | None = None, clock=time.time, repo=None):
+        import sqlalchemy as sa
+
+        self.url = queue_url(path)
         self.path = queue_path(path)
-        if not self.path.parent.is_dir():
+        self.clock, self.repo = clock, repo
+        self.sqlite = self.url.startswith("sqlite:")
+        if self.sqlite and not self.path.parent.is_dir():
             raise InputError(f"{self.path}: directory {self.path.parent} does not exist")
-        self.clock = clock
+        self.engine = (sa.create_engine(self.url, connect_args={"timeout": 30}) if self.sqlite
+                       else sa.create_engine(self.url, pool_pre_ping=True))
+        if self.sqlite:
+            @sa.event.listens_for(self.engine, "connect")
+            def _connect(dbapi, _):
+                dbapi.isolation_level = None          # transactions are ours (BEGIN below)
+                dbapi.execute("PRAGMA busy_timeout=30000")
+                dbapi.execute("PRAGMA journal_mode=WAL")
+                dbapi.execute("PRAGMA synchronous=FULL")
+                dbapi.execute("PRAGMA foreign_keys=ON")
+
+            @sa.event.listens_for(self.engine, "begin")
+            def _begin(conn):                         # one writer at a time; a read sees one state
+                conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
+        self.meta = _tables(sa)
         try:
-            self._db = sqlite3.connect(self.path, timeout=30, isolation_level=None)
-            self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute("PRAGMA foreign_keys=ON")
-            self._db.executescript(_SCHEMA)
-            cols = {r["name"] for r in self._db.execute("PRAGMA table_info(items)")}
-            if "parent_id" not in cols:                 # a queue of an lmee before adaptive campaigns
-                self._db.execute("ALTER TABLE items ADD COLUMN parent_id INTEGER")
-        except sqlite3.DatabaseError as exc:
-            raise InputError(f"{self.path}: not a queue database ({exc})") from None
+            self.meta.create_all(self.engine)
+            self._migrate(sa)
+        except sa.exc.DatabaseError as exc:
+            raise InputError(f"{self.path if self.sqlite else self.url}: not a queue database "
+                             f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
+        except sa.exc.OperationalError as exc:
+            raise InputError(f"{self.url}: cannot open the queue ({str(exc.orig).splitlines()[0]})") from None
+
+    def _migrate(self, sa) -> None:
+        """Columns a queue of an older lmee lacks, added in place; an item's rig from its campaign."""
+        insp = sa.inspect(self.engine)
+        with self.transaction() as c:
+            for table in self.meta.sorted_tables:
+                have = {col["name"] for col in insp.get_columns(table.name)}
+                for col in table.columns:
+                    if col.name not in have:
+                        c.execute(_sql(f"ALTER TABLE {table.name} ADD COLUMN {col.name} "
+                                       f"{col.type.compile(self.engine.dialect)}"))
+            for row in c.execute(_sql("SELECT id, config FROM items WHERE rig IS NULL")).all():
+                c.execute(_sql("UPDATE items SET rig=:r WHERE id=:i"),
+                          {"r": item_rig(json.loads(row.config), self.repo), "i": row.id})
 
     def close(self) -> None:
-        self._db.close()
+        self.engine.dispose()
 
     def __enter__(self) -> "Queue":
         return self
@@ -172,100 +252,200 @@ class Queue:
         self.close()
 
     @contextlib.contextmanager
-    def transaction(self) -> Iterator[sqlite3.Connection]:
-        """BEGIN IMMEDIATE … COMMIT (ROLLBACK on an exception): one writer at a time."""
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
-            yield self._db
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
-        self._db.execute("COMMIT")
+    def transaction(self) -> Iterator:
+        """One transaction (SQLite: BEGIN IMMEDIATE, one writer at a time); rolled back on an exception."""
+        with self.engine.connect().execution_options(write=True) as c:
+            with c.begin():
+                yield c
+
+    def _rows(self, sql: str, **params) -> list:
+        with self.engine.connect() as c:
+            return c.execute(_sql(sql), params).all()
 
     # -- items
     def add(self, config: dict, source: str, overrides: dict | None = None, name: str | None = None,
             on_failure: str = "stop", retries: int = 0, schedule_id: int | None = None,
-            front: bool = False) -> int:
+            front: bool = False, asked_by: str | None = None) -> int:
         """Queue a campaign (``config`` already validated, overrides applied); returns its id."""
         if on_failure not in POLICIES:
             raise InputError(f"--on-failure {on_failure!r}: choose stop or continue")
         if not (isinstance(retries, int) and retries >= 0):
             raise InputError(f"--retries {retries!r}: a whole number >= 0")
         with self.transaction() as c:
-            return self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front)
+            return self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front,
+                                asked_by=asked_by or _who())
 
     def _insert(self, c, config, source, overrides, name, on_failure, retries, schedule_id, front,
-                parent_id=None) -> int:
-        pos = _end_position(c, front)
-        cur = c.execute(
-            "INSERT INTO items (name, campaign, source, config, overrides, on_failure, retries, position, status, "
-            "submitted, schedule_id, parent_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?, ?)",
-            (name or config.get("campaign", "campaign"), config.get("campaign", "?"), str(source),
-             json.dumps(config), json.dumps(overrides or {}), on_failure, retries, pos, self.clock(),
-             schedule_id, parent_id))
-        return int(cur.lastrowid)
+                parent_id=None, asked_by=None) -> int:
+        t = self.meta.tables["items"]
+        res = c.execute(t.insert().values(
+            name=name or config.get("campaign", "campaign"), campaign=config.get("campaign", "?"), source=str(source),
+            config=json.dumps(config), overrides=json.dumps(overrides or {}), on_failure=on_failure, retries=retries,
+            position=_end_position(c, front), status="pending", submitted=self.clock(), schedule_id=schedule_id,
+            parent_id=parent_id, rig=item_rig(config, self.repo), asked_by=asked_by))
+        return int(res.inserted_primary_key[0])
 
     def _item(self, row) -> Item:
-        return Item(row["id"], row["name"], row["campaign"], row["source"], json.loads(row["config"]),
-                    json.loads(row["overrides"]), row["on_failure"], row["retries"], row["attempts"],
-                    row["position"], row["status"], row["submitted"], row["schedule_id"], row["parent_id"])
+        r = row._mapping
+        return Item(r["id"], r["name"], r["campaign"], r["source"], json.loads(r["config"]),
+                    json.loads(r["overrides"]), r["on_failure"], r["retries"], r["attempts"],
+                    r["position"], r["status"], r["submitted"], r["schedule_id"], r["parent_id"], r["rig"],
+                    r["asked_by"])
 
     def get(self, item_id: int) -> Item:
-        row = self._db.execute("SELECT * FROM items WHERE id=?", (item_id,)).fetchone()
-        if row is None:
-            raise InputError(f"queue item {item_id}: no such item in {self.path}")
-        return self._item(row)
+        rows = self._rows("SELECT * FROM items WHERE id=:i", i=item_id)
+        if not rows:
+            raise InputError(f"queue item {item_id}: no such item in {self.path if self.sqlite else self.url}")
+        return self._item(rows[0])
 
-    def items(self, statuses=("running", "pending")) -> list[Item]:
-        """Items with these statuses: running first, then pending in queue order."""
-        marks = ",".join("?" * len(statuses))
-        rows = self._db.execute(f"SELECT * FROM items WHERE status IN ({marks}) "
-                                "ORDER BY status != 'running', position, id", tuple(statuses)).fetchall()
-        return [self._item(r) for r in rows]
+    def items(self, statuses=("running", "pending"), rigs=None) -> list[Item]:
+        """Items with these statuses (of these rigs, when given): running first, then pending
+        in queue order."""
+        import sqlalchemy as sa
+
+        sql = "SELECT * FROM items WHERE status IN :st" + (" AND rig IN :rigs" if rigs else "") + \
+            " ORDER BY CASE WHEN status='running' THEN 0 ELSE 1 END, position, id"
+        q = sa.text(sql).bindparams(sa.bindparam("st", expanding=True))
+        params = {"st": list(statuses)}
+        if rigs:
+            q = q.bindparams(sa.bindparam("rigs", expanding=True))
+            params["rigs"] = list(rigs)
+        with self.engine.connect() as c:
+            return [self._item(r) for r in c.execute(q, params).all()]
 
     def remove(self, item_id: int) -> None:
         with self.transaction() as c:
-            it = c.execute("SELECT status FROM items WHERE id=?", (item_id,)).fetchone()
+            it = c.execute(_sql("SELECT status FROM items WHERE id=:i"), {"i": item_id}).first()
             if it is None:
                 raise InputError(f"queue item {item_id}: no such item")
-            if it["status"] != "pending":
-                raise InputError(f"queue item {item_id} is {it['status']}; only a pending item can be removed "
+            if it.status != "pending":
+                raise InputError(f"queue item {item_id} is {it.status}; only a pending item can be removed "
                                  "(lmee queue abort stops a running one)")
-            c.execute("DELETE FROM adaptive_steps WHERE item_id=?", (item_id,))
-            c.execute("DELETE FROM attempts WHERE item_id=?", (item_id,))
-            c.execute("DELETE FROM items WHERE id=?", (item_id,))
+            for table in ("adaptive_steps", "attempts"):
+                c.execute(_sql(f"DELETE FROM {table} WHERE item_id=:i"), {"i": item_id})
+            c.execute(_sql("DELETE FROM items WHERE id=:i"), {"i": item_id})
 
     def move(self, item_id: int, to: int) -> None:
         """Put a pending item at 1-based position ``to`` among the pending items."""
         with self.transaction() as c:
-            pend = [r["id"] for r in c.execute("SELECT id FROM items WHERE status='pending' ORDER BY position, id")]
+            pend = [r.id for r in c.execute(_sql("SELECT id FROM items WHERE status='pending' ORDER BY position, id"))]
             if item_id not in pend:
                 raise InputError(f"queue item {item_id} is not pending; only pending items can be moved")
             if not (isinstance(to, int) and to >= 1):
                 raise InputError(f"--to {to!r}: a position from 1")
             pend.remove(item_id)
             pend.insert(min(to, len(pend) + 1) - 1, item_id)
-            for i, iid in enumerate(pend):
-                c.execute("UPDATE items SET position=? WHERE id=?", (float(i + 1), iid))
+            for k, iid in enumerate(pend):
+                c.execute(_sql("UPDATE items SET position=:p WHERE id=:i"), {"p": float(k + 1), "i": iid})
 
-    def next_pending(self) -> Item | None:
-        row = self._db.execute("SELECT * FROM items WHERE status='pending' ORDER BY position, id LIMIT 1").fetchone()
-        return self._item(row) if row else None
+    def next_pending(self, rigs=None) -> Item | None:
+        pend = [it for it in self.items(("pending",), rigs)]
+        return pend[0] if pend else None
 
     # -- attempts
     def start(self, item_id: int, worker_pid: int) -> int:
         """Mark the item running and open an attempt; returns the attempt id."""
         with self.transaction() as c:
-            c.execute("UPDATE items SET status='running', attempts=attempts+1 WHERE id=?", (item_id,))
-            cur = c.execute("INSERT INTO attempts (item_id, started, status, worker_pid) VALUES (?, ?, 'running', ?)",
-                            (item_id, self.clock(), worker_pid))
-            return int(cur.lastrowid)
+            return self._start(c, item_id, worker_pid)
+
+    def _start(self, c, item_id: int, worker_pid: int, worker_id: int | None = None) -> int:
+        import socket
+
+        now = self.clock()
+        c.execute(_sql("UPDATE items SET status='running', attempts=attempts+1 WHERE id=:i"), {"i": item_id})
+        res = c.execute(self.meta.tables["attempts"].insert().values(
+            item_id=item_id, started=now, status="running", worker_pid=worker_pid, host=socket.gethostname(),
+            worker_id=worker_id, lease_until=now + LEASE_S))
+        return int(res.inserted_primary_key[0])
+
+    def paused_rigs(self) -> set[str]:
+        """The rigs paused on their own (``lmee queue pause --rig NAME``)."""
+        return {r.key.split(":", 1)[1] for r in self._rows("SELECT key FROM control WHERE key LIKE 'paused:%'")}
+
+    def take(self, rigs, worker_pid: int, worker_id: int | None = None, skip=()) -> tuple[Item, int] | None:
+        """The first pending item of ``rigs`` (None: of any rig), in queue order, marked running
+        with a new attempt and its lease, atomically: two workers never take one item
+        (PostgreSQL: ``FOR UPDATE SKIP LOCKED``; SQLite: the write lock of ``BEGIN
+        IMMEDIATE``); ``skip``: rigs not to take from (paused). None when there is none."""
+        import sqlalchemy as sa
+
+        lock = "" if self.sqlite else " FOR UPDATE SKIP LOCKED"
+        where = (" AND rig IN :rigs" if rigs is not None else "") + (" AND rig NOT IN :skip" if skip else "")
+        q = sa.text(f"SELECT * FROM items WHERE status='pending'{where} ORDER BY position, id LIMIT 1" + lock)
+        params: dict = {}
+        if rigs is not None:
+            q, params["rigs"] = q.bindparams(sa.bindparam("rigs", expanding=True)), list(rigs)
+        if skip:
+            q, params["skip"] = q.bindparams(sa.bindparam("skip", expanding=True)), list(skip)
+        with self.transaction() as c:
+            row = c.execute(q, params).first()
+            if row is None:
+                return None
+            attempt = self._start(c, row.id, worker_pid, worker_id)
+        return self._item(row), attempt            # as it was taken: its attempts before this one
+
+    # -- workers and leases
+    def register_worker(self, rigs, version: str, status_file: str | None = None) -> int:
+        """A worker's row (host, pid, rigs, version); renewed by :meth:`renew`."""
+        import socket
+
+        now = self.clock()
+        with self.transaction() as c:
+            res = c.execute(self.meta.tables["workers"].insert().values(
+                host=socket.gethostname(), pid=os.getpid(), rigs=json.dumps(sorted(rigs) if rigs else None),
+                version=version, started=now, renewed=now, status_file=status_file))
+            return int(res.inserted_primary_key[0])
+
+    def renew(self, worker_id: int, attempt_id: int | None = None) -> None:
+        """The worker is alive: its registration, and its running attempt's lease, renewed."""
+        now = self.clock()
+        with self.transaction() as c:
+            c.execute(_sql("UPDATE workers SET renewed=:t WHERE id=:w"), {"t": now, "w": worker_id})
+            if attempt_id is not None:
+                c.execute(_sql("UPDATE attempts SET lease_until=:u WHERE id=:a AND status='running'"),
+                          {"u": now + LEASE_S, "a": attempt_id})
+
+    def unregister_worker(self, worker_id: int) -> None:
+        with self.transaction() as c:
+            c.execute(_sql("UPDATE workers SET ended=:t WHERE id=:w"), {"t": self.clock(), "w": worker_id})
+
+    def workers(self) -> list[dict]:
+        """The registered workers not ended, each ``alive`` by its last renewal (within LEASE_S)."""
+        now = self.clock()
+        return [{"id": r.id, "host": r.host, "pid": r.pid, "rigs": json.loads(r.rigs), "version": r.version,
+                 "since": r.started, "renewed": r.renewed, "alive": now - r.renewed <= LEASE_S,
+                 "status_file": r.status_file}
+                for r in self._rows("SELECT * FROM workers WHERE ended IS NULL ORDER BY id")]
+
+    def expire_leases(self) -> list[dict]:
+        """Every running attempt whose lease has expired (or that has none: a queue's older
+        worker) ended ``interrupted`` with the reason and its item back at the front, in one
+        transaction per attempt; returns them (item id, attempt id, name, rig, host, n)."""
+        now = self.clock()
+        out = []
+        for a in self.running_attempts():
+            if a["lease_until"] is not None and a["lease_until"] >= now:
+                continue
+            who = f"worker {a['worker_id']} " if a["worker_id"] else "the worker "
+            why = (f"{who}(host {a['host'] or '?'}, pid {a['worker_pid']}) stopped renewing its lease "
+                   f"(last until {_iso(a['lease_until']) if a['lease_until'] else 'never'}): it was killed or its PC "
+                   "lost power or its network; re-queued at the front")
+            with self.transaction() as c:
+                done = c.execute(_sql("UPDATE attempts SET ended=:e, status='interrupted', message=:m WHERE id=:a "
+                                      "AND status='running' AND (lease_until IS NULL OR lease_until < :t)"),
+                                 {"e": now, "m": why, "a": a["id"], "t": now}).rowcount
+                if done:
+                    c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
+                              {"p": _end_position(c, True), "i": a["item_id"]})
+            if done:
+                out.append({**a, "message": why})
+        return out
 
     def set_attempt(self, attempt_id: int, **fields) -> None:
-        cols = ", ".join(f"{k}=?" for k in fields)
-        vals = [json.dumps(v) if k == "failed_jobs" else v for k, v in fields.items()]
+        vals = {k: json.dumps(v) if k == "failed_jobs" else v for k, v in fields.items()}
+        cols = ", ".join(f"{k}=:{k}" for k in vals)
         with self.transaction() as c:
-            c.execute(f"UPDATE attempts SET {cols} WHERE id=?", (*vals, attempt_id))
+            c.execute(_sql(f"UPDATE attempts SET {cols} WHERE id=:attempt_id"), {**vals, "attempt_id": attempt_id})
 
     def finish(self, item_id: int, attempt_id: int, status: str, exit_code: int | None = None,
                failed_jobs=(), message: str = "", report: str | None = None, requeue: str | None = None) -> None:
@@ -274,14 +454,15 @@ class Queue:
         if status not in ENDED:
             raise ValueError(status)
         with self.transaction() as c:
-            c.execute("UPDATE attempts SET ended=?, status=?, exit_code=?, failed_jobs=?, message=?, report=? "
-                      "WHERE id=?", (self.clock(), status, exit_code, json.dumps(list(failed_jobs)), message, report,
-                                     attempt_id))
+            c.execute(_sql("UPDATE attempts SET ended=:e, status=:s, exit_code=:x, failed_jobs=:f, message=:m, "
+                           "report=:r WHERE id=:a"),
+                      {"e": self.clock(), "s": status, "x": exit_code, "f": json.dumps(list(failed_jobs)),
+                       "m": message, "r": report, "a": attempt_id})
             if requeue:
-                c.execute("UPDATE items SET status='pending', position=? WHERE id=?",
-                          (_end_position(c, requeue == "front"), item_id))
+                c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
+                          {"p": _end_position(c, requeue == "front"), "i": item_id})
             else:
-                c.execute("UPDATE items SET status=? WHERE id=?", (status, item_id))
+                c.execute(_sql("UPDATE items SET status=:s WHERE id=:i"), {"s": status, "i": item_id})
 
     def finish_step(self, item, attempt_id: int, record: dict, message: str, report: str | None,
                     next_config: dict | None = None, next_name: str | None = None) -> int | None:
@@ -290,93 +471,105 @@ class Queue:
         moment leaves either the item running (recovered and re-run) or all three done, never a
         lost or a doubled step. Returns the child's id."""
         with self.transaction() as c:
-            c.execute("UPDATE attempts SET ended=?, status='completed', exit_code=0, failed_jobs='[]', message=?, "
-                      "report=? WHERE id=?", (self.clock(), message, report, attempt_id))
-            c.execute("UPDATE items SET status='completed' WHERE id=?", (item.id,))
+            c.execute(_sql("UPDATE attempts SET ended=:e, status='completed', exit_code=0, failed_jobs='[]', "
+                           "message=:m, report=:r WHERE id=:a"),
+                      {"e": self.clock(), "m": message, "r": report, "a": attempt_id})
+            c.execute(_sql("UPDATE items SET status='completed' WHERE id=:i"), {"i": item.id})
             child = None
             if next_config is not None:
                 child = self._insert(c, next_config, item.source, item.overrides, next_name, item.on_failure,
-                                     item.retries, None, True, parent_id=item.id)
-            c.execute("INSERT INTO adaptive_steps (item_id, attempt_id, time, record, child_id) VALUES (?, ?, ?, ?, ?)",
-                      (item.id, attempt_id, self.clock(), json.dumps(record), child))
+                                     item.retries, None, True, parent_id=item.id, asked_by=item.asked_by)
+            c.execute(self.meta.tables["adaptive_steps"].insert().values(
+                item_id=item.id, attempt_id=attempt_id, time=self.clock(), record=json.dumps(record), child_id=child))
             return child
 
     def steps(self, item_id: int | None = None) -> list[dict]:
         """The adaptive steps recorded (of one item, or all), oldest first."""
-        rows = self._db.execute("SELECT * FROM adaptive_steps" + (" WHERE item_id=?" if item_id is not None else "")
-                                + " ORDER BY id", (() if item_id is None else (item_id,))).fetchall()
-        return [{**json.loads(r["record"]), "item": r["item_id"], "attempt": r["attempt_id"], "time": _iso(r["time"]),
-                 "child": r["child_id"]} for r in rows]
+        rows = self._rows("SELECT * FROM adaptive_steps" + (" WHERE item_id=:i" if item_id is not None else "")
+                          + " ORDER BY id", **({} if item_id is None else {"i": item_id}))
+        return [{**json.loads(r.record), "item": r.item_id, "attempt": r.attempt_id, "time": _iso(r.time),
+                 "child": r.child_id} for r in rows]
 
-    def running_attempts(self) -> list[sqlite3.Row]:
-        return self._db.execute(f"SELECT a.*, i.name, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON "
-                                "i.id=a.item_id WHERE a.status='running' ORDER BY a.id").fetchall()
+    def running_attempts(self) -> list[dict]:
+        return [dict(r._mapping) for r in self._rows(
+            f"SELECT a.*, i.name, i.rig, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON "
+            "i.id=a.item_id WHERE a.status='running' ORDER BY a.id")]
 
     def history(self, item_id: int | None = None) -> list[dict]:
         """Every ended attempt (of one item, when given), oldest first (the documented
         ``history --json`` fields): ``attempt`` counts the item's attempts (1, 2, …),
         ``attempt_id`` is the attempt's row."""
-        where = "" if item_id is None else " AND a.item_id=?"
-        rows = self._db.execute("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, s.record, s.child_id, "
-                                f"{_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON i.id=a.item_id LEFT JOIN adaptive_steps s ON "
-                                "s.attempt_id=a.id WHERE a.status != 'running'" + where + " ORDER BY a.ended, a.id",
-                                () if item_id is None else (item_id,)).fetchall()
-        return [{"id": r["item_id"], "attempt": r["n"], "attempt_id": r["id"], "name": r["name"],
-                 "campaign": r["campaign"], "seconds": (r["ended"] - r["started"]) if r["ended"] and r["started"]
-                 else None,
-                 "submitted": _iso(r["submitted"]), "started": _iso(r["started"]), "ended": _iso(r["ended"]),
-                 "status": r["status"], "exit_code": r["exit_code"], "failed_jobs": json.loads(r["failed_jobs"]),
-                 "log": r["log"], "report": r["report"], "message": r["message"], "parent": r["parent_id"],
-                 "adaptive": ({**json.loads(r["record"]), "child": r["child_id"]} if r["record"] else None)}
+        where = "" if item_id is None else " AND a.item_id=:i"
+        rows = self._rows("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, i.rig, i.asked_by, s.record, "
+                          f"s.child_id, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON i.id=a.item_id "
+                          "LEFT JOIN adaptive_steps s ON s.attempt_id=a.id WHERE a.status != 'running'" + where
+                          + " ORDER BY a.ended, a.id", **({} if item_id is None else {"i": item_id}))
+        return [{"id": r.item_id, "attempt": r.n, "attempt_id": r.id, "name": r.name,
+                 "campaign": r.campaign, "seconds": (r.ended - r.started) if r.ended and r.started else None,
+                 "submitted": _iso(r.submitted), "started": _iso(r.started), "ended": _iso(r.ended),
+                 "status": r.status, "exit_code": r.exit_code, "failed_jobs": json.loads(r.failed_jobs),
+                 "log": r.log, "report": r.report, "message": r.message, "parent": r.parent_id,
+                 "rig": r.rig, "host": r.host, "asked_by": r.asked_by,
+                 "adaptive": ({**json.loads(r.record), "child": r.child_id} if r.record else None)}
                 for r in rows]
 
-    # -- control flags (pause, stop, abort) and settings
-    def set_flag(self, key: str, value: Any) -> None:
+    # -- control flags (pause, stop, abort) and settings, each with who asked and when
+    def set_flag(self, key: str, value: Any, asked_by: str | None = None) -> None:
         with self.transaction() as c:
             if value is None:
-                c.execute("DELETE FROM control WHERE key=?", (key,))
+                c.execute(_sql("DELETE FROM control WHERE key=:k"), {"k": key})
             else:
-                c.execute("INSERT INTO control (key, value) VALUES (?, ?) ON CONFLICT(key) DO UPDATE SET value="
-                          "excluded.value", (key, json.dumps(value)))
+                c.execute(_sql("INSERT INTO control (key, value, asked_by, asked_at) VALUES (:k, :v, :b, :t) "
+                               "ON CONFLICT(key) DO UPDATE SET value=excluded.value, asked_by=excluded.asked_by, "
+                               "asked_at=excluded.asked_at"),
+                          {"k": key, "v": json.dumps(value), "b": asked_by or _who(), "t": self.clock()})
 
     def flag(self, key: str, default=None):
-        row = self._db.execute("SELECT value FROM control WHERE key=?", (key,)).fetchone()
-        return json.loads(row["value"]) if row else default
+        rows = self._rows("SELECT value FROM control WHERE key=:k", k=key)
+        return json.loads(rows[0].value) if rows else default
+
+    def flag_asked(self, key: str) -> dict | None:
+        """Who set a flag and when (None: not set)."""
+        rows = self._rows("SELECT value, asked_by, asked_at FROM control WHERE key=:k", k=key)
+        return None if not rows else {"value": json.loads(rows[0].value), "asked_by": rows[0].asked_by,
+                                      "asked_at": _iso(rows[0].asked_at)}
 
     # -- schedules
     def add_schedule(self, cron: str, timezone: str, config: dict, source: str, overrides: dict, name: str,
                      catchup: str) -> int:
         with self.transaction() as c:
-            cur = c.execute("INSERT INTO schedules (cron, timezone, source, config, overrides, name, catchup, created) "
-                            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)", (cron, timezone, str(source), json.dumps(config),
-                                                               json.dumps(overrides), name, catchup, self.clock()))
-            return int(cur.lastrowid)
+            res = c.execute(self.meta.tables["schedules"].insert().values(
+                cron=cron, timezone=timezone, source=str(source), config=json.dumps(config),
+                overrides=json.dumps(overrides), name=name, catchup=catchup, created=self.clock()))
+            return int(res.inserted_primary_key[0])
 
     def schedules(self) -> list[dict]:
-        rows = self._db.execute("SELECT * FROM schedules ORDER BY id").fetchall()
-        return [{"id": r["id"], "cron": r["cron"], "timezone": r["timezone"], "source": r["source"],
-                 "config": json.loads(r["config"]), "overrides": json.loads(r["overrides"]), "name": r["name"],
-                 "catchup": r["catchup"], "enabled": bool(r["enabled"]), "created": r["created"],
-                 "last_fired": r["last_fired"]} for r in rows]
+        return [{"id": r.id, "cron": r.cron, "timezone": r.timezone, "source": r.source,
+                 "config": json.loads(r.config), "overrides": json.loads(r.overrides), "name": r.name,
+                 "catchup": r.catchup, "enabled": bool(r.enabled), "created": r.created,
+                 "last_fired": r.last_fired} for r in self._rows("SELECT * FROM schedules ORDER BY id")]
 
     def update_schedule(self, schedule_id: int, **fields) -> None:
         with self.transaction() as c:
-            if c.execute("SELECT id FROM schedules WHERE id=?", (schedule_id,)).fetchone() is None:
+            if c.execute(_sql("SELECT id FROM schedules WHERE id=:i"), {"i": schedule_id}).first() is None:
                 raise InputError(f"schedule {schedule_id}: no such schedule")
             if fields.pop("delete", False):
-                c.execute("DELETE FROM schedules WHERE id=?", (schedule_id,))
+                c.execute(_sql("DELETE FROM schedules WHERE id=:i"), {"i": schedule_id})
                 return
-            cols = ", ".join(f"{k}=?" for k in fields)
-            c.execute(f"UPDATE schedules SET {cols} WHERE id=?", (*fields.values(), schedule_id))
+            cols = ", ".join(f"{k}=:{k}" for k in fields)
+            c.execute(_sql(f"UPDATE schedules SET {cols} WHERE id=:schedule_id"), {**fields, "schedule_id": schedule_id})
 
     # -- notifications
     def record_notification(self, item_id: int | None, channel: str, ok: bool, detail: str) -> None:
         with self.transaction() as c:
-            c.execute("INSERT INTO notifications (time, item_id, channel, ok, detail) VALUES (?, ?, ?, ?, ?)",
-                      (self.clock(), item_id, channel, int(ok), detail))
+            c.execute(self.meta.tables["notifications"].insert().values(
+                time=self.clock(), item_id=item_id, channel=channel, ok=int(ok), detail=detail))
 
     def notifications(self) -> list[dict]:
-        return [dict(r) for r in self._db.execute("SELECT * FROM notifications ORDER BY id").fetchall()]
+        return [dict(r._mapping) for r in self._rows("SELECT * FROM notifications ORDER BY id")]
 
     def integrity(self) -> str:
-        return self._db.execute("PRAGMA integrity_check").fetchone()[0]
+        """SQLite's ``PRAGMA integrity_check`` (``ok``); PostgreSQL keeps its own (``ok``)."""
+        if not self.sqlite:
+            return "ok"
+        return self._rows("PRAGMA integrity_check")[0][0]

@@ -59,8 +59,13 @@ class Worker:
     def __init__(self, queue: Queue, repo: str | os.PathLike, profile: str = "workflow/profiles/default",
                  notify_settings: NotifySettings | None = None, clock=time.time, sleep=time.sleep,
                  poll_s: float = 0.2, python: str = sys.executable, stop_timeout_s: float = 30.0,
-                 live: str | None = None, rig_check: bool = True, workdir: str | os.PathLike | None = None):
+                 live: str | None = None, rig_check: bool = True, workdir: str | os.PathLike | None = None,
+                 rigs: list[str] | None = None):
         self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
+        # the rigs this worker serves, by name (None: every rig the queue names)
+        self.rigs = sorted(set(rigs)) if rigs else None
+        self.worker_id: int | None = None
+        self._renewed = -1e18
         # Snakemake's working directory: its .snakemake/ (metadata, locks) and relative results
         # paths; the checkout unless told otherwise (``lmee queue run --workdir``)
         self.workdir = Path(workdir).resolve() if workdir is not None else self.repo
@@ -68,7 +73,7 @@ class Worker:
         self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
         self.python, self.stop_timeout_s = python, stop_timeout_s
         self.dir = queue.path.with_name(queue.path.name + ".d")
-        self.status_file = self.dir / "status.json"
+        self.status_file = self.dir / ("status.json" if self.rigs is None else f"status-{'+'.join(self.rigs)}.json")
         self.live = live                       # [HOST:]PORT: each acquisition serves the live view there
         self.rig_check = rig_check             # `lmee rig check` before each item that acquires
         self._signal: int | None = None
@@ -76,8 +81,33 @@ class Worker:
 
     # -- locks and signals
     def _worker_lock(self):
-        return riglock.hold(self.queue.path.with_name(self.queue.path.name + ".worker.lock"),
-                            f"lmee queue worker of {self.queue.path}", inherit=False)
+        """One worker per queue on this PC, or with ``--rig``, one per rig of the queue."""
+        if self.rigs is None:
+            return riglock.hold(self.queue.path.with_name(self.queue.path.name + ".worker.lock"),
+                                f"lmee queue worker of {self.queue.path}", inherit=False)
+        stack = contextlib.ExitStack()
+        for rig in self.rigs:
+            stack.enter_context(riglock.hold(self.queue.path.with_name(f"{self.queue.path.name}.worker-{rig}.lock"),
+                                             f"lmee queue worker of {self.queue.path} for rig {rig}", inherit=False))
+        return stack
+
+    def _renew(self, attempt: int | None = None, force: bool = False) -> None:
+        """The worker's registration (and its running item's lease) renewed every RENEW_S."""
+        from lmee.lab.queue import RENEW_S
+
+        now = time.monotonic()
+        if self.worker_id is not None and (force or now - self._renewed >= RENEW_S):
+            self.queue.renew(self.worker_id, attempt)
+            self._renewed = now
+
+    def _flag(self, key: str):
+        """A control flag for this worker: the queue's, or one for any of its rigs (``KEY:RIG``)."""
+        return self.queue.flag(key) or any(self.queue.flag(f"{key}:{r}") for r in (self.rigs or ()))
+
+    def _clear_flag(self, key: str) -> None:
+        self.queue.set_flag(key, None)
+        for r in self.rigs or ():
+            self.queue.set_flag(f"{key}:{r}", None)
 
     def _on_signal(self, signum, frame):
         self._signal = signum
@@ -94,17 +124,25 @@ class Worker:
             wl = self._worker_lock()
             wl.__enter__()
         except riglock.RigBusy as exc:
-            raise InputError(f"a worker already runs this queue: {exc}") from None
+            what = "runs this queue" if self.rigs is None else f"serves rig {', '.join(self.rigs)} of this queue"
+            raise InputError(f"a worker already {what}: {exc}") from None
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
-            self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
+            from lmee import __version__
+
+            self.worker_id = self.queue.register_worker(self.rigs, __version__, str(self.status_file))
+            if self.rigs is None:
+                self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
             self.recover()
             return self._loop(until_empty)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
             with contextlib.suppress(Exception):
-                self.queue.set_flag("worker", None)
+                if self.rigs is None:
+                    self.queue.set_flag("worker", None)
+                if self.worker_id is not None:
+                    self.queue.unregister_worker(self.worker_id)
             wl.__exit__(None, None, None)
 
     def _loop(self, until_empty: bool) -> int:
@@ -112,20 +150,23 @@ class Worker:
             if self._signal is not None:
                 return 128 + self._signal
             self.fire_schedules()
-            if self.queue.flag("stop"):
-                self.queue.set_flag("stop", None)
+            self._renew()
+            self._interrupt_expired()
+            if self._flag("stop"):
+                self._clear_flag("stop")
                 log.info("stop requested: the worker exits")
                 return 0
-            if self.queue.flag("paused"):
+            if self._flag("paused"):
                 self.sleep(self.poll_s)
                 continue
-            item = self.queue.next_pending()
-            if item is None:
-                if until_empty:
+            taken = self.queue.take(self.rigs, os.getpid(), self.worker_id, skip=self.queue.paused_rigs())
+            if taken is None:
+                if until_empty and not self.queue.items(("pending",), self.rigs):
                     return 0
                 self.sleep(self.poll_s)
                 continue
-            status = self.run_item(item)
+            item, attempt = taken
+            status = self.run_item(item, attempt)
             if status == "failed-stop":
                 log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
                           item.id, item.name)
@@ -165,10 +206,13 @@ class Worker:
         where = [] if self.workdir == self.repo else ["--directory", str(self.workdir)]
         return [self.python, "-m", "snakemake", "--profile", self.profile, *where, "--configfile", str(cfg), *extra]
 
-    def run_item(self, item) -> str:
-        """Run one item, holding its rig's lock; returns completed, failed, failed-stop, aborted or
-        retry. Its end is one line: how it ended, the time taken, the report (or why, and the log)."""
-        outcome = self._run_item_locked(item)
+    def run_item(self, item, attempt: int | None = None) -> str:
+        """Run one item (taken: ``attempt`` is its running attempt), holding its rig's lock;
+        returns completed, failed, failed-stop, aborted or retry. Its end is one line: how it
+        ended, the time taken, the report (or why, and the log)."""
+        if attempt is None:
+            attempt = self.queue.start(item.id, os.getpid())
+        outcome = self._run_item_locked(item, attempt)
         self._say_end(item)
         return outcome
 
@@ -185,19 +229,18 @@ class Worker:
             log.warning("item %d (%s), attempt %d: %s%s: %s; log %s", item.id, item.name, a["attempt"], a["status"],
                         took, a["message"], a["log"])
 
-    def _run_item_locked(self, item) -> str:
+    def _run_item_locked(self, item, attempt: int) -> str:
         try:
             lock = riglock.rig_lock_path(riglock.rig_identity_of_campaign(item.config, self.repo))
             with riglock.hold(lock, f"lmee queue worker of {self.queue.path}, item {item.id}", inherit=False):
-                return self._run_item(item)
+                return self._run_item(item, attempt)
         except riglock.RigBusy as exc:
-            attempt = self.queue.start(item.id, os.getpid())
             self.queue.finish(item.id, attempt, "failed", None, message=f"the rig is busy: {exc}", requeue="front")
             log.error("item %d: %s; it stays at the front, the worker stops", item.id, exc)
             return "failed-stop"
 
-    def _run_item(self, item) -> str:
-        attempt = self.queue.start(item.id, os.getpid())
+    def _run_item(self, item, attempt: int) -> str:
+        self._attempt = attempt
         cfg = self._config_file(item)
         logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
         token = self._token(item.id)
@@ -350,13 +393,18 @@ class Worker:
         told = None
         while p.poll() is None:
             told = self._tell_long_suspension(item, told)
+            self._renew(getattr(self, "_attempt", None))
             aborted = None
             if self._signal is not None:
                 aborted = f"the worker got {signal.Signals(self._signal).name}"
-            elif self.queue.flag("abort"):
-                aborted = "lmee queue abort"
+            else:
+                asked = self.queue.flag_asked(f"abort:{item.id}") or (
+                    self.queue.flag_asked("abort") if self.rigs is None else None)
+                if asked:
+                    aborted = f"lmee queue abort (asked by {asked['asked_by']} at {asked['asked_at']})"
             if aborted:
                 self.queue.set_flag("abort", None)
+                self.queue.set_flag(f"abort:{item.id}", None)
                 self.stop_item(token, cfg)
                 return aborted
             self.sleep(self.poll_s)
@@ -433,20 +481,47 @@ class Worker:
         return r.returncode == 0
 
     def recover(self) -> list[int]:
-        """Items marked running whose worker is dead: stop what is left of them, record them
-        interrupted and put them back at the front. Returns their ids."""
+        """At the worker's start: items of its rigs marked running by a worker of this PC that
+        is gone (this worker holds the lock of these rigs: any other of this PC is dead) are
+        interrupted at once, without waiting for their lease; what is left of their processes
+        is stopped. Then every expired lease (:meth:`_interrupt_expired`). Returns the ids."""
+        import socket
+
         out = []
-        for a in self.queue.running_attempts():     # this worker holds the worker lock: any other is gone
-            token = self._token(a["item_id"])
-            cfg = self.dir / "items" / f"{a['item_id']}.yaml"
-            self.stop_item(token, cfg if cfg.exists() else None)
+        here = socket.gethostname()
+        for a in self.queue.running_attempts():
+            mine = self.rigs is None or a["rig"] in self.rigs
+            if not mine or a["host"] not in (None, here) or a["worker_pid"] == os.getpid():
+                continue                       # (another PC's: its lease decides)
+            if a["worker_id"] is not None and pid_alive(a["worker_pid"]):
+                continue                       # a live worker of this PC for another rig set
+            self._stop_left_over(a)
             self.queue.finish(a["item_id"], a["id"], "interrupted",
                               message=f"the worker (pid {a['worker_pid']}) died while it ran; re-queued at the front",
                               requeue="front")
-            took = self.clock() - a["started"] if a["started"] else None
-            log.warning("item %d (%s), attempt %d: interrupted%s (its worker died); re-queued at the front",
-                        a["item_id"], a["name"], int(a["n"]),
-                        f" after {took:.1f} s" if took is not None else "")
+            self._say_interrupted(a, "its worker died")
+            out.append(a["item_id"])
+        return out + self._interrupt_expired()
+
+    def _stop_left_over(self, a: dict) -> None:
+        cfg = self.dir / "items" / f"{a['item_id']}.yaml"
+        self.stop_item(self._token(a["item_id"]), cfg if cfg.exists() else None)
+
+    def _say_interrupted(self, a: dict, why: str) -> None:
+        took = self.clock() - a["started"] if a["started"] else None
+        log.warning("item %d (%s), attempt %d: interrupted%s (%s); re-queued at the front", a["item_id"], a["name"],
+                    int(a["n"]), f" after {took:.1f} s" if took is not None else "", why)
+
+    def _interrupt_expired(self) -> list[int]:
+        """Attempts whose lease expired, whoever ran them (the queue's rows, not another
+        host's pids): interrupted and back at the front; those of this PC's processes stopped."""
+        import socket
+
+        out = []
+        for a in self.queue.expire_leases():
+            if a["host"] == socket.gethostname():
+                self._stop_left_over(a)
+            self._say_interrupted(a, "its worker stopped renewing its lease")
             out.append(a["item_id"])
         return out
 
@@ -488,21 +563,55 @@ class Worker:
         return status_of(self.queue, self.status_file)
 
 
+def _alive(w: dict) -> bool:
+    """A registered worker is alive by its last renewal; one of this PC also by its pid."""
+    import socket
+
+    return w["alive"] and (w["host"] != socket.gethostname() or pid_alive(w["pid"]))
+
+
+def _run_status(path) -> dict | None:
+    """What a worker's acquisition says (its status file, on this PC), while its process lives."""
+    try:
+        run = json.loads(Path(path).read_text())
+    except (OSError, TypeError, ValueError):
+        return None
+    return run if run.get("pid") and pid_alive(run["pid"]) else None
+
+
 def status_of(queue: Queue, status_file: Path | None = None) -> dict:
+    """The queue for people (``lmee queue status``): per rig its workers (host, pid, version,
+    alive by their last renewal), its current item and run (operation, step/total) and its
+    pending items; and, as before rigs, ``worker``/``current``/``pending`` of the whole queue."""
     status_file = status_file or queue.path.with_name(queue.path.name + ".d") / "status.json"
-    worker = queue.flag("worker")
-    if worker and not pid_alive(worker.get("pid")):
-        worker = None
+    workers = [w for w in queue.workers() if _alive(w)]
     running = queue.running_attempts()
+    pending = queue.items(("pending",))
+    names = sorted({a["rig"] for a in running} | {i.rig for i in pending}
+                   | {r for w in workers for r in (w["rigs"] or ())} - {None})
+    by_rig = []
+    for rig in names:
+        serving = [w for w in workers if w["rigs"] is None or rig in w["rigs"]]
+        cur = next((a for a in reversed(running) if a["rig"] == rig), None)
+        current = None
+        if cur is not None:
+            current = {"item": cur["item_id"], "name": cur["name"], "attempt": cur["id"], "since": cur["started"],
+                       "host": cur["host"]}
+            w = next((w for w in serving if w["id"] == cur["worker_id"]), None)
+            run = _run_status(w["status_file"]) if w else None
+            if run:
+                current["run"] = run
+        by_rig.append({"rig": rig, "workers": [{k: w[k] for k in ("id", "host", "pid", "version", "since", "renewed")}
+                                               for w in serving],
+                       "current": current, "pending": [i.id for i in pending if i.rig == rig],
+                       "paused": bool(queue.flag("paused") or queue.flag(f"paused:{rig}"))})
+    legacy = next((w for w in workers if w["rigs"] is None), None)
     current = None
     if running:
         a = running[-1]
-        current = {"item": a["item_id"], "name": a["name"], "attempt": a["id"], "since": a["started"]}
-        try:
-            run = json.loads(status_file.read_text())
-            if run.get("pid") and pid_alive(run["pid"]):
-                current["run"] = run
-        except (OSError, ValueError):
-            pass
-    return {"worker": worker, "paused": bool(queue.flag("paused")), "current": current,
-            "pending": len(queue.items(("pending",)))}
+        current = {"item": a["item_id"], "name": a["name"], "attempt": a["id"], "since": a["started"], "rig": a["rig"]}
+        run = _run_status(status_file)
+        if run:
+            current["run"] = run
+    return {"worker": ({"pid": legacy["pid"], "since": legacy["since"], "host": legacy["host"]} if legacy else None),
+            "paused": bool(queue.flag("paused")), "current": current, "pending": len(pending), "rigs": by_rig}
