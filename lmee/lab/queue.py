@@ -41,7 +41,9 @@ QUEUE_ENV = "LMEE_QUEUE"
 #: attempt whose lease is older than LEASE_S (its worker killed, its PC off or cut off) ends
 #: interrupted. 30 s: six renewals missed, far beyond a loaded PC's pauses (the worker's loop
 #: polls every 0.2 s), and short against a run (minutes)
-RENEW_S, LEASE_S = 5.0, 30.0
+#: ``$LMEE_QUEUE_LEASE_S`` sets another lease (the renewal a sixth of it): the tests' 3 s
+LEASE_S = float(os.environ.get("LMEE_QUEUE_LEASE_S") or 30.0)
+RENEW_S = LEASE_S / 6
 DEFAULT_QUEUE = "results/queue.sqlite"
 
 

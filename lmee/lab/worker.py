@@ -65,7 +65,7 @@ class Worker:
         # the rigs this worker serves, by name (None: every rig the queue names)
         self.rigs = sorted(set(rigs)) if rigs else None
         self.worker_id: int | None = None
-        self._renewed = -1e18
+        self._attempt: int | None = None         # the running item's attempt (its lease renewed)
         # Snakemake's working directory: its .snakemake/ (metadata, locks) and relative results
         # paths; the checkout unless told otherwise (``lmee queue run --workdir``)
         self.workdir = Path(workdir).resolve() if workdir is not None else self.repo
@@ -91,14 +91,25 @@ class Worker:
                                              f"lmee queue worker of {self.queue.path} for rig {rig}", inherit=False))
         return stack
 
-    def _renew(self, attempt: int | None = None, force: bool = False) -> None:
-        """The worker's registration (and its running item's lease) renewed every RENEW_S."""
+    def _renewing(self):
+        """A thread renewing the worker's registration and its running item's lease every
+        RENEW_S, whatever the worker's own thread waits on (a rig check, a report)."""
+        import threading
+
         from lmee.lab.queue import RENEW_S
 
-        now = time.monotonic()
-        if self.worker_id is not None and (force or now - self._renewed >= RENEW_S):
-            self.queue.renew(self.worker_id, attempt)
-            self._renewed = now
+        stop = threading.Event()
+
+        def renew():
+            while not stop.wait(RENEW_S):
+                try:
+                    self.queue.renew(self.worker_id, self._attempt)
+                except Exception as exc:        # noqa: BLE001 - the database away: said, tried again
+                    log.warning("could not renew the worker's lease: %s", exc)
+
+        t = threading.Thread(target=renew, name="lmee-worker-lease", daemon=True)
+        t.start()
+        return stop
 
     def _flag(self, key: str):
         """A control flag for this worker: the queue's, or one for any of its rigs (``KEY:RIG``)."""
@@ -131,11 +142,14 @@ class Worker:
             from lmee import __version__
 
             self.worker_id = self.queue.register_worker(self.rigs, __version__, str(self.status_file))
+            renewing = self._renewing()
             if self.rigs is None:
                 self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
             self.recover()
             return self._loop(until_empty)
         finally:
+            if self.worker_id is not None:
+                renewing.set()
             for s, h in old.items():
                 signal.signal(s, h)
             with contextlib.suppress(Exception):
@@ -150,7 +164,6 @@ class Worker:
             if self._signal is not None:
                 return 128 + self._signal
             self.fire_schedules()
-            self._renew()
             self._interrupt_expired()
             if self._flag("stop"):
                 self._clear_flag("stop")
@@ -166,7 +179,11 @@ class Worker:
                 self.sleep(self.poll_s)
                 continue
             item, attempt = taken
-            status = self.run_item(item, attempt)
+            self._attempt = attempt
+            try:
+                status = self.run_item(item, attempt)
+            finally:
+                self._attempt = None
             if status == "failed-stop":
                 log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
                           item.id, item.name)
@@ -240,7 +257,6 @@ class Worker:
             return "failed-stop"
 
     def _run_item(self, item, attempt: int) -> str:
-        self._attempt = attempt
         cfg = self._config_file(item)
         logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
         token = self._token(item.id)
@@ -393,7 +409,6 @@ class Worker:
         told = None
         while p.poll() is None:
             told = self._tell_long_suspension(item, told)
-            self._renew(getattr(self, "_attempt", None))
             aborted = None
             if self._signal is not None:
                 aborted = f"the worker got {signal.Signals(self._signal).name}"

@@ -1,0 +1,177 @@
+"""The lab's queue (issue 39): one queue for every rig of a lab, on SQLite and on a real
+PostgreSQL; taking an item is atomic per rig, leases (not pids) decide that a worker is gone,
+control requests say who asked, and a queue written by the lmee before rigs opens with every
+row kept."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from lmee.lab.queue import LEASE_S, Queue, item_rig
+
+DATA = Path(__file__).resolve().parent / "data"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])
+def db(request, tmp_path_factory):
+    """A queue URL: an SQLite file, and a real PostgreSQL this test starts on 127.0.0.1 (skipped
+    where PostgreSQL is not installed; on CI, LMEE_REQUIRE_POSTGRES, a failure; in make test,
+    not test-fast)."""
+    d = tmp_path_factory.mktemp(request.param)
+    if request.param == "sqlite":
+        yield str(d / "q.sqlite")
+        return
+    from runs import PostgresServer, postgres_bin
+
+    if postgres_bin() is None:
+        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
+            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
+        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
+    server = PostgresServer()
+    try:
+        yield server.url.replace("postgresql+psycopg://", "postgresql://")      # as a lab writes it
+    finally:
+        server.stop()
+
+
+def _campaign(name: str, rig: str) -> dict:
+    return {"campaign": name, "rig": rig, "grasp_angles_deg": [2.4], "repetitions": 1, "analysis": False}
+
+
+def _adder(url, rig, names, ready):
+    ready.wait(30)
+    with Queue(url, repo=REPO) as q:
+        for n in names:
+            q.add(_campaign(n, rig), f"/lab/{n}.yaml")
+
+
+def _taker(url, rig, expect, out, ready):
+    """A worker's part of it: take this rig's items until it has ``expect``, finishing each."""
+    import time
+
+    ready.wait(30)
+    got = []
+    deadline = time.monotonic() + 60
+    with Queue(url, repo=REPO) as q:
+        while len(got) < expect and time.monotonic() < deadline:
+            taken = q.take([rig], os.getpid())
+            if taken is None:
+                time.sleep(0.01)
+                continue
+            item, attempt = taken
+            got.append((item.id, item.rig, item.name))
+            q.finish(item.id, attempt, "completed", 0)
+    out.put((rig, got))
+
+
+def test_items_added_and_taken_from_many_processes_run_once_each_on_their_own_rig(db):
+    """Nine items over three rigs added from four processes while three takers (one per rig)
+    take them: every item taken exactly once, by its rig's taker, in queue order per rig; one
+    attempt each."""
+    ctx = mp.get_context("spawn")
+    rigs = ["sim", "sim-lab", "sim"]
+    names = {r: [] for r in ("sim", "sim-lab")}
+    adders = []
+    for k in range(4):                       # 4 adding processes: 9 items over two rig names
+        mine = [f"c{k}-{j}" for j in range(3 if k < 1 else 2)]
+        rig = rigs[k % 3]
+        names[rig] += mine
+        adders.append((rig, mine))
+    ready, out = ctx.Event(), ctx.Queue()
+    with Queue(db, repo=REPO):
+        pass                                 # the tables, before the processes race for them
+    procs = [ctx.Process(target=_adder, args=(db, r, n, ready)) for r, n in adders]
+    procs += [ctx.Process(target=_taker, args=(db, r, len(names[r]), out, ready)) for r in names]
+    for p in procs:
+        p.start()
+    ready.set()
+    results = dict(out.get(timeout=90) for _ in names)
+    for p in procs:
+        p.join(30)
+        assert p.exitcode == 0
+    taken = [t for r in results for t in results[r]]
+    assert len(taken) == 9 and len({t[0] for t in taken}) == 9                 # each once
+    for rig, got in results.items():
+        assert {t[1] for t in got} == {rig} and sorted(t[2] for t in got) == sorted(names[rig])
+        assert [t[0] for t in got] == sorted(t[0] for t in got)                # queue order per rig
+    with Queue(db, repo=REPO) as q:
+        h = q.history()
+        assert len(h) == 9 and all(a["attempt"] == 1 and a["status"] == "completed" for a in h)
+        assert q.items(("pending", "running")) == [] and q.integrity() == "ok"
+
+
+def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
+    now = [1000.0]
+    with Queue(db, clock=lambda: now[0], repo=REPO) as q:
+        for it in q.items(("pending", "running")):
+            q.remove(it.id) if it.status == "pending" else None
+        a = q.add(_campaign("lease-a", "sim"), "/lab/a.yaml")
+        b = q.add(_campaign("lease-b", "sim-lab"), "/lab/b.yaml")
+        wa = q.register_worker(["sim"], "test")
+        wb = q.register_worker(["sim-lab"], "test")
+        (ia, ta), (ib, tb) = q.take(["sim"], 11, wa), q.take(["sim-lab"], 12, wb)
+        assert (ia.id, ib.id) == (a, b)
+        now[0] += LEASE_S - 1
+        q.renew(wb, tb)                          # b's worker renews; a's does not
+        assert q.expire_leases() == []           # (not yet)
+        now[0] += 2
+        gone = q.expire_leases()
+        assert [g["item_id"] for g in gone] == [a]
+        h = {x["id"]: x for x in q.history()}
+        assert h[a]["status"] == "interrupted" and "stopped renewing its lease" in h[a]["message"]
+        assert q.get(a).status == "pending" and q.get(b).status == "running"
+        assert q.take(["sim"], 13)[0].id == a                                    # back at the front
+        alive = {w["id"]: w["alive"] for w in q.workers()}
+        assert alive[wb] and not alive[wa]
+
+
+def test_control_requests_say_who_asked(db):
+    with Queue(db, repo=REPO) as q:
+        q.set_flag("paused:sim", True, asked_by="alice")
+        asked = q.flag_asked("paused:sim")
+        assert asked["value"] is True and asked["asked_by"] == "alice" and asked["asked_at"]
+        assert q.paused_rigs() == {"sim"}
+        i = q.add(_campaign("who", "sim-lab"), "/lab/who.yaml", asked_by="bob")
+        assert q.get(i).asked_by == "bob" and q.get(i).rig == "sim-lab"
+        q.set_flag("paused:sim", None)
+
+
+def test_a_queue_of_the_lmee_before_rigs_opens_with_every_row_kept(tmp_path):
+    """tests/data/queue-before-rigs.sqlite was written by the queue before this issue: three
+    items (one retried, one adaptive with its step and child, one left running), a schedule,
+    a notification, a pause. Opened now: every row kept, each item's rig read from its campaign."""
+    import sqlite3
+
+    path = tmp_path / "q.sqlite"
+    shutil.copy(DATA / "queue-before-rigs.sqlite", path)
+    before = {t: sqlite3.connect(path).execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
+              for t in ("items", "attempts", "adaptive_steps", "schedules", "notifications", "control")}
+    with Queue(path, repo=REPO) as q:
+        assert {i.id: i.rig for i in q.items(("pending", "running", "completed", "failed"))} == \
+            {1: "sim", 2: "sim-lab", 3: "sim", 4: "sim-lab"}
+        assert [(x["id"], x["status"]) for x in q.history()] == [(1, "failed"), (1, "completed"), (2, "completed")]
+        assert q.history()[1]["report"] == "/lab/results/old-a/report.html"
+        assert q.steps()[0]["child"] == 4 and q.get(4).parent_id == 2
+        assert q.schedules()[0]["cron"] == "0 2 * * *" and q.notifications()[0]["detail"] == "sent to lab@example.org"
+        assert q.flag("paused") is True and q.running_attempts()[0]["item_id"] == 3
+        assert q.integrity() == "ok"
+    after = {t: sqlite3.connect(path).execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in before}
+    assert after == before
+
+
+def test_an_item_s_rig_is_its_rig_config_s_name(tmp_path):
+    lab2 = tmp_path / "lab-2.yaml"
+    lab2.write_text((REPO / "config" / "rigs" / "sim.yaml").read_text())
+    named = tmp_path / "bench.yaml"
+    named.write_text("name: bench-3\n" + (REPO / "config" / "rigs" / "sim.yaml").read_text())
+    assert item_rig({"rig": "sim"}, REPO) == "sim" and item_rig({"rig": "sim-lab"}, REPO) == "sim-lab"
+    assert item_rig({"rig": "lab", "rig_config": str(lab2)}, REPO) == "lab-2"
+    assert item_rig({"rig": "lab", "rig_config": str(named)}, REPO) == "bench-3"
+    assert item_rig({"archive": {"runs": ["x.mcap"]}}, REPO) == "-"

@@ -1,0 +1,164 @@
+"""Several rigs, one lab queue (issue 39), with real workers in their own processes: three
+workers serving three simulated rigs (two `sim` rigs on their own CAN buses, one `sim-lab`
+behind its emulated slcan adapter), items added from four processes at once, a worker killed
+with -9 mid-item (its lease expires, the other rigs go on, its restart recovers), an abort of
+one rig's item from another process, and a second worker for a rig refused. The leases are
+3 s here ($LMEE_QUEUE_LEASE_S; 30 s by default)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lmee.lab.queue import Queue
+
+REPO = Path(__file__).resolve().parents[1]
+LEASE = "3"
+
+
+def _env(d: Path) -> dict:
+    return {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d), "LMEE_QUEUE_LEASE_S": LEASE}
+
+
+def _lmee(d: Path, *args, check=True):
+    p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=120,
+                       env=_env(d), stdin=subprocess.DEVNULL)
+    assert not check or p.returncode == 0, (args, p.stdout, p.stderr)
+    return p
+
+
+def _worker(d: Path, rig: str, *extra) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--rig", rig, "--no-rig-check",
+                             "--workdir", str(d / f"wd-{rig}"), *extra], env=_env(d), stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _rig_file(d: Path, name: str, channel: str) -> Path:
+    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", f"channel: {channel}")
+    p = d / f"{name}.yaml"
+    p.write_text(text)
+    return p
+
+
+def _campaign(d: Path, name: str, rig_file: Path | None, speed: float = 200) -> Path:
+    cfg = {"campaign": name, "results": str(d / "results"), "analysis": False, "grasp_angles_deg": [2.4],
+           "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 2,
+           "rig_set": {"sim.speed": speed, "sim.seed": 3}}
+    if rig_file is None:
+        cfg["rig"] = "sim-lab"
+    else:
+        cfg.update(rig="lab", rig_config=str(rig_file))
+    p = d / f"{name}.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+_DIR: list = []
+
+
+def _state() -> str:
+    if not _DIR:
+        return "?"
+    with Queue(_DIR[0] / "q.sqlite", repo=REPO) as q:
+        return json.dumps({"items": [(i.id, i.name, i.rig, i.status) for i in q.items(("pending", "running"))],
+                           "history": [(x["name"], x["status"], x["message"][:200]) for x in q.history()],
+                           "workers": q.workers()}, default=str)
+
+
+def _wait(cond, timeout, what):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}; the queue: {_state()}")
+
+
+@pytest.mark.slow
+def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
+    d = tmp_path
+    _DIR[:] = [d]
+    rigs = {"sim-a": _rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": _rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
+            "sim-lab": None}
+    # sim-b's first item is slow (time to kill its worker mid-item); sim-a's second, to abort it
+    plan = {"sim-a": [("a1", 200), ("a2", 2), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
+            "sim-lab": [("l1", 200), ("l2", 200), ("l3", 200)]}
+    files = {n: _campaign(d, n, rigs[r], speed) for r, items in plan.items() for n, speed in items}
+    # the slow items first (each the first of its rig), then the workers, then seven more added
+    # from four processes at once while the workers take them
+    first = {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in ("a2", "b1")}
+    workers = {r: _worker(d, r) for r in plan}
+    try:
+        batches = [["a1", "l1"], ["b2", "l2"], ["a3", "b3"], ["l3"]]
+        with ThreadPoolExecutor(4) as ex:
+            added = list(ex.map(lambda names: {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in names},
+                                batches))
+        ids = {**first, **{k: v for b in added for k, v in b.items()}}
+        with Queue(d / "q.sqlite", repo=REPO) as q:
+            assert {q.get(i).rig for n, i in ids.items() if n[0] == "l"} == {"sim-lab"}
+            assert {n: q.get(i).rig for n, i in ids.items() if n[0] != "l"} == \
+                {n: r for r, its in plan.items() for n, _ in its if r != "sim-lab"}
+        # kill -9 of sim-b's worker while its first (slow) item records
+        runs = d / "results" / "b1" / "runs"
+        _wait(lambda: list(runs.glob("*.part.mcap")), 90, "b1's run in progress")
+        workers["sim-b"].kill()
+        workers["sim-b"].wait(10)
+        killed_at = time.monotonic()
+        # the abort of sim-a's slow item, from another process, by its id
+        _wait(lambda: list((d / "results" / "a2" / "runs").glob("*.part.mcap")), 120, "a2's run in progress")
+        _lmee(d, "queue", "abort", str(ids["a2"]))
+        # status for people, per rig: sim-a's and sim-lab's workers alive; sim-b's gone, its item still running
+        st = {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
+        assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
+        assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
+        assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"]["item"] == ids["b1"]
+
+        def ended(name):
+            return [x for x in json.loads(_lmee(d, "queue", "history", "--json").stdout) if x["id"] == ids[name]]
+
+        b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
+        assert time.monotonic() - killed_at < 3 * float(LEASE) + 5
+        assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
+        a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
+        assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
+        # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
+        workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
+        # a second worker for a rig (once the first serves it): refused in one line
+        with Queue(d / "q.sqlite", repo=REPO) as q:
+            _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in q.workers() if w["alive"] and w["id"] > 3}, 60,
+                  "sim-b's worker registered again")
+        second = _worker(d, "sim-b")
+        out, _ = second.communicate(timeout=60)
+        assert second.returncode == 2 and "a worker already serves rig sim-b" in out and out.count("\n") == 1, out
+        for r in ("sim-a", "sim-lab"):
+            _wait(lambda r=r: not [i for i in Queue(d / "q.sqlite", repo=REPO).items(("pending", "running"), [r])],
+                  180, f"{r}'s items")
+        out, _ = workers["sim-b"].communicate(timeout=180)
+        assert workers["sim-b"].returncode == 0, out
+    finally:
+        for w in workers.values():
+            if w.poll() is None:
+                w.send_signal(signal.SIGTERM)
+                w.wait(30)
+    h = json.loads(_lmee(d, "queue", "history", "--json").stdout)
+    done = sorted(x["name"] for x in h if x["status"] == "completed")
+    assert done == sorted(["a1", "a3", "b1", "b2", "b3", "l1", "l2", "l3"]), h
+    assert all(x["rig"] == {"a": "sim-a", "b": "sim-b", "l": "sim-lab"}[x["name"][0]] for x in h)
+    assert len([x for x in h if x["name"] == "b1"]) == 2 and len(h) == 10                 # no attempt doubled
+    # nothing of the killed item lost: when the worker died its workflow got SIGTERM (the
+    # parent-death signal) and either let the acquisition finish (then the restarted worker
+    # has nothing to record) or stopped it (the run kept as failed, or its part file set aside
+    # as crashed) and the run was recorded anew
+    runs = sorted(p.name for p in (d / "results" / "b1" / "runs").glob("g2.4deg_r1*.mcap"))
+    assert "g2.4deg_r1.mcap" in runs and all(r == "g2.4deg_r1.mcap" or ".failed." in r or ".crashed" in r
+                                             for r in runs), runs
