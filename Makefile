@@ -47,6 +47,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/can.py
 	$(BIN)/python benchmarks/rig.py
 	$(BIN)/python benchmarks/lab_queue.py
+	$(BIN)/python benchmarks/lab_take.py
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/catalog.py
 	$(BIN)/python benchmarks/adaptive.py

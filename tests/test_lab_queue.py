@@ -175,3 +175,24 @@ def test_an_item_s_rig_is_its_rig_config_s_name(tmp_path):
     assert item_rig({"rig": "lab", "rig_config": str(lab2)}, REPO) == "lab-2"
     assert item_rig({"rig": "lab", "rig_config": str(named)}, REPO) == "bench-3"
     assert item_rig({"archive": {"runs": ["x.mcap"]}}, REPO) == "-"
+
+
+def test_two_schedulers_queue_each_firing_once(db):
+    """Two workers' schedulers (two PCs) on one queue: each occurrence is queued once, by
+    whichever fires first (the firing's key: schedule and fire time)."""
+    import datetime as dt
+
+    from lmee.lab.worker import Worker
+
+    now = [dt.datetime(2026, 1, 5, 23, 0, tzinfo=dt.timezone.utc).timestamp()]
+    with Queue(db, clock=lambda: now[0], repo=REPO) as q1, Queue(db, clock=lambda: now[0], repo=REPO) as q2:
+        sid = q1.add_schedule("30 1 * * *", "UTC", _campaign("nightly", "sim"), "n.yaml", {}, "n-{date:%Y%m%d}", "one")
+        w1, w2 = Worker(q1, REPO, clock=lambda: now[0]), Worker(q2, REPO, clock=lambda: now[0])
+        now[0] += 3 * 3600
+        s = next(x for x in q1.schedules() if x["id"] == sid)
+        assert q1.fire(s, now[0] - 1800, "n-20260106", now[0]) is not None            # the first scheduler
+        assert w2.fire_schedules() == [] and w1.fire_schedules() == []              # the same firing: none
+        now[0] += 86400
+        got = w2.fire_schedules() + w1.fire_schedules()
+        assert len(got) == 1 and q1.get(got[0]).name == "n-20260107" and q1.get(got[0]).asked_by == f"schedule {sid}"
+        assert [i.name for i in q1.items(("pending",)) if i.schedule_id == sid] == ["n-20260106", "n-20260107"]

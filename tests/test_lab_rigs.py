@@ -116,6 +116,10 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
         killed_at = time.monotonic()
         # the abort of sim-a's slow item, from another process, by its id
         _wait(lambda: list((d / "results" / "a2" / "runs").glob("*.part.mcap")), 120, "a2's run in progress")
+        with Queue(d / "q.sqlite", repo=REPO) as q:
+            st = {r["rig"]: r for r in __import__("lmee.lab.worker", fromlist=["status_of"]).status_of(q)["rigs"]}
+        run = st["sim-a"]["current"]["run"]                  # what sim-a's acquisition says, per rig
+        assert st["sim-a"]["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st["sim-a"]
         _lmee(d, "queue", "abort", str(ids["a2"]))
         # status for people, per rig: sim-a's and sim-lab's workers alive; sim-b's gone, its item still running
         st = {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
@@ -150,7 +154,23 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
             if w.poll() is None:
                 w.send_signal(signal.SIGTERM)
                 w.wait(30)
+    # the aborted acquisition: the hand stopped and disabled (the last controlword to each drive,
+    # RPDO1 0x200 + node, is 0: disable voltage), the partial run kept as failed, no stale
+    # workflow lock (a3 ran after it in the same working directory)
+    from lmee.runfile import RunReader
+
+    failed = RunReader(d / "results" / "a2" / "runs" / "g2.4deg_r1.failed.mcap")
+    events = [m.data for m in failed.messages(["/rig/event"])]
+    assert events[-1]["kind"] == "run_failed" and "SIGTERM" in events[-1]["message"]
+    last_cw = {}
+    for m in failed.messages(["/can/frames"]):
+        if m.data["direction"] == "tx" and m.data["arbitration_id"] in (0x201, 0x202):
+            last_cw[m.data["arbitration_id"]] = int(m.data["data"][:4][2:4] + m.data["data"][:2], 16)
+    assert last_cw == {0x201: 0x00, 0x202: 0x00}, last_cw
+    assert not list((d / "wd-sim-a" / ".snakemake" / "locks").glob("*"))
     h = json.loads(_lmee(d, "queue", "history", "--json").stdout)
+    report = Path(next(x["report"] for x in h if x["name"] == "b2")).read_text()
+    assert report.lstrip().lower().startswith("<!doctype html") and "b2" in report and "Recorded only" in report
     done = sorted(x["name"] for x in h if x["status"] == "completed")
     assert done == sorted(["a1", "a3", "b1", "b2", "b3", "l1", "l2", "l3"]), h
     assert all(x["rig"] == {"a": "sim-a", "b": "sim-b", "l": "sim-lab"}[x["name"][0]] for x in h)

@@ -165,6 +165,11 @@ def _cmd_flag(key, value):
             if item is not None and q.get(item).status != "running":
                 raise InputError(f"queue item {item} is {q.get(item).status}, not running: nothing to abort "
                                  "(lmee queue remove takes a pending one out)")
+            if key == "abort" and item is None:
+                # every running item, on whatever PC (none running: the next one, as before)
+                keys = [f"abort:{a['item_id']}" for a in q.running_attempts()] or keys
+            if key == "paused" and value is None and not getattr(args, "rig", None):
+                keys += [f"paused:{r}" for r in q.paused_rigs()]          # resume: every rig
             for k in keys:
                 q.set_flag(k, value)
             alive = [w for w in q.workers() if w["alive"]]
@@ -346,8 +351,8 @@ def _add_queue_parser(sub):
                                                                 "aborted")):
         p = qs.add_parser(name, help=helptext)
         if name == "abort":
-            p.add_argument("item", type=int, nargs="?", metavar="ITEM", help="the running item to abort (default: "
-                           "the item the worker of this PC runs)")
+            p.add_argument("item", type=int, nargs="?", metavar="ITEM", help="the running item to abort, on whatever "
+                           "PC runs it (default: every running item)")
         else:
             p.add_argument("--rig", action="append", metavar="NAME", help="only this rig's worker (repeatable; "
                            "default: every rig)")

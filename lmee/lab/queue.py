@@ -85,6 +85,9 @@ def _tables(sa):
              sa.Column("overrides", T, nullable=False), sa.Column("name", T, nullable=False),
              sa.Column("catchup", T, nullable=False), sa.Column("enabled", I, nullable=False, server_default="1"),
              sa.Column("created", F, nullable=False), sa.Column("last_fired", F), **auto)
+    # one row per schedule and fire time: two workers' schedulers never queue one firing twice
+    sa.Table("firings", meta, sa.Column("schedule_id", I, primary_key=True), sa.Column("fire_time", F, primary_key=True),
+             sa.Column("item_id", I), sa.Column("time", F, nullable=False))
     sa.Table("notifications", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("time", F, nullable=False), sa.Column("item_id", I), sa.Column("channel", T, nullable=False),
              sa.Column("ok", I, nullable=False), sa.Column("detail", T, nullable=False), **auto)
@@ -544,6 +547,27 @@ class Queue:
                 cron=cron, timezone=timezone, source=str(source), config=json.dumps(config),
                 overrides=json.dumps(overrides), name=name, catchup=catchup, created=self.clock()))
             return int(res.inserted_primary_key[0])
+
+    def fire(self, schedule: dict, fire_time: float, name: str, now: float) -> int | None:
+        """Queue one firing of ``schedule`` (its campaign named ``name``) and move its
+        ``last_fired`` to ``now``, in one transaction keyed by (schedule, fire time): a firing
+        another scheduler (another worker, another PC) has queued already gives None."""
+        import sqlalchemy as sa
+
+        try:
+            with self.transaction() as c:
+                c.execute(self.meta.tables["firings"].insert().values(schedule_id=schedule["id"], fire_time=fire_time,
+                                                                      time=now))
+                cfg = {**schedule["config"], "campaign": name}
+                iid = self._insert(c, cfg, schedule["source"], schedule["overrides"], name, "stop", 0, schedule["id"],
+                                   False, asked_by=f"schedule {schedule['id']}")
+                c.execute(_sql("UPDATE firings SET item_id=:i WHERE schedule_id=:s AND fire_time=:t"),
+                          {"i": iid, "s": schedule["id"], "t": fire_time})
+                c.execute(_sql("UPDATE schedules SET last_fired=:n WHERE id=:s AND (last_fired IS NULL OR "
+                               "last_fired < :n)"), {"n": now, "s": schedule["id"]})
+                return iid
+        except sa.exc.IntegrityError:
+            return None
 
     def schedules(self) -> list[dict]:
         return [{"id": r.id, "cron": r.cron, "timezone": r.timezone, "source": r.source,

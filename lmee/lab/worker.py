@@ -202,11 +202,12 @@ class Worker:
             since = s["last_fired"] if s["last_fired"] is not None else s["created"]
             for t in due(s["cron"], s["timezone"], since, now, s["catchup"]):
                 name = item_name(s["name"], t, s["timezone"])
-                cfg = {**s["config"], "campaign": name}
-                added.append(self.queue.add(cfg, s["source"], s["overrides"], name=name, schedule_id=s["id"]))
-                log.info("schedule %d: queued %s (item %d)", s["id"], name, added[-1])
+                iid = self.queue.fire(s, t, name, now)      # None: another scheduler queued this firing
+                if iid is not None:
+                    added.append(iid)
+                    log.info("schedule %d: queued %s (item %d)", s["id"], name, iid)
             if now > since:
-                self.queue.update_schedule(s["id"], last_fired=now)
+                self.queue.update_schedule(s["id"], last_fired=max(now, s["last_fired"] or now))
         return added
 
     # -- one item
