@@ -220,3 +220,23 @@ class PostgresServer:
             self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir), "-m", "fast", "-w", "-t", "30", "stop")
         finally:
             shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def postgres_server():
+    """A generator for a fixture: a PostgreSQL server of the test's own (:class:`PostgresServer`),
+    yielding its URL and stopped after; skipped where PostgreSQL is not installed, a failure
+    instead on CI (``LMEE_REQUIRE_POSTGRES``)."""
+    import os
+
+    import pytest
+
+    if postgres_bin() is None:
+        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
+            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
+        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
+    server = PostgresServer()
+    try:
+        yield server.url
+    finally:
+        server.stop()
+

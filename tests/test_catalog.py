@@ -25,17 +25,9 @@ def catalog_url(request, tmp_path_factory):
     if request.param == "sqlite":
         yield f"sqlite:///{d / 'cat.sqlite'}"
         return
-    from runs import PostgresServer, postgres_bin
+    from runs import postgres_server
 
-    if postgres_bin() is None:
-        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
-            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
-        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
-    server = PostgresServer()
-    try:
-        yield server.url
-    finally:
-        server.stop()
+    yield from postgres_server()
 
 
 @pytest.fixture(scope="module")

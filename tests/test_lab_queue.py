@@ -5,7 +5,6 @@ row kept."""
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import shutil
@@ -28,17 +27,10 @@ def db(request, tmp_path_factory):
     if request.param == "sqlite":
         yield str(d / "q.sqlite")
         return
-    from runs import PostgresServer, postgres_bin
+    from runs import postgres_server
 
-    if postgres_bin() is None:
-        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
-            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
-        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
-    server = PostgresServer()
-    try:
-        yield server.url.replace("postgresql+psycopg://", "postgresql://")      # as a lab writes it
-    finally:
-        server.stop()
+    for url in postgres_server():
+        yield url.replace("postgresql+psycopg://", "postgresql://")      # as a lab writes it
 
 
 def _campaign(name: str, rig: str) -> dict:
@@ -72,9 +64,9 @@ def _taker(url, rig, expect, out, ready):
 
 
 def test_items_added_and_taken_from_many_processes_run_once_each_on_their_own_rig(db):
-    """Nine items over three rigs added from four processes while three takers (one per rig)
-    take them: every item taken exactly once, by its rig's taker, in queue order per rig; one
-    attempt each."""
+    """Nine items over two rigs added from four processes while a taker per rig takes them:
+    every item taken exactly once, by its rig's taker; one attempt each. (The order among
+    items added at the same moment is their commit order; the next test checks the order.)"""
     ctx = mp.get_context("spawn")
     rigs = ["sim", "sim-lab", "sim"]
     names = {r: [] for r in ("sim", "sim-lab")}
@@ -100,11 +92,27 @@ def test_items_added_and_taken_from_many_processes_run_once_each_on_their_own_ri
     assert len(taken) == 9 and len({t[0] for t in taken}) == 9                 # each once
     for rig, got in results.items():
         assert {t[1] for t in got} == {rig} and sorted(t[2] for t in got) == sorted(names[rig])
-        assert [t[0] for t in got] == sorted(t[0] for t in got)                # queue order per rig
     with Queue(db, repo=REPO) as q:
         h = q.history()
         assert len(h) == 9 and all(a["attempt"] == 1 and a["status"] == "completed" for a in h)
         assert q.items(("pending", "running")) == [] and q.integrity() == "ok"
+
+
+def test_a_rig_s_items_are_taken_in_queue_order_moves_included(db):
+    with Queue(db, repo=REPO) as q:
+        for it in q.items(("pending",)):
+            q.remove(it.id)
+        ids = [q.add(_campaign(f"o{k}", "sim" if k % 2 else "sim-lab"), f"/lab/o{k}.yaml") for k in range(6)]
+        sim = [i for k, i in enumerate(ids) if k % 2]
+        q.move(sim[2], 1)                                   # the last of sim's to the front of the queue
+        got = []
+        while (t := q.take(["sim"], 1)) is not None:
+            got.append(t[0].id)
+            q.finish(t[0].id, t[1], "completed", 0)
+        assert got == [sim[2], sim[0], sim[1]]
+        assert [i.id for i in q.items(("pending",))] == [i for k, i in enumerate(ids) if not k % 2]
+        for it in q.items(("pending",)):
+            q.remove(it.id)
 
 
 def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
@@ -116,7 +124,7 @@ def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
         b = q.add(_campaign("lease-b", "sim-lab"), "/lab/b.yaml")
         wa = q.register_worker(["sim"], "test")
         wb = q.register_worker(["sim-lab"], "test")
-        (ia, ta), (ib, tb) = q.take(["sim"], 11, wa), q.take(["sim-lab"], 12, wb)
+        (ia, _), (ib, tb) = q.take(["sim"], 11, wa), q.take(["sim-lab"], 12, wb)
         assert (ia.id, ib.id) == (a, b)
         now[0] += LEASE_S - 1
         q.renew(wb, tb)                          # b's worker renews; a's does not
