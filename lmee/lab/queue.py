@@ -227,11 +227,12 @@ class Queue:
         try:
             self.meta.create_all(self.engine)
             self._migrate(sa)
+        except sa.exc.OperationalError as exc:            # (a server not answering, a locked or unreadable file)
+            raise InputError(f"{self.path if self.sqlite else self.url}: cannot open the queue "
+                             f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
         except sa.exc.DatabaseError as exc:
             raise InputError(f"{self.path if self.sqlite else self.url}: not a queue database "
                              f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
-        except sa.exc.OperationalError as exc:
-            raise InputError(f"{self.url}: cannot open the queue ({str(exc.orig).splitlines()[0]})") from None
 
     def _migrate(self, sa) -> None:
         """Columns a queue of an older lmee lacks, added in place; an item's rig from its campaign."""
