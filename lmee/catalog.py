@@ -76,15 +76,21 @@ COLUMNS: dict[str, tuple[str, str]] = {
 }
 
 
-def catalog_url(given: str | None = None) -> str:
-    """``--catalog``, else ``$LMEE_CATALOG``, else ``results/catalog.sqlite``; a plain path
-    is an SQLite file; a ``postgresql://`` (or ``postgres://``) URL as every PostgreSQL user
-    writes it uses psycopg 3, the installed driver (SQLAlchemy's default for it is psycopg2)."""
-    url = given or os.environ.get(CATALOG_ENV) or DEFAULT_CATALOG
+def database_url(url: str | os.PathLike) -> str:
+    """A database as SQLAlchemy opens it: a plain path is an SQLite file; a ``postgresql://``
+    (or ``postgres://``) URL as every PostgreSQL user writes it uses psycopg 3, the installed
+    driver (SQLAlchemy's default for it is psycopg2); any other URL as it is. The run
+    catalogue's and the lab queue's."""
+    url = str(url)
     if "://" not in url:
         return f"sqlite:///{Path(url).resolve()}"
     scheme, rest = url.split("://", 1)
     return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
+
+
+def catalog_url(given: str | None = None) -> str:
+    """``--catalog``, else ``$LMEE_CATALOG``, else ``results/catalog.sqlite`` (:func:`database_url`)."""
+    return database_url(given or os.environ.get(CATALOG_ENV) or DEFAULT_CATALOG)
 
 
 def run_files(paths: Iterable[str]) -> list[Path]:

@@ -162,8 +162,9 @@ def _cmd_flag(key, value):
         keys = [f"{key}:{item}"] if item is not None else (
             [f"{key}:{r}" for r in args.rig] if getattr(args, "rig", None) else [key])
         with _queue(args) as q:
-            if item is not None and q.get(item).status != "running":
-                raise InputError(f"queue item {item} is {q.get(item).status}, not running: nothing to abort "
+            status = q.get(item).status if item is not None else None
+            if item is not None and status != "running":
+                raise InputError(f"queue item {item} is {status}, not running: nothing to abort "
                                  "(lmee queue remove takes a pending one out)")
             if key == "abort" and item is None:
                 # every running item, on whatever PC (none running: the next one, as before)

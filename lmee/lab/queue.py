@@ -97,12 +97,10 @@ def _tables(sa):
 def queue_url(given: str | os.PathLike | None = None) -> str:
     """The queue's database URL: ``given``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``; a
     path (or ``sqlite:///PATH``) is an SQLite file, ``postgresql://`` (or ``postgres://``) uses
-    psycopg 3, the installed driver."""
-    url = str(given or os.environ.get(QUEUE_ENV) or DEFAULT_QUEUE)
-    if "://" not in url:
-        return f"sqlite:///{Path(url).resolve()}"
-    scheme, rest = url.split("://", 1)
-    return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
+    psycopg 3 (:func:`lmee.catalog.database_url`, as the run catalogue's)."""
+    from lmee.catalog import database_url
+
+    return database_url(given or os.environ.get(QUEUE_ENV) or DEFAULT_QUEUE)
 
 
 def item_rig(config: dict, repo=None) -> str:
@@ -429,9 +427,7 @@ class Queue:
         transaction per attempt; returns them (item id, attempt id, name, rig, host, n)."""
         now = self.clock()
         out = []
-        for a in self.running_attempts():
-            if a["lease_until"] is not None and a["lease_until"] >= now:
-                continue
+        for a in self.running_attempts(lease_expired_at=now):
             who = f"worker {a['worker_id']} " if a["worker_id"] else "the worker "
             why = (f"{who}(host {a['host'] or '?'}, pid {a['worker_pid']}) stopped renewing its lease "
                    f"(last until {_iso(a['lease_until']) if a['lease_until'] else 'never'}): it was killed or its PC "
@@ -496,10 +492,14 @@ class Queue:
         return [{**json.loads(r.record), "item": r.item_id, "attempt": r.attempt_id, "time": _iso(r.time),
                  "child": r.child_id} for r in rows]
 
-    def running_attempts(self) -> list[dict]:
+    def running_attempts(self, lease_expired_at: float | None = None) -> list[dict]:
+        """The running attempts (with their item's name and rig and their number ``n``); with
+        ``lease_expired_at``, only those whose lease ended before then (or that have none)."""
+        expired = "" if lease_expired_at is None else " AND (a.lease_until IS NULL OR a.lease_until < :t)"
         return [dict(r._mapping) for r in self._rows(
             f"SELECT a.*, i.name, i.rig, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON "
-            "i.id=a.item_id WHERE a.status='running' ORDER BY a.id")]
+            f"i.id=a.item_id WHERE a.status='running'{expired} ORDER BY a.id",
+            **({} if lease_expired_at is None else {"t": lease_expired_at}))]
 
     def history(self, item_id: int | None = None) -> list[dict]:
         """Every ended attempt (of one item, when given), oldest first (the documented

@@ -224,12 +224,10 @@ class Worker:
         where = [] if self.workdir == self.repo else ["--directory", str(self.workdir)]
         return [self.python, "-m", "snakemake", "--profile", self.profile, *where, "--configfile", str(cfg), *extra]
 
-    def run_item(self, item, attempt: int | None = None) -> str:
-        """Run one item (taken: ``attempt`` is its running attempt), holding its rig's lock;
-        returns completed, failed, failed-stop, aborted or retry. Its end is one line: how it
-        ended, the time taken, the report (or why, and the log)."""
-        if attempt is None:
-            attempt = self.queue.start(item.id, os.getpid())
+    def run_item(self, item, attempt: int) -> str:
+        """Run one item taken from the queue (``attempt``: its running attempt), holding its
+        rig's lock; returns completed, failed, failed-stop, aborted or retry. Its end is one
+        line: how it ended, the time taken, the report (or why, and the log)."""
         outcome = self._run_item_locked(item, attempt)
         self._say_end(item)
         return outcome
