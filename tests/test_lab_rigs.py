@@ -116,10 +116,17 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
         killed_at = time.monotonic()
         # the abort of sim-a's slow item, from another process, by its id
         _wait(lambda: list((d / "results" / "a2" / "runs").glob("*.part.mcap")), 120, "a2's run in progress")
-        with Queue(d / "q.sqlite", repo=REPO) as q:
-            st = {r["rig"]: r for r in __import__("lmee.lab.worker", fromlist=["status_of"]).status_of(q)["rigs"]}
-        run = st["sim-a"]["current"]["run"]                  # what sim-a's acquisition says, per rig
-        assert st["sim-a"]["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st["sim-a"]
+        from lmee.lab.worker import status_of
+
+        def sim_a():
+            with Queue(d / "q.sqlite", repo=REPO) as q:
+                return {r["rig"]: r for r in status_of(q)["rigs"]}["sim-a"]
+
+        # what sim-a's acquisition says, per rig (its part file exists before its first step)
+        st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(sim_a()), 60,
+                   "sim-a's acquisition under way")
+        run = st["current"]["run"]
+        assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st
         _lmee(d, "queue", "abort", str(ids["a2"]))
         # status for people, per rig: sim-a's and sim-lab's workers alive; sim-b's gone, its item still running
         st = {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
