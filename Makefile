@@ -31,8 +31,9 @@ reproduce: $(STAMP)
 # PYTHONDONTWRITEBYTECODE: the suite starts hundreds of lmee and Snakemake processes, each of
 # which would otherwise compile lmee from source (and pytest rewrite every test file) again
 PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache $(BIN)/python -m pytest
-# both cores: pytest-xdist, a test file per worker at a time (module fixtures computed once)
-PYTEST_PAR := -n 2 --dist loadfile
+# both cores: pytest-xdist, the longest work first (tests/conftest.py: a module with a module-scoped
+# fixture on one worker, every other test on its own)
+PYTEST_PAR := -n 2 --dist loadgroup --no-loadscope-reorder
 
 test: $(STAMP)
 	$(PYTEST) $(PYTEST_PAR)

@@ -159,3 +159,28 @@ def run_protocol(params, grasp_angle_deg, step_deg=0.1, solver="exact", segments
 def paper_runs(params):
     """The exact solver over the paper's protocol for all five grasp angles at 0.1 deg."""
     return {g: run_protocol(params, g) for g in PAPER_GRASP_ANGLES_DEG}
+
+
+# Both cores busy to the end (make test: pytest-xdist --dist loadgroup): a test that uses a
+# module-scoped fixture stays with the rest of its module on one worker (the fixture computed
+# once), every other test is a unit of its own; the units go out longest first by their times
+# in tests/durations.json (refreshed by tests/durations.py from a --durations=0 log), a worker
+# taking the next when it has two left.
+_DURATIONS = Path(__file__).with_name("durations.json")
+
+
+def pytest_collection_modifyitems(config, items):
+    import json
+
+    took = json.loads(_DURATIONS.read_text()) if _DURATIONS.is_file() else {}
+    unit_of, total = {}, {}
+    for item in items:
+        defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {}) or {}
+        shared = any(d.scope == "module" for fds in defs.values() for d in fds)
+        unit = item.nodeid.split("::")[0] if shared else item.nodeid
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(unit))
+        unit_of[item.nodeid] = unit
+        total[unit] = total.get(unit, 0.0) + took.get(item.nodeid, took.get(item.nodeid.split("[")[0], 1.0))
+    order = {u: i for i, u in enumerate(dict.fromkeys(unit_of.values()))}
+    items.sort(key=lambda it: (-total[unit_of[it.nodeid]], order[unit_of[it.nodeid]]))
