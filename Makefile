@@ -52,6 +52,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/view.py
 	$(BIN)/python benchmarks/catalog.py
 	$(BIN)/python benchmarks/adaptive.py
+	$(BIN)/python benchmarks/serve.py
 
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)

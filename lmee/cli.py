@@ -614,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="lmee: %(message)s", stream=sys.stderr)
-    for chatty in ("canopen", "can"):     # every SDO transfer and NMT change at INFO: only their warnings
+    for chatty in ("canopen", "can", "httpx"):  # every SDO transfer, NMT change, HTTP request at INFO: only warnings
         logging.getLogger(chatty).setLevel(logging.WARNING)
     try:
         return args.func(args)

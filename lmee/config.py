@@ -26,8 +26,6 @@ def load_yaml(path, what: str = "config", mapping: bool = True, missing_ok: bool
     is ``{}``); ``missing_ok``: a missing file is ``{}``."""
     from pathlib import Path
 
-    import yaml
-
     p = Path(path)
     try:
         text = p.read_text()
@@ -37,16 +35,24 @@ def load_yaml(path, what: str = "config", mapping: bool = True, missing_ok: bool
         raise ConfigError(f"{p}: cannot read {what} (no such file)") from None
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
+    return parse_yaml(text, str(p), what, mapping)
+
+
+def parse_yaml(text: str, where: str, what: str = "config", mapping: bool = True) -> Any:
+    """YAML text (a file's, or a body sent to ``lmee serve``), as :func:`load_yaml` reads it:
+    errors name ``where``."""
+    import yaml
+
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{at}") from None
+        raise ConfigError(f"{where}: not valid YAML{at}") from None
     if mapping:
         data = {} if data is None else data
         if not isinstance(data, dict):
-            raise ConfigError(f"{p}: a {what} is a mapping of keys, got {type(data).__name__}")
+            raise ConfigError(f"{where}: a {what} is a mapping of keys, got {type(data).__name__}")
     return data
 
 

@@ -69,6 +69,7 @@ def test_queue_add_validates_orders_and_lists(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out) == []
 
 
+@pytest.mark.slow          # ~12 s of processes killed and restarted: make test (test-fast keeps the queue's own tests)
 def test_queue_survives_kill_9_during_writes(tmp_path):
     q = tmp_path / "q.sqlite"
     Queue(q).close()

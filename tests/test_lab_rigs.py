@@ -90,56 +90,53 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
     _DIR[:] = [d]
     rigs = {"sim-a": _rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": _rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
-    # sim-b's first item is slow (time to kill its worker mid-item); sim-a's second, to abort it
-    plan = {"sim-a": [("a1", 200), ("a2", 2), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
+    # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)
+    plan = {"sim-a": [("a2", 0.5), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
             "sim-lab": [("l1", 200), ("l2", 200), ("l3", 200)]}
     files = {n: _campaign(d, n, rigs[r], speed) for r, items in plan.items() for n, speed in items}
-    # the slow items first (each the first of its rig), then the workers, then seven more added
-    # from four processes at once while the workers take them
-    first = {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in ("a2", "b1")}
+    # the slow items first (each the first of its rig), then the workers
+    ids = {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in ("a2", "b1")}
     workers = {r: _worker(d, r) for r in plan}
+
+    def ended(name):
+        return [x for x in json.loads(_lmee(d, "queue", "history", "--json").stdout) if x["id"] == ids[name]]
+
+    def status():
+        return {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
+
     try:
+        # kill -9 of sim-b's worker while its first (slow) item records: its lease expires
+        runs = d / "results" / "b1" / "runs"
+        _wait(lambda: list(runs.glob("*.part.mcap")), 120, "b1's run in progress")
+        workers["sim-b"].kill()
+        workers["sim-b"].wait(10)
+        killed_at = time.monotonic()
+        b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
+        assert time.monotonic() - killed_at < 3 * float(LEASE) + 5
+        assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
+        # status for people, per rig: sim-b's worker gone, its item pending again at the front
+        st = status()
+        assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"] is None and st["sim-b"]["pending"] == [ids["b1"]]
+        # seven more items added from four processes at once while the other workers take them
         batches = [["a1", "l1"], ["b2", "l2"], ["a3", "b3"], ["l3"]]
         with ThreadPoolExecutor(4) as ex:
             added = list(ex.map(lambda names: {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in names},
                                 batches))
-        ids = {**first, **{k: v for b in added for k, v in b.items()}}
+        ids.update({k: v for b in added for k, v in b.items()})
         with Queue(d / "q.sqlite", repo=REPO) as q:
             assert {q.get(i).rig for n, i in ids.items() if n[0] == "l"} == {"sim-lab"}
             assert {n: q.get(i).rig for n, i in ids.items() if n[0] != "l"} == \
                 {n: r for r, its in plan.items() for n, _ in its if r != "sim-lab"}
-        # kill -9 of sim-b's worker while its first (slow) item records
-        runs = d / "results" / "b1" / "runs"
-        _wait(lambda: list(runs.glob("*.part.mcap")), 90, "b1's run in progress")
-        workers["sim-b"].kill()
-        workers["sim-b"].wait(10)
-        killed_at = time.monotonic()
-        # the abort of sim-a's slow item, from another process, by its id
-        _wait(lambda: list((d / "results" / "a2" / "runs").glob("*.part.mcap")), 120, "a2's run in progress")
-        from lmee.lab.worker import status_of
-
-        def sim_a():
-            with Queue(d / "q.sqlite", repo=REPO) as q:
-                return {r["rig"]: r for r in status_of(q)["rigs"]}["sim-a"]
-
-        # what sim-a's acquisition says, per rig (its part file exists before its first step)
-        st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(sim_a()), 60,
-                   "sim-a's acquisition under way")
+        # the abort of sim-a's slow item, from another process, by its id, once its acquisition
+        # says a step (its part file exists before the first)
+        st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(
+            status()["sim-a"]), 120, "sim-a's acquisition under way")
         run = st["current"]["run"]
         assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st
         _lmee(d, "queue", "abort", str(ids["a2"]))
-        # status for people, per rig: sim-a's and sim-lab's workers alive; sim-b's gone, its item still running
-        st = {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
+        st = status()
         assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
         assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
-        assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"]["item"] == ids["b1"]
-
-        def ended(name):
-            return [x for x in json.loads(_lmee(d, "queue", "history", "--json").stdout) if x["id"] == ids[name]]
-
-        b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
-        assert time.monotonic() - killed_at < 3 * float(LEASE) + 5
-        assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
         a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
         assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
         # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -14,16 +15,27 @@ log = logging.getLogger("lmee")
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _campaign(path: str, sets: list[str], adaptive: dict | None = None) -> tuple[dict, dict]:
+def campaign_from_file(path: str, sets: list[str], adaptive: dict | None = None) -> tuple[dict, dict]:
     """A campaign file with --set overrides (and ``adaptive`` settings), validated against the
     workflow's schema now (a bad key is refused at ``add``, naming it); returns (config, overrides)."""
+    from lmee.config import load_yaml
+
+    return campaign_config(load_yaml(Path(path), "campaign config"), str(path), sets, adaptive)
+
+
+def campaign_config(data: dict, where: str, sets: list[str] = (), adaptive: dict | None = None) -> tuple[dict, dict]:
+    """A campaign's mapping (a file's, or one sent to ``lmee serve``) with --set overrides and
+    ``adaptive`` settings, validated as ``lmee queue add`` validates it (errors name ``where``);
+    returns (config, overrides)."""
     from lmee.campaign import validate_campaign
     from lmee.config import apply_overrides, load_yaml, yaml_scalar
     from lmee.model.params import parse_overrides
 
-    p = Path(path)
-    data = load_yaml(p, "campaign config")
-    overrides = parse_overrides(sets)
+    if not isinstance(data, dict):
+        raise InputError(f"{where}: a campaign is a mapping of keys (campaign:, rig:, grasp_angles_deg: ...), "
+                         f"not a {type(data).__name__}")
+    p = Path(where)
+    overrides = parse_overrides(list(sets))
     # --set rig_set.KEY=VALUE: one rig setting (its key is dotted itself: rig_set.can.channel=x)
     rig_sets = {k.removeprefix("rig_set."): v for k, v in overrides.items() if k.startswith("rig_set.")}
     merged = apply_overrides(data, {k: v for k, v in overrides.items() if not k.startswith("rig_set.")})
@@ -79,6 +91,18 @@ def _queue(args):
     return Queue(args.queue, repo=_repo())
 
 
+@contextlib.contextmanager
+def _ops(args):
+    """The queue as the command reaches it: an ``lmee serve`` (``--server``), else its database."""
+    from lmee.lab.client import transport
+
+    t = transport(args, lambda: _queue(args))
+    try:
+        yield t
+    finally:
+        t.close()
+
+
 def _iso(t, timezone: str | None = None):
     """A time for people: local time, or in ``timezone`` (a schedule's), with the offset."""
     if t is None:
@@ -119,20 +143,21 @@ def _adaptive_args(args) -> dict | None:
     return given
 
 
+def check_adaptive(config: dict, where: str) -> None:
+    """An adaptive campaign names at least one target."""
+    if config.get("adaptive") is not None and not (config.get("adaptive") or {}).get("targets"):
+        raise InputError(f"{where}: an adaptive campaign needs at least one --target KEY=HALF_WIDTH")
+
+
 def _cmd_add(args) -> int:
-    config, overrides = _campaign(args.campaign, args.set, _adaptive_args(args))
-    if args.adaptive and not config.get("adaptive", {}).get("targets"):
-        raise InputError(f"{args.campaign}: an adaptive campaign needs at least one --target KEY=HALF_WIDTH")
-    with _queue(args) as q:
-        iid = q.add(config, str(Path(args.campaign).resolve()), overrides, name=args.name,
-                    on_failure=args.on_failure, retries=args.retries)
-    print(iid)
+    with _ops(args) as ops:
+        print(ops.add(args.campaign, args.set, _adaptive_args(args), args.name, args.on_failure, args.retries))
     return 0
 
 
 def _cmd_list(args) -> int:
-    with _queue(args) as q:
-        items = [i.as_dict() for i in q.items(rigs=getattr(args, "rig", None) or None)]
+    with _ops(args) as ops:
+        items = ops.items(getattr(args, "rig", None) or None)
     _print(items, args.json, [f"{i['id']:>4}  {i['status']:<8} {i['name']:<30} rig {i['rig']}  campaign {i['campaign']}  "
                               f"on failure {i['on_failure']}, retries {i['retries']}, attempts {i['attempts']}"
                               + ("  adaptive" if i["adaptive"] else "")
@@ -142,67 +167,53 @@ def _cmd_list(args) -> int:
 
 
 def _cmd_remove(args) -> int:
-    with _queue(args) as q:
-        q.remove(args.id)
+    with _ops(args) as ops:
+        ops.remove(args.id)
     return 0
 
 
 def _cmd_move(args) -> int:
-    with _queue(args) as q:
-        q.move(args.id, args.to)
+    with _ops(args) as ops:
+        ops.move(args.id, args.to)
     return 0
 
 
-def _cmd_flag(key, value):
+def _cmd_control(action):
     """pause, resume, stop (``--rig NAME``: that rig's worker; default every rig) and abort
-    (``ITEM``: the worker that runs it, on whatever PC; default the running item): a row in
-    the queue, with who asked and when, that the workers act on."""
+    (``ITEM``: the worker that runs it, on whatever PC; default every running item): rows in
+    the queue, with who asked and when, that the workers act on (:meth:`Queue.control`)."""
     def cmd(args) -> int:
-        item = getattr(args, "item", None)
-        keys = [f"{key}:{item}"] if item is not None else (
-            [f"{key}:{r}" for r in args.rig] if getattr(args, "rig", None) else [key])
-        with _queue(args) as q:
-            status = q.get(item).status if item is not None else None
-            if item is not None and status != "running":
-                raise InputError(f"queue item {item} is {status}, not running: nothing to abort "
-                                 "(lmee queue remove takes a pending one out)")
-            if key == "abort" and item is None:
-                # every running item, on whatever PC (none running: the next one, as before)
-                keys = [f"abort:{a['item_id']}" for a in q.running_attempts()] or keys
-            if key == "paused" and value is None and not getattr(args, "rig", None):
-                keys += [f"paused:{r}" for r in q.paused_rigs()]          # resume: every rig
-            for k in keys:
-                q.set_flag(k, value)
-            alive = [w for w in q.workers() if w["alive"]]
-        if not alive and key in ("stop", "abort"):
+        with _ops(args) as ops:
+            alive = ops.control(action, getattr(args, "item", None), getattr(args, "rig", None))
+        if not alive and action in ("stop", "abort"):
             log.warning("no worker is running this queue; the request waits for the next one")
         return 0
     return cmd
 
 
 def _cmd_status(args) -> int:
-    from lmee.lab.worker import status_of
-
-    with _queue(args) as q:
-        st = status_of(q)
-    lines = [f"worker: {'pid ' + str(st['worker']['pid']) + ' since ' + _iso(st['worker']['since']) if st['worker'] else 'not running'}"
-             + (" (paused)" if st["paused"] else ""),
-             f"pending items: {st['pending']}"]
-    cur = st["current"]
-    if cur:
-        lines.append(f"current: item {cur['item']} ({cur['name']}), since {_iso(cur['since'])}")
-        run = cur.get("run")
-        if run:
-            lines.append(f"  run {run.get('run_id')}: op {run.get('op')} cycle {run.get('cycle')}, step "
-                         f"{run.get('step')}/{run.get('total')}" + (f" — SUSPENDED: {run['suspended']}"
-                                                                   if run.get("suspended") else ""))
+    with _ops(args) as ops:
+        st = ops.status()
+    lines = [f"pending items: {st['pending']}" + ("  (the whole queue paused)" if st["paused"] else "")]
+    for r in st["rigs"]:
+        workers = "; ".join(f"worker on {w['host']} pid {w['pid']} since {_iso(w['since'])}" for w in r["workers"])
+        lines.append(f"rig {r['rig']}: {workers or 'no worker'}" + ("  (paused)" if r["paused"] else "")
+                     + f"; pending {len(r['pending'])}")
+        cur = r["current"]
+        if cur:
+            lines.append(f"  current: item {cur['item']} ({cur['name']}), since {_iso(cur['since'])}")
+            run = cur.get("run")
+            if run:
+                lines.append(f"  run {run.get('run_id')}: op {run.get('op')} cycle {run.get('cycle')}, step "
+                             f"{run.get('step')}/{run.get('total')}" + (f" — SUSPENDED: {run['suspended']}"
+                                                                       if run.get("suspended") else ""))
     _print(st, args.json, lines)
     return 0
 
 
 def _cmd_history(args) -> int:
-    with _queue(args) as q:
-        h = q.history()
+    with _ops(args) as ops:
+        h = ops.history()
     _print(h, args.json, [f"item {a['id']}, attempt {a['attempt']}  {a['status']:<11} {a['name']:<30} rig {a['rig']}  "
                           f"{a['started']} .. "
                           f"{a['ended']}" + (f"  exit {a['exit_code']}" if a["exit_code"] is not None else "")
@@ -280,7 +291,7 @@ def _cmd_schedule_add(args) -> int:
     check_cron(args.cron)
     check_timezone(args.timezone)
     item_name(args.name, time.time(), args.timezone)             # a bad template is refused now
-    config, overrides = _campaign(args.campaign, args.set)
+    config, overrides = campaign_from_file(args.campaign, args.set)
     with _queue(args) as q:
         sid = q.add_schedule(args.cron, args.timezone, config, str(Path(args.campaign).resolve()), overrides,
                              args.name, args.catchup)
@@ -314,12 +325,36 @@ def _cmd_schedule_set(field, value):
 
 
 def add_parsers(sub) -> None:
-    """`lmee queue` and `lmee schedule`."""
-    qs, ss = _add_queue_parser(sub), _add_schedule_parser(sub)
+    """`lmee queue`, `lmee schedule`, `lmee serve` and `lmee tokens`."""
+    qs, ss, ts = _add_queue_parser(sub), _add_schedule_parser(sub), _add_tokens_parser(sub)
+    _add_serve_parser(sub)
     # the group's --queue after the action too (lmee queue list --queue URL), where people type it
     from lmee.cli import group_option_after_actions
-    for actions in (qs, ss):
+    for actions in (qs, ss, ts):
         group_option_after_actions(actions, "--queue", metavar="PATH", help="as before the action")
+    for name in REMOTE_ACTIONS:
+        group_option_after_actions(_only(qs, name), "--server", metavar="URL", help="as before the action")
+        group_option_after_actions(_only(qs, name), "--token-file", metavar="FILE", help="as before the action")
+
+
+#: the queue's actions that an ``lmee serve`` answers too (``--server``)
+REMOTE_ACTIONS = ("add", "list", "status", "history", "remove", "move", "abort", "pause", "resume", "stop")
+
+
+def _only(actions, name):
+    """One action's parser, as a subparsers-like object (for group_option_after_actions)."""
+    return type("One", (), {"choices": {name: actions.choices[name]}})()
+
+
+def _local_only(func):
+    """An action that works on the queue's database only (the worker, notifications): an
+    explicit --server is refused in one line."""
+    def cmd(args) -> int:
+        if getattr(args, "server", None):
+            raise InputError(f"lmee queue {args.queue_command} works on the queue's database (--queue), not on a "
+                             "server: run it on a PC that reaches the database")
+        return func(args)
+    return cmd
 
 
 def _add_queue_parser(sub):
@@ -327,6 +362,10 @@ def _add_queue_parser(sub):
     qp = sub.add_parser("queue", help="the campaign queue and its worker",
                         description="A persistent queue of campaigns that one worker runs on the rig, one at a time.")
     qp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
+    qp.add_argument("--server", metavar="URL", help="an lmee serve to talk to instead of the database (default "
+                    "$LMEE_SERVER): add, list, status, history, remove, move, abort, pause, resume, stop")
+    qp.add_argument("--token-file", metavar="FILE", help="the file holding the token for --server (default "
+                    "$LMEE_TOKEN_FILE)")
     qs = qp.add_subparsers(dest="queue_command", required=True, metavar="ACTION")
     _add_queue_add_parser(qs)
     for name, helptext in (("list", "pending and running items, in order"),
@@ -345,11 +384,9 @@ def _add_queue_parser(sub):
     m.add_argument("--to", type=int, required=True, metavar="POSITION", help="1 = next")
     m.set_defaults(func=_cmd_move)
     _add_queue_run_parser(qs)
-    for name, key, value, helptext in (("pause", "paused", True, "do not start the next item"),
-                                       ("resume", "paused", None, "start items again"),
-                                       ("stop", "stop", True, "finish the current item, then the worker exits 0"),
-                                       ("abort", "abort", True, "stop now: the hand stopped and disabled, the item "
-                                                                "aborted")):
+    for name, helptext in (("pause", "do not start the next item"), ("resume", "start items again"),
+                           ("stop", "finish the current item, then the worker exits 0"),
+                           ("abort", "stop now: the hand stopped and disabled, the item aborted")):
         p = qs.add_parser(name, help=helptext)
         if name == "abort":
             p.add_argument("item", type=int, nargs="?", metavar="ITEM", help="the running item to abort, on whatever "
@@ -357,7 +394,7 @@ def _add_queue_parser(sub):
         else:
             p.add_argument("--rig", action="append", metavar="NAME", help="only this rig's worker (repeatable; "
                            "default: every rig)")
-        p.set_defaults(func=_cmd_flag(key, value))
+        p.set_defaults(func=_cmd_control(name))
     _add_queue_notify_parser(qs)
     return qs
 
@@ -400,7 +437,7 @@ def _add_queue_run_parser(qs) -> None:
                    "locks, and relative `results` paths (default: the workflow's folder)")
     w.add_argument("--rig", action="append", metavar="NAME", help="serve only this rig's items (repeatable; "
                    "default: every rig the queue names); one worker per rig")
-    w.set_defaults(func=_cmd_run)
+    w.set_defaults(func=_local_only(_cmd_run))
 
 
 def _add_queue_notify_parser(qs) -> None:
@@ -419,7 +456,7 @@ def _add_queue_notify_parser(qs) -> None:
     n.add_argument("--suspended-after-s", type=float, metavar="S", help="also notify a suspension longer than this")
     n.add_argument("--clear", action="store_true", help="no notifications")
     n.add_argument("--test", action="store_true", help="send a test message now")
-    n.set_defaults(func=_cmd_notify)
+    n.set_defaults(func=_local_only(_cmd_notify))
 
 
 def _add_schedule_parser(sub):
@@ -445,3 +482,112 @@ def _add_schedule_parser(sub):
         p.add_argument("id", type=int)
         p.set_defaults(func=_cmd_schedule_set(field, value))
     return ss
+
+
+# -- the lab service and its tokens
+def _cmd_tokens(args) -> int:
+    from lmee.lab.tokens import check_name
+
+    with _queue(args) as q:
+        if args.tokens_command == "add":
+            token = q.add_token(args.name, args.scope, args.rig, args.expires)
+            print(token)
+            log.info("token %s (scope %s%s): shown once, kept only as its hash; give it to its holder now "
+                     "(a file of its own, mode 600: lmee queue --token-file FILE, or sign in at the dashboard)",
+                     args.name, args.scope, f", rigs {', '.join(args.rig)}" if args.rig else "")
+        elif args.tokens_command == "revoke":
+            q.revoke_token(check_name(args.name))
+        else:
+            rows = [t.as_dict() for t in q.tokens()]
+            _print(rows, args.json, [f"{t['name']:<20} {t['scope']:<8} rigs {', '.join(t['rigs']) if t['rigs'] else 'every'}"
+                                     f"  created {_iso(t['created'])}  last used {_iso(t['last_used']) or 'never'}  "
+                                     f"expires {_iso(t['expires']) or 'never'}"
+                                     + (f"  REVOKED {_iso(t['revoked'])}" if t["revoked"] else "")
+                                     for t in rows] or ["(no tokens)"])
+    return 0
+
+
+def _add_tokens_parser(sub):
+    from lmee.lab.tokens import SCOPES
+
+    tp = sub.add_parser("tokens", help="the lab service's tokens (lmee serve)",
+                        description="Tokens for lmee serve, kept in the queue's database as their SHA-256 only. "
+                                    "Scopes, each including the ones before it: read (every GET), queue (add, "
+                                    "remove, move), operate (abort, pause, resume, stop), admin (tokens).")
+    tp.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
+    ts = tp.add_subparsers(dest="tokens_command", required=True, metavar="ACTION")
+    a = ts.add_parser("add", help="a new token; prints it, once")
+    a.add_argument("name", metavar="NAME", help="who holds it (shown in the history of what it changed)")
+    a.add_argument("--scope", required=True, choices=SCOPES)
+    a.add_argument("--rig", action="append", metavar="NAME", help="only these rigs' items and controls "
+                   "(repeatable; default every rig)")
+    a.add_argument("--expires", type=float, metavar="DAYS", help="valid for this many days (default: until revoked)")
+    ls = ts.add_parser("list", help="names, scopes, rigs, created, last used, expires (never the tokens)")
+    ls.add_argument("--json", action="store_true")
+    r = ts.add_parser("revoke", help="a token no longer valid, at once")
+    r.add_argument("name", metavar="NAME")
+    for p in (a, ls, r):
+        p.set_defaults(func=_cmd_tokens)
+    return ts
+
+
+def _cmd_serve(args) -> int:
+    import socket
+
+    from lmee.catalog import catalog_url
+    from lmee.lab.server import ServeSettings, check_bind, create_app
+
+    tls = bool(args.tls_cert or args.tls_key)
+    if tls and not (args.tls_cert and args.tls_key):
+        raise InputError("--tls-cert and --tls-key go together")
+    for f in (args.tls_cert, args.tls_key) if tls else ():
+        if not Path(f).is_file():
+            raise InputError(f"{f}: no such file (--tls-cert/--tls-key)")
+    check_bind(args.host, tls, args.behind_proxy)
+    roots = [Path(r) for r in (args.results or ["results"])]
+    for r in roots:
+        if not r.is_dir():
+            raise InputError(f"--results {r}: not a directory")
+    import uvicorn
+
+    app = create_app(ServeSettings(queue=args.queue, catalog=catalog_url(args.catalog), results=roots, tls=tls,
+                                   behind_proxy=args.behind_proxy, repo=_repo()))
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # inherited by every accepted connection: uvicorn given a bound socket leaves Nagle on, and a
+    # response written in two parts then waits for the client's delayed ACK (40 ms a request)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as exc:
+        raise InputError(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror or exc})") from None
+    host, port = sock.getsockname()[:2]
+    url = f"{'https' if tls else 'http'}://{host if family == socket.AF_INET else '[' + host + ']'}:{port}/"
+    print(f"lmee serve: {url} (queue {app.state.queue.url}, results {', '.join(str(r) for r in roots)})", flush=True)
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ssl_certfile=args.tls_cert,
+                                           ssl_keyfile=args.tls_key, timeout_graceful_shutdown=3, proxy_headers=False,
+                                           server_header=False))
+    server.run(sockets=[sock])
+    return 0
+
+
+def _add_serve_parser(sub) -> None:
+    s = sub.add_parser("serve", help="the lab from a browser: an HTTP API and a dashboard over the queue",
+                       description="An HTTP API (/api/v1, its OpenAPI document at /api/v1/openapi.json) and a "
+                                   "dashboard over the lab queue, the run catalogue and the results. It never drives "
+                                   "a hand: what it changes is a row in the queue, which the workers act on. Every "
+                                   "route but /healthz and /login needs a token (lmee tokens add).")
+    s.add_argument("--host", default="127.0.0.1", help="the address to listen on (default 127.0.0.1; another needs "
+                   "TLS, or --behind-proxy)")
+    s.add_argument("--port", type=int, default=8780, help="default 8780; 0: any free port (printed)")
+    s.add_argument("--queue", metavar="PATH", help="queue database (default $LMEE_QUEUE, else results/queue.sqlite)")
+    s.add_argument("--catalog", metavar="URL", help="the run catalogue (default $LMEE_CATALOG, else "
+                   "results/catalog.sqlite)")
+    s.add_argument("--results", action="append", metavar="DIR", help="a folder whose files /api/v1/files serves "
+                   "(reports, summaries, figures, runs; repeatable; default results)")
+    s.add_argument("--tls-cert", metavar="FILE", help="serve HTTPS with this certificate (PEM)")
+    s.add_argument("--tls-key", metavar="FILE", help="... and this key (PEM)")
+    s.add_argument("--behind-proxy", action="store_true", help="a reverse proxy with TLS is in front: any --host, "
+                   "the client's address from X-Forwarded-For, cookies Secure")
+    s.set_defaults(func=_cmd_serve)

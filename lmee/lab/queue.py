@@ -71,7 +71,10 @@ def _tables(sa):
              sa.Column("host", T, nullable=False), sa.Column("pid", I, nullable=False),
              sa.Column("rigs", T, nullable=False), sa.Column("version", T, nullable=False),
              sa.Column("started", F, nullable=False), sa.Column("renewed", F, nullable=False),
-             sa.Column("status_file", T), sa.Column("ended", F), **auto)
+             sa.Column("status_file", T), sa.Column("ended", F),
+             # what its acquisition says (the status file's JSON), published by the worker at most
+             # twice a second: read by a server on another PC; and where its live view serves
+             sa.Column("run_status", T), sa.Column("live", T), **auto)
     sa.Table("adaptive_steps", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("item_id", I, sa.ForeignKey("items.id"), nullable=False),
              sa.Column("attempt_id", I, sa.ForeignKey("attempts.id"), nullable=False),
@@ -88,6 +91,11 @@ def _tables(sa):
     # one row per schedule and fire time: two workers' schedulers never queue one firing twice
     sa.Table("firings", meta, sa.Column("schedule_id", I, primary_key=True), sa.Column("fire_time", F, primary_key=True),
              sa.Column("item_id", I), sa.Column("time", F, nullable=False))
+    # the lab service's tokens (lmee tokens): the SHA-256 of each, never the token
+    sa.Table("tokens", meta, sa.Column("id", T, primary_key=True), sa.Column("name", T, nullable=False, unique=True),
+             sa.Column("hash", T, nullable=False), sa.Column("scope", T, nullable=False), sa.Column("rigs", T),
+             sa.Column("created", F, nullable=False), sa.Column("expires", F), sa.Column("last_used", F),
+             sa.Column("revoked", F))
     sa.Table("notifications", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("time", F, nullable=False), sa.Column("item_id", I), sa.Column("channel", T, nullable=False),
              sa.Column("ok", I, nullable=False), sa.Column("detail", T, nullable=False), **auto)
@@ -191,8 +199,9 @@ def _sql(text: str):
     return sa.text(text)
 
 
-#: an attempt's number among its item's attempts (1, 2, …), as SQL over the row ``a``
-_ATTEMPT_NUMBER = "(SELECT COUNT(*) FROM attempts b WHERE b.item_id=a.item_id AND b.id<=a.id)"
+#: the attempts, each with its number among its item's attempts (1, 2, …) as ``n``: a derived
+#: table to select from as ``a`` (one window over the table, not a count per row)
+_NUMBERED_ATTEMPTS = "(SELECT *, ROW_NUMBER() OVER (PARTITION BY item_id ORDER BY id) AS n FROM attempts)"
 
 
 class Queue:
@@ -389,16 +398,22 @@ class Queue:
         return self._item(row), attempt            # as it was taken: its attempts before this one
 
     # -- workers and leases
-    def register_worker(self, rigs, version: str, status_file: str | None = None) -> int:
-        """A worker's row (host, pid, rigs, version); renewed by :meth:`renew`."""
+    def register_worker(self, rigs, version: str, status_file: str | None = None, live: str | None = None) -> int:
+        """A worker's row (host, pid, rigs, version, where its live view serves); renewed by
+        :meth:`renew`."""
         import socket
 
         now = self.clock()
         with self.transaction() as c:
             res = c.execute(self.meta.tables["workers"].insert().values(
                 host=socket.gethostname(), pid=os.getpid(), rigs=json.dumps(sorted(rigs) if rigs else None),
-                version=version, started=now, renewed=now, status_file=status_file))
+                version=version, started=now, renewed=now, status_file=status_file, live=live))
             return int(res.inserted_primary_key[0])
+
+    def publish_run(self, worker_id: int, run_status: str | None) -> None:
+        """What the worker's acquisition says now (its status file's JSON; None: no run)."""
+        with self.transaction() as c:
+            c.execute(_sql("UPDATE workers SET run_status=:s WHERE id=:w"), {"s": run_status, "w": worker_id})
 
     def renew(self, worker_id: int, attempt_id: int | None = None) -> None:
         """The worker is alive: its registration, and its running attempt's lease, renewed."""
@@ -418,7 +433,7 @@ class Queue:
         now = self.clock()
         return [{"id": r.id, "host": r.host, "pid": r.pid, "rigs": json.loads(r.rigs), "version": r.version,
                  "since": r.started, "renewed": r.renewed, "alive": now - r.renewed <= LEASE_S,
-                 "status_file": r.status_file}
+                 "status_file": r.status_file, "run_status": r.run_status, "live": r.live}
                 for r in self._rows("SELECT * FROM workers WHERE ended IS NULL ORDER BY id")]
 
     def expire_leases(self) -> list[dict]:
@@ -497,7 +512,7 @@ class Queue:
         ``lease_expired_at``, only those whose lease ended before then (or that have none)."""
         expired = "" if lease_expired_at is None else " AND (a.lease_until IS NULL OR a.lease_until < :t)"
         return [dict(r._mapping) for r in self._rows(
-            f"SELECT a.*, i.name, i.rig, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON "
+            f"SELECT a.*, i.name, i.rig FROM {_NUMBERED_ATTEMPTS} a JOIN items i ON "
             f"i.id=a.item_id WHERE a.status='running'{expired} ORDER BY a.id",
             **({} if lease_expired_at is None else {"t": lease_expired_at}))]
 
@@ -507,7 +522,7 @@ class Queue:
         ``attempt_id`` is the attempt's row."""
         where = "" if item_id is None else " AND a.item_id=:i"
         rows = self._rows("SELECT a.*, i.name, i.campaign, i.submitted, i.parent_id, i.rig, i.asked_by, s.record, "
-                          f"s.child_id, {_ATTEMPT_NUMBER} AS n FROM attempts a JOIN items i ON i.id=a.item_id "
+                          f"s.child_id FROM {_NUMBERED_ATTEMPTS} a JOIN items i ON i.id=a.item_id "
                           "LEFT JOIN adaptive_steps s ON s.attempt_id=a.id WHERE a.status != 'running'" + where
                           + " ORDER BY a.ended, a.id", **({} if item_id is None else {"i": item_id}))
         return [{"id": r.item_id, "attempt": r.n, "attempt_id": r.id, "name": r.name,
@@ -519,6 +534,12 @@ class Queue:
                  "adaptive": ({**json.loads(r.record), "child": r.child_id} if r.record else None)}
                 for r in rows]
 
+    def history_mark(self) -> list:
+        """What changes when an attempt ends (the number of ended attempts, the last end), cheap
+        to look at often."""
+        n, last = self._rows("SELECT COUNT(*), MAX(ended) FROM attempts WHERE status != 'running'")[0]
+        return [int(n), last]
+
     # -- control flags (pause, stop, abort) and settings, each with who asked and when
     def set_flag(self, key: str, value: Any, asked_by: str | None = None) -> None:
         with self.transaction() as c:
@@ -529,6 +550,29 @@ class Queue:
                                "ON CONFLICT(key) DO UPDATE SET value=excluded.value, asked_by=excluded.asked_by, "
                                "asked_at=excluded.asked_at"),
                           {"k": key, "v": json.dumps(value), "b": asked_by or _who(), "t": self.clock()})
+
+    def control(self, action: str, item: int | None = None, rigs=None, asked_by: str | None = None) -> list[str]:
+        """A control request (``pause``, ``resume``, ``stop``: of ``rigs``' workers, default
+        every rig; ``abort``: of running ``item``, default every running item), as rows that
+        the workers act on, with who asked and when; returns the keys set."""
+        key, value = {"pause": ("paused", True), "resume": ("paused", None), "stop": ("stop", True),
+                      "abort": ("abort", True)}[action]
+        if item is not None:
+            status = self.get(item).status
+            if status != "running":
+                raise InputError(f"queue item {item} is {status}, not running: nothing to abort "
+                                 "(lmee queue remove takes a pending one out)")
+            keys = [f"{key}:{item}"]
+        else:
+            keys = [f"{key}:{r}" for r in rigs] if rigs else [key]
+        if action == "abort" and item is None:
+            # every running item, on whatever PC (none running: the next one, as before)
+            keys = [f"abort:{a['item_id']}" for a in self.running_attempts()] or keys
+        if action == "resume" and not rigs:
+            keys += [f"paused:{r}" for r in self.paused_rigs()]          # resume: every rig
+        for k in keys:
+            self.set_flag(k, value, asked_by)
+        return keys
 
     def flag(self, key: str, default=None):
         rows = self._rows("SELECT value FROM control WHERE key=:k", k=key)
@@ -585,6 +629,62 @@ class Queue:
                 return
             cols = ", ".join(f"{k}=:{k}" for k in fields)
             c.execute(_sql(f"UPDATE schedules SET {cols} WHERE id=:schedule_id"), {**fields, "schedule_id": schedule_id})
+
+    # -- the lab service's tokens
+    def add_token(self, name: str, scope: str, rigs=None, expires_days: float | None = None) -> str:
+        """A new token named ``name`` (a revoked one's name may be taken again); returns the
+        token, which is stored only as its hash."""
+        from lmee.lab.tokens import check_name, check_scope, new_token, token_hash
+
+        check_name(name)
+        check_scope(scope)
+        if expires_days is not None and not expires_days > 0:
+            raise InputError(f"--expires {expires_days!r}: a number of days > 0")
+        tid, token = new_token()
+        now = self.clock()
+        with self.transaction() as c:
+            old = c.execute(_sql("SELECT revoked FROM tokens WHERE name=:n"), {"n": name}).first()
+            if old is not None and old.revoked is None:
+                raise InputError(f"token {name!r} exists (lmee tokens revoke {name} first, or choose another name)")
+            c.execute(_sql("DELETE FROM tokens WHERE name=:n"), {"n": name})
+            c.execute(self.meta.tables["tokens"].insert().values(
+                id=tid, name=name, hash=token_hash(token), scope=scope, rigs=json.dumps(sorted(rigs)) if rigs else None,
+                created=now, expires=None if expires_days is None else now + expires_days * 86400.0))
+        return token
+
+    def tokens(self) -> list:
+        from lmee.lab.tokens import Token
+
+        return [Token(r.id, r.name, r.scope, tuple(json.loads(r.rigs)) if r.rigs else None, r.created, r.expires,
+                      r.last_used, r.revoked) for r in self._rows("SELECT * FROM tokens ORDER BY created, name")]
+
+    def revoke_token(self, name: str) -> None:
+        with self.transaction() as c:
+            n = c.execute(_sql("UPDATE tokens SET revoked=:t WHERE name=:n AND revoked IS NULL"),
+                          {"t": self.clock(), "n": name}).rowcount
+        if not n:
+            raise InputError(f"token {name!r}: no such token (or revoked already); lmee tokens list shows them")
+
+    def check_token(self, token: str, touch_every_s: float = 60.0):
+        """The token's row when ``token`` is a valid one (not revoked, not expired), else None;
+        its last use recorded (at most once a minute)."""
+        from lmee.lab.tokens import Token, same_hash, split_token
+
+        tid = split_token(token)
+        if tid is None:
+            return None
+        rows = self._rows("SELECT * FROM tokens WHERE id=:i", i=tid)
+        now = self.clock()
+        if not rows or not same_hash(rows[0].hash, token):
+            return None
+        r = rows[0]
+        if r.revoked is not None or (r.expires is not None and now >= r.expires):
+            return None
+        if r.last_used is None or now - r.last_used >= touch_every_s:
+            with self.transaction() as c:
+                c.execute(_sql("UPDATE tokens SET last_used=:t WHERE id=:i"), {"t": now, "i": tid})
+        return Token(r.id, r.name, r.scope, tuple(json.loads(r.rigs)) if r.rigs else None, r.created, r.expires,
+                     now, r.revoked)
 
     # -- notifications
     def record_notification(self, item_id: int | None, channel: str, ok: bool, detail: str) -> None:

@@ -41,6 +41,8 @@ def item_processes(token: str) -> list[int]:
     return processes_with_env(ITEM_ENV, token)
 
 
+#: how often the worker publishes its acquisition's status into the queue (when it changed)
+PUBLISH_S = 0.5
 _FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
 
 
@@ -101,9 +103,17 @@ class Worker:
         stop = threading.Event()
 
         def renew():
-            while not stop.wait(RENEW_S):
+            published, last_renewal = None, time.monotonic()
+            while not stop.wait(PUBLISH_S):
                 try:
-                    self.queue.renew(self.worker_id, self._attempt)
+                    # what the acquisition says, into the queue for a server on another PC
+                    run = self._read_status() if self._attempt is not None else None
+                    if run != published:
+                        self.queue.publish_run(self.worker_id, run)
+                        published = run
+                    if time.monotonic() - last_renewal >= RENEW_S:
+                        self.queue.renew(self.worker_id, self._attempt)
+                        last_renewal = time.monotonic()
                 except Exception as exc:        # noqa: BLE001 - the database away: said, tried again
                     log.warning("could not renew the worker's lease: %s", exc)
 
@@ -141,7 +151,7 @@ class Worker:
         try:
             from lmee import __version__
 
-            self.worker_id = self.queue.register_worker(self.rigs, __version__, str(self.status_file))
+            self.worker_id = self.queue.register_worker(self.rigs, __version__, str(self.status_file), live=self.live)
             renewing = self._renewing()
             if self.rigs is None:
                 self.queue.set_flag("worker", {"pid": os.getpid(), "since": self.clock()})
@@ -263,6 +273,8 @@ class Worker:
                STATUS_ENV: str(self.status_file), **({LIVE_ENV: self.live} if self.live else {})}
         t0 = self.clock()
         self.queue.set_attempt(attempt, log=str(logf))
+        with contextlib.suppress(FileNotFoundError):
+            self.status_file.unlink()               # the last run's status is not this one's
         failed_checks = self._check_rig(item, logf, env) if self.rig_check else []
         if failed_checks:
             why = "rig check failed: " + "; ".join(failed_checks)
@@ -539,6 +551,13 @@ class Worker:
             out.append(a["item_id"])
         return out
 
+    def _read_status(self) -> str | None:
+        """The acquisition's status file as it is now (None: none yet)."""
+        try:
+            return self.status_file.read_text() or None
+        except OSError:
+            return None
+
     def _tell_long_suspension(self, item, told):
         """A run suspended for longer than the notification threshold: one message per suspension."""
         s = self.notify_settings
@@ -593,6 +612,23 @@ def _run_status(path) -> dict | None:
     return run if run.get("pid") and pid_alive(run["pid"]) else None
 
 
+def _published_run(w: dict) -> dict | None:
+    """What a worker's acquisition says: the status it publishes into the queue (read on any
+    PC), its status file where the worker publishes none yet (an older worker); on the
+    worker's own PC only while the acquisition's process lives."""
+    import socket
+
+    if not w.get("run_status"):
+        return _run_status(w["status_file"]) if w["host"] == socket.gethostname() else None
+    try:
+        run = json.loads(w["run_status"])
+    except ValueError:
+        return None
+    if w["host"] == socket.gethostname() and not (run.get("pid") and pid_alive(run["pid"])):
+        return None
+    return run
+
+
 def status_of(queue: Queue, status_file: Path | None = None) -> dict:
     """The queue for people (``lmee queue status``): per rig its workers (host, pid, version,
     alive by their last renewal), its current item and run (operation, step/total) and its
@@ -612,7 +648,7 @@ def status_of(queue: Queue, status_file: Path | None = None) -> dict:
             current = {"item": cur["item_id"], "name": cur["name"], "attempt": cur["id"], "since": cur["started"],
                        "host": cur["host"]}
             w = next((w for w in serving if w["id"] == cur["worker_id"]), None)
-            run = _run_status(w["status_file"]) if w else None
+            run = _published_run(w) if w else None
             if run:
                 current["run"] = run
         by_rig.append({"rig": rig, "workers": [{k: w[k] for k in ("id", "host", "pid", "version", "since", "renewed")}
