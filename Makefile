@@ -3,6 +3,7 @@
 #   make test       run the test suite (fast tests and the slow ones)
 #   make test-fast  skip tests marked slow
 #   make bench      print the benchmark ratios
+#   make docs       the documentation site -> site/ (the reference pages generated from the code first)
 #   make lock       re-resolve requirements.lock from pyproject.toml (needs the network)
 
 PYTHON ?= python3
@@ -13,7 +14,7 @@ STAMP  := $(VENV)/.installed
 GRASP_ANGLES := 2.4 3.6 4.8 6.0 7.2
 OUT          := results/paper
 
-.PHONY: setup reproduce test test-fast bench lock clean
+.PHONY: setup reproduce test test-fast bench docs lock clean
 
 setup: $(STAMP)
 
@@ -54,9 +55,16 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/adaptive.py
 	$(BIN)/python benchmarks/serve.py
 
+# the reference pages from the code (docs/gen_reference.py), then MkDocs in strict mode: a broken
+# link or anchor, or a page left out of the navigation, fails the build
+docs: $(STAMP)
+	$(BIN)/python docs/gen_reference.py
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
+	@echo "the site is in site/ (open site/index.html)"
+
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)
-	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --extra cluster --output-file requirements.lock pyproject.toml
+	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --extra cluster --extra docs --output-file requirements.lock pyproject.toml
 
 clean:
-	rm -rf $(VENV) $(VENV)-tools .pytest_cache .hypothesis
+	rm -rf $(VENV) $(VENV)-tools .pytest_cache .hypothesis site

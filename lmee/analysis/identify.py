@@ -24,7 +24,7 @@ pin it down from these runs, whatever the camera noise. The other parameters are
 refitted with it fixed at either end of its interval, and their intervals widened to cover
 those fits: a free parameter that another compensates makes that one uncertain too.
 A bias common to all runs (the model wrong the same way at every grasp angle) is not
-measured by any of this; see the README for what it is on the simulated rig.
+measured by any of this; see docs/explanation/identification.md for what it is on the simulated rig.
 
 ``hand.E_MPa`` is not identifiable from kinematics: it scales both fingertips' energy (eq. 12)
 by the same factor, so the energy minimum — the path — does not depend on it. It is refused

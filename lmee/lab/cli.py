@@ -35,6 +35,9 @@ def campaign_config(data: dict, where: str, sets: list[str] = (), adaptive: dict
         raise InputError(f"{where}: a campaign is a mapping of keys (campaign:, rig:, grasp_angles_deg: ...), "
                          f"not a {type(data).__name__}")
     p = Path(where)
+    if adaptive is not None and not {**((data.get("adaptive") or {}).get("targets") or {}),
+                                     **(adaptive.get("targets") or {})}:
+        raise InputError(f"{where}: an adaptive campaign needs at least one --target KEY=HALF_WIDTH")
     overrides = parse_overrides(list(sets))
     # --set rig_set.KEY=VALUE: one rig setting (its key is dotted itself: rig_set.can.channel=x)
     rig_sets = {k.removeprefix("rig_set."): v for k, v in overrides.items() if k.startswith("rig_set.")}
@@ -372,7 +375,7 @@ def _add_queue_parser(sub):
                            ("status", "the worker, the current item, its run, operation, step/total"),
                            ("history", "every ended item (attempt) and how it ended")):
         p = qs.add_parser(name, help=helptext)
-        p.add_argument("--json", action="store_true", help="one JSON document (fields in README)")
+        p.add_argument("--json", action="store_true", help="one JSON document (fields: docs/how-to/lab-queue.md)")
         if name == "list":
             p.add_argument("--rig", action="append", metavar="NAME", help="only this rig's items (repeatable)")
         p.set_defaults(func={"list": _cmd_list, "status": _cmd_status, "history": _cmd_history}[name])

@@ -77,7 +77,7 @@ def check_bind(host: str, tls: bool, behind_proxy: bool) -> None:
         loopback = False
     if not loopback and not tls and not behind_proxy:
         raise InputError(f"--host {host}: not a loopback address, and no TLS: give --tls-cert FILE --tls-key FILE, "
-                         "or --behind-proxy when a reverse proxy with TLS is in front (see the README)")
+                         "or --behind-proxy when a reverse proxy with TLS is in front (docs/how-to/lab-service.md)")
 
 
 # -- what a request may do -------------------------------------------------------------------
