@@ -36,10 +36,20 @@ def _commands(parser: argparse.ArgumentParser, prefix: str):
 
 
 def cli_page() -> str:
-    os.environ["COLUMNS"] = WIDTH
     from lmee.cli import build_parser
 
-    parser = build_parser()
+    before = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = WIDTH            # argparse reads it when it formats
+    try:
+        return _cli_page(build_parser())
+    finally:
+        if before is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = before
+
+
+def _cli_page(parser) -> str:
     parser.prog = "lmee"
     out = [GENERATED, "# The command line\n\n",
            "Every `lmee` command and option, with its help, as `--help` prints it. Bad input gets one line "

@@ -149,7 +149,8 @@ def identify(data: Iterable, keys: Iterable[str] = ("hand.L_mm", "hand.d_fi_mm")
         if p.suffix == ".mcap":
             run = item if isinstance(item, Run) else open_run(p)
             step = step_deg or (run.metadata.get("run") or {}).get("protocol_step_deg") or 0.1
-            fitted.append(run_data_from_poses(run.poses(), p.name.split(".")[0], float(step)))
+            name = (run.metadata.get("run") or {}).get("run_id") or p.name.removesuffix(".mcap")
+            fitted.append(run_data_from_poses(run.poses(), str(name), float(step)))
         else:
             tables.append((p.stem, p))
     if tables:

@@ -185,6 +185,7 @@ def test_queue_add_adaptive_stores_the_settings_and_refuses_a_bad_one(tmp_path):
         assert p.returncode == 2 and message in p.stderr and len(p.stderr.strip().splitlines()) == 1, (args, p.stderr)
 
 
+@pytest.mark.slow          # make test; test-fast keeps its module's other tests (its 90 s)
 def test_an_abort_during_the_design_stops_it_and_queues_nothing(tmp_path, params, monkeypatch):
     """The worker's design runs in its own process, watched like the workflow: an abort
     requested from another thread while that process works (the real ``lmee design``, 85

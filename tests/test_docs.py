@@ -4,10 +4,10 @@ benchmark has its place in docs/performance.md."""
 
 from __future__ import annotations
 
+import io
 import re
 import shlex
-import subprocess
-import sys
+from contextlib import redirect_stderr
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,9 +59,14 @@ def test_the_readme_is_a_front_door_whose_commands_run_as_written():
 
 
 def test_the_generated_reference_is_that_of_the_code():
-    p = subprocess.run([sys.executable, str(REPO / "docs" / "gen_reference.py"), "--check"], capture_output=True,
-                       text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen_reference", REPO / "docs" / "gen_reference.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    err = io.StringIO()
+    with redirect_stderr(err):
+        assert gen.main(["--check"]) == 0, err.getvalue()
     cli = (REPO / "docs" / "reference" / "cli.md").read_text()
     for command in ("lmee serve", "lmee tokens add", "lmee queue run", "lmee runs list", "lmee identify"):
         assert f"## `{command}`" in cli, command

@@ -256,6 +256,7 @@ def test_the_simulated_banner_names_the_rig_s_own_transports_once(tmp_path, capl
         assert "slcan USB-CAN adapter" in said[0] and "lmee's mjpeg backend" in said[0] and "OpenCV" not in said[0]
 
 
+@pytest.mark.slow          # make test; test-fast keeps its module's other tests (its 90 s)
 def test_calibrate_writes_the_file_its_help_names_and_a_run_says_which_it_used(tmp_path, monkeypatch, caplog):
     """`lmee rig calibrate` writes <rig>.json, the rig by its name (a copy of sim.yaml named
     bench-3: bench-3.json, not its bus's identity); a run with calibration_frame: file names the

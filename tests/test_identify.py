@@ -316,6 +316,7 @@ def _noise_runs(true, sigma=0.05, step=0.2, angles=ANGLES, seed=1):
     return runs
 
 
+@pytest.mark.slow          # make test; test-fast keeps its module's other tests (its 90 s)
 def test_a_hand_on_the_band_of_hands_is_found_with_no_flag_and_the_fit_explains_the_runs():
     """Issue 22's case: a hand far from the configured one with W_fi - d_fi as configured's
     +0.2 mm (L 70.5, d_fi 14.2, W_fi 58.7). The physical edge of W_fi depends on the others

@@ -230,6 +230,7 @@ def _contents(path):
     return messages, meta
 
 
+@pytest.mark.slow          # make test; test-fast keeps its module's other tests (its 90 s)
 def test_a_killed_archive_leaves_nothing_that_blocks_the_next(big_run, tmp_path, capsys, caplog):
     """kill -9 during `lmee archive` leaves its .NAME.archiving; archiving again takes it over,
     says so, and writes the same archive as an uninterrupted one. A temporary file that a live

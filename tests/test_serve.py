@@ -267,6 +267,7 @@ def test_the_event_stream_delivers_a_change_within_a_second(lab):
         q.control("resume", rigs=["sim"])
 
 
+@pytest.mark.slow          # a dozen commands each way: make test (the API's own tests stay in test-fast)
 def test_the_cli_prints_through_the_server_what_it_prints_on_the_database(lab, tmp_path):
     from lmee.cli import main
 

@@ -18,7 +18,7 @@ hand:
   quick_stop_deceleration_deg_s2: 2000.0
   move_timeout_s: 5.0
   state_timeout_s: 1.0
-  sdo_timeout_s: 0.3
+  sdo_timeout_s: 1.0        # the emulated drives answer in the same process: a loaded PC (a test suite on both cores) held them 0.3 s
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 3.0
 camera:
