@@ -82,7 +82,8 @@ def _endpoints(lab):
             ("POST", lambda: f"/api/v1/queue/{_pending(lab)}/move?to=1", "queue", {}),
             ("POST", f"/api/v1/queue/{lab['running']}/abort", "operate", {}),
             *[("POST", f"/api/v1/rigs/sim/{a}", "operate", {}) for a in ("pause", "resume", "stop")],
-            ("GET", "/api/v1/history", "read", {}), ("GET", "/api/v1/runs?q=state=complete", "read", {}),
+            ("GET", "/api/v1/history", "read", {}), ("GET", "/api/v1/requests", "read", {}),
+            ("GET", "/api/v1/runs?q=state=complete", "read", {}),
             ("GET", "/api/v1/runs/run-0", "read", {}), ("GET", "/api/v1/files/camp/report.html", "read", {}),
             ("GET", "/", "read", {}), ("GET", "/history", "read", {}), ("GET", "/runs", "read", {}),
             ("GET", f"/campaigns/{lab['ended']}", "read", {}), ("GET", "/fragments/queue", "read", {})]
@@ -102,6 +103,11 @@ def test_every_endpoint_answers_each_token_as_its_scope_says(lab):
                 want = 403 if SCOPES.index(have) < SCOPES.index(scope) else 200
             got = 200 if r.status_code in (200, 201) else r.status_code
             assert got == want, (method, url, who, r.status_code, r.text[:200])
+    # each change made is a request with the token's name as who asked
+    reqs = lab["q"].requests(1000)
+    assert {(r["action"], r["asked_by"]) for r in reqs} >= {
+        (a, f"{who} (token)") for a in ("add", "remove", "move") for who in ("queue", "operate", "admin", "sim-only")} | {
+        (a, f"{who} (token)") for a in ("abort", "pause", "resume", "stop") for who in ("operate", "admin", "sim-only")}
     with _client(lab, lab["tokens"]["read"]) as c:                 # the stream too
         with c.stream("GET", "/api/v1/events") as r:
             assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
@@ -126,6 +132,10 @@ def test_a_rig_restricted_token_changes_only_its_rigs(lab):
                    headers={"Content-Type": "application/yaml"})
         assert r.status_code == 403 and len(c.get("/api/v1/queue").json()) == before      # nothing queued
         assert c.post(f"/api/v1/queue/{lab['running']}/abort").status_code == 200         # its own rig: yes
+        # every change is a request with who asked, in the history page too
+        reqs = c.get("/api/v1/requests").json()
+        assert reqs[0] == {**reqs[0], "asked_by": "sim-only (token)", "action": "abort", "item": lab["running"]}
+        assert "sim-only (token)" in c.get("/history").text
     with Queue(lab["queue"], repo=REPO) as q:
         assert q.get(lab_item).status == "pending"
         assert q.flag_asked(f"abort:{lab['running']}")["asked_by"] == "sim-only (token)"

@@ -96,6 +96,11 @@ def _tables(sa):
              sa.Column("hash", T, nullable=False), sa.Column("scope", T, nullable=False), sa.Column("rigs", T),
              sa.Column("created", F, nullable=False), sa.Column("expires", F), sa.Column("last_used", F),
              sa.Column("revoked", F))
+    # every change people ask for (add, remove, move, pause, resume, stop, abort): who, when, what
+    sa.Table("requests", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
+             sa.Column("time", F, nullable=False), sa.Column("asked_by", T, nullable=False),
+             sa.Column("action", T, nullable=False), sa.Column("item_id", I), sa.Column("rig", T),
+             sa.Column("detail", T, nullable=False, server_default=""), **auto)
     sa.Table("notifications", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("time", F, nullable=False), sa.Column("item_id", I), sa.Column("channel", T, nullable=False),
              sa.Column("ok", I, nullable=False), sa.Column("detail", T, nullable=False), **auto)
@@ -285,8 +290,21 @@ class Queue:
         if not (isinstance(retries, int) and retries >= 0):
             raise InputError(f"--retries {retries!r}: a whole number >= 0")
         with self.transaction() as c:
-            return self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front,
-                                asked_by=asked_by or _who())
+            iid = self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front,
+                               asked_by=asked_by or _who())
+            self._request(c, asked_by, "add", iid, item_rig(config, self.repo), name or config.get("campaign", ""))
+            return iid
+
+    def _request(self, c, asked_by, action: str, item_id=None, rig=None, detail: str = "") -> None:
+        c.execute(self.meta.tables["requests"].insert().values(
+            time=self.clock(), asked_by=asked_by or _who(), action=action, item_id=item_id, rig=rig,
+            detail=str(detail)))
+
+    def requests(self, limit: int = 200) -> list[dict]:
+        """The latest changes people asked for, newest first: time, who, action, item, rig, detail."""
+        return [{"time": _iso(r.time), "asked_by": r.asked_by, "action": r.action, "item": r.item_id, "rig": r.rig,
+                 "detail": r.detail}
+                for r in self._rows("SELECT * FROM requests ORDER BY id DESC LIMIT :n", n=int(limit))]
 
     def _insert(self, c, config, source, overrides, name, on_failure, retries, schedule_id, front,
                 parent_id=None, asked_by=None) -> int:
@@ -326,9 +344,9 @@ class Queue:
         with self.engine.connect() as c:
             return [self._item(r) for r in c.execute(q, params).all()]
 
-    def remove(self, item_id: int) -> None:
+    def remove(self, item_id: int, asked_by: str | None = None) -> None:
         with self.transaction() as c:
-            it = c.execute(_sql("SELECT status FROM items WHERE id=:i"), {"i": item_id}).first()
+            it = c.execute(_sql("SELECT status, rig, name FROM items WHERE id=:i"), {"i": item_id}).first()
             if it is None:
                 raise InputError(f"queue item {item_id}: no such item")
             if it.status != "pending":
@@ -337,8 +355,9 @@ class Queue:
             for table in ("adaptive_steps", "attempts"):
                 c.execute(_sql(f"DELETE FROM {table} WHERE item_id=:i"), {"i": item_id})
             c.execute(_sql("DELETE FROM items WHERE id=:i"), {"i": item_id})
+            self._request(c, asked_by, "remove", item_id, it.rig, it.name)
 
-    def move(self, item_id: int, to: int) -> None:
+    def move(self, item_id: int, to: int, asked_by: str | None = None) -> None:
         """Put a pending item at 1-based position ``to`` among the pending items."""
         with self.transaction() as c:
             pend = [r.id for r in c.execute(_sql("SELECT id FROM items WHERE status='pending' ORDER BY position, id"))]
@@ -350,6 +369,8 @@ class Queue:
             pend.insert(min(to, len(pend) + 1) - 1, item_id)
             for k, iid in enumerate(pend):
                 c.execute(_sql("UPDATE items SET position=:p WHERE id=:i"), {"p": float(k + 1), "i": iid})
+            rig = c.execute(_sql("SELECT rig FROM items WHERE id=:i"), {"i": item_id}).scalar()
+            self._request(c, asked_by, "move", item_id, rig, f"to position {to}")
 
     def next_pending(self, rigs=None) -> Item | None:
         pend = [it for it in self.items(("pending",), rigs)]
@@ -572,6 +593,11 @@ class Queue:
             keys += [f"paused:{r}" for r in self.paused_rigs()]          # resume: every rig
         for k in keys:
             self.set_flag(k, value, asked_by)
+        with self.transaction() as c:
+            for k in keys:
+                target = k.partition(":")[2]
+                self._request(c, asked_by, action, int(target) if target.isdigit() else None,
+                              None if target.isdigit() else (target or "*"), "")
         return keys
 
     def flag(self, key: str, default=None):

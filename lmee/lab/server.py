@@ -251,8 +251,11 @@ def create_app(settings: ServeSettings):
             failures.add(client)
             return HTMLResponse(pages.get_template("login.html").render(error="That token is not valid."),
                                 status_code=401)
+        now = time.time()
+        for old in [k for k, v in sessions.items() if v.expires <= now]:    # the expired ones, forgotten
+            sessions.pop(old, None)
         sid = secrets.token_urlsafe(32)
-        sessions[sid] = _Session(given.strip(), secrets.token_urlsafe(32), time.time() + SESSION_S)
+        sessions[sid] = _Session(given.strip(), secrets.token_urlsafe(32), now + SESSION_S)
         r = RedirectResponse("/", status_code=303)
         r.set_cookie(COOKIE, sid, max_age=int(SESSION_S), httponly=True, samesite="strict",
                      secure=settings.tls or settings.behind_proxy, path="/")
@@ -326,7 +329,7 @@ def create_app(settings: ServeSettings):
     def remove(item_id: int, tok=Depends(need("queue"))):
         on_rig(tok, "queue", item_or_404(item_id).rig)
         try:
-            queue.remove(item_id)
+            queue.remove(item_id, asked_by=_who(tok))
         except InputError as exc:
             raise HTTPException(409, str(exc)) from None
         return {"ok": True}
@@ -335,7 +338,7 @@ def create_app(settings: ServeSettings):
     def move(item_id: int, to: int, tok=Depends(need("queue"))):
         on_rig(tok, "queue", item_or_404(item_id).rig)
         try:
-            queue.move(item_id, to)
+            queue.move(item_id, to, asked_by=_who(tok))
         except InputError as exc:
             raise HTTPException(409, str(exc)) from None
         return {"ok": True}
@@ -362,6 +365,10 @@ def create_app(settings: ServeSettings):
     @app.get("/api/v1/history", summary="every ended attempt: outcome, who asked")
     def history(tok=Depends(need("read"))):
         return JSONResponse(queue.history())
+
+    @app.get("/api/v1/requests", summary="the latest changes people asked for: who, when, what (newest first)")
+    def requests(limit: int = 200, tok=Depends(need("read"))):
+        return JSONResponse(queue.requests(limit))
 
     @app.get("/api/v1/runs", summary="the run catalogue's rows matching every q (KEY OP VALUE, as lmee runs list)")
     def runs(q: Annotated[list[str] | None, Query()] = None, since: str | None = None, until: str | None = None,
@@ -405,7 +412,8 @@ def create_app(settings: ServeSettings):
 
     @app.get("/history", include_in_schema=False, response_class=HTMLResponse)
     def history_page(request: Request, who=Depends(page_dep)):
-        return page("history.html", request, *who, history=list(reversed(queue.history())))
+        return page("history.html", request, *who, history=list(reversed(queue.history())),
+                    requests=queue.requests(100))
 
     @app.get("/runs", include_in_schema=False, response_class=HTMLResponse)
     def runs_page(request: Request, q: str = "", who=Depends(page_dep)):
@@ -437,7 +445,8 @@ def create_app(settings: ServeSettings):
         if name == "queue":
             return page("_queue.html", request, tok, session, items=queue.items())
         if name == "history":
-            return page("_history.html", request, tok, session, history=list(reversed(queue.history())))
+            return page("_history.html", request, tok, session, history=list(reversed(queue.history())),
+                        requests=queue.requests(100))
         raise HTTPException(404, "no such fragment")
 
     app.state.queue, app.state.hub, app.state.sessions = queue, hub, sessions
@@ -455,7 +464,7 @@ class _Hub:
     def snapshot(self) -> dict:
         st = _status(self.queue)
         return {"status": st, "queue": [i.as_dict() for i in self.queue.items()],
-                "history": self.queue.history_mark()}
+                "history": self.queue.history_mark() + [self.queue.requests(1)]}
 
     @staticmethod
     def _key(name: str, doc) -> str:
