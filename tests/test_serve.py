@@ -222,7 +222,7 @@ def test_the_database_keeps_only_the_tokens_hashes(lab):
     raw = b"".join(p.read_bytes() for p in lab["dir"].glob("q.sqlite*"))
     for name, token in lab["tokens"].items():
         if name != "wrong":
-            assert token.encode() not in raw and token.split("_")[2].encode() not in raw
+            assert token.encode() not in raw and token.split("_", 2)[2].encode() not in raw
             assert token_hash(token).encode() in raw
     from lmee.cli import main
 
@@ -320,3 +320,13 @@ def test_serve_refuses_an_open_address_without_tls(tmp_path):
         assert main(["serve", "--host", "0.0.0.0", "--queue", str(tmp_path / "q.sqlite"),
                      "--results", str(tmp_path)]) == 2
     assert err.getvalue().count("\n") == 1 and "TLS" in err.getvalue() and "--behind-proxy" in err.getvalue()
+
+
+def test_the_dashboard_says_where_a_worker_serves_its_live_view(lab):
+    wid = lab["q"].register_worker(["sim-lab"], "test", live="127.0.0.1:8765")
+    try:
+        with _client(lab, lab["tokens"]["read"]) as c:
+            page = c.get("/").text
+        assert "ws://127.0.0.1:8765" in page and "Foxglove WebSocket" in page
+    finally:
+        lab["q"].unregister_worker(wid)

@@ -651,8 +651,8 @@ def status_of(queue: Queue, status_file: Path | None = None) -> dict:
             run = _published_run(w) if w else None
             if run:
                 current["run"] = run
-        by_rig.append({"rig": rig, "workers": [{k: w[k] for k in ("id", "host", "pid", "version", "since", "renewed")}
-                                               for w in serving],
+        shown = ("id", "host", "pid", "version", "since", "renewed", "live")
+        by_rig.append({"rig": rig, "workers": [{k: w[k] for k in shown} for w in serving],
                        "current": current, "pending": [i.id for i in pending if i.rig == rig],
                        "paused": bool(queue.flag("paused") or queue.flag(f"paused:{rig}"))})
     legacy = next((w for w in workers if w["rigs"] is None), None)
