@@ -57,12 +57,16 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
         with Queue(tmp_path / "q.sqlite") as q:
             child = q.items(("pending", "running"))
             planned = [r.run_id for r in plan_runs(child[0].config)] if child and child[0].id == first + 1 else []
-        if planned and _run_status(tmp_path).get("run_id") == planned[-1] and _run_status(tmp_path).get("step", 0) > 10:
+        st = _run_status(tmp_path)
+        # the designed run recording, and far from its end (a run that ended says state done)
+        if planned and st.get("run_id") == planned[-1] and st.get("state") == "running" and \
+                2 <= st.get("step", 0) <= st.get("total", 0) // 2:
             break
         time.sleep(0.1)
     designed = planned[-1]
     assert designed.startswith("g") and designed.endswith("deg_rot25_r1"), designed
-    _lmee(tmp_path, "queue", "abort")
+    with Queue(tmp_path / "q.sqlite") as q:             # what lmee queue abort asks, without its start-up
+        q.control("abort")
     out, _ = w.communicate(timeout=120)
     assert w.returncode == 0, out
     h = _history(tmp_path)
