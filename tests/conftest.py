@@ -163,10 +163,13 @@ def paper_runs(params):
 
 # Both cores busy to the end (make test: pytest-xdist --dist loadgroup): a test that uses a
 # module-scoped fixture stays with the rest of its module on one worker (the fixture computed
-# once), every other test is a unit of its own; the units go out longest first by their times
+# once), the tests marked xdist_group(HEAVY_RIGS) — each several rig processes at once — one
+# after another on one worker (together they starved emulated drives' heartbeats), every other
+# test is a unit of its own; the units go out longest first by their times
 # in tests/durations.json (refreshed by tests/durations.py from a --durations=0 log), a worker
 # taking the next when it has two left.
 _DURATIONS = Path(__file__).with_name("durations.json")
+HEAVY_RIGS = "heavy-rigs"
 
 
 def pytest_collection_modifyitems(config, items):
@@ -177,8 +180,9 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {}) or {}
         shared = any(d.scope == "module" for fds in defs.values() for d in fds)
-        unit = item.nodeid.split("::")[0] if shared else item.nodeid
-        if shared:
+        named = item.get_closest_marker("xdist_group")
+        unit = named.args[0] if named else item.nodeid.split("::")[0] if shared else item.nodeid
+        if shared and not named:
             item.add_marker(pytest.mark.xdist_group(unit))
         unit_of[item.nodeid] = unit
         total[unit] = total.get(unit, 0.0) + took.get(item.nodeid, took.get(item.nodeid.split("[")[0], 1.0))

@@ -39,6 +39,7 @@ def _campaign(d: Path, name: str, **extra) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
     text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", "channel: lmee-lab2")
     assert "channel: lmee-lab2" in text

@@ -85,6 +85,7 @@ def _wait(cond, timeout, what):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
     d = tmp_path
     _DIR[:] = [d]

@@ -331,7 +331,8 @@ def test_a_stalled_pc_is_not_a_lost_heartbeat(tmp_path):
     out = tmp_path / "s.mcap"
     part = tmp_path / "s.part.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step", "0.5",
-                             "--set", f"can.channel=stall-{os.getpid()}", "--set", "sim.speed=20", "-o", str(out)],
+                             "--set", f"can.channel=stall-{os.getpid()}", "--set", "sim.speed=20",
+                             "--set", "hand.heartbeat_timeout_factor=3", "-o", str(out)],    # the limit: 300 ms
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60

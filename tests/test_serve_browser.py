@@ -101,6 +101,7 @@ class Watchers:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_sign_in_upload_watch_abort_and_a_read_token_sees_no_buttons_and_watchers_change_nothing(tmp_path):
     why = _browser_missing()
     if why:

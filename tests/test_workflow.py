@@ -475,6 +475,7 @@ def test_the_finished_campaign_is_still_up_to_date(campaign):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_a_campaign_on_the_sim_lab_rig(tmp_path):
     """rig: sim-lab end to end: the drives over slcan in their own process (python-can's slcan
     backend on a pty), the camera an MJPEG stream read by the lab's mjpeg backend (a frame exposed

@@ -20,7 +20,8 @@ hand:
   state_timeout_s: 1.0
   sdo_timeout_s: 1.0        # the emulated drives answer in the same process: a loaded PC (a test suite on both cores) held them 0.3 s
   heartbeat_period_ms: 100
-  heartbeat_timeout_factor: 3.0
+  heartbeat_timeout_factor: 8.0   # the emulated drives run in this process: a loaded PC (the test suite's heaviest
+                                  # tests together on two cores) starved their heartbeats 482 ms; a real drive's not
 camera:
   backend: sim
   width_px: 640
