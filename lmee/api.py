@@ -63,15 +63,14 @@ class Run:
 
     def joint_states(self) -> pd.DataFrame:
         """The measured joint angles: ``t_s`` (from the run's start), ``theta_r_deg``, ``theta_l_deg``."""
-        rows = [(m.t_ns, m.data.get("theta_r_deg"), m.data.get("theta_l_deg"))
-                for m in self.reader.messages(["/hand/joint_state"])]
+        rows = [(m.t_ns, m.data.get("theta_r_deg"), m.data.get("theta_l_deg")) for m in self._json("/hand/joint_state")]
         return self._timed(pd.DataFrame(rows, columns=["t_ns", "theta_r_deg", "theta_l_deg"]))
 
     def events(self) -> pd.DataFrame:
         """The rig's events (run start and end, operations, holds, faults): ``t_s``, ``kind``,
         ``message`` and the event's other fields as columns."""
         rows = [{"t_ns": m.t_ns, **{k: v for k, v in m.data.items() if k != "timestamp"}}
-                for m in self.reader.messages(["/rig/event"])]
+                for m in self._json("/rig/event")]
         table = pd.DataFrame(rows)
         return self._timed(table if len(table) else pd.DataFrame(columns=["t_ns", "kind", "message"]))
 
@@ -94,6 +93,15 @@ class Run:
         if not len(table):
             raise InputError(f"{self.path}: no /sim/truth: not a run of the simulated rig")
         return self._timed(table)
+
+    def _json(self, topic: str):
+        """A JSON topic's messages, by the reader's one iteration (a finished file's chunk
+        indexes: the camera frames are not read)."""
+        import json
+
+        from lmee.runfile import RunMessage
+
+        return (RunMessage(t, lt, json.loads(raw)) for t, lt, raw, _, _ in self.reader.walk([topic]))
 
     def _timed(self, table: pd.DataFrame) -> pd.DataFrame:
         start = (self.metadata.get("run") or {}).get("start_ns")

@@ -163,13 +163,12 @@ def paper_runs(params):
 
 # Both cores busy to the end (make test: pytest-xdist --dist loadgroup): a test that uses a
 # module-scoped fixture stays with the rest of its module on one worker (the fixture computed
-# once), the tests marked xdist_group(HEAVY_RIGS) — each several rig processes at once — one
+# once), the tests marked xdist_group("heavy-rigs") — each several rig processes at once — one
 # after another on one worker (together they starved emulated drives' heartbeats), every other
 # test is a unit of its own; the units go out longest first by their times
 # in tests/durations.json (refreshed by tests/durations.py from a --durations=0 log), a worker
 # taking the next when it has two left.
 _DURATIONS = Path(__file__).with_name("durations.json")
-HEAVY_RIGS = "heavy-rigs"
 
 
 def pytest_collection_modifyitems(config, items):

@@ -7,7 +7,10 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def queue_env(d: Path) -> dict:
@@ -41,3 +44,25 @@ def run_status(d: Path) -> dict:
 
 def history(d: Path) -> list:
     return json.loads(lmee(d, "queue", "history", "--json").stdout)
+
+
+def sim_rig_file(d: Path, name: str, channel: str) -> Path:
+    """A rig config of the simulated rig named ``name`` (its file's stem) on a CAN bus of its
+    own: its own rig lock, not another test's."""
+    text = (REPO / "config" / "rigs" / "sim.yaml").read_text()
+    assert "channel: lmee-sim" in text
+    p = d / f"{name}.yaml"
+    p.write_text(text.replace("channel: lmee-sim", f"channel: {channel}"))
+    return p
+
+
+def wait_for(cond, timeout: float, what: str, state=None):
+    """``cond()``'s first true value, looked at every 0.1 s for ``timeout`` seconds; else an
+    AssertionError naming ``what`` (and ``state()``, what the test's lab looks like then)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}" + (f"; the queue: {state()}" if state else ""))

@@ -3,25 +3,20 @@ thread of the test, and tokens of every kind on a queue."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
-import uvicorn
-
 from lmee.lab.queue import Queue
+from lmee.lab.server import listening_socket, uvicorn_server
 
 
 class ServerThread:
     """``app`` served by uvicorn on 127.0.0.1:<free port> until :meth:`stop` (bounded waits)."""
 
     def __init__(self, app):
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)     # as lmee serve's (no 40 ms stalls)
-        self.sock.bind(("127.0.0.1", 0))
+        self.sock = listening_socket("127.0.0.1", 0)                  # lmee serve's own socket and server
         self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False,
-                                                    timeout_graceful_shutdown=1))
+        self.server = uvicorn_server(app, shutdown_s=1)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
     def __enter__(self) -> "ServerThread":

@@ -20,7 +20,7 @@ import yaml
 from lmee.campaign import plan_runs
 from lmee.lab.queue import Queue
 from lmee.runfile import RunReader
-from queue_helpers import history as _history, lmee as _lmee, run_status as _run_status, worker
+from queue_helpers import history as _history, lmee as _lmee, run_status as _run_status, sim_rig_file, worker
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,10 +41,7 @@ def _campaign(d: Path, name: str, **extra) -> Path:
 @pytest.mark.slow
 @pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_steps(tmp_path):
-    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", "channel: lmee-lab2")
-    assert "channel: lmee-lab2" in text
-    rig = tmp_path / "lab-2.yaml"
-    rig.write_text(text)
+    rig = sim_rig_file(tmp_path, "lab-2", "lmee-lab2")
     c = _campaign(tmp_path, "ad", rig="lab", rig_config=str(rig))
     add = ["queue", "add", str(c), "--adaptive", "--target", "hand.L_mm=1.0", "--max-runs", "3",
            "--candidates", "grasp_angle_deg=2.4:9.6:2.4 rotation_deg=20:25:5"]

@@ -19,6 +19,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from queue_helpers import sim_rig_file, wait_for
+
 from lmee.lab.queue import Queue
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,13 +42,6 @@ def _worker(d: Path, rig: str, *extra) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--rig", rig, "--no-rig-check",
                              "--workdir", str(d / f"wd-{rig}"), *extra], env=_env(d), stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _rig_file(d: Path, name: str, channel: str) -> Path:
-    text = (REPO / "config" / "rigs" / "sim.yaml").read_text().replace("channel: lmee-sim", f"channel: {channel}")
-    p = d / f"{name}.yaml"
-    p.write_text(text)
-    return p
 
 
 def _campaign(d: Path, name: str, rig_file: Path | None, speed: float = 200) -> Path:
@@ -75,13 +70,7 @@ def _state() -> str:
 
 
 def _wait(cond, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}; the queue: {_state()}")
+    return wait_for(cond, timeout, what, _state)
 
 
 @pytest.mark.slow
@@ -89,7 +78,7 @@ def _wait(cond, timeout, what):
 def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
     d = tmp_path
     _DIR[:] = [d]
-    rigs = {"sim-a": _rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": _rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
+    rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
     # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)
     plan = {"sim-a": [("a2", 0.5), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],

@@ -23,6 +23,7 @@ import httpx
 import pandas as pd
 import pytest
 import yaml
+from queue_helpers import queue_env, sim_rig_file
 
 from lmee.lab.queue import Queue
 
@@ -42,16 +43,6 @@ def _browser_missing() -> str | None:
     except ImportError:
         return "playwright is not installed (pip install -e '.[test]')"
     return None
-
-
-def _wait(cond, timeout, what):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class Watchers:
@@ -111,10 +102,8 @@ def test_sign_in_upload_watch_abort_and_a_read_token_sees_no_buttons_and_watcher
     from playwright.sync_api import sync_playwright
 
     d = tmp_path
-    env = {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d)}
-    rig = d / "sim-web.yaml"                     # a sim rig of its own (its own bus, its own rig lock)
-    rig.write_text((REPO / "config" / "rigs" / "sim.yaml").read_text()
-                   .replace("channel: lmee-sim", f"channel: lmee-web-{os.getpid()}"))
+    env = queue_env(d)
+    rig = sim_rig_file(d, "sim-web", f"lmee-web-{os.getpid()}")        # a sim rig of its own bus and rig lock
     # slow enough to see its bar move; no bad frames (a frame dropped would be the watchers' doing)
     rig_set = {"sim.speed": 6, "sim.seed": 3, "sim.bad_frame_rate": 0}
     campaign = d / "watched.yaml"

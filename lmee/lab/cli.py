@@ -535,10 +535,8 @@ def _add_tokens_parser(sub):
 
 
 def _cmd_serve(args) -> int:
-    import socket
-
     from lmee.catalog import catalog_url
-    from lmee.lab.server import ServeSettings, check_bind, create_app
+    from lmee.lab.server import ServeSettings, check_bind, create_app, listening_socket, uvicorn_server
 
     tls = bool(args.tls_cert or args.tls_key)
     if tls and not (args.tls_cert and args.tls_key):
@@ -551,26 +549,13 @@ def _cmd_serve(args) -> int:
     for r in roots:
         if not r.is_dir():
             raise InputError(f"--results {r}: not a directory")
-    import uvicorn
-
     app = create_app(ServeSettings(queue=args.queue, catalog=catalog_url(args.catalog), results=roots, tls=tls,
                                    behind_proxy=args.behind_proxy, repo=_repo()))
-    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    # inherited by every accepted connection: uvicorn given a bound socket leaves Nagle on, and a
-    # response written in two parts then waits for the client's delayed ACK (40 ms a request)
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    try:
-        sock.bind((args.host, args.port))
-    except OSError as exc:
-        raise InputError(f"--host {args.host} --port {args.port}: cannot listen there ({exc.strerror or exc})") from None
+    sock = listening_socket(args.host, args.port)
     host, port = sock.getsockname()[:2]
-    url = f"{'https' if tls else 'http'}://{host if family == socket.AF_INET else '[' + host + ']'}:{port}/"
+    url = f"{'https' if tls else 'http'}://{'[' + host + ']' if ':' in host else host}:{port}/"
     print(f"lmee serve: {url} (queue {app.state.queue.url}, results {', '.join(str(r) for r in roots)})", flush=True)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ssl_certfile=args.tls_cert,
-                                           ssl_keyfile=args.tls_key, timeout_graceful_shutdown=3, proxy_headers=False,
-                                           server_header=False))
+    server = uvicorn_server(app, args.tls_cert, args.tls_key)
     server.run(sockets=[sock])
     return 0
 

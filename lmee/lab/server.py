@@ -40,7 +40,7 @@ from lmee.errors import InputError
 
 log = logging.getLogger("lmee")
 
-__all__ = ["ServeSettings", "create_app", "MAX_BODY", "check_bind"]
+__all__ = ["ServeSettings", "create_app", "MAX_BODY", "check_bind", "listening_socket", "uvicorn_server"]
 
 MAX_BODY = 1 << 20                 # 1 MiB: a campaign is a few hundred bytes
 FAILURES_PER_MINUTE = 10
@@ -78,6 +78,34 @@ def check_bind(host: str, tls: bool, behind_proxy: bool) -> None:
     if not loopback and not tls and not behind_proxy:
         raise InputError(f"--host {host}: not a loopback address, and no TLS: give --tls-cert FILE --tls-key FILE, "
                          "or --behind-proxy when a reverse proxy with TLS is in front (docs/how-to/lab-service.md)")
+
+
+def listening_socket(host: str, port: int):
+    """A TCP socket bound to ``host:port`` (0: any free port) for :func:`uvicorn_server`."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # inherited by every accepted connection: uvicorn given a bound socket leaves Nagle on, and a
+    # response written in two parts then waits for the client's delayed ACK (40 ms a request)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise InputError(f"--host {host} --port {port}: cannot listen there ({exc.strerror or exc})") from None
+    return sock
+
+
+def uvicorn_server(app, tls_cert: str | None = None, tls_key: str | None = None, shutdown_s: float = 3):
+    """The uvicorn server of ``app`` (``.run(sockets=[listening_socket(...)])``): quiet, no
+    proxy headers of its own (``--behind-proxy`` reads them), a graceful shutdown of at most
+    ``shutdown_s`` (the event streams never end by themselves)."""
+    import uvicorn
+
+    return uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, ssl_certfile=tls_cert,
+                                         ssl_keyfile=tls_key, timeout_graceful_shutdown=shutdown_s,
+                                         proxy_headers=False, server_header=False))
 
 
 # -- what a request may do -------------------------------------------------------------------
@@ -459,7 +487,9 @@ class _Hub:
     queue or the history is sent to each client's stream as an event of that name."""
 
     def __init__(self, queue):
-        self.queue, self.clients, self.closing, self.last = queue, set(), False, {}
+        self.queue, self.clients, self.closing = queue, set(), False
+        self.last: dict[str, str] = {}           # name → what the last change was (its comparison key)
+        self.sent: dict[str, str] = {}           # name → the last event sent, for a client that connects
 
     def snapshot(self) -> dict:
         st = _status(self.queue)
@@ -489,7 +519,7 @@ class _Hub:
             await asyncio.sleep(EVENT_POLL_S)
 
     def publish(self, name: str, doc) -> None:
-        msg = f"event: {name}\ndata: {json.dumps(doc, default=str)}\n\n"
+        msg = self.sent[name] = f"event: {name}\ndata: {json.dumps(doc, default=str)}\n\n"
         for q in list(self.clients):
             if q.full():                                 # a client that does not read: its oldest event dropped
                 q.get_nowait()
@@ -501,8 +531,8 @@ class _Hub:
         try:
             yield "retry: 1000\n\n"
             for name in ("status", "queue", "history"):     # where things stand, then each change
-                if name in self.last:
-                    yield f"event: {name}\ndata: {json.dumps(json.loads(self.last[name]), default=str)}\n\n"
+                if name in self.sent:
+                    yield self.sent[name]
             while not self.closing:
                 try:
                     yield await asyncio.wait_for(q.get(), HEARTBEAT_S)
