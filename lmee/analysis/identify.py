@@ -297,11 +297,11 @@ def search_bounds(base: Params, keys, start, angles, user: dict | None = None, r
 SEARCH_DIFF_STEP, POLISH_DIFF_STEP = 1e-3, 1e-6
 
 
-def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None, diff_step=SEARCH_DIFF_STEP):
+def _fit(keys, base, runs, s_xy, s_th, start, lo, hi, x0=None, diff_step=SEARCH_DIFF_STEP, max_nfev=None):
     from scipy.optimize import least_squares
 
     return least_squares(_residual_fn(keys, base, runs, s_xy, s_th), start if x0 is None else x0, bounds=(lo, hi),
-                         loss="soft_l1", f_scale=1.0, x_scale=start * 0.01, diff_step=diff_step)
+                         loss="soft_l1", f_scale=1.0, x_scale=start * 0.01, diff_step=diff_step, max_nfev=max_nfev)
 
 
 #: restarts around an estimate, (parameter, shift in mm): along the lengths the contact onset
@@ -313,12 +313,19 @@ RESTART_SHIFTS = tuple(((k, s),) for k, s in (("hand.W_fi_mm", -2.0), ("hand.W_f
     (("hand.d_fi_mm", 1.0), ("hand.W_fi_mm", 1.0)), (("hand.d_fi_mm", -1.0), ("hand.W_fi_mm", -1.0)))  # (the gap kept)
 
 
+#: a restart's first look: a short descent (this many evaluations) from each shifted point;
+#: the :data:`RESTART_KEPT` lowest are descended to the end (a full descent from every shift
+#: cost ~4x as much and chose the same fit on the edge and range tests' 23 hands)
+RESTART_SCREEN_EVALS, RESTART_KEPT = 12, 2
+
+
 def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
     """The best of the fits restarted from ``res.x`` shifted by each of :data:`RESTART_SHIFTS`
     (those inside the search range that are hands), or ``res`` when none is better: the
     objective has flat steps and ridges where contact begins, so one descent can stop short
-    of the best fit. Returns (best, evaluations)."""
-    best, evals = res, 0
+    of the best fit. Each restart is looked at by a short descent first and only the
+    :data:`RESTART_KEPT` lowest go on to the end. Returns (best, evaluations)."""
+    looked, evals = [], 0
     for shifts in RESTART_SHIFTS:
         if any(k not in keys for k, _ in shifts):
             continue
@@ -329,11 +336,18 @@ def _restart(keys, base, runs, s_xy, s_th, start, lo, hi, res, angles):
             continue
         # a hand beyond a physical edge found elsewhere: the edge moved with the others (the band)
         lo1, hi1 = np.minimum(lo, x0), np.maximum(hi, x0)
-        r = _fit(keys, base, runs, s_xy, s_th, start, lo1, hi1, x0=np.clip(x0, lo1 + 1e-12, hi1 - 1e-12))
+        r = _fit(keys, base, runs, s_xy, s_th, start, lo1, hi1, x0=np.clip(x0, lo1 + 1e-12, hi1 - 1e-12),
+                 max_nfev=RESTART_SCREEN_EVALS)
         evals += int(r.nfev)
+        looked.append((float(r.cost), len(looked), r, lo1, hi1))
+    best, best_box = res, None
+    for _, _, r, lo1, hi1 in sorted(looked, key=lambda c: c[:2])[:RESTART_KEPT]:
+        if r.status == 0:                           # stopped by the evaluations, not converged: on to the end
+            r = _fit(keys, base, runs, s_xy, s_th, start, lo1, hi1, x0=np.clip(r.x, lo1, hi1))
+            evals += int(r.nfev)
         if r.cost < best.cost * (1 - 1e-9):
             best, best_box = r, (lo1, hi1)
-    if best is not res:
+    if best_box is not None:
         lo[:], hi[:] = best_box                     # the box it was found in (the old one, widened)
     return best, evals
 
