@@ -140,6 +140,37 @@ def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
         assert alive[wb] and not alive[wa]
 
 
+def test_an_expired_lease_applies_the_items_retries_and_failure_policy(db):
+    """An expired lease is a failed attempt to the item's policy: a retry left re-queues it at
+    the front, ``stop`` too, ``continue`` ends the item interrupted and the rig takes its next."""
+    now = [1e6]
+    with Queue(db, clock=lambda: now[0], repo=REPO) as q:
+        q.expire_leases()                        # (the module's earlier tests' attempts)
+        for it in q.items(("pending",)):
+            q.remove(it.id)
+        go_on = q.add(_campaign("lease-go-on", "sim"), "/lab/c.yaml", on_failure="continue", retries=1)
+        after = q.add(_campaign("lease-after", "sim"), "/lab/d.yaml")
+        msgs = []
+        for expected in ("retry 1 of 1: re-queued at the front", "policy continue: not re-queued"):
+            w = q.register_worker(["sim"], "test")
+            assert q.take(["sim"], 21, w)[0].id == go_on         # (the retry first: back at the front)
+            now[0] += LEASE_S + 1
+            gone = q.expire_leases()
+            assert [g["item_id"] for g in gone] == [go_on] and expected in gone[0]["message"]
+            msgs.append(gone[0]["message"])
+        assert q.get(go_on).status == "interrupted" and [i.id for i in q.items(("pending",))][:1] == [after]
+        assert [x["message"] for x in q.history(go_on)] == msgs
+        assert all(x["status"] == "interrupted" for x in q.history(go_on))
+        stop = q.add(_campaign("lease-stop", "sim"), "/lab/e.yaml", front=True)
+        w = q.register_worker(["sim"], "test")
+        assert q.take(["sim"], 22, w)[0].id == stop
+        now[0] += LEASE_S + 1
+        assert "policy stop: re-queued at the front" in q.expire_leases()[0]["message"]
+        assert q.get(stop).status == "pending" and q.items(("pending",))[0].id == stop
+        for it in q.items(("pending",)):
+            q.remove(it.id)
+
+
 def test_control_requests_say_who_asked(db):
     with Queue(db, repo=REPO) as q:
         q.set_flag("paused:sim", True, asked_by="alice")

@@ -2,7 +2,8 @@
 workers serving three simulated rigs (two `sim` rigs on their own CAN buses, one `sim-lab`
 behind its emulated slcan adapter), items added from four processes at once, a worker killed
 with -9 mid-item (its lease expires, the other rigs go on, its restart recovers), an abort of
-one rig's item from another process, and a second worker for a rig refused. The leases are
+one rig's item from another PC (a process with its own hostname and pid namespace: it sees no
+process of the workers' PC, only the queue's database), and a second worker for a rig refused. The leases are
 3 s here ($LMEE_QUEUE_LEASE_S; 30 s by default)."""
 
 from __future__ import annotations
@@ -36,6 +37,33 @@ def _lmee(d: Path, *args, check=True):
                        env=_env(d), stdin=subprocess.DEVNULL)
     assert not check or p.returncode == 0, (args, p.stdout, p.stderr)
     return p
+
+
+#: a process on "another PC": its own hostname and pid namespace (it sees none of this PC's
+#: processes), the queue's database its only link (as a lab's shared database is)
+OTHER_PC = "lmee-other-pc"
+
+
+def _elsewhere_works() -> bool:
+    import shutil
+
+    if shutil.which("unshare") is None:
+        return False
+    p = subprocess.run(["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c",
+                        f"hostname {OTHER_PC} && hostname"], capture_output=True, text=True, timeout=30)
+    return p.returncode == 0 and p.stdout.strip() == OTHER_PC
+
+
+def _lmee_elsewhere(d: Path, *args):
+    """``lmee ARGS`` on another PC when this one can make one (root: unshare), else here."""
+    if not _elsewhere_works():
+        print("unshare cannot make another PC here: the abort is asked from another process of this one")
+        return _lmee(d, *args), False
+    cmd = ["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c", f'hostname {OTHER_PC} && exec "$@"',
+           "sh", sys.executable, "-m", "lmee.cli", *args]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(d), stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, (args, p.stdout, p.stderr)
+    return p, True
 
 
 def _worker(d: Path, rig: str, *extra) -> subprocess.Popen:
@@ -123,12 +151,13 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
             status()["sim-a"]), 120, "sim-a's acquisition under way")
         run = st["current"]["run"]
         assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st
-        _lmee(d, "queue", "abort", str(ids["a2"]))
+        _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
         st = status()
         assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
         assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
         a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
         assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
+        assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
         # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
         workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
         # a second worker for a rig (once the first serves it): refused in one line

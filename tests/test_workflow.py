@@ -370,17 +370,20 @@ def _same_outputs(a: Path, b: Path) -> None:
 def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanalysis, tmp_path):
     """Through the cluster-generic executor (each job its own submitted process): a corrupt
     archive file fails its own extract job in one line while the good one completes; nothing
-    recorded is touched; without it the reanalysis completes and equals the local one."""
+    recorded is touched. (The whole reanalysis through a cluster executor, equal to the local
+    one, is the SLURM test's; what its outputs say, the next test's.)"""
     broken = archive / "broken.mcap"
     broken.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
     try:
         before = {f.name: _sha(f) for f in archive.iterdir()}
         cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
                            archive={"runs": [str(archive / "*.mcap")]})
+        res = tmp_path / "results" / "re"
         args = ("--executor", "cluster-generic", "--cluster-generic-submit-cmd", f"bash {REPO}/workflow/scripts/local_submit.sh",
                 "--jobs", "4", "--latency-wait", "1", "--seconds-between-status-checks", "1", "--configfile", str(cfg))
-        p = smk(*args, "--keep-going", check=False, timeout=900)
-        res = tmp_path / "results" / "re"
+        # the two extract jobs (each archive file gets its own), not the analysis after them
+        p = smk(*args, "--keep-going", str(res / "poses" / f"{ARCHIVED}.csv"), str(res / "poses" / "broken.csv"),
+                check=False, timeout=900)
         assert p.returncode != 0                                     # the broken file's job failed ...
         assert (res / "poses" / f"{ARCHIVED}.csv").exists() and not (res / "poses" / "broken.csv").exists()
         log = (res / "logs" / "extract" / "broken.log").read_text()
@@ -389,20 +392,24 @@ def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanal
         assert {f.name: _sha(f) for f in archive.iterdir()} == before   # nothing recorded was touched
     finally:
         broken.unlink()
-    # ... and without it the reanalysis completes, with its own verdict: the local one's
-    smk(*args, timeout=900)
+    # ... and the good one's poses are the local reanalysis's
+    assert (res / "poses" / f"{ARCHIVED}.csv").read_bytes() == (local_reanalysis / "poses" / f"{ARCHIVED}.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_an_archive_reanalysis_says_what_it_is(local_reanalysis):
+    """The reanalysis of archived runs has its own verdict and says plainly that they come from
+    a simulated rig (the run files' rig kind); from one grasp angle "whatever the grasp force"
+    cannot be judged."""
+    res = local_reanalysis
     doc = json.loads((res / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "archive" and "holds" in doc["claim"]
-    # a simulated rig's runs, reanalysed: every output says so plainly (the run files' rig kind)
     assert doc["provenance"]["archive_rigs"] == {"sim": 1}
     assert "data: archived runs of a SIMULATED rig" in (res / "endpoints.md").read_text()
-    # an archived run set gets the same table of the paper's claims; from one grasp angle
-    # "whatever the grasp force" cannot be judged
     claims = {c["number"]: c for c in json.loads((res / "claims.json").read_text())["claims"]}
     assert sorted(claims) == [1, 2, 3, 4, 5] and claims[4]["verdict"] == "cannot be judged"
     assert claims[1]["data"]["runs"] == [ARCHIVED] and "claims, judged" in (res / "summary.md").read_text()
     assert not (res / "accuracy.csv").exists()
-    _same_outputs(res, local_reanalysis)
 
 
 def _slurm_missing() -> str | None:

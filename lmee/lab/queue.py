@@ -134,11 +134,15 @@ def item_rig(config: dict, repo=None) -> str:
 
 
 def _who() -> str:
-    """Who asks, for the queue's records: the OS user."""
+    """Who asks, for the queue's records: the OS user and the PC (``user@host``; the queue is
+    shared by the lab's PCs)."""
+    import socket
+
     try:
-        return getpass.getuser()
+        user = getpass.getuser()
     except (OSError, KeyError):
-        return f"uid {os.getuid()}"
+        user = f"uid {os.getuid()}"
+    return f"{user}@{socket.gethostname()}"
 
 
 def queue_path(given: str | os.PathLike | None = None) -> Path:
@@ -459,25 +463,44 @@ class Queue:
 
     def expire_leases(self) -> list[dict]:
         """Every running attempt whose lease has expired (or that has none: a queue's older
-        worker) ended ``interrupted`` with the reason and its item back at the front, in one
-        transaction per attempt; returns them (item id, attempt id, name, rig, host, n)."""
+        worker) ended ``interrupted`` by :meth:`interrupt`; returns them."""
         now = self.clock()
         out = []
         for a in self.running_attempts(lease_expired_at=now):
             who = f"worker {a['worker_id']} " if a["worker_id"] else "the worker "
             why = (f"{who}(host {a['host'] or '?'}, pid {a['worker_pid']}) stopped renewing its lease "
                    f"(last until {_iso(a['lease_until']) if a['lease_until'] else 'never'}): it was killed or its PC "
-                   "lost power or its network; re-queued at the front")
-            with self.transaction() as c:
-                done = c.execute(_sql("UPDATE attempts SET ended=:e, status='interrupted', message=:m WHERE id=:a "
-                                      "AND status='running' AND (lease_until IS NULL OR lease_until < :t)"),
-                                 {"e": now, "m": why, "a": a["id"], "t": now}).rowcount
-                if done:
-                    c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
-                              {"p": _end_position(c, True), "i": a["item_id"]})
+                   "lost power or its network")
+            done = self.interrupt(a, why, lease_expired_at=now)
             if done:
-                out.append({**a, "message": why})
+                out.append(done)
         return out
+
+    def interrupt(self, a: dict, why: str, lease_expired_at: float | None = None) -> dict | None:
+        """End the running attempt ``a`` (a row of :meth:`running_attempts`) ``interrupted`` with
+        ``why``, in one transaction, and apply its item's retries and failure policy as to a
+        failed attempt: a retry left or the policy ``stop`` puts it back at the front (the rig's
+        worker recovers its run and takes it again), ``continue`` ends the item interrupted (the
+        rig goes on with its next item). With ``lease_expired_at``, only if its lease still
+        ended before then. Returns ``a`` with ``message`` and ``requeued``, or None when the
+        attempt had already ended (another worker's recovery came first)."""
+        n, retries = int(a["n"]), int(a["retries"])
+        requeue = n <= retries or a["on_failure"] == "stop"
+        then = (f"retry {n} of {retries}: re-queued at the front" if n <= retries
+                else "policy stop: re-queued at the front" if requeue else "policy continue: not re-queued")
+        message = f"{why}; {then}"
+        lease = "" if lease_expired_at is None else " AND (lease_until IS NULL OR lease_until < :t)"
+        with self.transaction() as c:
+            done = c.execute(_sql("UPDATE attempts SET ended=:e, status='interrupted', message=:m WHERE id=:a "
+                                  f"AND status='running'{lease}"),
+                             {"e": self.clock(), "m": message, "a": a["id"],
+                              **({} if lease_expired_at is None else {"t": lease_expired_at})}).rowcount
+            if done and requeue:
+                c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
+                          {"p": _end_position(c, True), "i": a["item_id"]})
+            elif done:
+                c.execute(_sql("UPDATE items SET status='interrupted' WHERE id=:i"), {"i": a["item_id"]})
+        return {**a, "message": message, "requeued": requeue} if done else None
 
     def set_attempt(self, attempt_id: int, **fields) -> None:
         vals = {k: json.dumps(v) if k == "failed_jobs" else v for k, v in fields.items()}
@@ -533,7 +556,7 @@ class Queue:
         ``lease_expired_at``, only those whose lease ended before then (or that have none)."""
         expired = "" if lease_expired_at is None else " AND (a.lease_until IS NULL OR a.lease_until < :t)"
         return [dict(r._mapping) for r in self._rows(
-            f"SELECT a.*, i.name, i.rig FROM {_NUMBERED_ATTEMPTS} a JOIN items i ON "
+            f"SELECT a.*, i.name, i.rig, i.on_failure, i.retries FROM {_NUMBERED_ATTEMPTS} a JOIN items i ON "
             f"i.id=a.item_id WHERE a.status='running'{expired} ORDER BY a.id",
             **({} if lease_expired_at is None else {"t": lease_expired_at}))]
 

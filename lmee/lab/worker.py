@@ -522,21 +522,21 @@ class Worker:
             if a["worker_id"] is not None and pid_alive(a["worker_pid"]):
                 continue                       # a live worker of this PC for another rig set
             self._stop_left_over(a)
-            self.queue.finish(a["item_id"], a["id"], "interrupted",
-                              message=f"the worker (pid {a['worker_pid']}) died while it ran; re-queued at the front",
-                              requeue="front")
-            self._say_interrupted(a, "its worker died")
-            out.append(a["item_id"])
+            done = self.queue.interrupt(a, f"the worker (pid {a['worker_pid']}) died while it ran")
+            if done:
+                self._say_interrupted(a, "its worker died", done["requeued"])
+                out.append(a["item_id"])
         return out + self._interrupt_expired()
 
     def _stop_left_over(self, a: dict) -> None:
         cfg = self.dir / "items" / f"{a['item_id']}.yaml"
         self.stop_item(self._token(a["item_id"]), cfg if cfg.exists() else None)
 
-    def _say_interrupted(self, a: dict, why: str) -> None:
+    def _say_interrupted(self, a: dict, why: str, requeued: bool = True) -> None:
         took = self.clock() - a["started"] if a["started"] else None
-        log.warning("item %d (%s), attempt %d: interrupted%s (%s); re-queued at the front", a["item_id"], a["name"],
-                    int(a["n"]), f" after {took:.1f} s" if took is not None else "", why)
+        log.warning("item %d (%s), attempt %d: interrupted%s (%s); %s", a["item_id"], a["name"], int(a["n"]),
+                    f" after {took:.1f} s" if took is not None else "", why,
+                    "re-queued at the front" if requeued else "not re-queued (policy continue)")
 
     def _interrupt_expired(self) -> list[int]:
         """Attempts whose lease expired, whoever ran them (the queue's rows, not another
@@ -547,7 +547,7 @@ class Worker:
         for a in self.queue.expire_leases():
             if a["host"] == socket.gethostname():
                 self._stop_left_over(a)
-            self._say_interrupted(a, "its worker stopped renewing its lease")
+            self._say_interrupted(a, "its worker stopped renewing its lease", a["requeued"])
             out.append(a["item_id"])
         return out
 
