@@ -171,6 +171,25 @@ def test_an_expired_lease_applies_the_items_retries_and_failure_policy(db):
             q.remove(it.id)
 
 
+def test_a_worker_without_rig_serves_the_rigs_whose_file_this_pc_has(tmp_path):
+    """``lmee queue run`` without ``--rig``: the queue's rigs whose rig config file is on this
+    PC (config/rigs/sim.yaml here); another PC's rig (its file not here) is left to its worker,
+    and ``--until-empty`` ends when nothing of this PC's rigs is pending."""
+    from lmee.lab.worker import Worker
+
+    with Queue(tmp_path / "q.sqlite", repo=REPO) as q:
+        other = q.add({**_campaign("theirs", "lab"), "rig_config": str(tmp_path / "other-pc" / "lab-9.yaml")},
+                      "/lab/theirs.yaml")
+        assert q.get(other).rig == "lab-9"
+        w = Worker(q, REPO, rig_check=False)
+        assert w.rigs_here() == []
+        assert w.run(until_empty=True) == 0 and q.get(other).status == "pending"      # nothing taken
+        mine = q.add(_campaign("mine", "sim"), "/lab/mine.yaml")
+        assert w.rigs_here() == ["sim"]
+        q.remove(mine)
+        assert w.rigs_here() == [] and w._here == {other: None}     # (each item's file looked at once)
+
+
 def test_control_requests_say_who_asked(db):
     with Queue(db, repo=REPO) as q:
         q.set_flag("paused:sim", True, asked_by="alice")

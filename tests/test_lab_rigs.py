@@ -1,4 +1,5 @@
-"""Several rigs, one lab queue (issue 39), with real workers in their own processes: three
+"""Several rigs, one lab queue (issue 39), on the lab's PostgreSQL (a server of the test's own;
+SQLite where PostgreSQL is not installed), with real workers in their own processes: three
 workers serving three simulated rigs (two `sim` rigs on their own CAN buses, one `sim-lab`
 behind its emulated slcan adapter), items added from four processes at once, a worker killed
 with -9 mid-item (its lease expires, the other rigs go on, its restart recovers), an abort of
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -29,12 +31,12 @@ LEASE = "3"
 
 
 def _env(d: Path) -> dict:
-    return {**os.environ, "LMEE_QUEUE": str(d / "q.sqlite"), "LMEE_RIG_LOCK_DIR": str(d), "LMEE_QUEUE_LEASE_S": LEASE}
+    return {**os.environ, "LMEE_QUEUE": _QUEUE[0], "LMEE_RIG_LOCK_DIR": str(d), "LMEE_QUEUE_LEASE_S": LEASE}
 
 
 def _lmee(d: Path, *args, check=True):
     p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], capture_output=True, text=True, timeout=120,
-                       env=_env(d), stdin=subprocess.DEVNULL)
+                       env=_env(d), stdin=subprocess.DEVNULL, cwd=d)
     assert not check or p.returncode == 0, (args, p.stdout, p.stderr)
     return p
 
@@ -61,14 +63,14 @@ def _lmee_elsewhere(d: Path, *args):
         return _lmee(d, *args), False
     cmd = ["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c", f'hostname {OTHER_PC} && exec "$@"',
            "sh", sys.executable, "-m", "lmee.cli", *args]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(d), stdin=subprocess.DEVNULL)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(d), stdin=subprocess.DEVNULL, cwd=d)
     assert p.returncode == 0, (args, p.stdout, p.stderr)
     return p, True
 
 
 def _worker(d: Path, rig: str, *extra) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "lmee.cli", "queue", "run", "--rig", rig, "--no-rig-check",
-                             "--workdir", str(d / f"wd-{rig}"), *extra], env=_env(d), stdin=subprocess.DEVNULL,
+                             "--workdir", str(d / f"wd-{rig}"), *extra], env=_env(d), stdin=subprocess.DEVNULL, cwd=d,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -86,12 +88,29 @@ def _campaign(d: Path, name: str, rig_file: Path | None, speed: float = 200) -> 
 
 
 _DIR: list = []
+_QUEUE: list = []          # the queue's URL: the lab's PostgreSQL where there is one (CI), else an SQLite file
+
+
+@pytest.fixture
+def lab_queue(tmp_path):
+    """The lab's database: a real PostgreSQL of the test's own on 127.0.0.1 where PostgreSQL is
+    installed (on CI it must be: LMEE_REQUIRE_POSTGRES), else the one-PC SQLite file. (SQLite
+    under several processes is test_lab_queue.py's, with processes taking at once.)"""
+    from runs import postgres_bin, postgres_server
+
+    if postgres_bin() is None and not os.environ.get("LMEE_REQUIRE_POSTGRES"):
+        _QUEUE[:] = [str(tmp_path / "q.sqlite")]
+        yield _QUEUE[0]
+        return
+    for url in postgres_server():
+        _QUEUE[:] = [url.replace("postgresql+psycopg://", "postgresql://")]       # as a lab writes it
+        yield _QUEUE[0]
 
 
 def _state() -> str:
     if not _DIR:
         return "?"
-    with Queue(_DIR[0] / "q.sqlite", repo=REPO) as q:
+    with Queue(_QUEUE[0], repo=REPO) as q:
         return json.dumps({"items": [(i.id, i.name, i.rig, i.status) for i in q.items(("pending", "running"))],
                            "history": [(x["name"], x["status"], x["message"][:200]) for x in q.history()],
                            "workers": q.workers()}, default=str)
@@ -103,7 +122,7 @@ def _wait(cond, timeout, what):
 
 @pytest.mark.slow
 @pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
-def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
+def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_queue):
     d = tmp_path
     _DIR[:] = [d]
     rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
@@ -141,7 +160,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
             added = list(ex.map(lambda names: {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in names},
                                 batches))
         ids.update({k: v for b in added for k, v in b.items()})
-        with Queue(d / "q.sqlite", repo=REPO) as q:
+        with Queue(lab_queue, repo=REPO) as q:
             assert {q.get(i).rig for n, i in ids.items() if n[0] == "l"} == {"sim-lab"}
             assert {n: q.get(i).rig for n, i in ids.items() if n[0] != "l"} == \
                 {n: r for r, its in plan.items() for n, _ in its if r != "sim-lab"}
@@ -161,14 +180,14 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
         # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
         workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
         # a second worker for a rig (once the first serves it): refused in one line
-        with Queue(d / "q.sqlite", repo=REPO) as q:
+        with Queue(lab_queue, repo=REPO) as q:
             _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in q.workers() if w["alive"] and w["id"] > 3}, 60,
                   "sim-b's worker registered again")
         second = _worker(d, "sim-b")
         out, _ = second.communicate(timeout=60)
         assert second.returncode == 2 and "a worker already serves rig sim-b" in out and out.count("\n") == 1, out
         for r in ("sim-a", "sim-lab"):
-            _wait(lambda r=r: not [i for i in Queue(d / "q.sqlite", repo=REPO).items(("pending", "running"), [r])],
+            _wait(lambda r=r: not [i for i in Queue(lab_queue, repo=REPO).items(("pending", "running"), [r])],
                   180, f"{r}'s items")
         out, _ = workers["sim-b"].communicate(timeout=180)
         assert workers["sim-b"].returncode == 0, out
@@ -183,8 +202,15 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path):
     from lmee.runfile import RunReader
 
     failed = RunReader(d / "results" / "a2" / "runs" / "g2.4deg_r1.failed.mcap")
-    events = [m.data for m in failed.messages(["/rig/event"])]
+    msgs = list(failed.messages(["/rig/event"]))
+    events = [m.data for m in msgs]
     assert events[-1]["kind"] == "run_failed" and "SIGTERM" in events[-1]["message"]
+    # the hand stopped within 2 s of the abort asked on the other PC (the request's time in the
+    # queue, the run's end in its file: one clock, this PC's)
+    with Queue(lab_queue, repo=REPO) as q:
+        asked = next(r for r in q.requests() if r["action"] == "abort" and r["item"] == ids["a2"])
+    asked_s = datetime.strptime(asked["time"], "%Y-%m-%dT%H:%M:%S.%f%z").timestamp()
+    assert 0 < msgs[-1].log_time_ns / 1e9 - asked_s <= 2.0, (asked, msgs[-1].log_time_ns)
     last_cw = {}
     for m in failed.messages(["/can/frames"]):
         if m.data["direction"] == "tx" and m.data["arbitration_id"] in (0x201, 0x202):

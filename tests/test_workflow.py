@@ -459,7 +459,10 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
     log = p.stdout + p.stderr
     submitted = dict(re.findall(r"submitted with SLURM jobid (\d+) \(log: \S*/rule_(\w+)/", log))
     stats = jobs_of(log)
-    analysis = {rule: n for rule, n in stats.items() if rule != "all"}          # `all` is a localrule
+    # the seconds-long aggregations run here (localrule), every other analysis job on SLURM
+    local = set(re.findall(r"^localrule (\w+):", log, re.M))
+    assert local == {"all", "compare", "figures", "summary"}, local
+    analysis = {rule: n for rule, n in stats.items() if rule not in local}
     assert analysis and sorted(submitted.values()) == sorted(r for r, n in analysis.items() for _ in range(n))
     q = subprocess.run(["sacct", "-n", "-X", "-P", "-j", ",".join(submitted), "-o", "JobID,State,Comment"],
                        capture_output=True, text=True, timeout=30, check=True)

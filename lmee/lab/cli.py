@@ -439,7 +439,7 @@ def _add_queue_run_parser(qs) -> None:
     w.add_argument("--workdir", metavar="DIR", help="Snakemake's working directory: its .snakemake/ metadata and "
                    "locks, and relative `results` paths (default: the workflow's folder)")
     w.add_argument("--rig", action="append", metavar="NAME", help="serve only this rig's items (repeatable; "
-                   "default: every rig the queue names); one worker per rig")
+                   "default: the rigs the queue names whose rig config file is on this PC); one worker per rig")
     w.set_defaults(func=_local_only(_cmd_run))
 
 

@@ -220,7 +220,9 @@ class Queue:
         import sqlalchemy as sa
 
         self.url = queue_url(path)
-        self.path = queue_path(path)
+        # absolute: the worker's folder, locks and status file are handed to processes that run
+        # elsewhere (Snakemake in its working directory); a PostgreSQL queue's is relative to here
+        self.path = queue_path(path).absolute()
         self.clock, self.repo = clock, repo
         self.sqlite = self.url.startswith("sqlite:")
         if self.sqlite and not self.path.parent.is_dir():
@@ -332,6 +334,10 @@ class Queue:
         if not rows:
             raise InputError(f"queue item {item_id}: no such item in {self.path if self.sqlite else self.url}")
         return self._item(rows[0])
+
+    def pending_rigs(self) -> dict[int, str]:
+        """The pending items' rigs (item id → rig): what a worker without ``--rig`` chooses from."""
+        return {int(r.id): r.rig for r in self._rows("SELECT id, rig FROM items WHERE status='pending'")}
 
     def items(self, statuses=("running", "pending"), rigs=None) -> list[Item]:
         """Items with these statuses (of these rigs, when given): running first, then pending

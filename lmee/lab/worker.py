@@ -64,8 +64,10 @@ class Worker:
                  live: str | None = None, rig_check: bool = True, workdir: str | os.PathLike | None = None,
                  rigs: list[str] | None = None):
         self.queue, self.repo, self.profile = queue, Path(repo).resolve(), profile
-        # the rigs this worker serves, by name (None: every rig the queue names)
+        # the rigs this worker serves, by name (None: the rigs of the queue whose rig config file
+        # this PC has, :meth:`rigs_here`)
         self.rigs = sorted(set(rigs)) if rigs else None
+        self._here: dict[int, str | None] = {}     # pending item id -> its rig, if this PC has its rig file
         self.worker_id: int | None = None
         self._attempt: int | None = None         # the running item's attempt (its lease renewed)
         # Snakemake's working directory: its .snakemake/ (metadata, locks) and relative results
@@ -120,6 +122,24 @@ class Worker:
         t = threading.Thread(target=renew, name="lmee-worker-lease", daemon=True)
         t.start()
         return stop
+
+    def rigs_here(self) -> list[str]:
+        """Without ``--rig``: the rigs of the pending items whose rig config file (the item's
+        ``rig_config``, else ``config/rigs/RIG.yaml`` of this checkout) is on this PC — the rigs
+        this PC can drive; another PC's rig, whose file is not here, is left to its worker.
+        Each item's file is looked at once."""
+        from lmee.campaign import campaign_rig_file
+
+        pending = self.queue.pending_rigs()
+        for iid in [i for i in pending if i not in self._here]:
+            try:
+                cfg = self.queue.get(iid).config
+            except InputError:                  # (removed meanwhile)
+                continue
+            here = cfg.get("archive") is not None or campaign_rig_file(cfg, self.repo).is_file()
+            self._here[iid] = pending[iid] if here else None
+        self._here = {i: r for i, r in self._here.items() if i in pending}
+        return sorted({r for r in self._here.values() if r is not None})
 
     def _flag(self, key: str):
         """A control flag for this worker: the queue's, or one for any of its rigs (``KEY:RIG``)."""
@@ -182,9 +202,10 @@ class Worker:
             if self._flag("paused"):
                 self.sleep(self.poll_s)
                 continue
-            taken = self.queue.take(self.rigs, os.getpid(), self.worker_id, skip=self.queue.paused_rigs())
+            rigs = self.rigs if self.rigs is not None else self.rigs_here()
+            taken = self.queue.take(rigs, os.getpid(), self.worker_id, skip=self.queue.paused_rigs()) if rigs else None
             if taken is None:
-                if until_empty and not self.queue.items(("pending",), self.rigs):
+                if until_empty and not (rigs and self.queue.items(("pending",), rigs)):
                     return 0
                 self.sleep(self.poll_s)
                 continue

@@ -2,6 +2,8 @@
 
 
 rule compare:
+    # seconds of work on small tables: on a cluster it runs here (a job in the queue would wait longer)
+    localrule: True
     priority: 5
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
@@ -27,6 +29,8 @@ rule compare:
 
 
 rule accuracy:
+    # seconds of work on small tables: on a cluster it runs here (a job in the queue would wait longer)
+    localrule: True
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=RUN_IDS),
         truth=expand(f"{R}/truth/{{run}}.csv", run=RUN_IDS),
@@ -117,6 +121,8 @@ rule contact_sheet:
 
 
 rule figures:
+    # seconds of work on small tables: on a cluster it runs here (a job in the queue would wait longer)
+    localrule: True
     input:
         poses=expand(f"{R}/poses/{{run}}.csv", run=COMPARABLE),
         sims=[sim_file(a) for a in ANGLES],

@@ -2,6 +2,8 @@
 
 
 rule summary:
+    # seconds of work on small tables: on a cluster it runs here (a job in the queue would wait longer)
+    localrule: True
     input:
         endpoints=f"{R}/endpoints.json",
         claims=f"{R}/claims.json",

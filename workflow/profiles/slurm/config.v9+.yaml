@@ -1,5 +1,6 @@
 # SLURM (snakemake-executor-plugin-slurm: pip install snakemake-executor-plugin-slurm).
-# Acquisition stays local (rule acquire is a localrule holding the rig); the analysis fans out.
+# Acquisition stays local (rule acquire is a localrule holding the rig), and so do the seconds-long
+# aggregations over small tables (compare, accuracy, figures, summary); the analysis fans out.
 #   snakemake --profile workflow/profiles/slurm --config archive='{runs: ["/data/runs/*.mcap"]}'
 executor: slurm
 jobs: 50
