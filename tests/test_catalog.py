@@ -17,10 +17,11 @@ from lmee.errors import InputError
 DATA = Path(__file__).resolve().parent / "data"
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+@pytest.fixture(scope="module", params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])
 def catalog_url(request, tmp_path_factory):
     """The catalogue's URL: an SQLite file, and a real PostgreSQL server this test starts on
-    127.0.0.1 (skipped where PostgreSQL is not installed; on CI, LMEE_REQUIRE_POSTGRES, a failure)."""
+    127.0.0.1 (skipped where PostgreSQL is not installed; on CI, LMEE_REQUIRE_POSTGRES, a failure;
+    in make test, not test-fast, as the queue's)."""
     d = tmp_path_factory.mktemp(request.param)
     if request.param == "sqlite":
         yield f"sqlite:///{d / 'cat.sqlite'}"

@@ -63,6 +63,7 @@ def _taker(url, rig, expect, out, ready):
     out.put((rig, got))
 
 
+@pytest.mark.slow          # six processes at once: make test (test-fast keeps the queue's own tests)
 def test_items_added_and_taken_from_many_processes_run_once_each_on_their_own_rig(db):
     """Nine items over two rigs added from four processes while a taker per rig takes them:
     every item taken exactly once, by its rig's taker; one attempt each. (The order among
