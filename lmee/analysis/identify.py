@@ -314,8 +314,9 @@ RESTART_SHIFTS = tuple(((k, s),) for k, s in (("hand.W_fi_mm", -2.0), ("hand.W_f
 
 
 #: a restart's first look: a short descent (this many evaluations) from each shifted point;
-#: the :data:`RESTART_KEPT` lowest are descended to the end (a full descent from every shift
-#: cost ~4x as much and chose the same fit on the edge and range tests' 23 hands)
+#: the :data:`RESTART_KEPT` lowest are descended to the end (a full descent from every shift was
+#: most of a fit's time at the reach edge: the edge test's 11 hands took 64 s, now 37 s, with the
+#: same χ² at every estimate of the edge and range tests' 23 hands; 6 evaluations missed one)
 RESTART_SCREEN_EVALS, RESTART_KEPT = 12, 2
 
 
