@@ -18,10 +18,16 @@ OUT          := results/paper
 
 setup: $(STAMP)
 
-$(STAMP): requirements.lock pyproject.toml
+# uv (hash-pinned in requirements-uv.lock) installs the locked wheels, their hashes checked as pip
+# would: ~7 s where pip took ~2 min on a fresh machine
+UV := $(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps
+UV_VERSION := 0.13.15
+
+$(STAMP): requirements.lock requirements-uv.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements.lock
-	$(BIN)/python -m pip install --quiet --no-deps -e .
+	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements-uv.lock
+	$(UV) --require-hashes -r requirements.lock
+	$(UV) -e .
 	@touch $@
 
 reproduce: $(STAMP)
@@ -65,6 +71,10 @@ docs: $(STAMP)
 lock:
 	@test -x $(VENV)-tools/bin/pip-compile || ($(PYTHON) -m venv $(VENV)-tools && $(VENV)-tools/bin/pip install --quiet pip-tools)
 	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --extra test --extra cluster --extra docs --output-file requirements.lock pyproject.toml
+	echo "uv==$(UV_VERSION)" > $(VENV)-tools/uv.in
+	$(VENV)-tools/bin/pip-compile --quiet --strip-extras --generate-hashes --no-header --output-file requirements-uv.lock.new $(VENV)-tools/uv.in
+	(sed -n '1,2p' requirements-uv.lock; grep -v '^--find-links' requirements-uv.lock.new) > requirements-uv.lock.tmp
+	mv requirements-uv.lock.tmp requirements-uv.lock && rm requirements-uv.lock.new
 
 clean:
 	rm -rf $(VENV) $(VENV)-tools .pytest_cache .hypothesis site
