@@ -18,15 +18,15 @@ OUT          := results/paper
 
 setup: $(STAMP)
 
-# uv (hash-pinned in requirements-uv.lock) installs the locked wheels, their hashes checked as pip
-# would: ~7 s where pip took ~2 min on a fresh machine
+# uv (hash-pinned in requirements-uv.lock) installs the locked wheels, their hashes checked and
+# their bytecode compiled as pip would: ~30 s where pip took ~2 min on a fresh machine
 UV := $(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps
 UV_VERSION := 0.13.15
 
 $(STAMP): requirements.lock requirements-uv.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --require-hashes --no-deps -r requirements-uv.lock
-	$(UV) --require-hashes -r requirements.lock
+	$(UV) --require-hashes --compile-bytecode -r requirements.lock
 	$(UV) -e .
 	@touch $@
 
