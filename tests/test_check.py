@@ -26,7 +26,7 @@ def _check(capsys, rig, *sets):
     return rc, doc["lines"]
 
 
-@pytest.mark.parametrize("rig", ["sim", "sim-lab"])
+@pytest.mark.parametrize("rig", ["sim", pytest.param("sim-lab", marks=pytest.mark.slow)])   # (sim-lab: make test)
 def test_the_simulated_rigs_pass(capsys, rig):
     rc, lines = _check(capsys, rig)
     assert rc == 0 and all(x["ok"] for x in lines), [x for x in lines if not x["ok"]]
@@ -54,6 +54,7 @@ def test_each_injected_fault_gives_its_fail_line_and_exit_1(capsys, fault, faili
         assert "0x00008611" in bad[1]["detail"]
 
 
+@pytest.mark.slow          # the drives in their own process over slcan: make test
 def test_a_fault_over_slcan_too(capsys):
     rc, lines = _check(capsys, "sim-lab", "sim.faults={error_register: {2: 0x8611}}")
     assert rc == 1 and [x["name"] for x in lines if not x["ok"]] == ["node 2 (left) error register 0x1001",

@@ -24,7 +24,7 @@ def _ch():
     return f"homing-{os.getpid()}-{next(_n)}"
 
 
-@pytest.mark.parametrize("transport", ["virtual", "slcan"])
+@pytest.mark.parametrize("transport", ["virtual", pytest.param("slcan", marks=pytest.mark.slow)])   # (slcan: make test)
 def test_our_driver_homes_on_the_switch_and_the_joint_zero_is_the_hand_s(transport):
     with emulated_drives(_ch(), [1, 2], transport=transport, speed=20.0, **UNHOMED) as emu:
         opts = {"sleep_after_open": 0} if transport == "slcan" else {}
