@@ -46,6 +46,9 @@ def test_failure_policies_and_retries(tmp_path):
     assert [(x["id"], x["status"]) for x in h] == [(ia, "failed"), (ia, "failed"), (ib, "failed")]
     # attempts are counted per item; each end is one line of the worker's, with the time taken
     assert [x["attempt"] for x in h] == [1, 2, 1]
+    # the logs are named as history numbers the attempts
+    assert [Path(x["log"]).name for x in h] == [f"item{ia}-attempt1.log", f"item{ia}-attempt2.log",
+                                                 f"item{ib}-attempt1.log"]
     for item, n in ((ia, 1), (ia, 2), (ib, 1)):
         assert f"item {item} (fail-{'a' if item == ia else 'b'}), attempt {n}: failed in " in out, out
     text = _lmee(tmp_path, "queue", "history").stdout

@@ -288,7 +288,11 @@ class Worker:
 
     def _run_item(self, item, attempt: int) -> str:
         cfg = self._config_file(item)
-        logf = self.dir / "logs" / f"item{item.id}-attempt{attempt}.log"
+        # named by the item's own attempt number, as history numbers them (1, 2, ...); a name an
+        # older queue's log already has (they were numbered by the attempt's row) gets the row too
+        logf = self.dir / "logs" / f"item{item.id}-attempt{item.attempts + 1}.log"
+        if logf.exists():
+            logf = logf.with_name(f"item{item.id}-attempt{item.attempts + 1}-{attempt}.log")
         token = self._token(item.id)
         env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
                STATUS_ENV: str(self.status_file), **({LIVE_ENV: self.live} if self.live else {})}
