@@ -225,7 +225,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         log.info("%s = %.4f (start %.4f), 95%% interval %.4f .. %.4f%s", k, fit.estimate[k], fit.start[k], lo, hi,
                  " — NOT DETERMINED" if k in fit.not_determined else "")
     for flag in fit.not_separable:
-        log.warning("%s", flag)
+        if flag != fit.goodness["line"]:            # (said above, once)
+            log.warning("%s", flag)
     log.info("wrote %s: %d runs fitted, %d excluded, %.1f s", args.output, len(runs), len(excluded), fit.seconds)
     return 0
 

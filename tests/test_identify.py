@@ -108,6 +108,21 @@ def test_a_mostly_bad_run_is_excluded_with_a_reason(tmp_path):
     assert main(["identify", str(files[0]), "--params", "hand.E_MPa", "-o", str(tmp_path / "e.json")]) == 2
 
 
+def test_the_cli_says_a_fit_that_does_not_explain_its_runs_once(tmp_path, caplog):
+    """Stated noise far below the runs' own: the fit does not explain them, and `lmee identify`
+    says so in one line, once (it is also the first of the fit's flags)."""
+    base = load_params()
+    t = _synthetic_poses(with_overrides(base, {"hand.L_mm": 84.0}), 4.8, np.random.default_rng(2))
+    f = tmp_path / "run.csv"
+    write_poses(t, f, run={"protocol_step_deg": 0.1, "run_id": "run"})
+    with caplog.at_level("INFO", logger="lmee"):
+        assert main(["identify", str(f), "--params", "hand.L_mm", "--bootstrap", "0", "--no-profile",
+                     "--noise", "0.0001,0.0001", "-o", str(tmp_path / "fit.json")]) == 0
+    said = [r.getMessage() for r in caplog.records if "does NOT explain the runs" in r.getMessage()]
+    assert len(said) == 1, said
+    assert json.loads((tmp_path / "fit.json").read_text())["fit"]["not_separable"][0] == said[0]
+
+
 def test_a_run_at_another_step_is_refused_naming_the_step(tmp_path):
     base = load_params()
     t = simulate(4.8, base, 0.5)
