@@ -45,8 +45,10 @@ PYTEST_PAR := -n 2 --dist loadgroup --no-loadscope-reorder
 test: $(STAMP)
 	$(PYTEST) $(PYTEST_PAR)
 
+# three workers on the two cores: the fast tests wait on the bus, timeouts and their own
+# processes a quarter of the time (2 workers: 93 s, 1.5 cores busy; 3: 76 s; 4: 76 s)
 test-fast: $(STAMP)
-	$(PYTEST) $(PYTEST_PAR) -m "not slow"
+	$(PYTEST) $(subst -n 2,-n 3,$(PYTEST_PAR)) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py
