@@ -128,7 +128,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
     # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)
-    plan = {"sim-a": [("a2", 0.5), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
+    plan = {"sim-a": [("a2", 0.1), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
             "sim-lab": [("l1", 200), ("l2", 200), ("l3", 200)]}
     files = {n: _campaign(d, n, rigs[r], speed) for r, items in plan.items() for n, speed in items}
     # the slow items first (each the first of its rig), then the workers
@@ -169,7 +169,9 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(
             status()["sim-a"]), 120, "sim-a's acquisition under way")
         run = st["current"]["run"]
-        assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"], st
+        # (far from its end: at 0.5 x the motors' speed, under a loaded suite, a2 once ended on its
+        # own while the abort was on its way, and Snakemake removed the finished run it was killed over)
+        assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"] // 2, st
         _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
         st = status()
         assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
