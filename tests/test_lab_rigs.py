@@ -4,8 +4,9 @@ workers serving three simulated rigs (two `sim` rigs on their own CAN buses, one
 behind its emulated slcan adapter), items added from four processes at once, a worker killed
 with -9 mid-item (its lease expires, the other rigs go on, its restart recovers), an abort of
 one rig's item from another PC (a process with its own hostname and pid namespace: it sees no
-process of the workers' PC, only the queue's database), and a second worker for a rig refused. The leases are
-3 s here ($LMEE_QUEUE_LEASE_S; 30 s by default)."""
+process of the workers' PC, only the queue's database; where unshare cannot make one, another
+process), and a second worker for a rig refused. The leases are 3 s here ($LMEE_QUEUE_LEASE_S;
+30 s by default)."""
 
 from __future__ import annotations
 
