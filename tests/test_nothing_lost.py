@@ -443,3 +443,45 @@ def test_the_catalogue_knows_a_run_given_by_a_relative_path_and_a_vanished_file_
     assert got["missing"] == 2 and got["added"] == got["updated"] == 0
     rows = {Path(r["path"]).name: r["state"] for r in cat.query()}
     assert rows == {"r.mcap": "complete", "o.mcap": "missing"}
+
+
+_ACQUIRE_DRIVER = '''
+import logging, os, runpy, signal, sys, types
+from pathlib import Path
+REPO, d = Path(sys.argv[1]), Path(sys.argv[2])
+sys.path[:0] = [str(REPO / "workflow" / "scripts"), str(REPO)]
+from lmee.campaign import plan_runs, validate_campaign
+cfg = validate_campaign({"campaign": "t", "rig": "sim", "grasp_angles_deg": [2.4], "repetitions": 1,
+                         "protocol_step_deg": 2.0, "frame_every_steps": 4, "params": str(REPO / "config" / "hand.yaml"),
+                         "rig_set": {"sim.speed": 200, "can.channel": sys.argv[3]}},
+                        REPO / "workflow" / "schemas" / "config.schema.yaml")
+cfg["_provenance"] = {"rig": "sim", "simulated": True}
+run_id = plan_runs(cfg)[0].run_id
+snakemake = types.SimpleNamespace(config=cfg, wildcards=types.SimpleNamespace(run=run_id),
+                                  output=types.SimpleNamespace(run=str(d / "run.mcap")), log=[str(d / "acquire.log")])
+info = logging.Logger.info
+def stopped_as_it_says_what_it_recorded(self, *a, **k):     # the run's file is final by then
+    if self.name == "acquire":
+        os.kill(os.getpid(), signal.SIGTERM)
+    return info(self, *a, **k)
+logging.Logger.info = stopped_as_it_says_what_it_recorded
+runpy.run_path(str(REPO / "workflow" / "scripts" / "acquire.py"), init_globals={"snakemake": snakemake})
+'''
+
+
+@pytest.mark.slow          # a rig run in a process of its own: make test
+def test_a_stop_once_the_run_is_recorded_leaves_the_acquire_job_done(tmp_path):
+    """The workflow's acquire script, its run file final, is not killed by a stop (a worker's
+    SIGTERM for an abort that comes in the run's last moment): it ends 0, so Snakemake keeps the
+    complete run. (Killed then, Snakemake removed the finished file as a failed job's output.)"""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    driver = tmp_path / "driver.py"
+    driver.write_text(_ACQUIRE_DRIVER)
+    p = subprocess.run([sys.executable, str(driver), str(repo), str(tmp_path), f"lmee-stop-late-{os.getpid()}"],
+                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert p.returncode == 0, (p.returncode, p.stderr[-2000:])
+    r = RunReader(tmp_path / "run.mcap")
+    assert r.scan().metadata["run"]["run_id"] == "g2.4deg_r1" and "moves" in (tmp_path / "acquire.log").read_text()
