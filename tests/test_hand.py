@@ -57,8 +57,11 @@ def _channel():
 
 
 def _config(emu, **kw) -> HandConfig:
-    """The master's config for an emulator's bus (virtual channel or the adapter's pty)."""
-    return HandConfig(interface=emu.interface, channel=emu.channel, options=_OPTIONS[emu.interface], **kw)
+    """The master's config for an emulator's bus (virtual channel or the adapter's pty). The SDO
+    timeout is the simulated rig's 1 s, not a real drive's 0.3 s: the emulated drives answer from
+    this test's own process, and under the suite's load a bring-up read once waited longer."""
+    return HandConfig(interface=emu.interface, channel=emu.channel, options=_OPTIONS[emu.interface],
+                      **{"sdo_timeout_s": 1.0, **kw})
 
 
 @pytest.fixture(params=TRANSPORTS)
