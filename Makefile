@@ -40,7 +40,8 @@ reproduce: $(STAMP)
 PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache $(BIN)/python -m pytest
 # both cores: pytest-xdist, the longest work first (tests/conftest.py: a module with a module-scoped
 # fixture on one worker, every other test on its own)
-PYTEST_PAR := -n 2 --dist loadgroup --no-loadscope-reorder
+XDIST      := --dist loadgroup --no-loadscope-reorder
+PYTEST_PAR := -n 2 $(XDIST)
 
 test: $(STAMP)
 	$(PYTEST) $(PYTEST_PAR)
@@ -48,7 +49,7 @@ test: $(STAMP)
 # three workers on the two cores: the fast tests wait on the bus, timeouts and their own
 # processes a quarter of the time (2 workers: 93 s, 1.5 cores busy; 3: 76 s; 4: 76 s)
 test-fast: $(STAMP)
-	$(PYTEST) $(subst -n 2,-n 3,$(PYTEST_PAR)) -m "not slow"
+	$(PYTEST) -n 3 $(XDIST) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py

@@ -222,10 +222,11 @@ class PostgresServer:
             shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def postgres_server():
+def postgres_server(plain: bool = False):
     """A generator for a fixture: a PostgreSQL server of the test's own (:class:`PostgresServer`),
-    yielding its URL and stopped after; skipped where PostgreSQL is not installed, a failure
-    instead on CI (``LMEE_REQUIRE_POSTGRES``)."""
+    yielding its URL (``plain``: ``postgresql://…``, as a lab writes it, not SQLAlchemy's
+    ``postgresql+psycopg://…``) and stopped after; skipped where PostgreSQL is not installed, a
+    failure instead on CI (``LMEE_REQUIRE_POSTGRES``)."""
     import os
 
     import pytest
@@ -236,7 +237,7 @@ def postgres_server():
         pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
     server = PostgresServer()
     try:
-        yield server.url
+        yield server.url.replace("postgresql+psycopg://", "postgresql://") if plain else server.url
     finally:
         server.stop()
 

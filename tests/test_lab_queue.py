@@ -29,8 +29,7 @@ def db(request, tmp_path_factory):
         return
     from runs import postgres_server
 
-    for url in postgres_server():
-        yield url.replace("postgresql+psycopg://", "postgresql://")      # as a lab writes it
+    yield from postgres_server(plain=True)
 
 
 def _campaign(name: str, rig: str) -> dict:

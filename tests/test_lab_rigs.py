@@ -88,7 +88,6 @@ def _campaign(d: Path, name: str, rig_file: Path | None, speed: float = 200) -> 
     return p
 
 
-_DIR: list = []
 _QUEUE: list = []          # the queue's URL: the lab's PostgreSQL where there is one (CI), else an SQLite file
 
 
@@ -103,13 +102,13 @@ def lab_queue(tmp_path):
         _QUEUE[:] = [str(tmp_path / "q.sqlite")]
         yield _QUEUE[0]
         return
-    for url in postgres_server():
-        _QUEUE[:] = [url.replace("postgresql+psycopg://", "postgresql://")]       # as a lab writes it
-        yield _QUEUE[0]
+    for url in postgres_server(plain=True):
+        _QUEUE[:] = [url]
+        yield url
 
 
 def _state() -> str:
-    if not _DIR:
+    if not _QUEUE:
         return "?"
     with Queue(_QUEUE[0], repo=REPO) as q:
         return json.dumps({"items": [(i.id, i.name, i.rig, i.status) for i in q.items(("pending", "running"))],
@@ -125,7 +124,6 @@ def _wait(cond, timeout, what):
 @pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_queue):
     d = tmp_path
-    _DIR[:] = [d]
     rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
     # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)

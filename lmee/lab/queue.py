@@ -36,6 +36,12 @@ __all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "ite
 STATUSES = ("pending", "running", "completed", "failed", "aborted", "interrupted")
 ENDED = ("completed", "failed", "aborted", "interrupted")
 POLICIES = ("stop", "continue")
+
+
+def after_failure(attempt: int, retries: int, on_failure: str) -> str:
+    """What an item's failed (or interrupted) ``attempt``-th attempt leads to: ``retry`` while
+    retries are left, else its policy, ``stop`` (back at the front) or ``continue`` (it ends)."""
+    return "retry" if attempt <= retries else on_failure
 QUEUE_ENV = "LMEE_QUEUE"
 #: a worker renews its registration and its running item's lease every RENEW_S seconds; an
 #: attempt whose lease is older than LEASE_S (its worker killed, its PC off or cut off) ends
@@ -491,9 +497,10 @@ class Queue:
         ended before then. Returns ``a`` with ``message`` and ``requeued``, or None when the
         attempt had already ended (another worker's recovery came first)."""
         n, retries = int(a["n"]), int(a["retries"])
-        requeue = n <= retries or a["on_failure"] == "stop"
-        then = (f"retry {n} of {retries}: re-queued at the front" if n <= retries
-                else "policy stop: re-queued at the front" if requeue else "policy continue: not re-queued")
+        then_do = after_failure(n, retries, a["on_failure"])
+        requeue = then_do != "continue"
+        then = {"retry": f"retry {n} of {retries}: re-queued at the front", "stop": "policy stop: re-queued at the front",
+                "continue": "policy continue: not re-queued"}[then_do]
         message = f"{why}; {then}"
         lease = "" if lease_expired_at is None else " AND (lease_until IS NULL OR lease_until < :t)"
         with self.transaction() as c:

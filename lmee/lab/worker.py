@@ -27,7 +27,7 @@ from pathlib import Path
 from lmee.errors import InputError
 from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the runs share, defined once
 from lmee.lab.notify import NotifySettings, notify
-from lmee.lab.queue import Queue
+from lmee.lab.queue import Queue, after_failure
 from lmee.lab.schedule import due, item_name
 from lmee.processes import die_with_parent, pid_alive, processes_with_env
 
@@ -486,12 +486,13 @@ class Worker:
 
     def _failed(self, item, attempt: int, code, failed_jobs: list, why: str, logf: Path) -> str:
         """An attempt failed: retry, or the item's policy (stop: back at the front; continue)."""
-        if item.attempts + 1 <= item.retries:
+        then = after_failure(item.attempts + 1, item.retries, item.on_failure)
+        if then == "retry":
             self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; retrying",
                               requeue="front")
             log.warning("item %d: %s; retry %d of %d", item.id, why, item.attempts + 1, item.retries)
             return "retry"
-        if item.on_failure == "stop":
+        if then == "stop":
             self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; policy stop: back at "
                               "the front, the worker stopped", requeue="front")
             self._notify(item, "failed", code, failed_jobs, why, None, logf)
