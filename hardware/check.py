@@ -267,7 +267,7 @@ def protocol_problem(rig_config, params, grasp_angle_deg: float, step_deg: float
     hand nothing else would stop the fingers short of the object or past the fingertips'
     radius), then the joint limits and gearing (:func:`limits_line`). One line naming the
     grasp angle — the run's refusal, and the queue's at ``add``."""
-    from lmee.model.simulation import grasp_angle_problem
+    from lmee.model.reach import grasp_angle_problem
 
     problem = grasp_angle_problem(params, grasp_angle_deg)
     if problem:

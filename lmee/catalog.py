@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+from lmee.dbschema import create_tables
 from lmee.errors import InputError
 from lmee.protocol import run_rotation_deg
 
@@ -302,15 +303,17 @@ class Catalog:
         self.meta = sa.MetaData()
         self.runs = sa.Table("runs", self.meta, *[
             sa.Column(k, types[t](), primary_key=(k == "path")) for k, (t, _) in COLUMNS.items()])
-        self.meta.create_all(self.engine)
-        have = {c["name"] for c in sa.inspect(self.engine).get_columns("runs")}
-        with self.engine.begin() as conn:            # a catalogue of an older lmee: its new columns added
+
+        def migrate(conn):                           # a catalogue of an older lmee: its new columns added
+            have = {c["name"] for c in sa.inspect(conn).get_columns("runs")}
             added = [col for col in self.runs.columns if col.name not in have]
             for col in added:
                 conn.execute(sa.text(f'ALTER TABLE runs ADD COLUMN {col.name} '
                                      f'{col.type.compile(dialect=self.engine.dialect)}'))
             if added:                                # and every row read again by the next index
                 conn.execute(self.runs.update().values(mtime_ns=None))
+
+        create_tables(self.engine, self.meta, migrate)
 
     def index(self, paths: Iterable[Path], progress=None, verify: str = "new") -> dict[str, int]:
         """Add or update the rows of ``paths``; unchanged files (size and mtime) are skipped.

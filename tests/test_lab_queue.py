@@ -190,6 +190,49 @@ def test_a_worker_without_rig_serves_the_rigs_whose_file_this_pc_has(tmp_path):
         assert w.rigs_here() == [] and w._here == {other: None}     # (each item's file looked at once)
 
 
+def _fresh_database(db: str, tmp_path: Path, name: str) -> str:
+    """A new, empty database beside ``db``'s: an SQLite file, or a database of the same server."""
+    if not db.startswith("postgresql"):
+        return str(tmp_path / f"{name}.sqlite")
+    import sqlalchemy as sa
+
+    url = sa.engine.make_url(db.replace("postgresql://", "postgresql+psycopg://"))
+    engine = sa.create_engine(url, isolation_level="AUTOCOMMIT")
+    with engine.connect() as c:
+        c.execute(sa.text(f"CREATE DATABASE {name}"))
+    engine.dispose()
+    return url.set(database=name).render_as_string(hide_password=False)
+
+
+@pytest.mark.parametrize("what", ["queue", "catalog"])
+def test_a_new_database_opened_by_many_at_once_gets_its_tables_once(db, tmp_path, what):
+    """Six openers of a new queue (or run catalogue) at the same moment — workers started
+    together, items added from several PCs to a new lab database — all open it: its tables made
+    once. (On PostgreSQL a raced CREATE TABLE failed the loser with "duplicate key value
+    violates unique constraint pg_type_typname_nsp_index", which the queue reported as "not a
+    queue database".)"""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lmee.catalog import Catalog
+
+    url = _fresh_database(db, tmp_path, f"new_{what}")
+    start = threading.Barrier(6)
+
+    def open_it(_):
+        start.wait(30)
+        db_ = Queue(url, repo=REPO) if what == "queue" else Catalog(url)
+        db_.engine.dispose()
+
+    with ThreadPoolExecutor(6) as ex:
+        list(ex.map(open_it, range(6)))
+    if what == "queue":
+        with Queue(url, repo=REPO) as q:
+            assert q.items() == [] and q.integrity() == "ok"
+    else:
+        assert Catalog(url).query() == []
+
+
 def test_control_requests_say_who_asked(db):
     with Queue(db, repo=REPO) as q:
         q.set_flag("paused:sim", True, asked_by="alice")

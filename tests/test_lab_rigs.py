@@ -10,6 +10,7 @@ process), and a second worker for a rig refused. The leases are 3 s here ($LMEE_
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -25,7 +26,8 @@ import yaml
 
 from queue_helpers import sim_rig_file, wait_for
 
-from lmee.lab.queue import Queue
+from lmee.lab.queue import Queue, queue_path
+from lmee.lab.worker import item_processes
 
 REPO = Path(__file__).resolve().parents[1]
 LEASE = "3"
@@ -127,42 +129,74 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
     # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)
-    plan = {"sim-a": [("a2", 0.1), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 2), ("b2", 200), ("b3", 200)],
+    plan = {"sim-a": [("a2", 0.1), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 10), ("b2", 200), ("b3", 200)],
             "sim-lab": [("l1", 200), ("l2", 200), ("l3", 200)]}
     files = {n: _campaign(d, n, rigs[r], speed) for r, items in plan.items() for n, speed in items}
-    # the slow items first (each the first of its rig), then the workers
-    ids = {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in ("a2", "b1")}
+    def add(names):
+        return {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in names}
+
+    # the first item of each rig (sim-a's and sim-b's the slow ones), then the workers, then six
+    # more items added from four processes at once while the workers take them
+    adders = ThreadPoolExecutor(4)
+    ids = {k: v for b in adders.map(add, [["a2"], ["b1"], ["l1"]]) for k, v in b.items()}
     workers = {r: _worker(d, r) for r in plan}
+    # l3's report cannot be written (a folder where the file goes): its item still completes
+    (d / "results" / "l3" / "report.html").mkdir(parents=True)
+    adding = [adders.submit(add, b) for b in [["a1", "l2"], ["b2"], ["a3", "b3"], ["l3"]]]
+
+    # the test's own polling reads the queue in its process (as `lmee queue history/status
+    # --json` do: one command a look would cost a core's second each, under two cores of rigs);
+    # the commands themselves are asked at the end and once the abort is asked
+    from lmee.lab.worker import status_of
+
+    def _json(doc):
+        return json.loads(json.dumps(doc, default=str))
 
     def ended(name):
-        return [x for x in json.loads(_lmee(d, "queue", "history", "--json").stdout) if x["id"] == ids[name]]
+        with Queue(lab_queue, repo=REPO) as q:
+            return [x for x in _json(q.history()) if x["id"] == ids[name]]
 
-    def status():
-        return {r["rig"]: r for r in json.loads(_lmee(d, "queue", "status", "--json").stdout)["rigs"]}
+    def status(cli=False):
+        if cli:
+            st = json.loads(_lmee(d, "queue", "status", "--json").stdout)
+        else:
+            with Queue(lab_queue, repo=REPO) as q:
+                st = _json(status_of(q))
+        return {r["rig"]: r for r in st["rigs"]}
 
     try:
-        # kill -9 of sim-b's worker while its first (slow) item records: its lease expires
+        # kill -9 of sim-b's worker while its first (slow) item records, and of every process
+        # of its item with it (its PC lost power: the acquisition's part file stays as it was;
+        # a worker killed alone leaves Snakemake to finish the acquisition, SIGTERM being its
+        # graceful stop): its lease expires
         runs = d / "results" / "b1" / "runs"
         _wait(lambda: list(runs.glob("*.part.mcap")), 120, "b1's run in progress")
+        # (the item's processes carry the worker's token: its queue's local path, from the
+        # worker's directory, and the item)
+        item_pids = item_processes(f"{(d / queue_path(lab_queue)).resolve()}#{ids['b1']}")
+        assert len(item_pids) >= 2, item_pids                 # (Snakemake and the acquisition)
         workers["sim-b"].kill()
+        for pid in item_pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         workers["sim-b"].wait(10)
         killed_at = time.monotonic()
+        for f in adding:
+            ids.update(f.result(timeout=120))
+        adders.shutdown()
         b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
         assert time.monotonic() - killed_at < 3 * float(LEASE) + 5
         assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
         # status for people, per rig: sim-b's worker gone, its item pending again at the front
         st = status()
-        assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"] is None and st["sim-b"]["pending"] == [ids["b1"]]
-        # seven more items added from four processes at once while the other workers take them
-        batches = [["a1", "l1"], ["b2", "l2"], ["a3", "b3"], ["l3"]]
-        with ThreadPoolExecutor(4) as ex:
-            added = list(ex.map(lambda names: {n: int(_lmee(d, "queue", "add", str(files[n])).stdout) for n in names},
-                                batches))
-        ids.update({k: v for b in added for k, v in b.items()})
+        assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"] is None
+        assert st["sim-b"]["pending"] == [ids["b1"], ids["b2"], ids["b3"]], st["sim-b"]
         with Queue(lab_queue, repo=REPO) as q:
             assert {q.get(i).rig for n, i in ids.items() if n[0] == "l"} == {"sim-lab"}
             assert {n: q.get(i).rig for n, i in ids.items() if n[0] != "l"} == \
                 {n: r for r, its in plan.items() for n, _ in its if r != "sim-lab"}
+        # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
+        workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
         # the abort of sim-a's slow item, from another process, by its id, once its acquisition
         # says a step (its part file exists before the first)
         st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(
@@ -172,14 +206,12 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         # own while the abort was on its way, and Snakemake removed the finished run it was killed over)
         assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"] // 2, st
         _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
-        st = status()
+        st = status(cli=True)
         assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
         assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
         a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
         assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
         assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
-        # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
-        workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
         # a second worker for a rig (once the first serves it): refused in one line
         with Queue(lab_queue, repo=REPO) as q:
             _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in q.workers() if w["alive"] and w["id"] > 3}, 60,
@@ -221,14 +253,14 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     h = json.loads(_lmee(d, "queue", "history", "--json").stdout)
     report = Path(next(x["report"] for x in h if x["name"] == "b2")).read_text()
     assert report.lstrip().lower().startswith("<!doctype html") and "b2" in report and "Recorded only" in report
+    l3 = next(x for x in h if x["name"] == "l3")
+    assert l3["report"] is None and "the HTML report failed (see the log)" in l3["message"], l3
+    assert (d / "results" / "l3" / "runs" / "g2.4deg_r1.mcap").is_file()
     done = sorted(x["name"] for x in h if x["status"] == "completed")
     assert done == sorted(["a1", "a3", "b1", "b2", "b3", "l1", "l2", "l3"]), h
     assert all(x["rig"] == {"a": "sim-a", "b": "sim-b", "l": "sim-lab"}[x["name"][0]] for x in h)
     assert len([x for x in h if x["name"] == "b1"]) == 2 and len(h) == 10                 # no attempt doubled
-    # nothing of the killed item lost: when the worker died its workflow got SIGTERM (the
-    # parent-death signal) and either let the acquisition finish (then the restarted worker
-    # has nothing to record) or stopped it (the run kept as failed, or its part file set aside
-    # as crashed) and the run was recorded anew
+    # nothing of the killed item lost: the restarted worker's acquisition of b1 set the killed
+    # run's part file aside as crashed (its data kept) and recorded the run anew
     runs = sorted(p.name for p in (d / "results" / "b1" / "runs").glob("g2.4deg_r1*.mcap"))
-    assert "g2.4deg_r1.mcap" in runs and all(r == "g2.4deg_r1.mcap" or ".failed." in r or ".crashed" in r
-                                             for r in runs), runs
+    assert runs == ["g2.4deg_r1.crashed.mcap", "g2.4deg_r1.mcap"], runs

@@ -220,7 +220,7 @@ def hand_problem(params: Params, grasp_angles_deg) -> str | None:
     """Why ``params`` is not a hand that can do these runs (None when it is): every length
     positive and d_fi > 0, and at every grasp angle a symmetric grasp that touches the object
     (the fingers reach it: squeeze > 0) before the hemisphere's rim (squeeze < a)."""
-    from lmee.model.simulation import max_grasp_angle_deg
+    from lmee.model.reach import max_grasp_angle_deg
 
     h, o = params.hand, params.object
     if min(h.a_mm, h.L_mm, h.W_fi_mm, h.E_MPa, o.W_mm) <= 0 or h.d_fi_mm <= 0:

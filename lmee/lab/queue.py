@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+from lmee.dbschema import create_tables
 from lmee.errors import InputError
 
 __all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig"]
@@ -249,8 +250,7 @@ class Queue:
                 conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
         self.meta = _tables(sa)
         try:
-            self.meta.create_all(self.engine)
-            self._migrate(sa)
+            create_tables(self.engine, self.meta, lambda c: self._migrate(sa, c), begin=self.transaction)
         except sa.exc.OperationalError as exc:            # (a server not answering, a locked or unreadable file)
             raise InputError(f"{self.path if self.sqlite else self.url}: cannot open the queue "
                              f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
@@ -258,19 +258,18 @@ class Queue:
             raise InputError(f"{self.path if self.sqlite else self.url}: not a queue database "
                              f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
 
-    def _migrate(self, sa) -> None:
+    def _migrate(self, sa, c) -> None:
         """Columns a queue of an older lmee lacks, added in place; an item's rig from its campaign."""
-        insp = sa.inspect(self.engine)
-        with self.transaction() as c:
-            for table in self.meta.sorted_tables:
-                have = {col["name"] for col in insp.get_columns(table.name)}
-                for col in table.columns:
-                    if col.name not in have:
-                        c.execute(_sql(f"ALTER TABLE {table.name} ADD COLUMN {col.name} "
-                                       f"{col.type.compile(self.engine.dialect)}"))
-            for row in c.execute(_sql("SELECT id, config FROM items WHERE rig IS NULL")).all():
-                c.execute(_sql("UPDATE items SET rig=:r WHERE id=:i"),
-                          {"r": item_rig(json.loads(row.config), self.repo), "i": row.id})
+        insp = sa.inspect(c)
+        for table in self.meta.sorted_tables:
+            have = {col["name"] for col in insp.get_columns(table.name)}
+            for col in table.columns:
+                if col.name not in have:
+                    c.execute(_sql(f"ALTER TABLE {table.name} ADD COLUMN {col.name} "
+                                   f"{col.type.compile(self.engine.dialect)}"))
+        for row in c.execute(_sql("SELECT id, config FROM items WHERE rig IS NULL")).all():
+            c.execute(_sql("UPDATE items SET rig=:r WHERE id=:i"),
+                      {"r": item_rig(json.loads(row.config), self.repo), "i": row.id})
 
     def close(self) -> None:
         self.engine.dispose()

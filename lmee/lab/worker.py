@@ -2,7 +2,7 @@
 
 Per item: the merged campaign config is written beside the queue, the workflow runs in its
 own process group (same profile as ``make reproduce``) with its log kept with the item,
-then the HTML report; the item ends completed, failed (its policy: ``stop`` puts it back at
+and makes the HTML report once it is done; the item ends completed, failed (its policy: ``stop`` puts it back at
 the front and stops the worker, ``continue`` goes on; ``--retries`` first), aborted
 (``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found running with a dead worker
 when a worker starts). Every process of an item carries ``LMEE_QUEUE_ITEM`` in its
@@ -43,6 +43,10 @@ def item_processes(token: str) -> list[int]:
 
 #: how often the worker publishes its acquisition's status into the queue (when it changed)
 PUBLISH_S = 0.5
+#: what Snakemake logs as it starts the report of --report-after-run (the workflow done)
+_REPORT_STARTED = "Creating report..."
+#: what Snakemake says when another run's lock covers the workflow's files
+_LOCKED = "LockException"
 _FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
 
 
@@ -307,31 +311,32 @@ class Worker:
             return self._failed(item, attempt, None, [], why, logf)
         self.current = {"item": item.id, "attempt": attempt, "name": item.name, "since": t0}
         log.info("item %d (%s): started, log %s", item.id, item.name, logf)
-        with open(logf, "ab") as out:
-            p = subprocess.Popen(self._snakemake(cfg), cwd=self.repo, stdout=out, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                                 preexec_fn=die_with_parent)
-            self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
-            aborted = self._watch(p, item, token, cfg)
-            code = p.wait()
-        self.current = None
         results = Path(item.config.get("results", "results"))
         results = results if results.is_absolute() else self.workdir / results
         campaign_dir = results / item.config["campaign"]
+        report = campaign_dir / "report.html"
+        started = time.time()
+        code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
+        if code != 0 and not aborted and _LOCKED in logf.read_text(errors="replace") \
+                and self.unlock_if_stale(token, cfg):
+            # a lock left by a run of this item whose processes are all gone (its PC lost
+            # power, or they were killed with the worker): cleared, and the workflow once again
+            log.warning("item %d: the workflow lock of an earlier attempt, whose processes are gone, was "
+                        "cleared; the workflow runs again", item.id)
+            code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
+        self.current = None
         text = logf.read_text(errors="replace")
         failed_jobs = sorted(set(_FAILED_RULE.findall(text)))
         if aborted:
             self.queue.finish(item.id, attempt, "aborted", code, failed_jobs, message=aborted)
             self._notify(item, "aborted", code, failed_jobs, aborted, None, logf)
             return "aborted"
-        if code == 0:
-            report = campaign_dir / "report.html"
-            r = subprocess.run(self._snakemake(cfg, "--report", str(report)), cwd=self.repo, env=env,
-                               stdin=subprocess.DEVNULL, capture_output=True, text=True)
-            with open(logf, "a") as out:
-                out.write(r.stdout + r.stderr)
+        # Snakemake starts the report only once every job is done: an exit other than 0 after
+        # that is the report's, not the workflow's
+        workflow_done = code == 0 or (not failed_jobs and _REPORT_STARTED in text)
+        if workflow_done:
             msg = f"completed in {self.clock() - t0:.1f} s"
-            if r.returncode != 0:
+            if code != 0 or not report.is_file() or report.stat().st_mtime < started - 1:
                 msg += "; the HTML report failed (see the log)"
                 report = None
             if item.adaptive:
@@ -342,6 +347,18 @@ class Worker:
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
         return self._failed(item, attempt, code, failed_jobs, why, logf)
+
+    def _workflow(self, item, attempt: int, cfg: Path, report: Path, logf: Path, env: dict, token: str):
+        """The item's Snakemake, watched (abort, signals) to its end; (exit code, why aborted or None)."""
+        with open(logf, "ab") as out:
+            # the HTML report made by the same Snakemake once the workflow is done (a second
+            # invocation would parse the workflow and build its DAG again: ~3 s of CPU an item)
+            p = subprocess.Popen(self._snakemake(cfg, "--report", str(report), "--report-after-run"), cwd=self.repo,
+                                 stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                 start_new_session=True, preexec_fn=die_with_parent)
+            self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
+            aborted = self._watch(p, item, token, cfg)
+            return p.wait(), aborted
 
     # -- adaptive campaigns
     def _adaptive_step(self, item, attempt: int, campaign_dir: Path, msg: str, report, logf: Path, env: dict,

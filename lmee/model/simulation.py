@@ -8,12 +8,12 @@ from typing import Callable
 
 import numpy as np
 import pandas as pd
-from scipy import optimize
 
 from lmee.errors import InputError
 import functools
 
 from lmee.model.equations import elastic_energy_and_force
+from lmee.model.reach import grasp_angle_problem, max_grasp_angle_deg
 from lmee.model.params import Params, load_params
 from lmee.protocol import PAPER_ROTATION_DEG, JointPath, joint_path, paper_protocol
 from lmee.model.solvers import SOLVERS, STATUS_NAMES, PathResult, solve_path
@@ -39,32 +39,6 @@ COLUMNS = (
 MAX_STEP_DEG = 2.0
 
 
-def max_grasp_angle_deg(params: Params) -> float:
-    """Largest grasp angle whose symmetric grasp keeps the squeeze below the radius a.
-
-    At a symmetric grasp g (θ_obj = 0) each fingertip is squeezed by
-    d = L sin g − d_fi (1 − cos g) + (2a + W_obj − 2(W_fi − d_fi))/2; the bound is d = a.
-    """
-    h, o = params.hand, params.object
-    return _max_grasp_angle_deg(h.a_mm, h.L_mm, h.W_fi_mm, h.d_fi_mm, o.W_mm)
-
-
-@functools.lru_cache(maxsize=256)
-def _max_grasp_angle_deg(a_mm: float, L_mm: float, W_fi_mm: float, d_fi_mm: float, W_mm: float) -> float:
-    """:func:`max_grasp_angle_deg` of these lengths (a root find, once per geometry)."""
-    gap = (2 * a_mm + W_mm - 2 * (W_fi_mm - d_fi_mm)) / 2
-
-    def excess(g):
-        return L_mm * math.sin(g) - d_fi_mm * (1 - math.cos(g)) + gap - a_mm
-
-    hi = math.radians(89.0)
-    if excess(0.0) >= 0:
-        return 0.0
-    if excess(hi) < 0:
-        return 89.0
-    return math.degrees(optimize.brentq(excess, 0.0, hi, xtol=1e-12))
-
-
 def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: Params) -> None:
     if solver not in SOLVERS:
         raise InputError(f"solver {solver!r} is unknown; choose one of {', '.join(SOLVERS)}")
@@ -73,20 +47,6 @@ def _check_inputs(grasp_angle_deg: float, step_deg: float, solver: str, params: 
     problem = grasp_angle_problem(params, grasp_angle_deg)
     if problem:
         raise InputError(problem)
-
-
-def grasp_angle_problem(params: Params, grasp_angle_deg) -> str | None:
-    """Why the hand of ``params`` cannot grasp at ``grasp_angle_deg`` (None: it can): the one
-    range, from the hand's geometry — ``lmee simulate``'s, and the run's, the queue's and the
-    design's refusal before anything moves."""
-    g_max = max_grasp_angle_deg(params)
-    if (isinstance(grasp_angle_deg, numbers.Real) and not isinstance(grasp_angle_deg, bool)
-            and math.isfinite(grasp_angle_deg) and 0 < grasp_angle_deg < g_max):
-        return None
-    shown = f"{grasp_angle_deg:g}" if isinstance(grasp_angle_deg, numbers.Real) else repr(grasp_angle_deg)
-    return (f"grasp angle {shown} deg is out of range (0, {g_max:.2f}) deg for this hand (L = {params.hand.L_mm:g}, "
-            f"W_fi = {params.hand.W_fi_mm:g}, d_fi = {params.hand.d_fi_mm:g} mm): at 0 or less the fingertips do not "
-            f"squeeze the object, beyond the end they are squeezed past their radius a = {params.hand.a_mm:g} mm")
 
 
 # the status names as the table's own string array: a row's name is one take by its code

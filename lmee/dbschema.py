@@ -1,0 +1,41 @@
+"""Tables made once, whoever else opens the same new database at that moment.
+
+The queue and the run catalogue create their tables (and add the columns an older lmee's
+lack) as they open a database. On a lab's PostgreSQL, several processes open a new one at
+once — two workers started together, items added from several PCs — and PostgreSQL's
+``CREATE TABLE`` is not safe to race: the loser fails on a catalog constraint
+(``pg_type_typname_nsp_index``), not with "already exists". :func:`create_tables` makes the
+tables in one transaction under a PostgreSQL advisory lock (transaction-scoped, released at
+its end), so the others wait and then find the tables. On SQLite the file's own write lock
+serialises writers; a create that loses the race there says "already exists", and is tried
+once more (then it finds the table).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+__all__ = ["create_tables", "SCHEMA_LOCK"]
+
+#: the advisory lock key of lmee's table creation on PostgreSQL ("LMEE" in ASCII)
+SCHEMA_LOCK = 0x4C4D4545
+
+
+def create_tables(engine, meta, migrate: Callable | None = None, begin: Callable | None = None) -> None:
+    """``meta``'s tables created where missing and ``migrate(connection)`` run, in one
+    transaction (``begin()``: a context manager giving one; default ``engine.begin()``),
+    serialised with every other lmee process doing the same on the database."""
+    import sqlalchemy as sa
+
+    for attempt in (1, 2):
+        try:
+            with (begin() if begin is not None else engine.begin()) as c:
+                if c.dialect.name == "postgresql":
+                    c.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": SCHEMA_LOCK})
+                meta.create_all(c)
+                if migrate is not None:
+                    migrate(c)
+            return
+        except sa.exc.OperationalError as exc:
+            if attempt == 2 or "already exists" not in str(exc.orig or exc):
+                raise
