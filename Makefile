@@ -38,18 +38,18 @@ reproduce: $(STAMP)
 # PYTHONDONTWRITEBYTECODE: the suite starts hundreds of lmee and Snakemake processes, each of
 # which would otherwise compile lmee from source (and pytest rewrite every test file) again
 PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache $(BIN)/python -m pytest
-# both cores: pytest-xdist, the longest work first (tests/conftest.py: a module with a module-scoped
-# fixture on one worker, every other test on its own)
+# pytest-xdist, the longest work first (tests/conftest.py: a module with a module-scoped fixture
+# on one worker, every other test on its own), three workers on the two cores: the tests wait on
+# the bus, timeouts and their own processes a quarter of the time (test-fast on 2 workers: 93 s,
+# 1.5 cores busy; on 3: 76 s; on 4: 76 s)
 XDIST      := --dist loadgroup --no-loadscope-reorder
-PYTEST_PAR := -n 2 $(XDIST)
+PYTEST_PAR := -n 3 $(XDIST)
 
 test: $(STAMP)
 	$(PYTEST) $(PYTEST_PAR)
 
-# three workers on the two cores: the fast tests wait on the bus, timeouts and their own
-# processes a quarter of the time (2 workers: 93 s, 1.5 cores busy; 3: 76 s; 4: 76 s)
 test-fast: $(STAMP)
-	$(PYTEST) -n 3 $(XDIST) -m "not slow"
+	$(PYTEST) $(PYTEST_PAR) -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py
