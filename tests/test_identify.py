@@ -221,6 +221,7 @@ RIG_ANGLES = (2.4, 4.8, 7.2)
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")        # (two processes of rig runs) one at a time (tests/conftest.py)
 def test_fit_on_the_simulated_rig_covers_known_twin_geometries(tmp_path):
     """Three twins, each with its own geometry away from the defaults (L 81.99, d_fi 10 mm),
     each recorded at three grasp angles (1 deg steps) on the simulated rig and

@@ -78,8 +78,10 @@ def _worker(d: Path, rig: str, *extra) -> subprocess.Popen:
 
 
 def _campaign(d: Path, name: str, rig_file: Path | None, speed: float = 200) -> Path:
+    """A small recording item: one run, 2 deg motions, a frame every 8 (the queue's business
+    is which rig records what, not what the camera sees: the workflow's tests)."""
     cfg = {"campaign": name, "results": str(d / "results"), "analysis": False, "grasp_angles_deg": [2.4],
-           "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 2,
+           "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 8,
            "rig_set": {"sim.speed": speed, "sim.seed": 3}}
     if rig_file is None:
         cfg["rig"] = "sim-lab"

@@ -329,8 +329,11 @@ def _sha(p: Path) -> str:
 
 
 # Archive reanalysis: one recorded run of the campaign (ten analysis jobs), once locally as the
-# reference that the cluster paths are compared with.
+# reference that the cluster paths are compared with. What these tests are about is where the
+# jobs run and that the outputs are the same, not the fit: it is of L alone, without bootstrap,
+# its sensitivity at 5 points (the campaign's own analysis is tested in full above)
 ARCHIVED = "g7.2deg_r1"
+REANALYSIS = dict(identify={"params": ["hand.L_mm"], "bootstrap": 0}, sensitivity={"points": 5})
 
 
 @pytest.fixture(scope="module")
@@ -344,7 +347,8 @@ def archive(campaign, tmp_path_factory):
 @pytest.fixture(scope="module")
 def local_reanalysis(archive, tmp_path_factory):
     d = tmp_path_factory.mktemp("local")
-    cfg = write_config(d / "re.yaml", campaign="re", results=str(d), archive={"runs": [str(archive / "*.mcap")]})
+    cfg = write_config(d / "re.yaml", campaign="re", results=str(d), archive={"runs": [str(archive / "*.mcap")]},
+                       **REANALYSIS)
     smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
     return d / "re"
 
@@ -377,7 +381,7 @@ def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanal
     try:
         before = {f.name: _sha(f) for f in archive.iterdir()}
         cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
-                           archive={"runs": [str(archive / "*.mcap")]})
+                           archive={"runs": [str(archive / "*.mcap")]}, **REANALYSIS)
         res = tmp_path / "results" / "re"
         args = ("--executor", "cluster-generic", "--cluster-generic-submit-cmd", f"bash {REPO}/workflow/scripts/local_submit.sh",
                 "--jobs", "4", "--latency-wait", "1", "--seconds-between-status-checks", "1", "--configfile", str(cfg))
@@ -449,7 +453,7 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
     url = f"sqlite:///{tmp_path / 'catalog.sqlite'}"
     Catalog(url).index(run_files([str(archive)]))
     cfg = write_config(tmp_path / "slurm.yaml", campaign="re", results=str(tmp_path / "slurm"),
-                       archive={"query": [f"run_id={ARCHIVED}", "state=complete"], "catalog": url})
+                       archive={"query": [f"run_id={ARCHIVED}", "state=complete"], "catalog": url}, **REANALYSIS)
     t0 = time.perf_counter()
     # the shipped profile unchanged, but the first status check after 1 s, not 40 (a level of jobs here
     # takes 6-11 s and the plugin adds 10 s to the interval after a check that finds none finished)
