@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from lmee.dbschema import create_tables
+from lmee.dbschema import create_tables, sqlite_wal
 from lmee.errors import InputError
 from lmee.protocol import run_rotation_deg
 
@@ -293,11 +293,13 @@ class Catalog:
             if not db.exists() and not create:
                 raise InputError(f"{db}: no catalogue here (index runs into it first: lmee runs index PATH)")
             db.parent.mkdir(parents=True, exist_ok=True)
-        self.engine = sa.create_engine(self.url)
+        # SQLite: wait up to 30 s for another writer (as the queue does), not the driver's 5 s
+        self.engine = sa.create_engine(self.url, **({"connect_args": {"timeout": 30}}
+                                                    if self.url.startswith("sqlite:") else {}))
         if self.engine.dialect.name == "sqlite":
             @sa.event.listens_for(self.engine, "connect")
             def _wal(conn, _):                      # readers never block the writer; a crash loses no row
-                conn.execute("PRAGMA journal_mode=WAL")
+                sqlite_wal(conn)
                 conn.execute("PRAGMA synchronous=NORMAL")
         types = {"text": sa.Text, "int": sa.BigInteger, "float": sa.Float, "json": sa.JSON}
         self.meta = sa.MetaData()

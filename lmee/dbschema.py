@@ -8,14 +8,15 @@ once — two workers started together, items added from several PCs — and Post
 tables in one transaction under a PostgreSQL advisory lock (transaction-scoped, released at
 its end), so the others wait and then find the tables. On SQLite the file's own write lock
 serialises writers; a create that loses the race there says "already exists", and is tried
-once more (then it finds the table).
+once more (then it finds the table). :func:`sqlite_wal` puts a new SQLite connection in WAL
+mode, tried again while another connection holds the file.
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
-__all__ = ["create_tables", "SCHEMA_LOCK"]
+__all__ = ["create_tables", "sqlite_wal", "SCHEMA_LOCK"]
 
 #: the advisory lock key of lmee's table creation on PostgreSQL ("LMEE" in ASCII)
 SCHEMA_LOCK = 0x4C4D4545
@@ -39,3 +40,22 @@ def create_tables(engine, meta, migrate: Callable | None = None, begin: Callable
         except sa.exc.OperationalError as exc:
             if attempt == 2 or "already exists" not in str(exc.orig or exc):
                 raise
+
+
+def sqlite_wal(dbapi_conn, wait_s: float = 30.0) -> None:
+    """``PRAGMA journal_mode=WAL`` on a new SQLite connection (the DB-API one), tried again for
+    up to ``wait_s`` while another connection holds the file: turning a new database to WAL
+    needs it alone, and SQLite answers "database is locked" at once there, whatever its busy
+    timeout (seen with six openers of a new catalogue at once)."""
+    import sqlite3
+    import time
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            dbapi_conn.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)

@@ -140,6 +140,41 @@ def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
         assert alive[wb] and not alive[wa]
 
 
+def test_a_busy_worker_interrupts_another_worker_s_expired_lease(db, tmp_path, monkeypatch):
+    """Every worker of a lab may be busy with an item when another's lease expires: the busy
+    ones look at the leases from their lease thread (before, only between their items, so a
+    dead worker's item stayed running until some other item ended). Here the worker runs its
+    own item and its clock is an hour ahead: the other worker's lease is long over."""
+    import time
+
+    import lmee.lab.queue as Q
+    from lmee.lab.worker import Worker
+
+    monkeypatch.setattr(Q, "RENEW_S", 0.1)
+    with Queue(db, repo=REPO) as q:
+        for it in q.items(("pending", "running")):
+            q.remove(it.id) if it.status == "pending" else None
+        a = q.add(_campaign("busy-a", "sim"), "/lab/a.yaml")
+        b = q.add(_campaign("busy-b", "sim-lab"), "/lab/b.yaml")
+        dead = q.register_worker(["sim"], "test")
+        assert q.take(["sim"], 2**22 + 1, dead)[0].id == a        # its worker never renews
+    with Queue(db, repo=REPO, clock=lambda: time.time() + 3600) as q:
+        w = Worker(q, REPO, rigs=["sim-lab"], workdir=tmp_path / "wd")
+        w.worker_id = q.register_worker(["sim-lab"], "test")
+        item, w._attempt = q.take(["sim-lab"], os.getpid(), w.worker_id)
+        assert item.id == b
+        stop = w._renewing()
+        try:
+            deadline = time.monotonic() + 10
+            while q.get(a).status == "running" and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+        h = {x["id"]: x for x in q.history()}
+        assert h[a]["status"] == "interrupted" and "stopped renewing its lease" in h[a]["message"], h
+        assert q.get(a).status == "pending" and q.get(b).status == "running"
+
+
 def test_an_expired_lease_applies_the_items_retries_and_failure_policy(db):
     """An expired lease is a failed attempt to the item's policy: a retry left re-queues it at
     the front, ``stop`` too, ``continue`` ends the item interrupted and the rig takes its next."""

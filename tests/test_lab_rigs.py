@@ -187,7 +187,11 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
             ids.update(f.result(timeout=120))
         adders.shutdown()
         b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
-        assert time.monotonic() - killed_at < 3 * float(LEASE) + 5
+        # within the lease and a renewal or two, though every other worker is busy with an item
+        # (each looks at the leases from its lease thread; before, only between its items: 21 s
+        # here once under a loaded suite)
+        took = time.monotonic() - killed_at
+        assert took < 2 * float(LEASE) + 2, took
         assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
         # status for people, per rig: sim-b's worker gone, its item pending again at the front
         st = status()

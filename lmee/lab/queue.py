@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from lmee.dbschema import create_tables
+from lmee.dbschema import create_tables, sqlite_wal
 from lmee.errors import InputError
 
 __all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig"]
@@ -241,7 +241,7 @@ class Queue:
             def _connect(dbapi, _):
                 dbapi.isolation_level = None          # transactions are ours (BEGIN below)
                 dbapi.execute("PRAGMA busy_timeout=30000")
-                dbapi.execute("PRAGMA journal_mode=WAL")
+                sqlite_wal(dbapi)
                 dbapi.execute("PRAGMA synchronous=FULL")
                 dbapi.execute("PRAGMA foreign_keys=ON")
 

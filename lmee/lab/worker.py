@@ -120,6 +120,10 @@ class Worker:
                     if time.monotonic() - last_renewal >= RENEW_S:
                         self.queue.renew(self.worker_id, self._attempt)
                         last_renewal = time.monotonic()
+                        if self._attempt is not None:
+                            # another worker's expired lease, while this one runs an item (its
+                            # loop looks only between items, and every worker may be busy)
+                            self._interrupt_expired(busy=True)
                 except Exception as exc:        # noqa: BLE001 - the database away: said, tried again
                     log.warning("could not renew the worker's lease: %s", exc)
 
@@ -581,15 +585,23 @@ class Worker:
                     f" after {took:.1f} s" if took is not None else "", why,
                     "re-queued at the front" if requeued else "not re-queued (policy continue)")
 
-    def _interrupt_expired(self) -> list[int]:
+    def _interrupt_expired(self, busy: bool = False) -> list[int]:
         """Attempts whose lease expired, whoever ran them (the queue's rows, not another
-        host's pids): interrupted and back at the front; those of this PC's processes stopped."""
+        host's pids): interrupted and back at the front; those of this PC's processes stopped.
+        ``busy`` (from the lease thread, while this worker runs an item): the left-over processes
+        are stopped from a thread of their own (the renewals go on) and a stale workflow lock is
+        left to the item's next run (the working directory may be this item's too)."""
         import socket
+        import threading
 
         out = []
         for a in self.queue.expire_leases():
             if a["host"] == socket.gethostname():
-                self._stop_left_over(a)
+                if busy:
+                    threading.Thread(target=self.stop_item, args=(self._token(a["item_id"]), None),
+                                     name="lmee-worker-stop-left-over", daemon=True).start()
+                else:
+                    self._stop_left_over(a)
             self._say_interrupted(a, "its worker stopped renewing its lease", a["requeued"])
             out.append(a["item_id"])
         return out
