@@ -19,7 +19,7 @@ import signal
 from pathlib import Path
 
 __all__ = ["flock_holders", "describe_pid", "ancestry", "is_zombie", "pid_alive", "processes_with_env",
-           "die_with_parent", "fork_context"]
+           "die_with_parent", "fork_context", "processes_with_env_name"]
 
 
 def flock_holders(path: str | os.PathLike) -> set[int]:
@@ -93,6 +93,23 @@ def processes_with_env(name: str, value: str) -> list[int]:
             continue
         if want in env.split(b"\0") and not is_zombie(d.name):
             out.append(int(d.name))
+    return out
+
+
+def processes_with_env_name(name: str) -> dict[int, list[str]]:
+    """Live processes whose environment defines ``name`` (any value): pid -> command line."""
+    want = f"{name}=".encode()
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            env = (d / "environ").read_bytes()
+            cmd = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if any(e.startswith(want) for e in env.split(b"\0")) and not is_zombie(d.name):
+            out[int(d.name)] = [a.decode(errors="replace") for a in cmd.split(b"\0") if a]
     return out
 
 

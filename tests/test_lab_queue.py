@@ -332,3 +332,39 @@ def test_two_schedulers_queue_each_firing_once(db):
         got = w2.fire_schedules() + w1.fire_schedules()
         assert len(got) == 1 and q1.get(got[0]).name == "n-20260107" and q1.get(got[0]).asked_by == f"schedule {sid}"
         assert [i.name for i in q1.items(("pending",)) if i.schedule_id == sid] == ["n-20260106", "n-20260107"]
+
+
+def test_a_workflow_lock_is_cleared_only_where_no_item_s_snakemake_lives(tmp_path):
+    """The worker clears a killed run's workflow lock (``LockException``) only when no live
+    Snakemake of a queue item (any worker's of this PC) works in its working directory: a
+    process that is one (a stand-in ``snakemake`` module that waits, with the item variable
+    set) is seen in its directory and in no other."""
+    import subprocess
+    import sys
+    import time
+
+    from lmee.lab.worker import ITEM_ENV, Worker
+
+    (tmp_path / "fake").mkdir()
+    (tmp_path / "fake" / "snakemake.py").write_text("import time\ntime.sleep(30)\n")
+    wd, other = tmp_path / "wd", tmp_path / "other"
+    wd.mkdir()
+    other.mkdir()
+    p = subprocess.Popen([sys.executable, "-m", "snakemake", "--directory", str(wd), "--configfile", "x.yaml"],
+                         env={**os.environ, "PYTHONPATH": str(tmp_path / "fake"), ITEM_ENV: "another-queue#7"},
+                         stdin=subprocess.DEVNULL)
+    try:
+        with Queue(tmp_path / "q.sqlite", repo=REPO) as q:
+            here, there = Worker(q, REPO, workdir=wd), Worker(q, REPO, workdir=other)
+            deadline = time.monotonic() + 10
+            while not here._workflows_here() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert here._workflows_here() == [p.pid] and there._workflows_here() == []
+            # a lock in its directory is left alone (another worker's live workflow holds it)
+            lock = wd / ".snakemake" / "locks" / "0.output.lock"
+            lock.parent.mkdir(parents=True)
+            lock.write_text(str(wd / "results" / "x" / "runs" / "g2.4deg_r1.mcap") + "\n")
+            assert here.unlock_if_stale("q#1", tmp_path / "x.yaml") is False and lock.is_file()
+    finally:
+        p.kill()
+        p.wait(10)

@@ -120,6 +120,11 @@ def _state() -> str:
                            "workers": q.workers()}, default=str)
 
 
+def _seconds(iso: str) -> float:
+    """A time the queue says (ISO 8601 with milliseconds and offset), in seconds since the epoch."""
+    return datetime.strptime(iso, "%Y-%m-%dT%H:%M:%S.%f%z").timestamp()
+
+
 def _wait(cond, timeout, what):
     return wait_for(cond, timeout, what, _state)
 
@@ -154,16 +159,16 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     def _json(doc):
         return json.loads(json.dumps(doc, default=str))
 
+    look = Queue(lab_queue, repo=REPO)         # (one open queue for the polls, not an open a poll)
+
     def ended(name):
-        with Queue(lab_queue, repo=REPO) as q:
-            return [x for x in _json(q.history()) if x["id"] == ids[name]]
+        return [x for x in _json(look.history()) if x["id"] == ids[name]]
 
     def status(cli=False):
         if cli:
             st = json.loads(_lmee(d, "queue", "status", "--json").stdout)
         else:
-            with Queue(lab_queue, repo=REPO) as q:
-                st = _json(status_of(q))
+            st = _json(status_of(look))
         return {r["rig"]: r for r in st["rigs"]}
 
     try:
@@ -181,17 +186,18 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         for pid in item_pids:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+        killed_at = time.time()
         workers["sim-b"].wait(10)
-        killed_at = time.monotonic()
         for f in adding:
             ids.update(f.result(timeout=120))
         adders.shutdown()
         b1 = _wait(lambda: ended("b1"), 30, "b1 interrupted by its expired lease")
-        # within the lease and a renewal or two, though every other worker is busy with an item
-        # (each looks at the leases from its lease thread; before, only between its items: 21 s
-        # here once under a loaded suite)
-        took = time.monotonic() - killed_at
-        assert took < 2 * float(LEASE) + 2, took
+        # ended (the queue's own time of it) within the lease and a few renewals of the kill,
+        # though every other worker is busy with an item: each looks at the leases from its
+        # lease thread (before, only between its items: 21 s here once under a loaded suite;
+        # the proof on its own is test_lab_queue's, in one process)
+        took = _seconds(b1[0]["ended"]) - killed_at
+        assert 0 < took < 2 * float(LEASE) + 2, took
         assert b1[0]["status"] == "interrupted" and "stopped renewing its lease" in b1[0]["message"]
         # status for people, per rig: sim-b's worker gone, its item pending again at the front
         st = status()
@@ -219,18 +225,17 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
         assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
         # a second worker for a rig (once the first serves it): refused in one line
-        with Queue(lab_queue, repo=REPO) as q:
-            _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in q.workers() if w["alive"] and w["id"] > 3}, 60,
-                  "sim-b's worker registered again")
+        _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in look.workers() if w["alive"] and w["id"] > 3}, 60,
+              "sim-b's worker registered again")
         second = _worker(d, "sim-b")
         out, _ = second.communicate(timeout=60)
         assert second.returncode == 2 and "a worker already serves rig sim-b" in out and out.count("\n") == 1, out
         for r in ("sim-a", "sim-lab"):
-            _wait(lambda r=r: not [i for i in Queue(lab_queue, repo=REPO).items(("pending", "running"), [r])],
-                  180, f"{r}'s items")
+            _wait(lambda r=r: not look.items(("pending", "running"), [r]), 180, f"{r}'s items")
         out, _ = workers["sim-b"].communicate(timeout=180)
         assert workers["sim-b"].returncode == 0, out
     finally:
+        look.close()
         for w in workers.values():
             if w.poll() is None:
                 w.send_signal(signal.SIGTERM)
@@ -248,7 +253,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     # queue, the run's end in its file: one clock, this PC's)
     with Queue(lab_queue, repo=REPO) as q:
         asked = next(r for r in q.requests() if r["action"] == "abort" and r["item"] == ids["a2"])
-    asked_s = datetime.strptime(asked["time"], "%Y-%m-%dT%H:%M:%S.%f%z").timestamp()
+    asked_s = _seconds(asked["time"])
     assert 0 < msgs[-1].log_time_ns / 1e9 - asked_s <= 2.0, (asked, msgs[-1].log_time_ns)
     last_cw = {}
     for m in failed.messages(["/can/frames"]):

@@ -2,10 +2,10 @@
 
 Per item: the merged campaign config is written beside the queue, the workflow runs in its
 own process group (same profile as ``make reproduce``) with its log kept with the item,
-and makes the HTML report once it is done; the item ends completed, failed (its policy: ``stop`` puts it back at
-the front and stops the worker, ``continue`` goes on; ``--retries`` first), aborted
-(``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found running with a dead worker
-when a worker starts). Every process of an item carries ``LMEE_QUEUE_ITEM`` in its
+and makes the HTML report once it is done; the item ends completed, failed (its policy:
+``stop`` puts it back at the front and stops the worker, ``continue`` goes on; ``--retries``
+first), aborted (``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found running with a
+dead worker when a worker starts, or its lease expired). Every process of an item carries ``LMEE_QUEUE_ITEM`` in its
 environment, so the worker finds them all to stop them, and clears Snakemake's lock only
 when none is alive. The worker holds the rig lock; its acquisition jobs inherit it.
 """
@@ -29,7 +29,7 @@ from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the r
 from lmee.lab.notify import NotifySettings, notify
 from lmee.lab.queue import Queue, after_failure
 from lmee.lab.schedule import due, item_name
-from lmee.processes import die_with_parent, pid_alive, processes_with_env
+from lmee.processes import die_with_parent, pid_alive, processes_with_env, processes_with_env_name
 
 log = logging.getLogger(__name__)
 
@@ -323,8 +323,9 @@ class Worker:
         code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
         if code != 0 and not aborted and _LOCKED in logf.read_text(errors="replace") \
                 and self.unlock_if_stale(token, cfg):
-            # a lock left by a run of this item whose processes are all gone (its PC lost
-            # power, or they were killed with the worker): cleared, and the workflow once again
+            # a lock that no live workflow holds (an earlier attempt's, its processes killed with
+            # its worker or its PC's power): cleared, and the workflow once again (a live one's,
+            # another worker's item in this working directory, is left: a failure)
             log.warning("item %d: the workflow lock of an earlier attempt, whose processes are gone, was "
                         "cleared; the workflow runs again", item.id)
             code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
@@ -351,6 +352,18 @@ class Worker:
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
         return self._failed(item, attempt, code, failed_jobs, why, logf)
+
+    def _workflows_here(self) -> list[int]:
+        """Live Snakemake processes of queue items (of any worker of this PC) whose working
+        directory is this worker's."""
+        out = []
+        for pid, cmd in processes_with_env_name(ITEM_ENV).items():
+            if "snakemake" not in cmd[1:3]:
+                continue
+            where = cmd[cmd.index("--directory") + 1] if "--directory" in cmd[:-1] else str(self.repo)
+            if Path(where).resolve() == self.workdir:
+                out.append(pid)
+        return out
 
     def _workflow(self, item, attempt: int, cfg: Path, report: Path, logf: Path, env: dict, token: str):
         """The item's Snakemake, watched (abort, signals) to its end; (exit code, why aborted or None)."""
@@ -541,12 +554,19 @@ class Worker:
             self.unlock_if_stale(token, cfg)
 
     def unlock_if_stale(self, token: str, cfg: Path) -> bool:
-        """``snakemake --unlock`` for the item's workflow, only when none of its processes lives."""
+        """``snakemake --unlock`` for the item's workflow, only when none of its processes lives
+        and no queue item's Snakemake of this PC works in this working directory (``--unlock``
+        clears every lock of the directory: another worker's live one is left alone)."""
         if item_processes(token):
             log.warning("%s: processes still alive; the workflow lock is left alone", token)
             return False
         locks = self.workdir / ".snakemake" / "locks"
         if not (locks.is_dir() and any(locks.iterdir())):
+            return False
+        others = self._workflows_here()
+        if others:
+            log.warning("%s: the workflow lock is left alone: another item's Snakemake (pid %s) works in %s",
+                        token, ", ".join(map(str, others)), self.workdir)
             return False
         r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
                            capture_output=True, text=True)
