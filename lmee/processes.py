@@ -80,10 +80,9 @@ def is_zombie(pid) -> bool:
         return True
 
 
-def processes_with_env(name: str, value: str) -> list[int]:
-    """Pids of live processes whose environment has ``name=value``."""
-    want = f"{name}={value}".encode()
-    out = []
+def _environs():
+    """(pid, its environment's ``NAME=VALUE`` entries, its /proc folder) of every process whose
+    environment this process may read."""
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
@@ -91,25 +90,26 @@ def processes_with_env(name: str, value: str) -> list[int]:
             env = (d / "environ").read_bytes()
         except OSError:
             continue
-        if want in env.split(b"\0") and not is_zombie(d.name):
-            out.append(int(d.name))
-    return out
+        yield int(d.name), env.split(b"\0"), d
+
+
+def processes_with_env(name: str, value: str) -> list[int]:
+    """Pids of live processes whose environment has ``name=value``."""
+    want = f"{name}={value}".encode()
+    return [pid for pid, env, d in _environs() if want in env and not is_zombie(d.name)]
 
 
 def processes_with_env_name(name: str) -> dict[int, list[str]]:
     """Live processes whose environment defines ``name`` (any value): pid -> command line."""
     want = f"{name}=".encode()
     out = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            env = (d / "environ").read_bytes()
-            cmd = (d / "cmdline").read_bytes()
-        except OSError:
-            continue
-        if any(e.startswith(want) for e in env.split(b"\0")) and not is_zombie(d.name):
-            out[int(d.name)] = [a.decode(errors="replace") for a in cmd.split(b"\0") if a]
+    for pid, env, d in _environs():
+        if any(e.startswith(want) for e in env) and not is_zombie(d.name):
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            out[pid] = [a.decode(errors="replace") for a in cmd.split(b"\0") if a]
     return out
 
 

@@ -115,11 +115,16 @@ def test_a_rig_s_items_are_taken_in_queue_order_moves_included(db):
             q.remove(it.id)
 
 
+def _remove_pending(q) -> None:
+    """The module's queue without the pending items earlier tests left (the database is shared)."""
+    for it in q.items(("pending",)):
+        q.remove(it.id)
+
+
 def test_an_expired_lease_interrupts_its_attempt_with_the_reason(db, tmp_path):
     now = [1000.0]
     with Queue(db, clock=lambda: now[0], repo=REPO) as q:
-        for it in q.items(("pending", "running")):
-            q.remove(it.id) if it.status == "pending" else None
+        _remove_pending(q)
         a = q.add(_campaign("lease-a", "sim"), "/lab/a.yaml")
         b = q.add(_campaign("lease-b", "sim-lab"), "/lab/b.yaml")
         wa = q.register_worker(["sim"], "test")
@@ -152,8 +157,7 @@ def test_a_busy_worker_interrupts_another_worker_s_expired_lease(db, tmp_path, m
 
     monkeypatch.setattr(Q, "RENEW_S", 0.1)
     with Queue(db, repo=REPO) as q:
-        for it in q.items(("pending", "running")):
-            q.remove(it.id) if it.status == "pending" else None
+        _remove_pending(q)
         a = q.add(_campaign("busy-a", "sim"), "/lab/a.yaml")
         b = q.add(_campaign("busy-b", "sim-lab"), "/lab/b.yaml")
         dead = q.register_worker(["sim"], "test")

@@ -5,9 +5,9 @@ own process group (same profile as ``make reproduce``) with its log kept with th
 and makes the HTML report once it is done; the item ends completed, failed (its policy:
 ``stop`` puts it back at the front and stops the worker, ``continue`` goes on; ``--retries``
 first), aborted (``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found running with a
-dead worker when a worker starts, or its lease expired). Every process of an item carries ``LMEE_QUEUE_ITEM`` in its
-environment, so the worker finds them all to stop them, and clears Snakemake's lock only
-when none is alive. The worker holds the rig lock; its acquisition jobs inherit it.
+dead worker when a worker starts, or its lease expired). Every process of an item carries
+``LMEE_QUEUE_ITEM`` in its environment, so the worker finds them all to stop them, and clears
+Snakemake's lock only when none is alive. The worker holds the rig lock; its acquisition jobs inherit it.
 """
 
 from __future__ import annotations
@@ -609,8 +609,8 @@ class Worker:
         """Attempts whose lease expired, whoever ran them (the queue's rows, not another
         host's pids): interrupted and back at the front; those of this PC's processes stopped.
         ``busy`` (from the lease thread, while this worker runs an item): the left-over processes
-        are stopped from a thread of their own (the renewals go on) and a stale workflow lock is
-        left to the item's next run (the working directory may be this item's too)."""
+        are stopped from a thread of their own, so the renewals go on (a stale workflow lock is
+        cleared only where no item's Snakemake works: :meth:`unlock_if_stale`)."""
         import socket
         import threading
 
@@ -618,8 +618,8 @@ class Worker:
         for a in self.queue.expire_leases():
             if a["host"] == socket.gethostname():
                 if busy:
-                    threading.Thread(target=self.stop_item, args=(self._token(a["item_id"]), None),
-                                     name="lmee-worker-stop-left-over", daemon=True).start()
+                    threading.Thread(target=self._stop_left_over, args=(a,), name="lmee-worker-stop-left-over",
+                                     daemon=True).start()
                 else:
                     self._stop_left_over(a)
             self._say_interrupted(a, "its worker stopped renewing its lease", a["requeued"])
