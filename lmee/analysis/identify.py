@@ -190,20 +190,35 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     """The scaled residuals of ``runs`` as a function of ``keys``' values; a point that is not a
     hand for the runs' grasp angles (:func:`hand_problem`: the solver would still return a motion
     there, from fingertips squeezed past their rim) is :data:`OFF_HAND_RESIDUAL` everywhere."""
-    scale = np.array([s_xy, s_xy, s_th])
+    from lmee.model import _kernel as K
+    from lmee.model.solvers import _geometry, start_pose
+
+    trig_of, path_of, residuals_of = K.compiled_kernels()
     angles = sorted({r.grasp_angle_deg for r in runs})
-    off = np.full(sum(len(r.index) for r in runs) * 3, OFF_HAND_RESIDUAL)
+    m = sum(len(r.index) for r in runs) * 3
+    # what does not change with the hand, once: each run's joint trigonometry, its buffers
+    prepared = []
+    for r in runs:
+        qr, ql = np.ascontiguousarray(r.theta_r_rad, float), np.ascontiguousarray(r.theta_l_rad, float)
+        trig = np.empty((4, qr.shape[0]))
+        trig_of(qr, ql, trig)
+        prepared.append((trig, *K.empty_outputs(qr.shape[0]), np.ascontiguousarray(r.index, np.int64),
+                         np.ascontiguousarray(r.measured, float)))
 
     def fun(v):
         try:
             p = with_overrides(base, dict(zip(keys, map(float, v))))
         except ValueError:          # not a hand (a ConfigError of with_overrides): far off, not a crash
-            return off.copy()
+            return np.full(m, OFF_HAND_RESIDUAL)
         if hand_problem(p, angles) is not None:
-            return off.copy()
-        parts = [((_simulate(p, r) - r.measured) / scale).ravel() for r in runs]
-        out = np.concatenate(parts)
-        return np.where(np.isfinite(out), out, OFF_HAND_RESIDUAL)
+            return np.full(m, OFF_HAND_RESIDUAL)
+        geometry, (x0, y0, _) = _geometry(p), start_pose(p)
+        resid, at = np.empty(m), 0
+        for trig, out, status, index, measured in prepared:
+            path_of(trig, *geometry, out, status)
+            residuals_of(out, index, measured, x0, y0, s_xy, s_th, OFF_HAND_RESIDUAL, resid, at)
+            at += 3 * index.shape[0]
+        return resid
 
     return fun
 

@@ -48,6 +48,17 @@ X, Y, TH, DR, DL, SR_PREV, SL_PREV, TH_PREV, SR, SL = range(10)
 N_COLS = 10
 
 
+def joint_trig(theta_r, theta_l, trig):
+    """Fill ``trig`` (float64, shape (4, n)) with sin θ_r, cos θ_r, sin θ_l, cos θ_l of a joint
+    path: what :func:`exact_path_trig` needs of it, the same for every hand (a fit computes it
+    once per run)."""
+    for i in range(theta_r.shape[0]):
+        trig[0, i] = math.sin(theta_r[i])
+        trig[1, i] = math.cos(theta_r[i])
+        trig[2, i] = math.sin(theta_l[i])
+        trig[3, i] = math.cos(theta_l[i])
+
+
 def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
     """Run the exact solver over a joint path.
 
@@ -59,8 +70,17 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
         history carried into the step (s_r, s_l, θ^{n−1}) and the history after it.
         x, y are G in Σ_R [mm]; θ_obj [rad].
     status : int8 array, shape (n,), filled with the status codes above.
+
+    This is the Python loop; :func:`compiled_exact_path` is the same two steps compiled.
     """
-    n = theta_r.shape[0]
+    trig = np.empty((4, theta_r.shape[0]))
+    joint_trig(theta_r, theta_l, trig)
+    exact_path_trig(trig, a, L, W_fi, d_fi, W, w, h, out, status)
+
+
+def exact_path_trig(trig, a, L, W_fi, d_fi, W, w, h, out, status):
+    """:func:`exact_path` from the joint path's :func:`joint_trig`."""
+    n = trig.shape[1]
     two_a = 2.0 * a
     # Start: θ_obj = 0, C midway between the fingertip origins at θ_r = θ_l = 0.
     x_g = w
@@ -70,13 +90,12 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
     s_l = 0.0
     s_r = 0.0
     anchored = True   # the start pose is anchored at the start joints: s = 0
+    last_turn = 0.0   # θ − θ^{n−1} of the previous basic motion
     for i in range(n):
-        qr = theta_r[i]
-        ql = theta_l[i]
-        sqr = math.sin(qr)
-        cqr = math.cos(qr)
-        sql = math.sin(ql)
-        cql = math.cos(ql)
+        sqr = trig[0, i]
+        cqr = trig[1, i]
+        sql = trig[2, i]
+        cql = trig[3, i]
         orx = W_fi - L * sqr - d_fi * cqr
         ory = L * cqr - d_fi * sqr
         olx = -W_fi + L * sql + d_fi * cql
@@ -94,8 +113,9 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
         out[i, SL_PREV] = s_l
         out[i, TH_PREV] = th_prev
 
-        # Newton on f(θ), started at the previous orientation.
-        t = th_prev
+        # Newton on f(θ), started where the previous motion's turn would take the object
+        # (one iteration fewer than from θ^{n−1} itself: ~2 a motion).
+        t = th_prev + last_turn
         converged = False
         for _ in range(50):
             ct = math.cos(t)
@@ -109,14 +129,14 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
             step = f / fp
             t -= step
             if abs(step) <= 1e-12:
-                # Quadratic convergence: the error left after this step is ~step².
+                # Quadratic convergence: the error left after this step is ~step², and so is
+                # that of cos and sin at the new θ to first order (no trigonometry again)
                 converged = True
+                ct, st = ct + st * step, st - ct * step
                 break
-        ct = math.cos(t)
-        st = math.sin(t)
         D = two_a + W - (vx * ct + vy * st)
-        c_r = math.cos(qr - t)
-        c_l = math.cos(ql + t)
+        c_r = cqr * ct + sqr * st           # cos(θ_r − θ)
+        c_l = cql * ct - sql * st           # cos(θ_l + θ)
 
         code = OK
         if not converged:
@@ -128,6 +148,7 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
         if code != OK:
             # The object is not held: it stays where it was, nothing is squeezed.
             anchored = False
+            last_turn = 0.0
             out[i, X] = x_g
             out[i, Y] = y_g
             out[i, TH] = th
@@ -148,6 +169,7 @@ def exact_path(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
         y_g = g_ex * st + g_ey * ct
         th = t
         anchored = True
+        last_turn = dth
         s_l = s_l + (a - d_l) * dth
         s_r = s_r - (a - d_r) * dth
         th_prev = t
@@ -181,19 +203,58 @@ def exact_path_for(n: int):
     return compiled_exact_path()
 
 
-def compiled_exact_path():
-    """:func:`exact_path` compiled by numba (cached on disk), or the Python one without numba."""
-    global _compiled
-    if _compiled is None:
+def frame_residuals(out, index, measured, x0, y0, s_xy, s_th, off, resid, at):
+    """The scaled residuals of a run's frames against a solved path ``out`` (from
+    :func:`exact_path_trig`), written to ``resid[at:at + 3 * len(index)]``: for frame k,
+    ((x − x0, y − y0, θ_obj in degrees) of basic motion ``index[k]`` − ``measured[k]``) / (s_xy,
+    s_xy, s_th); ``off`` where that is not finite."""
+    for k in range(index.shape[0]):
+        i = index[k]
+        r0 = (out[i, X] - x0 - measured[k, 0]) / s_xy
+        r1 = (out[i, Y] - y0 - measured[k, 1]) / s_xy
+        r2 = (out[i, TH] * (180.0 / math.pi) - measured[k, 2]) / s_th
+        j = at + 3 * k
+        resid[j] = r0 if math.isfinite(r0) else off
+        resid[j + 1] = r1 if math.isfinite(r1) else off
+        resid[j + 2] = r2 if math.isfinite(r2) else off
+
+
+_kernels = None
+
+
+def compiled_kernels():
+    """(:func:`joint_trig`, :func:`exact_path_trig`, :func:`frame_residuals`) compiled by numba
+    (cached on disk), or the Python ones without numba."""
+    global _kernels
+    if _kernels is None:
+        fns = (joint_trig, exact_path_trig, frame_residuals)
         try:
             import numba
         except ImportError:  # pragma: no cover - numba is a declared dependency
             import logging
 
             logging.getLogger(__name__).warning("numba not importable; the exact solver runs in pure Python")
+            _kernels = fns
+        else:
+            jit = numba.njit(cache=True, nogil=True)
+            _kernels = tuple(jit(f) for f in fns)
+    return _kernels
+
+
+def compiled_exact_path():
+    """:func:`exact_path` with its two steps compiled by numba, or the Python one without numba."""
+    global _compiled
+    if _compiled is None:
+        trig_of, path_of, _ = compiled_kernels()
+        if path_of is exact_path_trig:  # pragma: no cover - no numba
             _compiled = exact_path
         else:
-            _compiled = numba.njit(cache=True, nogil=True)(exact_path)
+            def exact_path_compiled(theta_r, theta_l, a, L, W_fi, d_fi, W, w, h, out, status):
+                trig = np.empty((4, theta_r.shape[0]))
+                trig_of(theta_r, theta_l, trig)
+                path_of(trig, a, L, W_fi, d_fi, W, w, h, out, status)
+
+            _compiled = exact_path_compiled
     return _compiled
 
 
