@@ -37,7 +37,11 @@ reproduce: $(STAMP)
 # Bytecode cached under .venv/pycache (not beside the sources), also where the environment says
 # PYTHONDONTWRITEBYTECODE: the suite starts hundreds of lmee and Snakemake processes, each of
 # which would otherwise compile lmee from source (and pytest rewrite every test file) again
-PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache $(BIN)/python -m pytest
+# One BLAS thread a process, as Snakemake gives each job of one thread: three workers on two
+# cores, a fit's OpenBLAS threads only spin against the others (the corners' identification
+# test alone: 23.6 s, 38.8 s of CPU on two threads; 27.6 s, 26.1 s on one)
+PYTEST := env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache OPENBLAS_NUM_THREADS=1 \
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest
 # pytest-xdist, the longest work first (tests/conftest.py: a module with a module-scoped fixture
 # on one worker, every other test on its own), three workers on the two cores: the tests wait on
 # the bus, timeouts and their own processes a quarter of the time (test-fast on 2 workers: 93 s,

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy import optimize
 
 from lmee.model import _kernel as K
 from lmee.model import equations as model
@@ -204,6 +203,8 @@ def _nelder_mead_step(params, qr, ql, s_r, s_l, th_prev, guess, d_r0):
         if z is None or z[3] < 0.0:
             return math.inf
         return model.total_energy(params, qr, ql, z[2], d_r, z[3])
+
+    from scipy import optimize      # (here: the exact solver's processes never import SciPy)
 
     delta = 0.01 * squeeze
     second = d_start + delta if d_start + delta <= squeeze else d_start - delta
