@@ -92,15 +92,32 @@ def assert_is_figure(path, min_hw=(300, 400)) -> None:
 
 
 class busy_cores:
-    """``with busy_cores(6):`` — that many processes spinning on the CPU (another reanalysis on
-    the rig PC), each ending itself after ``seconds`` whatever happens to the test."""
+    """``with busy_cores(3):`` — that many processes spinning on one core (another reanalysis on
+    the rig PC), each ending itself after ``seconds`` whatever happens to the test; this process
+    (every thread of it) and what it starts inside the block run on that core too. Three on one
+    core load the test's rig as six on the machine's two did, and leave the other core to the rest
+    of the suite: six on both cores had starved other tests' emulated drives (a heartbeat of
+    test_hand's lost, 657 ms against 300, in a CI run) and taken a share of every test's CPU."""
 
-    def __init__(self, n: int = 6, seconds: float = 120.0):
+    def __init__(self, n: int = 3, seconds: float = 120.0):
         self.n, self.seconds, self.procs = n, seconds, []
 
+    @staticmethod
+    def _pin(cpus) -> None:
+        import os
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except OSError:                   # (a thread that ended meanwhile)
+                pass
+
     def __enter__(self):
+        import os
         import subprocess
         import sys
+        self.cpus = os.sched_getaffinity(0)
+        core = {max(self.cpus)}
+        self._pin(core)
         code = f"import time\nend = time.time() + {self.seconds}\nwhile time.time() < end: pass"
         self.procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL) for _ in range(self.n)]
         return self
@@ -110,6 +127,7 @@ class busy_cores:
             p.kill()
         for p in self.procs:
             p.wait(timeout=10)
+        self._pin(self.cpus)
 
 
 def foxglove_json(msg) -> dict:

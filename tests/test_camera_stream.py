@@ -57,11 +57,11 @@ def test_a_plain_read_after_each_move_hands_out_frames_from_before_the_move():
     assert len(_stale(records)) >= len(records) // 2, records       # what the fresh grab is for
 
 
-@pytest.mark.slow          # six spinning processes slow the other worker too: make test, not test-fast
+@pytest.mark.slow          # spinning processes slow the other workers too: make test, not test-fast
 def test_the_mjpeg_backend_keeps_only_frames_exposed_after_the_move_under_load():
-    """Six processes spinning on the two cores: frames arrive late, and a rule by arrival
+    """Three processes spinning on the rig's core: frames arrive late, and a rule by arrival
     would keep stale ones (issue 21 item 9); by the frames' own X-Timestamp none is stale."""
-    with _rig(0.06, "mjpeg") as rig, busy_cores(6):
+    with _rig(0.06, "mjpeg") as rig, busy_cores(3):
         assert rig.camera.frame_time == "exposure time stamp (X-Timestamp)"
         records = _moves_and_frames(rig, n=8)
         assert rig.camera.server.sent > 0 and rig.camera.config.device.startswith("http://127.0.0.1:")
@@ -131,7 +131,7 @@ def test_a_client_that_never_reads_does_not_stall_the_stream():
 @pytest.mark.slow
 def test_a_sim_lab_run_under_load_is_within_0_02_mm_of_the_truth_or_says_which_frames_it_refused(tmp_path):
     """The issue's reproduction: a 2-deg run on sim-lab (drives over slcan in their own process,
-    the camera an MJPEG stream) with six processes spinning on the two cores. Every pose
+    the camera an MJPEG stream) with three processes spinning on its core (tests/runs.py). Every pose
     extracted is the twin's truth at that frame (the in-process sim rig: ~0.006 mm); a frame
     that could not be shown fresh is recorded as not usable, with its reason."""
     from hardware.rig import run_protocol
@@ -141,7 +141,7 @@ def test_a_sim_lab_run_under_load_is_within_0_02_mm_of_the_truth_or_says_which_f
 
     cfg = load_rig_config("sim-lab", overrides={"sim.speed": 50, "sim.seed": 5, "sim.bad_frame_rate": 0,
                                                 "camera.frame_every_steps": 2})
-    with busy_cores(6):
+    with busy_cores(3):
         path = run_protocol(cfg, tmp_path / "loaded.mcap", 2.4, step_deg=2.0).path
     reader = RunReader(path)
     res = extract_poses(path)

@@ -496,7 +496,9 @@ def test_a_campaign_on_the_sim_lab_rig(tmp_path):
     after every move, by its X-Timestamp: ~65 ms a frame, so coarse steps). Run beside the rest
     of the suite's load, as any test. Against the same runs on the in-process
     sim rig (seed, twin, steps): the same joints in every frame, poses as close to the twin's
-    truth; the bus traffic recorded; the claim judged as on sim."""
+    truth; the bus traffic recorded; the claim judged as on sim. (Up to the claim and the
+    extraction's accuracy: what comes after them — the fit, the figures, the report — is the
+    same code on every rig, the reduced campaign's tests.)"""
     from hardware.rig import load_rig_config, run_protocol
     from lmee.runfile import RunReader
     from lmee.vision.extract import extract_poses
@@ -505,8 +507,9 @@ def test_a_campaign_on_the_sim_lab_rig(tmp_path):
     cfg = write_config(tmp_path / "simlab.yaml", campaign="simlab", results=str(tmp_path / "results"), rig="sim-lab",
                        rig_set=rig_set, grasp_angles_deg=[2.4, 7.2], repetitions=1, protocol_step_deg=2.0,
                        frame_every_steps=2, identify={"bootstrap": 0}, sensitivity={"points": 3})
-    smk("--profile", "workflow/profiles/default", "--configfile", str(cfg))
     out = tmp_path / "results" / "simlab"
+    smk(*(str(out / f) for f in ("endpoints.json", "endpoints.md", "accuracy.csv")),        # (before --configfile,
+        "--profile", "workflow/profiles/default", "--configfile", str(cfg))                # which takes several)
     doc = json.loads((out / "endpoints.json").read_text())
     assert doc["provenance"]["rig"] == "sim-lab" and doc["provenance"]["simulated"] is True
     assert doc["claim"]["holds"] and abs(doc["claim"]["mean_abs_x_mm"] - 28.0) < 1.0
@@ -528,4 +531,4 @@ def test_a_campaign_on_the_sim_lab_rig(tmp_path):
         pd.testing.assert_frame_equal(lab[cols], sim[cols], check_dtype=False)
     acc = pd.read_csv(out / "accuracy.csv")                   # in-process sim: ~0.004 mm, 0.015 deg
     assert (acc[["max_x_mm", "max_y_mm"]] < 0.02).all().all() and (acc["max_theta_obj_deg"] < 0.05).all(), acc
-    assert "SIMULATED" in (out / "summary.md").read_text()
+    assert "SIMULATED" in (out / "endpoints.md").read_text()
