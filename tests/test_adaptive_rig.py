@@ -49,7 +49,7 @@ def test_an_adaptive_campaign_stops_on_its_budget_and_survives_an_abort_between_
     w = worker(tmp_path, "--until-empty")
     # step 1 (2 runs) ends by queuing step 2 at the front: the run the design chose, a 25 deg
     # rotation (within the rig's -25..35 deg joints); abort while step 2 records it
-    deadline = time.monotonic() + 150
+    deadline = time.monotonic() + 400       # (~35 s alone; 150 s once passed by in a loaded CI run)
     while True:
         assert time.monotonic() < deadline and w.poll() is None, "step 2's run never started"
         with Queue(tmp_path / "q.sqlite") as q:

@@ -59,9 +59,11 @@ def _channel():
 def _config(emu, **kw) -> HandConfig:
     """The master's config for an emulator's bus (virtual channel or the adapter's pty). The SDO
     timeout is the simulated rig's 1 s, not a real drive's 0.3 s: the emulated drives answer from
-    this test's own process, and under the suite's load a bring-up read once waited longer."""
+    this test's own process, and under the suite's load a bring-up read once waited longer. The
+    heartbeat's limit is the simulated rig's too (8 periods, config/rigs/sim.yaml), not a real
+    drive's 3: a CI run under the suite's load once starved the slcan emulator's process 657 ms."""
     return HandConfig(interface=emu.interface, channel=emu.channel, options=_OPTIONS[emu.interface],
-                      **{"sdo_timeout_s": 1.0, **kw})
+                      **{"sdo_timeout_s": 1.0, "heartbeat_timeout_factor": 8.0, **kw})
 
 
 @pytest.fixture(params=TRANSPORTS)

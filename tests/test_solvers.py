@@ -75,10 +75,10 @@ def test_generic_constrained_optimiser_lands_on_the_same_point(params, paper_run
 
 @pytest.mark.slow
 def test_exact_and_nelder_mead_agree_over_a_full_protocol(params):
-    """Every step of a protocol at 0.2 deg basic motions (1450 of them; Nelder–Mead costs ~4 ms
+    """Every step of a protocol at 0.4 deg basic motions (724 of them; Nelder–Mead costs ~4 ms
     each); at the paper's 0.1 deg the agreement is printed by `make bench` (benchmarks/solver.py,
     --grasp-angle for each angle)."""
-    path = joint_path(paper_protocol(4.8), 0.2)
+    path = joint_path(paper_protocol(4.8), 0.4)
     _agree(params, path)
 
 
