@@ -92,10 +92,10 @@ def exact_path_trig(trig, a, L, W_fi, d_fi, W, w, h, out, status):
     anchored = True   # the start pose is anchored at the start joints: s = 0
     last_turn = 0.0   # θ − θ^{n−1} of the previous basic motion
     for i in range(n):
-        sqr = trig[0, i]
-        cqr = trig[1, i]
-        sql = trig[2, i]
-        cql = trig[3, i]
+        sqr = float(trig[0, i])          # (float: the Python loop then works in Python's floats,
+        cqr = float(trig[1, i])          # not NumPy scalars, 3x faster; numba's is the same)
+        sql = float(trig[2, i])
+        cql = float(trig[3, i])
         orx = W_fi - L * sqr - d_fi * cqr
         ory = L * cqr - d_fi * sqr
         olx = -W_fi + L * sql + d_fi * cql
@@ -185,9 +185,9 @@ def exact_path_trig(trig, a, L, W_fi, d_fi, W, w, h, out, status):
 
 _compiled = None
 #: up to this many basic motions in a process, :func:`exact_path_for` runs the Python loop:
-#: 2.5 µs a motion, the same doubles as numba's (tested), so a process that simulates a
-#: protocol or two (``lmee review``, a workflow's simulate job: 2896 motions in 7 ms) does
-#: not import numba and load its cache (~0.33 s); beyond it, numba (0.1 µs a motion)
+#: ~7 µs a motion, the same doubles as numba's (tested), so a process that simulates a
+#: protocol or two (``lmee review``, a workflow's simulate job: 2896 motions in ~20 ms) does
+#: not import numba and load its cache (~0.33 s); beyond it, numba (~0.15 µs a motion)
 PYTHON_UP_TO_STEPS = 100_000
 _python_steps = 0
 
