@@ -136,7 +136,8 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     rigs = {"sim-a": sim_rig_file(d, "sim-a", f"lmee-a-{os.getpid()}"), "sim-b": sim_rig_file(d, "sim-b", f"lmee-b-{os.getpid()}"),
             "sim-lab": None}
     # sim-b's first item is slow (time to kill its worker mid-item); sim-a's first slower (it is aborted)
-    plan = {"sim-a": [("a2", 0.1), ("a1", 200), ("a3", 200)], "sim-b": [("b1", 10), ("b2", 200), ("b3", 200)],
+    # (sim-b's chain is the longest: its killed item runs again, slowly; so it has two items, sim-a four)
+    plan = {"sim-a": [("a2", 0.1), ("a1", 200), ("a3", 200), ("a4", 200)], "sim-b": [("b1", 10), ("b2", 200)],
             "sim-lab": [("l1", 200), ("l2", 200), ("l3", 200)]}
     files = {n: _campaign(d, n, rigs[r], speed) for r, items in plan.items() for n, speed in items}
     def add(names):
@@ -149,7 +150,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     workers = {r: _worker(d, r) for r in plan}
     # l3's report cannot be written (a folder where the file goes): its item still completes
     (d / "results" / "l3" / "report.html").mkdir(parents=True)
-    adding = [adders.submit(add, b) for b in [["a1", "l2"], ["b2"], ["a3", "b3"], ["l3"]]]
+    adding = [adders.submit(add, b) for b in [["a1", "l2"], ["b2"], ["a3", "a4"], ["l3"]]]
 
     # the test's own polling reads the queue in its process (as `lmee queue history/status
     # --json` do: one command a look would cost a core's second each, under two cores of rigs);
@@ -188,6 +189,21 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
                 os.kill(pid, signal.SIGKILL)
         killed_at = time.time()
         workers["sim-b"].wait(10)
+        # meanwhile, the abort of sim-a's slow item, from another process, by its id, once its
+        # acquisition says a step (its part file exists before the first)
+        st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(
+            status()["sim-a"]), 120, "sim-a's acquisition under way")
+        run = st["current"]["run"]
+        # (far from its end: at 0.5 x the motors' speed, under a loaded suite, a2 once ended on its
+        # own while the abort was on its way, and Snakemake removed the finished run it was killed over)
+        assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"] // 2, st
+        _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
+        st = status(cli=True)
+        assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
+        assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
+        a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
+        assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
+        assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
         for f in adding:
             ids.update(f.result(timeout=120))
         adders.shutdown()
@@ -202,28 +218,13 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         # status for people, per rig: sim-b's worker gone, its item pending again at the front
         st = status()
         assert st["sim-b"]["workers"] == [] and st["sim-b"]["current"] is None
-        assert st["sim-b"]["pending"] == [ids["b1"], ids["b2"], ids["b3"]], st["sim-b"]
+        assert st["sim-b"]["pending"] == [ids["b1"], ids["b2"]], st["sim-b"]
         with Queue(lab_queue, repo=REPO) as q:
             assert {q.get(i).rig for n, i in ids.items() if n[0] == "l"} == {"sim-lab"}
             assert {n: q.get(i).rig for n, i in ids.items() if n[0] != "l"} == \
                 {n: r for r, its in plan.items() for n, _ in its if r != "sim-lab"}
-        # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2, b3
+        # sim-b's worker again: b1 recorded anew (the killed run kept aside), then b2
         workers["sim-b"] = _worker(d, "sim-b", "--until-empty")
-        # the abort of sim-a's slow item, from another process, by its id, once its acquisition
-        # says a step (its part file exists before the first)
-        st = _wait(lambda: (lambda s: s if ((s["current"] or {}).get("run") or {}).get("step") else None)(
-            status()["sim-a"]), 120, "sim-a's acquisition under way")
-        run = st["current"]["run"]
-        # (far from its end: at 0.5 x the motors' speed, under a loaded suite, a2 once ended on its
-        # own while the abort was on its way, and Snakemake removed the finished run it was killed over)
-        assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"] // 2, st
-        _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
-        st = status(cli=True)
-        assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
-        assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
-        a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
-        assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
-        assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
         # a second worker for a rig (once the first serves it): refused in one line
         _wait(lambda: ("sim-b",) in {tuple(w["rigs"]) for w in look.workers() if w["alive"] and w["id"] > 3}, 60,
               "sim-b's worker registered again")
@@ -268,7 +269,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     assert l3["report"] is None and "the HTML report failed (see the log)" in l3["message"], l3
     assert (d / "results" / "l3" / "runs" / "g2.4deg_r1.mcap").is_file()
     done = sorted(x["name"] for x in h if x["status"] == "completed")
-    assert done == sorted(["a1", "a3", "b1", "b2", "b3", "l1", "l2", "l3"]), h
+    assert done == sorted(["a1", "a3", "a4", "b1", "b2", "l1", "l2", "l3"]), h
     assert all(x["rig"] == {"a": "sim-a", "b": "sim-b", "l": "sim-lab"}[x["name"][0]] for x in h)
     assert len([x for x in h if x["name"] == "b1"]) == 2 and len(h) == 10                 # no attempt doubled
     # nothing of the killed item lost: the restarted worker's acquisition of b1 set the killed
