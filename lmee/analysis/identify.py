@@ -200,6 +200,8 @@ def _residual_fn(keys, base: Params, runs, s_xy, s_th):
     prepared = []
     for r in runs:
         qr, ql = np.ascontiguousarray(r.theta_r_rad, float), np.ascontiguousarray(r.theta_l_rad, float)
+        if r.index.size and not (0 <= r.index.min() and r.index.max() < qr.shape[0]):   # (numba checks no bounds)
+            raise ValueError(f"{r.name}: a frame's basic motion is outside its protocol's {qr.shape[0]}")
         trig = np.empty((4, qr.shape[0]))
         trig_of(qr, ql, trig)
         prepared.append((trig, *K.empty_outputs(qr.shape[0]), np.ascontiguousarray(r.index, np.int64),

@@ -1,5 +1,7 @@
-"""The `exact` LMEE solver as one plain-Python loop, compiled with numba when present (and run
-as Python for small work: :func:`exact_path_for`).
+"""The `exact` LMEE solver as plain-Python loops — the joints' trigonometry (:func:`joint_trig`,
+once per path), then the path (:func:`exact_path_trig`) — compiled with numba when present (and
+run as Python for small work: :func:`exact_path_for`); :func:`frame_residuals` compares a solved
+path with a run's frames for identification.
 
 This is the reduced form of DESIGN.md §5, re-derived here:
 
