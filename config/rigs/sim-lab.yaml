@@ -25,7 +25,8 @@ hand:
   quick_stop_deceleration_deg_s2: 2000.0
   move_timeout_s: 5.0
   state_timeout_s: 1.0
-  sdo_timeout_s: 0.3
+  sdo_timeout_s: 1.0            # (as sim.yaml's: the emulated drives' process shares this PC's cores; a CI run's
+                                # three-rig test once waited past 0.3 s for an answer at bring-up, a real drive's not)
   heartbeat_period_ms: 100
   heartbeat_timeout_factor: 5.0   # the emulated drives share this PC's two cores: its load delays their
                                   # heartbeats (310 ms seen under the full test suite), a real drive's not
