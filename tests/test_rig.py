@@ -324,15 +324,17 @@ def test_lab_rig_config_and_a_missing_camera(tmp_path):
 
 @pytest.mark.slow          # a rig run in a subprocess (~6 s)
 def test_a_stalled_pc_is_not_a_lost_heartbeat(tmp_path):
-    """The whole rig process stopped for 0.6 s (SIGSTOP: as a loaded PC stalls it) — twice the
-    heartbeat limit of 300 ms — and continued: the watchdog, late itself, does not count this
-    PC's stall as the drives' silence, and the run completes. (A drive that does fall silent
-    is still a fault: tests/test_hand.py::test_fault_heartbeat_loss.)"""
+    """The whole rig process stopped for 1.6 s (SIGSTOP: as a loaded PC stalls it) — twice the
+    heartbeat limit of the simulated rig, 800 ms — and continued: the watchdog, late itself, does
+    not count this PC's stall as the drives' silence, and the run completes. (A drive that does
+    fall silent is still a fault: tests/test_hand.py::test_fault_heartbeat_loss.) With a real
+    drive's 300 ms limit and a 0.6 s stop, a CI run's load on top delayed the in-process drives'
+    next heartbeat past the limit after the stall (730 ms)."""
     out = tmp_path / "s.mcap"
     part = tmp_path / "s.part.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "lmee.cli", "-q", "rig", "run", "--grasp-angle", "4.8", "--step", "0.5",
                              "--set", f"can.channel=stall-{os.getpid()}", "--set", "sim.speed=20",
-                             "--set", "hand.heartbeat_timeout_factor=3", "-o", str(out)],    # the limit: 300 ms
+                             "--set", "hand.heartbeat_timeout_factor=8", "-o", str(out)],    # the limit: 800 ms
                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
@@ -341,7 +343,7 @@ def test_a_stalled_pc_is_not_a_lost_heartbeat(tmp_path):
         assert part.exists(), proc.stderr.read() if proc.poll() is not None else "no part file"
         for _ in range(2):
             proc.send_signal(signal.SIGSTOP)
-            time.sleep(0.6)
+            time.sleep(1.6)
             proc.send_signal(signal.SIGCONT)
             time.sleep(0.5)
         err = proc.communicate(timeout=120)[1]
