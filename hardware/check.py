@@ -127,7 +127,7 @@ def _node_lines(net, finger: str, node_id: int, hand, eds):
         pass                                 # a read-only producer time: what arrives is what counts
     seen.clear()
     yield None                               # the caller listens to every node's heartbeat at once
-    out.append(_heartbeat_line(who, seen, hand))
+    out.append(heartbeat_line(who, seen, hand))
     out += _error_lines(who, upload, wiring)
     out.append(_state_line(who, upload, wiring))
     if not hand.absolute_encoders:
@@ -156,15 +156,19 @@ def _identity_lines(who, dt, upload, od, wiring) -> list[CheckLine]:
     return out
 
 
-def _heartbeat_line(who, seen: list, hand) -> CheckLine:
-    """The heartbeats ``seen`` (monotonic times) against the configured producer time."""
+def heartbeat_line(who, seen: list, hand) -> CheckLine:
+    """The heartbeats ``seen`` (the PC's monotonic times of their arrival) against the
+    configured producer time. The period is their mean interval, (last − first) / (n − 1): a
+    PC that stalls reads the heartbeats that came meanwhile at once (a burst of near-zero
+    intervals after a long one: the median of the intervals then says "every 41 ms" of a
+    drive that sends every 100), while the mean over what was heard stays the producer's."""
     period = hand.heartbeat_period_ms / 1000.0
     if len(seen) < 2:
         return CheckLine(f"{who} heartbeat", False, f"{len(seen)} heartbeat(s) in {period * 5.5:.2f} s, "
                                                     f"expected one every {hand.heartbeat_period_ms} ms",
                          "the drive answers SDO but sends no heartbeat: set its producer time 0x1017 "
                          "(hand.heartbeat_period_ms) or replace the drive's firmware/settings")
-    got = float(np.median(np.diff(seen)))
+    got = (seen[-1] - seen[0]) / (len(seen) - 1)
     fine = 0.5 * period <= got <= 1.5 * period
     return CheckLine(f"{who} heartbeat", fine, f"every {got * 1000:.0f} ms (configured "
                                                f"{hand.heartbeat_period_ms} ms)",

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from hardware.check import can_open_hint, exposure_line, limits_line, marker_line
+from hardware.check import can_open_hint, exposure_line, heartbeat_line, limits_line, marker_line
 from hardware.hand import HandConfig
 from lmee.cli import main
 
@@ -88,6 +88,23 @@ def test_limits_and_gearing_against_the_protocol():
     assert not line.ok and "right needs [-12.8, 27.2] deg" in line.detail
     geared = HandConfig(gear_ratio=1e7)
     assert "overflow" in limits_line(geared).detail
+
+
+def test_the_heartbeat_period_survives_a_stalled_reader_and_catches_a_wrong_producer_time():
+    hand = HandConfig()                                   # 100 ms configured
+    p = hand.heartbeat_period_ms / 1000.0
+    steady = [k * p for k in range(6)]
+    assert heartbeat_line("n", steady, hand).ok
+    # the PC stalled 0.5 s: the heartbeats sent meanwhile read at once (the median of the
+    # intervals ~0; the check once said "every 41 ms" of a drive sending every 100 in a CI run)
+    burst = [0.0, 0.1, 0.6, 0.6004, 0.6008, 0.6012, 0.6016, 0.7]
+    line = heartbeat_line("n", burst, hand)
+    assert line.ok and "every 100 ms" in line.detail, line
+    # a producer time that did not stick: the drive's default 1 s, or twice the period
+    for factor in (10, 2):
+        line = heartbeat_line("n", [k * factor * p for k in range(3)], hand)
+        assert not line.ok and "does not stick" in line.hint, line
+    assert not heartbeat_line("n", [0.0], hand).ok
 
 
 def test_exposure_and_marker_on_frames():
