@@ -179,10 +179,13 @@ class Rig:
         self.close()
 
 
-def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = False) -> Rig:
+def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = False,
+             frames: int | None = None) -> Rig:
     """Open the rig: on the simulated one start the emulated drives first (same code path
     for the hand and camera as the lab otherwise). ``hand_only``: no camera (and on the
-    simulated rig no twin), for homing and other work on the drives alone."""
+    simulated rig no twin), for homing and other work on the drives alone. ``frames``: how
+    many frames the run takes, when known (the simulated camera draws a few with NumPy rather
+    than load numba: :func:`hardware.sim.camera.compile_renderer`)."""
     from lmee.model.params import load_params
 
     params = params or load_params()
@@ -193,7 +196,10 @@ def open_rig(config: RigConfig, params=None, recorder=None, hand_only: bool = Fa
             from hardware.sim.camera import compile_renderer
             from hardware.sim.rig import SimWorld, open_sim_camera, start_emulated_drives
             if not hand_only:
-                compile_renderer()      # numba's import and compile hold the GIL ~1 s: before any heartbeat
+                # numba's import and compile hold the GIL ~1 s: before any heartbeat (a stream
+                # draws frames at its rate whatever the run takes: compiled)
+                stream = config.camera.backend in ("opencv", "mjpeg")
+                compile_renderer(None if stream else frames)
             emulator = stack.enter_context(start_emulated_drives(config))
             # slcan: the master opens the emulated adapter's pty with python-can's slcan backend
             hand_config = dataclasses.replace(config.hand, channel=emulator.channel)
@@ -339,7 +345,8 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
                 subs = [timers, *([ProgressSubscriber(progress)] if progress is not None else []),
                         *([StatusSubscriber(status)] if status else []), *([live] if live is not None else []),
                         *subscribers]
-                with open_rig(rig_config, params=params, recorder=runner.recorder) as rig:
+                # (the plan's frames, and a few more for the holds' probes and the calibration)
+                with open_rig(rig_config, params=params, recorder=runner.recorder, frames=plan.looks + 20) as rig:
                     # this run's subscribers, checks and hold timings (the rig's suspenders section)
                     state = runner.run(rig, plan, meta, subscribers=subs, checks=[*build_checks(s), *checks],
                                        hold=HoldTimings.from_suspenders(s))

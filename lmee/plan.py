@@ -68,6 +68,11 @@ class Plan:
         """Number of basic motions."""
         return sum(isinstance(s, Move) for s in self.steps)
 
+    @property
+    def looks(self) -> int:
+        """Number of camera frames the plan takes."""
+        return sum(isinstance(s, Look) for s in self.steps)
+
 
 def protocol_plan(grasp_angle_deg: float, step_deg: float = 0.1, frame_every_steps: int = 1,
                   rotation_deg: float = PAPER_ROTATION_DEG) -> Plan:

@@ -235,6 +235,8 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
             _wait(lambda r=r: not look.items(("pending", "running"), [r]), 180, f"{r}'s items")
         out, _ = workers["sim-b"].communicate(timeout=180)
         assert workers["sim-b"].returncode == 0, out
+        # (the killed workflow's lock cleared before b1's workflow started, not after a start on it)
+        assert "cleared before the workflow started" in out, out
     finally:
         look.close()
         for w in workers.values():
@@ -272,6 +274,7 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
     assert done == sorted(["a1", "a3", "a4", "b1", "b2", "l1", "l2", "l3"]), h
     assert all(x["rig"] == {"a": "sim-a", "b": "sim-b", "l": "sim-lab"}[x["name"][0]] for x in h)
     assert len([x for x in h if x["name"] == "b1"]) == 2 and len(h) == 10                 # no attempt doubled
+    assert "LockException" not in Path([x for x in h if x["name"] == "b1"][1]["log"]).read_text()
     # nothing of the killed item lost: the restarted worker's acquisition of b1 set the killed
     # run's part file aside as crashed (its data kept) and recorded the run anew
     runs = sorted(p.name for p in (d / "results" / "b1" / "runs").glob("g2.4deg_r1*.mcap"))

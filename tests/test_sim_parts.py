@@ -101,6 +101,8 @@ def test_the_compiled_scene_renders_the_same_bits_as_numpy():
 
     from hardware.sim import camera as C
 
+    C.compile_renderer()                      # (a short run of this process may have chosen NumPy)
+    assert C._shapes() is not C.shapes_numpy
     cam, sc = C.PinholeCamera(), C.Scene()
     X, Y, fp = cam.plane_points
     rng = np.random.default_rng(11)
@@ -111,3 +113,27 @@ def test_the_compiled_scene_renders_the_same_bits_as_numpy():
                 math.sin(th), float(fp), sc.object_mm, 40.0, 20.0, sc.background, sc.object_level - sc.background,
                 sc.marker_level)
         assert np.array_equal(C._shapes()(*args), C.shapes_numpy(*args))
+
+
+def test_a_short_run_draws_with_numpy_a_long_one_or_a_stream_compiled(monkeypatch):
+    """numba's load (~0.7 s of CPU a process) is paid where it pays: a run of few frames
+    draws them with NumPy (the same bits, above), a long run or a stream compiled, and a
+    process that compiled keeps the compiled pass."""
+    from hardware.sim import camera as C
+
+    monkeypatch.setattr(C, "_SHAPES", None)
+    C.compile_renderer(frames=C.COMPILE_FROM_FRAMES - 1)
+    assert C._shapes() is C.shapes_numpy
+    C.compile_renderer(frames=C.COMPILE_FROM_FRAMES)
+    compiled = C._shapes()
+    assert compiled is not C.shapes_numpy
+    C.compile_renderer(frames=10)
+    assert C._shapes() is compiled
+    monkeypatch.setattr(C, "_SHAPES", None)
+    C.compile_renderer(None)                  # unknown (a stream): compiled
+    assert C._shapes() is not C.shapes_numpy
+    # a run's plan says its frames: the paper campaign's (0.1 deg, a frame every 2 moves)
+    # compiled, a queue smoke test's (2 deg, every 8) not
+    from lmee.plan import protocol_plan
+
+    assert protocol_plan(4.8, 0.1, 2).looks >= C.COMPILE_FROM_FRAMES > protocol_plan(4.8, 2.0, 8).looks + 20

@@ -161,25 +161,44 @@ def _shapes_loop(X, Y, ox, oy, mx, my, c, s, fp, object_mm, mark_w, mark_h, back
 
 _SHAPES = None
 
+#: a run that draws fewer frames than this draws them with NumPy: numba's import and cache load
+#: (~0.7 s of CPU a process) cost more than the ~3 ms a frame its compiled pass saves (a
+#: short run: a queue item's smoke test, a preflight, most of the suite's runs)
+COMPILE_FROM_FRAMES = 200
 
-def compile_renderer() -> None:
-    """Compile (or load from numba's cache) the renderer now: numba's import and compilation
-    hold the GIL for ~0.6–1.2 s, which must not fall inside a run whose drives' heartbeats
-    are watched (:func:`hardware.rig.open_rig` calls it before the drives start)."""
+
+def compile_renderer(frames: int | None = None) -> None:
+    """Choose the renderer for what comes, and make it ready now: numba's compiled pass (its
+    import and compilation or cache load hold the GIL for ~0.6–1.2 s, which must not fall
+    inside a run whose drives' heartbeats are watched: :func:`hardware.rig.open_rig` calls this
+    before the drives start), unless ``frames`` — how many frames the run draws, when known
+    (not for a stream) — is below :data:`COMPILE_FROM_FRAMES`: then NumPy's expression, the
+    same bits (tested). Once compiled in a process, the compiled pass stays."""
+    global _SHAPES
+    if frames is not None and frames < COMPILE_FROM_FRAMES:
+        if _SHAPES is None:
+            _SHAPES = shapes_numpy
+        return
+    if _SHAPES is None or _SHAPES is shapes_numpy:
+        _SHAPES = _compiled()
     a = np.zeros((1, 1))
-    _shapes()(a, a, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
+    _SHAPES(a, a, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def _compiled():
+    """:func:`_shapes_loop` compiled by numba (cached on disk), :func:`shapes_numpy` without it."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a declared dependency
+        return shapes_numpy
+    return numba.njit(cache=True, nogil=True)(_shapes_loop)
 
 
 def _shapes():
-    """:func:`_shapes_loop` compiled by numba (cached on disk), :func:`shapes_numpy` without it."""
+    """The renderer chosen (:func:`compile_renderer`); the compiled one when none was."""
     global _SHAPES
     if _SHAPES is None:
-        try:
-            import numba
-        except ImportError:  # pragma: no cover - numba is a declared dependency
-            _SHAPES = shapes_numpy
-        else:
-            _SHAPES = numba.njit(cache=True, nogil=True)(_shapes_loop)
+        _SHAPES = _compiled()
     return _SHAPES
 
 

@@ -320,12 +320,17 @@ class Worker:
         campaign_dir = results / item.config["campaign"]
         report = campaign_dir / "report.html"
         started = time.time()
+        if self.unlock_if_stale(token, cfg):
+            # a lock that no live workflow holds (an earlier attempt's, its processes killed with
+            # its worker or its PC's power, as after a power loss): cleared before the workflow
+            # starts (a start on it fails at once: a Snakemake start of ~2 s for nothing)
+            log.warning("item %d: a workflow lock that no live workflow holds (an earlier attempt's) was "
+                        "cleared before the workflow started", item.id)
         code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
         if code != 0 and not aborted and _LOCKED in logf.read_text(errors="replace") \
                 and self.unlock_if_stale(token, cfg):
-            # a lock that no live workflow holds (an earlier attempt's, its processes killed with
-            # its worker or its PC's power): cleared, and the workflow once again (a live one's,
-            # another worker's item in this working directory, is left: a failure)
+            # the same, made between that look and the start (its workflow since gone); a live
+            # workflow's lock (another worker's item in this working directory) is left: a failure
             log.warning("item %d: the workflow lock of an earlier attempt, whose processes are gone, was "
                         "cleared; the workflow runs again", item.id)
             code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
@@ -557,11 +562,11 @@ class Worker:
         """``snakemake --unlock`` for the item's workflow, only when none of its processes lives
         and no queue item's Snakemake of this PC works in this working directory (``--unlock``
         clears every lock of the directory: another worker's live one is left alone)."""
-        if item_processes(token):
-            log.warning("%s: processes still alive; the workflow lock is left alone", token)
-            return False
         locks = self.workdir / ".snakemake" / "locks"
         if not (locks.is_dir() and any(locks.iterdir())):
+            return False
+        if item_processes(token):
+            log.warning("%s: processes still alive; the workflow lock is left alone", token)
             return False
         others = self._workflows_here()
         if others:
