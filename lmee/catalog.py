@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from lmee.dbschema import create_tables, sqlite_wal
+from lmee.dbschema import create_tables, database_url, sqlite_wal  # noqa: F401  (database_url: lmee.catalog's too)
 from lmee.errors import InputError
 from lmee.protocol import run_rotation_deg
 
@@ -75,18 +75,6 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "queue_item": ("text", "the queue item that recorded it, when known"),
     "indexed_utc": ("text", "when this row was written"),
 }
-
-
-def database_url(url: str | os.PathLike) -> str:
-    """A database as SQLAlchemy opens it: a plain path is an SQLite file; a ``postgresql://``
-    (or ``postgres://``) URL as every PostgreSQL user writes it uses psycopg 3, the installed
-    driver (SQLAlchemy's default for it is psycopg2); any other URL as it is. The run
-    catalogue's and the lab queue's."""
-    url = str(url)
-    if "://" not in url:
-        return f"sqlite:///{Path(url).resolve()}"
-    scheme, rest = url.split("://", 1)
-    return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
 
 
 def catalog_url(given: str | None = None) -> str:

@@ -14,12 +14,26 @@ mode, tried again while another connection holds the file.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Callable
 
-__all__ = ["create_tables", "sqlite_wal", "SCHEMA_LOCK"]
+__all__ = ["create_tables", "database_url", "sqlite_wal", "SCHEMA_LOCK"]
 
 #: the advisory lock key of lmee's table creation on PostgreSQL ("LMEE" in ASCII)
 SCHEMA_LOCK = 0x4C4D4545
+
+
+def database_url(url: str | os.PathLike) -> str:
+    """A database as SQLAlchemy opens it: a plain path is an SQLite file; a ``postgresql://``
+    (or ``postgres://``) URL as every PostgreSQL user writes it uses psycopg 3, the installed
+    driver (SQLAlchemy's default for it is psycopg2); any other URL as it is. The run
+    catalogue's and the lab queue's."""
+    url = str(url)
+    if "://" not in url:
+        return f"sqlite:///{Path(url).resolve()}"
+    scheme, rest = url.split("://", 1)
+    return f"postgresql+psycopg://{rest}" if scheme in ("postgresql", "postgres") else url
 
 
 def create_tables(engine, meta, migrate: Callable | None = None, begin: Callable | None = None) -> None:

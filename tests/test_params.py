@@ -56,3 +56,37 @@ def test_bad_files_name_the_file(tmp_path, text, words):
 def test_missing_file_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot read parameter file"):
         load_params(tmp_path / "nope.yaml")
+
+
+def test_every_yaml_file_of_the_project_reads_the_same_with_the_c_parser():
+    """lmee reads YAML with libyaml's parser where PyYAML has it (lmee.config.safe_loader):
+    every YAML file the project ships or tests with must read as PyYAML's Python parser reads
+    it, and a broken one must be refused at the same line."""
+    import subprocess
+    from pathlib import Path
+
+    import yaml
+
+    from lmee.config import parse_yaml, safe_loader
+
+    repo = Path(__file__).resolve().parents[1]
+    if safe_loader() is yaml.SafeLoader:
+        pytest.skip("this PyYAML has no libyaml: lmee reads with the Python parser")
+    files = subprocess.run(["git", "ls-files", "*.yaml", "*.yml"], cwd=repo, capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert len(files) > 10, files
+
+    def read(text, loader):
+        try:
+            return list(yaml.load_all(text, Loader=loader))
+        except yaml.YAMLError as exc:           # (mkdocs.yml's Python tags: refused by both)
+            mark = getattr(exc, "problem_mark", None)
+            return type(exc).__name__, mark and (mark.line, mark.column)
+
+    for f in files:
+        text = (repo / f).read_text()
+        assert read(text, safe_loader()) == read(text, yaml.SafeLoader), f
+    broken = "a: 1\nb: [1, 2\nc: 3\n"
+    assert read(broken, safe_loader()) == read(broken, yaml.SafeLoader) == ("ParserError", (2, 1))
+    with pytest.raises(ConfigError, match="not valid YAML at line 3"):
+        parse_yaml("a: 1\nb: [1, 2\nc: 3\n", "x.yaml")

@@ -117,8 +117,8 @@ def _tables(sa):
 def queue_url(given: str | os.PathLike | None = None) -> str:
     """The queue's database URL: ``given``, else ``$LMEE_QUEUE``, else ``results/queue.sqlite``; a
     path (or ``sqlite:///PATH``) is an SQLite file, ``postgresql://`` (or ``postgres://``) uses
-    psycopg 3 (:func:`lmee.catalog.database_url`, as the run catalogue's)."""
-    from lmee.catalog import database_url
+    psycopg 3 (:func:`lmee.dbschema.database_url`, as the run catalogue's)."""
+    from lmee.dbschema import database_url
 
     return database_url(given or os.environ.get(QUEUE_ENV) or DEFAULT_QUEUE)
 
@@ -134,7 +134,9 @@ def item_rig(config: dict, repo=None) -> str:
     path = campaign_rig_file(config, repo)
     try:
         import yaml
-        name = (yaml.safe_load(path.read_text()) or {}).get("name")
+
+        from lmee.config import safe_loader
+        name = (yaml.load(path.read_text(), Loader=safe_loader()) or {}).get("name")
     except (OSError, ValueError, AttributeError):
         name = None
     return str(name) if name else path.stem
