@@ -137,3 +137,40 @@ def test_a_short_run_draws_with_numpy_a_long_one_or_a_stream_compiled(monkeypatc
     from lmee.plan import protocol_plan
 
     assert protocol_plan(4.8, 0.1, 2).looks >= C.COMPILE_FROM_FRAMES > protocol_plan(4.8, 2.0, 8).looks + 20
+
+
+def test_the_twin_s_spline_is_scipy_s_bicubic_without_importing_it():
+    """The twin's spring table is interpolated by its own bicubic spline: the one SciPy's
+    RectBivariateSpline (FITPACK, s = 0) is, to rounding, values and the d-derivatives the
+    twin uses, inside the grid and clamped outside it; the twin is built without SciPy."""
+    import math
+    import subprocess
+
+    import numpy as np
+    from scipy.interpolate import RectBivariateSpline
+
+    from hardware.sim.twin import TwinPhysics, _Bicubic
+    from lmee.model.params import load_params
+
+    rng = np.random.default_rng(5)
+    table = TwinPhysics(load_params()).springs._s
+    x, y = np.linspace(0, 4.5, 33), np.linspace(0, math.radians(60), 21)
+    rough = np.sin(1.3 * x[:, None]) * np.cos(2 * y[None, :]) + 0.1 * x[:, None] ** 3 + 0.01 * rng.normal(size=(33, 21))
+    ours, ref = _Bicubic(x, y, rough), RectBivariateSpline(x, y, rough, kx=3, ky=3)
+    for px, py in zip(rng.uniform(-0.2, 4.7, 3000), rng.uniform(-0.1, 1.2, 3000)):
+        for dx, tol in ((0, 1e-13), (1, 1e-12), (2, 1e-10)):
+            want = float(ref.ev(px, py, dx=dx))
+            assert abs(ours.ev(px, py, dx) - want) <= tol * max(1.0, abs(want)), (px, py, dx)
+    # the twin's own table: its grid's values back, as FITPACK's spline of them gives them
+    d = np.linspace(0.0, table.xmax, 33)
+    t = np.linspace(0.0, table.ymax, 21)
+    grid = np.array([[table.ev(a, b) for b in t] for a in d])
+    ref = RectBivariateSpline(d, t, grid, kx=3, ky=3)
+    for a, b in zip(rng.uniform(0, table.xmax, 500), rng.uniform(0, table.ymax, 500)):
+        assert abs(table.ev(a, b, 1) - float(ref.ev(a, b, dx=1))) <= 1e-9 * max(1.0, abs(table.ev(a, b, 1)))
+    with pytest.raises(ValueError, match="uniform"):
+        _Bicubic(np.array([0.0, 1.0, 3.0, 4.0]), y, rough[:4])
+    code = ("import sys; from hardware.sim.twin import TwinPhysics; from lmee.model.params import load_params; "
+            "TwinPhysics(load_params()); print(sorted(m for m in sys.modules if m.startswith('scipy.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    assert out.stdout.strip() == "[]", out.stdout

@@ -70,6 +70,72 @@ class TwinState:
     slip_l: bool
 
 
+def _not_a_knot_pieces(h: float, y: np.ndarray) -> np.ndarray:
+    """The cubic interpolating spline with not-a-knot ends through ``y`` (along axis 0) on a
+    uniform grid of spacing ``h``, as power-basis pieces: ``out[i, p]`` is the coefficient
+    of (x − x_i)^p on interval i (axis 0 of ``y`` replaced by the n − 1 intervals and the 4
+    powers; the other axes are carried along: the map is linear in ``y``)."""
+    n = y.shape[0]
+    if n < 4:
+        raise ValueError("a not-a-knot cubic spline needs at least 4 points")
+    A = np.zeros((n, n))
+    rhs = np.zeros(y.shape)
+    A[0, :3] = (1.0, -2.0, 1.0)               # the third derivative continuous at x_1 ...
+    A[-1, -3:] = (1.0, -2.0, 1.0)             # ... and at x_(n-2): no knots there
+    for i in range(1, n - 1):
+        A[i, i - 1:i + 2] = (1.0, 4.0, 1.0)
+        rhs[i] = 6.0 * (y[i - 1] - 2.0 * y[i] + y[i + 1]) / (h * h)
+    M = np.linalg.solve(A, rhs.reshape(n, -1)).reshape(y.shape)      # second derivatives
+    return np.stack([y[:-1], (y[1:] - y[:-1]) / h - h * (2.0 * M[:-1] + M[1:]) / 6.0, 0.5 * M[:-1],
+                     (M[1:] - M[:-1]) / (6.0 * h)], axis=1)
+
+
+class _Bicubic:
+    """The interpolating bicubic spline of ``vals`` on a uniform grid ``x`` × ``y``, with
+    not-a-knot ends: the spline SciPy's ``RectBivariateSpline(x, y, vals, kx=3, ky=3)`` (FITPACK,
+    s = 0: interior knots at x[2:-2], y[2:-2]) is — the unique one of that space through the
+    values; the same to rounding (tested) — without importing ``scipy.interpolate`` (0.5 s of
+    CPU, and SciPy's optimize, sparse and spatial with it, in every process of the simulated
+    rig). Outside the grid an argument is clamped to it, as FITPACK's ``bispev`` does."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, vals: np.ndarray):
+        self.x0, self.hx, self.nx = float(x[0]), float(x[1] - x[0]), len(x)
+        self.y0, self.hy, self.ny = float(y[0]), float(y[1] - y[0]), len(y)
+        for g, h in ((x, self.hx), (y, self.hy)):
+            if not np.allclose(np.diff(g), h, rtol=1e-12, atol=0.0):
+                raise ValueError("the grid must be uniform")
+        px = _not_a_knot_pieces(self.hx, np.asarray(vals, float))                 # (nx-1, 4, ny)
+        pxy = _not_a_knot_pieces(self.hy, np.moveaxis(px, 2, 0))                   # (ny-1, 4, nx-1, 4)
+        c = np.moveaxis(pxy, (0, 1), (2, 3))                                        # [i, p, j, q]
+        # one tuple of 16 Python floats a cell, c[4p + q] of (x − x_i)^p (y − y_j)^q: a scalar
+        # evaluation is ~20 float operations in Python
+        self._cells = [[tuple(float(v) for v in c[i, :, j, :].ravel()) for j in range(self.ny - 1)]
+                       for i in range(self.nx - 1)]
+        self.xmax = self.x0 + self.hx * (self.nx - 1)
+        self.ymax = self.y0 + self.hy * (self.ny - 1)
+
+    def ev(self, x: float, y: float, dx: int = 0) -> float:
+        """The spline (``dx`` = 1, 2: its first or second derivative in x) at (x, y)."""
+        x = min(max(x, self.x0), self.xmax)
+        y = min(max(y, self.y0), self.ymax)
+        i = min(int((x - self.x0) / self.hx), self.nx - 2)
+        j = min(int((y - self.y0) / self.hy), self.ny - 2)
+        u = x - (self.x0 + i * self.hx)
+        w = y - (self.y0 + j * self.hy)
+        c = self._cells[i][j]
+        r0 = c[0] + w * (c[1] + w * (c[2] + w * c[3]))
+        r1 = c[4] + w * (c[5] + w * (c[6] + w * c[7]))
+        r2 = c[8] + w * (c[9] + w * (c[10] + w * c[11]))
+        r3 = c[12] + w * (c[13] + w * (c[14] + w * c[15]))
+        if dx == 0:
+            return r0 + u * (r1 + u * (r2 + u * r3))
+        if dx == 1:
+            return r1 + u * (2.0 * r2 + u * 3.0 * r3)
+        if dx == 2:
+            return 2.0 * r2 + 6.0 * u * r3
+        raise ValueError(f"dx must be 0, 1 or 2, got {dx!r}")
+
+
 class _SpringTable:
     """P(d, θ_p) of the virtual springs, tabulated and spline-interpolated (even in θ_p).
 
@@ -80,8 +146,6 @@ class _SpringTable:
     """
 
     def __init__(self, E_MPa: float, a_mm: float, d_max: float, tilt_max_rad: float):
-        from scipy.interpolate import RectBivariateSpline
-
         from lmee.model.appendix import max_tilt_rad, spring_energy
 
         d = np.linspace(0.0, d_max, 33)
@@ -97,7 +161,7 @@ class _SpringTable:
                     edge = spring_energy(1.0, a_mm, float(di), t_ok) / di ** 2
                     vals[i, j] = edge * math.cos(t_ok) / math.cos(tj)
         vals[0, :] = 2 * vals[1, :] - vals[2, :]
-        self._s = RectBivariateSpline(d, t, vals, kx=3, ky=3)
+        self._s = _Bicubic(d, t, vals)
         self.E = E_MPa
         self.d_max, self.t_max = d_max, tilt_max_rad
 
