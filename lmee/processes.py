@@ -113,6 +113,31 @@ def processes_with_env_name(name: str) -> dict[int, list[str]]:
     return out
 
 
+def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
+    """Pids of live Snakemake processes of this host working in ``workdir`` — anyone's: a
+    queue item's, or a person's ``snakemake`` / ``python -m snakemake`` — by their command
+    line's ``--directory``/``-d`` (relative to the process's own folder), else that folder."""
+    want = Path(workdir).resolve()
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = [a.decode(errors="replace") for a in (d / "cmdline").read_bytes().split(b"\0") if a]
+            if not any(a == "snakemake" or Path(a).name == "snakemake" for a in cmd[:3]):
+                continue
+            cwd = (d / "cwd").resolve()
+        except OSError:
+            continue
+        where = cwd
+        for flag in ("--directory", "-d"):
+            if flag in cmd[:-1]:
+                where = cwd / cmd[cmd.index(flag) + 1]
+        if where.resolve() == want and not is_zombie(d.name):
+            out.append(int(d.name))
+    return out
+
+
 def pid_alive(pid: int | None) -> bool:
     """Whether ``pid`` is a live process of this host (not a zombie)."""
     if not pid:

@@ -320,11 +320,11 @@ class Worker:
         campaign_dir = results / item.config["campaign"]
         report = campaign_dir / "report.html"
         started = time.time()
-        if self.unlock_if_stale(token, cfg):
-            # a lock that no live workflow holds (an earlier attempt's, its processes killed with
-            # its worker or its PC's power, as after a power loss): cleared before the workflow
-            # starts (a start on it fails at once: a Snakemake start of ~2 s for nothing)
-            log.warning("item %d: a workflow lock that no live workflow holds (an earlier attempt's) was "
+        if self.dead_lock_here() and self._unlock(token, cfg):
+            # a lock that no live Snakemake holds (an earlier attempt's, its processes killed with
+            # its worker or its PC's power): cleared before the workflow starts (a start on it
+            # fails at once: a Snakemake start of ~2 s for nothing)
+            log.warning("item %d: a workflow lock that no live Snakemake holds (an earlier attempt's) was "
                         "cleared before the workflow started", item.id)
         code, aborted = self._workflow(item, attempt, cfg, report, logf, env, token)
         if code != 0 and not aborted and _LOCKED in logf.read_text(errors="replace") \
@@ -562,17 +562,31 @@ class Worker:
         """``snakemake --unlock`` for the item's workflow, only when none of its processes lives
         and no queue item's Snakemake of this PC works in this working directory (``--unlock``
         clears every lock of the directory: another worker's live one is left alone)."""
-        locks = self.workdir / ".snakemake" / "locks"
-        if not (locks.is_dir() and any(locks.iterdir())):
-            return False
         if item_processes(token):
             log.warning("%s: processes still alive; the workflow lock is left alone", token)
+            return False
+        locks = self.workdir / ".snakemake" / "locks"
+        if not (locks.is_dir() and any(locks.iterdir())):
             return False
         others = self._workflows_here()
         if others:
             log.warning("%s: the workflow lock is left alone: another item's Snakemake (pid %s) works in %s",
                         token, ", ".join(map(str, others)), self.workdir)
             return False
+        return self._unlock(token, cfg)
+
+    def dead_lock_here(self) -> bool:
+        """Before an item's workflow starts: whether this working directory holds a workflow
+        lock and no live Snakemake of this PC — a queue item's or a person's — works in it (then
+        the lock is a dead workflow's: its processes died with their worker or the PC's power).
+        Stricter than :meth:`unlock_if_stale`, which answers a ``LockException`` and looks at
+        queue items only: a person's Snakemake there now leaves the lock alone, quietly."""
+        from lmee.processes import snakemakes_in
+
+        locks = self.workdir / ".snakemake" / "locks"
+        return locks.is_dir() and any(locks.iterdir()) and not snakemakes_in(self.workdir)
+
+    def _unlock(self, token: str, cfg: Path) -> bool:
         r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
                            capture_output=True, text=True)
         log.info("cleared the workflow lock of %s (exit %d)", token, r.returncode)
