@@ -92,6 +92,38 @@ class _Drive:
         self.tpdo_cob = 0x180 + node_id
 
 
+class HeartbeatWatch:
+    """The heartbeat consumer's rule, apart from its thread and clock: a drive is lost when it
+    has been silent for longer than ``limit_s`` *while this PC ran*. The watchdog looks every
+    ``tick_s``; a look that comes late means this PC did not run it (load, a stalled VM), and
+    its bus reader did not run either: the heartbeats of that time wait unread. Each drive's
+    silence is credited with the stalls since it was last heard — not only the last look's
+    (once the reader's backlog took longer to drain than a tick, the look after a long stall
+    counted the whole stall as the drive's silence) — so a drive that is really gone is
+    reported ``limit_s`` after its last heartbeat plus the time this PC stood still."""
+
+    def __init__(self, limit_s: float, tick_s: float):
+        self.limit, self.tick = float(limit_s), float(tick_s)
+        self._last: float | None = None
+        self._seen: dict = {}
+        self._credit: dict = {}
+
+    def lost(self, now: float, heard: dict) -> list:
+        """(key, seconds since last heard) of each drive lost at ``now``, given when each was
+        last heard (``heard``: key -> the time of its last heartbeat)."""
+        start = None if self._last is None else self._last + self.tick    # this look's stall began
+        self._last = now
+        out = []
+        for k, t in heard.items():
+            if self._seen.get(k) != t:                 # heard since the last look: silent anew
+                self._seen[k], self._credit[k] = t, 0.0
+            if start is not None and now > start:
+                self._credit[k] += max(0.0, now - max(t, start))
+            if now - t - self._credit[k] > self.limit:
+                out.append((k, now - t))
+        return out
+
+
 class CanopenHand(Hand):
     """Two CiA 402 drives on one CAN bus (see the module docstring)."""
 
@@ -177,19 +209,15 @@ class CanopenHand(Hand):
     def _watch(self) -> None:
         period = self.config.heartbeat_period_ms / 1000.0
         limit = period * self.config.heartbeat_timeout_factor
-        last = time.monotonic()
+        watch = HeartbeatWatch(limit, period / 2)
+        watch.lost(time.monotonic(), {f: d.last_heartbeat for f, d in self._drives.items()})
         while not self._stop_watchdog.wait(period / 2):
-            now = time.monotonic()
-            # a watchdog that woke late was not run by this PC (load): the bus's frames of that
-            # time wait unread too, so the stall is not the drive's silence
-            stalled = max(0.0, now - last - period / 2)
-            last = now
-            for d in self._drives.values():
-                silent = now - d.last_heartbeat - stalled
-                if silent > limit:
-                    self._async_fault(HandFault(d.id, f"heartbeat lost (none for {(now - d.last_heartbeat) * 1000:.0f}"
-                                                      f" ms, limit {limit * 1000:.0f} ms)", d.finger))
-                    return
+            lost = watch.lost(time.monotonic(), {f: d.last_heartbeat for f, d in self._drives.items()})
+            if lost:
+                d, silent = self._drives[lost[0][0]], lost[0][1]
+                self._async_fault(HandFault(d.id, f"heartbeat lost (none for {silent * 1000:.0f} ms, limit "
+                                                  f"{limit * 1000:.0f} ms)", d.finger))
+                return
 
     # -- SDO helpers
     def _sdo_write(self, d: _Drive, index: int, sub: int, value: int, what: str) -> None:

@@ -329,3 +329,35 @@ def test_can_log_and_faults_go_into_the_run_file(tmp_path):
     assert any(f["arbitration_id"] == 0x81 for f in frames)          # the EMCY frame itself
     assert [e["kind"] for e in events] == ["fault", "run_failed"]
     assert events[0]["node"] == 1 and "EMCY 0x8611" in events[0]["message"]
+
+
+def test_the_heartbeat_watch_forgives_a_stalled_pc_until_its_reader_catches_up_never_a_dead_drive():
+    """The consumer's rule (hardware.can_hand.HeartbeatWatch), on scripted times: heartbeats
+    every 0.1 s, a limit of 0.8 s, a look every 0.05 s. A PC that stands still 1.6 s and whose
+    bus reader delivers the heartbeats of that time two looks later loses no drive (the rule
+    before counted the stall only at the first look: the second said 1.65 s of silence); a
+    drive that died in the stall, or after it, is lost 0.8 s after its last heartbeat plus the
+    stall, at the first look past that."""
+    from hardware.can_hand import HeartbeatWatch
+
+    def looks(watch, times, heard_of):
+        for now in times:
+            lost = watch.lost(now, {"r": heard_of(now)})
+            if lost:
+                return now, lost
+        return None
+
+    tick = [round(0.05 * k, 2) for k in range(21)]                       # 0 .. 1.0
+    after = [2.6, 2.65, 2.7] + [round(2.7 + 0.05 * k, 2) for k in range(1, 40)]
+    # alive: heard every 0.1 s, but nothing of 1.1-2.6 read before the look at 2.7
+    def alive(now):
+        if now <= 1.0 or now >= 2.7:
+            return round(int(now * 10) / 10, 1)
+        return 1.0
+    assert looks(HeartbeatWatch(0.8, 0.05), tick + after, alive) is None
+    # died at 1.05, in the stall: lost at the first look past 1.0 + 0.8 + the stall (1.55 s)
+    got = looks(HeartbeatWatch(0.8, 0.05), tick + after, lambda now: min(alive(now), 1.0))
+    assert got is not None and got[0] == 3.4 and got[1] == [("r", pytest.approx(2.4))], got
+    # died at 3.05, after it: lost 0.8 s after its last heartbeat (3.0), the stall long forgiven
+    got = looks(HeartbeatWatch(0.8, 0.05), tick + after, lambda now: min(alive(now), 3.0))
+    assert got is not None and got[0] == 3.85, got
