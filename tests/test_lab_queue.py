@@ -340,7 +340,7 @@ def test_two_schedulers_queue_each_firing_once(db):
 
 def test_a_workflow_lock_is_cleared_only_where_no_item_s_snakemake_lives(tmp_path):
     """The worker clears a killed run's workflow lock (``LockException``) only when no live
-    Snakemake of a queue item (any worker's of this PC) works in its working directory: a
+    Snakemake of this PC (a queue item's, any worker's) works in its working directory: a
     process that is one (a stand-in ``snakemake`` module that waits, with the item variable
     set) is seen in its directory and in no other."""
     import subprocess
@@ -348,6 +348,7 @@ def test_a_workflow_lock_is_cleared_only_where_no_item_s_snakemake_lives(tmp_pat
     import time
 
     from lmee.lab.worker import ITEM_ENV, Worker
+    from lmee.processes import snakemakes_in
 
     (tmp_path / "fake").mkdir()
     (tmp_path / "fake" / "snakemake.py").write_text("import time\ntime.sleep(30)\n")
@@ -361,9 +362,10 @@ def test_a_workflow_lock_is_cleared_only_where_no_item_s_snakemake_lives(tmp_pat
         with Queue(tmp_path / "q.sqlite", repo=REPO) as q:
             here, there = Worker(q, REPO, workdir=wd), Worker(q, REPO, workdir=other)
             deadline = time.monotonic() + 10
-            while not here._workflows_here() and time.monotonic() < deadline:
+            while not snakemakes_in(wd) and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert here._workflows_here() == [p.pid] and there._workflows_here() == []
+            assert snakemakes_in(wd) == [p.pid] and snakemakes_in(other) == []
+            assert here.dead_lock_here() is False and there.dead_lock_here() is False     # (no lock yet)
             # a lock in its directory is left alone (another worker's live workflow holds it)
             lock = wd / ".snakemake" / "locks" / "0.output.lock"
             lock.parent.mkdir(parents=True)

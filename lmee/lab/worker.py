@@ -29,7 +29,7 @@ from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the r
 from lmee.lab.notify import NotifySettings, notify
 from lmee.lab.queue import Queue, after_failure
 from lmee.lab.schedule import due, item_name
-from lmee.processes import die_with_parent, pid_alive, processes_with_env, processes_with_env_name
+from lmee.processes import die_with_parent, pid_alive, processes_with_env
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +320,7 @@ class Worker:
         campaign_dir = results / item.config["campaign"]
         report = campaign_dir / "report.html"
         started = time.time()
-        if self.dead_lock_here() and self._unlock(token, cfg):
+        if self.unlock_if_stale(token, cfg, quiet=True):
             # a lock that no live Snakemake holds (an earlier attempt's, its processes killed with
             # its worker or its PC's power): cleared before the workflow starts (a start on it
             # fails at once: a Snakemake start of ~2 s for nothing)
@@ -357,18 +357,6 @@ class Worker:
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
         return self._failed(item, attempt, code, failed_jobs, why, logf)
-
-    def _workflows_here(self) -> list[int]:
-        """Live Snakemake processes of queue items (of any worker of this PC) whose working
-        directory is this worker's."""
-        out = []
-        for pid, cmd in processes_with_env_name(ITEM_ENV).items():
-            if "snakemake" not in cmd[1:3]:
-                continue
-            where = cmd[cmd.index("--directory") + 1] if "--directory" in cmd[:-1] else str(self.repo)
-            if Path(where).resolve() == self.workdir:
-                out.append(pid)
-        return out
 
     def _workflow(self, item, attempt: int, cfg: Path, report: Path, logf: Path, env: dict, token: str):
         """The item's Snakemake, watched (abort, signals) to its end; (exit code, why aborted or None)."""
@@ -558,33 +546,32 @@ class Worker:
         if cfg is not None:
             self.unlock_if_stale(token, cfg)
 
-    def unlock_if_stale(self, token: str, cfg: Path) -> bool:
+    def unlock_if_stale(self, token: str, cfg: Path, quiet: bool = False) -> bool:
         """``snakemake --unlock`` for the item's workflow, only when none of its processes lives
-        and no queue item's Snakemake of this PC works in this working directory (``--unlock``
-        clears every lock of the directory: another worker's live one is left alone)."""
+        and the lock is a dead workflow's (:meth:`dead_lock_here`: ``--unlock`` clears every
+        lock of the directory, and a live one's — another worker's item, a person's
+        Snakemake — is left alone). ``quiet``: the look before an item starts (nothing to say
+        when a live workflow holds the lock)."""
         if item_processes(token):
-            log.warning("%s: processes still alive; the workflow lock is left alone", token)
+            if not quiet:
+                log.warning("%s: processes still alive; the workflow lock is left alone", token)
             return False
-        locks = self.workdir / ".snakemake" / "locks"
-        if not (locks.is_dir() and any(locks.iterdir())):
-            return False
-        others = self._workflows_here()
-        if others:
-            log.warning("%s: the workflow lock is left alone: another item's Snakemake (pid %s) works in %s",
-                        token, ", ".join(map(str, others)), self.workdir)
-            return False
-        return self._unlock(token, cfg)
+        return self.dead_lock_here(quiet=quiet) and self._unlock(token, cfg)
 
-    def dead_lock_here(self) -> bool:
-        """Before an item's workflow starts: whether this working directory holds a workflow
-        lock and no live Snakemake of this PC — a queue item's or a person's — works in it (then
-        the lock is a dead workflow's: its processes died with their worker or the PC's power).
-        Stricter than :meth:`unlock_if_stale`, which answers a ``LockException`` and looks at
-        queue items only: a person's Snakemake there now leaves the lock alone, quietly."""
+    def dead_lock_here(self, quiet: bool = True) -> bool:
+        """Whether this working directory holds a workflow lock that no live Snakemake of this
+        PC — a queue item's or a person's (:func:`lmee.processes.snakemakes_in`) — works in:
+        then its workflow is dead (its processes died with their worker or the PC's power)."""
         from lmee.processes import snakemakes_in
 
         locks = self.workdir / ".snakemake" / "locks"
-        return locks.is_dir() and any(locks.iterdir()) and not snakemakes_in(self.workdir)
+        if not (locks.is_dir() and any(locks.iterdir())):
+            return False
+        others = snakemakes_in(self.workdir)
+        if others and not quiet:
+            log.warning("the workflow lock is left alone: a live Snakemake (pid %s) works in %s",
+                        ", ".join(map(str, others)), self.workdir)
+        return not others
 
     def _unlock(self, token: str, cfg: Path) -> bool:
         r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
@@ -629,7 +616,7 @@ class Worker:
         host's pids): interrupted and back at the front; those of this PC's processes stopped.
         ``busy`` (from the lease thread, while this worker runs an item): the left-over processes
         are stopped from a thread of their own, so the renewals go on (a stale workflow lock is
-        cleared only where no item's Snakemake works: :meth:`unlock_if_stale`)."""
+        cleared only where no Snakemake of this PC works: :meth:`unlock_if_stale`)."""
         import socket
         import threading
 
