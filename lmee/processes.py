@@ -116,7 +116,9 @@ def processes_with_env_name(name: str) -> dict[int, list[str]]:
 def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
     """Pids of live Snakemake processes of this host working in ``workdir`` — anyone's: a
     queue item's, or a person's ``snakemake`` / ``python -m snakemake`` — by their command
-    line's ``--directory``/``-d`` (relative to the process's own folder), else that folder."""
+    line's ``--directory``/``-d`` (relative to the process's own folder), else that folder. A
+    Snakemake whose folder this process may not read (another user's) counts as working there:
+    a lock is cleared only where no live workflow can hold it."""
     want = Path(workdir).resolve()
     out = []
     for d in Path("/proc").iterdir():
@@ -124,16 +126,23 @@ def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
             continue
         try:
             cmd = [a.decode(errors="replace") for a in (d / "cmdline").read_bytes().split(b"\0") if a]
-            if not any(a == "snakemake" or Path(a).name == "snakemake" for a in cmd[:3]):
-                continue
-            cwd = (d / "cwd").resolve()
         except OSError:
             continue
-        where = cwd
-        for flag in ("--directory", "-d"):
-            if flag in cmd[:-1]:
-                where = cwd / cmd[cmd.index(flag) + 1]
-        if where.resolve() == want and not is_zombie(d.name):
+        if not any(a == "snakemake" or Path(a).name == "snakemake" for a in cmd[:3]) or is_zombie(d.name):
+            continue
+        given = None
+        for i, a in enumerate(cmd):
+            if a in ("--directory", "-d") and i + 1 < len(cmd):
+                given = cmd[i + 1]
+            elif a.startswith("--directory="):
+                given = a.split("=", 1)[1]
+        try:
+            cwd = (d / "cwd").resolve(strict=True)
+        except OSError:                     # (another user's, or gone)
+            if d.exists() and not (given and Path(given).is_absolute() and Path(given).resolve() != want):
+                out.append(int(d.name))
+            continue
+        if (cwd / given if given else cwd).resolve() == want:
             out.append(int(d.name))
     return out
 

@@ -379,7 +379,8 @@ def test_a_workflow_lock_is_cleared_only_where_no_item_s_snakemake_lives(tmp_pat
 def test_before_an_item_starts_a_lock_is_dead_only_where_no_snakemake_at_all_lives(tmp_path):
     """The worker clears a workflow lock before an item's workflow starts only when no live
     Snakemake of this PC works in its directory — a person's too (a ``snakemake`` console
-    script run by hand there, ``-d`` relative to its folder), not only a queue item's."""
+    script run by hand: ``-d`` relative to its folder, ``--directory=``, or in that folder),
+    not only a queue item's."""
     import subprocess
     import sys
     import time
@@ -397,18 +398,19 @@ def test_before_an_item_starts_a_lock_is_dead_only_where_no_snakemake_at_all_liv
         assert here.dead_lock_here() is False                       # (no lock)
         lock.write_text(str(wd / "results" / "x" / "runs" / "g2.4deg_r1.mcap") + "\n")
         assert here.dead_lock_here() is True                        # a lock, no Snakemake: dead
-        p = subprocess.Popen([sys.executable, str(bindir / "snakemake"), "-d", "wd", "--cores", "1"], cwd=tmp_path,
-                             stdin=subprocess.DEVNULL)
-        try:
-            deadline = time.monotonic() + 10
-            while here.dead_lock_here() and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert here.dead_lock_here() is False and lock.is_file()   # a person's live workflow holds it
-            other = tmp_path / "other"                               # (a lock of another folder: dead)
-            (other / ".snakemake" / "locks").mkdir(parents=True)
-            (other / ".snakemake" / "locks" / "0.input.lock").write_text("x\n")
-            assert Worker(q, REPO, workdir=other).dead_lock_here() is True
-        finally:
-            p.kill()
-            p.wait(10)
-        assert here.dead_lock_here() is True
+        other = tmp_path / "other"                                   # (a lock of another folder)
+        (other / ".snakemake" / "locks").mkdir(parents=True)
+        (other / ".snakemake" / "locks" / "0.input.lock").write_text("x\n")
+        for where in (["-d", "wd"], [f"--directory={wd}"], []):
+            p = subprocess.Popen([sys.executable, str(bindir / "snakemake"), *where, "--cores", "1"],
+                                 cwd=tmp_path if where else wd, stdin=subprocess.DEVNULL)
+            try:
+                deadline = time.monotonic() + 10
+                while here.dead_lock_here() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert here.dead_lock_here() is False and lock.is_file(), where   # a person's live workflow holds it
+                assert Worker(q, REPO, workdir=other).dead_lock_here() is True, where      # (not that folder's)
+            finally:
+                p.kill()
+                p.wait(10)
+            assert here.dead_lock_here() is True
