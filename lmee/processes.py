@@ -7,7 +7,9 @@ does elsewhere (nothing, or a thread instead of a fork).
   (:func:`describe_pid`): the one-line refusals of the rig lock and of :mod:`lmee.files`;
 - this process's ancestry (:func:`ancestry`): whether a rig lock is held by a parent;
 - processes by an environment variable (:func:`processes_with_env`), alive or not
-  (:func:`pid_alive`), and :func:`die_with_parent`: the queue worker's item processes;
+  (:func:`pid_alive`), and :func:`die_with_parent`: the queue worker's item processes; the
+  Snakemakes working in a folder, anyone's (:func:`snakemakes_in`): whether a workflow lock
+  there is a dead workflow's;
 - :func:`fork_context`: the fork start method where there is one (extraction's workers,
   the review's reading process, which share memory with their parent).
 """
@@ -19,7 +21,7 @@ import signal
 from pathlib import Path
 
 __all__ = ["flock_holders", "describe_pid", "ancestry", "is_zombie", "pid_alive", "processes_with_env",
-           "die_with_parent", "fork_context", "processes_with_env_name"]
+           "die_with_parent", "fork_context", "snakemakes_in"]
 
 
 def flock_holders(path: str | os.PathLike) -> set[int]:
@@ -97,20 +99,6 @@ def processes_with_env(name: str, value: str) -> list[int]:
     """Pids of live processes whose environment has ``name=value``."""
     want = f"{name}={value}".encode()
     return [pid for pid, env, d in _environs() if want in env and not is_zombie(d.name)]
-
-
-def processes_with_env_name(name: str) -> dict[int, list[str]]:
-    """Live processes whose environment defines ``name`` (any value): pid -> command line."""
-    want = f"{name}=".encode()
-    out = {}
-    for pid, env, d in _environs():
-        if any(e.startswith(want) for e in env) and not is_zombie(d.name):
-            try:
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            out[pid] = [a.decode(errors="replace") for a in cmd.split(b"\0") if a]
-    return out
 
 
 def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
