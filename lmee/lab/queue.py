@@ -131,13 +131,12 @@ def item_rig(config: dict, repo=None) -> str:
 
     if config.get("archive"):
         return "-"
+    from lmee.config import load_yaml
+
     path = campaign_rig_file(config, repo)
     try:
-        import yaml
-
-        from lmee.config import safe_loader
-        name = (yaml.load(path.read_text(), Loader=safe_loader()) or {}).get("name")
-    except (OSError, ValueError, AttributeError):
+        name = load_yaml(path, "rig config").get("name")
+    except ValueError:                    # (ConfigError: unreadable, not YAML, not a mapping)
         name = None
     return str(name) if name else path.stem
 
