@@ -66,3 +66,37 @@ def wait_for(cond, timeout: float, what: str, state=None):
             return v
         time.sleep(0.1)
     raise AssertionError(f"timed out waiting for {what}" + (f"; the queue: {state()}" if state else ""))
+
+
+def last_controlwords(run_file) -> dict[int, int]:
+    """The last controlword the master sent each drive in a run file (RPDO1, 0x200 + node: its
+    first two bytes, little-endian): 0 is disable voltage, the hand stopped and disabled."""
+    from lmee.runfile import RunReader
+
+    last = {}
+    for m in RunReader(run_file).messages(["/can/frames"]):
+        if m.data["direction"] == "tx" and 0x201 <= m.data["arbitration_id"] <= 0x27F:
+            last[m.data["arbitration_id"]] = int(m.data["data"][2:4] + m.data["data"][:2], 16)
+    return last
+
+
+#: a process on "another PC": its own hostname and pid namespace (it sees none of this PC's
+#: processes), the queue's database its only link (as a lab's shared database is)
+OTHER_PC = "lmee-other-pc"
+
+
+def elsewhere_works() -> bool:
+    """Whether this PC can start a process as on another PC (root: ``unshare``)."""
+    import shutil
+
+    if shutil.which("unshare") is None:
+        return False
+    p = subprocess.run(["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c",
+                        f"hostname {OTHER_PC} && hostname"], capture_output=True, text=True, timeout=30)
+    return p.returncode == 0 and p.stdout.strip() == OTHER_PC
+
+
+def elsewhere(*cmd: str) -> list[str]:
+    """``cmd`` as a command line run on "another PC" (:data:`OTHER_PC`; :func:`elsewhere_works`)."""
+    return ["unshare", "--uts", "--pid", "--fork", "--kill-child", "--mount-proc", "sh", "-c", f'hostname {OTHER_PC} && exec "$@"',
+            "sh", *cmd]

@@ -231,6 +231,16 @@ class PostgresServer:
         self._run = run
         self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
 
+    def pg_ctl(self, *args: str) -> None:
+        """``pg_ctl ARGS`` on this server (``restart -m fast``, ``stop -m immediate``, ``start``), waited for."""
+        from pathlib import Path
+
+        opts = ["-o", f"-h 127.0.0.1 -p {self.port} -k {self.folder} -c fsync=off"] if args[0] in ("start", "restart") \
+            else []
+        p = self._run(str(self.bin / "pg_ctl"), "-D", str(self.dir), "-l", str(Path(self.folder) / "pg.log"), "-w",
+                      "-t", "30", *opts, *args)
+        assert p.returncode == 0, (args, p.stderr[-2000:])
+
     def stop(self) -> None:
         import shutil
 

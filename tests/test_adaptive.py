@@ -125,8 +125,9 @@ def test_a_step_its_record_and_its_child_land_in_one_transaction(tmp_path):
             q.finish_step(item, attempt, {"bad": object()}, "m", None, {**cfg, "added_runs": [9.6]}, "ad step 2")
         assert q.get(item.id).status == "running" and [i.id for i in q.items(("pending",))] == [other]
         assert q.steps() == []
-        child = q.finish_step(item, attempt, {"step": 1, "decision": "next"}, "completed; adaptive step 1", "r.html",
-                              {**cfg, "added_runs": [9.6]}, "ad step 2")
+        applied, child = q.finish_step(item, attempt, {"step": 1, "decision": "next"}, "completed; adaptive step 1",
+                                       "r.html", {**cfg, "added_runs": [9.6]}, "ad step 2")
+        assert applied
         assert q.next_pending().id == child and q.get(child).parent_id == item.id     # at the front, linked
         assert q.get(child).config["added_runs"] == [9.6] and q.get(child).name == "ad step 2"
         h = q.history()
@@ -134,7 +135,10 @@ def test_a_step_its_record_and_its_child_land_in_one_transaction(tmp_path):
         assert q.steps(item.id)[0]["child"] == child
         # the last step: completed, no child
         item2, attempt2 = q.get(child), q.start(child, 1)
-        assert q.finish_step(item2, attempt2, {"step": 2, "decision": "target"}, "done", None) is None
+        assert q.finish_step(item2, attempt2, {"step": 2, "decision": "target"}, "done", None) == (True, None)
+        # a late second end of the same attempt (its lease passed meanwhile): refused, nothing queued
+        assert q.finish_step(item2, attempt2, {"step": 2, "decision": "next"}, "late", None, cfg, "x") == (False, None)
+        assert len(q.steps()) == 2
         assert q.get(child).status == "completed" and q.next_pending().id == other
         assert q.integrity() == "ok"
 

@@ -165,7 +165,8 @@ def test_a_busy_worker_interrupts_another_worker_s_expired_lease(db, tmp_path, m
     with Queue(db, repo=REPO, clock=lambda: time.time() + 3600) as q:
         w = Worker(q, REPO, rigs=["sim-lab"], workdir=tmp_path / "wd")
         w.worker_id = q.register_worker(["sim-lab"], "test")
-        item, w._attempt = q.take(["sim-lab"], os.getpid(), w.worker_id)
+        item, attempt = q.take(["sim-lab"], os.getpid(), w.worker_id)
+        w._hold(attempt)
         assert item.id == b
         stop = w._renewing()
         try:

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from queue_helpers import sim_rig_file, wait_for
+from queue_helpers import OTHER_PC, elsewhere, elsewhere_works, sim_rig_file, wait_for
 
 from lmee.lab.queue import Queue, queue_path
 from lmee.lab.worker import item_processes
@@ -44,28 +44,12 @@ def _lmee(d: Path, *args, check=True):
     return p
 
 
-#: a process on "another PC": its own hostname and pid namespace (it sees none of this PC's
-#: processes), the queue's database its only link (as a lab's shared database is)
-OTHER_PC = "lmee-other-pc"
-
-
-def _elsewhere_works() -> bool:
-    import shutil
-
-    if shutil.which("unshare") is None:
-        return False
-    p = subprocess.run(["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c",
-                        f"hostname {OTHER_PC} && hostname"], capture_output=True, text=True, timeout=30)
-    return p.returncode == 0 and p.stdout.strip() == OTHER_PC
-
-
 def _lmee_elsewhere(d: Path, *args):
     """``lmee ARGS`` on another PC when this one can make one (root: unshare), else here."""
-    if not _elsewhere_works():
+    if not elsewhere_works():
         print("unshare cannot make another PC here: the abort is asked from another process of this one")
         return _lmee(d, *args), False
-    cmd = ["unshare", "--uts", "--pid", "--fork", "--mount-proc", "sh", "-c", f'hostname {OTHER_PC} && exec "$@"',
-           "sh", sys.executable, "-m", "lmee.cli", *args]
+    cmd = elsewhere(sys.executable, "-m", "lmee.cli", *args)
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=_env(d), stdin=subprocess.DEVNULL, cwd=d)
     assert p.returncode == 0, (args, p.stdout, p.stderr)
     return p, True
@@ -197,13 +181,13 @@ def test_three_rigs_one_queue_kill_9_abort_and_a_second_worker(tmp_path, lab_que
         # (far from its end: at 0.5 x the motors' speed, under a loaded suite, a2 once ended on its
         # own while the abort was on its way, and Snakemake removed the finished run it was killed over)
         assert st["current"]["item"] == ids["a2"] and 0 < run["step"] < run["total"] // 2, st
-        _, elsewhere = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
+        _, from_other_pc = _lmee_elsewhere(d, "queue", "abort", str(ids["a2"]))
         st = status(cli=True)
         assert set(st) == {"sim-a", "sim-b", "sim-lab"}, st
         assert [w["pid"] for w in st["sim-a"]["workers"]] == [workers["sim-a"].pid] and st["sim-lab"]["workers"]
         a2 = _wait(lambda: ended("a2"), 30, "a2 aborted")
         assert a2[0]["status"] == "aborted" and "asked by" in a2[0]["message"]
-        assert not elsewhere or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
+        assert not from_other_pc or f"@{OTHER_PC}" in a2[0]["message"], a2        # (asked from the other PC)
         for f in adding:
             ids.update(f.result(timeout=120))
         adders.shutdown()

@@ -32,7 +32,7 @@ from typing import Any, Iterator
 from lmee.dbschema import create_tables, sqlite_wal
 from lmee.errors import InputError
 
-__all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig"]
+__all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig", "QueueUnavailable"]
 
 STATUSES = ("pending", "running", "completed", "failed", "aborted", "interrupted")
 ENDED = ("completed", "failed", "aborted", "interrupted")
@@ -52,6 +52,94 @@ QUEUE_ENV = "LMEE_QUEUE"
 LEASE_S = float(os.environ.get("LMEE_QUEUE_LEASE_S") or 30.0)
 RENEW_S = LEASE_S / 6
 DEFAULT_QUEUE = "results/queue.sqlite"
+#: how long one queue call retries while the database does not answer (a PostgreSQL restart, a
+#: locked SQLite file): a third of the lease, so that a worker's renewal that waited it out still
+#: lands inside its lease; ``$LMEE_QUEUE_RETRY_S`` sets another
+RETRY_S = float(os.environ.get("LMEE_QUEUE_RETRY_S") or LEASE_S / 3)
+
+
+class QueueUnavailable(RuntimeError):
+    """The queue's database did not answer within the retry budget (:data:`RETRY_S`): a
+    PostgreSQL server restarting or away, an SQLite file locked for longer than that. Not a
+    state of the queue: the call may be made again; one line for people."""
+
+    def __init__(self, url: str, why: str, applied_unknown: bool = False):
+        self.url, self.why, self.applied_unknown = url, why, applied_unknown
+        super().__init__(f"the lab's database is not answering: {url}: {why}"
+                         + ("; the change may or may not have been made" if applied_unknown else ""))
+
+
+class _CommitLost(Exception):
+    """The database went away while it committed: whether the change was made is unknown, so
+    the call is not made again (it could be made twice)."""
+
+    def __init__(self, exc):
+        self.exc = exc
+
+
+def transient(exc: BaseException) -> bool:
+    """Whether a database error is the database being away for a while (a PostgreSQL restart: a
+    refused connection, a session terminated by the administrator, a connection dropped; an
+    SQLite file locked), not a wrong statement or a broken file: worth trying again."""
+    import sqlalchemy as sa
+
+    if isinstance(exc, sa.exc.DBAPIError) and exc.connection_invalidated:
+        return True
+    if isinstance(exc, (sa.exc.OperationalError, sa.exc.InterfaceError)):
+        text = str(exc.orig if getattr(exc, "orig", None) is not None else exc).lower()
+        if "sqlite" in type(getattr(exc, "orig", None)).__module__:
+            return "locked" in text or "busy" in text
+        return True                       # psycopg's OperationalError: the server, not the statement
+    return False
+
+
+import threading as _threading          # noqa: E402
+
+_depth = _threading.local()
+
+
+def retried(method):
+    """A queue call tried again, with a backoff from 50 ms to 2 s, while its database is away
+    (:func:`transient`), for at most :data:`RETRY_S`; then :class:`QueueUnavailable`. Only the
+    outermost call of a thread retries (a call made inside another is retried as part of it). A
+    commit the database dropped is not made again (it may have been made)."""
+    import functools
+
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        if getattr(_depth, "n", 0):
+            return method(self, *args, **kwargs)
+        deadline = time.monotonic() + self.retry_s
+        delay, told = 0.05, False
+        while True:
+            _depth.n = 1
+            try:
+                return method(self, *args, **kwargs)
+            except _CommitLost as lost:
+                raise QueueUnavailable(self._where(), _first_line(lost.exc), applied_unknown=True) from None
+            except Exception as exc:                  # noqa: BLE001 - sorted by transient()
+                if not transient(exc):
+                    raise
+                if time.monotonic() + delay > deadline:
+                    raise QueueUnavailable(self._where(), _first_line(exc)) from None
+                if not told:
+                    import logging
+
+                    logging.getLogger(__name__).warning("the lab's database is not answering (%s); trying again "
+                                                        "for up to %.0f s", _first_line(exc), self.retry_s)
+                    told = True
+            finally:
+                _depth.n = 0
+            time.sleep(delay)
+            delay = min(2 * delay, 2.0)
+
+    return call
+
+
+def _first_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None)
+    text = str(orig if orig is not None else exc).strip()
+    return (text.splitlines() or [type(exc).__name__])[0]
 
 
 def _tables(sa):
@@ -87,6 +175,11 @@ def _tables(sa):
              sa.Column("attempt_id", I, sa.ForeignKey("attempts.id"), nullable=False),
              sa.Column("time", F, nullable=False), sa.Column("record", T, nullable=False), sa.Column("child_id", I),
              **auto)
+    # the run files each attempt recorded (its finished, failed or part files), linked by the
+    # attempt's own worker as the attempt ends, however it ended (a fenced attempt's too)
+    sa.Table("attempt_runs", meta, sa.Column("attempt_id", I, sa.ForeignKey("attempts.id"), primary_key=True),
+             sa.Column("path", T, primary_key=True), sa.Column("state", T, nullable=False),
+             sa.Column("bytes", I), sa.Column("time", F, nullable=False))
     sa.Table("control", meta, sa.Column("key", T, primary_key=True), sa.Column("value", T, nullable=False),
              sa.Column("asked_by", T), sa.Column("asked_at", F))
     sa.Table("schedules", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
@@ -221,13 +314,24 @@ def _sql(text: str):
 _NUMBERED_ATTEMPTS = "(SELECT *, ROW_NUMBER() OVER (PARTITION BY item_id ORDER BY id) AS n FROM attempts)"
 
 
+def _held(worker_id: int | None) -> str:
+    """The fencing condition of a write about attempt ``:a``: running and held by worker ``:w``
+    (an attempt started without a worker, :meth:`Queue.start`: by none)."""
+    return "id=:a AND status='running' AND " + ("worker_id IS NULL" if worker_id is None else "worker_id=:w")
+
+
+_HELD = _held(0)
+
+
 class Queue:
     """The queue database. Methods are short transactions; safe from several processes and PCs."""
 
-    def __init__(self, path: str | os.PathLike | None = None, clock=time.time, repo=None):
+    def __init__(self, path: str | os.PathLike | None = None, clock=time.time, repo=None,
+                 retry_s: float | None = None):
         import sqlalchemy as sa
 
         self.url = queue_url(path)
+        self.retry_s = RETRY_S if retry_s is None else float(retry_s)
         # absolute: the worker's folder, locks and status file are handed to processes that run
         # elsewhere (Snakemake in its working directory); a PostgreSQL queue's is relative to here
         self.path = queue_path(path).absolute()
@@ -235,8 +339,13 @@ class Queue:
         self.sqlite = self.url.startswith("sqlite:")
         if self.sqlite and not self.path.parent.is_dir():
             raise InputError(f"{self.path}: directory {self.path.parent} does not exist")
+        # a connection is checked before use and made anew when its server restarted (pre-ping);
+        # a PostgreSQL connection attempt gives up after 5 s (a server away is then retried by
+        # retried(), within its budget) and a statement after 30 s
         self.engine = (sa.create_engine(self.url, connect_args={"timeout": 30}) if self.sqlite
-                       else sa.create_engine(self.url, pool_pre_ping=True))
+                       else sa.create_engine(self.url, pool_pre_ping=True,
+                                             connect_args={"connect_timeout": 5,
+                                                           "options": "-c statement_timeout=30000"}))
         if self.sqlite:
             @sa.event.listens_for(self.engine, "connect")
             def _connect(dbapi, _):
@@ -251,7 +360,10 @@ class Queue:
                 conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
         self.meta = _tables(sa)
         try:
-            create_tables(self.engine, self.meta, lambda c: self._migrate(sa, c), begin=self.transaction)
+            retried(lambda self: create_tables(self.engine, self.meta, lambda c: self._migrate(sa, c),
+                                               begin=self.transaction))(self)
+        except QueueUnavailable as exc:
+            raise InputError(f"{self._where()}: cannot open the queue ({exc.why})") from None
         except sa.exc.OperationalError as exc:            # (a server not answering, a locked or unreadable file)
             raise InputError(f"{self.path if self.sqlite else self.url}: cannot open the queue "
                              f"({str(exc.orig).splitlines()[0] if exc.orig else exc})") from None
@@ -272,6 +384,14 @@ class Queue:
             c.execute(_sql("UPDATE items SET rig=:r WHERE id=:i"),
                       {"r": item_rig(json.loads(row.config), self.repo), "i": row.id})
 
+    def _where(self) -> str:
+        """The database, for messages: the SQLite file, or the PostgreSQL URL without its password."""
+        if self.sqlite:
+            return str(self.path)
+        import sqlalchemy as sa
+
+        return sa.engine.make_url(self.url).render_as_string(hide_password=True).replace("+psycopg", "")
+
     def close(self) -> None:
         self.engine.dispose()
 
@@ -283,16 +403,31 @@ class Queue:
 
     @contextlib.contextmanager
     def transaction(self) -> Iterator:
-        """One transaction (SQLite: BEGIN IMMEDIATE, one writer at a time); rolled back on an exception."""
+        """One transaction (SQLite: BEGIN IMMEDIATE, one writer at a time); rolled back on an
+        exception. A commit the database drops raises :class:`_CommitLost` (not tried again)."""
+        import sqlalchemy as sa
+
         with self.engine.connect().execution_options(write=True) as c:
-            with c.begin():
+            t = c.begin()
+            try:
                 yield c
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    t.rollback()
+                raise
+            try:
+                t.commit()
+            except sa.exc.DBAPIError as exc:
+                if transient(exc) and not self.sqlite:
+                    raise _CommitLost(exc) from exc
+                raise
 
     def _rows(self, sql: str, **params) -> list:
         with self.engine.connect() as c:
             return c.execute(_sql(sql), params).all()
 
     # -- items
+    @retried
     def add(self, config: dict, source: str, overrides: dict | None = None, name: str | None = None,
             on_failure: str = "stop", retries: int = 0, schedule_id: int | None = None,
             front: bool = False, asked_by: str | None = None) -> int:
@@ -312,6 +447,7 @@ class Queue:
             time=self.clock(), asked_by=asked_by or _who(), action=action, item_id=item_id, rig=rig,
             detail=str(detail)))
 
+    @retried
     def requests(self, limit: int = 200) -> list[dict]:
         """The latest changes people asked for, newest first: time, who, action, item, rig, detail."""
         return [{"time": _iso(r.time), "asked_by": r.asked_by, "action": r.action, "item": r.item_id, "rig": r.rig,
@@ -335,16 +471,19 @@ class Queue:
                     r["position"], r["status"], r["submitted"], r["schedule_id"], r["parent_id"], r["rig"],
                     r["asked_by"])
 
+    @retried
     def get(self, item_id: int) -> Item:
         rows = self._rows("SELECT * FROM items WHERE id=:i", i=item_id)
         if not rows:
             raise InputError(f"queue item {item_id}: no such item in {self.path if self.sqlite else self.url}")
         return self._item(rows[0])
 
+    @retried
     def pending_rigs(self) -> dict[int, str]:
         """The pending items' rigs (item id → rig): what a worker without ``--rig`` chooses from."""
         return {int(r.id): r.rig for r in self._rows("SELECT id, rig FROM items WHERE status='pending'")}
 
+    @retried
     def items(self, statuses=("running", "pending"), rigs=None) -> list[Item]:
         """Items with these statuses (of these rigs, when given): running first, then pending
         in queue order."""
@@ -360,6 +499,7 @@ class Queue:
         with self.engine.connect() as c:
             return [self._item(r) for r in c.execute(q, params).all()]
 
+    @retried
     def remove(self, item_id: int, asked_by: str | None = None) -> None:
         with self.transaction() as c:
             it = c.execute(_sql("SELECT status, rig, name FROM items WHERE id=:i"), {"i": item_id}).first()
@@ -368,11 +508,14 @@ class Queue:
             if it.status != "pending":
                 raise InputError(f"queue item {item_id} is {it.status}; only a pending item can be removed "
                                  "(lmee queue abort stops a running one)")
+            c.execute(_sql("DELETE FROM attempt_runs WHERE attempt_id IN (SELECT id FROM attempts WHERE item_id=:i)"),
+                      {"i": item_id})
             for table in ("adaptive_steps", "attempts"):
                 c.execute(_sql(f"DELETE FROM {table} WHERE item_id=:i"), {"i": item_id})
             c.execute(_sql("DELETE FROM items WHERE id=:i"), {"i": item_id})
             self._request(c, asked_by, "remove", item_id, it.rig, it.name)
 
+    @retried
     def move(self, item_id: int, to: int, asked_by: str | None = None) -> None:
         """Put a pending item at 1-based position ``to`` among the pending items."""
         with self.transaction() as c:
@@ -388,11 +531,13 @@ class Queue:
             rig = c.execute(_sql("SELECT rig FROM items WHERE id=:i"), {"i": item_id}).scalar()
             self._request(c, asked_by, "move", item_id, rig, f"to position {to}")
 
+    @retried
     def next_pending(self, rigs=None) -> Item | None:
         pend = [it for it in self.items(("pending",), rigs)]
         return pend[0] if pend else None
 
     # -- attempts
+    @retried
     def start(self, item_id: int, worker_pid: int) -> int:
         """Mark the item running and open an attempt; returns the attempt id."""
         with self.transaction() as c:
@@ -408,10 +553,12 @@ class Queue:
             worker_id=worker_id, lease_until=now + LEASE_S))
         return int(res.inserted_primary_key[0])
 
+    @retried
     def paused_rigs(self) -> set[str]:
         """The rigs paused on their own (``lmee queue pause --rig NAME``)."""
         return {r.key.split(":", 1)[1] for r in self._rows("SELECT key FROM control WHERE key LIKE 'paused:%'")}
 
+    @retried
     def take(self, rigs, worker_pid: int, worker_id: int | None = None, skip=()) -> tuple[Item, int] | None:
         """The first pending item of ``rigs`` (None: of any rig), in queue order, marked running
         with a new attempt and its lease, atomically: two workers never take one item
@@ -435,6 +582,7 @@ class Queue:
         return self._item(row), attempt            # as it was taken: its attempts before this one
 
     # -- workers and leases
+    @retried
     def register_worker(self, rigs, version: str, status_file: str | None = None, live: str | None = None) -> int:
         """A worker's row (host, pid, rigs, version, where its live view serves); renewed by
         :meth:`renew`."""
@@ -447,24 +595,47 @@ class Queue:
                 version=version, started=now, renewed=now, status_file=status_file, live=live))
             return int(res.inserted_primary_key[0])
 
-    def publish_run(self, worker_id: int, run_status: str | None) -> None:
-        """What the worker's acquisition says now (its status file's JSON; None: no run)."""
+    @retried
+    def publish_run(self, worker_id: int, run_status: str | None, attempt_id: int | None = None) -> bool:
+        """What the worker's acquisition says now (its status file's JSON; None: no run), for
+        ``attempt_id``: published only while that attempt is running and held by the worker
+        (fenced, as every write about an attempt); returns whether it was. No run (None) is
+        always published."""
         with self.transaction() as c:
-            c.execute(_sql("UPDATE workers SET run_status=:s WHERE id=:w"), {"s": run_status, "w": worker_id})
+            if run_status is None or attempt_id is None:
+                c.execute(_sql("UPDATE workers SET run_status=:s WHERE id=:w"), {"s": run_status, "w": worker_id})
+                return True
+            return bool(c.execute(_sql(f"UPDATE workers SET run_status=:s WHERE id=:w AND EXISTS (SELECT 1 FROM "
+                                       f"attempts WHERE {_HELD})"),
+                                  {"s": run_status, "w": worker_id, "a": attempt_id}).rowcount)
 
-    def renew(self, worker_id: int, attempt_id: int | None = None) -> None:
-        """The worker is alive: its registration, and its running attempt's lease, renewed."""
+    @retried
+    def renew(self, worker_id: int, attempt_id: int | None = None) -> bool:
+        """The worker is alive: its registration renewed, and its running attempt's lease while
+        the worker still holds it — the attempt running, the worker's, its lease not yet passed
+        (a lease that expired is not taken back by a late renewal, even before another worker's
+        lease watch has ended the attempt). Returns whether the lease is held (True without an
+        attempt)."""
         now = self.clock()
         with self.transaction() as c:
             c.execute(_sql("UPDATE workers SET renewed=:t WHERE id=:w"), {"t": now, "w": worker_id})
-            if attempt_id is not None:
-                c.execute(_sql("UPDATE attempts SET lease_until=:u WHERE id=:a AND status='running'"),
-                          {"u": now + LEASE_S, "a": attempt_id})
+            if attempt_id is None:
+                return True
+            return bool(c.execute(_sql(f"UPDATE attempts SET lease_until=:u WHERE {_HELD} AND lease_until >= :t"),
+                                  {"u": now + LEASE_S, "a": attempt_id, "w": worker_id, "t": now}).rowcount)
 
+    @retried
+    def holds(self, worker_id: int | None, attempt_id: int) -> bool:
+        """Whether the attempt is running and held by the worker (what every fenced write asks)."""
+        return bool(self._rows(f"SELECT 1 FROM attempts WHERE {_held(worker_id)}", a=attempt_id,
+                               **({} if worker_id is None else {"w": worker_id})))
+
+    @retried
     def unregister_worker(self, worker_id: int) -> None:
         with self.transaction() as c:
             c.execute(_sql("UPDATE workers SET ended=:t WHERE id=:w"), {"t": self.clock(), "w": worker_id})
 
+    @retried
     def workers(self) -> list[dict]:
         """The registered workers not ended, each ``alive`` by its last renewal (within LEASE_S)."""
         now = self.clock()
@@ -473,6 +644,7 @@ class Queue:
                  "status_file": r.status_file, "run_status": r.run_status, "live": r.live}
                 for r in self._rows("SELECT * FROM workers WHERE ended IS NULL ORDER BY id")]
 
+    @retried
     def expire_leases(self) -> list[dict]:
         """Every running attempt whose lease has expired (or that has none: a queue's older
         worker) ended ``interrupted`` by :meth:`interrupt`; returns them."""
@@ -488,6 +660,7 @@ class Queue:
                 out.append(done)
         return out
 
+    @retried
     def interrupt(self, a: dict, why: str, lease_expired_at: float | None = None) -> dict | None:
         """End the running attempt ``a`` (a row of :meth:`running_attempts`) ``interrupted`` with
         ``why``, in one transaction, and apply its item's retries and failure policy as to a
@@ -515,39 +688,90 @@ class Queue:
                 c.execute(_sql("UPDATE items SET status='interrupted' WHERE id=:i"), {"i": a["item_id"]})
         return {**a, "message": message, "requeued": requeue} if done else None
 
-    def set_attempt(self, attempt_id: int, **fields) -> None:
-        vals = {k: json.dumps(v) if k == "failed_jobs" else v for k, v in fields.items()}
-        cols = ", ".join(f"{k}=:{k}" for k in vals)
+    @retried
+    def link_runs(self, attempt_id: int, worker_id: int | None, runs) -> bool:
+        """Link the run files an attempt recorded (``runs``: (path, state, bytes) with state
+        ``completed``, ``failed`` or ``part``), or update their state. Written by the attempt's own
+        worker only (``worker_id``; fenced by it, not by the attempt's status): the files are
+        facts about what the attempt did, so a fenced attempt — ended ``interrupted`` when its
+        lease passed — gets its run file linked too. Returns whether the attempt is the worker's."""
         with self.transaction() as c:
-            c.execute(_sql(f"UPDATE attempts SET {cols} WHERE id=:attempt_id"), {**vals, "attempt_id": attempt_id})
+            own = c.execute(_sql("SELECT 1 FROM attempts WHERE id=:a AND " + (
+                "worker_id IS NULL" if worker_id is None else "worker_id=:w")),
+                {"a": attempt_id, **({} if worker_id is None else {"w": worker_id})}).first()
+            if own is None:
+                return False
+            for path, state, size in runs:
+                c.execute(_sql("DELETE FROM attempt_runs WHERE attempt_id=:a AND path=:p"),
+                          {"a": attempt_id, "p": str(path)})
+                c.execute(self.meta.tables["attempt_runs"].insert().values(
+                    attempt_id=attempt_id, path=str(path), state=state, bytes=size, time=self.clock()))
+            return True
 
+    @retried
+    def attempt_runs(self, attempt_id: int | None = None) -> list[dict]:
+        """The run files linked to an attempt (or to every attempt), in the order linked."""
+        where = "" if attempt_id is None else " WHERE attempt_id=:a"
+        return [dict(r._mapping) for r in self._rows(
+            "SELECT * FROM attempt_runs" + where + " ORDER BY time, path",
+            **({} if attempt_id is None else {"a": attempt_id}))]
+
+    @retried
+    def set_attempt(self, attempt_id: int, worker_id: int | None = None, **fields) -> bool:
+        """Fields of a running attempt (its log, its workflow's pid), written only while the
+        attempt is running and held by ``worker_id`` (None: an attempt started without a
+        worker, :meth:`start`); returns whether they were."""
+        if not set(fields) <= {"log", "workflow_pid", "report", "message", "exit_code", "failed_jobs"}:
+            raise ValueError(f"set_attempt: {sorted(fields)}")
+        vals = {k: json.dumps(v) if k == "failed_jobs" else v for k, v in fields.items()}
+        cols = ", ".join(f"{k}=:f_{k}" for k in vals)
+        with self.transaction() as c:
+            return bool(c.execute(_sql(f"UPDATE attempts SET {cols} WHERE {_held(worker_id)}"),
+                                  {**{f"f_{k}": v for k, v in vals.items()}, "a": attempt_id,
+                                   **({} if worker_id is None else {"w": worker_id})}).rowcount)
+
+    @retried
     def finish(self, item_id: int, attempt_id: int, status: str, exit_code: int | None = None,
-               failed_jobs=(), message: str = "", report: str | None = None, requeue: str | None = None) -> None:
+               failed_jobs=(), message: str = "", report: str | None = None, requeue: str | None = None,
+               worker_id: int | None = None) -> bool:
         """End an attempt with ``status``; the item becomes ``status`` too, or pending again
-        (``requeue`` = "front" or "back") for a retry, a stop-policy failure or an interruption."""
+        (``requeue`` = "front" or "back") for a retry, a stop-policy failure or an interruption.
+        Fenced: only while the attempt is running and held by ``worker_id`` (None: an attempt
+        started without a worker); a late outcome — the attempt interrupted when its lease
+        passed, the item running again — changes nothing. Returns whether it applied."""
         if status not in ENDED:
             raise ValueError(status)
         with self.transaction() as c:
-            c.execute(_sql("UPDATE attempts SET ended=:e, status=:s, exit_code=:x, failed_jobs=:f, message=:m, "
-                           "report=:r WHERE id=:a"),
-                      {"e": self.clock(), "s": status, "x": exit_code, "f": json.dumps(list(failed_jobs)),
-                       "m": message, "r": report, "a": attempt_id})
+            done = c.execute(_sql("UPDATE attempts SET ended=:e, status=:s, exit_code=:x, failed_jobs=:f, message=:m, "
+                                  f"report=:r WHERE {_held(worker_id)}"),
+                             {"e": self.clock(), "s": status, "x": exit_code, "f": json.dumps(list(failed_jobs)),
+                              "m": message, "r": report, "a": attempt_id,
+                              **({} if worker_id is None else {"w": worker_id})}).rowcount
+            if not done:
+                return False
             if requeue:
                 c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
                           {"p": _end_position(c, requeue == "front"), "i": item_id})
             else:
                 c.execute(_sql("UPDATE items SET status=:s WHERE id=:i"), {"s": status, "i": item_id})
+            return True
 
+    @retried
     def finish_step(self, item, attempt_id: int, record: dict, message: str, report: str | None,
-                    next_config: dict | None = None, next_name: str | None = None) -> int | None:
+                    next_config: dict | None = None, next_name: str | None = None,
+                    worker_id: int | None = None) -> tuple[bool, int | None]:
         """End an adaptive item's attempt completed, record its step and, when there is one, queue
         the next step at the front as its child — in one transaction: a worker killed at any
         moment leaves either the item running (recovered and re-run) or all three done, never a
-        lost or a doubled step. Returns the child's id."""
+        lost or a doubled step. Fenced as :meth:`finish`. Returns (whether it applied, the
+        child's id)."""
         with self.transaction() as c:
-            c.execute(_sql("UPDATE attempts SET ended=:e, status='completed', exit_code=0, failed_jobs='[]', "
-                           "message=:m, report=:r WHERE id=:a"),
-                      {"e": self.clock(), "m": message, "r": report, "a": attempt_id})
+            done = c.execute(_sql("UPDATE attempts SET ended=:e, status='completed', exit_code=0, failed_jobs='[]', "
+                                  f"message=:m, report=:r WHERE {_held(worker_id)}"),
+                             {"e": self.clock(), "m": message, "r": report, "a": attempt_id,
+                              **({} if worker_id is None else {"w": worker_id})}).rowcount
+            if not done:
+                return False, None
             c.execute(_sql("UPDATE items SET status='completed' WHERE id=:i"), {"i": item.id})
             child = None
             if next_config is not None:
@@ -555,8 +779,9 @@ class Queue:
                                      item.retries, None, True, parent_id=item.id, asked_by=item.asked_by)
             c.execute(self.meta.tables["adaptive_steps"].insert().values(
                 item_id=item.id, attempt_id=attempt_id, time=self.clock(), record=json.dumps(record), child_id=child))
-            return child
+            return True, child
 
+    @retried
     def steps(self, item_id: int | None = None) -> list[dict]:
         """The adaptive steps recorded (of one item, or all), oldest first."""
         rows = self._rows("SELECT * FROM adaptive_steps" + (" WHERE item_id=:i" if item_id is not None else "")
@@ -564,6 +789,7 @@ class Queue:
         return [{**json.loads(r.record), "item": r.item_id, "attempt": r.attempt_id, "time": _iso(r.time),
                  "child": r.child_id} for r in rows]
 
+    @retried
     def running_attempts(self, lease_expired_at: float | None = None) -> list[dict]:
         """The running attempts (with their item's name and rig and their number ``n``); with
         ``lease_expired_at``, only those whose lease ended before then (or that have none)."""
@@ -573,6 +799,7 @@ class Queue:
             f"i.id=a.item_id WHERE a.status='running'{expired} ORDER BY a.id",
             **({} if lease_expired_at is None else {"t": lease_expired_at}))]
 
+    @retried
     def history(self, item_id: int | None = None) -> list[dict]:
         """Every ended attempt (of one item, when given), oldest first (the documented
         ``history --json`` fields): ``attempt`` counts the item's attempts (1, 2, …),
@@ -591,6 +818,7 @@ class Queue:
                  "adaptive": ({**json.loads(r.record), "child": r.child_id} if r.record else None)}
                 for r in rows]
 
+    @retried
     def history_mark(self) -> list:
         """What changes when an attempt ends (the number of ended attempts, the last end), cheap
         to look at often."""
@@ -598,6 +826,7 @@ class Queue:
         return [int(n), last]
 
     # -- control flags (pause, stop, abort) and settings, each with who asked and when
+    @retried
     def set_flag(self, key: str, value: Any, asked_by: str | None = None) -> None:
         with self.transaction() as c:
             if value is None:
@@ -608,6 +837,7 @@ class Queue:
                                "asked_at=excluded.asked_at"),
                           {"k": key, "v": json.dumps(value), "b": asked_by or _who(), "t": self.clock()})
 
+    @retried
     def control(self, action: str, item: int | None = None, rigs=None, asked_by: str | None = None) -> list[str]:
         """A control request (``pause``, ``resume``, ``stop``: of ``rigs``' workers, default
         every rig; ``abort``: of running ``item``, default every running item), as rows that
@@ -636,10 +866,12 @@ class Queue:
                               None if target.isdigit() else (target or "*"), "")
         return keys
 
+    @retried
     def flag(self, key: str, default=None):
         rows = self._rows("SELECT value FROM control WHERE key=:k", k=key)
         return json.loads(rows[0].value) if rows else default
 
+    @retried
     def flag_asked(self, key: str) -> dict | None:
         """Who set a flag and when (None: not set)."""
         rows = self._rows("SELECT value, asked_by, asked_at FROM control WHERE key=:k", k=key)
@@ -647,6 +879,7 @@ class Queue:
                                       "asked_at": _iso(rows[0].asked_at)}
 
     # -- schedules
+    @retried
     def add_schedule(self, cron: str, timezone: str, config: dict, source: str, overrides: dict, name: str,
                      catchup: str) -> int:
         with self.transaction() as c:
@@ -655,6 +888,7 @@ class Queue:
                 overrides=json.dumps(overrides), name=name, catchup=catchup, created=self.clock()))
             return int(res.inserted_primary_key[0])
 
+    @retried
     def fire(self, schedule: dict, fire_time: float, name: str, now: float) -> int | None:
         """Queue one firing of ``schedule`` (its campaign named ``name``) and move its
         ``last_fired`` to ``now``, in one transaction keyed by (schedule, fire time): a firing
@@ -676,12 +910,14 @@ class Queue:
         except sa.exc.IntegrityError:
             return None
 
+    @retried
     def schedules(self) -> list[dict]:
         return [{"id": r.id, "cron": r.cron, "timezone": r.timezone, "source": r.source,
                  "config": json.loads(r.config), "overrides": json.loads(r.overrides), "name": r.name,
                  "catchup": r.catchup, "enabled": bool(r.enabled), "created": r.created,
                  "last_fired": r.last_fired} for r in self._rows("SELECT * FROM schedules ORDER BY id")]
 
+    @retried
     def update_schedule(self, schedule_id: int, **fields) -> None:
         with self.transaction() as c:
             if c.execute(_sql("SELECT id FROM schedules WHERE id=:i"), {"i": schedule_id}).first() is None:
@@ -693,6 +929,7 @@ class Queue:
             c.execute(_sql(f"UPDATE schedules SET {cols} WHERE id=:schedule_id"), {**fields, "schedule_id": schedule_id})
 
     # -- the lab service's tokens
+    @retried
     def add_token(self, name: str, scope: str, rigs=None, expires_days: float | None = None) -> str:
         """A new token named ``name`` (a revoked one's name may be taken again); returns the
         token, which is stored only as its hash."""
@@ -714,12 +951,14 @@ class Queue:
                 created=now, expires=None if expires_days is None else now + expires_days * 86400.0))
         return token
 
+    @retried
     def tokens(self) -> list:
         from lmee.lab.tokens import Token
 
         return [Token(r.id, r.name, r.scope, tuple(json.loads(r.rigs)) if r.rigs else None, r.created, r.expires,
                       r.last_used, r.revoked) for r in self._rows("SELECT * FROM tokens ORDER BY created, name")]
 
+    @retried
     def revoke_token(self, name: str) -> None:
         with self.transaction() as c:
             n = c.execute(_sql("UPDATE tokens SET revoked=:t WHERE name=:n AND revoked IS NULL"),
@@ -727,6 +966,7 @@ class Queue:
         if not n:
             raise InputError(f"token {name!r}: no such token (or revoked already); lmee tokens list shows them")
 
+    @retried
     def check_token(self, token: str, touch_every_s: float = 60.0):
         """The token's row when ``token`` is a valid one (not revoked, not expired), else None;
         its last use recorded (at most once a minute)."""
@@ -749,14 +989,17 @@ class Queue:
                      now, r.revoked)
 
     # -- notifications
+    @retried
     def record_notification(self, item_id: int | None, channel: str, ok: bool, detail: str) -> None:
         with self.transaction() as c:
             c.execute(self.meta.tables["notifications"].insert().values(
                 time=self.clock(), item_id=item_id, channel=channel, ok=int(ok), detail=detail))
 
+    @retried
     def notifications(self) -> list[dict]:
         return [dict(r._mapping) for r in self._rows("SELECT * FROM notifications ORDER BY id")]
 
+    @retried
     def integrity(self) -> str:
         """SQLite's ``PRAGMA integrity_check`` (``ok``); PostgreSQL keeps its own (``ok``)."""
         if not self.sqlite:

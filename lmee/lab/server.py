@@ -47,6 +47,8 @@ FAILURES_PER_MINUTE = 10
 SESSION_S = 12 * 3600.0
 EVENT_POLL_S = 0.2                 # the event stream's look at the queue (a change reaches a client within ~0.3 s)
 HEARTBEAT_S = 15.0
+#: how long a request waits for a database that does not answer (a restart) before its 503
+DB_WAIT_S = 2.0
 COOKIE = "lmee_session"
 WEB = Path(__file__).with_name("web")
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
@@ -147,10 +149,11 @@ def create_app(settings: ServeSettings):
     """The ASGI app (FastAPI) over ``settings``' queue, catalogue and results."""
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
-    from lmee.lab.queue import Queue
+    from lmee.lab.queue import Queue, QueueUnavailable
     from lmee.lab.tokens import SCOPES
 
-    queue = Queue(settings.queue, repo=settings.repo)
+    # a request waits at most DB_WAIT_S for a database that does not answer, then gets 503
+    queue = Queue(settings.queue, repo=settings.repo, retry_s=DB_WAIT_S)
     roots = [Path(r).resolve() for r in settings.results]
     failures, sessions = _Failures(settings.failures_per_minute), {}
     hub = _Hub(queue)
@@ -240,6 +243,12 @@ def create_app(settings: ServeSettings):
     @app.exception_handler(InputError)
     async def input_error(request: Request, exc: InputError):
         return JSONResponse({"detail": str(exc)}, status_code=422)
+
+    @app.exception_handler(QueueUnavailable)
+    async def database_away(request: Request, exc: QueueUnavailable):
+        # (a PostgreSQL restart, a locked SQLite file: a delay, said in one line; the client may ask again)
+        log.warning("lmee serve: %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "2"})
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):

@@ -27,7 +27,7 @@ from pathlib import Path
 from lmee.errors import InputError
 from lmee.lab import ITEM_ENV, LIVE_ENV, STATUS_ENV, riglock   # the names the runs share, defined once
 from lmee.lab.notify import NotifySettings, notify
-from lmee.lab.queue import Queue, after_failure
+from lmee.lab.queue import Queue, QueueUnavailable, after_failure
 from lmee.lab.schedule import due, item_name
 from lmee.processes import die_with_parent, pid_alive, processes_with_env
 
@@ -41,13 +41,47 @@ def item_processes(token: str) -> list[int]:
     return processes_with_env(ITEM_ENV, token)
 
 
+def run_file_state(path: Path) -> str:
+    """A run file's state by its name: ``part`` (recording, or left by a stop: ``lmee recover``
+    reads it), ``crashed`` (a part file a later acquisition set aside), ``failed``
+    (``NAME.failed.mcap``, ``NAME.failed-N.mcap``) or ``completed``."""
+    name = path.name
+    if name.endswith(".part.mcap"):
+        return "part"
+    m = re.search(r"\.(failed|crashed)(-\d+)?\.mcap$", name)
+    return m.group(1) if m else "completed"
+
+
+def attempt_run_files(runs: Path, since: float) -> list[tuple[str, str, int]]:
+    """The run files (path, state, bytes) in the folder ``runs`` written since ``since`` (epoch
+    seconds; a second's slack for coarse file times): what an attempt that started then recorded."""
+    out = []
+    with contextlib.suppress(OSError):
+        for f in sorted(runs.glob("*.mcap")):
+            with contextlib.suppress(OSError):
+                st = f.stat()
+                if st.st_mtime >= since - 1.0:
+                    out.append((str(f), run_file_state(f), st.st_size))
+    return out
+
+
 #: how often the worker publishes its acquisition's status into the queue (when it changed)
 PUBLISH_S = 0.5
+#: the longest a rig check and a ``snakemake --unlock`` may take (a stuck one is killed)
+RIG_CHECK_TIMEOUT_S = 120.0
+UNLOCK_TIMEOUT_S = 60.0
 #: what Snakemake logs as it starts the report of --report-after-run (the workflow done)
 _REPORT_STARTED = "Creating report..."
 #: what Snakemake says when another run's lock covers the workflow's files
 _LOCKED = "LockException"
 _FAILED_RULE = re.compile(r"^Error in rule (\S+):", re.M)
+
+
+class LeaseLost(Exception):
+    """The worker no longer holds its attempt's lease (its renewal refused, none landed for as
+    long as the lease lasts, or a fenced write refused): the item's processes are stopped by
+    the abort path and no outcome is written; the queue's lease watch has ended (or will end)
+    the attempt ``interrupted``."""
 
 
 @dataclass(frozen=True)
@@ -74,6 +108,8 @@ class Worker:
         self._here: dict[int, str | None] = {}     # pending item id -> its rig, if this PC has its rig file
         self.worker_id: int | None = None
         self._attempt: int | None = None         # the running item's attempt (its lease renewed)
+        self._renewed_at = 0.0                   # (monotonic) when its lease's last renewal landed
+        self._lost: str | None = None            # why its lease is lost (None: held)
         # Snakemake's working directory: its .snakemake/ (metadata, locks) and relative results
         # paths; the checkout unless told otherwise (``lmee queue run --workdir``)
         self.workdir = Path(workdir).resolve() if workdir is not None else self.repo
@@ -99,36 +135,90 @@ class Worker:
                                              f"lmee queue worker of {self.queue.path} for rig {rig}", inherit=False))
         return stack
 
+    def _hold(self, attempt: int | None) -> None:
+        """The attempt whose lease this worker now holds (None: none), as it was just taken."""
+        self._attempt, self._lost, self._renewed_at = attempt, None, time.monotonic()
+
+    def _lose(self, attempt: int, why: str) -> None:
+        """The lease of ``attempt`` is lost (said once; the item's watch stops its processes)."""
+        if self._attempt == attempt and self._lost is None:
+            self._lost = why
+
+    def _check_lease(self) -> None:
+        """Raise :class:`LeaseLost` if the running attempt's lease is lost — or if no renewal
+        has landed for as long as the lease lasts (looked at here too, so a worker woken from a
+        stop knows at its first look, not its lease thread's)."""
+        from lmee.lab.queue import LEASE_S
+
+        since = time.monotonic() - self._renewed_at
+        if self._attempt is not None and self._lost is None and since >= LEASE_S:
+            self._lose(self._attempt, f"no renewal landed for {since:.1f} s, as long as the lease lasts ({LEASE_S:g} s)")
+        if self._lost is not None:
+            raise LeaseLost(self._lost)
+
     def _renewing(self):
-        """A thread renewing the worker's registration and its running item's lease every
-        RENEW_S, whatever the worker's own thread waits on (a rig check, a report)."""
+        """Two threads, whatever the worker's own thread waits on (a rig check, a report): one
+        renews the worker's registration and its running item's lease every RENEW_S and looks at
+        the others' leases; one publishes what the acquisition says (at most every PUBLISH_S) —
+        apart, so that a publish waiting on the database never holds up a renewal. A renewal
+        refused, a publish refused, or no renewal landed for as long as the lease lasts (this
+        PC frozen, the database away): the lease is lost (:meth:`_lose`)."""
         import threading
 
-        from lmee.lab.queue import RENEW_S
+        from lmee.lab.queue import LEASE_S, RENEW_S
 
         stop = threading.Event()
 
         def renew():
-            published, last_renewal = None, time.monotonic()
-            while not stop.wait(PUBLISH_S):
+            last = time.monotonic()
+            while not stop.wait(min(PUBLISH_S, RENEW_S)):
+                attempt = self._attempt
+                since = time.monotonic() - self._renewed_at
+                if attempt is not None and self._lost is None and since >= LEASE_S:
+                    # (first: a worker waking from a stop past its lease must not renew it back)
+                    self._lose(attempt, f"no renewal landed for {since:.1f} s, as long as the lease lasts "
+                                        f"({LEASE_S:g} s)")
+                if time.monotonic() - last < RENEW_S:
+                    continue
+                last = time.monotonic()
+                held_attempt = attempt if self._lost is None else None
                 try:
-                    # what the acquisition says, into the queue for a server on another PC
-                    run = self._read_status() if self._attempt is not None else None
-                    if run != published:
-                        self.queue.publish_run(self.worker_id, run)
-                        published = run
-                    if time.monotonic() - last_renewal >= RENEW_S:
-                        self.queue.renew(self.worker_id, self._attempt)
-                        last_renewal = time.monotonic()
-                        if self._attempt is not None:
-                            # another worker's expired lease, while this one runs an item (its
-                            # loop looks only between items, and every worker may be busy)
-                            self._interrupt_expired(busy=True)
+                    held = self.queue.renew(self.worker_id, held_attempt)
                 except Exception as exc:        # noqa: BLE001 - the database away: said, tried again
                     log.warning("could not renew the worker's lease: %s", exc)
+                    continue
+                if held_attempt is not None and held_attempt == self._attempt:
+                    if held:
+                        self._renewed_at = time.monotonic()
+                    else:
+                        self._lose(held_attempt, "the queue refused its renewal: the attempt is no longer running "
+                                                 "under this worker (its lease passed)")
+                try:
+                    if self._attempt is not None:
+                        # another worker's expired lease, while this one runs an item (its
+                        # loop looks only between items, and every worker may be busy)
+                        self._interrupt_expired(busy=True)
+                except Exception as exc:        # noqa: BLE001
+                    log.warning("could not look at the other workers' leases: %s", exc)
 
-        t = threading.Thread(target=renew, name="lmee-worker-lease", daemon=True)
-        t.start()
+        def publish():
+            published = None
+            while not stop.wait(PUBLISH_S):
+                attempt = self._attempt
+                # what the acquisition says, into the queue for a server on another PC
+                run = self._read_status() if attempt is not None and self._lost is None else None
+                if run == published:
+                    continue
+                try:
+                    if not self.queue.publish_run(self.worker_id, run, attempt):
+                        self._lose(attempt, "the queue refused its run's status: the attempt is no longer running "
+                                            "under this worker (its lease passed)")
+                    published = run
+                except Exception as exc:        # noqa: BLE001 - the database away: tried again
+                    log.debug("could not publish the run's status: %s", exc)
+
+        for target, name in ((renew, "lmee-worker-lease"), (publish, "lmee-worker-publish")):
+            threading.Thread(target=target, name=name, daemon=True).start()
         return stop
 
     def rigs_here(self) -> list[str]:
@@ -186,6 +276,10 @@ class Worker:
             self.recover()
             return self._loop(until_empty)
         finally:
+            if self._attempt is not None:
+                # a worker that cannot go on (an error outside any item's handling): its attempt
+                # ended now, not left running until its lease passes
+                self._end_held_attempt("the worker exited while it ran")
             if self.worker_id is not None:
                 renewing.set()
             for s, h in old.items():
@@ -198,37 +292,56 @@ class Worker:
             wl.__exit__(None, None, None)
 
     def _loop(self, until_empty: bool) -> int:
+        away = None
         while True:
             if self._signal is not None:
                 return 128 + self._signal
-            self.fire_schedules()
-            self._interrupt_expired()
-            if self._flag("stop"):
-                self._clear_flag("stop")
-                log.info("stop requested: the worker exits")
-                return 0
-            if self._flag("paused"):
-                self.sleep(self.poll_s)
-                continue
-            rigs = self.rigs if self.rigs is not None else self.rigs_here()
-            taken = self.queue.take(rigs, os.getpid(), self.worker_id, skip=self.queue.paused_rigs()) if rigs else None
-            if taken is None:
-                if until_empty and not (rigs and self.queue.items(("pending",), rigs)):
-                    return 0
-                self.sleep(self.poll_s)
-                continue
-            item, attempt = taken
-            self._attempt = attempt
             try:
-                status = self.run_item(item, attempt)
-            finally:
-                self._attempt = None
-            if status == "failed-stop":
-                log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
-                          item.id, item.name)
-                return 1
-            if status == "aborted" and self._signal is not None:
-                return 128 + self._signal
+                step = self._loop_step(until_empty)
+            except QueueUnavailable as exc:
+                if away is None:
+                    log.warning("%s; the worker waits for it", exc)
+                away = away or time.monotonic()
+                self.sleep(max(self.poll_s, 1.0))
+                continue
+            if away is not None:
+                log.info("the lab's database answers again (after %.1f s)", time.monotonic() - away)
+                away = None
+            if step is not None:
+                return step
+
+    def _loop_step(self, until_empty: bool) -> int | None:
+        """One turn of the worker's loop: schedules, leases, control, at most one item; an exit
+        status to stop with, or None to go on."""
+        self.fire_schedules()
+        self._interrupt_expired()
+        if self._flag("stop"):
+            self._clear_flag("stop")
+            log.info("stop requested: the worker exits")
+            return 0
+        if self._flag("paused"):
+            self.sleep(self.poll_s)
+            return None
+        rigs = self.rigs if self.rigs is not None else self.rigs_here()
+        taken = self.queue.take(rigs, os.getpid(), self.worker_id, skip=self.queue.paused_rigs()) if rigs else None
+        if taken is None:
+            if until_empty and not (rigs and self.queue.items(("pending",), rigs)):
+                return 0
+            self.sleep(self.poll_s)
+            return None
+        item, attempt = taken
+        self._hold(attempt)
+        try:
+            status = self.run_item(item, attempt)
+        finally:
+            self._hold(None)
+        if status == "failed-stop":
+            log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
+                      item.id, item.name)
+            return 1
+        if status == "aborted" and self._signal is not None:
+            return 128 + self._signal
+        return None
 
     # -- schedules
     def fire_schedules(self) -> list[int]:
@@ -265,11 +378,99 @@ class Worker:
 
     def run_item(self, item, attempt: int) -> str:
         """Run one item taken from the queue (``attempt``: its running attempt), holding its
-        rig's lock; returns completed, failed, failed-stop, aborted or retry. Its end is one
-        line: how it ended, the time taken, the report (or why, and the log)."""
-        outcome = self._run_item_locked(item, attempt)
-        self._say_end(item)
+        rig's lock; returns completed, failed, failed-stop, aborted, retry or lease-lost. Its end
+        is one line: how it ended, the time taken, the report (or why, and the log).
+
+        Whatever happens while it runs, the worker goes on: a lost lease stops the item's
+        processes and writes no outcome (:class:`LeaseLost`); an unexpected error ends the
+        attempt ``failed`` with its reason and the traceback in the item's log; the database
+        away for longer than the lease is a lost lease. The run files the attempt recorded are
+        linked to it however it ended."""
+        self._logf = None
+        t0 = time.time()
+        try:
+            outcome = self._run_item_locked(item, attempt)
+        except LeaseLost as exc:
+            self._stop_after_loss(item)
+            log.error("item %d (%s), attempt %d: the lease is lost (%s): its processes are stopped, no outcome is "
+                      "written; the queue re-runs the item", item.id, item.name, item.attempts + 1, exc)
+            outcome = "lease-lost"
+        except Exception as exc:                # noqa: BLE001 - one item's fault is not the worker's
+            outcome = self._crashed(item, attempt, exc)
+        self._link_runs(item, attempt, t0)
+        if outcome != "lease-lost":
+            with contextlib.suppress(QueueUnavailable):
+                self._say_end(item)
         return outcome
+
+    def _stop_after_loss(self, item) -> None:
+        """The item's processes stopped by the abort path (the hand stopped and disabled by the
+        runner, the run file finished as ``.failed`` or left as a part)."""
+        cfg = self.dir / "items" / f"{item.id}.yaml"
+        self.stop_item(self._token(item.id), cfg if cfg.exists() else None)
+
+    def _crashed(self, item, attempt: int, exc: BaseException) -> str:
+        """An unexpected error while the worker handled an item: its processes stopped, the
+        traceback into the item's log, the attempt ``failed`` with the reason (under its
+        retries and policy); the worker goes on."""
+        import traceback
+
+        why = f"the worker failed while it ran the item: {type(exc).__name__}: {exc}"
+        log.error("item %d (%s): %s", item.id, item.name, why)
+        logf = self._logf or self.dir / "logs" / f"item{item.id}-attempt{item.attempts + 1}.log"
+        with contextlib.suppress(OSError), open(logf, "a") as out:
+            out.write(f"lmee queue worker: {why}\n{traceback.format_exc()}")
+        with contextlib.suppress(Exception):
+            self._stop_after_loss(item)
+        try:
+            return self._failed(item, attempt, None, [], why, logf)
+        except LeaseLost as lost:
+            log.error("item %d: the lease is lost (%s): no outcome is written", item.id, lost)
+            return "lease-lost"
+
+    def _end_held_attempt(self, why: str) -> None:
+        """End this worker's running attempt ``interrupted`` (its retries and policy applied),
+        if it still holds it."""
+        with contextlib.suppress(Exception):
+            for a in self.queue.running_attempts():
+                if a["id"] == self._attempt and a["worker_id"] == self.worker_id:
+                    self.queue.interrupt(a, f"{why} (worker {self.worker_id}, pid {os.getpid()})")
+
+    def _link_runs(self, item, attempt: int, since: float) -> None:
+        """Link to the attempt the run files of its campaign written since it started (finished,
+        failed, part), whatever the attempt's state: a fenced attempt's too."""
+        runs = attempt_run_files(self._campaign_dir(item) / "runs", since)
+        if not runs:
+            return
+        try:
+            self.queue.link_runs(attempt, self.worker_id, runs)
+        except Exception as exc:                 # noqa: BLE001 - a link is bookkeeping, not the outcome
+            log.warning("item %d: could not link its run files to attempt %d: %s", item.id, attempt, exc)
+
+    def _campaign_dir(self, item) -> Path:
+        results = Path(item.config.get("results", "results"))
+        results = results if results.is_absolute() else self.workdir / results
+        return results / str(item.config.get("campaign", ""))
+
+    def _write(self, applied: bool, what: str) -> None:
+        """A fenced write that did not apply: the lease is lost."""
+        if not applied:
+            self._lose(self._attempt, f"the queue refused {what}: the attempt is no longer running under this worker")
+            self._check_lease()
+
+    def _end(self, item, attempt: int, status: str, *args, **kwargs) -> None:
+        """The attempt's outcome, written once the database answers (tried again while the lease
+        holds: a database away for longer is a lost lease, never a half-written state); a
+        refusal (the lease passed) raises :class:`LeaseLost`."""
+        while True:
+            self._check_lease()
+            try:
+                applied = self.queue.finish(item.id, attempt, status, *args, worker_id=self.worker_id, **kwargs)
+                break
+            except QueueUnavailable as exc:
+                log.warning("item %d: its outcome (%s) waits for the database: %s", item.id, status, exc)
+                time.sleep(1.0)
+        self._write(applied, f"its outcome ({status})")
 
     def _say_end(self, item) -> None:
         ended = self.queue.history(item.id)
@@ -290,7 +491,7 @@ class Worker:
             with riglock.hold(lock, f"lmee queue worker of {self.queue.path}, item {item.id}", inherit=False):
                 return self._run_item(item, attempt)
         except riglock.RigBusy as exc:
-            self.queue.finish(item.id, attempt, "failed", None, message=f"the rig is busy: {exc}", requeue="front")
+            self._end(item, attempt, "failed", None, message=f"the rig is busy: {exc}", requeue="front")
             log.error("item %d: %s; it stays at the front, the worker stops", item.id, exc)
             return "failed-stop"
 
@@ -301,11 +502,12 @@ class Worker:
         logf = self.dir / "logs" / f"item{item.id}-attempt{item.attempts + 1}.log"
         if logf.exists():
             logf = logf.with_name(f"item{item.id}-attempt{item.attempts + 1}-{attempt}.log")
+        self._logf = logf
         token = self._token(item.id)
         env = {**os.environ, ITEM_ENV: token, riglock.OWNER_ENV: str(os.getpid()),
                STATUS_ENV: str(self.status_file), **({LIVE_ENV: self.live} if self.live else {})}
         t0 = self.clock()
-        self.queue.set_attempt(attempt, log=str(logf))
+        self._write(self.queue.set_attempt(attempt, self.worker_id, log=str(logf)), "the attempt's log")
         with contextlib.suppress(FileNotFoundError):
             self.status_file.unlink()               # the last run's status is not this one's
         failed_checks = self._check_rig(item, logf, env) if self.rig_check else []
@@ -315,9 +517,7 @@ class Worker:
             return self._failed(item, attempt, None, [], why, logf)
         self.current = {"item": item.id, "attempt": attempt, "name": item.name, "since": t0}
         log.info("item %d (%s): started, log %s", item.id, item.name, logf)
-        results = Path(item.config.get("results", "results"))
-        results = results if results.is_absolute() else self.workdir / results
-        campaign_dir = results / item.config["campaign"]
+        campaign_dir = self._campaign_dir(item)
         report = campaign_dir / "report.html"
         started = time.time()
         if self.unlock_if_stale(token, cfg, quiet=True):
@@ -338,7 +538,7 @@ class Worker:
         text = logf.read_text(errors="replace")
         failed_jobs = sorted(set(_FAILED_RULE.findall(text)))
         if aborted:
-            self.queue.finish(item.id, attempt, "aborted", code, failed_jobs, message=aborted)
+            self._end(item, attempt, "aborted", code, failed_jobs, message=aborted)
             self._notify(item, "aborted", code, failed_jobs, aborted, None, logf)
             return "aborted"
         # Snakemake starts the report only once every job is done: an exit other than 0 after
@@ -351,7 +551,7 @@ class Worker:
                 report = None
             if item.adaptive:
                 return self._adaptive_step(item, attempt, campaign_dir, msg, report, logf, env, token)
-            self.queue.finish(item.id, attempt, "completed", 0, message=msg, report=str(report) if report else None)
+            self._end(item, attempt, "completed", 0, message=msg, report=str(report) if report else None)
             self._notify(item, "completed", 0, [], msg, report, logf)
             return "completed"
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
@@ -366,7 +566,11 @@ class Worker:
             p = subprocess.Popen(self._snakemake(cfg, "--report", str(report), "--report-after-run"), cwd=self.repo,
                                  stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                  start_new_session=True, preexec_fn=die_with_parent)
-            self.queue.set_attempt(attempt, log=str(logf), workflow_pid=p.pid)
+            try:
+                self._write(self.queue.set_attempt(attempt, self.worker_id, log=str(logf), workflow_pid=p.pid),
+                            "the workflow's pid")
+            except QueueUnavailable as exc:              # (bookkeeping: the run goes on)
+                log.warning("item %d: the workflow's pid is not recorded: %s", item.id, exc)
             aborted = self._watch(p, item, token, cfg)
             return p.wait(), aborted
 
@@ -409,8 +613,7 @@ class Worker:
             if got.aborted:
                 why = (f"{got.aborted} between adaptive steps (during step {k}'s design): the runs and "
                        "the report are kept, no next step was queued (queue the campaign again to go on from them)")
-                self.queue.finish(item.id, attempt, "aborted", 0, message=why,
-                                  report=str(report) if report else None)
+                self._end(item, attempt, "aborted", 0, message=why, report=str(report) if report else None)
                 self._notify(item, "aborted", 0, [], why, report, logf)
                 return "aborted"
             if got.error:
@@ -422,8 +625,17 @@ class Worker:
         child_cfg = A.next_config(item.config, step, est) if step.decision == "next" else None
         message = f"{msg}; adaptive step {k}: " + ("" if child_cfg else "the campaign ends: ") + step.reason
         base = re.sub(r" step \d+$", "", item.name)
-        child = self.queue.finish_step(item, attempt, record, message, str(report) if report else None,
-                                       child_cfg, f"{base} step {k + 1}")
+        while True:
+            self._check_lease()
+            try:
+                applied, child = self.queue.finish_step(item, attempt, record, message,
+                                                        str(report) if report else None, child_cfg,
+                                                        f"{base} step {k + 1}", worker_id=self.worker_id)
+                break
+            except QueueUnavailable as exc:
+                log.warning("item %d: its adaptive step waits for the database: %s", item.id, exc)
+                time.sleep(1.0)
+        self._write(applied, "its adaptive step")
         if child is not None:
             log.info("item %d: adaptive step %d: %s; queued item %d at the front", item.id, k, step.reason, child)
         else:
@@ -471,21 +683,31 @@ class Worker:
         either stop the item's processes and say why."""
         told = None
         while p.poll() is None:
+            try:
+                self._check_lease()
+            except LeaseLost:
+                self.stop_item(token, cfg)
+                raise
             told = self._tell_long_suspension(item, told)
             aborted = None
             if self._signal is not None:
                 aborted = f"the worker got {signal.Signals(self._signal).name}"
             else:
-                asked = self.queue.flag_asked(f"abort:{item.id}") or (
-                    self.queue.flag_asked("abort") if self.rigs is None else None)
+                try:
+                    asked = self.queue.flag_asked(f"abort:{item.id}") or (
+                        self.queue.flag_asked("abort") if self.rigs is None else None)
+                except QueueUnavailable:            # the run goes on; the lease decides
+                    asked = None
                 if asked:
                     aborted = f"lmee queue abort (asked by {asked['asked_by']} at {asked['asked_at']})"
             if aborted:
-                self.queue.set_flag("abort", None)
-                self.queue.set_flag(f"abort:{item.id}", None)
+                with contextlib.suppress(QueueUnavailable):
+                    self.queue.set_flag("abort", None)
+                    self.queue.set_flag(f"abort:{item.id}", None)
                 self.stop_item(token, cfg)
                 return aborted
             self.sleep(self.poll_s)
+        self._check_lease()
         return None
 
     def _check_rig(self, item, logf: Path, env: dict) -> list[str]:
@@ -500,8 +722,11 @@ class Worker:
             cmd += ["--config", str(c["rig_config"])]
         for k, v in (c.get("rig_set") or {}).items():
             cmd += ["--set", f"{k}={v if isinstance(v, str) else yaml.safe_dump(v, default_flow_style=True).strip()}"]
-        p = subprocess.run(cmd, cwd=self.repo, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                           timeout=120)
+        try:
+            p = subprocess.run(cmd, cwd=self.repo, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                               timeout=RIG_CHECK_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            return [f"lmee rig check did not end within {RIG_CHECK_TIMEOUT_S:g} s (killed)"]
         with open(logf, "a") as out:
             out.write(f"$ {' '.join(cmd)}\n{p.stdout}{p.stderr}")
         try:
@@ -515,16 +740,15 @@ class Worker:
         """An attempt failed: retry, or the item's policy (stop: back at the front; continue)."""
         then = after_failure(item.attempts + 1, item.retries, item.on_failure)
         if then == "retry":
-            self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; retrying",
-                              requeue="front")
+            self._end(item, attempt, "failed", code, failed_jobs, message=why + "; retrying", requeue="front")
             log.warning("item %d: %s; retry %d of %d", item.id, why, item.attempts + 1, item.retries)
             return "retry"
         if then == "stop":
-            self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why + "; policy stop: back at "
-                              "the front, the worker stopped", requeue="front")
+            self._end(item, attempt, "failed", code, failed_jobs, message=why + "; policy stop: back at "
+                      "the front, the worker stopped", requeue="front")
             self._notify(item, "failed", code, failed_jobs, why, None, logf)
             return "failed-stop"
-        self.queue.finish(item.id, attempt, "failed", code, failed_jobs, message=why)
+        self._end(item, attempt, "failed", code, failed_jobs, message=why)
         self._notify(item, "failed", code, failed_jobs, why, None, logf)
         return "failed"
 
@@ -574,8 +798,13 @@ class Worker:
         return not others
 
     def _unlock(self, token: str, cfg: Path) -> bool:
-        r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
-                           capture_output=True, text=True)
+        try:
+            r = subprocess.run(self._snakemake(cfg, "--unlock"), cwd=self.repo, stdin=subprocess.DEVNULL,
+                               capture_output=True, text=True, timeout=UNLOCK_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            log.error("snakemake --unlock for %s did not end within %g s (killed); the lock is left",
+                      token, UNLOCK_TIMEOUT_S)
+            return False
         log.info("cleared the workflow lock of %s (exit %d)", token, r.returncode)
         return r.returncode == 0
 
