@@ -441,6 +441,12 @@ class CanopenHand(Hand):
                 if not busy:
                     break
                 self._cond.wait(0.02)
+        # the hand's own word on it, in the run's log (which stays where a full disk stops the run file)
+        said = ", ".join(f"node {d.id} {state_of(d.statusword) if d.statusword is not None else 'silent'}"
+                         for d in self._drives.values())
+        if said != getattr(self, "_said_disabled", None):
+            log.info("the hand is disabled: %s", said)
+            self._said_disabled = said
 
     def _shutdown(self) -> None:
         self._stop_watchdog.set()

@@ -28,6 +28,7 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     from hardware.hand import HandFault, JointLimitError, NotHomed
     from hardware.rig import load_rig_config, run_protocol
     from hardware.runner import RunAborted
+    from lmee.diskspace import DiskFull
     from lmee.errors import InputError
     from lmee.model.params import PARAMETER_KEYS, load_params, parse_overrides
     from lmee.progress import progress_printer
@@ -60,10 +61,13 @@ def _cmd_rig_run(args: argparse.Namespace) -> int:
     except NotHomed as exc:
         print(f"lmee rig run: refused: {exc}; nothing was recorded", file=sys.stderr)
         return 1
-    except (HandFault, CameraFault, RunAborted) as exc:
-        from lmee.runfile import kept_failed_for
+    except (HandFault, CameraFault, RunAborted, DiskFull) as exc:
+        from lmee.runfile import kept_failed_for, part_path_for
         failed = kept_failed_for(out, since_ns=began)
-        kept = f"the partial run is kept as {failed}" if failed is not None else "nothing was recorded"
+        part = part_path_for(out)
+        kept = (f"the partial run is kept as {failed}" if failed is not None else
+                f"the partial run is kept as {part} (lmee recover {part} -o FIXED.mcap reads it)" if part.exists()
+                else "nothing was recorded")
         print(f"lmee rig run: fault: {exc}; {kept}", file=sys.stderr)
         return 1
     except JointLimitError as exc:

@@ -29,6 +29,7 @@ from typing import Any, Callable
 from hardware.camera import (ASK_NEEDS_A_TERMINAL, Camera, CameraConfig, camera_config_from_mapping, open_camera,
                              would_prompt_without_terminal)
 from hardware.hand import Hand, HandConfig, hand_config_from_mapping, open_hand
+from lmee.diskspace import check_space, run_space
 from lmee.errors import ConfigError
 from lmee.protocol import PAPER_ROTATION_DEG
 
@@ -332,6 +333,9 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         elif would_prompt_without_terminal(rig_config.camera):
             from lmee.errors import InputError
             raise InputError(ASK_NEEDS_A_TERMINAL)
+        # the space the run will take, there before it starts (refused in one line, nothing recorded)
+        check_space(Path(output).parent, run_space(plan.looks + 2, rig_config.camera.width_px,
+                                                   rig_config.camera.height_px, Path(output).parent))
         t0 = time.perf_counter()
         timers = Timers()
         # deferred: the file is created when the runner starts the run, after its own refusals
@@ -339,6 +343,7 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
         # the recorder writes every record, metadata included, from the runner's documents
         writer = RunWriter(Path(output), metadata={}, on_stale="keep_aside", deferred=True)
         try:
+            stack.enter_context(_disk_full_said(writer))
             # the recorder is attached from before the hand opens to after it closes: the CAN frames
             # of its bring-up and of its shutdown (after `end`) are in the file
             with writer, runner.attached(RunFileRecorder(writer)):
@@ -354,6 +359,24 @@ def run_protocol(rig_config: RigConfig, output, grasp_angle_deg: float, step_deg
             catalogue_run(writer.path, writer.set_aside)
     return RunSummary(writer.path, plan.moves, state.frames, state.dropped, time.perf_counter() - t0,
                       dict(timers.seconds))
+
+
+@contextlib.contextmanager
+def _disk_full_said(writer):
+    """A full disk met while recording (the run file, anything else of the run): said in one
+    line, ``disk full: PATH (N MB free)``, and raised as :class:`lmee.diskspace.DiskFull` —
+    after the hand was stopped and disabled and the recording kept (a ``.failed`` file, or the
+    part file where nothing more could be written: ``lmee recover`` reads it)."""
+    from lmee.diskspace import DiskFull, disk_full_line, is_disk_full
+
+    try:
+        yield
+    except BaseException as exc:
+        if not is_disk_full(exc) or isinstance(exc, DiskFull):
+            raise
+        line = disk_full_line(writer.final_path.parent)
+        log.error("%s; the hand is stopped and disabled, the recording kept as %s", line, writer.path)
+        raise DiskFull(line) from None
 
 
 @dataclass

@@ -64,10 +64,13 @@ def script_setup(snakemake) -> dict:
     logging.basicConfig(filename=str(snakemake.log[0]), level=logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", force=True)
 
+    from lmee.diskspace import DiskFull
     from lmee.errors import InputError
 
     def hook(kind, value, tb):   # the error into the rule's log too
-        if issubclass(kind, InputError):       # bad input: one line naming the file, no traceback
+        # bad input, a full disk: one line naming the file (the disk's line the queue worker
+        # recognises), no traceback
+        if issubclass(kind, (InputError, DiskFull)):
             logging.getLogger("lmee.workflow").error("%s", value)
             sys.stderr.write(f"lmee: error: {value}\n")
             return

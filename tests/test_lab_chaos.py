@@ -7,6 +7,8 @@ The leases are 3 s here."""
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import os
 import signal
@@ -132,3 +134,128 @@ def _s(iso: str) -> float:
     from datetime import datetime
 
     return datetime.strptime(iso, "%Y-%m-%dT%H:%M:%S.%f%z").timestamp()
+
+
+@contextlib.contextmanager
+def small_filesystem(where: Path, size: str):
+    """A real small filesystem at ``where``: a tmpfs of ``size`` mounted by the test (root), and
+    unmounted after; skipped with the reason where mounting is not allowed — a failure on CI."""
+    where.mkdir(parents=True, exist_ok=True)
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True,
+                       text=True, timeout=30)
+    if p.returncode != 0:
+        why = f"cannot mount a tmpfs here ({(p.stderr.strip() or 'mount failed').splitlines()[-1]})"
+        if os.environ.get("CI"):
+            pytest.fail(f"{why}; CI runs as root and must test a full disk")
+        pytest.skip(why)
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True, timeout=30)
+
+
+def fill(folder: Path) -> Path:
+    """Another process's file filling ``folder``'s filesystem to its last byte."""
+    f = folder / "filler"
+    fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        for size in (1 << 16, 512, 1):
+            with contextlib.suppress(OSError):
+                while os.write(fd, b"\0" * size):
+                    pass
+    finally:
+        os.close(fd)
+    return f
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("heavy-rigs")
+def test_a_full_disk_fails_its_attempt_in_one_line_keeps_the_recording_and_pauses_the_rig(tmp_path):
+    """The rig's runs on a 32 MB filesystem; another process fills it while the first run
+    records: the hand stopped and disabled, the part file recoverable, the attempt failed with
+    ``disk full: PATH (N MB free)``, the rig paused with a notification (its next item waits);
+    space freed and the rig resumed, the campaign goes on with its missing runs. Then a
+    campaign that cannot fit is refused before anything records, in one line."""
+    from lmee.diskspace import DISK_FULL_RE
+
+    d = tmp_path
+    url = str(d / "q.sqlite")
+    rig = sim_rig_file(d, "sim-d", f"lmee-d-{os.getpid()}")
+    runs = d / "results" / "full" / "runs"
+
+    def campaign(name, angles, speed):
+        cfg = {"campaign": name, "results": str(d / "results"), "analysis": False, "grasp_angles_deg": angles,
+               "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 8, "rig": "lab",
+               "rig_config": str(rig), "rig_set": {"sim.speed": speed, "sim.seed": 3}}
+        (d / f"{name}.yaml").write_text(yaml.safe_dump(cfg))
+        return str(d / f"{name}.yaml")
+
+    def lmee(*args):
+        p = subprocess.run([sys.executable, "-m", "lmee.cli", *args], env=_env(d, url), capture_output=True, text=True,
+                           timeout=120, cwd=d)
+        assert p.returncode == 0, (args, p.stdout, p.stderr)
+        return p.stdout
+
+    with small_filesystem(runs, "32m"):
+        iid = int(lmee("queue", "add", campaign("full", [2.4, 7.2], 6)))
+        nxt = int(lmee("queue", "add", campaign("next", [2.4], 200)))
+        lmee("queue", "notify", "--command", f"echo \"$LMEE_STATUS $LMEE_MESSAGE\" >> {d / 'notified.txt'}")
+        worker = _worker(d, url, "sim-d")
+        look = Queue(url, repo=REPO)
+        try:
+            part = wait_for(lambda: list(runs.glob("*.part.mcap")), 120, "the first run recording")[0]
+            time.sleep(1.5)                                   # (some of its moves recorded)
+            filler = fill(runs)
+            h = wait_for(lambda: look.history(iid), 60, "the attempt failed on the full disk")
+            wait_for(lambda: "sim-d" in look.paused_rigs(), 10, "the rig paused")
+            time.sleep(1.0)
+            assert look.get(nxt).status == "pending" and look.history(nxt) == []      # (its next item waits)
+            # (the run's log, before the next attempt's job writes it anew)
+            acq = (d / "results" / "full" / "logs" / "acquire" /
+                   f"{part.name.removesuffix('.part.mcap')}.log").read_text()
+            filler.unlink()
+            lmee("queue", "resume", "--rig", "sim-d")
+            wait_for(lambda: look.get(nxt).status == "completed", 120, "the rig going on after its resume")
+            look.control("stop", rigs=["sim-d"])
+            out, _ = worker.communicate(timeout=60)
+        finally:
+            if worker.poll() is None:
+                worker.send_signal(signal.SIGTERM)
+                worker.wait(30)
+            look.close()
+        assert worker.returncode == 0, out
+        h = Queue(url, repo=REPO).history(iid)
+        assert [x["status"] for x in h] == ["failed", "completed"], h
+        m = DISK_FULL_RE.search(h[0]["message"])
+        assert m and Path(m["path"]) == runs and m["mb"] == "0", h[0]["message"]
+        assert "the rig sim-d is paused" in h[0]["message"] and "lmee queue resume --rig sim-d" in h[0]["message"]
+        assert h[0]["message"].count("\n") == 0
+        # the hand's own word in the run's log (the run file could take no more), the part kept
+        # and read by lmee recover, then set aside by the next attempt, which recorded the run anew
+        assert "the hand is disabled: node 1 SWITCH ON DISABLED, node 2 SWITCH ON DISABLED" in acq, acq[-3000:]
+        assert "disk full: " in acq and "Traceback" not in acq, acq[-3000:]
+        names = sorted(p.name for p in runs.glob("*.mcap"))
+        assert names == ["g2.4deg_r1.crashed.mcap", "g2.4deg_r1.mcap", "g7.2deg_r1.mcap"], names
+        p = subprocess.run([sys.executable, "-m", "lmee.cli", "recover", str(runs / "g2.4deg_r1.crashed.mcap"), "-o",
+                            str(d / "fixed.mcap")], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 3 and "input was unfinished" in p.stdout, (p.stdout, p.stderr)   # (3: a tail lost)
+        from lmee.runfile import RunReader
+
+        assert len(list(RunReader(d / "fixed.mcap").messages(["/hand/joint_state"]))) > 0
+        with Queue(url, repo=REPO) as q:
+            asked = [r for r in q.requests() if r["action"] == "pause" and r["rig"] == "sim-d"]
+            assert asked and asked[0]["asked_by"].endswith("(disk full)"), asked
+        notified = (d / "notified.txt").read_text()
+        assert "failed disk full: " in notified, notified
+        # a campaign that cannot fit: refused before anything records, the rig paused
+        fill(runs)
+        big = int(lmee("queue", "add", campaign("full", [2.4, 4.8, 6.0], 200)))
+        w = _worker(d, url, "sim-d")
+        try:
+            h = wait_for(lambda: Queue(url, repo=REPO).history(big), 60, "the refusal")
+        finally:
+            Queue(url, repo=REPO).control("stop", rigs=["sim-d"])
+            out, _ = w.communicate(timeout=60)
+        assert h[0]["status"] == "failed" and "nothing was recorded" in h[0]["message"], h
+        assert "its runs need about 2 runs, " in h[0]["message"] and "measured on g" in h[0]["message"], h
+        assert not list(runs.glob("g4.8*")) and not list(runs.glob("g6.0*"))

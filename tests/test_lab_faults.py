@@ -231,3 +231,113 @@ def test_serve_answers_503_while_its_database_is_down_and_its_event_stream_resum
             q.add(_campaign("after-restart"), "/lab/a.yaml")
         t.join(20)
         assert not t.is_alive() and events.count("queue") >= 2, events
+
+
+class _Fatal(BaseException):
+    """What no handler of an item catches (a worker that cannot go on)."""
+
+
+def _worker_on(tmp_path, monkeypatch, **kw):
+    from lmee.lab.worker import Worker
+
+    monkeypatch.setenv("LMEE_RIG_LOCK_DIR", str(tmp_path))
+    q = Queue(tmp_path / "q.sqlite", repo=REPO)
+    return q, Worker(q, REPO, rigs=["sim"], workdir=tmp_path / "wd", poll_s=0.05, **kw)
+
+
+def test_an_unexpected_error_fails_its_attempt_with_the_traceback_and_the_worker_goes_on(tmp_path, monkeypatch):
+    from lmee.lab import worker as W
+
+    q, w = _worker_on(tmp_path, monkeypatch, rig_check=False)
+    bad = q.add(_campaign("crash"), "/lab/crash.yaml", on_failure="continue")
+    good = q.add(_campaign("after"), "/lab/after.yaml")
+    calls = []
+
+    def workflow(self, item, attempt, cfg, report, logf, env, token):
+        logf.write_text("(the workflow)\n")
+        calls.append(item.id)
+        if item.id == bad:
+            raise RuntimeError("the acquisition's pipe broke")
+        return 0, None
+
+    monkeypatch.setattr(W.Worker, "_workflow", workflow)
+    assert w.run(until_empty=True) == 0
+    h = q.history()
+    assert [(x["id"], x["status"]) for x in h] == [(bad, "failed"), (good, "completed")], h
+    assert "the worker failed while it ran the item: RuntimeError: the acquisition's pipe broke" in h[0]["message"]
+    log = Path(h[0]["log"]).read_text()
+    assert "Traceback (most recent call last)" in log and "RuntimeError: the acquisition's pipe broke" in log
+    assert calls == [bad, good] and q.running_attempts() == []
+    q.close()
+
+
+def test_a_stuck_rig_check_is_killed_and_fails_its_item(tmp_path, monkeypatch):
+    from lmee.lab import worker as W
+
+    monkeypatch.setattr(W, "RIG_CHECK_TIMEOUT_S", 0.05)
+    q, w = _worker_on(tmp_path, monkeypatch)
+    iid = q.add(_campaign("stuck"), "/lab/stuck.yaml")
+    q.close()
+    q, w = _worker_on(tmp_path, monkeypatch)
+    assert w.run(until_empty=True) == 1                       # (policy stop: the worker stops, as before)
+    h = q.history(iid)
+    assert h[0]["status"] == "failed" and "lmee rig check did not end within 0.05 s (killed)" in h[0]["message"], h
+    q.close()
+
+
+def test_a_worker_that_cannot_go_on_ends_its_attempt_before_it_exits(tmp_path, monkeypatch):
+    from lmee.lab import worker as W
+
+    q, w = _worker_on(tmp_path, monkeypatch, rig_check=False)
+    iid = q.add(_campaign("fatal"), "/lab/fatal.yaml")
+
+    def fatal(self, item, attempt):
+        raise _Fatal("out of file descriptors")
+
+    monkeypatch.setattr(W.Worker, "_run_item_locked", fatal)
+    with pytest.raises(_Fatal):
+        w.run(until_empty=True)
+    h = q.history(iid)
+    assert [x["status"] for x in h] == ["interrupted"] and "the worker exited while it ran" in h[0]["message"], h
+    assert q.get(iid).status == "pending" and q.running_attempts() == []          # back at the front, at once
+    q.close()
+
+
+def test_a_call_whose_commit_answer_was_lost_is_made_once(tmp_path, monkeypatch):
+    """The database gone between a COMMIT and its answer (seen with ``pg_ctl restart -m
+    immediate``): the commit was made, the call does not know. Made again, an add finds its own
+    item, a take its own attempt, a finish its own end — none is done twice; a call that cannot
+    tell (a token) says the change may or may not have been made."""
+    import contextlib
+
+    import sqlalchemy as sa
+
+    import lmee.lab.queue as Q
+
+    q = Queue(tmp_path / "q.sqlite", repo=REPO)
+    real = Q.Queue.transaction
+    lose = [0]
+
+    @contextlib.contextmanager
+    def transaction(self):
+        with real(self) as c:
+            yield c
+        if lose[0]:                                   # committed; its answer lost once
+            lose[0] -= 1
+            raise Q._CommitLost(sa.exc.OperationalError("COMMIT", {}, Exception("server closed the connection")))
+
+    monkeypatch.setattr(Q.Queue, "transaction", transaction)
+    w = q.register_worker(["sim"], "test")
+    lose[0] = 1
+    iid = q.add(_campaign("once"), "/lab/once.yaml")
+    assert [i.id for i in q.items()] == [iid]
+    lose[0] = 1
+    item, a = q.take(["sim"], 1, w)
+    assert item.id == iid and item.attempts == 0 and len(q.running_attempts()) == 1
+    lose[0] = 1
+    assert q.finish(iid, a, "completed", 0, message="done", worker_id=w) is True
+    assert [(x["id"], x["status"]) for x in q.history()] == [(iid, "completed")]
+    lose[0] = 1
+    with pytest.raises(QueueUnavailable, match="may or may not have been made"):
+        q.add_token("once", "read")
+    q.close()

@@ -20,6 +20,7 @@ rig read from its stored campaign).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import getpass
 import json
 import os
@@ -98,12 +99,21 @@ import threading as _threading          # noqa: E402
 _depth = _threading.local()
 
 
-def retried(method):
+def retried(method=None, *, once: bool = False):
     """A queue call tried again, with a backoff from 50 ms to 2 s, while its database is away
     (:func:`transient`), for at most :data:`RETRY_S`; then :class:`QueueUnavailable`. Only the
-    outermost call of a thread retries (a call made inside another is retried as part of it). A
-    commit the database dropped is not made again (it may have been made)."""
+    outermost call of a thread retries (a call made inside another is retried as part of it).
+
+    A commit the database dropped (the server gone between the COMMIT and its answer) may have
+    been made: a call is made again after it only where doing so twice is the same as once —
+    an update to a state, a write that finds its own earlier one (:meth:`Queue.add` and
+    :meth:`Queue.take` by a key of the call, :meth:`Queue.finish` by the state it asked for).
+    ``once``: a call that is not (a token, a request row, a removal): :class:`QueueUnavailable`
+    saying the change may or may not have been made."""
     import functools
+
+    if method is None:
+        return functools.partial(retried, once=once)
 
     @functools.wraps(method)
     def call(self, *args, **kwargs):
@@ -111,14 +121,17 @@ def retried(method):
             return method(self, *args, **kwargs)
         deadline = time.monotonic() + self.retry_s
         delay, told = 0.05, False
+        _depth.retry = False
         while True:
             _depth.n = 1
             try:
                 return method(self, *args, **kwargs)
-            except _CommitLost as lost:
-                raise QueueUnavailable(self._where(), _first_line(lost.exc), applied_unknown=True) from None
             except Exception as exc:                  # noqa: BLE001 - sorted by transient()
-                if not transient(exc):
+                if isinstance(exc, _CommitLost):
+                    if once:
+                        raise QueueUnavailable(self._where(), _first_line(exc.exc), applied_unknown=True) from None
+                    exc = exc.exc
+                elif not transient(exc):
                     raise
                 if time.monotonic() + delay > deadline:
                     raise QueueUnavailable(self._where(), _first_line(exc)) from None
@@ -132,8 +145,22 @@ def retried(method):
                 _depth.n = 0
             time.sleep(delay)
             delay = min(2 * delay, 2.0)
+            _depth.retry = True
 
     return call
+
+
+def _retrying() -> bool:
+    """Whether this call of the thread is a retry (:func:`retried`): then it looks for its own
+    earlier write first."""
+    return bool(getattr(_depth, "retry", False))
+
+
+def _call_key() -> str:
+    """A key of one call (:meth:`Queue.add`, :meth:`Queue.take`), the same in its retries."""
+    import uuid
+
+    return uuid.uuid4().hex
 
 
 def _first_line(exc: BaseException) -> str:
@@ -154,14 +181,17 @@ def _tables(sa):
              sa.Column("retries", I, nullable=False), sa.Column("attempts", I, nullable=False, server_default="0"),
              sa.Column("position", F, nullable=False), sa.Column("status", T, nullable=False),
              sa.Column("submitted", F, nullable=False), sa.Column("schedule_id", I),
-             sa.Column("parent_id", I), sa.Column("rig", T), sa.Column("asked_by", T), **auto)
+             sa.Column("parent_id", I), sa.Column("rig", T), sa.Column("asked_by", T),
+             # the key of the call that added it: the same call made again (its commit's answer
+             # lost with a restarting database) finds it rather than adding it twice
+             sa.Column("add_key", T), **auto)
     sa.Table("attempts", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("item_id", I, sa.ForeignKey("items.id"), nullable=False),
              sa.Column("started", F, nullable=False), sa.Column("ended", F), sa.Column("status", T, nullable=False),
              sa.Column("exit_code", I), sa.Column("failed_jobs", T, nullable=False, server_default="[]"),
              sa.Column("log", T), sa.Column("report", T), sa.Column("message", T, nullable=False, server_default=""),
              sa.Column("worker_pid", I), sa.Column("workflow_pid", I), sa.Column("host", T),
-             sa.Column("worker_id", I), sa.Column("lease_until", F), **auto)
+             sa.Column("worker_id", I), sa.Column("lease_until", F), sa.Column("take_key", T), **auto)
     sa.Table("workers", meta, sa.Column("id", I, primary_key=True, autoincrement=True),
              sa.Column("host", T, nullable=False), sa.Column("pid", I, nullable=False),
              sa.Column("rigs", T, nullable=False), sa.Column("version", T, nullable=False),
@@ -427,7 +457,6 @@ class Queue:
             return c.execute(_sql(sql), params).all()
 
     # -- items
-    @retried
     def add(self, config: dict, source: str, overrides: dict | None = None, name: str | None = None,
             on_failure: str = "stop", retries: int = 0, schedule_id: int | None = None,
             front: bool = False, asked_by: str | None = None) -> int:
@@ -436,9 +465,18 @@ class Queue:
             raise InputError(f"--on-failure {on_failure!r}: choose stop or continue")
         if not (isinstance(retries, int) and retries >= 0):
             raise InputError(f"--retries {retries!r}: a whole number >= 0")
+        return self._add(_call_key(), config, source, overrides, name, on_failure, retries, schedule_id, front,
+                         asked_by)
+
+    @retried
+    def _add(self, key, config, source, overrides, name, on_failure, retries, schedule_id, front, asked_by) -> int:
         with self.transaction() as c:
+            done = c.execute(_sql("SELECT id FROM items WHERE add_key=:k"), {"k": key}).first() \
+                if _retrying() else None
+            if done is not None:                 # (this call's, made before its commit's answer was lost)
+                return int(done.id)
             iid = self._insert(c, config, source, overrides, name, on_failure, retries, schedule_id, front,
-                               asked_by=asked_by or _who())
+                               asked_by=asked_by or _who(), add_key=key)
             self._request(c, asked_by, "add", iid, item_rig(config, self.repo), name or config.get("campaign", ""))
             return iid
 
@@ -455,13 +493,13 @@ class Queue:
                 for r in self._rows("SELECT * FROM requests ORDER BY id DESC LIMIT :n", n=int(limit))]
 
     def _insert(self, c, config, source, overrides, name, on_failure, retries, schedule_id, front,
-                parent_id=None, asked_by=None) -> int:
+                parent_id=None, asked_by=None, add_key=None) -> int:
         t = self.meta.tables["items"]
         res = c.execute(t.insert().values(
             name=name or config.get("campaign", "campaign"), campaign=config.get("campaign", "?"), source=str(source),
             config=json.dumps(config), overrides=json.dumps(overrides or {}), on_failure=on_failure, retries=retries,
             position=_end_position(c, front), status="pending", submitted=self.clock(), schedule_id=schedule_id,
-            parent_id=parent_id, rig=item_rig(config, self.repo), asked_by=asked_by))
+            parent_id=parent_id, rig=item_rig(config, self.repo), asked_by=asked_by, add_key=add_key))
         return int(res.inserted_primary_key[0])
 
     def _item(self, row) -> Item:
@@ -499,7 +537,7 @@ class Queue:
         with self.engine.connect() as c:
             return [self._item(r) for r in c.execute(q, params).all()]
 
-    @retried
+    @retried(once=True)
     def remove(self, item_id: int, asked_by: str | None = None) -> None:
         with self.transaction() as c:
             it = c.execute(_sql("SELECT status, rig, name FROM items WHERE id=:i"), {"i": item_id}).first()
@@ -543,14 +581,14 @@ class Queue:
         with self.transaction() as c:
             return self._start(c, item_id, worker_pid)
 
-    def _start(self, c, item_id: int, worker_pid: int, worker_id: int | None = None) -> int:
+    def _start(self, c, item_id: int, worker_pid: int, worker_id: int | None = None, take_key=None) -> int:
         import socket
 
         now = self.clock()
         c.execute(_sql("UPDATE items SET status='running', attempts=attempts+1 WHERE id=:i"), {"i": item_id})
         res = c.execute(self.meta.tables["attempts"].insert().values(
             item_id=item_id, started=now, status="running", worker_pid=worker_pid, host=socket.gethostname(),
-            worker_id=worker_id, lease_until=now + LEASE_S))
+            worker_id=worker_id, lease_until=now + LEASE_S, take_key=take_key))
         return int(res.inserted_primary_key[0])
 
     @retried
@@ -558,14 +596,25 @@ class Queue:
         """The rigs paused on their own (``lmee queue pause --rig NAME``)."""
         return {r.key.split(":", 1)[1] for r in self._rows("SELECT key FROM control WHERE key LIKE 'paused:%'")}
 
-    @retried
     def take(self, rigs, worker_pid: int, worker_id: int | None = None, skip=()) -> tuple[Item, int] | None:
         """The first pending item of ``rigs`` (None: of any rig), in queue order, marked running
         with a new attempt and its lease, atomically: two workers never take one item
         (PostgreSQL: ``FOR UPDATE SKIP LOCKED``; SQLite: the write lock of ``BEGIN
         IMMEDIATE``); ``skip``: rigs not to take from (paused). None when there is none."""
+        return self._take(_call_key(), rigs, worker_pid, worker_id, skip)
+
+    @retried
+    def _take(self, key, rigs, worker_pid, worker_id, skip):
         import sqlalchemy as sa
 
+        done = None
+        if _retrying():                            # (this call's, made before its commit's answer was lost)
+            with self.engine.connect() as c:
+                done = c.execute(_sql("SELECT a.id AS attempt_id, i.* FROM attempts a JOIN items i ON "
+                                      "i.id=a.item_id WHERE a.take_key=:k"), {"k": key}).first()
+        if done is not None:
+            item = self._item(done)
+            return dataclasses.replace(item, attempts=item.attempts - 1), int(done.attempt_id)
         lock = "" if self.sqlite else " FOR UPDATE SKIP LOCKED"
         where = (" AND rig IN :rigs" if rigs is not None else "") + (" AND rig NOT IN :skip" if skip else "")
         q = sa.text(f"SELECT * FROM items WHERE status='pending'{where} ORDER BY position, id LIMIT 1" + lock)
@@ -578,11 +627,11 @@ class Queue:
             row = c.execute(q, params).first()
             if row is None:
                 return None
-            attempt = self._start(c, row.id, worker_pid, worker_id)
+            attempt = self._start(c, row.id, worker_pid, worker_id, take_key=key)
         return self._item(row), attempt            # as it was taken: its attempts before this one
 
     # -- workers and leases
-    @retried
+    @retried(once=True)
     def register_worker(self, rigs, version: str, status_file: str | None = None, live: str | None = None) -> int:
         """A worker's row (host, pid, rigs, version, where its live view serves); renewed by
         :meth:`renew`."""
@@ -748,7 +797,11 @@ class Queue:
                               "m": message, "r": report, "a": attempt_id,
                               **({} if worker_id is None else {"w": worker_id})}).rowcount
             if not done:
-                return False
+                # (this call's own write, made before its commit's answer was lost: applied)
+                mine = c.execute(_sql("SELECT status, message FROM attempts WHERE id=:a AND " + (
+                    "worker_id IS NULL" if worker_id is None else "worker_id=:w")),
+                    {"a": attempt_id, **({} if worker_id is None else {"w": worker_id})}).first()
+                return mine is not None and mine.status == status and mine.message == message
             if requeue:
                 c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
                           {"p": _end_position(c, requeue == "front"), "i": item_id})
@@ -837,7 +890,7 @@ class Queue:
                                "asked_at=excluded.asked_at"),
                           {"k": key, "v": json.dumps(value), "b": asked_by or _who(), "t": self.clock()})
 
-    @retried
+    @retried(once=True)
     def control(self, action: str, item: int | None = None, rigs=None, asked_by: str | None = None) -> list[str]:
         """A control request (``pause``, ``resume``, ``stop``: of ``rigs``' workers, default
         every rig; ``abort``: of running ``item``, default every running item), as rows that
@@ -879,7 +932,7 @@ class Queue:
                                       "asked_at": _iso(rows[0].asked_at)}
 
     # -- schedules
-    @retried
+    @retried(once=True)
     def add_schedule(self, cron: str, timezone: str, config: dict, source: str, overrides: dict, name: str,
                      catchup: str) -> int:
         with self.transaction() as c:
@@ -929,7 +982,7 @@ class Queue:
             c.execute(_sql(f"UPDATE schedules SET {cols} WHERE id=:schedule_id"), {**fields, "schedule_id": schedule_id})
 
     # -- the lab service's tokens
-    @retried
+    @retried(once=True)
     def add_token(self, name: str, scope: str, rigs=None, expires_days: float | None = None) -> str:
         """A new token named ``name`` (a revoked one's name may be taken again); returns the
         token, which is stored only as its hash."""
@@ -958,7 +1011,7 @@ class Queue:
         return [Token(r.id, r.name, r.scope, tuple(json.loads(r.rigs)) if r.rigs else None, r.created, r.expires,
                       r.last_used, r.revoked) for r in self._rows("SELECT * FROM tokens ORDER BY created, name")]
 
-    @retried
+    @retried(once=True)
     def revoke_token(self, name: str) -> None:
         with self.transaction() as c:
             n = c.execute(_sql("UPDATE tokens SET revoked=:t WHERE name=:n AND revoked IS NULL"),
@@ -989,7 +1042,7 @@ class Queue:
                      now, r.revoked)
 
     # -- notifications
-    @retried
+    @retried(once=True)
     def record_notification(self, item_id: int | None, channel: str, ok: bool, detail: str) -> None:
         with self.transaction() as c:
             c.execute(self.meta.tables["notifications"].insert().values(

@@ -331,10 +331,8 @@ class Worker:
             return None
         item, attempt = taken
         self._hold(attempt)
-        try:
-            status = self.run_item(item, attempt)
-        finally:
-            self._hold(None)
+        status = self.run_item(item, attempt)       # (what escapes it: run() ends the attempt as it exits)
+        self._hold(None)
         if status == "failed-stop":
             log.error("item %d (%s) failed; policy stop: it is back at the front and the worker stops",
                       item.id, item.name)
@@ -415,7 +413,19 @@ class Worker:
         retries and policy); the worker goes on."""
         import traceback
 
+        from lmee.diskspace import disk_full_line, is_disk_full
+
         why = f"the worker failed while it ran the item: {type(exc).__name__}: {exc}"
+        if is_disk_full(exc):
+            with contextlib.suppress(Exception):
+                self._stop_after_loss(item)
+            where = getattr(exc, "filename", None) or self.dir
+            try:
+                return self._disk_full(item, attempt, None, [], f"{disk_full_line(Path(where).parent)} ({why})",
+                                       self._logf or Path(where))
+            except LeaseLost as lost:
+                log.error("item %d: the lease is lost (%s): no outcome is written", item.id, lost)
+                return "lease-lost"
         log.error("item %d (%s): %s", item.id, item.name, why)
         logf = self._logf or self.dir / "logs" / f"item{item.id}-attempt{item.attempts + 1}.log"
         with contextlib.suppress(OSError), open(logf, "a") as out:
@@ -510,6 +520,9 @@ class Worker:
         self._write(self.queue.set_attempt(attempt, self.worker_id, log=str(logf)), "the attempt's log")
         with contextlib.suppress(FileNotFoundError):
             self.status_file.unlink()               # the last run's status is not this one's
+        short = self._space_short(item)
+        if short:
+            return self._disk_full(item, attempt, None, [], short, logf)
         failed_checks = self._check_rig(item, logf, env) if self.rig_check else []
         if failed_checks:
             why = "rig check failed: " + "; ".join(failed_checks)
@@ -556,6 +569,9 @@ class Worker:
             return "completed"
         why = f"the workflow exited {code}" + (f" (failed: {', '.join(failed_jobs)})" if failed_jobs else "")
         self.unlock_if_stale(token, cfg)
+        full = self._disk_full_in_logs(item, logf, started)
+        if full:
+            return self._disk_full(item, attempt, code, failed_jobs, f"{full} ({why})", logf)
         return self._failed(item, attempt, code, failed_jobs, why, logf)
 
     def _workflow(self, item, attempt: int, cfg: Path, report: Path, logf: Path, env: dict, token: str):
@@ -751,6 +767,68 @@ class Worker:
         self._end(item, attempt, "failed", code, failed_jobs, message=why)
         self._notify(item, "failed", code, failed_jobs, why, None, logf)
         return "failed"
+
+    # -- a full disk
+    def _space_short(self, item) -> str | None:
+        """Why the item's runs cannot fit (one line, ``disk full: PATH (N MB free): …``), or
+        None: the free space of its runs' folder against what its runs not yet recorded are
+        expected to take (:func:`lmee.diskspace.run_space`). A campaign that cannot be planned
+        here is left to the workflow to refuse."""
+        from lmee.campaign import campaign_rig_config, plan_runs, validate_campaign
+        from lmee.diskspace import disk_full_line, free_bytes, run_space
+        from lmee.plan import protocol_plan
+
+        if item.config.get("archive") is not None:
+            return None
+        try:
+            full = validate_campaign(item.config, self.repo / "workflow" / "schemas" / "config.schema.yaml",
+                                     where=f"queue item {item.id}")
+            runs_dir = self._campaign_dir(item) / "runs"
+            missing = [r for r in plan_runs(full) if not (runs_dir / f"{r.run_id}.mcap").exists()]
+            if not missing:
+                return None
+            frames = sum(protocol_plan(r.grasp_angle_deg, full["protocol_step_deg"], full["frame_every_steps"],
+                                       r.rotation_deg).looks + 2 for r in missing)
+            cam = campaign_rig_config(full, self.repo).get("camera") or {}
+            need = run_space(frames, cam.get("width_px", 640), cam.get("height_px", 480), runs_dir, len(missing))
+        except Exception as exc:                 # noqa: BLE001 - the workflow says what is wrong
+            log.debug("item %d: its space not estimated: %s", item.id, exc)
+            return None
+        if free_bytes(runs_dir) >= need.bytes:
+            return None
+        return f"{disk_full_line(runs_dir)}: its runs need about {need.describe()}; nothing was recorded"
+
+    def _disk_full_in_logs(self, item, logf: Path, since: float) -> str | None:
+        """The ``disk full: PATH (N MB free)`` line of a failed workflow (its log, its jobs'
+        logs written since it started), or one made here where a log says ENOSPC; else None."""
+        from lmee.diskspace import DISK_FULL_RE, disk_full_line
+
+        logs = [logf, *(p for p in (self._campaign_dir(item) / "logs").rglob("*.log")
+                        if p.stat().st_mtime >= since - 1)]
+        enospc = False
+        for p in logs:
+            try:
+                text = p.read_text(errors="replace")
+            except OSError:
+                continue
+            m = DISK_FULL_RE.search(text)
+            if m:
+                return m.group(0)
+            enospc = enospc or "No space left on device" in text or "[Errno 28]" in text
+        return disk_full_line(self._campaign_dir(item)) if enospc else None
+
+    def _disk_full(self, item, attempt: int, code, failed_jobs, why: str, logf: Path) -> str:
+        """A full disk: the attempt ``failed`` with the line, the item back at the front (its
+        recorded runs kept: it goes on with its missing ones), the rig paused and a notification —
+        not a night of items failing one after another."""
+        rig = item.rig or "-"
+        then = (f"; the rig {rig} is paused: free some space, then `lmee queue resume --rig {rig}` (the campaign "
+                "goes on with its missing runs)")
+        self._end(item, attempt, "failed", code, failed_jobs, message=why + then, requeue="front")
+        self.queue.control("pause", rigs=[rig], asked_by=f"lmee queue worker {self.worker_id} (disk full)")
+        log.error("item %d (%s): %s%s", item.id, item.name, why, then)
+        self._notify(item, "failed", code, failed_jobs, why + then, None, logf)
+        return "disk-full"
 
     def stop_item(self, token: str, cfg: Path | None) -> None:
         """SIGTERM every process of the item (the hand is stopped and disabled by the runner,

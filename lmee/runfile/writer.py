@@ -310,8 +310,14 @@ class RunWriter:
             if reason is not None:
                 self.log_event("run_failed", reason, level=LEVEL_ERROR)
             self._finish()
-        except Exception:  # the writer itself failed: leave the .part file for recover
-            log.exception("could not finish %s", self.part_path)
+        except Exception as exc:  # the writer itself failed: leave the .part file for recover
+            from lmee.diskspace import is_disk_full
+
+            if is_disk_full(exc):            # (said once, in one line, by whoever ran the run)
+                log.error("could not finish %s: %s; it is kept as it is for lmee recover", self.part_path,
+                          os.strerror(28))
+            else:
+                log.exception("could not finish %s", self.part_path)
             self.closed = True
             if self._thread is not None and self._thread.is_alive():
                 self._queue.put(None)
