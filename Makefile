@@ -2,6 +2,7 @@
 #   make reproduce  the paper reproduction on the simulated rig, its report included (results/paper/)
 #   make test       run the test suite (fast tests and the slow ones)
 #   make test-fast  skip tests marked slow
+#   make soak       the lab's chaos soak: faults injected for SOAK_S seconds (default 600), seed SEED
 #   make bench      print the benchmark ratios
 #   make docs       the documentation site -> site/ (the reference pages generated from the code first)
 #   make lock       re-resolve requirements.lock from pyproject.toml (needs the network)
@@ -14,7 +15,7 @@ STAMP  := $(VENV)/.installed
 GRASP_ANGLES := 2.4 3.6 4.8 6.0 7.2
 OUT          := results/paper
 
-.PHONY: setup reproduce test test-fast bench docs lock clean
+.PHONY: setup reproduce test test-fast soak bench docs lock clean
 
 setup: $(STAMP)
 
@@ -54,6 +55,13 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PYTEST) $(PYTEST_PAR) -m "not slow"
+
+# tests/soak.py: a PostgreSQL, lmee serve and three rig PCs of its own; needs root (unshare, mount)
+SOAK_S ?= 600
+SEED   ?= 1
+soak: $(STAMP)
+	env -u PYTHONDONTWRITEBYTECODE PYTHONPYCACHEPREFIX=$(CURDIR)/$(VENV)/pycache OPENBLAS_NUM_THREADS=1 \
+		$(BIN)/python tests/soak.py --seconds $(SOAK_S) --seed $(SEED)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver.py

@@ -104,7 +104,8 @@ def processes_with_env(name: str, value: str) -> list[int]:
 def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
     """Pids of live Snakemake processes of this host working in ``workdir`` — anyone's: a
     queue item's, or a person's ``snakemake`` / ``python -m snakemake`` — by their command
-    line's ``--directory``/``-d`` (relative to the process's own folder), else that folder. A
+    line's ``--directory``/``-d`` (relative to the process's own folder), else that folder; a
+    ``snakemake --unlock`` holds no lock and is not counted. A
     Snakemake whose folder this process may not read (another user's) counts as working there:
     a lock is cleared only where no live workflow can hold it."""
     want = Path(workdir).resolve()
@@ -117,6 +118,8 @@ def snakemakes_in(workdir: str | os.PathLike) -> list[int]:
         except OSError:
             continue
         if not any(a == "snakemake" or Path(a).name == "snakemake" for a in cmd[:3]) or is_zombie(d.name):
+            continue
+        if "--unlock" in cmd:               # (clearing the locks, not holding one: no workflow of its own)
             continue
         given = None
         for i, a in enumerate(cmd):

@@ -77,10 +77,17 @@ class RemoteDrives:
 
     def __init__(self, node_ids, timeout_s: float = 20.0, **settings):
         cmd = [sys.executable, "-m", "hardware.sim.drive_server", json.dumps({"node_ids": list(node_ids), **settings})]
-        env = dict(os.environ)
+        from lmee.lab import ITEM_ENV
+        from lmee.processes import die_with_parent
+
+        # the drives stand for the hand's own: not a process of the queue item, which the worker's
+        # abort path signals (a drive that went away first could not be disabled); they end
+        # when the run stops them, or with the process that started them
+        env = {k: v for k, v in os.environ.items() if k != ITEM_ENV}
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+                                     preexec_fn=die_with_parent)
         self._lock = threading.Lock()
         self._lines: queue.Queue = queue.Queue()
         threading.Thread(target=self._read_lines, name="drive-server-replies", daemon=True).start()

@@ -396,6 +396,7 @@ class Worker:
         except Exception as exc:                # noqa: BLE001 - one item's fault is not the worker's
             outcome = self._crashed(item, attempt, exc)
         self._link_runs(item, attempt, t0)
+        self._keep_job_logs(item, t0)
         if outcome != "lease-lost":
             with contextlib.suppress(QueueUnavailable):
                 self._say_end(item)
@@ -456,6 +457,23 @@ class Worker:
             self.queue.link_runs(attempt, self.worker_id, runs)
         except Exception as exc:                 # noqa: BLE001 - a link is bookkeeping, not the outcome
             log.warning("item %d: could not link its run files to attempt %d: %s", item.id, attempt, exc)
+
+    def _keep_job_logs(self, item, since: float) -> None:
+        """A copy of the logs the attempt's jobs wrote (the campaign's ``logs/``, written since it
+        started) beside the item's log, as ``item{N}-attempt{K}.jobs/``: the next attempt's jobs
+        write theirs anew, and this attempt's story (how its run ended) stays."""
+        import shutil
+
+        if self._logf is None:
+            return
+        logs = self._campaign_dir(item) / "logs"
+        dest = self._logf.with_name(self._logf.stem + ".jobs")
+        with contextlib.suppress(OSError):
+            for f in sorted(logs.rglob("*.log")) if logs.is_dir() else ():
+                if f.stat().st_mtime >= since - 1.0:
+                    target = dest / f.relative_to(logs)
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(f, target)
 
     def _campaign_dir(self, item) -> Path:
         results = Path(item.config.get("results", "results"))
@@ -895,12 +913,17 @@ class Worker:
 
         out = []
         here = socket.gethostname()
+        alive = {w["id"] for w in self.queue.workers() if w["alive"]}
         for a in self.queue.running_attempts():
             mine = self.rigs is None or a["rig"] in self.rigs
-            if not mine or a["host"] not in (None, here) or a["worker_pid"] == os.getpid():
+            if not mine or a["host"] not in (None, here) or a["worker_id"] == self.worker_id:
                 continue                       # (another PC's: its lease decides)
-            if a["worker_id"] is not None and pid_alive(a["worker_pid"]):
-                continue                       # a live worker of this PC for another rig set
+            # with --rig, this worker holds the rig's worker lock: any other worker of this PC for
+            # the rig is dead (its pid may be anyone's now: a PC restarted gives pids anew); without,
+            # a worker of this PC for another rig set may be alive: by its pid and its renewals
+            if self.rigs is None and a["worker_id"] is not None and pid_alive(a["worker_pid"]) \
+                    and a["worker_id"] in alive:
+                continue
             self._stop_left_over(a)
             done = self.queue.interrupt(a, f"the worker (pid {a['worker_pid']}) died while it ran")
             if done:
