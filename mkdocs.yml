@@ -42,6 +42,7 @@ nav:
       - The model and its two solvers: explanation/model.md
       - Identification and its flags: explanation/identification.md
       - The paper's claims: explanation/claims.md
+      - The lab under faults: explanation/reliability.md
   - Reference:
       - The command line: reference/cli.md
       - The campaign config: reference/config.md

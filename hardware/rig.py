@@ -459,5 +459,14 @@ def _sigterm_aborts(runner):
     old = signal.signal(signal.SIGTERM, handler)
     try:
         yield
+    except BaseException as exc:
+        # the abort raised inside a library that wraps what it meets (python-can's serial write
+        # turns it into "Could not write to serial device"): the run ended by the abort, said so
+        aborted = exc
+        while aborted is not None and not isinstance(aborted, RunAborted):
+            aborted = aborted.__cause__ or aborted.__context__
+        if aborted is not None and aborted is not exc:
+            raise aborted from None
+        raise
     finally:
         signal.signal(signal.SIGTERM, old)

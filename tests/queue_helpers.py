@@ -100,3 +100,19 @@ def elsewhere(*cmd: str) -> list[str]:
     """``cmd`` as a command line run on "another PC" (:data:`OTHER_PC`; :func:`elsewhere_works`)."""
     return ["unshare", "--uts", "--pid", "--fork", "--kill-child", "--mount-proc", "sh", "-c", f'hostname {OTHER_PC} && exec "$@"',
             "sh", *cmd]
+
+
+def fill(folder: Path) -> Path:
+    """Another process's file filling ``folder``'s filesystem to its last byte (``FOLDER/filler``)."""
+    import contextlib
+
+    f = folder / "filler"
+    fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        for size in (1 << 16, 512, 1):
+            with contextlib.suppress(OSError):
+                while os.write(fd, b"\0" * size):
+                    pass
+    finally:
+        os.close(fd)
+    return f

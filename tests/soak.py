@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import random
 import re
@@ -54,6 +53,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
+
+from queue_helpers import fill  # noqa: E402
 
 FAULTS = ("kill-worker", "kill-pc", "kill-serve", "pg-restart-fast", "pg-restart-immediate", "stall-worker",
           "abort-api", "pause-resume", "disk-full")
@@ -181,8 +182,6 @@ class Lab:
 
     def worker_pid(self, rig: str) -> int | None:
         """The host pid of the rig PC's worker (the python child of its shell)."""
-        from lmee.processes import processes_with_env  # noqa: F401 - (Linux /proc)
-
         pc = self.pcs.get(rig)
         if pc is None or pc.poll() is not None:
             return None
@@ -415,7 +414,7 @@ class Lab:
                 return False
             detail = f"item {found[1]['item_id']}, attempt {found[1]['n']}"
             time.sleep(0.3)
-            filler = self.fill(self.full_fs)
+            filler = fill(self.full_fs)
             deadline = time.monotonic() + 60
             with self.queue() as q:
                 while time.monotonic() < deadline and rig not in q.paused_rigs():
@@ -432,19 +431,6 @@ class Lab:
         self.faults.append((kind, rig, t0, time.time(), detail))
         say(f"{kind}" + (f" on {rig}" if rig else "") + (f": {detail}" if detail else ""))
         return True
-
-    @staticmethod
-    def fill(folder: Path) -> Path:
-        f = folder / "filler"
-        fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
-        try:
-            for size in (1 << 16, 512, 1):
-                with contextlib.suppress(OSError):
-                    while os.write(fd, b"\0" * size):
-                        pass
-        finally:
-            os.close(fd)
-        return f
 
     # -- the end
     def drain(self, timeout: float) -> bool:
@@ -495,6 +481,7 @@ def _t(iso: str | None) -> float | None:
 
 
 def check(lab: Lab) -> list[tuple[str, bool, str]]:
+    """The soak's promises, each (what, held, detail)."""
     from queue_helpers import last_controlwords
 
     from lmee.lab.queue import ENDED

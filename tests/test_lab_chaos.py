@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 
-import json
 import os
 import signal
 import subprocess
@@ -20,7 +19,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from queue_helpers import elsewhere, elsewhere_works, last_controlwords, sim_rig_file, wait_for
+from queue_helpers import elsewhere, elsewhere_works, fill, last_controlwords, sim_rig_file, wait_for
 
 from lmee.lab.queue import Queue
 
@@ -50,7 +49,6 @@ def _worker(d: Path, url: str, rig: str, *extra, other_pc: bool = False) -> subp
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("heavy-rigs")        # one at a time (tests/conftest.py)
 def test_a_worker_stopped_past_its_lease_stops_its_run_writes_no_outcome_and_its_item_runs_again_once(
         tmp_path, lab_db):
     d = tmp_path
@@ -154,22 +152,7 @@ def small_filesystem(where: Path, size: str):
         subprocess.run(["umount", "-l", str(where)], capture_output=True, timeout=30)
 
 
-def fill(folder: Path) -> Path:
-    """Another process's file filling ``folder``'s filesystem to its last byte."""
-    f = folder / "filler"
-    fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
-    try:
-        for size in (1 << 16, 512, 1):
-            with contextlib.suppress(OSError):
-                while os.write(fd, b"\0" * size):
-                    pass
-    finally:
-        os.close(fd)
-    return f
-
-
 @pytest.mark.slow
-@pytest.mark.xdist_group("heavy-rigs")
 def test_a_full_disk_fails_its_attempt_in_one_line_keeps_the_recording_and_pauses_the_rig(tmp_path):
     """The rig's runs on a 32 MB filesystem; another process fills it while the first run
     records: the hand stopped and disabled, the part file recoverable, the attempt failed with

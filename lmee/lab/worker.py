@@ -8,6 +8,12 @@ first), aborted (``lmee queue abort``, SIGTERM, Ctrl-C) or interrupted (found ru
 dead worker when a worker starts, or its lease expired). Every process of an item carries
 ``LMEE_QUEUE_ITEM`` in its environment, so the worker finds them all to stop them, and clears
 Snakemake's lock only when none is alive. The worker holds the rig lock; its acquisition jobs inherit it.
+
+Under faults (docs/explanation/reliability.md): every write about an attempt is fenced (the
+queue applies it only while the attempt is running and held by this worker); a worker that lost
+its lease stops its item by the abort path and writes no outcome (:class:`LeaseLost`); the
+database away is waited out within the lease; an unexpected error fails the attempt, not the
+worker; a full disk fails the attempt in one line and pauses the rig.
 """
 
 from __future__ import annotations
@@ -420,10 +426,10 @@ class Worker:
         if is_disk_full(exc):
             with contextlib.suppress(Exception):
                 self._stop_after_loss(item)
-            where = getattr(exc, "filename", None) or self.dir
+            where = Path(exc.filename).parent if getattr(exc, "filename", None) else self.dir
             try:
-                return self._disk_full(item, attempt, None, [], f"{disk_full_line(Path(where).parent)} ({why})",
-                                       self._logf or Path(where))
+                return self._disk_full(item, attempt, None, [], f"{disk_full_line(where)} ({why})",
+                                       self._logf or self.dir / "logs" / f"item{item.id}.log")
             except LeaseLost as lost:
                 log.error("item %d: the lease is lost (%s): no outcome is written", item.id, lost)
                 return "lease-lost"
