@@ -12,7 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from lmee.errors import InputError
+from lmee.errors import InputError, QueueUnavailable
 from lmee.progress import progress_printer
 from lmee.tables import write_table
 
@@ -625,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:   # a setting a dataclass refused (e.g. --set sim.speed=-1)
         print(f"lmee {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except QueueUnavailable as exc:     # the lab's database away (restarting): one line, try again later
+        print(f"lmee {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"lmee {args.command}: interrupted", file=sys.stderr)
         return 130

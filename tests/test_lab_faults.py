@@ -174,6 +174,17 @@ def test_a_queue_away_for_longer_than_its_budget_says_so_in_one_line(tmp_path, p
         msg = str(err.value)
         assert msg.startswith("the lab's database is not answering: postgresql://postgres@127.0.0.1:")
         assert "\n" not in msg
+        # the CLI: the same line, exit 1, no traceback
+        import subprocess
+        import sys
+
+        p = subprocess.run([sys.executable, "-m", "lmee.cli", "queue", "list", "--queue", pg.url],
+                           capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+                           env={**os.environ, "LMEE_QUEUE_RETRY_S": "0.5"})
+        assert p.returncode in (1, 2), (p.returncode, p.stderr)
+        last = p.stderr.strip().splitlines()[-1]
+        assert "the lab's database is not answering" in last or "cannot open the queue" in last, p.stderr
+        assert "Traceback" not in p.stderr, p.stderr
     finally:
         pg.pg_ctl("start")
         q.close()

@@ -25,13 +25,14 @@ import getpass
 import json
 import os
 import re
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 from lmee.dbschema import create_tables, sqlite_wal
-from lmee.errors import InputError
+from lmee.errors import InputError, QueueUnavailable
 
 __all__ = ["Queue", "Item", "queue_path", "queue_url", "STATUSES", "ENDED", "item_rig", "QueueUnavailable"]
 
@@ -59,20 +60,9 @@ DEFAULT_QUEUE = "results/queue.sqlite"
 RETRY_S = float(os.environ.get("LMEE_QUEUE_RETRY_S") or LEASE_S / 3)
 
 
-class QueueUnavailable(RuntimeError):
-    """The queue's database did not answer within the retry budget (:data:`RETRY_S`): a
-    PostgreSQL server restarting or away, an SQLite file locked for longer than that. Not a
-    state of the queue: the call may be made again; one line for people."""
-
-    def __init__(self, url: str, why: str, applied_unknown: bool = False):
-        self.url, self.why, self.applied_unknown = url, why, applied_unknown
-        super().__init__(f"the lab's database is not answering: {url}: {why}"
-                         + ("; the change may or may not have been made" if applied_unknown else ""))
-
-
 class _CommitLost(Exception):
-    """The database went away while it committed: whether the change was made is unknown, so
-    the call is not made again (it could be made twice)."""
+    """The database went away while it committed: whether the change was made is unknown
+    (:func:`retried` makes the call again only where twice is once)."""
 
     def __init__(self, exc):
         self.exc = exc
@@ -94,9 +84,8 @@ def transient(exc: BaseException) -> bool:
     return False
 
 
-import threading as _threading          # noqa: E402
-
-_depth = _threading.local()
+#: the thread's place in retried(): ``n`` (inside a retried call), ``retry`` (a call made again)
+_depth = threading.local()
 
 
 def retried(method=None, *, once: bool = False):
