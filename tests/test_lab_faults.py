@@ -288,11 +288,14 @@ def test_a_stuck_rig_check_is_killed_and_fails_its_item(tmp_path, monkeypatch):
     monkeypatch.setattr(W, "RIG_CHECK_TIMEOUT_S", 0.05)
     q, w = _worker_on(tmp_path, monkeypatch)
     iid = q.add(_campaign("stuck"), "/lab/stuck.yaml")
-    q.close()
-    q, w = _worker_on(tmp_path, monkeypatch)
     assert w.run(until_empty=True) == 1                       # (policy stop: the worker stops, as before)
     h = q.history(iid)
     assert h[0]["status"] == "failed" and "lmee rig check did not end within 0.05 s (killed)" in h[0]["message"], h
+    # a stuck `snakemake --unlock` too: killed, the lock left, said
+    monkeypatch.setattr(W, "UNLOCK_TIMEOUT_S", 0.05)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("campaign: stuck\n")
+    assert w._unlock("token", cfg) is False
     q.close()
 
 
