@@ -60,7 +60,7 @@ FAULTS = ("kill-worker", "kill-pc", "kill-serve", "pg-restart-fast", "pg-restart
           "abort-api", "pause-resume", "disk-full")
 RIGS = ("soak-a", "soak-b", "soak-lab")        # two sim rigs on their own buses, one sim-lab
 FULL_RIG = "soak-b"                            # the rig whose runs are on a small filesystem
-LEASE_S = 4.0
+LEASE_S = float(os.environ.get("LMEE_SOAK_LEASE_S") or 6.0)   # the workers' lease (a lab's: 30 s)
 SKIPPED = 77                                   # (the exit status of a test that cannot run here)
 
 
@@ -97,6 +97,7 @@ class Lab:
     lock: threading.Lock = field(default_factory=threading.Lock)
     n: dict = field(default_factory=dict)             # rig -> its items so far
     seconds: float = 120.0
+    gap: tuple = (1.0, 3.0)
 
     # -- set-up
     @property
@@ -666,7 +667,8 @@ def table(lab: Lab, rows, seconds: float) -> str:
     kinds = {}
     for f in lab.faults:
         kinds[f[0]] = kinds.get(f[0], 0) + 1
-    lines = [f"soak: {seconds:.0f} s, seed {lab.seed}, lease {LEASE_S:g} s, rigs {', '.join(RIGS)}",
+    lines = [f"soak: {seconds:.0f} s, seed {lab.seed}, lease {LEASE_S:g} s, rigs {', '.join(RIGS)}, faults every "
+             f"{lab.gap[0]:g}-{lab.gap[1]:g} s",
              f"items: {len(items)} ({', '.join(f'{k} {v}' for k, v in sorted(by.items()))}); attempts "
              f"{len([h for h in history if h['rig'] in RIGS])}",
              "faults: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())), "",
@@ -683,7 +685,10 @@ def main(argv=None) -> int:
     ap.add_argument("--folder", help="where the lab lives (default: a new temporary folder, removed when it passes)")
     ap.add_argument("--add-every", type=float, default=1.5, help="each of the three adders adds an item about this "
                     "often (s)")
+    ap.add_argument("--gap", metavar="LO:HI", help="seconds between two faults, drawn between LO and HI (default "
+                    "1:3 up to 300 s, else 8:20: the short form injects every fault once in ~90 s)")
     args = ap.parse_args(argv)
+    gap = tuple(float(x) for x in (args.gap or ("1:3" if args.seconds <= 300 else "8:20")).split(":"))
     from runs import postgres_bin
 
     if os.geteuid() != 0 or shutil.which("unshare") is None:
@@ -694,7 +699,7 @@ def main(argv=None) -> int:
         return SKIPPED
     folder = Path(args.folder) if args.folder else Path(tempfile.mkdtemp(prefix="lmee-soak-"))
     folder.mkdir(parents=True, exist_ok=True)
-    lab = Lab(folder, args.seed, seconds=args.seconds)
+    lab = Lab(folder, args.seed, seconds=args.seconds, gap=gap)
     rnd = random.Random(args.seed)
     t_start = time.monotonic()
     rows = []
@@ -710,7 +715,7 @@ def main(argv=None) -> int:
         pending = list(schedule)
         while pending or time.monotonic() < end - 25:
             kind = pending[0] if pending else FAULTS[rnd.randrange(len(FAULTS))]
-            time.sleep(rnd.uniform(1.0, 3.0))
+            time.sleep(rnd.uniform(*gap))
             if lab.inject(kind, rnd):
                 if pending:
                     pending.pop(0)
