@@ -60,6 +60,7 @@ FAULTS = ("kill-worker", "kill-pc", "kill-serve", "pg-restart-fast", "pg-restart
           "abort-api", "pause-resume", "disk-full")
 RIGS = ("soak-a", "soak-b", "soak-lab")        # two sim rigs on their own buses, one sim-lab
 FULL_RIG = "soak-b"                            # the rig whose runs are on a small filesystem
+PER_CAMPAIGN = 20                              # items of a rig's campaign (each records one run more)
 LEASE_S = float(os.environ.get("LMEE_SOAK_LEASE_S") or 6.0)   # the workers' lease (a lab's: 30 s)
 SKIPPED = 77                                   # (the exit status of a test that cannot run here)
 
@@ -131,7 +132,8 @@ class Lab:
         self.rig_files = {"soak-a": sim_rig_file(self.folder, "soak-a", f"soak-a-{os.getpid()}"),
                           "soak-b": sim_rig_file(self.folder, "soak-b", f"soak-b-{os.getpid()}"),
                           "soak-lab": self._sim_lab_file()}
-        self.full_fs = self.folder / f"results-{FULL_RIG}" / FULL_RIG / "runs"
+        # the small filesystem: each campaign of the rig has its runs there (its runs folder a link)
+        self.full_fs = self.folder / f"fs-{FULL_RIG}"
         self.full_fs.mkdir(parents=True)
         # room for its runs (~2 MB each, one every ~6 s at most) and more: it fills when the soak fills it
         size = int(32 + 2 * self.seconds / 6)
@@ -214,10 +216,17 @@ class Lab:
 
     # -- doors
     def _campaign(self, rig: str, k: int) -> dict:
-        """Item ``k`` of a rig: its campaign (one per rig) with ``k`` repetitions of one small run
-        — the workflow records only the runs it lacks, so each item adds one."""
-        cfg = {"campaign": rig, "results": str(self.folder / f"results-{rig}"), "analysis": False,
-               "grasp_angles_deg": [2.4], "repetitions": k, "protocol_step_deg": 2.0, "frame_every_steps": 16,
+        """Item ``k`` of a rig: the rig's campaign of its 20 items (``RIG-NNN``), with one small run
+        more than the item before — the workflow records only the runs it lacks, so each item
+        adds one. The full-disk rig's campaigns have their runs on the small filesystem."""
+        campaign = f"{rig}-{(k - 1) // PER_CAMPAIGN:03d}"
+        runs = self.folder / f"results-{rig}" / campaign / "runs"
+        if rig == FULL_RIG and not runs.exists():
+            (self.full_fs / campaign).mkdir(exist_ok=True)
+            runs.parent.mkdir(parents=True, exist_ok=True)
+            runs.symlink_to(self.full_fs / campaign)
+        cfg = {"campaign": campaign, "results": str(self.folder / f"results-{rig}"), "analysis": False,
+               "grasp_angles_deg": [2.4], "repetitions": (k - 1) % PER_CAMPAIGN + 1, "protocol_step_deg": 2.0, "frame_every_steps": 16,
                "rig": "lab", "rig_config": str(self.rig_files[rig]), "rig_set": {"sim.speed": 30, "sim.seed": k}}
         return cfg
 
@@ -285,12 +294,14 @@ class Lab:
             time.sleep(0.5)
         raise RuntimeError(f"{method} {path}: the service never answered")
 
-    def _healthz(self, timeout: float) -> float | None:
+    def _healthz(self, timeout: float, client=None) -> float | None:
+        """How long ``GET /healthz`` took (None: no 200 within ``timeout``); ``client``: an
+        httpx client to ask with (its making, ~30 ms of CPU, is the soak's, not the service's)."""
         import httpx
 
         t0 = time.monotonic()
         try:
-            r = httpx.get(f"http://127.0.0.1:{self.port}/healthz", timeout=timeout)
+            r = (client or httpx).get(f"http://127.0.0.1:{self.port}/healthz", timeout=timeout)
             return time.monotonic() - t0 if r.status_code == 200 else None
         except httpx.HTTPError:
             return None
@@ -326,8 +337,12 @@ class Lab:
 
     def poll_health(self) -> threading.Thread:
         def poll():
-            while not self.stop.wait(0.2):
-                self.health.append((time.time(), self._healthz(5.0)))
+            import httpx
+
+            # one client, a new connection each look (none left over from a killed service)
+            with httpx.Client(limits=httpx.Limits(max_keepalive_connections=0)) as c:
+                while not self.stop.wait(0.2):
+                    self.health.append((time.time(), self._healthz(5.0, c)))
 
         t = threading.Thread(target=poll, daemon=True, name="healthz")
         t.start()
@@ -346,13 +361,16 @@ class Lab:
             while time.monotonic() < deadline:
                 for a in q.running_attempts():
                     rig = a["rig"]
-                    runs = self.folder / f"results-{rig}" / rig / "runs"
                     now = time.time()
-                    if rig in rigs and any(now - p.stat().st_mtime < 1.0 for p in runs.glob("*.part.mcap")
+                    if rig in rigs and any(now - p.stat().st_mtime < 1.0 for p in self.run_files(rig, "*.part.mcap")
                                            if p.exists()):
                         return rig, a
                 time.sleep(0.1)
         return None
+
+    def run_files(self, rig: str, pattern: str = "*.mcap") -> list[Path]:
+        """The rig's run files (every campaign of it)."""
+        return sorted((self.folder / f"results-{rig}").glob(f"*/runs/{pattern}"))
 
     # -- faults
     def inject(self, kind: str, rnd: random.Random) -> bool:
@@ -531,7 +549,7 @@ def check(lab: Lab) -> list[tuple[str, bool, str]]:
     for iid, it in soak_items.items():
         if it.status != "completed":
             continue
-        folder = lab.folder / f"results-{it.rig}" / it.rig / "runs"
+        folder = lab.folder / f"results-{it.rig}" / it.config["campaign"] / "runs"
         for k in range(1, int(it.config["repetitions"]) + 1):
             f = folder / f"g2.4deg_r{k}.mcap"
             n_runs += 1
@@ -559,7 +577,7 @@ def check(lab: Lab) -> list[tuple[str, bool, str]]:
     pc_kills = [(f[1], f[2], f[3]) for f in lab.faults if f[0] == "kill-pc"]
     kept = 0
     for rig in RIGS:
-        for p in sorted((lab.folder / f"results-{rig}" / rig / "runs").glob("*.mcap")):
+        for p in lab.run_files(rig):
             state = run_file_state(p)
             if state == "completed":
                 continue

@@ -371,36 +371,6 @@ def _same_outputs(a: Path, b: Path) -> None:
 
 
 @pytest.mark.slow
-def test_reanalysis_of_archives_through_a_cluster_executor(archive, local_reanalysis, tmp_path):
-    """Through the cluster-generic executor (each job its own submitted process): a corrupt
-    archive file fails its own extract job in one line while the good one completes; nothing
-    recorded is touched. (The whole reanalysis through a cluster executor, equal to the local
-    one, is the SLURM test's; what its outputs say, the next test's.)"""
-    broken = archive / "broken.mcap"
-    broken.write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
-    try:
-        before = {f.name: _sha(f) for f in archive.iterdir()}
-        cfg = write_config(tmp_path / "re.yaml", campaign="re", results=str(tmp_path / "results"),
-                           archive={"runs": [str(archive / "*.mcap")]}, **REANALYSIS)
-        res = tmp_path / "results" / "re"
-        args = ("--executor", "cluster-generic", "--cluster-generic-submit-cmd", f"bash {REPO}/workflow/scripts/local_submit.sh",
-                "--jobs", "4", "--latency-wait", "1", "--seconds-between-status-checks", "1", "--configfile", str(cfg))
-        # the two extract jobs (each archive file gets its own), not the analysis after them
-        p = smk(*args, "--keep-going", str(res / "poses" / f"{ARCHIVED}.csv"), str(res / "poses" / "broken.csv"),
-                check=False, timeout=900)
-        assert p.returncode != 0                                     # the broken file's job failed ...
-        assert (res / "poses" / f"{ARCHIVED}.csv").exists() and not (res / "poses" / "broken.csv").exists()
-        log = (res / "logs" / "extract" / "broken.log").read_text()
-        assert "broken.mcap" in log and "unreadable MCAP header" in log and "Traceback" not in log
-        assert "rule acquire" not in p.stdout + p.stderr
-        assert {f.name: _sha(f) for f in archive.iterdir()} == before   # nothing recorded was touched
-    finally:
-        broken.unlink()
-    # ... and the good one's poses are the local reanalysis's
-    assert (res / "poses" / f"{ARCHIVED}.csv").read_bytes() == (local_reanalysis / "poses" / f"{ARCHIVED}.csv").read_bytes()
-
-
-@pytest.mark.slow
 def test_an_archive_reanalysis_says_what_it_is(local_reanalysis):
     """The reanalysis of archived runs has its own verdict and says plainly that they come from
     a simulated rig (the run files' rig kind); from one grasp angle "whatever the grasp force"
@@ -437,8 +407,10 @@ def _slurm_missing() -> str | None:
 @pytest.mark.slurm
 def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_reanalysis, tmp_path):
     """The archive reanalysis through workflow/profiles/slurm on a real SLURM: every analysis
-    job is a SLURM job that sacct shows COMPLETED, and the outputs equal the local run's.
-    On CI (LMEE_REQUIRE_SLURM=1) a missing cluster fails instead of skipping."""
+    job is a SLURM job that sacct shows COMPLETED, and the outputs equal the local run's; a
+    corrupt archive file fails its own job in one line, the good one's completes. On CI
+    (LMEE_REQUIRE_SLURM=1) a missing cluster fails instead of skipping. (One cluster executor
+    test: the cluster-generic plugin's test of the corrupt file became this one's second part.)"""
     import re
     import time
 
@@ -478,6 +450,29 @@ def test_reanalysis_through_a_real_slurm_equals_the_local_one(archive, local_rea
     assert [Path(e["path"]).name for e in manifest["runs"]] == [f"{ARCHIVED}.mcap"] and manifest["runs"][0]["sha256"]
     _same_outputs(tmp_path / "slurm" / "re", local_reanalysis)
     print(f"reanalysis of 1 run through SLURM: {secs:.1f} s ({len(submitted)} SLURM jobs)")
+    # a corrupt archive file beside the good one, through the same cluster executor (each job its
+    # own SLURM job): it fails its own extract job in one line while the good one completes, and
+    # nothing recorded is touched (the two extract jobs, not the analysis after them)
+    both = tmp_path / "with-broken"
+    both.mkdir()
+    shutil.copy(archive / f"{ARCHIVED}.mcap", both / f"{ARCHIVED}.mcap")
+    (both / "broken.mcap").write_bytes(b"\x89MCAP0\r\n" + os.urandom(3000))
+    before = {f.name: _sha(f) for f in both.iterdir()}
+    cfg = write_config(tmp_path / "broken.yaml", campaign="re", results=str(tmp_path / "slurm-broken"),
+                       archive={"runs": [str(both / "*.mcap")]}, **REANALYSIS)
+    res = tmp_path / "slurm-broken" / "re"
+    p = smk("--profile", "workflow/profiles/slurm", "--slurm-init-seconds-before-status-checks", "1",
+            "--latency-wait", "5", "--configfile", str(cfg), "--keep-going", str(res / "poses" / f"{ARCHIVED}.csv"),
+            str(res / "poses" / "broken.csv"), check=False, timeout=600)
+    assert p.returncode != 0                                         # the broken file's job failed ...
+    assert (res / "poses" / f"{ARCHIVED}.csv").exists() and not (res / "poses" / "broken.csv").exists()
+    log = (res / "logs" / "extract" / "broken.log").read_text()
+    assert "broken.mcap" in log and "unreadable MCAP header" in log and "Traceback" not in log
+    assert "rule acquire" not in p.stdout + p.stderr
+    assert {f.name: _sha(f) for f in both.iterdir()} == before        # nothing recorded was touched
+    # ... and the good one's poses are the local reanalysis's
+    assert (res / "poses" / f"{ARCHIVED}.csv").read_bytes() == \
+        (local_reanalysis / "poses" / f"{ARCHIVED}.csv").read_bytes()
 
 
 @pytest.mark.slow

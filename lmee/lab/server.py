@@ -260,7 +260,7 @@ def create_app(settings: ServeSettings):
 
     # -- open routes
     @app.get("/healthz", include_in_schema=False)
-    def healthz():
+    async def healthz():                    # (on the event loop: no thread of the pool, whatever they wait on)
         return {"ok": True}
 
     @app.get("/static/{name}", include_in_schema=False)
