@@ -32,8 +32,15 @@ MARGIN_BYTES = 4_000_000
 DISK_FULL_RE = re.compile(r"disk full: (?P<path>.+?) \((?P<mb>\d+) MB free\)")
 
 
-class DiskFull(RuntimeError):
-    """A run (or a table, a report) met a full disk; its message is :func:`disk_full_line`'s."""
+class DiskFull(OSError):
+    """A run (or a table, a report) met a full disk: an ``OSError`` with ``ENOSPC`` whose message
+    is :func:`disk_full_line`'s, one line."""
+
+    def __init__(self, line: str):
+        super().__init__(errno.ENOSPC, line)
+
+    def __str__(self) -> str:
+        return self.strerror
 
 
 def is_disk_full(exc: BaseException | None) -> bool:

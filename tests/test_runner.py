@@ -101,7 +101,10 @@ def test_recorder_failure_is_a_fault_hand_stopped_run_kept_as_failed(tmp_path, m
     at_end = AtEnd()
     runner = Runner(subscribers=[at_end])
     at_end.runner = runner
-    with pytest.raises(OSError, match="No space"):
+    from lmee.diskspace import DiskFull
+
+    # (a full disk: said in one line, an OSError still)
+    with pytest.raises(DiskFull, match=r"^disk full: .+ \(\d+ MB free\)$"):
         run_protocol(_cfg(), tmp_path / "r.mcap", 4.8, step_deg=STEP, runner=runner)
     assert states == {1: "SWITCH ON DISABLED", 2: "SWITCH ON DISABLED", "enabled": False}
     assert not (tmp_path / "r.mcap").exists()
