@@ -132,15 +132,25 @@ class Lab:
         self.rig_files = {"soak-a": sim_rig_file(self.folder, "soak-a", f"soak-a-{os.getpid()}"),
                           "soak-b": sim_rig_file(self.folder, "soak-b", f"soak-b-{os.getpid()}"),
                           "soak-lab": self._sim_lab_file()}
-        # the small filesystem: each campaign of the rig has its runs there (its runs folder a link)
+        # the small filesystem: each campaign of the rig has its runs there, its runs folder a bind
+        # mount of a folder of it, made before the PCs start (their mount namespaces copy it) — not
+        # a symlink: Snakemake's clean-up of a failed job's empty output folder fails on one
         self.full_fs = self.folder / f"fs-{FULL_RIG}"
         self.full_fs.mkdir(parents=True)
+        self.binds = []
         # room for its runs (~2 MB each, one every ~6 s at most) and more: it fills when the soak fills it
         size = int(32 + 2 * self.seconds / 6)
         p = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}m", "tmpfs", str(self.full_fs)],
                            capture_output=True, text=True, timeout=30)
         if p.returncode != 0:
             raise SystemExit(f"soak: cannot mount a tmpfs ({p.stderr.strip()})")
+        for j in range(int(self.seconds / 60) + 6):          # (~one campaign of 20 items every 4 min)
+            campaign = f"{FULL_RIG}-{j:03d}"
+            (self.full_fs / campaign).mkdir()
+            runs = self.folder / f"results-{FULL_RIG}" / campaign / "runs"
+            runs.mkdir(parents=True)
+            subprocess.run(["mount", "--bind", str(self.full_fs / campaign), str(runs)], check=True, timeout=30)
+            self.binds.append(runs)
         self.start_serve()
         for rig in RIGS:
             self.start_pc(rig)
@@ -220,11 +230,6 @@ class Lab:
         more than the item before — the workflow records only the runs it lacks, so each item
         adds one. The full-disk rig's campaigns have their runs on the small filesystem."""
         campaign = f"{rig}-{(k - 1) // PER_CAMPAIGN:03d}"
-        runs = self.folder / f"results-{rig}" / campaign / "runs"
-        if rig == FULL_RIG and not runs.exists():
-            (self.full_fs / campaign).mkdir(exist_ok=True)
-            runs.parent.mkdir(parents=True, exist_ok=True)
-            runs.symlink_to(self.full_fs / campaign)
         cfg = {"campaign": campaign, "results": str(self.folder / f"results-{rig}"), "analysis": False,
                "grasp_angles_deg": [2.4], "repetitions": (k - 1) % PER_CAMPAIGN + 1, "protocol_step_deg": 2.0, "frame_every_steps": 16,
                "rig": "lab", "rig_config": str(self.rig_files[rig]), "rig_set": {"sim.speed": 30, "sim.seed": k}}
@@ -487,7 +492,8 @@ class Lab:
                 self.serve.kill()
 
     def close(self) -> None:
-        subprocess.run(["umount", "-l", str(self.full_fs)], capture_output=True, timeout=30)
+        for runs in [*getattr(self, "binds", []), self.full_fs]:
+            subprocess.run(["umount", "-l", str(runs)], capture_output=True, timeout=30)
         if self.pg is not None:
             self.pg.stop()
 
@@ -564,7 +570,7 @@ def check(lab: Lab) -> list[tuple[str, bool, str]]:
                 f"{n_runs} run files of {sum(it.status == 'completed' for it in soak_items.values())} completed "
                 f"items; {bad[:3]}"))
     # 4. other attempts' recordings kept (linked or not: a dead worker links none); 5. the hands disabled
-    vanished, unreadable, enabled, disabled, power = [], [], [], 0, 0
+    vanished, unreadable, enabled, disabled, power, never = [], [], [], 0, 0, 0
     for link in runs:                             # every file an attempt linked is there (a part: or set aside)
         p = Path(link["path"])
         if not p.exists():
@@ -590,7 +596,9 @@ def check(lab: Lab) -> list[tuple[str, bool, str]]:
                     unreadable.append(f"{p}: {exc}")
             if state == "failed":
                 cw = last_controlwords(p)
-                if cw and all(v == 0 for v in cw.values()):
+                if not cw:
+                    never += 1                    # (stopped in its bring-up: no drive was ever enabled)
+                elif all(v == 0 for v in cw.values()):
                     disabled += 1
                 else:
                     enabled.append(f"{p.name}: last controlwords {cw}")
@@ -609,8 +617,8 @@ def check(lab: Lab) -> list[tuple[str, bool, str]]:
     out.append(("other attempts' recordings kept (.failed or recoverable part)", not vanished and not unreadable,
                 f"{kept} kept; vanished {vanished[:3]}, unreadable {unreadable[:3]}"))
     out.append(("stopped, killed and fenced runs' last controlwords disable the drives", not enabled,
-                f"hands disabled {disabled}/{disabled + len(enabled)}; {power} ended with their PC's power (nothing "
-                f"could send); {enabled[:3]}"))
+                f"hands disabled {disabled}/{disabled + len(enabled)}; {never} stopped before a drive was enabled; "
+                f"{power} ended with their PC's power (nothing could send); {enabled[:3]}"))
     # 6. every change asked for is in requests, with who asked
     missing = []
     for a in lab.asked:
