@@ -230,16 +230,19 @@ def test_a_full_disk_fails_its_attempt_in_one_line_keeps_the_recording_and_pause
         worker = _worker(d, url, "sim-d")
         look = Queue(url, repo=REPO)
         try:
-            part = wait_for(lambda: list(runs.glob("*.part.mcap")), 120, "the first run recording")[0]
+            wait_for(lambda: list(runs.glob("*.part.mcap")), 120, "the first run recording")
             time.sleep(1.5)                                   # (some of its moves recorded)
             filler = fill(runs)
             h = wait_for(lambda: look.history(iid), 60, "the attempt failed on the full disk")
             wait_for(lambda: "sim-d" in look.paused_rigs(), 10, "the rig paused")
             time.sleep(1.0)
             assert look.get(nxt).status == "pending" and look.history(nxt) == []      # (its next item waits)
-            # (the run's log, before the next attempt's job writes it anew)
-            acq = (d / "results" / "full" / "logs" / "acquire" /
-                   f"{part.name.removesuffix('.part.mcap')}.log").read_text()
+            # the run the disk stopped (the first, or on a loaded PC the second) and its log, before
+            # the next attempt's job writes it anew
+            parts = list(runs.glob("*.part.mcap"))
+            assert len(parts) == 1, parts
+            stopped = parts[0].name.removesuffix(".part.mcap")
+            acq = (d / "results" / "full" / "logs" / "acquire" / f"{stopped}.log").read_text()
             filler.unlink()
             lmee("queue", "resume", "--rig", "sim-d")
             wait_for(lambda: look.get(nxt).status == "completed", 120, "the rig going on after its resume")
@@ -262,8 +265,8 @@ def test_a_full_disk_fails_its_attempt_in_one_line_keeps_the_recording_and_pause
         assert "the hand is disabled: node 1 SWITCH ON DISABLED, node 2 SWITCH ON DISABLED" in acq, acq[-3000:]
         assert "disk full: " in acq and "Traceback" not in acq, acq[-3000:]
         names = sorted(p.name for p in runs.glob("*.mcap"))
-        assert names == ["g2.4deg_r1.crashed.mcap", "g2.4deg_r1.mcap", "g7.2deg_r1.mcap"], names
-        p = subprocess.run([sys.executable, "-m", "lmee.cli", "recover", str(runs / "g2.4deg_r1.crashed.mcap"), "-o",
+        assert names == sorted(["g2.4deg_r1.mcap", "g7.2deg_r1.mcap", f"{stopped}.crashed.mcap"]), names
+        p = subprocess.run([sys.executable, "-m", "lmee.cli", "recover", str(runs / f"{stopped}.crashed.mcap"), "-o",
                             str(d / "fixed.mcap")], capture_output=True, text=True, timeout=60)
         assert p.returncode == 3 and "input was unfinished" in p.stdout, (p.stdout, p.stderr)   # (3: a tail lost)
         from lmee.runfile import RunReader
