@@ -255,6 +255,13 @@ def postgres_server(plain: bool = False):
     yielding its URL (``plain``: ``postgresql://…``, as a lab writes it, not SQLAlchemy's
     ``postgresql+psycopg://…``) and stopped after; skipped where PostgreSQL is not installed, a
     failure instead on CI (``LMEE_REQUIRE_POSTGRES``)."""
+    for server in postgres_servers():
+        yield server.url.replace("postgresql+psycopg://", "postgresql://") if plain else server.url
+
+
+def postgres_servers():
+    """As :func:`postgres_server`, yielding the :class:`PostgresServer` itself (a test that
+    restarts it: ``server.pg_ctl("restart", "-m", "fast")``)."""
     import os
 
     import pytest
@@ -265,7 +272,7 @@ def postgres_server(plain: bool = False):
         pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
     server = PostgresServer()
     try:
-        yield server.url.replace("postgresql+psycopg://", "postgresql://") if plain else server.url
+        yield server
     finally:
         server.stop()
 

@@ -28,6 +28,15 @@ LEASE = 3.0
 
 
 @pytest.fixture
+def pg():
+    """A PostgreSQL server of the test's own, restarted by it (skipped where PostgreSQL is not
+    installed; on CI, LMEE_REQUIRE_POSTGRES, a failure)."""
+    from runs import postgres_servers
+
+    yield from postgres_servers()
+
+
+@pytest.fixture
 def lab_db(tmp_path):
     from runs import postgres_bin, postgres_server
 
@@ -129,47 +138,37 @@ def test_a_worker_stopped_past_its_lease_stops_its_run_writes_no_outcome_and_its
 
 
 @pytest.mark.slow
-def test_a_run_goes_on_through_postgresql_restarts_and_its_attempt_completes_once(tmp_path):
+def test_a_run_goes_on_through_postgresql_restarts_and_its_attempt_completes_once(tmp_path, pg):
     """``pg_ctl restart -m fast`` and ``-m immediate`` while a worker records: a delay, nothing
     more — the run goes on (it never waits on the database), the renewals ride through, the
     attempt completes, the only one."""
-    from runs import PostgresServer, postgres_bin
-
-    if postgres_bin() is None:
-        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
-            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
-        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
     d = tmp_path
-    pg = PostgresServer()
+    url = pg.url.replace("postgresql+psycopg://", "postgresql://")
+    rig = sim_rig_file(d, "sim-r", f"lmee-r-{os.getpid()}")
+    cfg = {"campaign": "restarts", "results": str(d / "results"), "analysis": False, "grasp_angles_deg": [2.4],
+           "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 8, "rig": "lab",
+           "rig_config": str(rig), "rig_set": {"sim.speed": 6, "sim.seed": 3}}
+    with Queue(url, repo=REPO) as q:
+        iid = q.add(cfg, str(d / "restarts.yaml"))
+    worker = _worker(d, url, "sim-r", "--until-empty")
+    runs = d / "results" / "restarts" / "runs"
     try:
-        url = pg.url.replace("postgresql+psycopg://", "postgresql://")
-        rig = sim_rig_file(d, "sim-r", f"lmee-r-{os.getpid()}")
-        cfg = {"campaign": "restarts", "results": str(d / "results"), "analysis": False, "grasp_angles_deg": [2.4],
-               "repetitions": 1, "protocol_step_deg": 2.0, "frame_every_steps": 8, "rig": "lab",
-               "rig_config": str(rig), "rig_set": {"sim.speed": 6, "sim.seed": 3}}
-        with Queue(url, repo=REPO) as q:
-            iid = q.add(cfg, str(d / "restarts.yaml"))
-        worker = _worker(d, url, "sim-r", "--until-empty")
-        runs = d / "results" / "restarts" / "runs"
-        try:
-            wait_for(lambda: list(runs.glob("*.part.mcap")), 120, "the run recording")
-            pg.pg_ctl("restart", "-m", "fast")
-            time.sleep(1.0)
-            assert list(runs.glob("*.part.mcap")), "the run ended before the second restart"
-            pg.pg_ctl("restart", "-m", "immediate")
-            out, _ = worker.communicate(timeout=180)
-        finally:
-            if worker.poll() is None:
-                worker.send_signal(signal.SIGTERM)
-                worker.wait(30)
-        assert worker.returncode == 0, out
-        with Queue(url, repo=REPO) as q:
-            h = q.history(iid)
-        assert [(x["attempt"], x["status"]) for x in h] == [(1, "completed")], h
-        assert (runs / "g2.4deg_r1.mcap").is_file() and not list(runs.glob("*.failed.mcap"))
-        assert "the lease is lost" not in out and "Traceback" not in out, out
+        wait_for(lambda: list(runs.glob("*.part.mcap")), 120, "the run recording")
+        pg.pg_ctl("restart", "-m", "fast")
+        time.sleep(1.0)
+        assert list(runs.glob("*.part.mcap")), "the run ended before the second restart"
+        pg.pg_ctl("restart", "-m", "immediate")
+        out, _ = worker.communicate(timeout=180)
     finally:
-        pg.stop()
+        if worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            worker.wait(30)
+    assert worker.returncode == 0, out
+    with Queue(url, repo=REPO) as q:
+        h = q.history(iid)
+    assert [(x["attempt"], x["status"]) for x in h] == [(1, "completed")], h
+    assert (runs / "g2.4deg_r1.mcap").is_file() and not list(runs.glob("*.failed.mcap"))
+    assert "the lease is lost" not in out and "Traceback" not in out, out
 
 
 def _s(iso: str) -> float:

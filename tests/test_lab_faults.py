@@ -29,17 +29,9 @@ def _campaign(name: str, rig: str = "sim") -> dict:
 def pg():
     """A PostgreSQL server of the module's own on 127.0.0.1, restarted by the tests (skipped
     where PostgreSQL is not installed; on CI, LMEE_REQUIRE_POSTGRES, a failure)."""
-    from runs import PostgresServer, postgres_bin
+    from runs import postgres_servers
 
-    if postgres_bin() is None:
-        if os.environ.get("LMEE_REQUIRE_POSTGRES"):
-            pytest.fail("LMEE_REQUIRE_POSTGRES is set but no PostgreSQL server is installed (ci/pg-install.sh)")
-        pytest.skip("no PostgreSQL server here (ci/pg-install.sh installs Debian's)")
-    server = PostgresServer()
-    try:
-        yield server
-    finally:
-        server.stop()
+    yield from postgres_servers()
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])

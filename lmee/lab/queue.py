@@ -333,10 +333,20 @@ def _sql(text: str):
 _NUMBERED_ATTEMPTS = "(SELECT *, ROW_NUMBER() OVER (PARTITION BY item_id ORDER BY id) AS n FROM attempts)"
 
 
+def _owned(worker_id: int | None) -> str:
+    """The condition that attempt ``:a`` is worker ``:w``'s (an attempt started without a
+    worker, :meth:`Queue.start`: none's), whatever its state."""
+    return "id=:a AND " + ("worker_id IS NULL" if worker_id is None else "worker_id=:w")
+
+
 def _held(worker_id: int | None) -> str:
-    """The fencing condition of a write about attempt ``:a``: running and held by worker ``:w``
-    (an attempt started without a worker, :meth:`Queue.start`: by none)."""
-    return "id=:a AND status='running' AND " + ("worker_id IS NULL" if worker_id is None else "worker_id=:w")
+    """The fencing condition of a write about attempt ``:a``: running and held by worker ``:w``."""
+    return f"{_owned(worker_id)} AND status='running'"
+
+
+def _fence(attempt_id: int, worker_id: int | None) -> dict:
+    """The parameters of :func:`_owned` and :func:`_held`."""
+    return {"a": attempt_id, **({} if worker_id is None else {"w": worker_id})}
 
 
 _HELD = _held(0)
@@ -665,8 +675,7 @@ class Queue:
     @retried
     def holds(self, worker_id: int | None, attempt_id: int) -> bool:
         """Whether the attempt is running and held by the worker (what every fenced write asks)."""
-        return bool(self._rows(f"SELECT 1 FROM attempts WHERE {_held(worker_id)}", a=attempt_id,
-                               **({} if worker_id is None else {"w": worker_id})))
+        return bool(self._rows(f"SELECT 1 FROM attempts WHERE {_held(worker_id)}", **_fence(attempt_id, worker_id)))
 
     @retried
     def unregister_worker(self, worker_id: int) -> None:
@@ -734,9 +743,8 @@ class Queue:
         facts about what the attempt did, so a fenced attempt — ended ``interrupted`` when its
         lease passed — gets its run file linked too. Returns whether the attempt is the worker's."""
         with self.transaction() as c:
-            own = c.execute(_sql("SELECT 1 FROM attempts WHERE id=:a AND " + (
-                "worker_id IS NULL" if worker_id is None else "worker_id=:w")),
-                {"a": attempt_id, **({} if worker_id is None else {"w": worker_id})}).first()
+            own = c.execute(_sql(f"SELECT 1 FROM attempts WHERE {_owned(worker_id)}"),
+                            _fence(attempt_id, worker_id)).first()
             if own is None:
                 return False
             for path, state, size in runs:
@@ -765,8 +773,7 @@ class Queue:
         cols = ", ".join(f"{k}=:f_{k}" for k in vals)
         with self.transaction() as c:
             return bool(c.execute(_sql(f"UPDATE attempts SET {cols} WHERE {_held(worker_id)}"),
-                                  {**{f"f_{k}": v for k, v in vals.items()}, "a": attempt_id,
-                                   **({} if worker_id is None else {"w": worker_id})}).rowcount)
+                                  {**{f"f_{k}": v for k, v in vals.items()}, **_fence(attempt_id, worker_id)}).rowcount)
 
     @retried
     def finish(self, item_id: int, attempt_id: int, status: str, exit_code: int | None = None,
@@ -783,13 +790,11 @@ class Queue:
             done = c.execute(_sql("UPDATE attempts SET ended=:e, status=:s, exit_code=:x, failed_jobs=:f, message=:m, "
                                   f"report=:r WHERE {_held(worker_id)}"),
                              {"e": self.clock(), "s": status, "x": exit_code, "f": json.dumps(list(failed_jobs)),
-                              "m": message, "r": report, "a": attempt_id,
-                              **({} if worker_id is None else {"w": worker_id})}).rowcount
+                              "m": message, "r": report, **_fence(attempt_id, worker_id)}).rowcount
             if not done:
                 # (this call's own write, made before its commit's answer was lost: applied)
-                mine = c.execute(_sql("SELECT status, message FROM attempts WHERE id=:a AND " + (
-                    "worker_id IS NULL" if worker_id is None else "worker_id=:w")),
-                    {"a": attempt_id, **({} if worker_id is None else {"w": worker_id})}).first()
+                mine = c.execute(_sql(f"SELECT status, message FROM attempts WHERE {_owned(worker_id)}"),
+                                 _fence(attempt_id, worker_id)).first()
                 return mine is not None and mine.status == status and mine.message == message
             if requeue:
                 c.execute(_sql("UPDATE items SET status='pending', position=:p WHERE id=:i"),
@@ -810,8 +815,8 @@ class Queue:
         with self.transaction() as c:
             done = c.execute(_sql("UPDATE attempts SET ended=:e, status='completed', exit_code=0, failed_jobs='[]', "
                                   f"message=:m, report=:r WHERE {_held(worker_id)}"),
-                             {"e": self.clock(), "m": message, "r": report, "a": attempt_id,
-                              **({} if worker_id is None else {"w": worker_id})}).rowcount
+                             {"e": self.clock(), "m": message, "r": report,
+                              **_fence(attempt_id, worker_id)}).rowcount
             if not done:
                 return False, None
             c.execute(_sql("UPDATE items SET status='completed' WHERE id=:i"), {"i": item.id})

@@ -58,16 +58,26 @@ def run_file_state(path: Path) -> str:
     return m.group(1) if m else "completed"
 
 
-def attempt_run_files(runs: Path, since: float) -> list[tuple[str, str, int]]:
-    """The run files (path, state, bytes) in the folder ``runs`` written since ``since`` (epoch
-    seconds; a second's slack for coarse file times): what an attempt that started then recorded."""
+def written_since(folder: Path, pattern: str, since: float) -> list[Path]:
+    """The files of ``folder`` matching ``pattern`` (``**`` for subfolders) written since
+    ``since`` (epoch seconds; a second's slack for coarse file times): what an attempt that
+    started then wrote there (none where the folder is not there)."""
     out = []
     with contextlib.suppress(OSError):
-        for f in sorted(runs.glob("*.mcap")):
+        for f in sorted(folder.glob(pattern)):
             with contextlib.suppress(OSError):
-                st = f.stat()
-                if st.st_mtime >= since - 1.0:
-                    out.append((str(f), run_file_state(f), st.st_size))
+                if f.stat().st_mtime >= since - 1.0:
+                    out.append(f)
+    return out
+
+
+def attempt_run_files(runs: Path, since: float) -> list[tuple[str, str, int]]:
+    """The run files (path, state, bytes) in the folder ``runs`` written since ``since``: what
+    an attempt that started then recorded."""
+    out = []
+    for f in written_since(runs, "*.mcap", since):
+        with contextlib.suppress(OSError):
+            out.append((str(f), run_file_state(f), f.stat().st_size))
     return out
 
 
@@ -150,15 +160,19 @@ class Worker:
         if self._attempt == attempt and self._lost is None:
             self._lost = why
 
-    def _check_lease(self) -> None:
-        """Raise :class:`LeaseLost` if the running attempt's lease is lost — or if no renewal
-        has landed for as long as the lease lasts (looked at here too, so a worker woken from a
-        stop knows at its first look, not its lease thread's)."""
+    def _lapsed(self) -> None:
+        """The running attempt's lease is lost when no renewal has landed for as long as it
+        lasts (this PC frozen, the database away): looked at by the lease thread and by the
+        item's watch, so that a worker woken from a stop knows at its first look."""
         from lmee.lab.queue import LEASE_S
 
-        since = time.monotonic() - self._renewed_at
-        if self._attempt is not None and self._lost is None and since >= LEASE_S:
-            self._lose(self._attempt, f"no renewal landed for {since:.1f} s, as long as the lease lasts ({LEASE_S:g} s)")
+        attempt, since = self._attempt, time.monotonic() - self._renewed_at
+        if attempt is not None and self._lost is None and since >= LEASE_S:
+            self._lose(attempt, f"no renewal landed for {since:.1f} s, as long as the lease lasts ({LEASE_S:g} s)")
+
+    def _check_lease(self) -> None:
+        """Raise :class:`LeaseLost` if the running attempt's lease is lost (:meth:`_lapsed` too)."""
+        self._lapsed()
         if self._lost is not None:
             raise LeaseLost(self._lost)
 
@@ -171,7 +185,7 @@ class Worker:
         PC frozen, the database away): the lease is lost (:meth:`_lose`)."""
         import threading
 
-        from lmee.lab.queue import LEASE_S, RENEW_S
+        from lmee.lab.queue import RENEW_S
 
         stop = threading.Event()
 
@@ -179,11 +193,7 @@ class Worker:
             last = time.monotonic()
             while not stop.wait(min(PUBLISH_S, RENEW_S)):
                 attempt = self._attempt
-                since = time.monotonic() - self._renewed_at
-                if attempt is not None and self._lost is None and since >= LEASE_S:
-                    # (first: a worker waking from a stop past its lease must not renew it back)
-                    self._lose(attempt, f"no renewal landed for {since:.1f} s, as long as the lease lasts "
-                                        f"({LEASE_S:g} s)")
+                self._lapsed()      # (first: a worker waking from a stop past its lease must not renew it back)
                 if time.monotonic() - last < RENEW_S:
                     continue
                 last = time.monotonic()
@@ -423,23 +433,17 @@ class Worker:
         from lmee.diskspace import disk_full_line, is_disk_full
 
         why = f"the worker failed while it ran the item: {type(exc).__name__}: {exc}"
-        if is_disk_full(exc):
-            with contextlib.suppress(Exception):
-                self._stop_after_loss(item)
-            where = Path(exc.filename).parent if getattr(exc, "filename", None) else self.dir
-            try:
-                return self._disk_full(item, attempt, None, [], f"{disk_full_line(where)} ({why})",
-                                       self._logf or self.dir / "logs" / f"item{item.id}.log")
-            except LeaseLost as lost:
-                log.error("item %d: the lease is lost (%s): no outcome is written", item.id, lost)
-                return "lease-lost"
-        log.error("item %d (%s): %s", item.id, item.name, why)
         logf = self._logf or self.dir / "logs" / f"item{item.id}-attempt{item.attempts + 1}.log"
-        with contextlib.suppress(OSError), open(logf, "a") as out:
-            out.write(f"lmee queue worker: {why}\n{traceback.format_exc()}")
+        if not is_disk_full(exc):
+            log.error("item %d (%s): %s", item.id, item.name, why)
+            with contextlib.suppress(OSError), open(logf, "a") as out:
+                out.write(f"lmee queue worker: {why}\n{traceback.format_exc()}")
         with contextlib.suppress(Exception):
             self._stop_after_loss(item)
         try:
+            if is_disk_full(exc):
+                where = Path(exc.filename).parent if getattr(exc, "filename", None) else self.dir
+                return self._disk_full(item, attempt, None, [], f"{disk_full_line(where)} ({why})", logf)
             return self._failed(item, attempt, None, [], why, logf)
         except LeaseLost as lost:
             log.error("item %d: the lease is lost (%s): no outcome is written", item.id, lost)
@@ -448,10 +452,12 @@ class Worker:
     def _end_held_attempt(self, why: str) -> None:
         """End this worker's running attempt ``interrupted`` (its retries and policy applied),
         if it still holds it."""
-        with contextlib.suppress(Exception):
+        try:
             for a in self.queue.running_attempts():
                 if a["id"] == self._attempt and a["worker_id"] == self.worker_id:
                     self.queue.interrupt(a, f"{why} (worker {self.worker_id}, pid {os.getpid()})")
+        except Exception as exc:                 # noqa: BLE001 - exiting anyway: its lease ends it then
+            log.warning("attempt %s not ended as the worker exits (%s); its lease will end it", self._attempt, exc)
 
     def _link_runs(self, item, attempt: int, since: float) -> None:
         """Link to the attempt the run files of its campaign written since it started (finished,
@@ -475,11 +481,10 @@ class Worker:
         logs = self._campaign_dir(item) / "logs"
         dest = self._logf.with_name(self._logf.stem + ".jobs")
         with contextlib.suppress(OSError):
-            for f in sorted(logs.rglob("*.log")) if logs.is_dir() else ():
-                if f.stat().st_mtime >= since - 1.0:
-                    target = dest / f.relative_to(logs)
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(f, target)
+            for f in written_since(logs, "**/*.log", since):
+                target = dest / f.relative_to(logs)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(f, target)
 
     def _campaign_dir(self, item) -> Path:
         results = Path(item.config.get("results", "results"))
@@ -492,19 +497,26 @@ class Worker:
             self._lose(self._attempt, f"the queue refused {what}: the attempt is no longer running under this worker")
             self._check_lease()
 
-    def _end(self, item, attempt: int, status: str, *args, **kwargs) -> None:
-        """The attempt's outcome, written once the database answers (tried again while the lease
-        holds: a database away for longer is a lost lease, never a half-written state); a
-        refusal (the lease passed) raises :class:`LeaseLost`."""
+    def _outcome(self, item, what: str, write):
+        """``write()`` — a fenced write of the attempt's outcome, returning whether it applied
+        (first) — made once the database answers: tried again while the lease holds (a database
+        away for longer is a lost lease, never a half-written state); a refusal (the lease passed)
+        raises :class:`LeaseLost`. Returns what ``write`` returned."""
         while True:
             self._check_lease()
             try:
-                applied = self.queue.finish(item.id, attempt, status, *args, worker_id=self.worker_id, **kwargs)
+                got = write()
                 break
             except QueueUnavailable as exc:
-                log.warning("item %d: its outcome (%s) waits for the database: %s", item.id, status, exc)
+                log.warning("item %d: %s waits for the database: %s", item.id, what, exc)
                 time.sleep(1.0)
-        self._write(applied, f"its outcome ({status})")
+        self._write(got[0] if isinstance(got, tuple) else got, what)
+        return got
+
+    def _end(self, item, attempt: int, status: str, *args, **kwargs) -> None:
+        """The attempt's outcome ``status`` (:meth:`Queue.finish`'s arguments), by :meth:`_outcome`."""
+        self._outcome(item, f"its outcome ({status})", lambda: self.queue.finish(
+            item.id, attempt, status, *args, worker_id=self.worker_id, **kwargs))
 
     def _say_end(self, item) -> None:
         ended = self.queue.history(item.id)
@@ -665,17 +677,9 @@ class Worker:
         child_cfg = A.next_config(item.config, step, est) if step.decision == "next" else None
         message = f"{msg}; adaptive step {k}: " + ("" if child_cfg else "the campaign ends: ") + step.reason
         base = re.sub(r" step \d+$", "", item.name)
-        while True:
-            self._check_lease()
-            try:
-                applied, child = self.queue.finish_step(item, attempt, record, message,
-                                                        str(report) if report else None, child_cfg,
-                                                        f"{base} step {k + 1}", worker_id=self.worker_id)
-                break
-            except QueueUnavailable as exc:
-                log.warning("item %d: its adaptive step waits for the database: %s", item.id, exc)
-                time.sleep(1.0)
-        self._write(applied, "its adaptive step")
+        _, child = self._outcome(item, "its adaptive step", lambda: self.queue.finish_step(
+            item, attempt, record, message, str(report) if report else None, child_cfg, f"{base} step {k + 1}",
+            worker_id=self.worker_id))
         if child is not None:
             log.info("item %d: adaptive step %d: %s; queued item %d at the front", item.id, k, step.reason, child)
         else:
@@ -827,8 +831,7 @@ class Worker:
         logs written since it started), or one made here where a log says ENOSPC; else None."""
         from lmee.diskspace import DISK_FULL_RE, disk_full_line
 
-        logs = [logf, *(p for p in (self._campaign_dir(item) / "logs").rglob("*.log")
-                        if p.stat().st_mtime >= since - 1)]
+        logs = [logf, *written_since(self._campaign_dir(item) / "logs", "**/*.log", since)]
         enospc = False
         for p in logs:
             try:
